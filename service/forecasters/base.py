@@ -55,11 +55,12 @@ class Forecaster(ABC):
                 raise ForecasterError(
                     f"context {i} has {a.size} values, {self.name} needs >= {self.min_context}"
                 )
-            if not np.all(np.isfinite(a)):
-                raise ForecasterError(f"context {i} contains NaN or inf")
             batch.append(a)
         if not batch:
             return Forecast(point=np.empty((0, horizon)))
+        if not np.isfinite(np.concatenate(batch)).all():  # one pass; name the culprit after
+            bad = next(i for i, a in enumerate(batch) if not np.isfinite(a).all())
+            raise ForecasterError(f"context {bad} contains NaN or inf")
         out = self._forecast(batch, horizon)
         if out.point.shape != (len(batch), horizon):
             raise RuntimeError(

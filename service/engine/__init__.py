@@ -1,0 +1,18 @@
+"""The pure detection engine: Algorithm 1 and its thresholds (numpy only, no I/O)."""
+
+from .batch import step_batch
+from .detector import DetectorConfig, DetectorError, Phase, Step, StreamDetector
+from .thresholds import ThresholdError, chi2_threshold, exact_threshold, threshold
+
+__all__ = [
+    "DetectorConfig",
+    "DetectorError",
+    "Phase",
+    "Step",
+    "StreamDetector",
+    "ThresholdError",
+    "chi2_threshold",
+    "exact_threshold",
+    "step_batch",
+    "threshold",
+]
