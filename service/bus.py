@@ -1,0 +1,188 @@
+"""The Zenoh shell of the service: one subscriber, per-stream publishers, a status queryable.
+
+Keys (``prefix`` defaults to ``fmguard``)::
+
+    <prefix>/<id>/measurements   in   samples (see service.payloads); --keys narrows/splits it
+    <prefix>/<id>/estimates      out  every step (JSON)
+    <prefix>/<id>/alarms         out  every alarm (JSON, congestion control BLOCK: never dropped)
+    <prefix>/<id>/errors         out  every rejected sample with its reason (JSON, BLOCK)
+    <prefix>/<id>/status         queryable: the same document as GET /streams/{id}/status
+
+The stream id is the chunk before ``measurements``. Pitfalls handled here (field notes, sec. 4):
+the sample callback only enqueues (``Runtime.submit``); queries are taken from a FIFO channel by
+a thread of their own (a status reply waits for the runtime lock, which must never stall a
+Zenoh callback) and each is answered inside ``with query:`` so it is released at once; every
+publisher sets its encoding; the session is closed by its owner.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from typing import TYPE_CHECKING, Any
+
+from .payloads import JSON_ENCODING
+from .runtime import Runtime, UnknownStream
+
+if TYPE_CHECKING:
+    import zenoh
+
+log = logging.getLogger("fmguard.bus")
+
+
+def stream_id(key: str) -> str | None:
+    """``fmguard/plant-1/measurements`` -> ``plant-1`` (the chunk before the last)."""
+    parts = key.split("/")
+    return parts[-2] if len(parts) >= 2 and parts[-2] else None
+
+
+class Bus:
+    """Connects a :class:`Runtime` to a Zenoh session (the session's owner closes it)."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        runtime: Runtime,
+        *,
+        prefix: str = "fmguard",
+        keys: str | None = None,
+        estimates_block: bool = True,
+    ) -> None:
+        import zenoh
+
+        self._z = zenoh
+        self.session = session
+        self.runtime = runtime
+        self.prefix = prefix.rstrip("/")
+        self.keys = keys or f"{self.prefix}/*/measurements"
+        self._cc_estimates = (
+            zenoh.CongestionControl.BLOCK if estimates_block else zenoh.CongestionControl.DROP
+        )
+        self._pubs: dict[tuple[str, str], Any] = {}
+        self._pub_lock = threading.Lock()
+        self._sub = None
+        self._queryable = None
+        self._query_thread: threading.Thread | None = None
+        self.bad_keys = 0
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> Bus:
+        z = self._z
+        self._sub = self.session.declare_subscriber(self.keys, self._on_sample)
+        self._queryable = self.session.declare_queryable(
+            f"{self.prefix}/*/status", z.handlers.FifoChannel(256)
+        )
+        self._query_thread = threading.Thread(
+            target=self._serve_queries, name="fmguard-status", daemon=True
+        )
+        self._query_thread.start()
+        log.info("subscribed to %s; status queryable on %s/*/status", self.keys, self.prefix)
+        return self
+
+    def close(self) -> None:
+        """Undeclare everything this bus declared (the session stays open)."""
+        for ent in (self._sub, self._queryable):
+            if ent is not None:
+                try:
+                    ent.undeclare()
+                except Exception:  # session already closed
+                    pass
+        self._sub = self._queryable = None
+        if self._query_thread is not None:
+            self._query_thread.join(2.0)
+        with self._pub_lock:
+            for pub in self._pubs.values():
+                try:
+                    pub.undeclare()
+                except Exception:
+                    pass
+            self._pubs.clear()
+
+    # ------------------------------------------------------------------ intake
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        """Zenoh callback: extract bytes and enqueue, nothing else."""
+        recv_t = time.time()
+        sid = stream_id(str(sample.key_expr))
+        if sid is None:
+            self.bad_keys += 1
+            return
+        att = sample.attachment
+        self.runtime.submit(
+            sid,
+            sample.payload.to_bytes(),
+            str(sample.encoding),
+            None if att is None else att.to_bytes(),
+            recv_t,
+        )
+
+    # ------------------------------------------------------------------ status queryable
+    def _serve_queries(self) -> None:
+        q = self._queryable
+        while q is not None:
+            try:
+                query = q.recv()
+            except Exception:  # undeclared: the channel is closed
+                return
+            with query:
+                try:
+                    self._answer(query)
+                except Exception as exc:  # a bad query must not end the thread
+                    log.exception("status query failed")
+                    query.reply_err(str(exc).encode(), encoding=JSON_ENCODING)
+
+    def _answer(self, query: zenoh.Query) -> None:
+        z = self._z
+        target = z.KeyExpr(str(query.key_expr))
+        with self.runtime.lock:
+            ids = list(self.runtime.streams)
+        matched = 0
+        for sid in ids:
+            key = f"{self.prefix}/{sid}/status"
+            if not target.intersects(z.KeyExpr(key)):
+                continue
+            try:
+                status = self.runtime.status(sid)
+            except UnknownStream:
+                continue  # deleted meanwhile
+            query.reply(key, json.dumps(status).encode(), encoding=JSON_ENCODING)
+            matched += 1
+        if not matched:
+            query.reply_err(
+                json.dumps({"detail": f"no stream matches {query.key_expr}"}).encode(),
+                encoding=JSON_ENCODING,
+            )
+
+    # ------------------------------------------------------------------ publishing (Sink)
+    def _pub(self, sid: str, kind: str) -> Any:
+        pub = self._pubs.get((sid, kind))
+        if pub is None:
+            z = self._z
+            cc = self._cc_estimates if kind == "estimates" else z.CongestionControl.BLOCK
+            with self._pub_lock:
+                pub = self._pubs.get((sid, kind))
+                if pub is None:
+                    pub = self.session.declare_publisher(
+                        f"{self.prefix}/{sid}/{kind}",
+                        encoding=z.Encoding.APPLICATION_JSON,
+                        congestion_control=cc,
+                    )
+                    self._pubs[(sid, kind)] = pub
+        return pub
+
+    def estimate(self, stream: str, payload: bytes) -> None:
+        self._pub(stream, "estimates").put(payload)
+
+    def alarm(self, stream: str, payload: bytes) -> None:
+        self._pub(stream, "alarms").put(payload)
+
+    def error(self, stream: str, payload: bytes) -> None:
+        self._pub(stream, "errors").put(payload)
+
+    def forget(self, stream: str) -> None:
+        with self._pub_lock:
+            for kind in ("estimates", "alarms", "errors"):
+                pub = self._pubs.pop((stream, kind), None)
+                if pub is not None:
+                    pub.undeclare()

@@ -1,0 +1,223 @@
+"""Wire formats of ``<prefix>/<id>/measurements`` and of the service's outputs.
+
+Two measurement encodings, chosen by the Zenoh sample's encoding (never inferred):
+
+``application/json``
+    ``{"k": <sequence int >= 0>, "t": <seconds since the epoch, optional>, "y": [floats]}``;
+    unknown fields are rejected, numbers must be finite (NaN/Infinity literals are refused),
+    ``k`` must be an integer (not ``true``, not ``1.0``).
+``application/octet-stream``
+    the payload is ``y`` as little-endian float64 (``8*m`` bytes); the attachment is 16 bytes,
+    ``struct.pack("<qd", k, t)`` (int64 sequence number, float64 timestamp, NaN for none).
+
+Every rejection raises :class:`PayloadError` carrying one of :data:`REASONS`; the service
+counts rejections by reason and answers each on ``<prefix>/<id>/errors``. The encoders
+(:func:`encode_json`, :func:`encode_binary`) are what simulators and benchmarks publish with.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from dataclasses import dataclass
+from typing import Annotated, Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+JSON_ENCODING = "application/json"
+BINARY_ENCODING = "application/octet-stream"
+#: binary attachment: int64 sequence number k, float64 timestamp t (NaN = none)
+ATTACHMENT = struct.Struct("<qd")
+#: default cap on a measurement payload (a 4096-channel JSON sample is ~100 kB)
+MAX_PAYLOAD_BYTES = 256 * 1024
+MAX_CHANNELS = 4096
+
+#: rejection reasons, as counted in status and metrics and sent on the errors key
+REASONS = (
+    "empty",  # zero-length payload
+    "oversized",  # payload above the size cap
+    "unsupported_encoding",  # neither application/json nor application/octet-stream
+    "invalid_json",  # not parseable JSON
+    "not_an_object",  # JSON but not an object
+    "unknown_field",  # a field other than k, t, y
+    "missing_field",  # k or y missing
+    "wrong_type",  # k not an int >= 0, y not a list of numbers, t not a number
+    "non_finite",  # NaN or inf in y or t
+    "wrong_length",  # y does not have the stream's m channels (or no channel at all)
+    "truncated_binary",  # binary payload length not a multiple of 8
+    "bad_attachment",  # binary sample without the 16-byte (k, t) attachment
+    "duplicate",  # k already seen
+    "out_of_order",  # k older than the newest seen
+    "queue_full",  # the stream's bounded queue is full (the service is behind)
+    "bad_key",  # the key does not name a stream
+)
+
+
+class PayloadError(ValueError):
+    """A measurement the service rejects; ``reason`` is one of :data:`REASONS`."""
+
+    def __init__(self, reason: str, detail: str, k: int | None = None) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+        self.k = k
+
+
+@dataclass(slots=True)
+class Measurement:
+    """One decoded sample ``y~[k]`` of a stream (``t`` is the sender's clock, seconds)."""
+
+    k: int
+    y: np.ndarray
+    t: float | None = None
+
+
+_Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]
+
+
+class MeasurementJSON(BaseModel):
+    """The JSON measurement schema (validated by pydantic-core, ~3 us per 34-channel sample)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    k: Annotated[int, Field(ge=0, strict=True)]
+    t: _Finite | None = None
+    y: list[_Finite]
+
+
+_PYDANTIC_REASON = {
+    "json_invalid": "invalid_json",
+    "json_type": "invalid_json",
+    "model_type": "not_an_object",
+    "model_attributes_type": "not_an_object",
+    "extra_forbidden": "unknown_field",
+    "missing": "missing_field",
+    "finite_number": "non_finite",
+}
+
+
+def _reason_of(exc: ValidationError) -> tuple[str, str]:
+    err = exc.errors(include_url=False)[0]
+    reason = _PYDANTIC_REASON.get(err["type"], "wrong_type")
+    loc = ".".join(str(p) for p in err["loc"]) or "payload"
+    return reason, f"{loc}: {err['msg']}"
+
+
+def base_encoding(encoding: str) -> str:
+    """``application/json;schema`` -> ``application/json``."""
+    return encoding.split(";", 1)[0].strip().lower()
+
+
+def decode(
+    payload: bytes,
+    encoding: str,
+    attachment: bytes | None = None,
+    *,
+    m: int | None = None,
+    max_bytes: int = MAX_PAYLOAD_BYTES,
+) -> Measurement:
+    """Decode and validate one measurement; ``m`` (if known) is the stream's channel count.
+
+    Raises :class:`PayloadError` with the reason; never returns a non-finite or mis-sized ``y``.
+    """
+    n = len(payload)
+    if n == 0:
+        raise PayloadError("empty", "empty payload")
+    if n > max_bytes:
+        raise PayloadError("oversized", f"{n} bytes > limit {max_bytes}")
+    enc = base_encoding(encoding)
+    if enc == JSON_ENCODING or enc == "text/json":
+        try:
+            msg = MeasurementJSON.model_validate_json(payload)
+        except ValidationError as exc:
+            raise PayloadError(*_reason_of(exc)) from None
+        y = np.asarray(msg.y, dtype=np.float64)
+        k, t = msg.k, msg.t
+    elif enc == BINARY_ENCODING:
+        if n % 8:
+            raise PayloadError("truncated_binary", f"{n} bytes is not a whole number of float64")
+        if attachment is None or len(attachment) != ATTACHMENT.size:
+            got = "none" if attachment is None else f"{len(attachment)} bytes"
+            raise PayloadError(
+                "bad_attachment", f"binary samples need a {ATTACHMENT.size}-byte <qd attachment "
+                f"(k, t), got {got}",
+            )  # fmt: skip
+        k, t = ATTACHMENT.unpack(attachment)
+        if k < 0:
+            raise PayloadError("wrong_type", f"k must be >= 0, got {k}")
+        if math.isnan(t):
+            t = None
+        elif math.isinf(t):
+            raise PayloadError("non_finite", "t is infinite", k)
+        y = np.frombuffer(payload, dtype="<f8").astype(np.float64)
+        if not np.all(np.isfinite(y)):
+            raise PayloadError("non_finite", "y contains NaN or inf", k)
+    else:
+        raise PayloadError(
+            "unsupported_encoding",
+            f"encoding {encoding!r}; publish with encoding {JSON_ENCODING} or {BINARY_ENCODING}",
+        )
+    if y.size == 0 or y.size > MAX_CHANNELS:
+        raise PayloadError("wrong_length", f"y has {y.size} channels (1..{MAX_CHANNELS})", k)
+    if m is not None and y.size != m:
+        raise PayloadError("wrong_length", f"y has {y.size} channels, the stream has {m}", k)
+    return Measurement(k=k, y=y, t=t)
+
+
+# --------------------------------------------------------------------------- encoders
+def encode_json(k: int, y: Any, t: float | None = None) -> tuple[bytes, str, None]:
+    """``(payload, encoding, attachment)`` of a JSON measurement."""
+    d: dict[str, Any] = {"k": int(k), "y": np.asarray(y, dtype=np.float64).tolist()}
+    if t is not None:
+        d["t"] = float(t)
+    return json.dumps(d, separators=(",", ":")).encode(), JSON_ENCODING, None
+
+
+def encode_binary(k: int, y: Any, t: float | None = None) -> tuple[bytes, str, bytes]:
+    """``(payload, encoding, attachment)`` of a binary measurement."""
+    payload = np.ascontiguousarray(y, dtype="<f8").tobytes()
+    att = ATTACHMENT.pack(int(k), math.nan if t is None else float(t))
+    return payload, BINARY_ENCODING, att
+
+
+def encode_error(stream: str, reason: str, detail: str, k: int | None = None) -> bytes:
+    """The JSON answer on ``<prefix>/<id>/errors`` for one rejected sample."""
+    return json.dumps({"stream": stream, "k": k, "reason": reason, "detail": detail}).encode()
+
+
+def encode_estimate(
+    stream: str,
+    seq: int,
+    step_k: int,
+    phase: str,
+    y_hat: np.ndarray | None,
+    estimate: np.ndarray | None,
+    g_s: float | None,
+    tau_s: float | None,
+    alarm: bool,
+    missing: bool,
+    t: float | None,
+) -> bytes:
+    """The JSON message on ``<prefix>/<id>/estimates`` (and ``/alarms``) for one step.
+
+    ``k`` is the sample's sequence number as published; ``step`` the detector's own count
+    (they differ by the samples seen before the stream's first, and by dropped gaps).
+    """
+    return json.dumps(
+        {
+            "stream": stream,
+            "k": seq,
+            "step": step_k,
+            "phase": phase,
+            "t": t,
+            "y_hat": None if y_hat is None else y_hat.tolist(),
+            "estimate": None if estimate is None else estimate.tolist(),
+            "g_s": g_s,
+            "tau_s": tau_s,
+            "alarm": alarm,
+            "missing": missing,
+        },
+        separators=(",", ":"),
+    ).encode()

@@ -1,0 +1,239 @@
+"""``fmguard serve``: the detector service (Zenoh in, alarms and estimates out, HTTP control).
+
+One process: a Zenoh session (:mod:`service.bus`), the inference worker
+(:mod:`service.runtime`), the SQLite state (:mod:`service.store`) and the FastAPI app
+(:mod:`service.api`) on uvicorn. On start every stream in the database resumes in its phase
+with its calibration. SIGINT/SIGTERM stop it cleanly (final snapshots, session closed).
+
+Examples::
+
+    fmguard serve                                   # peer on tcp/127.0.0.1:7447, HTTP :8000
+    fmguard serve -m client -e tcp/127.0.0.1:7447 --db /var/lib/fmguard.db --token "$T"
+    fmguard serve --keys 'fmguard/sub-a$*/measurements'   # one of several instances
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+from typing import Any
+
+from .zenoh_flags import add_zenoh_args, zenoh_config
+
+log = logging.getLogger("fmguard.serve")
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    add_zenoh_args(parser)
+    g = parser.add_argument_group("service")
+    g.add_argument("--prefix", default=None, help="key prefix (default fmguard)")
+    g.add_argument("--keys", default=None, help="measurement key expression to subscribe to")
+    g.add_argument("--db", default=None, help="SQLite state file (default fmguard.db)")
+    g.add_argument("--forecaster", default=None, help="default forecaster (ar)")
+    g.add_argument(
+        "--forecaster-options", default=None, metavar="JSON",
+        help='per-forecaster options, e.g. \'{"ar": {"order": 8}}\'',
+    )  # fmt: skip
+    g.add_argument("--queue-size", type=int, default=None, help="bound of each stream's queue")
+    g.add_argument("--snapshot-interval", type=float, default=None, help="seconds (5)")
+    g.add_argument(
+        "--estimates-drop", action="store_true",
+        help="estimates with congestion control DROP (alarms and errors always BLOCK)",
+    )  # fmt: skip
+    d = parser.add_argument_group("defaults for streams first seen on the bus")
+    d.add_argument("--L", type=int, default=None, dest="L", help="context length (50)")
+    d.add_argument("--T-w", type=int, default=None, dest="T_w", help="warmup (L+1)")
+    d.add_argument("--T-c", type=int, default=None, dest="T_c", help="calibration (max(20,3m))")
+    d.add_argument("--alpha-s", type=float, default=None, dest="alpha_s", help="FAR (0.005)")
+    d.add_argument("--theta", type=float, default=None, help="buffer blend (0.8)")
+    d.add_argument("--threshold", choices=("exact", "chi2"), default=None)
+    h = parser.add_argument_group("http")
+    h.add_argument("--http-host", default=None, help="bind address (127.0.0.1)")
+    h.add_argument("--http-port", type=int, default=None, help="port (8000; 0 = any free)")
+    h.add_argument("--no-http", action="store_true", help="no HTTP API (bus only)")
+    h.add_argument("--token", default=None, help="bearer token (or FMGUARD_TOKEN)")
+
+
+def settings_from_args(args: argparse.Namespace):
+    """:class:`Settings` from flags over ``FMGUARD_*`` environment variables."""
+    from .api.config import Settings
+
+    overrides: dict[str, Any] = {}
+    for name in (
+        "http_host", "http_port", "token", "db", "prefix", "keys", "forecaster", "queue_size",
+        "snapshot_interval",
+    ):  # fmt: skip
+        v = getattr(args, name, None)
+        if v is not None:
+            overrides[name] = v
+    if getattr(args, "no_http", False):
+        overrides["http"] = False
+    if getattr(args, "estimates_drop", False):
+        overrides["estimates_block"] = False
+    return Settings(**overrides)
+
+
+def stream_defaults(args: argparse.Namespace) -> dict[str, Any]:
+    return {
+        k: getattr(args, k)
+        for k in ("L", "T_w", "T_c", "alpha_s", "theta", "threshold")
+        if getattr(args, k, None) is not None
+    }
+
+
+class Service:
+    """A running service; ``start()`` then ``stop()`` (or ``run()`` to block until a signal)."""
+
+    def __init__(
+        self,
+        settings,
+        zenoh_conf,
+        *,
+        defaults: dict[str, Any] | None = None,
+        forecaster_options: dict[str, dict[str, Any]] | None = None,
+    ) -> None:
+        from .runtime import Runtime
+        from .store import Store
+
+        self.settings = settings
+        self.zenoh_conf = zenoh_conf
+        self.store = Store(settings.db)
+        self.runtime = Runtime(
+            self.store,
+            None,
+            forecaster=settings.forecaster,
+            forecaster_options=forecaster_options,
+            defaults=defaults,
+            queue_size=settings.queue_size,
+            snapshot_interval=settings.snapshot_interval,
+        )
+        # validate the stream defaults now, not on the first sample
+        self.runtime._default_spec(1)
+        self.runtime.forecaster()
+        self.session = None
+        self.bus = None
+        self.server = None
+        self._http_thread: threading.Thread | None = None
+        self.app = None
+
+    def start(self, *, http_in_thread: bool = True) -> Service:
+        import zenoh
+
+        from .bus import Bus
+
+        n = self.runtime.restore()
+        if n:
+            log.info("resumed %d stream(s) from %s", n, self.settings.db)
+        self.session = zenoh.open(self.zenoh_conf)
+        self.bus = Bus(
+            self.session,
+            self.runtime,
+            prefix=self.settings.prefix,
+            keys=self.settings.keys,
+            estimates_block=self.settings.estimates_block,
+        )
+        self.runtime.sink = self.bus
+        self.runtime.start()
+        self.bus.start()
+        if self.settings.http:
+            self._make_server()
+            if http_in_thread:
+                self._http_thread = threading.Thread(
+                    target=self.server.run, name="fmguard-http", daemon=True
+                )
+                self._http_thread.start()
+        return self
+
+    def _make_server(self) -> None:
+        import uvicorn
+
+        from .api.main import create_app
+
+        self.app = create_app(self.runtime, self.settings)
+        config = uvicorn.Config(
+            self.app,
+            host=self.settings.http_host,
+            port=self.settings.http_port,
+            log_level="warning",
+            access_log=False,
+            lifespan="off",
+        )
+        self.server = uvicorn.Server(config)
+
+    @property
+    def http_port(self) -> int | None:
+        """The bound HTTP port (useful with ``--http-port 0``), once the server has started."""
+        if self.server is None or not self.server.started:
+            return None
+        for srv in self.server.servers:
+            for sock in srv.sockets:
+                return sock.getsockname()[1]
+        return None
+
+    def stop(self) -> None:
+        if self.server is not None:
+            self.server.should_exit = True
+            if self._http_thread is not None:
+                self._http_thread.join(10)
+        if self.bus is not None:
+            self.bus.close()
+        self.runtime.stop()
+        self.runtime.sink = None
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        self.store.close()
+
+    def run(self) -> None:
+        """Serve until SIGINT/SIGTERM (uvicorn's handlers when HTTP is on)."""
+        self.start(http_in_thread=False)
+        try:
+            if self.server is not None:
+                self.server.run()  # returns on SIGINT/SIGTERM
+            else:
+                stop = threading.Event()
+                for sig in (signal.SIGINT, signal.SIGTERM):
+                    signal.signal(sig, lambda *_: stop.set())
+                stop.wait()
+        finally:
+            self.stop()
+
+
+def main(
+    zenoh_conf,
+    settings,
+    defaults: dict[str, Any] | None = None,
+    forecaster_options: dict[str, dict[str, Any]] | None = None,
+) -> int:
+    service = Service(
+        settings, zenoh_conf, defaults=defaults, forecaster_options=forecaster_options
+    )
+    if settings.http:
+        who = "token required for changes" if settings.token else "no token: loopback only"
+        log.info("HTTP on http://%s:%d (%s)", settings.http_host, settings.http_port, who)
+    service.run()
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from .api.config import UnsafeBindError
+
+    try:
+        settings = settings_from_args(args)
+    except (UnsafeBindError, ValidationError) as exc:
+        msg = str(exc)
+        print(f"fmguard serve: {msg}", file=sys.stderr)
+        return 2
+    try:
+        options = json.loads(args.forecaster_options) if args.forecaster_options else None
+        conf = zenoh_config(args)
+        return main(conf, settings, stream_defaults(args), options)
+    except ValueError as exc:
+        print(f"fmguard serve: {exc}", file=sys.stderr)
+        return 2

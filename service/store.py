@@ -1,0 +1,243 @@
+"""Durable service state in one SQLite file (stdlib ``sqlite3``, WAL journal).
+
+Tables
+------
+``streams``       stream id -> its configuration (JSON) and forecaster name
+``calibrations``  every finished calibration: ``tau_s`` and ``sigma_hat`` (Algorithm 1, line 7)
+``alarms``        the alarm log; a round's alarms are committed *before* they are published, so
+                  an alarm seen on the bus is always in the log, even across a SIGKILL
+``snapshots``     the newest detector state per stream (:meth:`StreamDetector.to_state`), the
+                  last sequence number it consumed and its counters, so a restarted service
+                  resumes every stream in its phase, with its calibration, and sees the samples
+                  sent while it was down as a gap.
+
+WAL with ``synchronous=NORMAL``: a commit survives a process crash (SIGKILL) at once; only a
+power loss may lose the last commits. One connection, guarded by a lock, serves the worker
+thread and the HTTP threads.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS streams (
+    id TEXT PRIMARY KEY,
+    config TEXT NOT NULL,
+    updated REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS calibrations (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    stream TEXT NOT NULL,
+    step INTEGER NOT NULL,
+    seq INTEGER,
+    tau_s REAL NOT NULL,
+    sigma_hat TEXT NOT NULL,
+    at REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS calibrations_stream ON calibrations (stream, id);
+CREATE TABLE IF NOT EXISTS alarms (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    stream TEXT NOT NULL,
+    k INTEGER NOT NULL,
+    step INTEGER NOT NULL,
+    t REAL,
+    g_s REAL NOT NULL,
+    tau_s REAL NOT NULL,
+    y_tilde TEXT,
+    y_hat TEXT,
+    at REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS alarms_stream ON alarms (stream, k);
+CREATE TABLE IF NOT EXISTS snapshots (
+    stream TEXT PRIMARY KEY,
+    seq INTEGER,
+    state TEXT NOT NULL,
+    counters TEXT NOT NULL,
+    at REAL NOT NULL
+);
+"""
+
+
+@dataclass(frozen=True)
+class AlarmRecord:
+    """One row of the alarm log (``k`` is the sample's sequence number, ``step`` the detector's)."""
+
+    stream: str
+    k: int
+    step: int
+    t: float | None
+    g_s: float
+    tau_s: float
+    y_tilde: list[float] | None
+    y_hat: list[float] | None
+    at: float
+    id: int | None = None
+
+
+class Store:
+    """The SQLite file behind one service (``path=":memory:"`` for a throw-away store)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = str(path)
+        if self.path != ":memory:":
+            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=NORMAL")
+        self._db.execute("PRAGMA busy_timeout=5000")
+        self._db.executescript(SCHEMA)
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ helpers
+    def _write(self, sql: str, rows: Iterable[tuple] | tuple = ()) -> None:
+        with self._lock:
+            self._db.execute("BEGIN")
+            try:
+                if isinstance(rows, tuple):
+                    self._db.execute(sql, rows)
+                else:
+                    self._db.executemany(sql, rows)
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+
+    def _read(self, sql: str, args: tuple = ()) -> list[tuple]:
+        with self._lock:
+            return self._db.execute(sql, args).fetchall()
+
+    # ------------------------------------------------------------------ streams
+    def put_stream(self, stream: str, config: dict[str, Any]) -> None:
+        self._write(
+            "INSERT INTO streams (id, config, updated) VALUES (?, ?, ?) "
+            "ON CONFLICT (id) DO UPDATE SET config = excluded.config, updated = excluded.updated",
+            (stream, json.dumps(config), time.time()),
+        )
+
+    def delete_stream(self, stream: str) -> None:
+        """Forget a stream's configuration, calibrations and snapshot (the alarm log is kept)."""
+        with self._lock:
+            self._db.execute("BEGIN")
+            for table, col in (
+                ("streams", "id"),
+                ("snapshots", "stream"),
+                ("calibrations", "stream"),
+            ):
+                self._db.execute(f"DELETE FROM {table} WHERE {col} = ?", (stream,))
+            self._db.execute("COMMIT")
+
+    def streams(self) -> dict[str, dict[str, Any]]:
+        return {sid: json.loads(c) for sid, c in self._read("SELECT id, config FROM streams")}
+
+    # ------------------------------------------------------------------ calibrations
+    def add_calibration(
+        self, stream: str, *, step: int, seq: int | None, tau_s: float, sigma_hat: list
+    ) -> None:
+        self._write(
+            "INSERT INTO calibrations (stream, step, seq, tau_s, sigma_hat, at) "
+            "VALUES (?, ?, ?, ?, ?, ?)",
+            (stream, step, seq, tau_s, json.dumps(sigma_hat), time.time()),
+        )
+
+    def calibrations(self, stream: str) -> list[dict[str, Any]]:
+        rows = self._read(
+            "SELECT step, seq, tau_s, sigma_hat, at FROM calibrations WHERE stream = ? ORDER BY id",
+            (stream,),
+        )
+        return [
+            {"step": s, "seq": q, "tau_s": tau, "sigma_hat": json.loads(sig), "at": at}
+            for s, q, tau, sig, at in rows
+        ]
+
+    # ------------------------------------------------------------------ alarms
+    def add_alarms(self, alarms: list[AlarmRecord]) -> None:
+        """Commit a batch of alarms (one transaction); call before publishing them."""
+        if not alarms:
+            return
+        self._write(
+            "INSERT INTO alarms (stream, k, step, t, g_s, tau_s, y_tilde, y_hat, at) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            [
+                (
+                    a.stream,
+                    a.k,
+                    a.step,
+                    a.t,
+                    a.g_s,
+                    a.tau_s,
+                    None if a.y_tilde is None else json.dumps(a.y_tilde),
+                    None if a.y_hat is None else json.dumps(a.y_hat),
+                    a.at,
+                )  # fmt: skip
+                for a in alarms
+            ],
+        )
+
+    def alarms(
+        self, stream: str, *, since: int | None = None, limit: int = 1000
+    ) -> tuple[list[AlarmRecord], int]:
+        """Alarms of ``stream`` with ``k >= since`` (oldest first, at most ``limit``), and the
+        total number matching."""
+        lo = -(2**63) if since is None else since
+        (total,) = self._read(
+            "SELECT COUNT(*) FROM alarms WHERE stream = ? AND k >= ?", (stream, lo)
+        )[0]
+        rows = self._read(
+            "SELECT id, stream, k, step, t, g_s, tau_s, y_tilde, y_hat, at FROM alarms "
+            "WHERE stream = ? AND k >= ? ORDER BY k, id LIMIT ?",
+            (stream, lo, limit),
+        )
+        out = [
+            AlarmRecord(
+                id=i,
+                stream=s,
+                k=k,
+                step=st,
+                t=t,
+                g_s=g,
+                tau_s=tau,
+                y_tilde=None if yt is None else json.loads(yt),
+                y_hat=None if yh is None else json.loads(yh),
+                at=at,
+            )  # fmt: skip
+            for i, s, k, st, t, g, tau, yt, yh, at in rows
+        ]
+        return out, int(total)
+
+    # ------------------------------------------------------------------ snapshots
+    def put_snapshots(self, snaps: list[tuple[str, int | None, dict, dict]]) -> None:
+        """Upsert ``(stream, last seq, detector state, counters)`` rows in one transaction."""
+        if not snaps:
+            return
+        now = time.time()
+        self._write(
+            "INSERT INTO snapshots (stream, seq, state, counters, at) VALUES (?, ?, ?, ?, ?) "
+            "ON CONFLICT (stream) DO UPDATE SET seq = excluded.seq, state = excluded.state, "
+            "counters = excluded.counters, at = excluded.at",
+            [(s, q, json.dumps(st), json.dumps(c), now) for s, q, st, c in snaps],
+        )
+
+    def snapshots(self) -> dict[str, dict[str, Any]]:
+        rows = self._read("SELECT stream, seq, state, counters, at FROM snapshots")
+        return {
+            s: {"seq": q, "state": json.loads(st), "counters": json.loads(c), "at": at}
+            for s, q, st, c, at in rows
+        }

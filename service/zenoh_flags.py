@@ -1,0 +1,144 @@
+"""The common Zenoh flags of every fmguard bus process, as in the zenoh-python examples.
+
+``add_zenoh_args(parser)`` adds::
+
+    -m/--mode {peer,client,router}   session mode (default peer)
+    -e/--connect ENDPOINT            endpoints to connect to (repeatable)
+    -l/--listen ENDPOINT             endpoints to listen on (repeatable)
+    -c/--config FILE                 a json5 Zenoh configuration file (flags override it)
+    --cfg KEY:VALUE                  one json5 value inserted at KEY (repeatable)
+    --no-multicast-scouting          kept for the examples' compatibility; it is the default
+    --multicast-scouting             turn multicast scouting back on (off by default)
+
+``zenoh_config(args)`` turns them into a :class:`zenoh.Config`; :func:`make_config` does the same
+from plain typed arguments (tests and in-process clients).
+
+Loopback by default: a process given neither ``--listen`` nor ``--connect`` listens on
+``tcp/127.0.0.1:7447`` (the service's default endpoint). A process given only ``--connect``
+listens on nothing in client mode and on an ephemeral loopback port in peer/router mode, so no
+Zenoh default (all interfaces, multicast scouting) ever leaks onto the network.
+
+``zenoh`` is imported inside functions so the CLI stays light.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import zenoh
+
+#: the service's default endpoint (loopback only)
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+MODES = ("peer", "client", "router")
+
+
+class ZenohConfigError(ValueError):
+    """The Zenoh flags do not make a valid configuration."""
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser, *, default_listen: bool = True) -> None:
+    """Add the common Zenoh flags to ``parser`` (in their own argument group).
+
+    ``default_listen=False`` is for pure clients of the service (simulators, CLIs): with no flag
+    they connect to :data:`DEFAULT_ENDPOINT` instead of listening on it.
+    """
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("-m", "--mode", choices=MODES, default="peer", help="session mode (peer)")
+    g.add_argument(
+        "-e", "--connect", action="append", default=[], metavar="ENDPOINT",
+        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )  # fmt: skip
+    g.add_argument(
+        "-l", "--listen", action="append", default=[], metavar="ENDPOINT",
+        help=f"endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT} with no -e)",
+    )  # fmt: skip
+    g.add_argument("-c", "--config", metavar="FILE", help="json5 Zenoh configuration file")
+    g.add_argument(
+        "--cfg", action="append", default=[], metavar="KEY:VALUE",
+        help="insert a json5 VALUE at KEY, e.g. 'transport/shared_memory/enabled:false'",
+    )  # fmt: skip
+    g.add_argument(
+        "--no-multicast-scouting", dest="multicast_scouting", action="store_false",
+        help="disable multicast scouting (the default)",
+    )  # fmt: skip
+    g.add_argument(
+        "--multicast-scouting", dest="multicast_scouting", action="store_true",
+        help="enable multicast scouting (off by default: loopback deployments)",
+    )  # fmt: skip
+    parser.set_defaults(multicast_scouting=False, _zenoh_default_listen=default_listen)
+
+
+def make_config(
+    mode: str = "peer",
+    connect: Sequence[str] = (),
+    listen: Sequence[str] | None = None,
+    config_file: str | None = None,
+    cfg: Sequence[str] = (),
+    multicast_scouting: bool = False,
+    default_listen: bool = True,
+) -> zenoh.Config:
+    """A :class:`zenoh.Config` from plain arguments (see the module docstring for defaults)."""
+    import zenoh
+
+    if mode not in MODES:
+        raise ZenohConfigError(f"mode must be one of {MODES}, got {mode!r}")
+    if config_file:
+        if not os.path.exists(config_file):
+            raise ZenohConfigError(f"zenoh config file {config_file!r} not found")
+        conf = zenoh.Config.from_file(config_file)
+    else:
+        conf = zenoh.Config()
+    connect = list(connect)
+    listen = list(listen or [])
+    if not listen and not connect:
+        if default_listen:
+            listen = [DEFAULT_ENDPOINT]
+        else:
+            connect = [DEFAULT_ENDPOINT]
+    if not listen and mode != "client" and not config_file:
+        listen = ["tcp/127.0.0.1:0"]  # never Zenoh's default of all interfaces
+    conf.insert_json5("mode", json.dumps(mode))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if mode != "client" and (listen or not config_file):
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    for item in cfg:
+        key, sep, value = item.partition(":")
+        if not sep or not key:
+            raise ZenohConfigError(f"--cfg expects KEY:VALUE, got {item!r}")
+        try:
+            conf.insert_json5(key, value)
+        except Exception as exc:  # zenoh.ZError: not a ValueError
+            raise ZenohConfigError(f"--cfg {item!r}: {exc}") from exc
+    return conf
+
+
+def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
+    """The :class:`zenoh.Config` described by the flags of :func:`add_zenoh_args`."""
+    return make_config(
+        mode=args.mode,
+        connect=args.connect,
+        listen=args.listen,
+        config_file=args.config,
+        cfg=args.cfg,
+        multicast_scouting=args.multicast_scouting,
+        default_listen=getattr(args, "_zenoh_default_listen", True),
+    )
+
+
+def zenoh_argv(
+    mode: str = "peer", connect: Sequence[str] = (), listen: Sequence[str] = ()
+) -> list[str]:
+    """The flags that reproduce a configuration, for launching subprocesses."""
+    argv = ["-m", mode]
+    for e in connect:
+        argv += ["-e", e]
+    for e in listen:
+        argv += ["-l", e]
+    return argv
