@@ -27,7 +27,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -144,7 +144,7 @@ class Runtime:
         self._last_sweep = time.monotonic()
         self.rounds = 0
         #: rejections of streams never seen with a valid sample (no state to count them in)
-        self._orphan_rejects: dict[str, int] = {}
+        self._orphan_rejects: dict[str, Counter[str]] = {}
         self.started_at = time.time()
         # test hook: called inside the worker after each alarm commit, before publishing
         self.after_alarm_commit: Callable[[list[AlarmRecord]], None] | None = None
@@ -269,6 +269,7 @@ class Runtime:
         name = spec.forecaster or self.default_forecaster
         self.forecaster(name)  # build it now: an unusable forecaster fails the config
         st = StreamState(sid, spec, name)
+        st.rejected.update(self._orphan_rejects.pop(sid, {}))  # rejected before it existed
         m = self.metrics
         st.metrics = (
             m.samples.labels(sid),
@@ -349,7 +350,7 @@ class Runtime:
         if st is not None:
             st.rejected[reason] += 1
         else:
-            self._orphan_rejects[sid] = self._orphan_rejects.get(sid, 0) + 1
+            self._orphan_rejects.setdefault(sid, Counter())[reason] += 1
         self.metrics.rejected.labels(sid, reason).inc()
         out.append((sid, encode_error(sid, reason, detail, k)))
 
@@ -372,12 +373,6 @@ class Runtime:
         alarms: list[AlarmRecord] = []
         with self.lock:
             self.rounds += 1
-            for sid, _recv in overflow:
-                self._reject(
-                    self.streams.get(sid), sid, "queue_full",
-                    f"queue of {self.queue_size} samples is full: the service is behind", None,
-                    errors,
-                )  # fmt: skip
             groups: dict[str, list[tuple[StreamState, Any, float]]] = {}
             gaps: list[tuple[StreamState, int, int]] = []  # (state, first seq filled, count)
             now = time.time()
@@ -419,6 +414,12 @@ class Runtime:
                 st.max_lag_s = max(st.max_lag_s, st.lag_s)
                 groups.setdefault(st.forecaster, []).append((st, meas, recv_t))
 
+            for sid, _recv in overflow:  # after the batch, which may have created the stream
+                self._reject(
+                    self.streams.get(sid), sid, "queue_full",
+                    f"queue of {self.queue_size} samples is full: the service is behind", None,
+                    errors,
+                )  # fmt: skip
             if gaps:
                 self._fill_gaps(gaps, published)
             for name, items in groups.items():

@@ -1,0 +1,240 @@
+"""Shared fixtures: free ports, a Zenoh router on loopback, client sessions, fmguard services.
+
+Real parts only: a real Zenoh router (the Python package in router mode), real client sessions,
+the real service in a thread or in a subprocess, real HTTP via httpx, real SQLite files.
+
+Fixtures
+--------
+``free_port()``          a function returning a free TCP port on 127.0.0.1
+``zenoh_router``         endpoint string ``tcp/127.0.0.1:PORT`` of a router session (module scope)
+``zenoh_session``        a client session connected to the router (closed afterwards)
+``service``              factory: ``service(db=..., token=..., **settings)`` -> running in-thread
+                         :class:`service.serve.Service` (stopped afterwards), HTTP base ``.url``
+``service_process``      factory: ``service_process(db, *extra_args)`` -> :class:`ServiceProcess`
+                         (``fmguard serve`` as a subprocess; killed afterwards)
+``collector``            factory: ``collector(session, key_expr)`` -> :class:`Collector`
+``wait_for(cond, timeout=10, interval=0.02, what="")`` polls until ``cond()`` is truthy.
+``matched_publisher(session, key, **kw)`` declares a publisher and waits until it matches.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(cond: Callable[[], Any], timeout: float = 10.0, interval: float = 0.02, what=""):
+    """Poll ``cond`` until truthy; returns its value or raises ``TimeoutError``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        v = cond()
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"timed out after {timeout}s waiting for {what or cond}")
+        time.sleep(interval)
+
+
+def matched_publisher(session, key: str, timeout: float = 10.0, **kw):
+    """A publisher that has a matching subscriber (the first message after matching can be
+    lost, field notes sec. 4, so this also waits a short settle time)."""
+    import zenoh
+
+    kw.setdefault("congestion_control", zenoh.CongestionControl.BLOCK)
+    pub = session.declare_publisher(key, **kw)
+    wait_for(lambda: pub.matching_status, timeout, what=f"a subscriber matching {key}")
+    time.sleep(0.2)
+    return pub
+
+
+class Collector:
+    """Subscriber that keeps every sample's decoded JSON (thread-safe list ``items``)."""
+
+    def __init__(self, session, key_expr: str) -> None:
+        self.items: list[dict] = []
+        self.keys: list[str] = []
+        self._lock = threading.Lock()
+        self.sub = session.declare_subscriber(key_expr, self._on)
+
+    def _on(self, sample) -> None:
+        d = json.loads(sample.payload.to_bytes())
+        with self._lock:
+            self.items.append(d)
+            self.keys.append(str(sample.key_expr))
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def snapshot(self) -> list[dict]:
+        with self._lock:
+            return list(self.items)
+
+    def close(self) -> None:
+        self.sub.undeclare()
+
+
+@pytest.fixture(name="free_port", scope="session")
+def free_port_fixture() -> Callable[[], int]:
+    return _free_port
+
+
+@pytest.fixture(name="wait_for", scope="session")
+def wait_for_fixture():
+    return wait_for
+
+
+@pytest.fixture(name="matched_publisher", scope="session")
+def matched_publisher_fixture():
+    return matched_publisher
+
+
+@pytest.fixture(scope="module")
+def zenoh_router():
+    """A Zenoh router on a free loopback port; yields its endpoint."""
+    import zenoh
+
+    from service.zenoh_flags import make_config
+
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    session = zenoh.open(make_config("router", listen=[endpoint]))
+    try:
+        yield endpoint
+    finally:
+        session.close()
+
+
+@pytest.fixture
+def zenoh_session(zenoh_router):
+    import zenoh
+
+    from service.zenoh_flags import make_config
+
+    session = zenoh.open(make_config("client", connect=[zenoh_router]))
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+@pytest.fixture
+def collector():
+    made: list[Collector] = []
+
+    def make(session, key_expr: str) -> Collector:
+        c = Collector(session, key_expr)
+        made.append(c)
+        return c
+
+    yield make
+    for c in made:
+        try:
+            c.close()
+        except Exception:
+            pass
+
+
+@pytest.fixture
+def service(zenoh_router, tmp_path):
+    """Factory of in-thread services connected (client mode) to the test router."""
+    from service.api.config import Settings
+    from service.serve import Service
+    from service.zenoh_flags import make_config
+
+    started: list[Service] = []
+
+    def make(
+        *, db: str | Path | None = None, defaults: dict | None = None, **settings: Any
+    ) -> Service:
+        settings.setdefault("http_port", _free_port())
+        s = Settings(db=str(db or tmp_path / f"svc{len(started)}.db"), **settings)
+        svc = Service(s, make_config("client", connect=[zenoh_router]), defaults=defaults)
+        svc.start()
+        started.append(svc)
+        svc.url = f"http://127.0.0.1:{s.http_port}"
+        if s.http:
+            wait_for(lambda: svc.server.started, 10, what="uvicorn start")
+        return svc
+
+    yield make
+    for svc in started:
+        svc.stop()
+
+
+class ServiceProcess:
+    """``fmguard serve`` in a subprocess (own process group), with its HTTP base ``url``."""
+
+    def __init__(self, db: Path, zenoh_endpoint: str, *args: str, token: str | None = None):
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log_path = Path(str(db) + f".{self.port}.log")
+        cmd = [
+            sys.executable, "-m", "service.cli", "serve", "-m", "client", "-e", zenoh_endpoint,
+            "--db", str(db), "--http-port", str(self.port), *args,
+        ]  # fmt: skip
+        if token:
+            cmd += ["--token", token]
+        env = dict(os.environ, PYTHONPATH=str(REPO), FMGUARD_LOG="INFO")
+        self._log = open(self.log_path, "wb")
+        self.proc = subprocess.Popen(
+            cmd, cwd=REPO, env=env, stdout=self._log, stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )  # fmt: skip
+
+    def wait_ready(self, timeout: float = 30.0) -> ServiceProcess:
+        import httpx
+
+        def ready():
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"service exited with {self.proc.returncode}:\n{self.log()}")
+            try:
+                return httpx.get(self.url + "/healthz", timeout=1).status_code == 200
+            except httpx.HTTPError:
+                return False
+
+        wait_for(ready, timeout, 0.1, what="fmguard serve /healthz")
+        return self
+
+    def log(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text(errors="replace")
+
+    def kill(self, sig: int = signal.SIGKILL) -> int:
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, sig)
+        rc = self.proc.wait(30)
+        self._log.close()
+        return rc
+
+
+@pytest.fixture
+def service_process(zenoh_router):
+    made: list[ServiceProcess] = []
+
+    def make(db: Path, *args: str, token: str | None = None) -> ServiceProcess:
+        p = ServiceProcess(db, zenoh_router, *args, token=token)
+        made.append(p)
+        return p
+
+    yield make
+    for p in made:
+        if p.proc.poll() is None:
+            p.kill()

@@ -1,0 +1,163 @@
+"""The runtime without a bus: micro-batching, sequence handling, bounded queues, restore."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from service.payloads import encode_binary, encode_json
+from service.runtime import Runtime, StreamSpec, UnknownStream
+from service.store import Store
+
+
+class ListSink:
+    def __init__(self):
+        self.estimates, self.alarms, self.errors = [], [], []
+
+    def estimate(self, stream, payload):
+        self.estimates.append((stream, json.loads(payload)))
+
+    def alarm(self, stream, payload):
+        self.alarms.append((stream, json.loads(payload)))
+
+    def error(self, stream, payload):
+        self.errors.append((stream, json.loads(payload)))
+
+    def forget(self, stream):
+        pass
+
+
+def signal(k: int, s: int = 0) -> np.ndarray:
+    return np.array([np.sin(0.1 * k + s), np.cos(0.13 * k + s), np.sin(0.07 * k - s)])
+
+
+def feed(rt: Runtime, sid: str, ks, bias=0.0, enc=encode_json, s=0, rng=None):
+    rng = rng or np.random.default_rng(0)
+    for k in ks:
+        y = signal(k, s) + rng.normal(0, 0.01, 3) + bias
+        p, e, a = enc(k, y, None)
+        rt.submit(sid, p, e, a)
+
+
+def run_all(rt: Runtime) -> int:
+    rounds = 0
+    while rt.run_round():
+        rounds += 1
+    return rounds
+
+
+def test_one_forecaster_call_per_round_for_all_streams():
+    sink = ListSink()
+    rt = Runtime(None, sink, defaults={"L": 30, "T_c": 20})
+    for s in range(5):
+        feed(rt, f"s{s}", range(60), s=s)
+    rounds = run_all(rt)
+    assert rounds == 60  # every round took one sample of each of the 5 streams
+    fc = rt.forecaster("ar")
+    # warmup rounds (T_w = 31) need no forecast; every later round is ONE call for 5 streams
+    assert fc.calls == 60 - 31
+    assert fc.last_batch == 5 * 3
+    assert len(sink.estimates) == 300
+    assert all(rt.status(f"s{s}")["phase"] == "online" for s in range(5))
+
+
+def test_bias_after_calibration_raises_alarms_and_logs_them_first(tmp_path):
+    sink = ListSink()
+    store = Store(tmp_path / "a.db")
+    rt = Runtime(store, sink, defaults={"L": 30, "T_c": 20})
+    logged_before_publish = []
+    rt.after_alarm_commit = lambda rows: logged_before_publish.append(
+        (len(store.alarms("p")[0]), len(sink.alarms))
+    )
+    feed(rt, "p", range(80))
+    feed(rt, "p", range(80, 100), bias=0.5)
+    run_all(rt)
+    st = rt.status("p")
+    assert st["alarms"] == 20 and st["alarm_rate"] > 0
+    assert [a["k"] for _, a in sink.alarms] == list(range(80, 100))
+    assert all(a["alarm"] and a["g_s"] > a["tau_s"] for _, a in sink.alarms)
+    # each commit happened while the alarms of that round were not yet published
+    assert all(n_logged > n_pub for n_logged, n_pub in logged_before_publish)
+    assert [r.k for r in store.alarms("p")[0]] == list(range(80, 100))
+    store.close()
+
+
+def test_duplicates_out_of_order_and_gaps():
+    sink = ListSink()
+    rt = Runtime(None, sink, defaults={"L": 30, "T_c": 20})
+    feed(rt, "g", range(40))
+    feed(rt, "g", [39, 12])  # duplicate, out of order
+    feed(rt, "g", [45, 46], enc=encode_binary)  # gap of 5 (40..44)
+    run_all(rt)
+    st = rt.status("g")
+    assert st["rejected"] == {"duplicate": 1, "out_of_order": 1}
+    assert st["gaps"] == 1 and st["missing"] == 5 and st["filled"] == 5
+    assert st["samples"] == 42 and st["last_seq"] == 46
+    # the buffer stays one value per step: 40 samples + 5 forecasts + 2 samples
+    assert st["k"] == 47
+    missing = [e for _, e in sink.estimates if e["missing"]]
+    assert [e["k"] for e in missing] == [40, 41, 42, 43, 44]
+    assert [e["reason"] for _, e in sink.errors] == ["duplicate", "out_of_order"]
+
+
+def test_long_gap_fills_at_most_L_steps():
+    rt = Runtime(None, ListSink(), defaults={"L": 30, "T_c": 20})
+    feed(rt, "g", range(60))
+    feed(rt, "g", [1060])
+    run_all(rt)
+    st = rt.status("g")
+    assert st["missing"] == 1000 and st["filled"] == 30 and st["k"] == 60 + 30 + 1
+
+
+def test_full_queue_rejects_and_counts():
+    sink = ListSink()
+    rt = Runtime(None, sink, queue_size=10)
+    feed(rt, "q", range(15))
+    run_all(rt)
+    st = rt.status("q")
+    assert st["samples"] == 10 and st["rejected"] == {"queue_full": 5}
+    assert sum(e["reason"] == "queue_full" for _, e in sink.errors) == 5
+
+
+def test_configure_validation_and_unknown_streams():
+    rt = Runtime(None, ListSink())
+    with pytest.raises(ValueError, match="T_c"):
+        StreamSpec(channels=34, T_c=20)
+    with pytest.raises(ValueError, match="forecaster"):
+        StreamSpec(channels=3, forecaster="nope")
+    spec = StreamSpec(channels=34)
+    assert spec.T_c == 102 and spec.T_w == 51
+    _, created = rt.configure("c", spec)
+    _, again = rt.configure("c", StreamSpec(channels=34))
+    assert created and not again
+    with pytest.raises(UnknownStream):
+        rt.status("nope")
+    feed(rt, "c", range(3))  # 3 channels into a 34-channel stream
+    run_all(rt)
+    assert rt.status("c")["rejected"] == {"wrong_length": 3}
+
+
+def test_restore_resumes_phase_and_calibration(tmp_path):
+    db = tmp_path / "r.db"
+    with Store(db) as store:
+        rt = Runtime(store, ListSink(), defaults={"L": 30, "T_c": 20})
+        feed(rt, "r", range(70))
+        run_all(rt)
+        before = rt.status("r")
+        assert before["phase"] == "online"
+        rt.stop()
+    with Store(db) as store:
+        sink = ListSink()
+        rt2 = Runtime(store, sink, defaults={"L": 30, "T_c": 20})
+        assert rt2.restore() == 1
+        after = rt2.status("r")
+        assert after["phase"] == "online" and after["tau_s"] == before["tau_s"]
+        assert after["calibration"]["sigma_hat_diag"] == before["calibration"]["sigma_hat_diag"]
+        assert after["last_seq"] == 69
+        feed(rt2, "r", range(80, 85))  # samples 70..79 were sent while it was down
+        run_all(rt2)
+        st = rt2.status("r")
+        assert st["gaps"] == 1 and st["missing"] == 10 and st["phase"] == "online"
+        assert len(store.calibrations("r")) == 1  # no recalibration
