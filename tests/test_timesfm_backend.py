@@ -13,6 +13,7 @@ round-off in differently blocked matrix products; they must agree to ``rtol = 1e
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 import numpy as np
@@ -103,7 +104,7 @@ def test_does_not_mutate_inputs(fc):
     before = [c.copy() for c in ctx]
     ids = [id(c) for c in ctx]
     fc.forecast(ctx)
-    # a fixed batch of 2 makes the package pad the batch (it appends to the list it is given)
+    # a fixed batch of 2 fills its last chunk up; the package itself is never given ctx
     TimesFMForecaster(model=fc.model, max_context=100, batch_size=2, device="cpu").forecast(ctx)
     assert len(ctx) == 3 and [id(c) for c in ctx] == ids
     for a, b in zip(ctx, before, strict=True):
@@ -119,6 +120,21 @@ def test_batched_equals_per_series_with_different_lengths(fc):
     # fixed chunks of 4 (the last one padded by the package) give the same forecasts
     chunked = TimesFMForecaster(model=fc.model, max_context=100, batch_size=4, device="cpu")
     close(chunked.forecast(ctx).quantiles, batched)
+
+
+def test_matches_the_package_forecast(fc):
+    """Independent path: the package's own forecast() on the same padded inputs."""
+    from timesfm import ForecastConfig
+
+    ctx = series(7, [100, 90, 64, 100, 12, 100, 130], seed=9)
+    raw = TimesFMForecaster(
+        model=fc.model, max_context=100, normalize_inputs=False, infer_is_positive=False
+    )
+    ours = raw.forecast(ctx, horizon=2).quantiles
+    cfg = ForecastConfig(128, 128, per_core_batch_size=7, force_flip_invariance=False)
+    fc.model.compile(dataclasses.replace(cfg, infer_is_positive=False))
+    _, theirs = fc.model.forecast(horizon=2, inputs=list(ctx))
+    np.testing.assert_allclose(ours, theirs, rtol=1e-6, atol=1e-6)
 
 
 def test_long_contexts_keep_their_last_max_context_values(fc):
@@ -161,8 +177,8 @@ def test_normalisation_ignores_padding(fc):
     ours = np.max(np.abs(shifted - base))
     assert ours < 1e-7 * scale
     m = fc.model
-    m.compile(ForecastConfig(128, 128, normalize_inputs=True, per_core_batch_size=6,
-                             force_flip_invariance=False, infer_is_positive=False))  # fmt: skip
+    cfg = ForecastConfig(128, 128, normalize_inputs=True, per_core_batch_size=6)
+    m.compile(dataclasses.replace(cfg, force_flip_invariance=False, infer_is_positive=False))
     pkg_base, _ = m.forecast(horizon=1, inputs=list(ctx))
     pkg_shifted, _ = m.forecast(horizon=1, inputs=[c + 1000.0 for c in ctx])
     pkg = np.max(np.abs(pkg_shifted - 1000.0 - pkg_base))

@@ -5,30 +5,36 @@ each channel an independent univariate series. This backend loads
 ``timesfm.TimesFM_2p5_200M_torch`` with the package's own loader and calls the package's own
 ``forecast``; what it adds is how it is called:
 
-* **One call per detection step.** ``per_core_batch_size`` is set to the batch (the package
-  default of 1 decodes the series of a call one at a time, which is how the authors' scripts
-  ran). The compiled decode is a cheap closure, so a new batch size recompiles it (about 10 us;
-  counted in :meth:`TimesFMForecaster.describe`). A fixed ``batch_size`` instead splits a call
-  into chunks of that size, the last one padded by the package with dummy series.
+* **One forward pass per detection step.** The batch is padded and normalised here with
+  vectorised numpy and handed to the package's compiled decode (``compiled_decode``, the
+  function its ``forecast`` runs for each chunk of ``per_core_batch_size`` series) in one
+  piece. The package's ``forecast`` prepares each series in a Python loop (125 ms for 3,400
+  series on the 2-core CPU here, 6x the 20 ms budget of a 50 Hz step; the vectorised version
+  takes 15 ms) and, with its default ``per_core_batch_size=1``, decodes the series of a call
+  one at a time, which is how the authors' scripts ran. ``per_core_batch_size`` is still set
+  to the batch: compiling is a cheap closure, redone when the batch size changes (counted in
+  :meth:`TimesFMForecaster.describe`). A fixed ``batch_size`` runs chunks of that size
+  instead, the last one filled up with copies of a row (fixed shapes for ``torch_compile``).
 * **max_context = L rounded up to 32** (the patch length), not 512. Shorter contexts are
-  left-padded and masked by the package; padded patches are excluded from attention and from
-  the model's running statistics, so the forecast is the same up to float32 round-off, but the
-  transformer runs on 4 patches instead of 16 for L = 100.
-* **Input normalisation excludes the padding.** The package's ``normalize_inputs`` computes
-  ``mean``/``std`` over the whole left-padded array, zeros included (timesfm 3.0.2,
-  ``timesfm_2p5_torch.py``, ``_compiled_decode``). For a context of 100 values around 1000 with
-  spread 0.01, padded to 128, that gives mu ~ 780 and sigma ~ 410, so the normalised values sit
-  at ~0.53 +- 2e-5 and float32 keeps only a few hundred levels of the signal. Here the
-  normalisation is done in float64 over the real values of each context only, the package gets
-  ``normalize_inputs=False``, and the output is mapped back in float64
-  (``tests/test_timesfm_backend.py::test_normalisation_ignores_padding`` shows the difference).
-  ``infer_is_positive`` (the package's clamp of forecasts at 0 when a context is all
-  non-negative) is applied here on the raw values for the same reason.
+  left-padded and masked; padded patches are excluded from attention and from the model's
+  running statistics, so the forecast is the same up to float32 round-off
+  (``test_padding_is_masked``), but the transformer runs on 4 patches instead of 16 for
+  L = 100. Longer contexts keep their last ``max_context`` values, as in the package.
+* **Input normalisation ignores the padding.** The package's ``normalize_inputs`` casts the
+  raw values to float32 and then takes ``mean``/``std`` over the whole left-padded row, zeros
+  included (timesfm 3.0.2, ``timesfm_2p5_torch.py``, ``_compiled_decode``): 100 values around
+  1000 with spread 0.01, padded to 128, give mu ~ 781 and sigma ~ 413, so the normalised
+  signal is ~0.53 +- 2e-5 and float32 resolves only a few hundred levels of it. Here each
+  context is z-scored in float64 over its real values only, the package gets
+  ``normalize_inputs=False``, and the output is mapped back in float64: forecasts then follow
+  an offset of 1000 to round-off, while the package's own path moves by orders of magnitude
+  more (``test_normalisation_ignores_padding``). ``infer_is_positive`` (the package's clamp of
+  forecasts at 0 when a context has no negative value) is applied here on the raw values too.
 * **Flip invariance** (``force_flip_invariance``: forecast ``x`` and ``-x`` and average, so
   ``f(-x) = -f(x)``) costs a second forward pass, i.e. doubles the time per step; it is off
   by default here (the package's default is on, as in the authors' scripts).
 * The caller's contexts are never mutated (the package's ``forecast`` extends the list it is
-  given in place, so it only ever sees a list built here).
+  given in place; it is not used on callers' data here).
 
 Outputs are float64: ``point`` [N, H] is the median (the package's ``decode_index`` 5) and
 ``quantiles`` [N, H, 10] holds the mean at index 0 and the 10th..90th percentiles at 1..9.
@@ -341,8 +347,8 @@ class TimesFMForecaster(Forecaster):
         128 costs the same single forward pass).
     batch_size
         ``per_core_batch_size``. ``None`` (default): the size of each call, so every call is
-        one batched forward pass (recompiled when it changes, ~10 us). An int: calls are run
-        in chunks of that size, the last chunk padded with dummy series by the package.
+        one batched forward pass (recompiled when it changes, microseconds). An int: calls run
+        in chunks of that size, the last chunk filled up with copies of a row.
     flip_invariance
         forecast ``x`` and ``-x`` and average (``f(-x) = -f(x)``): two forward passes, twice
         the time per step. Default ``False``.
@@ -356,8 +362,10 @@ class TimesFMForecaster(Forecaster):
     device
         ``"auto"`` (CUDA if available, else CPU), ``"cpu"``, ``"cuda"``, ``"cuda:1"`` ...
     torch_compile
-        wrap the module's forward in ``torch.compile`` (the package's option; off by default:
-        on CPU it needs a C++ toolchain and recompiles for each new batch shape).
+        wrap the module's forward in ``torch.compile`` when loading a checkpoint (the
+        package's option; off by default: on CPU it needs a C++ toolchain, and each new batch
+        shape compiles again, so pair it with a fixed ``batch_size``). Not applied to a
+        ``model`` passed in.
     model
         an already built ``TimesFM_2p5_200M_torch`` (e.g. :func:`random_model`) to use instead
         of loading ``checkpoint``; it may be shared, each forecaster recompiles it for itself.
@@ -483,28 +491,59 @@ class TimesFMForecaster(Forecaster):
 
     # -- forecasting -------------------------------------------------------------------------
 
+    def _pad_and_normalise(
+        self, contexts: list[np.ndarray], C: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Left-padded z-scores ``Z`` [N, C], pad mask, ``mu``, ``sigma`` and positivity.
+
+        Vectorised per context length (usually one: every stream has ``L`` values). The
+        last ``C`` values of each context are kept, as the package's ``forecast`` does.
+        """
+        N = len(contexts)
+        Z = np.zeros((N, C))
+        mask = np.ones((N, C), dtype=bool)
+        mu = np.zeros(N)
+        sigma = np.ones(N)
+        positive = np.zeros(N, dtype=bool)
+        lengths = np.fromiter((min(c.size, C) for c in contexts), dtype=np.int64, count=N)
+        for n in np.unique(lengths):
+            idx = np.flatnonzero(lengths == n)
+            Y = np.stack([contexts[i][-n:] for i in idx])  # [G, n], a copy
+            positive[idx] = (Y >= 0).all(axis=1)
+            if self.normalize_inputs:
+                # mu, sigma over the n real values only (never the padding)
+                m = Y.mean(axis=1)
+                sd = Y.std(axis=1)
+                # a constant window keeps unit scale (the package's revin does so below 1e-6)
+                sd = np.where(sd <= 1e-12 * np.maximum(1.0, np.abs(m)), 1.0, sd)
+                mu[idx], sigma[idx] = m, sd
+                # z = (y - mu) / sigma
+                Y = (Y - m[:, None]) / sd[:, None]
+            Z[idx, C - n :] = Y
+            mask[idx, C - n :] = False
+        return Z, mask, mu, sigma, positive
+
     def _forecast(self, contexts: list[np.ndarray], horizon: int) -> Forecast:
         C = self._context_len(contexts)
         N = len(contexts)
-        self._ensure_compiled(C, horizon, self.batch_size or N)
-        # the package keeps the last max_context values; normalise over exactly those
-        windows = [c[-C:] for c in contexts]
-        mu = np.zeros(N)
-        sigma = np.ones(N)
-        if self.normalize_inputs:
-            mu = np.array([w.mean() for w in windows])
-            sd = np.array([w.std() for w in windows])
-            # a constant window keeps unit scale (the package's revin does the same below 1e-6)
-            tiny = sd <= 1e-12 * np.maximum(1.0, np.abs(mu))
-            sigma = np.where(tiny, 1.0, sd)
-        # z = (y - mu) / sigma, a fresh list of fresh arrays: the package appends to the list
-        inputs = [(w - m) / s for w, m, s in zip(windows, mu, sigma, strict=True)]
-        _, q = self.model.forecast(horizon=horizon, inputs=inputs)
+        B = self.batch_size or N
+        self._ensure_compiled(C, horizon, B)
+        Z, mask, mu, sigma, positive = self._pad_and_normalise(contexts, C)
+        chunks = []
+        for start in range(0, N, B):
+            z, m = Z[start : start + B], mask[start : start + B]
+            if len(z) < B:  # a fixed batch size: fill the last chunk with copies of a row
+                fill = B - len(z)
+                z = np.concatenate([z, np.repeat(z[-1:], fill, axis=0)])
+                m = np.concatenate([m, np.repeat(m[-1:], fill, axis=0)])
+            # the package's compiled decode, the function its forecast() runs per chunk
+            _, q = self.model.compiled_decode(horizon, z, m)
+            chunks.append(np.asarray(q, dtype=np.float64)[: min(B, N - start), :horizon])
+        quantiles = np.concatenate(chunks)
         # y_hat = sigma * z_hat + mu, in float64
-        quantiles = np.asarray(q, dtype=np.float64)[:N, :horizon, :] * sigma[:, None, None]
+        quantiles *= sigma[:, None, None]
         quantiles += mu[:, None, None]
         if self.infer_is_positive:
-            positive = np.array([bool(np.all(w >= 0)) for w in windows])
             quantiles[positive] = np.maximum(quantiles[positive], 0.0)
         point = quantiles[:, :, MEDIAN_INDEX].copy()
         return Forecast(point=point, quantiles=quantiles)
