@@ -299,3 +299,25 @@ def test_auto_picks_timesfm_when_the_checkpoint_loads(monkeypatch, caplog, ckpt_
     assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
     sel = f.describe()["selection"]
     assert sel["chosen"] == "timesfm" and ENV_CHECKPOINT in sel["reason"]
+
+
+def test_engine_batch_step_equals_per_stream_steps(fc):
+    """step_batch (one TimesFM call per step for all channels of all streams, contexts of
+    different lengths) forecasts what each stream's own call forecasts."""
+    from service.engine import DetectorConfig, Phase, StreamDetector, step_batch
+
+    cfgs = [DetectorConfig(m=3, L=50, T_w=10, T_c=8), DetectorConfig(m=1, L=30, T_w=14, T_c=5)]
+    batched = [StreamDetector(c) for c in cfgs]
+    alone = [StreamDetector(c) for c in cfgs]
+    rng = np.random.default_rng(10)
+    k = np.arange(40)[:, None]
+    ys = [np.sin(0.3 * k + np.arange(3)) + 0.05 * rng.standard_normal((40, 3)),
+          np.cos(0.2 * k) + 0.05 * rng.standard_normal((40, 1))]  # fmt: skip
+    for t in range(40):
+        steps = step_batch([(d, y[t]) for d, y in zip(batched, ys, strict=True)], fc)
+        for d, y, s in zip(alone, ys, steps, strict=True):
+            ref = d.step(y[t], fc)
+            assert s.phase == ref.phase
+            if ref.y_hat is not None:
+                close(s.y_hat, ref.y_hat)
+    assert [d.phase for d in batched] == [Phase.ONLINE, Phase.ONLINE]
