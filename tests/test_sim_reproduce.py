@@ -1,0 +1,72 @@
+"""``fmguard reproduce``: a real run of the CLI on small scenarios, and the metrics."""
+
+import json
+
+import numpy as np
+import pytest
+
+from service.cli import main
+from simulators.base import SimulatorError
+from simulators.metrics import alarm_metrics
+
+KEYS = {
+    "scenario",
+    "forecaster",
+    "detector",
+    "trials",
+    "nominal_far",
+    "attack_alarm_rate",
+    "detection_rate",
+    "median_delay",
+}
+
+
+def test_alarm_metrics_definitions():
+    nom = np.zeros((2, 10), dtype=bool)
+    nom[0, 3] = True
+    att = np.zeros((2, 10), dtype=bool)
+    att[1, [6, 8]] = True
+    m = alarm_metrics(nom, att, eval_window=(2, 10), attack_window=(5, 10))
+    assert m == {
+        "nominal_far": 1 / 16,
+        "attack_alarm_rate": 2 / 10,
+        "detection_rate": 0.5,
+        "median_delay": 1.0,
+    }
+    assert alarm_metrics(nom, nom, (0, 10), (5, 10))["median_delay"] is None
+    with pytest.raises(SimulatorError):
+        alarm_metrics(nom, att, (0, 11), (5, 10))
+
+
+def test_reproduce_cli_writes_results_and_figures(tmp_path):
+    out = tmp_path / "res"
+    rc = main(["reproduce", "lti-stealthy", "--trials", "5", "--out", str(out)])
+    assert rc == 0
+    rows = json.loads((out / "results.json").read_text())
+    assert [r["detector"] for r in rows] == ["g_s", "g_p"]
+    for r in rows:
+        assert KEYS <= set(r)
+        assert r["scenario"] == "lti-stealthy" and r["forecaster"] == "ar" and r["trials"] == 5
+        assert 0 <= r["nominal_far"] <= 1 and 0 <= r["detection_rate"] <= 1
+    g_p = rows[1]
+    # Theorem 1 in the real pipeline: closed-form and measured deviations agree, budget 0.385
+    assert g_p["budget"] == pytest.approx(0.385, abs=2e-3)
+    assert g_p["deviation_measured"] == pytest.approx(g_p["deviation_closed_form"], rel=1e-6)
+    # the embedded AR forecaster detects the Theorem 1 attack in most trials (seed 0)
+    assert rows[0]["detection_rate"] >= 0.6
+    assert g_p["attack_alarm_rate"] < 0.05
+    assert (out / "lti-stealthy.png").stat().st_size > 10_000
+    assert "| lti-stealthy | g_s (ar) |" in (out / "results.md").read_text()
+
+
+def test_reproduce_mitigation_and_adaptive_fields(tmp_path):
+    out = tmp_path / "res"
+    rc = main(["reproduce", "lti-adaptive", "--trials", "2", "--out", str(out), "--no-figures"])
+    assert rc == 0
+    rows = json.loads((out / "results.json").read_text())
+    r = rows[0]
+    assert r["spsa_iterations"] == 20 and r["spsa_queries"] == 2 * 20 + 9
+    assert {"deviation_oblivious", "deviation_adaptive"} <= set(r)
+    # the reported deviation is the one of the attack actually injected
+    assert r["deviation_adaptive"] == pytest.approx(r["deviation_adaptive_predicted"], rel=1e-6)
+    assert not list(out.glob("*.png"))
