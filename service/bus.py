@@ -9,9 +9,9 @@ Keys (``prefix`` defaults to ``fmguard``)::
     <prefix>/<id>/status         queryable: the same document as GET /streams/{id}/status
 
 The stream id is the chunk before ``measurements``. Pitfalls handled here (field notes, sec. 4):
-the sample callback only enqueues (``Runtime.submit``); queries are taken from a FIFO channel by
-a thread of their own (a status reply waits for the runtime lock, which must never stall a
-Zenoh callback) and each is answered inside ``with query:`` so it is released at once; every
+the sample callback only enqueues (``Runtime.submit``); so does the queryable callback, and a
+thread of its own answers (a status reply waits for the runtime lock, which must never stall a
+Zenoh callback), each query inside ``with query:`` so it is released at once; every
 publisher sets its encoding; the session is closed by its owner.
 """
 
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import logging
+import queue
 import threading
 import time
 from typing import TYPE_CHECKING, Any
@@ -65,14 +66,14 @@ class Bus:
         self._sub = None
         self._queryable = None
         self._query_thread: threading.Thread | None = None
+        self._queries: queue.Queue = queue.Queue()  # the queryable callback only enqueues
         self.bad_keys = 0
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Bus:
-        z = self._z
         self._sub = self.session.declare_subscriber(self.keys, self._on_sample)
         self._queryable = self.session.declare_queryable(
-            f"{self.prefix}/*/status", z.handlers.FifoChannel(256)
+            f"{self.prefix}/*/status", self._queries.put
         )
         self._query_thread = threading.Thread(
             target=self._serve_queries, name="fmguard-status", daemon=True
@@ -91,7 +92,9 @@ class Bus:
                     pass
         self._sub = self._queryable = None
         if self._query_thread is not None:
-            self._query_thread.join(2.0)
+            self._queries.put(None)
+            self._query_thread.join(5.0)
+            self._query_thread = None
         with self._pub_lock:
             for pub in self._pubs.values():
                 try:
@@ -119,11 +122,9 @@ class Bus:
 
     # ------------------------------------------------------------------ status queryable
     def _serve_queries(self) -> None:
-        q = self._queryable
-        while q is not None:
-            try:
-                query = q.recv()
-            except Exception:  # undeclared: the channel is closed
+        while True:
+            query = self._queries.get()
+            if query is None:
                 return
             with query:
                 try:

@@ -190,17 +190,27 @@ class Service:
 
     def run(self) -> None:
         """Serve until SIGINT/SIGTERM (uvicorn's handlers when HTTP is on)."""
+        stop = threading.Event()
+
+        def on_signal(signum, frame) -> None:
+            log.info("signal %d: shutting down", signum)
+            stop.set()
+            if self.server is not None:
+                self.server.should_exit = True
+
+        # uvicorn restores these after its own handlers and re-raises the signal it caught:
+        # ours then just records it, so the clean shutdown below runs and the exit code is 0
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, on_signal)
         self.start(http_in_thread=False)
         try:
             if self.server is not None:
                 self.server.run()  # returns on SIGINT/SIGTERM
             else:
-                stop = threading.Event()
-                for sig in (signal.SIGINT, signal.SIGTERM):
-                    signal.signal(sig, lambda *_: stop.set())
                 stop.wait()
         finally:
             self.stop()
+            log.info("stopped")
 
 
 def main(
