@@ -43,7 +43,7 @@ class Forecaster(ABC):
     def _forecast(self, contexts: list[np.ndarray], horizon: int) -> Forecast: ...
 
     def forecast(self, contexts: Sequence[np.ndarray], horizon: int = 1) -> Forecast:
-        """Forecast ``horizon`` steps ahead for every context (validated, copied)."""
+        """Forecast ``horizon`` steps ahead for every context (validated; never written to)."""
         if horizon < 1:
             raise ForecasterError(f"horizon must be >= 1, got {horizon}")
         batch: list[np.ndarray] = []
