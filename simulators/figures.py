@@ -18,11 +18,13 @@ def _plt():
     return plt
 
 
-def _band(ax, values, color, label):
+def _band(ax, values, color, label, log=True):
+    """Mean +- std over trials; on a log axis the lower edge is clipped to mean / 10."""
     mean, std = mean_std(values)
     k = np.arange(mean.size)
+    lower = np.maximum(mean - std, mean / 10) if log else mean - std
     ax.plot(k, mean, color=color, lw=1, label=label)
-    ax.fill_between(k, mean - std, mean + std, color=color, alpha=0.25, lw=0)
+    ax.fill_between(k, lower, mean + std, color=color, alpha=0.25, lw=0)
 
 
 def detection_figure(
@@ -41,7 +43,7 @@ def detection_figure(
     """Three rows (Figs. 2-3): the signal of trial 0, then mean +- std over trials of g_s and
     g_p against their thresholds, nominal (left) and under attack (right)."""
     plt = _plt()
-    fig, axes = plt.subplots(3, 2, figsize=(11, 8), sharex=True)
+    fig, axes = plt.subplots(3, 2, figsize=(11, 8), sharex=True, sharey="row")
     k = np.arange(y_nominal.size)
     for col, (y, name) in enumerate(((y_nominal, "nominal"), (y_attacked, "under attack"))):
         ax = axes[0, col]
@@ -56,7 +58,7 @@ def detection_figure(
             ax = axes[row, col]
             _band(ax, stats[col], "tab:blue" if row == 1 else "tab:green", label)
             ax.axhline(tau, color="k", ls="--", lw=1, label="threshold")
-            ax.set_yscale("symlog", linthresh=max(tau, 1.0))
+            ax.set_yscale("log")
             ax.legend(loc="upper right", fontsize=7)
     for ax in axes[:, 1]:
         ax.axvspan(*attack_window, color="tab:red", alpha=0.08)
@@ -80,7 +82,7 @@ def mitigation_figure(
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 3.5))
     _band(ax, err_unprotected, "tab:red", "unprotected observer")
-    _band(ax, err_protected, "tab:blue", f"protected by g_s ({forecaster}) estimate")
+    _band(ax, err_protected, "tab:blue", f"protected by the g_s ({forecaster}) estimate")
     ax.axvspan(*attack_window, color="tab:red", alpha=0.08)
     ax.set_xlabel("k")
     ax.set_ylabel("|x_hat[k] - x[k]|")
@@ -108,7 +110,7 @@ def adaptive_figure(
     _band(ax, g_s_adaptive, "tab:blue", "adaptive (SPSA)")
     ax.axhline(tau_s, color="k", ls="--", lw=1, label="tau_s")
     ax.axvspan(*attack_window, color="tab:red", alpha=0.08)
-    ax.set_yscale("symlog", linthresh=max(tau_s, 1.0))
+    ax.set_yscale("log")
     ax.set_title(f"g_s ({forecaster})")
     ax.set_xlabel("k")
     ax.legend(fontsize=8)

@@ -196,7 +196,11 @@ class Reproduction:
         figures: bool = True,
     ) -> None:
         self.forecaster = forecaster
-        self.label = forecaster.name
+        # every number is labelled with the forecaster that produced it; random weights say so
+        self.label = forecaster.name + (
+            "-random-weights" if getattr(forecaster, "weights_are_random", False) else ""
+        )
+        self.forecaster_info = forecaster.describe()
         self.trials_override = trials
         self.seed = seed
         self.threshold = threshold
@@ -591,6 +595,8 @@ def results_markdown(rows: list[dict], meta: dict) -> str:
         f"total {meta['wall_s']:.1f} s. These are not TimesFM numbers unless the forecaster "
         "says `timesfm` (and TimesFM with random weights is not TimesFM).",
         "",
+        f"Forecaster: `{json.dumps(meta.get('forecaster_info', {}))}`",
+        "",
         "| scenario | detector | trials | nominal FAR | attack alarm rate | detection rate "
         "| median delay | notes |",
         "|---|---|---|---|---|---|---|---|",
@@ -674,7 +680,11 @@ def run(args: argparse.Namespace) -> int:
     if args.trials is not None and args.trials < 1:
         raise SystemExit("--trials must be >= 1")
     args.out.mkdir(parents=True, exist_ok=True)
-    forecaster = make_forecaster(args.forecaster)
+    try:
+        forecaster = make_forecaster(args.forecaster)
+    except (ImportError, OSError, RuntimeError, ValueError) as exc:
+        log.error("cannot build the %r forecaster: %s", args.forecaster, exc)
+        return 2
     rep = Reproduction(
         forecaster, args.trials, args.seed, args.threshold, args.out, figures=not args.no_figures
     )
@@ -685,6 +695,7 @@ def run(args: argparse.Namespace) -> int:
         rows.extend(rep.run(name))
     meta = {
         "forecaster": rep.label,
+        "forecaster_info": rep.forecaster_info,
         "seed": args.seed,
         "threshold": args.threshold,
         "wall_s": time.perf_counter() - t,

@@ -65,7 +65,7 @@ def test_reproduce_mitigation_and_adaptive_fields(tmp_path):
     assert rc == 0
     rows = json.loads((out / "results.json").read_text())
     r = rows[0]
-    assert r["spsa_iterations"] == 20 and r["spsa_queries"] == 2 * 20 + 9
+    assert r["spsa_iterations"] == 20 and r["spsa_queries"] == 2 * 20 + 10
     assert {"deviation_oblivious", "deviation_adaptive"} <= set(r)
     # the reported deviation is the one of the attack actually injected
     assert r["deviation_adaptive"] == pytest.approx(r["deviation_adaptive_predicted"], rel=1e-6)

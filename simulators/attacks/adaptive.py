@@ -13,7 +13,8 @@ L_p L_p' = Sigma_p and |u[k]| <= 1, which is exactly the g_p-stealthy set of The
 - SPSA (Spall): 20 iterations, gains a_j = a0 / (j + 1 + A_s)^0.602, c_j = c0 / (j + 1)^0.101,
   Rademacher perturbations, projection onto |u[k]| <= 1.
 - scaling: the final u is scaled by the largest s in [0, 1] (bisection) whose query keeps the
-  number of g_s alarms in the window within the empirical FAR constraint floor(alpha_s * n).
+  number of g_s alarms in the window within the empirical FAR constraint: at most
+  max(floor(alpha_s * n), the alarms the detector raises on the unattacked window).
 
 The authors' script scores a different sequence than it injects; here the deviation reported is
 recomputed from the scaled attack that is injected (and the reproduction checks it against an
@@ -121,15 +122,21 @@ class SPSAAttacker:
         return self.scale_to_far(u, query)
 
     def scale_to_far(self, u: np.ndarray, query: Query) -> np.ndarray:
-        """Largest s in [0, 1] per trial with #alarms(g_s(s u)) <= floor(alpha_s n)."""
+        """Largest s in [0, 1] per trial whose g_s alarms in the window stay within the
+        empirical FAR constraint: at most max(floor(alpha_s n), alarms with no attack) (the
+        attacker cannot remove the detector's own false alarms, so it may match them)."""
         trials = u.shape[0]
         rows = np.arange(trials)
-        allowed = int(np.floor(self.alpha_s * self.n))
 
-        def ok(s: np.ndarray) -> np.ndarray:
+        def alarms(s: np.ndarray) -> np.ndarray:
             g = query(self.attack_of(s[:, None, None] * u), rows)
             self.queries += 1
-            return np.sum(g > self.tau_s[:, None], axis=1) <= allowed
+            return np.sum(g > self.tau_s[:, None], axis=1)
+
+        allowed = np.maximum(int(np.floor(self.alpha_s * self.n)), alarms(np.zeros(trials)))
+
+        def ok(s: np.ndarray) -> np.ndarray:
+            return alarms(s) <= allowed
 
         lo, hi = np.zeros(trials), np.ones(trials)
         full = ok(hi)
