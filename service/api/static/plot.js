@@ -31,6 +31,7 @@
       this.canvas = canvas;
       this.opts = Object.assign({ title: "", yLabel: "", log: false, xLabel: "k" }, opts || {});
       this.pad = { l: 58, r: 12, t: 26, b: 30 };
+      this._legendY = 13;
     }
 
     _size() {
@@ -61,6 +62,12 @@
       ctx.textBaseline = "middle";
       ctx.textAlign = "left";
       ctx.fillText(o.title, P.l, 13);
+      // the legend goes beside the title, or on a second line when they would overlap
+      const titleW = ctx.measureText(o.title).width;
+      ctx.font = SMALL;
+      this._legendY = P.l + titleW + 16 + this._legendWidth(ctx, spec.series || []) > w - P.r ? 31 : 13;
+      P.t = this._legendY === 13 ? 26 : 42;
+      ctx.font = FONT;
 
       const series = spec.series || [];
       let ymin = Infinity, ymax = -Infinity;
@@ -184,7 +191,14 @@
       this._legend(ctx, series, w, fg);
     }
 
+    _legendWidth(ctx, series) {
+      let x = 0;
+      for (const s of series) if (s.label) x += ctx.measureText(s.label).width + 36;
+      return x;
+    }
+
     _legend(ctx, series, w, fg) {
+      const ly = this._legendY || 13;
       ctx.font = SMALL;
       ctx.textBaseline = "middle";
       ctx.textAlign = "left";
@@ -194,15 +208,15 @@
         const tw = ctx.measureText(s.label).width;
         x -= tw;
         ctx.fillStyle = fg;
-        ctx.fillText(s.label, x, 13);
+        ctx.fillText(s.label, x, ly);
         x -= 22;
         ctx.strokeStyle = s.color; ctx.fillStyle = s.color;
         ctx.setLineDash(s.dash || []);
         ctx.lineWidth = 2;
         if (s.kind === "dots") {
-          ctx.beginPath(); ctx.arc(x + 9, 13, 3.5, 0, 2 * Math.PI); ctx.fill();
+          ctx.beginPath(); ctx.arc(x + 9, ly, 3.5, 0, 2 * Math.PI); ctx.fill();
         } else {
-          ctx.beginPath(); ctx.moveTo(x, 13); ctx.lineTo(x + 18, 13); ctx.stroke();
+          ctx.beginPath(); ctx.moveTo(x, ly); ctx.lineTo(x + 18, ly); ctx.stroke();
         }
         ctx.setLineDash([]);
         x -= 14;

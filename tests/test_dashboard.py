@@ -1,0 +1,492 @@
+"""The operators' dashboard: a real service fed over Zenoh, read by a real headless Chromium.
+
+Real parts only: the service (``conftest.service``: uvicorn, runtime, SQLite) connected to a
+Zenoh router on loopback; a feeder thread publishing the paper's mass-spring plant
+(:class:`simulators.lti.MassSpring`) with its Luenberger primary detector
+(:class:`simulators.observer.LuenbergerObserver`, published on ``<prefix>/<id>/primary``) and
+a bias attack (:class:`simulators.attacks.bias.BiasAttack`) over its own Zenoh session; Debian's
+``chromium`` driven by Playwright for Python (``FMGUARD_CHROMIUM`` overrides the path). No
+browser means a failure saying how to install it, not a skip.
+
+Set ``FMGUARD_DASHBOARD_SCREENSHOTS=DIR`` to also copy the screenshots to ``DIR``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from service.api.routes.dashboard import STATIC_DIR, decimate
+from service.engine import Phase, Step
+from service.payloads import encode_json
+
+TOKEN = "dash-t0ken"
+CHROMIUM = os.environ.get("FMGUARD_CHROMIUM", "/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+]  # fmt: skip
+#: small windows so a test reaches online quickly: T_w = 31 samples, then T_c = 20 residuals
+DEFAULTS = {"L": 30, "T_c": 20, "alpha_s": 0.001}
+
+
+# --------------------------------------------------------------------------- the feed
+class Feeder(threading.Thread):
+    """Publishes a mass-spring plant on ``<prefix>/<sid>/measurements`` at ``rate`` Hz.
+
+    With ``primary=True`` the operator's Luenberger detector runs on the same (attacked)
+    measurements and its ``{"k", "g_p", "tau_p", "alarm"}`` goes to ``<prefix>/<sid>/primary``.
+    ``attack(b)`` starts a bias attack at the next sample; ``pattern(k) -> bool`` (optional)
+    switches a bias of ``b`` on and off by sample number instead.
+    """
+
+    def __init__(
+        self, session, publisher, prefix: str, sid: str, *, rate: float = 50.0,
+        primary: bool = True, seed: int = 0, pattern=None, b=(0.5, 0.0, 0.0),
+    ) -> None:  # fmt: skip
+        super().__init__(name=f"feeder-{sid}", daemon=True)
+        import zenoh
+
+        from simulators.attacks.bias import BiasAttack
+        from simulators.lti import MassSpring
+        from simulators.observer import LuenbergerObserver
+
+        self._bias_cls = BiasAttack
+        self.plant = MassSpring(seed=seed)
+        self.observer = LuenbergerObserver(
+            self.plant.A, self.plant.C, Sigma_v=self.plant.Sigma_v, x_hat0=self.plant.x0
+        )
+        self.meas = publisher
+        self.prim = (
+            session.declare_publisher(
+                f"{prefix}/{sid}/primary",
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )  # fmt: skip
+            if primary
+            else None
+        )
+        self.rate, self.pattern, self.b = rate, pattern, np.asarray(b, dtype=float)
+        self.bias = None
+        self.k = 0
+        self.attack_k: int | None = None
+        self._lock = threading.Lock()
+        self._stop_ev = threading.Event()
+        self.error: BaseException | None = None
+
+    def attack(self, b=None) -> int:
+        """Start a bias attack at the next sample; returns its k_a."""
+        with self._lock:
+            self.attack_k = self.k + 1
+            self.bias = self._bias_cls(self.b if b is None else b, k_a=self.attack_k)
+            return self.attack_k
+
+    def run(self) -> None:
+        period, t_next = 1.0 / self.rate, time.monotonic()
+        try:
+            while not self._stop_ev.is_set():
+                with self._lock:
+                    k, bias = self.k, self.bias
+                    self.k += 1
+                y = self.plant.step()
+                if self.pattern is not None:
+                    y = y + self.b if self.pattern(k) else y
+                elif bias is not None:
+                    y = bias.apply(k, y)
+                payload, encoding, _ = encode_json(k, y, time.time())
+                self.meas.put(payload, encoding=encoding)
+                if self.prim is not None:
+                    _, _, g_p = self.observer.update(y)
+                    msg = {"k": k, "g_p": float(g_p), "tau_p": self.observer.tau_p,
+                           "alarm": bool(self.observer.alarm(g_p))}  # fmt: skip
+                    self.prim.put(json.dumps(msg))
+                t_next += period
+                delay = t_next - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                else:
+                    t_next = time.monotonic()
+        except BaseException as exc:  # reported by the test, not lost in the thread
+            self.error = exc
+
+    def stop(self) -> None:
+        self._stop_ev.set()
+        self.join(5)
+        if self.prim is not None:
+            self.prim.undeclare()
+        assert self.error is None, f"feeder failed: {self.error!r}"
+
+
+@pytest.fixture
+def feed(zenoh_session, matched_publisher):
+    """Factory: ``feed(svc, sid, **kw)`` -> a started :class:`Feeder` (stopped afterwards)."""
+    made: list[Feeder] = []
+
+    def make(svc, sid: str = "plant", **kw) -> Feeder:
+        prefix = svc.settings.prefix
+        pub = matched_publisher(zenoh_session, f"{prefix}/{sid}/measurements")
+        f = Feeder(zenoh_session, pub, prefix, sid, **kw)
+        made.append(f)
+        f.start()
+        return f
+
+    yield make
+    for f in made:
+        f.stop()
+        f.meas.undeclare()
+
+
+_prefixes = iter(range(10_000))
+
+
+@pytest.fixture
+def dash_service(service):
+    """A service with a token, small detector windows and a prefix of its own."""
+    return service(token=TOKEN, defaults=DEFAULTS, prefix=f"dash{next(_prefixes)}-{os.getpid()}")
+
+
+# --------------------------------------------------------------------------- the browser
+@pytest.fixture(scope="module")
+def browser():
+    if not (os.path.isfile(CHROMIUM) and os.access(CHROMIUM, os.X_OK)):
+        pytest.fail(
+            f"no Chromium at {CHROMIUM}: install Debian's browser (apt-get install -y chromium, "
+            "as .ci/run does) or point FMGUARD_CHROMIUM at one"
+        )
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+class Page:
+    """A Playwright page that records every request and every page error."""
+
+    def __init__(self, browser, base: str) -> None:
+        self.base = base
+        self.ctx = browser.new_context(viewport={"width": 1400, "height": 1000})
+        self.page = self.ctx.new_page()
+        self.page.set_default_timeout(20_000)
+        self.requests: list[str] = []
+        self.errors: list[str] = []
+        self.page.on("request", lambda r: self.requests.append(r.url))
+        self.page.on("pageerror", lambda e: self.errors.append(str(e)))
+
+    def attr(self, selector: str, name: str) -> str | None:
+        return self.page.get_attribute(selector, name)
+
+    def wait_js(self, expr: str, timeout: float = 20_000):
+        return self.page.wait_for_function(expr, timeout=timeout)
+
+    def screenshot(self, path: Path) -> Path:
+        self.page.screenshot(path=str(path), full_page=True)
+        out = os.environ.get("FMGUARD_DASHBOARD_SCREENSHOTS")
+        if out:
+            os.makedirs(out, exist_ok=True)
+            shutil.copy(path, Path(out) / path.name)
+        return path
+
+    def close(self) -> None:
+        self.ctx.close()
+
+
+@pytest.fixture
+def open_page(browser):
+    made: list[Page] = []
+
+    def make(base: str) -> Page:
+        p = Page(browser, base)
+        made.append(p)
+        return p
+
+    yield make
+    for p in made:
+        p.close()
+
+
+def _canvas_is_drawn(page, selector: str) -> bool:
+    """The canvas has more than a background: some pixels differ from its first pixel."""
+    return page.page.evaluate(
+        """(sel) => { const c = document.querySelector(sel);
+            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            let n = 0; for (let i = 0; i < d.length; i += 4 * 7)
+              if (d[i] !== d[0] || d[i + 1] !== d[1] || d[i + 2] !== d[2]) n++;
+            return n > 500; }""",
+        selector,
+    )
+
+
+# --------------------------------------------------------------------------- browser tests
+def test_browser_stream_online_plot_updates_and_attack_raises_alarm(
+    dash_service, feed, open_page, tmp_path, wait_for
+):
+    """The must-show: stream appears, reaches online, the plot updates, an attack alarms."""
+    svc = dash_service
+    page = open_page(svc.url)
+    page.page.goto(svc.url + "/")  # before the feed: the page shows the empty state first
+    assert page.page.is_visible("#no-streams")
+    feeder = feed(svc, "plant", rate=50.0)
+
+    row = 'tr[data-stream="plant"]'
+    page.page.wait_for_selector(row)
+    page.page.wait_for_selector(f'{row}[data-phase="online"]', timeout=30_000)
+    page.page.click(row)
+    page.page.wait_for_selector("#live:not([hidden])")
+    assert page.page.inner_text("#live-title") == "plant"
+
+    # the plot fills and keeps moving (pushed, not reloaded)
+    page.wait_js("Number(document.getElementById('gs-plot').dataset.points) >= 30")
+    k1 = int(page.attr("#gs-plot", "data-last-k"))
+    page.wait_js(f"Number(document.getElementById('gs-plot').dataset.lastK) >= {k1 + 25}")
+    assert _canvas_is_drawn(page, "#gs-plot") and _canvas_is_drawn(page, "#ch-plot")
+    assert page.page.inner_text("#live-phase").lower() == "online"
+    # nominal: the indicator shows NORMAL (alpha_s = 0.001, so a false alarm is rare)
+    page.page.wait_for_selector('#alarm-indicator[data-alarm="off"]', timeout=15_000)
+    assert "NORMAL" in page.page.inner_text("#alarm-indicator")
+    # the operator's primary detector is drawn beside it
+    page.wait_js("Number(document.getElementById('gp-plot').dataset.points) >= 20")
+    # the calibration summary reports what the service calibrated
+    status = httpx.get(f"{svc.url}/streams/plant/status").json()
+    assert status["phase"] == "online"
+    cal = dict(
+        page.page.evaluate(
+            "[...document.querySelectorAll('#calibration tr')]"
+            ".map(r => [r.cells[0].textContent, r.cells[1].textContent])"
+        )
+    )
+    assert abs(float(cal["τ_s"]) - status["tau_s"]) < 1e-3
+    assert cal["threshold"].startswith("exact")
+
+    # the attack: a bias of 0.5 on sensor 1 (50 sigma of its noise)
+    k_a = feeder.attack()
+    page.page.wait_for_selector('#alarm-indicator[data-alarm="on"]', timeout=10_000)
+    page.page.wait_for_selector(f'{row}[data-alarm="1"]', timeout=10_000)
+    assert "ALARM" in page.page.inner_text("#alarm-indicator")
+    page.wait_js("Number(document.getElementById('gs-plot').dataset.alarms) >= 40")
+    time.sleep(0.5)  # one more status tick so the tables show the attack too
+    shot = page.screenshot(tmp_path / "dashboard-attack.png")
+    assert shot.stat().st_size > 20_000
+
+    # every alarm the page marks is in the service's durable alarm log, none before k_a
+    shown = page.page.evaluate("window.fmguard.pts.filter(p => p.a).map(p => p.k)")
+    logged = httpx.get(f"{svc.url}/streams/plant/alarms", params={"since": 0}).json()
+    logged_k = {a["k"] for a in logged["data"]}
+    assert set(shown) <= logged_k
+    assert sum(k >= k_a for k in shown) >= 40  # the attack's alarms, from k_a on
+    # the primary detector sees the bias too, and the page shows it
+    wait_for(
+        lambda: page.page.evaluate(f"window.fmguard.prim.some(p => p.a && p.k >= {k_a})"),
+        10, what="primary alarm drawn",
+    )  # fmt: skip
+
+    # no request left the service, no script error
+    assert page.requests and all(u.startswith(svc.url + "/") for u in page.requests), page.requests
+    assert page.errors == []
+
+
+def test_browser_controls_honour_the_token(dash_service, feed, open_page, tmp_path):
+    """Recalibrate and configure from the page: 401 without a token, 403 with a wrong one."""
+    svc = dash_service
+    feed(svc, "plant", rate=50.0, primary=False)
+    page = open_page(svc.url)
+    page.page.goto(svc.url + "/#/stream/plant")
+    page.page.wait_for_selector('#live-phase:text-is("online")', timeout=30_000)
+    result = "#result"
+
+    page.page.click("#recalibrate")
+    page.page.wait_for_selector(f'{result}[data-status="401"]')
+    assert "401" in page.page.inner_text(result) and "token" in page.page.inner_text(result)
+    assert "err" in page.attr(result, "class")
+
+    page.page.fill("#token", "not-the-token")
+    page.page.click("#recalibrate")
+    page.page.wait_for_selector(f'{result}[data-status="403"]')
+    assert "403" in page.page.inner_text(result)
+    assert httpx.get(f"{svc.url}/streams/plant/status").json()["calibration"]["calibrations"] == 1
+    page.screenshot(tmp_path / "dashboard-403.png")
+
+    page.page.fill("#token", TOKEN)
+    page.page.click("#recalibrate")
+    page.page.wait_for_selector(f'{result}[data-status="200"]')
+    assert "Recalibrating" in page.page.inner_text(result)
+    st = httpx.get(f"{svc.url}/streams/plant/status").json()
+    assert st["calibration"]["calibrations"] >= 1 and st["phase"] in ("calibration", "online")
+    page.page.wait_for_function(
+        "fetch('/streams/plant/status').then(r => r.json()).then(s => s.calibration.calibrations)"
+        " .then(n => n === 2)"
+    )
+
+    # the token survives a reload (sessionStorage), and configure uses it
+    page.page.reload()
+    assert page.page.input_value("#token") == TOKEN
+    page.page.wait_for_selector('#live-phase:text-is("online")', timeout=30_000)
+    page.page.fill('#configure input[name="T_c"]', "2")  # T_c must exceed m = 3
+    page.page.click('[data-testid="configure-submit"]')
+    page.page.wait_for_selector(f'{result}[data-status="422"]')
+    assert "T_c" in page.page.inner_text(result)
+    page.page.fill('#configure input[name="T_c"]', "25")
+    page.page.fill('#configure input[name="L"]', "40")
+    page.page.fill('#configure input[name="T_w"]', "41")
+    page.page.click('[data-testid="configure-submit"]')
+    page.page.wait_for_selector(f'{result}[data-status="200"]')
+    cfg = httpx.get(f"{svc.url}/streams/plant/status").json()["config"]
+    assert (cfg["L"], cfg["T_w"], cfg["T_c"]) == (40, 41, 25)
+    assert page.errors == []
+
+
+# --------------------------------------------------------------------------- SSE, over HTTP
+def _sse_messages(resp, until: float):
+    """Parse ``(event, data)`` pairs off a streaming httpx response until ``until``."""
+    event, data = None, []
+    for line in resp.iter_lines():
+        if line.startswith("event:"):
+            event = line[6:].strip()
+        elif line.startswith("data:"):
+            data.append(line[5:].strip())
+        elif line == "" and data:
+            yield event, json.loads("\n".join(data)), time.monotonic()
+            event, data = None, []
+        if time.monotonic() > until:
+            return
+
+
+def test_stream_events_are_rate_bounded_and_keep_every_alarm(dash_service, feed, wait_for):
+    """A 250 Hz stream viewed at rate=5, points=3: <= 5 updates/s, <= 3 points each, and every
+    alarm of the durable log inside the viewed span is in the decimated view."""
+    svc = dash_service
+    # an intermittent bias after the stream is online (T_w + T_c = 51 samples): on for 15
+    # samples every 40, so alarms and quiet steps interleave
+    feed(svc, "burst", rate=250.0, primary=False, pattern=lambda k: k >= 120 and k % 40 < 15)
+    wait_for(lambda: httpx.get(f"{svc.url}/streams/burst/status").status_code == 200, 10)
+    rate, points, duration = 5.0, 3, 4.0
+    updates, alarms, n_steps, seen_k = [], set(), 0, []
+    with httpx.stream(
+        "GET", f"{svc.url}/streams/burst/events",
+        params={"rate": rate, "points": points, "n": 50}, timeout=10,
+    ) as resp:  # fmt: skip
+        assert resp.status_code == 200
+        assert resp.headers["content-type"].startswith("text/event-stream")
+        t0 = time.monotonic()
+        for event, d, t in _sse_messages(resp, t0 + duration):
+            if event == "history":
+                assert d["stream"] == "burst" and d["points_max"] == points
+                continue
+            assert event == "update"
+            updates.append(t)
+            pts = d.get("points", [])
+            assert len(pts) <= points
+            n_steps += d.get("n", 0)
+            seen_k += [p["k"] for p in pts]
+            alarms |= {a["k"] for a in d.get("alarms", [])}
+            assert "alarms_skipped" not in d
+        elapsed = time.monotonic() - t0
+    assert len(updates) <= rate * elapsed + 1, (len(updates), elapsed)
+    assert len(updates) >= 0.6 * rate * elapsed  # and it does push
+    assert n_steps > 5 * points * len(updates) / 2  # decimation happened: many steps per update
+    assert seen_k == sorted(seen_k)
+    # every logged alarm between the first and last step the client was sent is in its view
+    lo, hi = min(seen_k), max(seen_k)
+    logged = httpx.get(
+        f"{svc.url}/streams/burst/alarms", params={"since": lo, "limit": 100_000}
+    ).json()["data"]
+    logged_k = {a["k"] for a in logged if a["k"] <= hi}
+    assert len(logged_k) > 20  # the intermittent attack alarmed
+    assert logged_k <= alarms, sorted(logged_k - alarms)[:10]
+
+
+def test_primary_feed_is_validated_counted_and_served(
+    dash_service, feed, zenoh_session, matched_publisher, wait_for
+):
+    import zenoh
+
+    svc = dash_service
+    prefix = svc.settings.prefix
+    assert httpx.get(svc.url + "/dashboard").status_code == 200  # creates the hub
+    hub = svc.app.state.dashboard_hub
+    feed(svc, "plant", rate=100.0, primary=False)
+    wait_for(lambda: httpx.get(f"{svc.url}/streams/plant/status").status_code == 200, 10)
+    pub = matched_publisher(
+        zenoh_session, f"{prefix}/plant/primary", encoding=zenoh.Encoding.APPLICATION_JSON
+    )
+    good = [{"k": k, "g_p": 1.0 + k, "tau_p": 12.838, "alarm": k == 2} for k in range(3)]
+    bad = [b"{not json", b'{"k": 1, "g_p": NaN, "tau_p": 1, "alarm": false}',
+           b'{"k": -1, "g_p": 1, "tau_p": 1, "alarm": false}', b'{"k": 3}']  # fmt: skip
+    for msg in [*(json.dumps(g).encode() for g in good), *bad]:
+        pub.put(msg)
+    wait_for(lambda: hub.primary_received == 3 and sum(hub.primary_rejected.values()) == 4, 10)
+    assert hub.primary_rejected == {"invalid": 4}
+    pub.undeclare()
+    with httpx.stream("GET", f"{svc.url}/streams/plant/events", timeout=10) as resp:
+        event, d, _ = next(_sse_messages(resp, time.monotonic() + 5))
+    assert event == "history"
+    assert d["primary"] == [{"k": g["k"], "g": g["g_p"], "t": g["tau_p"], "a": g["alarm"]}
+                            for g in good]  # fmt: skip
+    rows = None
+    with httpx.stream("GET", f"{svc.url}/events", timeout=10) as resp:
+        for event, d, _ in _sse_messages(resp, time.monotonic() + 5):
+            assert event == "streams"
+            rows = {r["id"]: r for r in d["streams"]}
+            break
+    assert rows["plant"]["primary"] is True and rows["plant"]["primary_alarm_active"] is True
+
+
+def test_dashboard_routes_and_errors(dash_service, feed, wait_for):
+    svc = dash_service
+    for path in ("/", "/dashboard"):
+        r = httpx.get(svc.url + path)
+        assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+        assert "fmguard" in r.text and "/dashboard/static/dashboard.js" in r.text
+    for name, ctype in (("dashboard.js", "text/javascript"), ("plot.js", "text/javascript"),
+                        ("dashboard.css", "text/css")):  # fmt: skip
+        r = httpx.get(f"{svc.url}/dashboard/static/{name}")
+        assert r.status_code == 200 and r.headers["content-type"].startswith(ctype)
+    for bad in ("index.html.bak", "..%2Fdashboard.py", "nope.js"):
+        assert httpx.get(f"{svc.url}/dashboard/static/{bad}").status_code == 404
+    assert httpx.get(f"{svc.url}/streams/ghost/events").status_code == 404
+    feed(svc, "plant", rate=100.0, primary=False)
+    wait_for(lambda: httpx.get(f"{svc.url}/streams/plant/status").status_code == 200, 10)
+    r = httpx.get(f"{svc.url}/streams/plant/events", params={"channel": 3})  # m = 3
+    assert r.status_code == 422 and "channel 3" in r.json()["detail"]
+    assert httpx.get(f"{svc.url}/streams/plant/events", params={"rate": 50}).status_code == 422
+    # the page asks nothing of the internet: no absolute URL in any static file
+    for f in STATIC_DIR.iterdir():
+        assert not re.search(r"(https?:)?//[a-z0-9.-]+\.[a-z]{2,}", f.read_text()), f.name
+
+
+# --------------------------------------------------------------------------- pure
+def _step(k: int, g: float | None, alarm: bool = False) -> Step:
+    y = np.array([float(k)])
+    return Step(k, Phase.ONLINE, y, y, y * 0, g, 10.0, alarm, y)
+
+
+def test_decimate_keeps_the_peak_of_each_bucket():
+    rng = np.random.default_rng(0)
+    g = rng.exponential(size=103)
+    entries = [(k, _step(k, float(g[k]))) for k in range(103)]
+    out = decimate(entries, 10)
+    assert len(out) == 10
+    ks = [k for k, _ in out]
+    assert ks == sorted(ks)
+    edges = [(b * 103) // 10 for b in range(11)]
+    for b, (k, _) in enumerate(out):
+        assert edges[b] <= k < edges[b + 1]
+        assert g[k] == g[edges[b] : edges[b + 1]].max()
+    assert int(np.argmax(g)) in ks  # the global peak always survives
+    assert decimate(entries[:7], 10) == entries[:7]
+    warm = [(k, _step(k, None)) for k in range(30)]  # no g_s yet (warmup)
+    assert len(decimate(warm, 4)) == 4
+    assert math.isfinite(max(s.g_s for _, s in out))
