@@ -22,7 +22,7 @@ from .observer import ObserverStep, chi2_tau
 
 
 class EKFStep(NamedTuple):
-    """What :meth:`ExtendedKalmanFilter.update` returns (first three fields as the observer's)."""
+    """The whole of one EKF step (:attr:`ExtendedKalmanFilter.last`)."""
 
     x_hat: np.ndarray  # x_hat_p[k|k-1], the estimate before y~[k]
     z_p: np.ndarray
@@ -80,6 +80,7 @@ class ExtendedKalmanFilter:
         self.alpha_p = alpha_p
         self.tau_p = chi2_tau(m, alpha_p)
         self._predict_next = predict_first
+        self.last: EKFStep | None = None
         self.k = 0
 
     def predict(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -102,8 +103,12 @@ class ExtendedKalmanFilter:
         K_k = np.linalg.solve(S_k, H_k @ P_prior).T
         return H_k, S_k, K_k
 
-    def update(self, y_tilde) -> EKFStep:
-        """Consume y~[k]: predict (eq. 11), test, correct in Joseph form (eq. 12)."""
+    def update(self, y_tilde) -> ObserverStep:
+        """Consume y~[k]: predict (eq. 11), test, correct in Joseph form (eq. 12).
+
+        Returns (x_hat[k|k-1], z_p[k], g_p[k]) like the Luenberger observer; the full step
+        (posterior, S_k, K_k, F_k, H_k) is kept in :attr:`last`.
+        """
         y_tilde = np.asarray(y_tilde, dtype=np.float64)
         if y_tilde.shape != (self.noutputs,):
             raise SimulatorError(f"y_tilde must have shape ({self.noutputs},), got {y_tilde.shape}")
@@ -121,10 +126,8 @@ class ExtendedKalmanFilter:
         self.P = 0.5 * (P_post + P_post.T)
         self._predict_next = True
         self.k += 1
-        return EKFStep(x_prior, z_p, g_p, self.x_hat.copy(), S_k, K_k, F_k, H_k)
-
-    def as_observer_step(self, step: EKFStep) -> ObserverStep:
-        return ObserverStep(step.x_hat, step.z_p, step.g_p)
+        self.last = EKFStep(x_prior, z_p, g_p, self.x_hat.copy(), S_k, K_k, F_k, H_k)
+        return ObserverStep(x_prior, z_p, g_p)
 
     def copy(self) -> ExtendedKalmanFilter:
         """An independent filter in the same state (the attacker's copies, Theorem 2)."""

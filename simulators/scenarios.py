@@ -4,7 +4,7 @@
 >>> for k in range(s.N):
 ...     y = s.plant.step()                      # true y[k]
 ...     y_tilde = s.attack.apply(k, y)          # corrupted y~[k]
-...     x_hat, z_p, g_p = s.primary.update(y_tilde)[:3]
+...     x_hat, z_p, g_p = s.primary.update(y_tilde)
 >>> s.detector["T_w"], s.attack_window
 (51, (81, 101))
 

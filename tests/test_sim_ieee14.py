@@ -96,3 +96,25 @@ def test_theorem2_attack_stealthy_against_ekf_and_deviates_as_linearised():
     for real, pred in devs:
         assert pred > 0.1
         assert real == pytest.approx(pred, rel=0.05)
+
+
+def test_ekf_step_api_and_joseph_form_equals_standard_form():
+    """update() unpacks like the observer's; with the optimal gain the Joseph form equals
+    P = (I - K H) P_prior (an independent path), and S_k, K_k follow eq. (11)."""
+    plant = IEEE14(seed=2)
+    ekf = ekf_for(plant)
+    _, Y = plant.simulate(30)
+    for k in range(30):
+        x_prior, P_prior, _ = ekf.predict()
+        x_hat, z_p, g_p = ekf.update(Y[k])
+        last = ekf.last
+        np.testing.assert_array_equal(x_hat, x_prior)
+        H = plant.H_jac(x_prior)
+        S = H @ P_prior @ H.T + plant.Sigma_v
+        np.testing.assert_allclose(last.S_k, S, rtol=1e-12, atol=1e-14)
+        K = P_prior @ H.T @ np.linalg.inv(S)
+        np.testing.assert_allclose(last.K_k, K, rtol=1e-8, atol=1e-12)
+        np.testing.assert_allclose(ekf.P, (np.eye(N_STATE) - K @ H) @ P_prior, atol=1e-10)
+        assert g_p == pytest.approx(z_p @ np.linalg.solve(S, z_p), rel=1e-10)
+    with pytest.raises(SimulatorError):
+        ekf.update(np.zeros(3))

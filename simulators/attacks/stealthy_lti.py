@@ -11,7 +11,9 @@ E[w' eps_p[T]] = sum_k c[k]' delta*[k] = sqrt(Delta tau*) sum_k sqrt(c[k]' Sigma
 
 Window: the attack acts on k_a <= k <= T - 1 and the objective is eps_p at T (the estimate
 x_hat_p[T] depends on z_p up to T - 1). The paper's "k_a = 81 to k_2 = 100" is k_a = 81,
-T = 101. After T - 1 the attacker stops (y~ = y).
+T = 101. After T - 1 the attacker stops (y~ = y): the deviation it leaves gives
+z_p = z - C eps_p for a few steps (decaying as (A - K C)^k), which g_p sees; the metrics of
+:mod:`simulators.reproduce` count the attack window only, and the figures show the exit.
 """
 
 from __future__ import annotations
