@@ -3,7 +3,7 @@
 Keys (``prefix`` defaults to ``fmguard``)::
 
     <prefix>/<id>/measurements   in   samples (see service.payloads); --keys narrows/splits it
-    <prefix>/<id>/estimates      out  every step (JSON)
+    <prefix>/<id>/estimates      out  every step (JSON, or binary with estimates_encoding)
     <prefix>/<id>/alarms         out  every alarm (JSON, congestion control BLOCK: never dropped)
     <prefix>/<id>/errors         out  every rejected sample with its reason (JSON, BLOCK)
     <prefix>/<id>/status         queryable: the same document as GET /streams/{id}/status
@@ -50,6 +50,7 @@ class Bus:
         prefix: str = "fmguard",
         keys: str | None = None,
         estimates_block: bool = True,
+        estimates_encoding: str = "json",
     ) -> None:
         import zenoh
 
@@ -60,6 +61,11 @@ class Bus:
         self.keys = keys or f"{self.prefix}/*/measurements"
         self._cc_estimates = (
             zenoh.CongestionControl.BLOCK if estimates_block else zenoh.CongestionControl.DROP
+        )
+        self._estimates_encoding = (
+            zenoh.Encoding.APPLICATION_OCTET_STREAM
+            if estimates_encoding == "binary"
+            else zenoh.Encoding.APPLICATION_JSON
         )
         self._pubs: dict[tuple[str, str], Any] = {}
         self._pub_lock = threading.Lock()
@@ -161,12 +167,13 @@ class Bus:
         if pub is None:
             z = self._z
             cc = self._cc_estimates if kind == "estimates" else z.CongestionControl.BLOCK
+            enc = self._estimates_encoding if kind == "estimates" else z.Encoding.APPLICATION_JSON
             with self._pub_lock:
                 pub = self._pubs.get((sid, kind))
                 if pub is None:
                     pub = self.session.declare_publisher(
                         f"{self.prefix}/{sid}/{kind}",
-                        encoding=z.Encoding.APPLICATION_JSON,
+                        encoding=enc,
                         congestion_control=cc,
                     )
                     self._pubs[(sid, kind)] = pub

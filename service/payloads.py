@@ -10,6 +10,12 @@ Two measurement encodings, chosen by the Zenoh sample's encoding (never inferred
     the payload is ``y`` as little-endian float64 (``8*m`` bytes); the attachment is 16 bytes,
     ``struct.pack("<qd", k, t)`` (int64 sequence number, float64 timestamp, NaN for none).
 
+Estimates are JSON by default (:func:`encode_estimate`); a service started with
+``--estimates-encoding binary`` sends :data:`ESTIMATE_HEADER` followed by ``y_hat`` and
+``estimate`` as little-endian float64 (NaN where absent), which costs ~2 us instead of ~70 us
+per 34-channel step here (float formatting dominates JSON). :func:`decode_estimate` reads both.
+Alarms are always JSON.
+
 Every rejection raises :class:`PayloadError` carrying one of :data:`REASONS`; the service
 counts rejections by reason and answers each on ``<prefix>/<id>/errors``. The encoders
 (:func:`encode_json`, :func:`encode_binary`) are what simulators and benchmarks publish with.
@@ -30,6 +36,10 @@ JSON_ENCODING = "application/json"
 BINARY_ENCODING = "application/octet-stream"
 #: binary attachment: int64 sequence number k, float64 timestamp t (NaN = none)
 ATTACHMENT = struct.Struct("<qd")
+#: binary estimate header: k, step (int64), t, g_s, tau_s (float64, NaN = none),
+#: phase (0 warmup, 1 calibration, 2 online), alarm, missing (uint8), 5 pad bytes
+ESTIMATE_HEADER = struct.Struct("<qqdddBBB5x")
+PHASES = ("warmup", "calibration", "online")
 #: default cap on a measurement payload (a 4096-channel JSON sample is ~100 kB)
 MAX_PAYLOAD_BYTES = 256 * 1024
 MAX_CHANNELS = 4096
@@ -221,3 +231,58 @@ def encode_estimate(
         },
         separators=(",", ":"),
     ).encode()
+
+
+def _nan(x: float | None) -> float:
+    return math.nan if x is None else x
+
+
+def encode_estimate_binary(
+    stream: str,
+    seq: int,
+    step_k: int,
+    phase: str,
+    y_hat: np.ndarray | None,
+    estimate: np.ndarray | None,
+    g_s: float | None,
+    tau_s: float | None,
+    alarm: bool,
+    missing: bool,
+    t: float | None,
+) -> bytes:
+    """The binary form of :func:`encode_estimate` (``stream`` is in the key, not the payload)."""
+    m = (y_hat if y_hat is not None else estimate).size
+    head = ESTIMATE_HEADER.pack(
+        seq, step_k, _nan(t), _nan(g_s), _nan(tau_s), PHASES.index(phase), alarm, missing
+    )
+    nan = np.full(m, np.nan)
+    y_hat = nan if y_hat is None else y_hat
+    estimate = nan if estimate is None else estimate
+    return head + np.ascontiguousarray(y_hat, "<f8").tobytes() + estimate.astype("<f8").tobytes()
+
+
+def decode_estimate(payload: bytes, encoding: str = JSON_ENCODING) -> dict[str, Any]:
+    """An estimate message (JSON or binary) as the JSON form's dict (binary: no ``stream``)."""
+    if base_encoding(encoding) != BINARY_ENCODING:
+        return json.loads(payload)
+    k, step, t, g_s, tau_s, phase, alarm, missing = ESTIMATE_HEADER.unpack_from(payload)
+    vec = np.frombuffer(payload, "<f8", offset=ESTIMATE_HEADER.size).reshape(2, -1)
+
+    def opt(x: float) -> float | None:
+        return None if math.isnan(x) else x
+
+    def arr(a: np.ndarray) -> list[float] | None:
+        return None if np.isnan(a).all() else a.tolist()
+
+    return {
+        "k": k,
+        "step": step,
+        "phase": PHASES[phase],
+        "t": opt(t),
+        "y_hat": arr(vec[0]),
+        "estimate": arr(vec[1]),
+        "g_s": opt(g_s),
+        "tau_s": opt(tau_s),
+        "alarm": bool(alarm),
+        "missing": bool(missing),
+    }

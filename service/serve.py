@@ -44,6 +44,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         "--estimates-drop", action="store_true",
         help="estimates with congestion control DROP (alarms and errors always BLOCK)",
     )  # fmt: skip
+    g.add_argument(
+        "--estimates-encoding", choices=("json", "binary"), default=None,
+        help="estimates as JSON (default) or binary (service.payloads.encode_estimate_binary)",
+    )  # fmt: skip
     d = parser.add_argument_group("defaults for streams first seen on the bus")
     d.add_argument("--L", type=int, default=None, dest="L", help="context length (50)")
     d.add_argument("--T-w", type=int, default=None, dest="T_w", help="warmup (L+1)")
@@ -65,7 +69,7 @@ def settings_from_args(args: argparse.Namespace):
     overrides: dict[str, Any] = {}
     for name in (
         "http_host", "http_port", "token", "db", "prefix", "keys", "forecaster", "queue_size",
-        "snapshot_interval",
+        "snapshot_interval", "estimates_encoding",
     ):  # fmt: skip
         v = getattr(args, name, None)
         if v is not None:
@@ -110,6 +114,7 @@ class Service:
             defaults=defaults,
             queue_size=settings.queue_size,
             snapshot_interval=settings.snapshot_interval,
+            estimates_encoding=settings.estimates_encoding,
         )
         # validate the stream defaults now, not on the first sample
         self.runtime._default_spec(1)
@@ -135,6 +140,7 @@ class Service:
             prefix=self.settings.prefix,
             keys=self.settings.keys,
             estimates_block=self.settings.estimates_block,
+            estimates_encoding=self.settings.estimates_encoding,
         )
         self.runtime.sink = self.bus
         self.runtime.start()

@@ -96,3 +96,16 @@ def test_estimate_message_is_json():
     d = json.loads(encode_estimate("s", 9, 3, "online", Y, Y, 1.5, 12.8, True, False, None))
     assert d["k"] == 9 and d["step"] == 3 and d["alarm"] is True
     assert d["y_hat"] == Y.tolist() and d["stream"] == "s"
+
+
+def test_binary_estimate_round_trip_matches_json():
+    from service.payloads import decode_estimate, encode_estimate_binary
+
+    for args in [
+        ("s", 9, 3, "online", Y, Y * 2, 1.5, 12.8, True, False, 17.25),
+        ("s", 1, 1, "warmup", None, Y, None, None, False, False, None),
+        ("s", 4, 4, "calibration", Y, None, None, None, False, True, None),
+    ]:
+        as_json = json.loads(encode_estimate(*args))
+        del as_json["stream"]
+        assert decode_estimate(encode_estimate_binary(*args), BINARY_ENCODING) == as_json

@@ -7,6 +7,7 @@ the mutating endpoints are never open on a network.
 from __future__ import annotations
 
 import ipaddress
+from typing import Literal
 
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -41,6 +42,7 @@ class Settings(BaseSettings):
     queue_size: int = Field(default=1024, ge=1)
     snapshot_interval: float = Field(default=5.0, gt=0)
     estimates_block: bool = True
+    estimates_encoding: Literal["json", "binary"] = "json"
 
     @model_validator(mode="after")
     def _refuse_open_bind(self) -> Settings:

@@ -33,7 +33,13 @@ from typing import Any, Protocol
 
 from ..engine import DetectorError, Phase, Step, StreamDetector, step_batch
 from ..forecasters import Forecaster, make_forecaster
-from ..payloads import PayloadError, decode, encode_error, encode_estimate
+from ..payloads import (
+    PayloadError,
+    decode,
+    encode_error,
+    encode_estimate,
+    encode_estimate_binary,
+)
 from ..store import AlarmRecord, Store
 from .events import EstimateEvent
 from .metrics import Metrics
@@ -100,6 +106,13 @@ class Runtime:
         at most this many snapshots are written per round (spreads the cost).
     max_gap_fill
         most missing steps filled with forecasts per gap (``None``: the stream's ``L``).
+    estimates_encoding
+        ``"json"`` (default) or ``"binary"`` (:func:`service.payloads.encode_estimate_binary`);
+        alarms are always JSON.
+    batch_wait_s
+        when > 0, a round waits up to this long after its oldest sample arrived for every known
+        stream to have a sample, so one forecaster call serves them all (worth it when a call
+        is expensive, e.g. TimesFM; a silent stream then delays every round by this much).
     """
 
     def __init__(
@@ -115,6 +128,8 @@ class Runtime:
         snapshots_per_round: int = 4,
         max_gap_fill: int | None = None,
         max_payload_bytes: int = 256 * 1024,
+        batch_wait_s: float = 0.0,
+        estimates_encoding: str = "json",
     ) -> None:
         self.store = store
         self.sink = sink
@@ -126,6 +141,12 @@ class Runtime:
         self.snapshots_per_round = snapshots_per_round
         self.max_gap_fill = max_gap_fill
         self.max_payload_bytes = max_payload_bytes
+        self.batch_wait_s = batch_wait_s
+        if estimates_encoding not in ("json", "binary"):
+            raise ValueError(
+                f"estimates_encoding must be json or binary, not {estimates_encoding!r}"
+            )
+        self.estimates_encoding = estimates_encoding
         self.metrics = Metrics()
         #: guards ``streams`` and every detector (worker rounds, API calls, status queries)
         self.lock = threading.RLock()
@@ -150,6 +171,12 @@ class Runtime:
         self.after_alarm_commit: Callable[[list[AlarmRecord]], None] | None = None
 
     # ------------------------------------------------------------------ forecasters
+    def register_forecaster(self, name: str, forecaster: Forecaster) -> None:
+        """Use an already built forecaster for ``name`` (e.g. TimesFM on random weights)."""
+        self._forecasters[name] = _TimedForecaster(
+            forecaster, self.metrics.forecast_latency.labels(name)
+        )
+
     def forecaster(self, name: str | None = None) -> _TimedForecaster:
         name = name or self.default_forecaster
         f = self._forecasters.get(name)
@@ -357,8 +384,23 @@ class Runtime:
     def _default_spec(self, m: int) -> StreamSpec:
         return StreamSpec(channels=m, **self.defaults)
 
+    def _wait_for_batch(self) -> None:
+        deadline = None
+        while True:
+            with self._intake_lock:
+                heads = [q[0][3] for q in self._queues.values() if q]
+                if not heads or len(heads) == len(self._queues):
+                    return
+                if deadline is None:
+                    deadline = min(heads) + self.batch_wait_s
+            if time.time() >= deadline:
+                return
+            time.sleep(0.0005)
+
     def run_round(self) -> int:
         """Process the next sample of every stream that has one; returns how many were taken."""
+        if self.batch_wait_s > 0:
+            self._wait_for_batch()
         with self._intake_lock:
             batch = []
             for sid, q in self._queues.items():
@@ -503,20 +545,23 @@ class Runtime:
         for sid, payload in errors:
             if sink is not None:
                 sink.error(sid, payload)
+        binary = self.estimates_encoding == "binary"
         for st, seq, step, t, recv_t in published:
-            payload = encode_estimate(
+            fields = (
                 st.id, seq, step.k, step.phase.value, step.y_hat, step.estimate,
                 step.g_s, step.tau_s, step.alarm, step.missing, t,
             )  # fmt: skip
+            payload = (encode_estimate_binary if binary else encode_estimate)(*fields)
             if sink is not None:
                 if step.alarm:
-                    sink.alarm(st.id, payload)
+                    sink.alarm(st.id, encode_estimate(*fields) if binary else payload)
                 sink.estimate(st.id, payload)
+            pub_t = time.time()
             if recv_t is not None:
-                self.metrics.sample_to_publish.observe(time.time() - recv_t)
+                self.metrics.sample_to_publish.observe(pub_t - recv_t)
             for fn in listeners:
                 try:
-                    fn(EstimateEvent(st.id, seq, step, payload))
+                    fn(EstimateEvent(st.id, seq, step, payload, t, recv_t, pub_t))
                 except Exception:
                     log.exception("estimate listener failed")
         for st, _, _, _, _ in published:

@@ -75,13 +75,14 @@
       let tr = S.rows.get(r.id);
       if (!tr) {
         tr = el("tr", { "data-stream": r.id, "data-testid": "stream-row" });
-        for (const c of ["id", "phase", "alarm", "rate", "alarms", "k", "lag", "forecaster"]) {
+        for (const c of ["id", "phase", "alarm", "primary", "rate", "alarms", "k", "lag", "forecaster"]) {
           const td = el("td", { "data-col": c });
           if (["rate", "alarms", "k", "lag"].includes(c)) td.className = "num";
           tr.appendChild(td);
         }
         tr.children[1].appendChild(el("span"));
         tr.children[2].appendChild(el("span"));
+        tr.children[3].appendChild(el("span"));
         tr.addEventListener("click", () => select(r.id));
         body.appendChild(tr);
         S.rows.set(r.id, tr);
@@ -95,11 +96,14 @@
       phaseBadge(td[1].firstChild, r.phase);
       if (r.phase === "calibration") td[1].firstChild.textContent = `calibration ${r.calibration_progress}/${r.T_c}`;
       alarmPill(td[2].firstChild, on, r.phase);
-      td[3].textContent = pct(r.recent_alarm_rate);
-      td[4].textContent = r.alarms;
-      td[5].textContent = r.last_seq === null ? "—" : r.last_seq;
-      td[6].textContent = `${fmt(r.lag_s * 1000, 1)} ms / ${r.queued}`;
-      td[7].textContent = r.forecaster + (r.primary ? " · primary ✓" : "");
+      const pp = td[3].firstChild;
+      if (!r.primary) { pp.className = "pill na"; pp.textContent = "none"; }
+      else alarmPill(pp, r.primary_alarm_active, "online");
+      td[4].textContent = pct(r.recent_alarm_rate);
+      td[5].textContent = r.alarms;
+      td[6].textContent = r.last_seq === null ? "—" : r.last_seq;
+      td[7].textContent = `${fmt(r.lag_s * 1000, 1)} ms / ${r.queued}`;
+      td[8].textContent = r.forecaster;
     }
     for (const [id, tr] of S.rows) {
       if (!seen.has(id)) { tr.remove(); S.rows.delete(id); }
@@ -214,6 +218,23 @@
     return out;
   }
 
+  // contiguous runs of the warmup and calibration phases, for shading
+  const ZONE = {
+    warmup: { color: "rgba(140, 150, 165, 0.13)", text: "#9aa6b2", label: "warmup" },
+    calibration: { color: "rgba(224, 165, 38, 0.13)", text: "#e0b860", label: "calibration" },
+  };
+  function zonesOf(pts) {
+    const out = [];
+    let z = null;
+    for (const p of pts) {
+      if (z && z.phase === p.p) { z.x1 = p.k; continue; }
+      if (z && ZONE[z.phase]) out.push(Object.assign({}, ZONE[z.phase], { x0: z.x0, x1: z.x1 }));
+      z = { phase: p.p, x0: p.k, x1: p.k };
+    }
+    if (z && ZONE[z.phase]) out.push(Object.assign({}, ZONE[z.phase], { x0: z.x0, x1: z.x1 }));
+    return out;
+  }
+
   function render() {
     if (!S.dirty) return;
     S.dirty = false;
@@ -247,13 +268,14 @@
     }
 
     const bands = bandsOf(pts);
+    const zones = zonesOf(pts);
     const gsData = pts.map((p) => [p.k, p.g]);
     const gsEmpty = phase === "online" ? "waiting for steps"
       : phase === "calibration" ? `calibrating: ${st.calibration.progress}/${st.calibration.T_c} residuals, g_s starts online`
       : `warmup: filling the context buffer (k=${st.k})`;
     plots.gs.opts.log = S.log;
     plots.gs.draw({
-      x0, x1, bands, empty: gsEmpty,
+      x0, x1, bands, zones, empty: gsEmpty,
       series: [
         { kind: "line", label: "g_s", color: "#4aa3ff", width: 1.6, data: gsData },
         { kind: "step", label: "τ_s", color: "#ffb020", dash: [6, 4], width: 1.6, data: pts.map((p) => [p.k, p.t]) },
@@ -281,7 +303,7 @@
 
     plots.ch.opts.title = `Channel y[${S.channel}]: measurement, forecast and mitigated estimate`;
     plots.ch.draw({
-      x0, x1, bands, empty: "waiting for samples",
+      x0, x1, bands, zones, empty: "waiting for samples",
       series: [
         { kind: "line", label: "estimate (mitigated)", color: "rgba(47, 211, 123, 0.75)", width: 4, data: pts.map((p) => [p.k, p.e]) },
         { kind: "line", label: "measured ỹ", color: "#f2f4f6", width: 1.2, data: pts.map((p) => [p.k, p.y]) },

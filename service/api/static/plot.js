@@ -104,7 +104,22 @@
       const x0 = spec.x0, x1 = spec.x1 > spec.x0 ? spec.x1 : spec.x0 + 1;
       const tx = (x) => P.l + pw * (x - x0) / (x1 - x0);
 
-      // alarm bands under everything
+      // phase zones (warmup, calibration), labelled, under everything
+      ctx.font = SMALL;
+      ctx.textAlign = "left";
+      ctx.textBaseline = "top";
+      for (const z of spec.zones || []) {
+        const xa = Math.max(P.l, tx(z.x0 - 0.5)), xb = Math.min(P.l + pw, tx(z.x1 + 0.5));
+        if (xb <= xa) continue;
+        ctx.fillStyle = z.color;
+        ctx.fillRect(xa, P.t, xb - xa, ph);
+        if (xb - xa > ctx.measureText(z.label).width + 8) {
+          ctx.fillStyle = z.text || fg;
+          ctx.fillText(z.label, xa + 4, P.t + 4);
+        }
+      }
+      ctx.textBaseline = "middle";
+      // alarm bands
       ctx.fillStyle = "rgba(255, 59, 48, 0.22)";
       for (const [a, b] of spec.bands || []) {
         const xa = Math.max(P.l, tx(a - 0.5)), xb = Math.min(P.l + pw, tx(b + 0.5));

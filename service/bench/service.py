@@ -1,0 +1,477 @@
+"""``fmguard bench service``: end-to-end throughput and latency of the service over Zenoh.
+
+``S`` streams of ``m`` (34) channels at ``R`` Hz are published from a separate process (the load
+generator, :func:`loadgen`) over Zenoh into the service, which runs here as ``fmguard serve``
+does (runtime + bus + SQLite store; no HTTP). Reported (and saved with ``--json``):
+
+``channel_samples_per_s``   channel-samples processed per second (sustained)
+``offered_channel_samples_per_s``  ``S * R * m``
+``p50_latency_ms``/``p99_latency_ms``  sample-to-publish: from the sample's timestamp, taken by
+                            the publisher right before ``put``, to the service's publication of
+                            its estimate (same host, same clock)
+``p50_e2e_ms``/``p99_e2e_ms``  publisher's timestamp to the estimate's arrival back at the load
+                            generator (adds the return hop)
+``max_lag_s``/``max_queued`` worst age of a sample when processed / deepest queue
+``lost``                    samples published but never processed (must be 0)
+``forecast_ms_per_round``   mean in-service forecaster call; ``forecast_ms_full_batch`` the same
+                            forecaster on one batch of ``S*m`` contexts of length ``L`` (offline)
+
+``--forecaster timesfm --random-weights`` runs TimesFM 2.5 at full size on random weights
+(timings only: never forecasting results) in closed loop: the generator sends the next sample
+of all ``S`` streams when every estimate of the previous one is back; ``overhead_vs_forward``
+is the median tick time over the median bare batched forward pass of the same batch, minus 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger("fmguard.bench.service")
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--streams", default="100", help="S, or a list '1,2,5,10' (timesfm)")
+    parser.add_argument("--rate", type=float, default=50.0, help="R, samples/s per stream")
+    parser.add_argument("--duration", type=float, default=10.0, help="seconds of load")
+    parser.add_argument("--channels", type=int, default=34, help="m per stream (34)")
+    parser.add_argument("--json", default=None, metavar="PATH", help="write results here")
+    parser.add_argument("--forecaster", default="ar", choices=("ar", "persistence", "timesfm"))
+    parser.add_argument(
+        "--random-weights", action="store_true",
+        help="timesfm: full-size TimesFM 2.5 with random weights (timings only)",
+    )  # fmt: skip
+    parser.add_argument("--L", type=int, default=50, dest="L", help="context length (50)")
+    parser.add_argument("--T-c", type=int, default=None, dest="T_c", help="max(20, 3m)")
+    parser.add_argument("--encoding", choices=("binary", "json"), default="binary")
+    parser.add_argument("--ticks", type=int, default=12, help="timesfm: timed ticks per S")
+    parser.add_argument(
+        "--batch-wait-ms", type=float, default=None,
+        help="service batch window (default 0 for ar, 50 for timesfm)",
+    )  # fmt: skip
+    parser.add_argument("--device", default="auto", help="timesfm device (auto|cpu|cuda)")
+    parser.add_argument(
+        "--estimates-encoding", choices=("json", "binary"), default="json",
+        help="how the service publishes estimates (json is the service default)",
+    )  # fmt: skip
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _pct(a: list[float] | np.ndarray, q: float) -> float | None:
+    a = np.asarray(a, dtype=float)
+    return float(np.percentile(a, q)) if a.size else None
+
+
+def forecast_cost(forecaster, n_contexts: int, L: int, reps: int = 10) -> float:
+    """Median seconds of one batched call on ``n_contexts`` random-walk contexts of length L."""
+    rng = np.random.default_rng(0)
+    contexts = list(np.cumsum(rng.normal(size=(n_contexts, L)), axis=1))
+    forecaster.forecast(contexts)
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        forecaster.forecast(contexts)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+# --------------------------------------------------------------------------- load generator
+def loadgen(
+    endpoint: str,
+    streams: int,
+    rate: float,
+    duration: float,
+    channels: int,
+    encoding: str = "binary",
+    closed_loop_ticks: int | None = None,
+    prefix: str = "bench",
+) -> dict[str, Any]:
+    """Publish ``streams`` x ``channels`` at ``rate`` Hz; collect the estimates that come back.
+
+    Runs in its own process (``python -m service.bench.service --loadgen ...``).
+    """
+    import zenoh
+
+    from ..payloads import decode_estimate, encode_binary, encode_json
+    from ..zenoh_flags import make_config
+
+    enc = encode_binary if encoding == "binary" else encode_json
+    received = [0] * streams
+    e2e: list[float] = []
+    last_k = [-1] * streams
+    out_of_order = [0]
+    tick_done = threading.Condition()
+    lock = threading.Lock()
+
+    def on_estimate(sample) -> None:
+        now = time.time()
+        d = decode_estimate(sample.payload.to_bytes(), str(sample.encoding))
+        s = int(str(sample.key_expr).split("/")[-2][1:])
+        with lock:
+            received[s] += 1
+            if d["k"] <= last_k[s]:
+                out_of_order[0] += 1
+            last_k[s] = d["k"]
+            if d["t"] is not None:
+                e2e.append(now - d["t"])
+        if closed_loop_ticks is not None:
+            with tick_done:
+                tick_done.notify_all()
+
+    rng = np.random.default_rng(1)
+    freqs = rng.uniform(0.01, 0.2, size=(streams, channels))
+    phases = rng.uniform(0, 2 * np.pi, size=(streams, channels))
+    scale = rng.uniform(0.5, 2.0, size=(streams, channels))
+
+    def values(k: int) -> np.ndarray:
+        return scale * np.sin(freqs * k + phases) + rng.normal(0, 0.02, (streams, channels))
+
+    session = zenoh.open(make_config("client", connect=[endpoint]))
+    sent = 0
+    tick_times: list[float] = []
+    try:
+        sub = session.declare_subscriber(f"{prefix}/*/estimates", on_estimate)
+        pubs = [
+            session.declare_publisher(
+                f"{prefix}/s{s}/measurements", congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            for s in range(streams)
+        ]
+        deadline = time.time() + 30
+        while not all(p.matching_status for p in pubs):
+            if time.time() > deadline:
+                raise RuntimeError("the service's subscriber never matched")
+            time.sleep(0.01)
+        time.sleep(0.5)  # the first messages right after matching can be lost (field notes)
+        n_ticks = closed_loop_ticks if closed_loop_ticks is not None else int(duration * rate)
+        t0 = time.perf_counter()
+        for k in range(n_ticks):
+            if closed_loop_ticks is None:
+                delay = t0 + k / rate - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+            y = values(k)
+            t_tick = time.perf_counter()
+            for s, pub in enumerate(pubs):
+                payload, e, att = enc(k, y[s], time.time())
+                pub.put(payload, encoding=e, attachment=att)
+            sent += streams
+            if closed_loop_ticks is not None:
+                with tick_done:
+                    ok = tick_done.wait_for(lambda n=sent: sum(received) >= n, timeout=600)
+                if not ok:
+                    raise RuntimeError(f"tick {k}: estimates did not come back")
+                tick_times.append(time.perf_counter() - t_tick)
+        send_s = time.perf_counter() - t0
+        deadline = time.time() + 30
+        while sum(received) < sent and time.time() < deadline:
+            time.sleep(0.05)
+        sub.undeclare()
+    finally:
+        session.close()
+    return {
+        "sent": sent,
+        "sent_per_stream": sent // streams,
+        "send_s": send_s,
+        "estimates_received": int(sum(received)),
+        "estimates_out_of_order": out_of_order[0],
+        "p50_e2e_ms": None if not e2e else 1e3 * _pct(e2e, 50),
+        "p99_e2e_ms": None if not e2e else 1e3 * _pct(e2e, 99),
+        "tick_s": tick_times,
+    }
+
+
+# --------------------------------------------------------------------------- the service side
+class _Recorder:
+    """Runtime listener: sample-to-publish latencies and the time span of processing."""
+
+    def __init__(self) -> None:
+        self.latency: list[float] = []
+        self.latency_online: list[float] = []
+        self.first: float | None = None
+        self.last: float | None = None
+        self.count = 0
+
+    def __call__(self, ev) -> None:
+        if ev.step.missing:
+            return
+        self.count += 1
+        if self.first is None:
+            self.first = ev.recv_t
+        self.last = ev.pub_t
+        if ev.t is not None:
+            lat = ev.pub_t - ev.t
+            self.latency.append(lat)
+            if ev.step.phase.value == "online":
+                self.latency_online.append(lat)
+
+
+def bench_service(
+    streams: int,
+    rate: float,
+    duration: float,
+    channels: int = 34,
+    forecaster: str = "ar",
+    forecaster_instance=None,
+    L: int = 50,
+    T_c: int | None = None,
+    T_w: int | None = None,
+    encoding: str = "binary",
+    closed_loop_ticks: int | None = None,
+    batch_wait_s: float = 0.0,
+    estimates_encoding: str = "json",
+) -> dict[str, Any]:
+    """Run the service here and the load generator in a subprocess; return the figures."""
+    import zenoh
+
+    from ..bus import Bus
+    from ..runtime import Runtime
+    from ..runtime.streams import default_T_c
+    from ..store import Store
+    from ..zenoh_flags import make_config
+
+    T_c = T_c or default_T_c(channels)
+    defaults = {"L": L, "T_c": T_c, "forecaster": forecaster}
+    if T_w is not None:
+        defaults["T_w"] = T_w
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    tmp = tempfile.mkdtemp(prefix="fmguard-bench-")
+    store = Store(Path(tmp) / "bench.db")
+    runtime = Runtime(
+        store, None, forecaster=forecaster, defaults=defaults, queue_size=100_000,
+        batch_wait_s=batch_wait_s, estimates_encoding=estimates_encoding,
+    )  # fmt: skip
+    if forecaster_instance is not None:
+        runtime.register_forecaster(forecaster, forecaster_instance)
+    fc = runtime.forecaster(forecaster)
+    rec = _Recorder()
+    runtime.add_listener(rec)
+    session = zenoh.open(make_config("peer", listen=[endpoint]))
+    bus = Bus(session, runtime, prefix="bench", estimates_encoding=estimates_encoding)
+    runtime.sink = bus
+    runtime.start()
+    bus.start()
+    out_file = Path(tmp) / "loadgen.json"
+    cmd = [
+        sys.executable, "-m", "service.bench.service", "--loadgen", "--endpoint", endpoint,
+        "--streams", str(streams), "--rate", str(rate), "--duration", str(duration),
+        "--channels", str(channels), "--encoding", encoding, "--out", str(out_file),
+    ]  # fmt: skip
+    if closed_loop_ticks is not None:
+        cmd += ["--closed-loop-ticks", str(closed_loop_ticks)]
+    repo = Path(__file__).resolve().parents[2]
+    env = dict(os.environ, PYTHONPATH=str(repo) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    try:
+        proc = subprocess.run(cmd, cwd=repo, env=env, capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"load generator failed:\n{proc.stderr[-4000:]}")
+        gen = json.loads(out_file.read_text())
+        runtime.drain(30)
+    finally:
+        bus.close()
+        runtime.stop()
+        session.close()
+    with runtime.lock:
+        states = list(runtime.streams.values())
+    accepted = sum(s.counters["accepted"] for s in states)
+    rejected = sum(sum(s.rejected.values()) for s in states)
+    store.close()
+    span = (rec.last - rec.first) if rec.count > 1 else float("nan")
+    hist = fc.hist  # the forecaster's latency histogram child
+    f_sum, f_count = _hist_sum_count(hist)
+    r_sum, r_count = _hist_sum_count(runtime.metrics.round_latency)
+    offline = forecast_cost(
+        fc.inner, streams * channels, L, reps=3 if forecaster == "timesfm" else 10
+    )
+    lat = np.asarray(rec.latency)
+    result: dict[str, Any] = {
+        "benchmark": "service",
+        "forecaster": fc.describe(),
+        "streams": streams,
+        "rate_hz": rate,
+        "channels": channels,
+        "duration_s": duration,
+        "encoding": encoding,
+        "estimates_encoding": estimates_encoding,
+        "L": L,
+        "T_c": T_c,
+        "samples_sent": gen["sent"],
+        "samples_processed": accepted,
+        "rejected": rejected,
+        "lost": gen["sent"] - accepted,
+        "estimates_received": gen["estimates_received"],
+        "estimates_missing": gen["sent"] - gen["estimates_received"],
+        "channel_samples_per_s": accepted * channels / span if span > 0 else None,
+        "offered_channel_samples_per_s": streams * rate * channels,
+        "p50_latency_ms": 1e3 * _pct(lat, 50) if lat.size else None,
+        "p99_latency_ms": 1e3 * _pct(lat, 99) if lat.size else None,
+        "max_latency_ms": 1e3 * float(lat.max()) if lat.size else None,
+        "p99_latency_online_ms": 1e3 * _pct(rec.latency_online, 99) if rec.latency_online else None,
+        "p50_e2e_ms": gen["p50_e2e_ms"],
+        "p99_e2e_ms": gen["p99_e2e_ms"],
+        "max_lag_s": max((s.max_lag_s for s in states), default=0.0),
+        "max_queued": max((s.lag_samples for s in states), default=0),
+        "rounds": runtime.rounds,
+        "mean_batch_streams": accepted / runtime.rounds if runtime.rounds else None,
+        "forecast_calls": f_count,
+        "forecast_ms_per_round": 1e3 * f_sum / f_count if f_count else None,
+        "round_ms_mean": 1e3 * r_sum / r_count if r_count else None,
+        "forecast_ms_full_batch": 1e3 * offline,
+        "forecast_share_of_round_time": (f_sum / r_sum) if r_sum else None,
+        "phases": _phase_counts(states),
+        "send_s": gen["send_s"],
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
+    }
+    if closed_loop_ticks is not None:
+        result["tick_s"] = gen["tick_s"]
+    result["real_time"] = bool(
+        result["lost"] == 0
+        and result["channel_samples_per_s"] is not None
+        and result["channel_samples_per_s"] >= 0.98 * result["offered_channel_samples_per_s"]
+        and result["max_lag_s"] < 1.0
+    )
+    return result
+
+
+def _hist_sum_count(hist) -> tuple[float, float]:
+    total = count = 0.0
+    for metric in hist.collect():
+        for s in metric.samples:
+            if s.name.endswith("_sum"):
+                total += s.value
+            elif s.name.endswith("_count"):
+                count += s.value
+    return total, count
+
+
+def _phase_counts(states) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for s in states:
+        out[s.det.phase.value] = out.get(s.det.phase.value, 0) + 1
+    return out
+
+
+# --------------------------------------------------------------------------- TimesFM sweep
+def bench_timesfm(
+    streams: list[int], channels: int, L: int, ticks: int, batch_wait_s: float, device: str
+) -> dict[str, Any]:
+    """Closed-loop service ticks vs the bare batched forward pass, full-size random weights."""
+    from ..forecasters.timesfm_backend import FULL_SIZE, TimesFMForecaster
+
+    fc = TimesFMForecaster.random(FULL_SIZE, max_context=L, device=device)
+    T_w = 2  # warmup steps need no forecast; calibration and online steps all do
+    T_c = max(channels + 1, 2 + ticks)  # every timed tick is a forecasting tick
+    rows = []
+    for S in streams:
+        r = bench_service(
+            S, rate=1.0, duration=0, channels=channels, forecaster="timesfm",
+            forecaster_instance=fc, L=L, T_c=T_c, T_w=T_w, closed_loop_ticks=T_w + ticks,
+            batch_wait_s=batch_wait_s,
+        )  # fmt: skip
+        tick = np.asarray(r["tick_s"][T_w + 1 :])  # forecasting ticks, first one excluded
+        fwd = r["forecast_ms_full_batch"] / 1e3
+        r["tick_ms_median"] = 1e3 * float(np.median(tick))
+        r["forward_ms_median"] = 1e3 * fwd
+        r["overhead_vs_forward"] = float(np.median(tick) / fwd - 1.0)
+        rows.append(r)
+        print(
+            f"timesfm (random weights) S={S}: tick {r['tick_ms_median']:.1f} ms, bare forward "
+            f"{r['forward_ms_median']:.1f} ms, overhead {r['overhead_vs_forward']:+.3f}",
+            flush=True,
+        )
+    return {
+        "benchmark": "service-timesfm",
+        "weights": "random (timings only, not TimesFM results)",
+        "forecaster": fc.describe(),
+        "rows": rows,
+        "overhead_vs_forward": {str(r["streams"]): r["overhead_vs_forward"] for r in rows},
+    }
+
+
+def _summary(r: dict[str, Any]) -> str:
+    def f(x, fmt="{:.2f}"):
+        return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else fmt.format(x)
+
+    return (
+        f"service bench [{r['forecaster']['name']}] S={r['streams']} x m={r['channels']} at "
+        f"{r['rate_hz']:g} Hz for {r['duration_s']:g} s ({r['estimates_encoding']} estimates): "
+        f"{f(r['channel_samples_per_s'], '{:,.0f}')} channel-samples/s "
+        f"(offered {r['offered_channel_samples_per_s']:,.0f}), "
+        f"latency p50 {f(r['p50_latency_ms'])} ms p99 {f(r['p99_latency_ms'])} ms "
+        f"(e2e p99 {f(r['p99_e2e_ms'])} ms), max lag {f(r['max_lag_s'], '{:.3f}')} s, "
+        f"lost {r['lost']}, forecast {f(r['forecast_ms_per_round'])} ms/round "
+        f"(full batch {f(r['forecast_ms_full_batch'])} ms), "
+        f"{r['mean_batch_streams'] and round(r['mean_batch_streams'], 1)} streams/round, "
+        f"real time: {r['real_time']}"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    streams = [int(s) for s in str(args.streams).split(",")]
+    if args.forecaster == "timesfm":
+        if not args.random_weights:
+            print("bench service: --forecaster timesfm needs --random-weights here (no "
+                  "checkpoint is reachable)", file=sys.stderr)  # fmt: skip
+            return 2
+        wait = 0.05 if args.batch_wait_ms is None else args.batch_wait_ms / 1e3
+        result = bench_timesfm(streams, args.channels, args.L, args.ticks, wait, args.device)
+    else:
+        wait = 0.0 if args.batch_wait_ms is None else args.batch_wait_ms / 1e3
+        results = []
+        for S in streams:
+            r = bench_service(
+                S, args.rate, args.duration, args.channels, args.forecaster, L=args.L,
+                T_c=args.T_c, encoding=args.encoding, batch_wait_s=wait,
+                estimates_encoding=args.estimates_encoding,
+            )  # fmt: skip
+            print(_summary(r), flush=True)
+            results.append(r)
+        result = results[0] if len(results) == 1 else {"benchmark": "service", "rows": results}
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=2))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _loadgen_main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="service.bench.service --loadgen")
+    p.add_argument("--loadgen", action="store_true")
+    p.add_argument("--endpoint", required=True)
+    p.add_argument("--streams", type=int, required=True)
+    p.add_argument("--rate", type=float, required=True)
+    p.add_argument("--duration", type=float, required=True)
+    p.add_argument("--channels", type=int, required=True)
+    p.add_argument("--encoding", default="binary")
+    p.add_argument("--closed-loop-ticks", type=int, default=None)
+    p.add_argument("--out", required=True)
+    a = p.parse_args(argv)
+    r = loadgen(
+        a.endpoint, a.streams, a.rate, a.duration, a.channels, a.encoding, a.closed_loop_ticks
+    )
+    Path(a.out).write_text(json.dumps(r))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_loadgen_main(sys.argv[1:]))
