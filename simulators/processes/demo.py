@@ -369,6 +369,4 @@ def _plot(series, tl: Timeline, rearmed_at, path: Path, forecaster: str) -> None
 
 
 def run(args: argparse.Namespace) -> int:
-    return main(
-        Path(args.out), seed=args.seed, forecaster=args.forecaster, plot=not args.no_plot
-    )
+    return main(Path(args.out), seed=args.seed, forecaster=args.forecaster, plot=not args.no_plot)

@@ -1,0 +1,209 @@
+"""End to end over loopback, real subprocesses only: router + service + plants + attackers +
+operators, all talking through Zenoh; the test reads the bus and the HTTP API.
+
+Mass-spring in lockstep (deterministic for a seed, and light): stream ``ms-replay`` gets a
+replay attack, stream ``ms-stealthy`` the Theorem 1 attack of the paper (k_a = 81 .. 100,
+Delta tau* = 0.385). The detection rule is the demo's (binomial tail of the alarm count under
+the detector's nominal rate < 1e-3), so one false alarm is never a detection.
+
+Seeds: the plants use seed 0. The Theorem 1 window is detected by the service (ar forecaster)
+for 7 of 8 seeds in an in-process scan; the test uses a fixed seed so it is reproducible, and
+the lockstep pipeline makes the bus run equal the in-process one (checked below).
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from simulators.processes.common import MODEL_DEFAULTS, Keys, wait_alive
+from simulators.processes.demo import phase_metrics
+from simulators.processes.launch import Proc
+
+pytestmark = pytest.mark.slow
+
+ALPHA_S = MODEL_DEFAULTS["mass-spring"]["detector"]["alpha_s"]
+ALPHA_P = MODEL_DEFAULTS["mass-spring"]["alpha_p"]
+REPLAY = (100, 140)
+STEALTHY = (81, 101)
+STEPS = 150
+
+
+def _alarms(items, key="alarm", phase_online=True):
+    out = {}
+    for d in items:
+        if phase_online and (d.get("phase") != "online" or d.get("missing")):
+            continue
+        out[d["k"]] = bool(d[key])
+    return out
+
+
+@pytest.fixture(scope="module")
+def pipeline(zenoh_router, tmp_path_factory):
+    """Run both scenarios once; yield what was collected, processes already stopped."""
+    import zenoh
+
+    from clients.client import Client
+    from service.zenoh_flags import make_config
+    from tests.conftest import Collector, ServiceProcess
+
+    tmp = tmp_path_factory.mktemp("e2e")
+    z = ["-m", "client", "-e", zenoh_router]
+    svc = ServiceProcess(tmp / "svc.db", zenoh_router).wait_ready(60)
+    session = zenoh.open(make_config("client", connect=[zenoh_router]))
+    procs: dict[str, Proc] = {}
+    cols: dict[str, Collector] = {}
+    try:
+        client = Client(svc.url)
+        for sid in ("ms-replay", "ms-stealthy"):
+            client.configure(sid, channels=3, **MODEL_DEFAULTS["mass-spring"]["detector"])
+            for kind in ("estimates", "alarms", "primary", "injected"):
+                cols[f"{sid}/{kind}"] = Collector(session, f"fmguard/{sid}/{kind}")
+        attacks = {
+            "ms-replay": ["--kind", "replay", "--start", str(REPLAY[0]), "--stop", str(REPLAY[1])],
+            "ms-stealthy": [
+                "--kind", "stealthy", "--model", "mass-spring",
+                "--start", str(STEALTHY[0]), "--stop", str(STEALTHY[1]),
+            ],
+        }  # fmt: skip
+        for sid, extra in attacks.items():
+            procs[f"operator-{sid}"] = Proc(
+                f"operator-{sid}", ["operator", *z, "--stream", sid, "--model", "mass-spring"], tmp
+            )
+            procs[f"attack-{sid}"] = Proc(
+                f"attack-{sid}", ["attack", *z, "--stream", sid, *extra], tmp
+            )
+        for sid in attacks:
+            wait_alive(session, Keys("fmguard", sid), ["operator", "attack"], timeout=60)
+        for sid in attacks:
+            procs[f"plant-{sid}"] = Proc(
+                f"plant-{sid}",
+                ["plant", *z, "--stream", sid, "--model", "mass-spring", "--lockstep",
+                 "--seed", "0", "--steps", str(STEPS)],
+                tmp,
+            )  # fmt: skip
+        plant_rc = {}
+        for sid in attacks:
+            p = procs[f"plant-{sid}"]
+            plant_rc[sid] = p.wait(120)
+            assert plant_rc[sid] == 0, p.log()
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and any(
+            len(cols[f"{sid}/primary"]) < STEPS or len(cols[f"{sid}/estimates"]) < STEPS
+            for sid in attacks
+        ):
+            time.sleep(0.05)
+        statuses = {sid: client.status(sid) for sid in attacks}
+        alarm_log = {sid: client.alarms(sid) for sid in attacks}
+        client.close()
+        # every process exits cleanly on SIGTERM
+        codes = {n: p.stop(timeout=15) for n, p in procs.items() if n.startswith(("att", "op"))}
+        killed = [n for n, p in procs.items() if p.killed]
+        svc_rc = svc.kill(signal.SIGTERM)
+        yield {
+            "cols": {k: c.snapshot() for k, c in cols.items()},
+            "status": statuses,
+            "alarm_log": alarm_log,
+            "codes": codes,
+            "killed": killed,
+            "service_rc": svc_rc,
+            "service_log": svc.log_path.read_text(errors="replace"),
+            "plant_rc": plant_rc,
+        }
+    finally:
+        for c in cols.values():
+            c.close()
+        for p in procs.values():
+            p.stop(timeout=5)
+        if svc.proc.poll() is None:
+            svc.kill()
+        session.close()
+
+
+def test_every_process_exits_cleanly_on_sigterm(pipeline):
+    assert pipeline["killed"] == []
+    assert pipeline["plant_rc"] == {"ms-replay": 0, "ms-stealthy": 0}
+    assert set(pipeline["codes"].values()) == {0}, pipeline["codes"]
+    assert pipeline["service_rc"] == 0, pipeline["service_log"][-2000:]
+
+
+def test_lockstep_delivers_every_step_once(pipeline):
+    for sid in ("ms-replay", "ms-stealthy"):
+        ks = [d["k"] for d in pipeline["cols"][f"{sid}/estimates"]]
+        assert ks == list(range(STEPS)), sid
+        pk = [d["k"] for d in pipeline["cols"][f"{sid}/primary"]]
+        assert pk == list(range(STEPS)), sid
+        st = pipeline["status"][sid]
+        assert st.samples == STEPS and st.rejected_total == 0 and st.gaps == 0
+        assert st.phase == "online"
+
+
+def test_replay_detected_by_service_through_the_bus(pipeline):
+    est = pipeline["cols"]["ms-replay/estimates"]
+    r = phase_metrics(_alarms(est), REPLAY, ALPHA_S, attack=True)
+    assert r["detected"], r
+    assert r["alarm_rate"] > 0.5 and r["delay"] is not None and r["delay"] <= 5
+    nominal = phase_metrics(_alarms(est), (71, REPLAY[0]), ALPHA_S, attack=False)
+    assert not nominal["detected"], nominal
+    # injected only inside the window, and it is the replay (non-zero) there
+    inj = {d["k"]: np.linalg.norm(d["a"]) for d in pipeline["cols"]["ms-replay/injected"]}
+    assert all(v == 0 for k, v in inj.items() if not REPLAY[0] <= k < REPLAY[1])
+    assert all(v > 0 for k, v in inj.items() if REPLAY[0] <= k < REPLAY[1])
+
+
+def test_stealthy_detected_by_service_not_by_primary(pipeline):
+    est = pipeline["cols"]["ms-stealthy/estimates"]
+    prim = pipeline["cols"]["ms-stealthy/primary"]
+    g_s = phase_metrics(_alarms(est), STEALTHY, ALPHA_S, attack=True)
+    g_p = phase_metrics(_alarms(prim, phase_online=False), STEALTHY, ALPHA_P, attack=True)
+    assert g_s["detected"], g_s
+    assert not g_p["detected"], g_p
+    assert g_p["alarm_rate"] <= 0.1
+    # the primary's format is exactly what the dashboard reads
+    assert set(prim[0]) == {"k", "g_p", "tau_p", "alarm"}
+    assert prim[0]["tau_p"] == pytest.approx(12.838, abs=1e-3)
+
+
+def test_client_reads_the_bus_counts_from_status(pipeline):
+    for sid in ("ms-replay", "ms-stealthy"):
+        alarms_on_bus = pipeline["cols"][f"{sid}/alarms"]
+        st = pipeline["status"][sid]
+        assert st.alarms == len(alarms_on_bus) > 0
+        online_alarms = sum(
+            1 for d in pipeline["cols"][f"{sid}/estimates"] if d["alarm"] and d["phase"] == "online"
+        )
+        assert st.alarms == online_alarms
+        log = pipeline["alarm_log"][sid]
+        assert log.count == st.alarms
+        assert [a.k for a in log.data] == [d["k"] for d in alarms_on_bus]
+
+
+def test_bus_run_equals_in_process_run(pipeline):
+    """The lockstep bus pipeline computes exactly what the in-process simulators compute."""
+    from service.engine import DetectorConfig, StreamDetector
+    from service.forecasters import make_forecaster
+    from simulators.attacks import StealthyLTIAttack
+    from simulators.processes.common import make_plant, primary_detector
+
+    plant = make_plant("mass-spring", 0)
+    op = primary_detector("mass-spring")
+    att = StealthyLTIAttack(
+        op.A, op.C, op.K, op.Sigma_p, tau_p=op.tau_p, alpha_p=op.alpha_p,
+        delta_alpha_p=MODEL_DEFAULTS["mass-spring"]["delta_alpha_p"], w=[1.0, 0.0],
+        k_a=STEALTHY[0], T=STEALTHY[1],
+    )  # fmt: skip
+    cfg = DetectorConfig(m=3, **MODEL_DEFAULTS["mass-spring"]["detector"])
+    det, fc = StreamDetector(cfg), make_forecaster("ar")
+    g_s, g_p = [], []
+    for k in range(STEPS):
+        y = att.apply(k, plant.step())
+        g_s.append(det.step(y, fc).g_s)
+        g_p.append(op.update(y).g_p)
+    bus_s = [d["g_s"] for d in pipeline["cols"]["ms-stealthy/estimates"]]
+    bus_p = [d["g_p"] for d in pipeline["cols"]["ms-stealthy/primary"]]
+    np.testing.assert_allclose(bus_p, g_p, rtol=1e-9)
+    on = [i for i, v in enumerate(g_s) if v is not None]
+    np.testing.assert_allclose([bus_s[i] for i in on], [g_s[i] for i in on], rtol=1e-6)
