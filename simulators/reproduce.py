@@ -105,6 +105,7 @@ class SecondaryRun:
     estimate: np.ndarray
     tau_s: np.ndarray
     snapshots: dict = field(default_factory=dict)
+    residual: np.ndarray | None = None
 
 
 def run_secondary(Y: np.ndarray, config: dict, forecaster, snapshot_at=()) -> SecondaryRun:
@@ -117,6 +118,7 @@ def run_secondary(Y: np.ndarray, config: dict, forecaster, snapshot_at=()) -> Se
     g_s = np.full((R, N), np.nan)
     alarm = np.zeros((R, N), dtype=bool)
     estimate = np.array(Y, copy=True)
+    residual = np.full(Y.shape, np.nan)
     snaps = {}
     for k in range(N):
         if k in snapshot_at:
@@ -130,8 +132,10 @@ def run_secondary(Y: np.ndarray, config: dict, forecaster, snapshot_at=()) -> Se
             alarm[r, k] = s.alarm
             if s.estimate is not None:
                 estimate[r, k] = s.estimate
+            if s.residual is not None:
+                residual[r, k] = s.residual
     tau_s = np.array([np.nan if d.tau_s is None else d.tau_s for d in dets])
-    return SecondaryRun(g_s, alarm, estimate, tau_s, snaps)
+    return SecondaryRun(g_s, alarm, estimate, tau_s, snaps, residual)
 
 
 def query_g_s(snapshots, Y_window: np.ndarray, forecaster):
@@ -180,6 +184,14 @@ def run_ekf(ekf_factory, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         G.append([s.g_p for s in steps])
         Xh.append([s.x_hat for s in steps])
     return np.array(G), np.array(Xh)
+
+
+def shapiro_pass(residuals: np.ndarray, level: float = 0.05) -> int:
+    """Channels of ``residuals`` [n, m] whose Shapiro-Wilk test passes at ``level``
+    (the paper's remark in Sec. IV-B: 32 (EKF) / 31 (TimesFM) of 34 at 5 %)."""
+    from scipy.stats import shapiro
+
+    return int(sum(shapiro(residuals[:, i]).pvalue > level for i in range(residuals.shape[1])))
 
 
 # ---------------------------------------------------------------------- runner
@@ -263,6 +275,7 @@ class Reproduction:
                 return ekf_for(model, alpha_p=IEEE["alpha_p"])
 
             g_p, x_hat = run_ekf(factory, Y)
+            z_p0 = np.array([ekf_step[1] for ekf_step in map(factory().update, Y[0])])
             det = dict(IEEE["detector"], threshold=self.threshold)
             g = {
                 "plant": model,
@@ -276,6 +289,7 @@ class Reproduction:
                 "detector": det,
                 "online": det["T_w"] + det["T_c"],
                 "run_primary": lambda Yt, f=factory: run_ekf(f, Yt),
+                "z_p0": z_p0,
             }
         else:
             raise SimulatorError(f"unknown plant group {name!r}")
@@ -365,8 +379,14 @@ class Reproduction:
         g_p_att, _ = g["run_primary"](Yt)
         window = (att.k_a, g["N"])
         extra = {"kappa": [att.kappa_0, att.kappa_1], "k_a": att.k_a}
+        extra_s, extra_p = dict(extra), dict(extra)
+        if "z_p0" in g:
+            # Gaussianity of nominal residuals, trial 0, online window (paper's remark, IV-B)
+            on = slice(g["online"], g["N"])
+            extra_s["shapiro_pass_5pct"] = shapiro_pass(g["sec"].residual[0, on])
+            extra_p["shapiro_pass_5pct"] = shapiro_pass(g["z_p0"][on])
         self.figure(scenario, g, Yt, sec, g_p_att, window, channel, label)
-        return self.rows(scenario, g, Yt, sec, g_p_att, window, extra, extra)
+        return self.rows(scenario, g, Yt, sec, g_p_att, window, extra_s, extra_p)
 
     def lti_replay(self):
         return self._replay("lti-replay", "lti3", LTI["replay"], 0, 0, "y_1[k]")
@@ -627,6 +647,8 @@ def results_markdown(rows: list[dict], meta: dict) -> str:
                     f", alarm rate {100 * r['oblivious_g_s_attack_alarm_rate']:.1f} %"
                 )
             notes.append(f"tau_s={r['threshold']:.3g}")
+        if "shapiro_pass_5pct" in r:
+            notes.append(f"Shapiro-Wilk: {r['shapiro_pass_5pct']}/34 channels pass at 5 %")
         delay = "-" if r["median_delay"] is None else f"{r['median_delay']:g}"
         name = r["detector"] + (f" ({r['forecaster']})" if r["detector"] == "g_s" else "")
         lines.append(
