@@ -44,8 +44,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .attacks import BiasAttack, ReplayAttack, StealthyEKFAttack, StealthyLTIAttack
-from .attacks.adaptive import SPSAAttacker
 from .base import SimulatorError
 from .metrics import alarm_metrics
 
@@ -370,6 +368,8 @@ class Reproduction:
     def _replay(
         self, scenario: str, group: str, params: dict, offset: int, channel: int, label: str
     ) -> list[dict]:
+        from .attacks import ReplayAttack
+
         g = self.group(group)
         att = ReplayAttack(
             params["kappa_0"] + offset, params["kappa_1"] + offset, params["k_a"] + offset
@@ -401,7 +401,9 @@ class Reproduction:
             "omega_2[k]",
         )
 
-    def lti_theorem1(self, g: dict) -> StealthyLTIAttack:
+    def lti_theorem1(self, g: dict):
+        from .attacks import StealthyLTIAttack
+
         p = g["primary"]
         return StealthyLTIAttack(
             p.A,
@@ -436,6 +438,8 @@ class Reproduction:
         return self.rows("lti-stealthy", g, Yt, sec, g_p_att, window, info, info)
 
     def ieee14_stealthy(self):
+        from .attacks import StealthyEKFAttack
+
         g = self.group("ieee14")
         o = IEEE["offset"]
         k_a, T = IEEE["stealthy"]["k_a"] + o, IEEE["stealthy"]["T"] + o
@@ -468,6 +472,8 @@ class Reproduction:
         return self.rows("ieee14-stealthy", g, Yt, sec, g_p_att, window, info, info)
 
     def lti_mitigation(self):
+        from .attacks import BiasAttack
+
         g = self.group("lti1")
         att = self.lti_theorem1(g)
         Yt = np.stack([att.apply(k, g["Y"][:, k]) for k in range(g["N"])], axis=1)
@@ -517,6 +523,8 @@ class Reproduction:
         return self.rows("lti-mitigation", g, Yt, sec, g_p_att, window, info, info)
 
     def lti_adaptive(self):
+        from .attacks.adaptive import SPSAAttacker
+
         g = self.group("lti1")
         base = self.lti_theorem1(g)
         a, T = base.k_a, base.T
