@@ -43,6 +43,7 @@ class Lag(BaseModel):
     queued: int
     lag_s: float
     max_lag_s: float
+    max_queued: int
 
 
 class StreamStatus(BaseModel):

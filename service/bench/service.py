@@ -254,6 +254,7 @@ def bench_service(
     defaults = {"L": L, "T_c": T_c, "forecaster": forecaster}
     if T_w is not None:
         defaults["T_w"] = T_w
+    load_before = os.getloadavg()
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     tmp = tempfile.mkdtemp(prefix="fmguard-bench-")
     store = Store(Path(tmp) / "bench.db")
@@ -330,7 +331,7 @@ def bench_service(
         "p50_e2e_ms": gen["p50_e2e_ms"],
         "p99_e2e_ms": gen["p99_e2e_ms"],
         "max_lag_s": max((s.max_lag_s for s in states), default=0.0),
-        "max_queued": max((s.lag_samples for s in states), default=0),
+        "max_queued": max((s.max_queued for s in states), default=0),
         "rounds": runtime.rounds,
         "mean_batch_streams": accepted / runtime.rounds if runtime.rounds else None,
         "forecast_calls": f_count,
@@ -340,7 +341,12 @@ def bench_service(
         "forecast_share_of_round_time": (f_sum / r_sum) if r_sum else None,
         "phases": _phase_counts(states),
         "send_s": gen["send_s"],
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
+        "machine": {
+            "cpus": os.cpu_count(),
+            "platform": platform.platform(),
+            "loadavg_1m_before": load_before[0],
+            "loadavg_1m_after": os.getloadavg()[0],
+        },
     }
     if closed_loop_ticks is not None:
         result["tick_s"] = gen["tick_s"]

@@ -89,6 +89,7 @@ class StreamState:
         self.lag_samples = 0
         self.lag_s = 0.0
         self.max_lag_s = 0.0
+        self.max_queued = 0
         self.calibrated_at: dict[str, Any] | None = None
         self.snapshot_seq: int | None = None
         self.snapshot_phase: str | None = None
@@ -166,6 +167,7 @@ class StreamState:
                 "queued": self.lag_samples,
                 "lag_s": self.lag_s,
                 "max_lag_s": self.max_lag_s,
+                "max_queued": self.max_queued,
             },
             "forecaster": forecaster_info,
             "config": self.spec.model_dump(),

@@ -452,6 +452,7 @@ class Runtime:
                         gaps.append((st, k - fill, fill))
                 st.last_seq = k
                 st.lag_samples = depth
+                st.max_queued = max(st.max_queued, depth)
                 st.lag_s = now - recv_t
                 st.max_lag_s = max(st.max_lag_s, st.lag_s)
                 groups.setdefault(st.forecaster, []).append((st, meas, recv_t))

@@ -1,0 +1,33 @@
+"""``fmguard bench service`` end to end (a small load, so it runs in seconds)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_bench_service_small(tmp_path):
+    out = tmp_path / "bench.json"
+    cmd = [
+        sys.executable, "-m", "service.cli", "bench", "service", "--streams", "3", "--rate", "20",
+        "--duration", "3", "--channels", "4", "--L", "20", "--T-c", "20", "--json", str(out),
+    ]  # fmt: skip
+    env = dict(os.environ, PYTHONPATH=str(REPO), FMGUARD_LOG="WARNING")
+    r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "channel-samples/s" in r.stdout
+    res = json.loads(out.read_text())
+    assert res["forecaster"]["name"] == "ar"
+    assert res["samples_sent"] == 3 * 60 and res["lost"] == 0 and res["estimates_missing"] == 0
+    assert res["phases"] == {"online": 3}
+    offered = res["offered_channel_samples_per_s"]
+    assert offered == 3 * 20 * 4
+    assert 0.8 * offered < res["channel_samples_per_s"] < 1.25 * offered
+    for key in ("p50_latency_ms", "p99_latency_ms", "max_lag_s", "forecast_ms_per_round"):
+        assert res[key] is not None and res[key] >= 0
+    assert res["p50_latency_ms"] <= res["p99_latency_ms"]
