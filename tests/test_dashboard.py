@@ -26,7 +26,7 @@ import httpx
 import numpy as np
 import pytest
 
-from service.api.routes.dashboard import STATIC_DIR, decimate
+from service.api.routes.dashboard import STATIC_DIR, Rec, decimate, point, record
 from service.engine import Phase, Step
 from service.payloads import encode_json
 
@@ -240,6 +240,7 @@ def test_browser_stream_online_plot_updates_and_attack_raises_alarm(
     page.page.goto(svc.url + "/")  # before the feed: the page shows the empty state first
     assert page.page.is_visible("#no-streams")
     feeder = feed(svc, "plant", rate=50.0)
+    feed(svc, "plant-b", rate=50.0, primary=False, seed=1)  # a second, unattacked stream
 
     row = 'tr[data-stream="plant"]'
     page.page.wait_for_selector(row)
@@ -270,6 +271,8 @@ def test_browser_stream_online_plot_updates_and_attack_raises_alarm(
     )
     assert abs(float(cal["τ_s"]) - status["tau_s"]) < 1e-3
     assert cal["threshold"].startswith("exact")
+
+    page.screenshot(tmp_path / "dashboard-online.png")
 
     # the attack: a bias of 0.5 on sensor 1 (50 sigma of its noise)
     k_a = feeder.attack()
@@ -368,9 +371,9 @@ def test_stream_events_are_rate_bounded_and_keep_every_alarm(dash_service, feed,
     """A 250 Hz stream viewed at rate=5, points=3: <= 5 updates/s, <= 3 points each, and every
     alarm of the durable log inside the viewed span is in the decimated view."""
     svc = dash_service
-    # an intermittent bias after the stream is online (T_w + T_c = 51 samples): on for 15
+    # an intermittent bias after the stream is online (T_w + T_c = 51 samples): on for 3
     # samples every 40, so alarms and quiet steps interleave
-    feed(svc, "burst", rate=250.0, primary=False, pattern=lambda k: k >= 120 and k % 40 < 15)
+    feed(svc, "burst", rate=250.0, primary=False, pattern=lambda k: k >= 120 and k % 40 < 3)
     wait_for(lambda: httpx.get(f"{svc.url}/streams/burst/status").status_code == 200, 10)
     rate, points, duration = 5.0, 3, 4.0
     updates, alarms, n_steps, seen_k = [], set(), 0, []
@@ -405,6 +408,7 @@ def test_stream_events_are_rate_bounded_and_keep_every_alarm(dash_service, feed,
     ).json()["data"]
     logged_k = {a["k"] for a in logged if a["k"] <= hi}
     assert len(logged_k) > 20  # the intermittent attack alarmed
+    assert hi - lo + 1 > 3 * len(logged_k)  # ... between quiet steps, which were decimated
     assert logged_k <= alarms, sorted(logged_k - alarms)[:10]
 
 
@@ -468,25 +472,41 @@ def test_dashboard_routes_and_errors(dash_service, feed, wait_for):
 
 
 # --------------------------------------------------------------------------- pure
-def _step(k: int, g: float | None, alarm: bool = False) -> Step:
+def _rec(k: int, g: float | None, alarm: bool = False) -> Rec:
     y = np.array([float(k)])
-    return Step(k, Phase.ONLINE, y, y, y * 0, g, 10.0, alarm, y)
+    return record(k, Step(k, Phase.ONLINE, y, y, y * 0, g, 10.0, alarm, y))
 
 
 def test_decimate_keeps_the_peak_of_each_bucket():
     rng = np.random.default_rng(0)
     g = rng.exponential(size=103)
-    entries = [(k, _step(k, float(g[k]))) for k in range(103)]
+    entries = [_rec(k, float(g[k])) for k in range(103)]
     out = decimate(entries, 10)
     assert len(out) == 10
-    ks = [k for k, _ in out]
+    ks = [r.seq for r in out]
     assert ks == sorted(ks)
     edges = [(b * 103) // 10 for b in range(11)]
-    for b, (k, _) in enumerate(out):
+    for b, k in enumerate(ks):
         assert edges[b] <= k < edges[b + 1]
         assert g[k] == g[edges[b] : edges[b + 1]].max()
     assert int(np.argmax(g)) in ks  # the global peak always survives
     assert decimate(entries[:7], 10) == entries[:7]
-    warm = [(k, _step(k, None)) for k in range(30)]  # no g_s yet (warmup)
+    warm = [_rec(k, None) for k in range(30)]  # no g_s yet (warmup)
     assert len(decimate(warm, 4)) == 4
-    assert math.isfinite(max(s.g_s for _, s in out))
+    assert math.isfinite(max(r.g_s for r in out))
+
+
+def test_record_copies_the_step_and_point_reads_one_channel():
+    batch = np.arange(12.0)  # a round's batched forecast: y_hat of a stream is a view of it
+    y_tilde, y_hat = np.array([1.0, 2.0, 3.0]), batch[3:6]
+    alarm = Step(7, Phase.ONLINE, y_tilde, y_hat, y_tilde - y_hat, 40.0, 12.8, True, y_hat)
+    r = record(70, alarm)
+    assert not np.shares_memory(r.vec, batch)  # holding r does not hold the round's batch
+    assert point(r, 1) == {"k": 70, "s": 7, "p": "online", "g": 40.0, "t": 12.8, "a": True,
+                           "m": False, "y": 2.0, "f": 4.0, "e": 4.0}  # fmt: skip
+    warm = record(0, Step(1, Phase.WARMUP, y_tilde, None, None, None, None, False, y_tilde))
+    p = point(warm, 2)
+    assert (p["y"], p["f"], p["e"], p["g"], p["p"]) == (3.0, None, 3.0, None, "warmup")
+    assert point(warm, 5)["y"] is None  # a channel the stream does not have
+    inf = record(1, Step(2, Phase.ONLINE, y_tilde, y_hat, y_tilde, math.inf, 1.0, True, y_hat))
+    assert point(inf, 0)["g"] is None  # JSON has no inf: shown as a gap, never a crash

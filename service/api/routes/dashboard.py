@@ -50,12 +50,14 @@ from collections import deque
 from dataclasses import dataclass, field
 from itertools import islice
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, NamedTuple
 
+import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Request, status
 from fastapi.responses import FileResponse, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from ...engine import Step
 from ...runtime import EstimateEvent, Runtime, UnknownStream
 
 log = logging.getLogger("fmguard.dashboard")
@@ -73,6 +75,8 @@ ALARM_HOLD_S = 5.0
 HEARTBEAT_S = 10.0
 STATUS_EVERY_S = 1.0
 MAX_TRACKS = 10_000
+#: the hub keeps channel values of streams with at most this many channels
+MAX_PLOTTED_CHANNELS = 256
 
 router = APIRouter(tags=["dashboard"])
 
@@ -96,8 +100,8 @@ class _Track:
 
     history: int
     alarm_history: int
-    steps: deque = field(init=False)  # (idx, seq, Step)
-    alarms: deque = field(init=False)  # (idx, seq, Step)
+    steps: deque = field(init=False)  # (idx, Rec)
+    alarms: deque = field(init=False)  # (idx, Rec)
     primary: deque = field(init=False)  # (idx, PrimaryEstimate)
     n_steps: int = 0
     n_alarms: int = 0
@@ -124,8 +128,8 @@ class Cursor:
 
 @dataclass
 class Batch:
-    steps: list = field(default_factory=list)  # (seq, Step), oldest first
-    alarms: list = field(default_factory=list)  # (seq, Step), oldest first
+    steps: list = field(default_factory=list)  # Rec, oldest first
+    alarms: list = field(default_factory=list)  # Rec, oldest first
     primary: list = field(default_factory=list)  # PrimaryEstimate, oldest first
     steps_skipped: int = 0
     alarms_skipped: int = 0
@@ -138,9 +142,9 @@ def _tail(dq: deque, total: int, since: int) -> tuple[list, int]:
     if new <= 0:
         return [], 0
     have = min(new, len(dq))
-    items = list(islice(reversed(dq), have))
+    items = [it[1] for it in islice(reversed(dq), have)]
     items.reverse()
-    return [it[1:] if len(it) > 2 else it[1] for it in items], new - have
+    return items, new - have
 
 
 class DashboardHub:
@@ -155,7 +159,7 @@ class DashboardHub:
         runtime: Runtime,
         *,
         prefix: str = "fmguard",
-        history: int = 3000,
+        history: int = 600,
         alarm_history: int = 5000,
         alarm_hold_s: float = ALARM_HOLD_S,
     ) -> None:
@@ -222,13 +226,13 @@ class DashboardHub:
         tr = self._track(event.stream)
         if tr is None:
             return
-        step = event.step
+        rec = record(event.seq, event.step)
         with tr.lock:
             tr.n_steps += 1
-            tr.steps.append((tr.n_steps, event.seq, step))
-            if step.alarm:
+            tr.steps.append((tr.n_steps, rec))
+            if rec.alarm:
                 tr.n_alarms += 1
-                tr.alarms.append((tr.n_alarms, event.seq, step))
+                tr.alarms.append((tr.n_alarms, rec))
                 tr.last_alarm_mono = time.monotonic()
                 tr.last_alarm_seq = event.seq
 
@@ -272,8 +276,8 @@ class DashboardHub:
         with tr.lock:
             cur = Cursor(tr.n_steps, tr.n_alarms, tr.n_primary)
             steps, _ = _tail(tr.steps, tr.n_steps, max(0, tr.n_steps - back_steps))
-            first = steps[0][0] if steps else None
-            alarms = [(s, st) for _, s, st in tr.alarms if first is not None and s >= first]
+            first = steps[0].seq if steps else None
+            alarms = [r for _, r in tr.alarms if first is not None and r.seq >= first]
             primary, _ = _tail(tr.primary, tr.n_primary, max(0, tr.n_primary - back_steps))
         return cur, Batch(steps=steps, alarms=alarms, primary=primary)
 
@@ -316,8 +320,45 @@ class DashboardHub:
 
 
 # --------------------------------------------------------------------------- pure helpers
+class Rec(NamedTuple):
+    """One published step as the hub keeps it: scalars, plus ``vec`` = [y~, y^, estimate]
+    (float32, ``3 m`` values, NaN where there is none) when ``m <= MAX_PLOTTED_CHANNELS``.
+
+    A compact copy, not the :class:`~service.engine.Step`: a step's ``y_hat`` is a view of its
+    round's whole batched forecast, which holding the step would keep alive.
+    """
+
+    seq: int
+    k: int
+    phase: str
+    g_s: float | None
+    tau_s: float | None
+    alarm: bool
+    missing: bool
+    m: int
+    vec: np.ndarray | None
+
+
+def _vec(v: np.ndarray | None, m: int) -> np.ndarray:
+    return np.full(m, np.nan) if v is None else v
+
+
+def record(seq: int, step: Step) -> Rec:
+    """The hub's compact copy of one step (worker thread: a few microseconds)."""
+    m = 0 if step.y_tilde is None else len(step.y_tilde)
+    vec = None
+    if 0 < m <= MAX_PLOTTED_CHANNELS:
+        parts = (step.y_tilde, _vec(step.y_hat, m), _vec(step.estimate, m))
+        with np.errstate(over="ignore"):  # beyond float32's range: inf, drawn as a gap
+            vec = np.concatenate(parts).astype(np.float32)
+    return Rec(
+        seq, step.k, step.phase.value, step.g_s, step.tau_s, bool(step.alarm),
+        bool(step.missing), m, vec,
+    )  # fmt: skip
+
+
 def decimate(entries: list, max_points: int) -> list:
-    """At most ``max_points`` of ``entries`` ((seq, Step), oldest first), order kept.
+    """At most ``max_points`` of ``entries`` (:class:`Rec`, oldest first), order kept.
 
     Equal buckets, each represented by its step with the largest ``g_s`` (a step with no
     ``g_s``, in warmup, counts as the smallest), so the peaks of the test statistic survive.
@@ -330,7 +371,7 @@ def decimate(entries: list, max_points: int) -> list:
         lo, hi = (b * n) // max_points, ((b + 1) * n) // max_points
         best = max(
             range(lo, hi),
-            key=lambda i: -math.inf if entries[i][1].g_s is None else entries[i][1].g_s,
+            key=lambda i: -math.inf if entries[i].g_s is None else entries[i].g_s,
         )
         out.append(entries[best])
     return out
@@ -349,19 +390,21 @@ def _chan(v: Any, ch: int) -> float | None:
     return _num(v[ch])
 
 
-def point(seq: int, step: Any, ch: int) -> dict[str, Any]:
+def point(r: Rec, ch: int) -> dict[str, Any]:
     """One step as the page plots it (``y``/``f``/``e``: channel ``ch`` of y~, y^, estimate)."""
+    v, m = r.vec, r.m
+    have = v is not None and ch < m
     return {
-        "k": seq,
-        "s": step.k,
-        "p": step.phase.value,
-        "g": _num(step.g_s),
-        "t": _num(step.tau_s),
-        "a": bool(step.alarm),
-        "m": bool(step.missing),
-        "y": _chan(step.y_tilde, ch),
-        "f": _chan(step.y_hat, ch),
-        "e": _chan(step.estimate, ch),
+        "k": r.seq,
+        "s": r.k,
+        "p": r.phase,
+        "g": _num(r.g_s),
+        "t": _num(r.tau_s),
+        "a": r.alarm,
+        "m": r.missing,
+        "y": _num(v[ch]) if have else None,
+        "f": _num(v[m + ch]) if have else None,
+        "e": _num(v[2 * m + ch]) if have else None,
     }
 
 
@@ -518,7 +561,7 @@ async def stream_events(
     sid: str,
     request: Request,
     channel: Annotated[int, Query(ge=0, description="channel of y~, y^ and the estimate")] = 0,
-    n: Annotated[int, Query(ge=10, le=3000, description="steps of history sent first")] = 300,
+    n: Annotated[int, Query(ge=10, le=600, description="steps of history sent first")] = 300,
     rate: Annotated[float, Query(gt=0, le=20, description="updates per second (max)")] = 10.0,
     points: Annotated[int, Query(ge=1, le=500, description="steps per update (max)")] = 10,
 ) -> StreamingResponse:
@@ -536,19 +579,20 @@ async def stream_events(
         raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"unknown stream {sid!r}") from None
     hub = get_hub(request)
     m = first_status.get("config", {}).get("channels")
-    if m is not None and channel >= m:
+    if m is not None and channel >= min(m, MAX_PLOTTED_CHANNELS):
         raise HTTPException(
             status.HTTP_422_UNPROCESSABLE_CONTENT,
-            detail=f"channel {channel} out of range: stream {sid!r} has {m} channel(s)",
+            detail=f"channel {channel} out of range: stream {sid!r} has {m} channel(s)"
+            + (f", the dashboard plots the first {MAX_PLOTTED_CHANNELS}" if m > 256 else ""),
         )
 
     async def gen():
         period = 1.0 / rate
         cur, hist = hub.cursor_at_end(sid, n)
-        alarms = [point(s, st, channel) for s, st in hist.alarms]
+        alarms = [point(r, channel) for r in hist.alarms]
         seen = {a["k"] for a in alarms}
         if hist.steps:
-            first_k = hist.steps[0][0]
+            first_k = hist.steps[0].seq
         else:
             first_k = max(0, (first_status.get("last_seq") or 0) - n)
         logged = await asyncio.to_thread(_durable_alarms, runtime, sid, first_k, n + 16, channel)
@@ -561,7 +605,7 @@ async def stream_events(
                 "channel": channel,
                 "rate": rate,
                 "points_max": points,
-                "points": [point(s, st, channel) for s, st in decimate(hist.steps, n)],
+                "points": [point(r, channel) for r in decimate(hist.steps, n)],
                 "alarms": alarms + durable,
                 "primary": [primary_point(p) for p in hist.primary],
                 "status": first_status,
@@ -578,10 +622,10 @@ async def stream_events(
             msg: dict[str, Any] = {}
             now = time.monotonic()
             if b.steps:
-                msg["points"] = [point(s, st, channel) for s, st in decimate(b.steps, points)]
+                msg["points"] = [point(r, channel) for r in decimate(b.steps, points)]
                 msg["n"] = len(b.steps)
             if b.alarms:
-                msg["alarms"] = [point(s, st, channel) for s, st in b.alarms]
+                msg["alarms"] = [point(r, channel) for r in b.alarms]
             if b.primary:
                 msg["primary"] = [primary_point(p) for p in b.primary]
             if b.steps_skipped:

@@ -221,7 +221,7 @@
   // contiguous runs of the warmup and calibration phases, for shading
   const ZONE = {
     warmup: { color: "rgba(140, 150, 165, 0.13)", text: "#9aa6b2", label: "warmup" },
-    calibration: { color: "rgba(224, 165, 38, 0.13)", text: "#e0b860", label: "calibration" },
+    calibration: { color: "rgba(224, 165, 38, 0.13)", text: "#e0b860", label: "calibration", short: "cal." },
   };
   function zonesOf(pts) {
     const out = [];
@@ -259,7 +259,8 @@
     $("readout").innerHTML = "";
     const parts = [["k", last ? last.k : "—"], ["g_s", fmt(g)], ["τ_s", fmt(tau)],
       ["g_s/τ_s", g !== null && g !== undefined && tau ? fmt(g / tau, 2) : "—"],
-      ["alarms", st.alarms], ["updates", S.updates]];
+      ["alarms", st.alarms + pts.filter((p) => p.a && p.k > (st.last_seq ?? Infinity)).length],
+      ["updates", S.updates]];
     for (const [k, v] of parts) {
       $("readout").append(k + " ");
       const b = el("b", {}, String(v));

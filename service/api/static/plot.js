@@ -113,9 +113,10 @@
         if (xb <= xa) continue;
         ctx.fillStyle = z.color;
         ctx.fillRect(xa, P.t, xb - xa, ph);
-        if (xb - xa > ctx.measureText(z.label).width + 8) {
+        const label = [z.label, z.short].find((t) => t && xb - xa > ctx.measureText(t).width + 8);
+        if (label) {
           ctx.fillStyle = z.text || fg;
-          ctx.fillText(z.label, xa + 4, P.t + 4);
+          ctx.fillText(label, xa + 4, P.t + 4);
         }
       }
       ctx.textBaseline = "middle";
