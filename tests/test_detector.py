@@ -225,3 +225,19 @@ def test_nominal_far_through_the_detector():
         tests += len(online)
     assert tests == 400 * 100
     assert abs(alarms / tests - alpha) < 0.3 * alpha
+
+
+def test_readmit_after_hands_the_buffer_back_after_n_alarms_in_a_row():
+    """Off by default (lock-in is the paper's protection); with N set, sample N+1 is written."""
+    ys = np.random.default_rng(10).normal(0, 0.01, size=(30, 1))
+    for readmit_after, expect_written in ((None, False), (3, True)):
+        cfg = DetectorConfig(m=1, L=10, T_w=3, T_c=6, alpha_s=0.01, readmit_after=readmit_after)
+        det = StreamDetector(cfg)
+        run(det, ys[:9], ConstantForecaster(0.0))
+        steps = run(det, np.full((4, 1), 5.0), ConstantForecaster(0.0))  # a level shift
+        assert all(s.alarm for s in steps)
+        assert det.consecutive_alarms == 4
+        assert (det.last_buffered[0] != 0.0) is expect_written  # 4th alarm: readmitted?
+        assert all(np.array_equal(s.estimate, s.y_hat) for s in steps)  # still mitigated
+    det.step(np.zeros(1), ConstantForecaster(0.0))
+    assert det.consecutive_alarms == 0

@@ -21,9 +21,14 @@ step; the authors' script writes ``theta*y_hat + (1-theta)*y_tilde``, which stil
 ``1-theta`` of the corrupted sample into the context. Here the forecast ``y_hat`` itself is
 written on an alarm: the buffer keeps one value per step, and no part of a sample judged
 corrupted ever enters it, so a sustained attack cannot drag the forecast towards itself. The
-cost is that after a true change of the plant the forecasts stay on the old trajectory and the
-stream keeps alarming: call :meth:`StreamDetector.recalibrate` (or reconfigure) after such a
-change.
+cost is that after a true change of the plant, or once an undetected attack has been absorbed
+into ``B`` and then stops, the forecasts stay on the old trajectory and the stream keeps
+alarming (measured with ``ar`` on the paper's single-sensor mitigation run: the alarms never
+stop after the attack ends). Two ways out, both explicit: :meth:`StreamDetector.recalibrate`
+(or reconfigure) by the operator, or ``readmit_after=N`` in the config, which writes the
+measurement again (line 12's blend) once ``N`` alarms in a row have passed. ``readmit_after``
+is off by default because it hands the buffer back to an attacker who keeps attacking for
+``N`` steps; the run of consecutive alarms is reported either way (``consecutive_alarms``).
 
 Calibration samples are written to ``B`` as received (line 5, "update B"): the calibration
 window is assumed clean, as in the paper.
@@ -66,6 +71,11 @@ class DetectorConfig(BaseModel):
     alpha_s: float = Field(default=0.005, gt=0.0, lt=1.0, description="nominal FAR")
     theta: float = Field(default=0.8, ge=0.0, le=1.0, description="buffer blend (line 12)")
     threshold: ThresholdKind = Field(default="exact", description="'exact' (F) or 'chi2' (Prop. 1)")
+    readmit_after: int | None = Field(
+        default=None,
+        ge=1,
+        description="write measurements to B again after this many alarms in a row (off: None)",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> DetectorConfig:
@@ -162,6 +172,7 @@ class StreamDetector:
         self.sigma_hat_inv: np.ndarray | None = None
         self.tau_s: float | None = None
         self.calibration_error: str | None = None
+        self.consecutive_alarms = 0
 
     # ------------------------------------------------------------------ phases
     @property
@@ -241,9 +252,15 @@ class StreamDetector:
         # line 10: g_s[k] = r' sigma_hat^-1 r
         g_s = float(r @ self.sigma_hat_inv @ r)
         alarm = g_s > self.tau_s  # line 11
-        if alarm:
+        self.consecutive_alarms = self.consecutive_alarms + 1 if alarm else 0
+        readmit = cfg.readmit_after is not None and self.consecutive_alarms > cfg.readmit_after
+        if alarm and not readmit:
             # protected buffer: the forecast stands in for the corrupted sample (module doc)
             self._push(y_hat)
+            estimate = y_hat
+        elif alarm:
+            # readmission after readmit_after alarms in a row (module doc); still an alarm
+            self._push(cfg.theta * y_tilde + (1.0 - cfg.theta) * y_hat)
             estimate = y_hat
         else:
             # line 12: B <- theta y~[k] + (1 - theta) y_hat[k]
@@ -300,6 +317,7 @@ class StreamDetector:
         self.sigma_hat = None
         self.sigma_hat_inv = None
         self.tau_s = None
+        self.consecutive_alarms = 0
         self._r.clear()
 
     @property
@@ -317,6 +335,7 @@ class StreamDetector:
             "calibration_residuals": [r.tolist() for r in self._r],
             "sigma_hat": None if self.sigma_hat is None else self.sigma_hat.tolist(),
             "tau_s": self.tau_s,
+            "consecutive_alarms": self.consecutive_alarms,
         }
 
     @classmethod
@@ -330,6 +349,7 @@ class StreamDetector:
         for j in range(n):
             det._push(buf[:, j])
         det._r = [np.asarray(r, dtype=np.float64) for r in state.get("calibration_residuals", [])]
+        det.consecutive_alarms = int(state.get("consecutive_alarms", 0))
         if state.get("sigma_hat") is not None:
             det.sigma_hat = np.asarray(state["sigma_hat"], dtype=np.float64)
             det.sigma_hat_inv = np.linalg.inv(det.sigma_hat)
