@@ -237,7 +237,7 @@ def test_readmit_after_hands_the_buffer_back_after_n_alarms_in_a_row():
         steps = run(det, np.full((4, 1), 5.0), ConstantForecaster(0.0))  # a level shift
         assert all(s.alarm for s in steps)
         assert det.consecutive_alarms == 4
-        assert (det.last_buffered[0] != 0.0) is expect_written  # 4th alarm: readmitted?
+        assert bool(det.last_buffered[0] != 0.0) is expect_written  # 4th alarm: readmitted?
         assert all(np.array_equal(s.estimate, s.y_hat) for s in steps)  # still mitigated
     det.step(np.zeros(1), ConstantForecaster(0.0))
     assert det.consecutive_alarms == 0
