@@ -306,9 +306,14 @@ def test_browser_controls_honour_the_token(dash_service, feed, open_page, tmp_pa
     svc = dash_service
     feed(svc, "plant", rate=50.0, primary=False)
     page = open_page(svc.url)
-    page.page.goto(svc.url + "/#/stream/plant")
+    page.page.goto(svc.url + "/?lifetime=1#/stream/plant")  # feeds end every second
     page.page.wait_for_selector('#live-phase:text-is("online")', timeout=30_000)
     result = "#result"
+    # the page reconnects when the service ends a feed and keeps plotting
+    page.wait_js("window.fmguard.connects >= 3")
+    k1 = int(page.attr("#gs-plot", "data-last-k"))
+    page.wait_js(f"Number(document.getElementById('gs-plot').dataset.lastK) >= {k1 + 50}")
+    assert page.attr("#conn", "data-state") == "live"
 
     page.page.click("#recalibrate")
     page.page.wait_for_selector(f'{result}[data-status="401"]')
@@ -410,6 +415,19 @@ def test_stream_events_are_rate_bounded_and_keep_every_alarm(dash_service, feed,
     assert len(logged_k) > 20  # the intermittent attack alarmed
     assert hi - lo + 1 > 3 * len(logged_k)  # ... between quiet steps, which were decimated
     assert logged_k <= alarms, sorted(logged_k - alarms)[:10]
+
+
+def test_feeds_end_after_their_lifetime(dash_service, feed, wait_for):
+    """Each SSE response ends (``bye``), so a stopping service never waits on a dashboard."""
+    svc = dash_service
+    feed(svc, "plant", rate=50.0, primary=False)
+    wait_for(lambda: httpx.get(f"{svc.url}/streams/plant/status").status_code == 200, 10)
+    for path in ("/events", "/streams/plant/events"):
+        t0 = time.monotonic()
+        with httpx.stream("GET", svc.url + path, params={"lifetime": 1}, timeout=10) as resp:
+            events = [e for e, _, _ in _sse_messages(resp, t0 + 8)]
+        assert events[-1] == "bye" and 0.9 < time.monotonic() - t0 < 3, (path, events)
+    assert httpx.get(f"{svc.url}/events", params={"lifetime": 0.5}).status_code == 422
 
 
 def test_primary_feed_is_validated_counted_and_served(

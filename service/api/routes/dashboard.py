@@ -73,6 +73,10 @@ SSE_HEADERS = {"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}
 #: an alarm keeps the stream's indicator on for this long (a single alarm at 50 Hz lasts 20 ms)
 ALARM_HOLD_S = 5.0
 HEARTBEAT_S = 10.0
+#: an SSE response ends after this long (the browser reconnects at once and gets the history
+#: again), so a service shutting down never waits long for an open dashboard: uvicorn waits
+#: for running responses to finish before it exits
+SSE_LIFETIME_S = 15.0
 STATUS_EVERY_S = 1.0
 MAX_TRACKS = 10_000
 #: the hub keeps channel values of streams with at most this many channels
@@ -538,14 +542,21 @@ async def dashboard_static(name: str) -> FileResponse:
 async def streams_events(
     request: Request,
     rate: Annotated[float, Query(gt=0, le=10, description="messages per second")] = 2.0,
+    lifetime: Annotated[float, Query(ge=1, le=300, description="seconds before reconnect")] = (
+        SSE_LIFETIME_S
+    ),
 ) -> StreamingResponse:
     hub = get_hub(request)
     runtime: Runtime = request.app.state.runtime
 
     async def gen():
         period = 1.0 / rate
+        end = time.monotonic() + lifetime
         yield b"retry: 1000\n\n"
         while True:
+            if time.monotonic() >= end:
+                yield sse("bye", {"reconnect": True})
+                return
             hub.ensure_primary()
             rows = await asyncio.to_thread(stream_rows, runtime, hub)
             yield sse("streams", {"streams": rows, "count": len(rows), "server_time": time.time()})
@@ -564,13 +575,18 @@ async def stream_events(
     n: Annotated[int, Query(ge=10, le=600, description="steps of history sent first")] = 300,
     rate: Annotated[float, Query(gt=0, le=20, description="updates per second (max)")] = 10.0,
     points: Annotated[int, Query(ge=1, le=500, description="steps per update (max)")] = 10,
+    lifetime: Annotated[float, Query(ge=1, le=300, description="seconds before reconnect")] = (
+        SSE_LIFETIME_S
+    ),
 ) -> StreamingResponse:
     """Live view of one stream: at most ``rate`` ``update`` messages per second.
 
     The first message (``history``) holds the last ``n`` steps (decimated to ``n`` points),
     every alarm among them, the primary detector's points and the status. Each ``update`` holds
     at most ``points`` decimated steps (:func:`decimate`), every alarm since the previous one
-    (never decimated), new primary points, and the status once a second.
+    (never decimated), new primary points, and the status once a second. The response ends
+    after ``lifetime`` seconds with a ``bye`` message; the browser's EventSource reconnects and
+    gets the history again.
     """
     runtime: Runtime = request.app.state.runtime
     try:
@@ -613,10 +629,14 @@ async def stream_events(
         )
         next_status = time.monotonic() + STATUS_EVERY_S
         last_sent = time.monotonic()
+        end = last_sent + lifetime
         gone = False
         while True:
             await asyncio.sleep(period)
             if await request.is_disconnected():
+                return
+            if time.monotonic() >= end:
+                yield sse("bye", {"reconnect": True})
                 return
             b = hub.read(sid, cur)
             msg: dict[str, Any] = {}

@@ -6,6 +6,9 @@
   const ALARM_HOLD_MS = 5000;
   const TOKEN_KEY = "fmguard.token";
   const $ = (id) => document.getElementById(id);
+  // ?lifetime=SECONDS: how long each SSE response lasts before the browser reconnects
+  const LIFETIME = new URLSearchParams(location.search).get("lifetime");
+  const life = (q) => { if (LIFETIME) q.set("lifetime", LIFETIME); return q; };
 
   const S = {
     rows: new Map(),      // id -> <tr>
@@ -21,6 +24,7 @@
     es: null,
     listEs: null,
     updates: 0,           // SSE messages received for the selected stream
+    connects: 0,          // live-view feeds opened (the service ends each after its lifetime)
     dirty: false,
     cfgFilled: false,
   };
@@ -55,10 +59,12 @@
 
   // ------------------------------------------------------------------ stream list
   function connectList() {
-    const es = new EventSource("/events");
+    const es = new EventSource("/events?" + life(new URLSearchParams()));
     S.listEs = es;
-    es.addEventListener("open", () => setConn("live", "live"));
-    es.addEventListener("error", () => setConn("down", "disconnected: retrying…"));
+    let bye = false;  // the service ends each feed now and then; the browser reconnects
+    es.addEventListener("open", () => { bye = false; setConn("live", "live"); });
+    es.addEventListener("bye", () => { bye = true; });
+    es.addEventListener("error", () => { if (!bye) setConn("down", "disconnected: retrying…"); });
     es.addEventListener("streams", (ev) => {
       setConn("live", "live · " + new Date().toLocaleTimeString());
       renderList(JSON.parse(ev.data).streams);
@@ -129,11 +135,12 @@
     if (S.es) S.es.close();
     S.pts = []; S.prim = []; S.updates = 0; S.lastAlarmSeenMs = -Infinity; S.alarmState = null;
     const id = S.selected;
-    const q = new URLSearchParams({ channel: S.channel, n: S.N });
+    const q = life(new URLSearchParams({ channel: S.channel, n: S.N }));
     const es = new EventSource(`/streams/${encodeURIComponent(id)}/events?${q}`);
     S.es = es;
     es.addEventListener("history", (ev) => {
       const d = JSON.parse(ev.data);
+      S.connects++;
       S.pts = [];
       merge(S.pts, d.points);
       merge(S.pts, d.alarms, true);
