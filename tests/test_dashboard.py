@@ -430,6 +430,31 @@ def test_feeds_end_after_their_lifetime(dash_service, feed, wait_for):
     assert httpx.get(f"{svc.url}/events", params={"lifetime": 0.5}).status_code == 422
 
 
+def test_service_stops_with_a_dashboard_open(dash_service, wait_for):
+    """An open feed (default lifetime) does not keep a stopping service waiting for long."""
+    from service.api.routes.dashboard import SSE_LIFETIME_S
+
+    svc = dash_service
+    got: list[str] = []
+
+    def reader():
+        try:
+            with httpx.stream("GET", svc.url + "/events", timeout=30) as resp:
+                for event, _, _ in _sse_messages(resp, time.monotonic() + 30):
+                    got.append(event)
+        except httpx.HTTPError:
+            pass
+
+    t = threading.Thread(target=reader, daemon=True)
+    t.start()
+    wait_for(lambda: got, 5, what="the first stream-list message")
+    t0 = time.monotonic()
+    svc.stop()
+    assert time.monotonic() - t0 < SSE_LIFETIME_S + 1.5
+    assert not svc._http_thread.is_alive()  # uvicorn really finished
+    t.join(5)
+
+
 def test_primary_feed_is_validated_counted_and_served(
     dash_service, feed, zenoh_session, matched_publisher, wait_for
 ):

@@ -73,10 +73,12 @@ SSE_HEADERS = {"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}
 #: an alarm keeps the stream's indicator on for this long (a single alarm at 50 Hz lasts 20 ms)
 ALARM_HOLD_S = 5.0
 HEARTBEAT_S = 10.0
-#: an SSE response ends after this long (the browser reconnects at once and gets the history
-#: again), so a service shutting down never waits long for an open dashboard: uvicorn waits
-#: for running responses to finish before it exits
-SSE_LIFETIME_S = 15.0
+#: an SSE response ends after this long (the browser reconnects after ``SSE_RETRY_MS`` and gets
+#: the history again), so a service shutting down never waits long for an open dashboard:
+#: uvicorn waits for running responses before it exits, unless its ``timeout_graceful_shutdown``
+#: is set (then it cancels them after that many seconds)
+SSE_LIFETIME_S = 8.0
+SSE_RETRY_MS = 500
 STATUS_EVERY_S = 1.0
 MAX_TRACKS = 10_000
 #: the hub keeps channel values of streams with at most this many channels
@@ -552,7 +554,7 @@ async def streams_events(
     async def gen():
         period = 1.0 / rate
         end = time.monotonic() + lifetime
-        yield b"retry: 1000\n\n"
+        yield f"retry: {SSE_RETRY_MS}\n\n".encode()
         while True:
             if time.monotonic() >= end:
                 yield sse("bye", {"reconnect": True})
@@ -613,7 +615,7 @@ async def stream_events(
             first_k = max(0, (first_status.get("last_seq") or 0) - n)
         logged = await asyncio.to_thread(_durable_alarms, runtime, sid, first_k, n + 16, channel)
         durable = [a for a in logged if a["k"] not in seen]
-        yield b"retry: 1000\n\n"
+        yield f"retry: {SSE_RETRY_MS}\n\n".encode()
         yield sse(
             "history",
             {
