@@ -88,8 +88,8 @@ class Bus:
         log.info("subscribed to %s; status queryable on %s/*/status", self.keys, self.prefix)
         return self
 
-    def close(self) -> None:
-        """Undeclare everything this bus declared (the session stays open)."""
+    def stop_intake(self) -> None:
+        """Undeclare the subscriber and the queryable (publishers stay, for the last round)."""
         for ent in (self._sub, self._queryable):
             if ent is not None:
                 try:
@@ -101,6 +101,10 @@ class Bus:
             self._queries.put(None)
             self._query_thread.join(5.0)
             self._query_thread = None
+
+    def close(self) -> None:
+        """Undeclare everything this bus declared (the session stays open)."""
+        self.stop_intake()
         with self._pub_lock:
             for pub in self._pubs.values():
                 try:

@@ -186,8 +186,10 @@ class Service:
             if self._http_thread is not None:
                 self._http_thread.join(10)
         if self.bus is not None:
+            self.bus.stop_intake()
+        self.runtime.stop()  # finishes its round, publishing through the bus, then snapshots
+        if self.bus is not None:
             self.bus.close()
-        self.runtime.stop()
         self.runtime.sink = None
         if self.session is not None:
             self.session.close()

@@ -91,6 +91,7 @@ def test_duplicates_out_of_order_and_gaps():
     feed(rt, "g", [39, 12])  # duplicate, out of order
     feed(rt, "g", [45, 46], enc=encode_binary)  # gap of 5 (40..44)
     run_all(rt)
+    assert rt.status("g")["sequence_restarts"] == 0
     st = rt.status("g")
     assert st["rejected"] == {"duplicate": 1, "out_of_order": 1}
     assert st["gaps"] == 1 and st["missing"] == 5 and st["filled"] == 5
@@ -187,3 +188,13 @@ def test_fanout_delivers_steps_to_asyncio_subscribers():
     assert [e.seq for e in got] == [3, 4, 5, 6, 7] and dropped == 3  # bounded: oldest dropped
     assert all(e.stream == "a" and json.loads(e.payload)["k"] == e.seq for e in got)
     assert fan.subscribers == 0
+
+
+def test_sequence_restart_at_zero_is_counted_not_rejected():
+    rt = Runtime(None, ListSink(), defaults={"L": 30, "T_c": 20})
+    feed(rt, "z", range(60))
+    feed(rt, "z", range(0, 5))  # the publisher restarted
+    run_all(rt)
+    st = rt.status("z")
+    assert st["sequence_restarts"] == 1 and st["rejected"] == {} and st["gaps"] == 0
+    assert st["samples"] == 65 and st["last_seq"] == 4 and st["phase"] == "online"

@@ -62,6 +62,7 @@ class StreamStatus(BaseModel):
     gaps: int
     missing: int
     filled: int
+    sequence_restarts: int
     alarms: int
     online_steps: int
     alarm_rate: float | None

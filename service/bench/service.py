@@ -18,8 +18,11 @@ does (runtime + bus + SQLite store; no HTTP). Reported (and saved with ``--json`
 
 ``--forecaster timesfm --random-weights`` runs TimesFM 2.5 at full size on random weights
 (timings only: never forecasting results) in closed loop: the generator sends the next sample
-of all ``S`` streams when every estimate of the previous one is back; ``overhead_vs_forward``
-is the median tick time over the median bare batched forward pass of the same batch, minus 1.
+of all ``S`` streams when every estimate of the previous one is back. ``overhead_vs_forward``
+is the median over ticks of (tick time / that tick's batched forward pass) - 1, the forward
+timed inside the service around the forecaster call; pairing each tick with its own forward
+keeps the ratio meaningful on a machine shared with other work. ``tick_vs_offline_forward``
+compares with the same forward timed on its own after the run.
 """
 
 from __future__ import annotations
@@ -63,6 +66,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         help="service batch window (default 0 for ar, 50 for timesfm)",
     )  # fmt: skip
     parser.add_argument("--device", default="auto", help="timesfm device (auto|cpu|cuda)")
+    parser.add_argument(
+        "--small", action="store_true",
+        help="timesfm: the small 2-layer configuration instead of full size (CI checks)",
+    )  # fmt: skip
     parser.add_argument(
         "--estimates-encoding", choices=("json", "binary"), default="json",
         help="how the service publishes estimates (json is the service default)",
@@ -350,6 +357,7 @@ def bench_service(
     }
     if closed_loop_ticks is not None:
         result["tick_s"] = gen["tick_s"]
+        result["forecast_call_s"] = list(fc.recent)
     result["real_time"] = bool(
         result["lost"] == 0
         and result["channel_samples_per_s"] is not None
@@ -379,13 +387,26 @@ def _phase_counts(states) -> dict[str, int]:
 
 # --------------------------------------------------------------------------- TimesFM sweep
 def bench_timesfm(
-    streams: list[int], channels: int, L: int, ticks: int, batch_wait_s: float, device: str
+    streams: list[int],
+    channels: int,
+    L: int,
+    ticks: int,
+    batch_wait_s: float,
+    device: str,
+    small: bool = False,
 ) -> dict[str, Any]:
-    """Closed-loop service ticks vs the bare batched forward pass, full-size random weights."""
-    from ..forecasters.timesfm_backend import FULL_SIZE, TimesFMForecaster
+    """Closed-loop service ticks vs the bare batched forward pass, full-size random weights.
 
-    fc = TimesFMForecaster.random(FULL_SIZE, max_context=L, device=device)
-    T_w = 2  # warmup steps need no forecast; calibration and online steps all do
+    Timed ticks are calibration-phase steps (forecast, residual, buffer write); an online step
+    adds one m x m quadratic form, negligible next to the forward pass.
+    """
+    from ..forecasters.timesfm_backend import FULL_SIZE, SMALL_SIZE, TimesFMForecaster
+
+    size = SMALL_SIZE if small else FULL_SIZE
+    fc = TimesFMForecaster.random(size, max_context=L, device=device)
+    # warmup steps need no forecast (cheap ticks); by its end every context holds L values,
+    # as in steady state; calibration and online steps all make the batched forward pass
+    T_w = L + 1
     T_c = max(channels + 1, 2 + ticks)  # every timed tick is a forecasting tick
     rows = []
     for S in streams:
@@ -395,19 +416,32 @@ def bench_timesfm(
             batch_wait_s=batch_wait_s,
         )  # fmt: skip
         tick = np.asarray(r["tick_s"][T_w + 1 :])  # forecasting ticks, first one excluded
+        # the forward pass of each of those ticks, timed inside the service: pairing each tick
+        # with its own forward makes the ratio robust to load from other processes
+        calls = np.asarray(r["forecast_call_s"][-tick.size :])
+        paired = calls.size == tick.size and r["forecast_calls"] == ticks
         fwd = r["forecast_ms_full_batch"] / 1e3
         r["tick_ms_median"] = 1e3 * float(np.median(tick))
+        r["forward_in_service_ms_median"] = 1e3 * float(np.median(calls))
         r["forward_ms_median"] = 1e3 * fwd
-        r["overhead_vs_forward"] = float(np.median(tick) / fwd - 1.0)
+        r["overhead_vs_forward"] = float(np.median(tick / calls - 1.0)) if paired else None
+        r["overhead_ms_median"] = 1e3 * float(np.median(tick - calls)) if paired else None
+        r["tick_vs_offline_forward"] = float(np.median(tick) / fwd - 1.0)
         rows.append(r)
+        label = "small" if small else "full-size"
+        ov = r["overhead_vs_forward"]
         print(
-            f"timesfm (random weights) S={S}: tick {r['tick_ms_median']:.1f} ms, bare forward "
-            f"{r['forward_ms_median']:.1f} ms, overhead {r['overhead_vs_forward']:+.3f}",
+            f"timesfm ({label} random weights) S={S}: tick {r['tick_ms_median']:.1f} ms, "
+            f"its forward pass {r['forward_in_service_ms_median']:.1f} ms, "
+            f"overhead_vs_forward {'n/a' if ov is None else f'{ov:+.4f}'} "
+            f"({r['overhead_ms_median']:.1f} ms); offline bare forward "
+            f"{r['forward_ms_median']:.1f} ms",
             flush=True,
         )
     return {
         "benchmark": "service-timesfm",
         "weights": "random (timings only, not TimesFM results)",
+        "size": "small (2 layers, width 128)" if small else "full (TimesFM 2.5, 200M)",
         "forecaster": fc.describe(),
         "rows": rows,
         "overhead_vs_forward": {str(r["streams"]): r["overhead_vs_forward"] for r in rows},
@@ -440,7 +474,9 @@ def run(args: argparse.Namespace) -> int:
                   "checkpoint is reachable)", file=sys.stderr)  # fmt: skip
             return 2
         wait = 0.05 if args.batch_wait_ms is None else args.batch_wait_ms / 1e3
-        result = bench_timesfm(streams, args.channels, args.L, args.ticks, wait, args.device)
+        result = bench_timesfm(
+            streams, args.channels, args.L, args.ticks, wait, args.device, args.small
+        )
     else:
         wait = 0.0 if args.batch_wait_ms is None else args.batch_wait_ms / 1e3
         results = []

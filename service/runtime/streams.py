@@ -146,6 +146,7 @@ class StreamState:
             "gaps": c["gaps"],
             "missing": c["missing"],
             "filled": c["filled"],
+            "sequence_restarts": c["sequence_restarts"],
             "alarms": c["alarms"],
             "online_steps": online,
             "alarm_rate": (c["online_alarms"] / online) if online else None,

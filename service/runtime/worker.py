@@ -10,9 +10,11 @@ Data path::
 never stalls a Zenoh session. Each round takes the next sample of every stream that has one.
 
 Sequence numbers (``k`` of the payload): a repeated ``k`` is rejected as ``duplicate``, an older
-one as ``out_of_order``. A gap of ``G`` missing samples is counted (``gaps``, ``missing``) and
-handled explicitly: the last ``min(G, max_gap_fill)`` missing steps are stepped with
-:meth:`StreamDetector.skip`, so the forecast stands in and the buffer keeps one value per step
+one as ``out_of_order``, except ``k = 0``, which marks a publisher that restarted its sequence
+(counted as ``sequence_restarts``; the detector carries on with its buffer and calibration).
+A gap of ``G`` missing samples is counted (``gaps``, ``missing``) and handled explicitly: the
+last ``min(G, max_gap_fill)`` missing steps are stepped with :meth:`StreamDetector.skip`, so
+the forecast stands in and the buffer keeps one value per step
 (``max_gap_fill`` defaults to the stream's ``L``: beyond ``L`` forecasts the buffer would hold
 nothing but forecasts anyway). Each filled step is published as an estimate with
 ``"missing": true``.
@@ -70,11 +72,15 @@ class _TimedForecaster:
         self.name = inner.name
         self.calls = 0
         self.last_batch = 0
+        #: wall time of the most recent calls (seconds), for benchmarks
+        self.recent: deque[float] = deque(maxlen=10_000)
 
     def forecast(self, contexts, horizon: int = 1):
         t0 = time.perf_counter()
         out = self.inner.forecast(contexts, horizon)
-        self.hist.observe(time.perf_counter() - t0)
+        dt = time.perf_counter() - t0
+        self.hist.observe(dt)
+        self.recent.append(dt)
         self.calls += 1
         self.last_batch = len(contexts)
         return out
@@ -434,6 +440,10 @@ class Runtime:
                         self.store.put_stream(sid, st.spec.model_dump())
                     self.metrics.streams.set(len(self.streams))
                 k = meas.k
+                if k == 0 and st.last_seq:
+                    # the publisher restarted its sequence: counted, not a gap or a reject
+                    st.counters["sequence_restarts"] += 1
+                    st.last_seq = None
                 if st.last_seq is not None:
                     if k == st.last_seq:
                         self._reject(st, sid, "duplicate", f"k={k} already processed", k, errors)
