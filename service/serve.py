@@ -45,6 +45,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         help="estimates with congestion control DROP (alarms and errors always BLOCK)",
     )  # fmt: skip
     g.add_argument(
+        "--batch-wait-ms", type=float, default=None,
+        help="wait up to this long for every stream's sample before a round (0; try 50 with "
+        "timesfm, whose per-call cost makes one call for all streams matter)",
+    )  # fmt: skip
+    g.add_argument(
         "--estimates-encoding", choices=("json", "binary"), default=None,
         help="estimates as JSON (default) or binary (service.payloads.encode_estimate_binary)",
     )  # fmt: skip
@@ -69,7 +74,7 @@ def settings_from_args(args: argparse.Namespace):
     overrides: dict[str, Any] = {}
     for name in (
         "http_host", "http_port", "token", "db", "prefix", "keys", "forecaster", "queue_size",
-        "snapshot_interval", "estimates_encoding",
+        "snapshot_interval", "estimates_encoding", "batch_wait_ms",
     ):  # fmt: skip
         v = getattr(args, name, None)
         if v is not None:
@@ -115,6 +120,7 @@ class Service:
             queue_size=settings.queue_size,
             snapshot_interval=settings.snapshot_interval,
             estimates_encoding=settings.estimates_encoding,
+            batch_wait_s=settings.batch_wait_ms / 1e3,
         )
         # validate the stream defaults now, not on the first sample
         self.runtime._default_spec(1)

@@ -31,3 +31,23 @@ def test_bench_service_small(tmp_path):
     for key in ("p50_latency_ms", "p99_latency_ms", "max_lag_s", "forecast_ms_per_round"):
         assert res[key] is not None and res[key] >= 0
     assert res["p50_latency_ms"] <= res["p99_latency_ms"]
+
+
+def test_bench_service_timesfm_small_random_weights(tmp_path):
+    """The TimesFM closed-loop path (small random weights: timings of the code path only)."""
+    out = tmp_path / "tfm.json"
+    cmd = [
+        sys.executable, "-m", "service.cli", "bench", "service", "--forecaster", "timesfm",
+        "--random-weights", "--small", "--streams", "1,2", "--ticks", "3", "--L", "32",
+        "--channels", "4", "--json", str(out),
+    ]  # fmt: skip
+    env = dict(os.environ, PYTHONPATH=str(REPO), FMGUARD_LOG="WARNING")
+    r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert res["forecaster"]["weights"] == "random" and "random" in res["weights"]
+    assert set(res["overhead_vs_forward"]) == {"1", "2"}
+    for row in res["rows"]:
+        assert row["lost"] == 0 and row["forecast_calls"] == 3  # one forward per timed tick
+        # the forward pass happens inside the tick, so the tick can never be shorter
+        assert row["overhead_vs_forward"] >= 0 and row["overhead_ms_median"] >= 0

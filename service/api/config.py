@@ -42,6 +42,7 @@ class Settings(BaseSettings):
     queue_size: int = Field(default=1024, ge=1)
     snapshot_interval: float = Field(default=5.0, gt=0)
     estimates_block: bool = True
+    batch_wait_ms: float = Field(default=0.0, ge=0.0, le=10_000.0)
     estimates_encoding: Literal["json", "binary"] = "json"
 
     @model_validator(mode="after")
