@@ -231,19 +231,52 @@ def _canvas_is_drawn(page, selector: str) -> bool:
 
 
 # --------------------------------------------------------------------------- browser tests
+@pytest.fixture
+def bus_processes(zenoh_router, zenoh_session, tmp_path):
+    """Factory: ``bus_processes(svc, sid, attack_args)`` starts ``fmguard operator`` and
+    ``fmguard attack`` (the relay ``raw -> measurements``), waits until both are alive, then
+    ``fmguard plant --rate 50``; returns the :class:`Proc` objects. SIGTERM afterwards."""
+    from simulators.processes.common import Keys, wait_alive
+    from simulators.processes.launch import Proc
+
+    made: dict[str, Proc] = {}
+
+    def start(svc, sid: str, attack_args: list[str]) -> dict[str, Proc]:
+        prefix = svc.settings.prefix
+        common = ["-m", "client", "-e", zenoh_router, "--stream", sid, "--prefix", prefix]
+        made["operator"] = Proc("operator", ["operator", *common, "--model", "mass-spring"],
+                                tmp_path)  # fmt: skip
+        made["attack"] = Proc("attack", ["attack", *common, *attack_args], tmp_path)
+        wait_alive(zenoh_session, Keys(prefix, sid), ["operator", "attack"], timeout=60)
+        made["plant"] = Proc(
+            "plant", ["plant", *common, "--model", "mass-spring", "--rate", "50", "--seed", "0"],
+            tmp_path,
+        )  # fmt: skip
+        return made
+
+    yield start
+    for p in made.values():
+        p.stop(timeout=10)
+
+
 def test_browser_stream_online_plot_updates_and_attack_raises_alarm(
-    dash_service, feed, open_page, tmp_path, wait_for
+    dash_service, bus_processes, feed, open_page, tmp_path, wait_for
 ):
-    """The must-show: stream appears, reaches online, the plot updates, an attack alarms."""
+    """The must-show, with the real bus processes: ``fmguard plant`` (mass-spring, 50 Hz) ->
+    ``fmguard attack`` (bias 0.5 on every channel from k_a = 400, i.e. 8 s in, well after the
+    stream is online at k = 51) -> the service; ``fmguard operator`` publishes g_p. The stream
+    appears, reaches online, the plot updates, the indicator is NORMAL, then the attack turns
+    it (and the stream's row) to ALARM."""
     svc = dash_service
+    K_A = 400
     page = open_page(svc.url)
     page.page.goto(svc.url + "/")  # before the feed: the page shows the empty state first
     assert page.page.is_visible("#no-streams")
-    feeder = feed(svc, "plant", rate=50.0)
+    procs = bus_processes(svc, "plant", ["--kind", "bias", "--bias", "0.5", "--start", str(K_A)])
     feed(svc, "plant-b", rate=50.0, primary=False, seed=1)  # a second, unattacked stream
 
     row = 'tr[data-stream="plant"]'
-    page.page.wait_for_selector(row)
+    page.page.wait_for_selector(row, timeout=30_000)
     page.page.wait_for_selector(f'{row}[data-phase="online"]', timeout=30_000)
     page.page.click(row)
     page.page.wait_for_selector("#live:not([hidden])")
@@ -255,10 +288,11 @@ def test_browser_stream_online_plot_updates_and_attack_raises_alarm(
     page.wait_js(f"Number(document.getElementById('gs-plot').dataset.lastK) >= {k1 + 25}")
     assert _canvas_is_drawn(page, "#gs-plot") and _canvas_is_drawn(page, "#ch-plot")
     assert page.page.inner_text("#live-phase").lower() == "online"
-    # nominal: the indicator shows NORMAL (alpha_s = 0.001, so a false alarm is rare)
+    # nominal, before k_a: the indicator shows NORMAL
     page.page.wait_for_selector('#alarm-indicator[data-alarm="off"]', timeout=15_000)
     assert "NORMAL" in page.page.inner_text("#alarm-indicator")
-    # the operator's primary detector is drawn beside it
+    assert int(page.attr("#gs-plot", "data-last-k")) < K_A, "the attack began before NORMAL"
+    # the operator's primary detector (the operator process) is drawn beside it
     page.wait_js("Number(document.getElementById('gp-plot').dataset.points) >= 20")
     # the calibration summary reports what the service calibrated
     status = httpx.get(f"{svc.url}/streams/plant/status").json()
@@ -271,34 +305,34 @@ def test_browser_stream_online_plot_updates_and_attack_raises_alarm(
     )
     assert abs(float(cal["τ_s"]) - status["tau_s"]) < 1e-3
     assert cal["threshold"].startswith("exact")
-
     page.screenshot(tmp_path / "dashboard-online.png")
 
-    # the attack: a bias of 0.5 on sensor 1 (50 sigma of its noise)
-    k_a = feeder.attack()
-    page.page.wait_for_selector('#alarm-indicator[data-alarm="on"]', timeout=10_000)
+    # the attack (from the attacker process at k_a)
+    page.page.wait_for_selector('#alarm-indicator[data-alarm="on"]', timeout=20_000)
     page.page.wait_for_selector(f'{row}[data-alarm="1"]', timeout=10_000)
     assert "ALARM" in page.page.inner_text("#alarm-indicator")
-    page.wait_js("Number(document.getElementById('gs-plot').dataset.alarms) >= 40")
+    page.wait_js(
+        f"window.fmguard.pts.filter(p => p.a && p.k >= {K_A}).length >= 40", timeout=20_000
+    )
     time.sleep(0.5)  # one more status tick so the tables show the attack too
     shot = page.screenshot(tmp_path / "dashboard-attack.png")
     assert shot.stat().st_size > 20_000
 
-    # every alarm the page marks is in the service's durable alarm log, none before k_a
+    # every alarm the page marks is in the service's durable alarm log
     shown = page.page.evaluate("window.fmguard.pts.filter(p => p.a).map(p => p.k)")
     logged = httpx.get(f"{svc.url}/streams/plant/alarms", params={"since": 0}).json()
-    logged_k = {a["k"] for a in logged["data"]}
-    assert set(shown) <= logged_k
-    assert sum(k >= k_a for k in shown) >= 40  # the attack's alarms, from k_a on
+    assert set(shown) <= {a["k"] for a in logged["data"]}
     # the primary detector sees the bias too, and the page shows it
     wait_for(
-        lambda: page.page.evaluate(f"window.fmguard.prim.some(p => p.a && p.k >= {k_a})"),
+        lambda: page.page.evaluate(f"window.fmguard.prim.some(p => p.a && p.k >= {K_A})"),
         10, what="primary alarm drawn",
     )  # fmt: skip
 
-    # no request left the service, no script error
+    # no request left the service, no script error; every process exits 0 on SIGTERM
     assert page.requests and all(u.startswith(svc.url + "/") for u in page.requests), page.requests
     assert page.errors == []
+    codes = {name: p.stop(timeout=10) for name, p in procs.items()}
+    assert codes == {"operator": 0, "attack": 0, "plant": 0}, {n: p.log() for n, p in procs.items()}
 
 
 def test_browser_controls_honour_the_token(dash_service, feed, open_page, tmp_path):

@@ -79,7 +79,7 @@ HEARTBEAT_S = 10.0
 #: is set (then it cancels them after that many seconds)
 SSE_LIFETIME_S = 8.0
 SSE_RETRY_MS = 500
-STATUS_EVERY_S = 1.0
+STATUS_EVERY_S = 0.5
 MAX_TRACKS = 10_000
 #: the hub keeps channel values of streams with at most this many channels
 MAX_PLOTTED_CHANNELS = 256
@@ -586,7 +586,7 @@ async def stream_events(
     The first message (``history``) holds the last ``n`` steps (decimated to ``n`` points),
     every alarm among them, the primary detector's points and the status. Each ``update`` holds
     at most ``points`` decimated steps (:func:`decimate`), every alarm since the previous one
-    (never decimated), new primary points, and the status once a second. The response ends
+    (never decimated), new primary points, and the status twice a second. The response ends
     after ``lifetime`` seconds with a ``bye`` message; the browser's EventSource reconnects and
     gets the history again.
     """

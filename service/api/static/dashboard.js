@@ -110,6 +110,7 @@
       td[6].textContent = r.last_seq === null ? "—" : r.last_seq;
       td[7].textContent = `${fmt(r.lag_s * 1000, 1)} ms / ${r.queued}`;
       td[8].textContent = r.forecaster;
+      body.appendChild(tr);  // keep the service's order (sorted by id)
     }
     for (const [id, tr] of S.rows) {
       if (!seen.has(id)) { tr.remove(); S.rows.delete(id); }
@@ -208,6 +209,11 @@
     return recent || !!(S.alarmState && S.alarmState.alarm_active);
   }
 
+  // the status's alarm count plus the alarms pushed since that status was taken
+  function liveAlarms(st) {
+    return st.alarms + S.pts.filter((p) => p.a && p.k > (st.last_seq ?? Infinity)).length;
+  }
+
   function lastAlarmPoint() {
     for (let i = S.pts.length - 1; i >= 0; i--) if (S.pts[i].a) return S.pts[i];
     return null;
@@ -266,7 +272,7 @@
     $("readout").innerHTML = "";
     const parts = [["k", last ? last.k : "—"], ["g_s", fmt(g)], ["τ_s", fmt(tau)],
       ["g_s/τ_s", g !== null && g !== undefined && tau ? fmt(g / tau, 2) : "—"],
-      ["alarms", st.alarms + pts.filter((p) => p.a && p.k > (st.last_seq ?? Infinity)).length],
+      ["alarms", liveAlarms(st)],
       ["updates", S.updates]];
     for (const [k, v] of parts) {
       $("readout").append(k + " ");
@@ -357,7 +363,7 @@
       ["samples", `${st.samples} (received ${st.received})`],
       ["rejected", rej],
       ["gaps / missing", `${st.gaps} / ${st.missing}`],
-      ["alarms", `${st.alarms} in ${st.online_steps} online steps (${pct(st.alarm_rate)}; recent ${pct(st.recent_alarm_rate)})`],
+      ["alarms", `${liveAlarms(st)} · rate ${pct(st.alarm_rate)} of ${st.online_steps} online steps · recent ${pct(st.recent_alarm_rate)}`],
       ["lag", `${fmt((lag.lag_s ?? 0) * 1000, 1)} ms, ${lag.queued ?? 0} queued (max ${fmt((lag.max_lag_s ?? 0) * 1000, 1)} ms)`],
       ["forecaster", fc.name ? `${fc.name}` + (fc.calls !== undefined ? ` · ${fc.calls} calls` : "") : (st.config && st.config.forecaster) || "—"],
       ["config", st.config ? `m=${st.config.channels} L=${st.config.L} T_w=${st.config.T_w} T_c=${st.config.T_c} θ=${st.config.theta}` : "—", true],
