@@ -60,7 +60,8 @@ def pipeline(zenoh_router, tmp_path_factory):
         client = Client(svc.url)
         for sid in ("ms-replay", "ms-stealthy"):
             client.configure(sid, channels=3, **MODEL_DEFAULTS["mass-spring"]["detector"])
-            for kind in ("estimates", "alarms", "primary", "injected"):
+            kinds = ["estimates", "alarms", "primary", "injected", "truth", "primary_state"]
+            for kind in kinds + ["primary_state_mitigated"] * (sid == "ms-replay"):
                 cols[f"{sid}/{kind}"] = Collector(session, f"fmguard/{sid}/{kind}")
         attacks = {
             "ms-replay": ["--kind", "replay", "--start", str(REPLAY[0]), "--stop", str(REPLAY[1])],
@@ -76,8 +77,17 @@ def pipeline(zenoh_router, tmp_path_factory):
             procs[f"attack-{sid}"] = Proc(
                 f"attack-{sid}", ["attack", *z, "--stream", sid, *extra], tmp
             )
+        # the paper's mitigation: a second operator on the service's mitigated estimates
+        procs["operator-mitigated"] = Proc(
+            "operator-mitigated",
+            ["operator", *z, "--stream", "ms-replay", "--model", "mass-spring", "--mitigated"],
+            tmp,
+        )
+        roles = {"ms-replay": ["operator-mitigated"], "ms-stealthy": []}
         for sid in attacks:
-            wait_alive(session, Keys("fmguard", sid), ["operator", "attack"], timeout=60)
+            wait_alive(
+                session, Keys("fmguard", sid), ["operator", "attack", *roles[sid]], timeout=60
+            )
         for sid in attacks:
             procs[f"plant-{sid}"] = Proc(
                 f"plant-{sid}",
@@ -91,9 +101,13 @@ def pipeline(zenoh_router, tmp_path_factory):
             plant_rc[sid] = p.wait(120)
             assert plant_rc[sid] == 0, p.log()
         deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and any(
-            len(cols[f"{sid}/primary"]) < STEPS or len(cols[f"{sid}/estimates"]) < STEPS
-            for sid in attacks
+        while (
+            time.monotonic() < deadline
+            and any(
+                len(cols[f"{sid}/primary"]) < STEPS or len(cols[f"{sid}/estimates"]) < STEPS
+                for sid in attacks
+            )
+            or len(cols["ms-replay/primary_state_mitigated"]) < STEPS
         ):
             time.sleep(0.05)
         statuses = {sid: client.status(sid) for sid in attacks}
@@ -207,3 +221,23 @@ def test_bus_run_equals_in_process_run(pipeline):
     np.testing.assert_allclose(bus_p, g_p, rtol=1e-9)
     on = [i for i, v in enumerate(g_s) if v is not None]
     np.testing.assert_allclose([bus_s[i] for i in on], [g_s[i] for i in on], rtol=1e-6)
+
+
+def test_operator_on_mitigated_estimates_tracks_the_true_state_under_replay(pipeline):
+    """Sec. IV mitigation: fed the service's estimates (the forecast on an alarm), the
+    operator's observer keeps tracking x[k] while the replay misleads the raw operator."""
+    cols = pipeline["cols"]
+    truth = {d["k"]: np.asarray(d["x"]) for d in cols["ms-replay/truth"]}
+    raw = {d["k"]: np.asarray(d["x_hat"]) for d in cols["ms-replay/primary_state"]}
+    mit = {d["k"]: np.asarray(d["x_hat"]) for d in cols["ms-replay/primary_state_mitigated"]}
+    assert sorted(mit) == list(range(STEPS))
+
+    def err(est, window):
+        return float(np.mean([np.linalg.norm(est[k] - truth[k]) for k in range(*window)]))
+
+    before = (60, REPLAY[0])
+    # identical before the attack (no alarm: the estimate is the measurement itself)
+    assert err(mit, before) == pytest.approx(err(raw, before), rel=1e-6)
+    during = (REPLAY[0] + 5, REPLAY[1])
+    assert err(raw, during) > 0.3  # the replay drags the raw observer off the state
+    assert err(mit, during) < 0.25 * err(raw, during)

@@ -110,16 +110,18 @@ def phase_metrics(
 def format_table(results: dict[str, dict[str, dict[str, Any]]]) -> str:
     lines = [
         f"{'phase':<10} {'detector':<9} {'steps':>5} {'alarms':>6} {'alarm rate':>10} "
-        f"{'detected':>8} {'delay':>11}",
+        f"{'detected':>8} {'delay':>13} {'mean g/tau':>10}",
     ]
     names = {"g_s": "g_s", "g_p": "g_p"}
     for phase, dets in results.items():
         for det, r in dets.items():
             rate = "-" if r["alarm_rate"] is None else f"{100 * r['alarm_rate']:.1f} %"
             delay = "-" if r["delay"] is None else f"{r['delay']} ({r['delay_s']:.2f} s)"
+            ratio = r.get("mean_g_over_tau")
+            ratio_s = "-" if ratio is None else f"{ratio:.2f}"
             lines.append(
                 f"{phase:<10} {names[det]:<9} {r['steps']:>5} {r['alarms']:>6} {rate:>10} "
-                f"{'yes' if r['detected'] else 'no':>8} {delay:>11}"
+                f"{'yes' if r['detected'] else 'no':>8} {delay:>13} {ratio_s:>10}"
             )
     return "\n".join(lines)
 
@@ -298,6 +300,16 @@ def main(out: Path, seed: int = 0, forecaster: str = "auto", plot: bool = True) 
     print()
     print(f"forecaster that ran: {forecaster_ran.get('name')}  (requested {forecaster!r})")
     print(format_table(results))
+    print(
+        "detected: alarm count implausible under the detector's nominal rate (binomial tail "
+        f"< {DETECTION_P}); delay in steps from the attack start; mean g/tau over the window"
+    )
+    if not results["stealthy"]["g_s"]["detected"]:
+        print(
+            f"note: the service ({forecaster_ran.get('name')}) did not detect the Theorem 2 "
+            "attack in this run; its injection is smooth and a forecaster refitted on each "
+            "window can track it (the paper's TimesFM result cannot be checked without weights)"
+        )
     print()
     if plot:
         _plot(series, tl, rearmed_at, out / "demo.png", forecaster_ran.get("name", "?"))
@@ -334,6 +346,11 @@ def _evaluate(rec: Recorder, tl: Timeline):
             "g_s": phase_metrics(a_s, window, alpha_s, attack),
             "g_p": phase_metrics(a_p, window, alpha_p, attack),
         }
+        for name, g in (("g_s", g_s), ("g_p", g_p)):
+            ratios = [g[k][0] / g[k][1] for k in range(*window) if k in g]
+            results[phase][name]["mean_g_over_tau"] = (
+                round(float(sum(ratios) / len(ratios)), 4) if ratios else None
+            )
     return results, {"g_s": g_s, "g_p": g_p}
 
 
@@ -353,7 +370,15 @@ def _plot(series, tl: Timeline, rearmed_at, path: Path, forecaster: str) -> None
         if ks:
             ax.semilogy(ks, [max(s[k][0], 1e-3) for k in ks], ".", ms=2.5, color=color, label=label)
             thr = "tau_s" if name == "g_s" else "tau_p"
-            ax.semilogy(ks, [s[k][1] for k in ks], "-", color="tab:red", lw=1.2, label=thr)
+            # the threshold only where the detector tests (a gap: warmup/calibration after re-arm)
+            xs, ys = [], []
+            for i, k in enumerate(ks):
+                if i and k != ks[i - 1] + 1:
+                    xs.append(k - 0.5)
+                    ys.append(float("nan"))
+                xs.append(k)
+                ys.append(s[k][1])
+            ax.semilogy(xs, ys, "-", color="tab:red", lw=1.2, label=thr)
         ax.axvspan(*tl.replay, color="tab:orange", alpha=0.15, label="replay")
         ax.axvspan(*tl.stealthy, color="tab:purple", alpha=0.15, label="stealthy (Thm 2)")
         if rearmed_at is not None:

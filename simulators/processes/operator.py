@@ -11,7 +11,9 @@ ieee14: the Joseph-form EKF (eq. 11-12) testing g_p = z_p' S_k^-1 z_p. For every
 ``--mitigated``: instead of the raw measurements, the detector consumes the service's mitigated
 estimates (the ``estimate`` field of ``<prefix>/<id>/estimates``: y~[k] when the secondary
 detector raised no alarm, its forecast y_hat[k] on an alarm), which is how the paper uses the
-forecasts for robust state estimation (Sec. IV, mitigation).
+forecasts for robust state estimation (Sec. IV, mitigation). It then publishes on
+``primary_mitigated`` and ``primary_state_mitigated`` instead, so that both operators can run
+side by side on one stream (liveliness role ``operator-mitigated``).
 
 A gap in ``k`` (a lost or rejected sample) is counted and logged; the detector then steps on
 the next sample it gets (it has no measurement to correct with for the missing steps).
@@ -97,13 +99,14 @@ def main(
     with Stopper() as stop:
         session = zenoh.open(conf)
         try:
-            primary = json_publisher(session, keys("primary"))
-            state = json_publisher(session, keys("primary_state"))
+            suffix = "_mitigated" if mitigated else ""
+            primary = json_publisher(session, keys("primary" + suffix))
+            state = json_publisher(session, keys("primary_state" + suffix))
             inbox = Inbox()
             sub = session.declare_subscriber(
                 keys("estimates" if mitigated else "measurements"), inbox
             )
-            token = declare_alive(session, keys, "operator")
+            token = declare_alive(session, keys, "operator-mitigated" if mitigated else "operator")
             log.info("%s primary detector on %s, tau_p=%.3f", model, sub.key_expr, det.tau_p)
             while not stop.stopped:
                 item = inbox.get(timeout=0.1)
