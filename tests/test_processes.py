@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -169,3 +170,40 @@ def test_operator_over_the_bus_equals_the_in_process_observer(
     C = ref_op.C
     assert np.abs(np.asarray(t[3]["y"]) - C @ np.asarray(t[3]["x"])).max() < 0.05
     assert t[0]["k"] == 0 and t[0]["x"] == [1.0, 0.0]
+
+
+def test_bad_samples_are_counted_and_never_crash_attacker_or_operator(
+    zenoh_router, zenoh_session, collector, matched_publisher, tmp_path, wait_for
+):
+    from service.payloads import encode_json
+
+    z = ["-m", "client", "-e", zenoh_router]
+    sid = "ms-bad"
+    prim = collector(zenoh_session, f"fmguard/{sid}/primary")
+    op = Proc("operator", ["operator", *z, "--stream", sid, "--model", "mass-spring"], tmp_path)
+    wait_alive(zenoh_session, Keys("fmguard", sid), ["operator"], timeout=60)
+    att = Proc(
+        "attack", ["attack", *z, "--stream", sid, "--kind", "bias", "--start", "1",
+                   "--bias", "0.5"], tmp_path,
+    )  # fmt: skip
+    wait_alive(zenoh_session, Keys("fmguard", sid), ["attack"], timeout=60)
+    raw = matched_publisher(zenoh_session, f"fmguard/{sid}/raw")
+    try:
+        for junk in (b"", b"{not json", b'{"k": 0, "y": [1, "x", 3]}', b'{"k": 0, "y": [NaN]}'):
+            raw.put(junk, encoding="application/json")
+        raw.put(b"\x00" * 24, encoding="application/octet-stream")  # no attachment
+        for k in range(3):
+            payload, enc, _ = encode_json(k, [1.0, 0.31, -0.21])
+            raw.put(payload, encoding=enc)
+        raw.put(encode_json(5, [1.0, 2.0])[0], encoding="application/json")  # 2 channels
+        wait_for(lambda: len(prim) >= 3, 10, what="3 relayed samples reach the operator")
+        time.sleep(0.3)
+        assert op.poll() is None and att.poll() is None
+    finally:
+        rc_att, rc_op = att.stop(10), op.stop(10)
+    assert rc_att == 0 and rc_op == 0
+    got = prim.snapshot()
+    assert [d["k"] for d in got] == [0, 1, 2]  # the 2-channel sample was not usable
+    assert not got[0]["alarm"] and got[1]["g_p"] > got[0]["tau_p"]  # the 0.5 bias from k=1
+    assert "relayed 4 samples (5 unreadable, 0 attack errors)" in att.log()
+    assert "3 steps" in op.log() and "1 unusable" in op.log()
