@@ -67,6 +67,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument("--device", default="auto", help="timesfm device (auto|cpu|cuda)")
     parser.add_argument(
+        "--round-cost", action="store_true",
+        help="also time the worker's rounds in-process (forecast vs the rest) at each S",
+    )  # fmt: skip
+    parser.add_argument(
         "--small", action="store_true",
         help="timesfm: the small 2-layer configuration instead of full size (CI checks)",
     )  # fmt: skip
@@ -100,6 +104,74 @@ def forecast_cost(forecaster, n_contexts: int, L: int, reps: int = 10) -> float:
         forecaster.forecast(contexts)
         times.append(time.perf_counter() - t0)
     return float(np.median(times))
+
+
+def round_cost(
+    streams: int,
+    channels: int,
+    L: int,
+    forecaster: str = "ar",
+    T_c: int | None = None,
+    rounds: int = 40,
+    estimates_encoding: str = "binary",
+) -> dict[str, Any]:
+    """The worker's cost per round with every stream online, in-process (no Zenoh, no store).
+
+    Splits a round into the forecaster call and the rest (decode, engine update, encode,
+    metrics), so the service's ceiling at rate R is where ``round_ms`` reaches ``1000 / R``.
+    """
+    from ..payloads import encode_binary
+    from ..runtime import Runtime
+
+    class _Null:
+        def estimate(self, stream, payload):
+            pass
+
+        alarm = error = estimate
+
+        def forget(self, stream):
+            pass
+
+    rt = Runtime(
+        None, _Null(), forecaster=forecaster, defaults={"L": L, "T_c": T_c},
+        estimates_encoding=estimates_encoding,
+    )  # fmt: skip
+    rng = np.random.default_rng(0)
+    freqs = rng.uniform(0.01, 0.2, size=(streams, channels))
+
+    def tick(k: int) -> None:
+        y = np.sin(freqs * k) + rng.normal(0, 0.02, (streams, channels))
+        for s in range(streams):
+            p, e, a = encode_binary(k, y[s], time.time())
+            rt.submit(f"s{s}", p, e, a)
+
+    spec = rt._default_spec(channels)
+    k = 0
+    while k < spec.T_w + spec.T_c + 1:
+        tick(k)
+        rt.run_round()
+        k += 1
+    fc = rt.forecaster(forecaster)
+    n0 = len(fc.recent)
+    total = []
+    for _ in range(rounds):
+        tick(k)
+        k += 1
+        t0 = time.perf_counter()
+        rt.run_round()
+        total.append(time.perf_counter() - t0)
+    fcast = list(fc.recent)[n0:]
+    r_ms, f_ms = 1e3 * float(np.median(total)), 1e3 * float(np.median(fcast))
+    return {
+        "streams": streams,
+        "round_ms": r_ms,
+        "forecast_ms": f_ms,
+        "rest_ms": r_ms - f_ms,
+        "rest_us_per_stream": 1e3 * (r_ms - f_ms) / streams,
+        "forecast_us_per_context": 1e3 * f_ms / (streams * channels),
+        "max_rate_hz": 1e3 / r_ms,
+        "phases": _phase_counts(rt.streams.values()),
+    }
 
 
 # --------------------------------------------------------------------------- load generator
@@ -487,6 +559,17 @@ def run(args: argparse.Namespace) -> int:
                 estimates_encoding=args.estimates_encoding,
             )  # fmt: skip
             print(_summary(r), flush=True)
+            if args.round_cost:
+                rc = round_cost(S, args.channels, args.L, args.forecaster, args.T_c)
+                rc["estimates_encoding"] = "binary"
+                r["round_cost_in_process"] = rc
+                print(
+                    f"  in-process round at S={S}: {rc['round_ms']:.1f} ms = forecast "
+                    f"{rc['forecast_ms']:.1f} ms + rest {rc['rest_ms']:.1f} ms "
+                    f"({rc['rest_us_per_stream']:.0f} us/stream); "
+                    f"ceiling {rc['max_rate_hz']:.0f} Hz",
+                    flush=True,
+                )
             results.append(r)
         result = results[0] if len(results) == 1 else {"benchmark": "service", "rows": results}
     if args.json:
