@@ -508,9 +508,14 @@ def test_primary_feed_is_validated_counted_and_served(
            b'{"k": -1, "g_p": 1, "tau_p": 1, "alarm": false}', b'{"k": 3}']  # fmt: skip
     for msg in [*(json.dumps(g).encode() for g in good), *bad]:
         pub.put(msg)
-    wait_for(lambda: hub.primary_received == 3 and sum(hub.primary_rejected.values()) == 4, 10)
-    assert hub.primary_rejected == {"invalid": 4}
+    ghost = matched_publisher(
+        zenoh_session, f"{prefix}/ghost/primary", encoding=zenoh.Encoding.APPLICATION_JSON
+    )
+    ghost.put(json.dumps(good[0]).encode())  # a stream this service does not have
+    wait_for(lambda: hub.primary_received == 3 and sum(hub.primary_rejected.values()) == 5, 10)
+    assert hub.primary_rejected == {"invalid": 4, "unknown_stream": 1}
     pub.undeclare()
+    ghost.undeclare()
     with httpx.stream("GET", f"{svc.url}/streams/plant/events", timeout=10) as resp:
         event, d, _ = next(_sse_messages(resp, time.monotonic() + 5))
     assert event == "history"

@@ -28,7 +28,8 @@ how many it missed (``alarms_skipped``) rather than shown a silently thinned vie
 The operator's primary detector (``<prefix>/<id>/primary``, JSON
 ``{"k": int, "g_p": float, "tau_p": float, "alarm": bool}``) is subscribed to on the service's
 own Zenoh session (``runtime.sink.session``, the :class:`service.bus.Bus`); payloads that do not
-validate are counted by reason in :attr:`DashboardHub.primary_rejected`, never raised.
+validate, and those of streams this service does not have (with ``--keys`` several instances
+split a feed), are counted by reason in :attr:`DashboardHub.primary_rejected`, never raised.
 
 The hub is created on the first request to any dashboard route (the service runs uvicorn with
 ``lifespan="off"``), so history starts when the dashboard is first opened; alarms from before
@@ -108,7 +109,7 @@ class _Track:
     alarm_history: int
     steps: deque = field(init=False)  # (idx, Rec)
     alarms: deque = field(init=False)  # (idx, Rec)
-    primary: deque = field(init=False)  # (idx, PrimaryEstimate)
+    primary: deque = field(init=False)  # (idx, (k, g_p, tau_p, alarm))
     n_steps: int = 0
     n_alarms: int = 0
     n_primary: int = 0
@@ -136,7 +137,7 @@ class Cursor:
 class Batch:
     steps: list = field(default_factory=list)  # Rec, oldest first
     alarms: list = field(default_factory=list)  # Rec, oldest first
-    primary: list = field(default_factory=list)  # PrimaryEstimate, oldest first
+    primary: list = field(default_factory=list)  # (k, g_p, tau_p, alarm), oldest first
     steps_skipped: int = 0
     alarms_skipped: int = 0
 
@@ -258,13 +259,16 @@ class DashboardHub:
             except ValidationError:
                 self._reject_primary("invalid")
                 return
+            if sid not in self.runtime.streams:  # another instance's stream, or not yet seen
+                self._reject_primary("unknown_stream")
+                return
             tr = self._track(sid)
             if tr is None:
                 self._reject_primary("too_many_streams")
                 return
             with tr.lock:
                 tr.n_primary += 1
-                tr.primary.append((tr.n_primary, p))
+                tr.primary.append((tr.n_primary, (p.k, p.g_p, p.tau_p, p.alarm)))
                 if p.alarm:
                     tr.last_primary_alarm_mono = time.monotonic()
             self.primary_received += 1
@@ -319,9 +323,9 @@ class DashboardHub:
         }
 
     def forget_missing(self, known: set[str]) -> None:
-        """Drop tracks of streams the runtime no longer has (and no primary feed keeps)."""
+        """Drop the tracks of streams the runtime no longer has (deleted)."""
         with self._tracks_lock:
-            for sid in [s for s, t in self._tracks.items() if s not in known and not t.n_primary]:
+            for sid in [s for s in self._tracks if s not in known]:
                 del self._tracks[sid]
 
 
@@ -414,8 +418,9 @@ def point(r: Rec, ch: int) -> dict[str, Any]:
     }
 
 
-def primary_point(p: PrimaryEstimate) -> dict[str, Any]:
-    return {"k": p.k, "g": p.g_p, "t": p.tau_p, "a": p.alarm}
+def primary_point(p: tuple[int, float, float, bool]) -> dict[str, Any]:
+    k, g_p, tau_p, alarm = p
+    return {"k": k, "g": g_p, "t": tau_p, "a": alarm}
 
 
 def _clean(obj: Any) -> Any:

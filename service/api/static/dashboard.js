@@ -89,7 +89,9 @@
         tr.children[1].appendChild(el("span"));
         tr.children[2].appendChild(el("span"));
         tr.children[3].appendChild(el("span"));
+        tr.tabIndex = 0;
         tr.addEventListener("click", () => select(r.id));
+        tr.addEventListener("keydown", (ev) => { if (ev.key === "Enter" || ev.key === " ") select(r.id); });
         body.appendChild(tr);
         S.rows.set(r.id, tr);
       }
