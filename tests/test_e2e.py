@@ -30,6 +30,7 @@ ALPHA_P = MODEL_DEFAULTS["mass-spring"]["alpha_p"]
 REPLAY = (100, 140)
 STEALTHY = (81, 101)
 STEPS = 150
+SIDS = ("ms-replay", "ms-stealthy", "ms-adaptive")
 
 
 def _alarms(items, key="alarm", phase_online=True):
@@ -58,7 +59,7 @@ def pipeline(zenoh_router, tmp_path_factory):
     cols: dict[str, Collector] = {}
     try:
         client = Client(svc.url)
-        for sid in ("ms-replay", "ms-stealthy"):
+        for sid in SIDS:
             client.configure(sid, channels=3, **MODEL_DEFAULTS["mass-spring"]["detector"])
             kinds = ["estimates", "alarms", "primary", "injected", "truth", "primary_state"]
             for kind in kinds + ["primary_state_mitigated"] * (sid == "ms-replay"):
@@ -67,6 +68,10 @@ def pipeline(zenoh_router, tmp_path_factory):
             "ms-replay": ["--kind", "replay", "--start", str(REPLAY[0]), "--stop", str(REPLAY[1])],
             "ms-stealthy": [
                 "--kind", "stealthy", "--model", "mass-spring",
+                "--start", str(STEALTHY[0]), "--stop", str(STEALTHY[1]),
+            ],
+            "ms-adaptive": [
+                "--kind", "adaptive", "--model", "mass-spring",
                 "--start", str(STEALTHY[0]), "--stop", str(STEALTHY[1]),
             ],
         }  # fmt: skip
@@ -83,7 +88,7 @@ def pipeline(zenoh_router, tmp_path_factory):
             ["operator", *z, "--stream", "ms-replay", "--model", "mass-spring", "--mitigated"],
             tmp,
         )
-        roles = {"ms-replay": ["operator-mitigated"], "ms-stealthy": []}
+        roles = {"ms-replay": ["operator-mitigated"], "ms-stealthy": [], "ms-adaptive": []}
         for sid in attacks:
             wait_alive(
                 session, Keys("fmguard", sid), ["operator", "attack", *roles[sid]], timeout=60
@@ -139,13 +144,13 @@ def pipeline(zenoh_router, tmp_path_factory):
 
 def test_every_process_exits_cleanly_on_sigterm(pipeline):
     assert pipeline["killed"] == []
-    assert pipeline["plant_rc"] == {"ms-replay": 0, "ms-stealthy": 0}
+    assert pipeline["plant_rc"] == dict.fromkeys(SIDS, 0)
     assert set(pipeline["codes"].values()) == {0}, pipeline["codes"]
     assert pipeline["service_rc"] == 0, pipeline["service_log"][-2000:]
 
 
 def test_lockstep_delivers_every_step_once(pipeline):
-    for sid in ("ms-replay", "ms-stealthy"):
+    for sid in SIDS:
         ks = [d["k"] for d in pipeline["cols"][f"{sid}/estimates"]]
         assert ks == list(range(STEPS)), sid
         pk = [d["k"] for d in pipeline["cols"][f"{sid}/primary"]]
@@ -182,7 +187,7 @@ def test_stealthy_detected_by_service_not_by_primary(pipeline):
 
 
 def test_client_reads_the_bus_counts_from_status(pipeline):
-    for sid in ("ms-replay", "ms-stealthy"):
+    for sid in SIDS:
         alarms_on_bus = pipeline["cols"][f"{sid}/alarms"]
         st = pipeline["status"][sid]
         assert st.alarms == len(alarms_on_bus) > 0
@@ -241,3 +246,27 @@ def test_operator_on_mitigated_estimates_tracks_the_true_state_under_replay(pipe
     during = (REPLAY[0] + 5, REPLAY[1])
     assert err(raw, during) > 0.3  # the replay drags the raw observer off the state
     assert err(mit, during) < 0.25 * err(raw, during)
+
+
+def test_adaptive_attacker_backs_off_under_g_s_and_stays_stealthy(pipeline):
+    """The streaming adaptive attacker (query access to g_s) scales its Theorem 1 injection
+    down when g_s rises: fewer g_s alarms and a smaller injection than the plain attack,
+    still stealthy against g_p."""
+    cols = pipeline["cols"]
+    inj = {d["k"]: d for d in cols["ms-adaptive/injected"]}
+    scales = [inj[k]["scale"] for k in range(*STEALTHY)]
+    assert scales[0] == 1.0 and min(scales) < 0.5
+    size = {
+        sid: sum(np.linalg.norm(d["a"]) for d in cols[f"{sid}/injected"])
+        for sid in ("ms-stealthy", "ms-adaptive")
+    }
+    assert size["ms-adaptive"] < 0.8 * size["ms-stealthy"]
+    alarms = {
+        sid: phase_metrics(_alarms(cols[f"{sid}/estimates"]), STEALTHY, ALPHA_S, True)["alarms"]
+        for sid in ("ms-stealthy", "ms-adaptive")
+    }
+    assert alarms["ms-adaptive"] < alarms["ms-stealthy"]
+    g_p = phase_metrics(
+        _alarms(cols["ms-adaptive/primary"], phase_online=False), STEALTHY, ALPHA_P, True
+    )
+    assert not g_p["detected"]
