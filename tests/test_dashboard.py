@@ -122,8 +122,9 @@ class Feeder(threading.Thread):
     def stop(self) -> None:
         self._stop_ev.set()
         self.join(5)
-        if self.prim is not None:
-            self.prim.undeclare()
+        prim, self.prim = self.prim, None
+        if prim is not None:
+            prim.undeclare()
         assert self.error is None, f"feeder failed: {self.error!r}"
 
 
@@ -487,6 +488,42 @@ def test_service_stops_with_a_dashboard_open(dash_service, wait_for):
     assert time.monotonic() - t0 < SSE_LIFETIME_S + 1.5
     assert not svc._http_thread.is_alive()  # uvicorn really finished
     t.join(5)
+
+
+def _rows(url: str) -> dict:
+    with httpx.stream("GET", url + "/events", timeout=10) as resp:
+        for event, d, _ in _sse_messages(resp, time.monotonic() + 5):
+            assert event == "streams"
+            return {r["id"]: r for r in d["streams"]}
+    raise AssertionError("no stream-list message")
+
+
+def test_alarm_state_holds_and_follows_the_latest_step(dash_service, feed, wait_for):
+    """A stream that went silent in alarm stays in alarm (and is idle); a one-step alarm is
+    held for ``alarm_hold_s`` then clears."""
+    svc = dash_service
+    assert httpx.get(svc.url + "/dashboard").status_code == 200
+    hub = svc.app.state.dashboard_hub
+    hub.alarm_hold_s = 0.5
+    # the blip stream at a tiny alpha_s, so no false alarm clears or re-arms the hold
+    r = httpx.put(f"{svc.url}/streams/blip", headers={"Authorization": f"Bearer {TOKEN}"},
+                  json={"channels": 3, "L": 30, "T_c": 20, "alpha_s": 1e-6})  # fmt: skip
+    assert r.status_code == 201, r.text
+    attacked = feed(svc, "attacked", rate=100.0, primary=False)
+    blip = feed(svc, "blip", rate=100.0, primary=False, pattern=lambda k: k == 90, seed=2)
+    wait_for(lambda: all(
+        httpx.get(f"{svc.url}/streams/{s}/status").json().get("phase") == "online"
+        for s in ("attacked", "blip")), 15, what="both online")  # fmt: skip
+    attacked.attack()
+    wait_for(lambda: _rows(svc.url)["attacked"]["alarm_active"], 10, what="attack alarm")
+    attacked.stop()  # silent, its latest step an alarm
+    wait_for(lambda: httpx.get(f"{svc.url}/streams/blip/alarms").json()["count"] >= 1, 10)
+    time.sleep(1.0)
+    rows = _rows(svc.url)
+    assert rows["attacked"]["alarm_active"] and rows["attacked"]["idle_s"] > 0.5
+    assert rows["blip"]["last_alarm_k"] is not None and not rows["blip"]["alarm_active"]
+    assert rows["blip"]["idle_s"] < 0.5
+    blip.stop()
 
 
 def test_primary_feed_is_validated_counted_and_served(

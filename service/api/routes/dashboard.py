@@ -115,6 +115,8 @@ class _Track:
     n_primary: int = 0
     last_alarm_mono: float | None = None
     last_alarm_seq: int | None = None
+    last_step_mono: float | None = None
+    last_step_alarm: bool = False
     last_primary_alarm_mono: float | None = None
     lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -234,13 +236,15 @@ class DashboardHub:
         if tr is None:
             return
         rec = record(event.seq, event.step)
+        now = time.monotonic()
         with tr.lock:
             tr.n_steps += 1
             tr.steps.append((tr.n_steps, rec))
+            tr.last_step_mono, tr.last_step_alarm = now, rec.alarm
             if rec.alarm:
                 tr.n_alarms += 1
                 tr.alarms.append((tr.n_alarms, rec))
-                tr.last_alarm_mono = time.monotonic()
+                tr.last_alarm_mono = now
                 tr.last_alarm_seq = event.seq
 
     def _reject_primary(self, reason: str) -> None:
@@ -304,27 +308,32 @@ class DashboardHub:
         return Batch(steps, alarms, primary, s_skip, a_skip)
 
     def alarm_state(self, sid: str, now: float | None = None) -> dict[str, Any]:
-        """Whether the stream's alarm indicator is on (an alarm in the last ``alarm_hold_s``)."""
+        """Whether the stream's alarm indicator is on: its latest step alarmed, or one did in
+        the last ``alarm_hold_s`` seconds (so a one-step alarm at 50 Hz is seen, and a stream
+        that went silent in alarm stays in alarm); ``idle_s``: seconds since its last step."""
         tr = self._tracks.get(sid)
         now = time.monotonic() if now is None else now
         if tr is None:
             return {"alarm_active": False, "last_alarm_k": None, "last_alarm_age_s": None,
-                    "primary": False, "primary_alarm_active": False}  # fmt: skip
+                    "idle_s": None, "primary": False, "primary_alarm_active": False}  # fmt: skip
         with tr.lock:
             last, seq, n_p = tr.last_alarm_mono, tr.last_alarm_seq, tr.n_primary
             p_last = tr.last_primary_alarm_mono
+            step_t, step_alarm = tr.last_step_mono, tr.last_step_alarm
         age = None if last is None else now - last
         return {
-            "alarm_active": age is not None and age <= self.alarm_hold_s,
+            "alarm_active": step_alarm or (age is not None and age <= self.alarm_hold_s),
             "last_alarm_k": seq,
             "last_alarm_age_s": age,
+            "idle_s": None if step_t is None else now - step_t,
             "primary": n_p > 0,
             "primary_alarm_active": p_last is not None and now - p_last <= self.alarm_hold_s,
         }
 
-    def forget_missing(self, known: set[str]) -> None:
+    def forget_missing(self) -> None:
         """Drop the tracks of streams the runtime no longer has (deleted)."""
         with self._tracks_lock:
+            known = self.runtime.streams
             for sid in [s for s in self._tracks if s not in known]:
                 del self._tracks[sid]
 
@@ -491,7 +500,7 @@ def stream_rows(runtime: Runtime, hub: DashboardHub) -> list[dict[str, Any]]:
             )
     for row in rows:
         row.update(hub.alarm_state(row["id"], now))
-    hub.forget_missing({r["id"] for r in rows})
+    hub.forget_missing()
     return rows
 
 

@@ -4,6 +4,7 @@
 
 (function () {
   const ALARM_HOLD_MS = 5000;
+  const IDLE_S = 5;  // a stream with no step for this long is flagged idle in the list
   const TOKEN_KEY = "fmguard.token";
   const $ = (id) => document.getElementById(id);
   // ?lifetime=SECONDS: how long each SSE response lasts before the browser reconnects
@@ -110,6 +111,11 @@
       td[4].textContent = pct(r.recent_alarm_rate);
       td[5].textContent = r.alarms;
       td[6].textContent = r.last_seq === null ? "—" : r.last_seq;
+      const idle = r.idle_s !== null && r.idle_s !== undefined && r.idle_s > IDLE_S;
+      td[6].classList.toggle("stale", idle);
+      td[6].title = idle ? `no sample for ${Math.round(r.idle_s)} s` : "";
+      if (idle) td[6].textContent += ` · idle ${Math.round(r.idle_s)} s`;
+      tr.dataset.idle = idle ? "1" : "0";
       td[7].textContent = `${fmt(r.lag_s * 1000, 1)} ms / ${r.queued}`;
       td[8].textContent = r.forecaster;
       body.appendChild(tr);  // keep the service's order (sorted by id)
