@@ -71,6 +71,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         help="service forecaster: auto (TimesFM if a checkpoint is configured, else ar), ar, "
         "persistence, timesfm",
     )  # fmt: skip
+    parser.add_argument(
+        "--forecaster-options", default=None, metavar="JSON",
+        help='passed to fmguard serve, e.g. \'{"auto": {"checkpoint": "/models/timesfm-2.5"}}\'',
+    )  # fmt: skip
     parser.add_argument("--no-plot", action="store_true", help="skip demo.png")
 
 
@@ -156,7 +160,13 @@ class Recorder:
             self.injected.append({"k": d["k"], "norm": math.sqrt(sum(a * a for a in d["a"]))})
 
 
-def main(out: Path, seed: int = 0, forecaster: str = "auto", plot: bool = True) -> int:
+def main(
+    out: Path,
+    seed: int = 0,
+    forecaster: str = "auto",
+    plot: bool = True,
+    forecaster_options: str | None = None,
+) -> int:
     import zenoh
 
     from clients.client import Client
@@ -199,7 +209,8 @@ def main(out: Path, seed: int = 0, forecaster: str = "auto", plot: bool = True) 
         procs["service"] = Proc(
             "service",
             ["serve", *z, "--db", str(db), "--http-port", str(http_port),
-             "--forecaster", forecaster, *defaults],
+             "--forecaster", forecaster, *defaults,
+             *(["--forecaster-options", forecaster_options] if forecaster_options else [])],
             logs,
         )  # fmt: skip
         print(f"[demo] router {endpoint}; service {url} (forecaster {forecaster!r})")
@@ -394,4 +405,13 @@ def _plot(series, tl: Timeline, rearmed_at, path: Path, forecaster: str) -> None
 
 
 def run(args: argparse.Namespace) -> int:
-    return main(Path(args.out), seed=args.seed, forecaster=args.forecaster, plot=not args.no_plot)
+    if args.forecaster_options:
+        try:
+            json.loads(args.forecaster_options)
+        except ValueError as exc:
+            print(f"fmguard demo: --forecaster-options is not JSON: {exc}", file=sys.stderr)
+            return 2
+    return main(
+        Path(args.out), seed=args.seed, forecaster=args.forecaster, plot=not args.no_plot,
+        forecaster_options=args.forecaster_options,
+    )  # fmt: skip
