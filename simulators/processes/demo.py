@@ -220,7 +220,7 @@ def main(
         fc = st.forecaster
         print(
             f"[demo] stream {STREAM!r}: L={params['L']} T_w={params['T_w']} T_c={params['T_c']} "
-            f"theta={params['theta']} alpha_s={params['alpha_s']}; tau_s after calibration; "
+            f"theta={params['theta']} alpha_s={params['alpha_s']}; "
             f"forecaster that runs: {fc.get('name')}"
             + (f" ({fc['selection'].get('reason')})" if fc.get("selection") else "")
         )
