@@ -267,7 +267,7 @@
     const ind = $("alarm-indicator");
     const on = alarmOn();
     ind.dataset.alarm = on ? "on" : phase === "online" ? "off" : "unknown";
-    ind.textContent = on ? "⚠ ALARM" : phase === "online" ? "NORMAL" : "NOT ARMED (" + phase + ")";
+    ind.textContent = on ? "ALARM" : phase === "online" ? "NORMAL" : "NOT ARMED (" + phase + ")";
     const lastAlarm = lastAlarmPoint();
     $("alarm-detail").textContent = lastAlarm
       ? `last alarm k=${lastAlarm.k} (g_s ${fmt(lastAlarm.g, 2)} > τ_s ${fmt(lastAlarm.t, 2)})`
@@ -328,8 +328,8 @@
       x0, x1, bands, zones, empty: "waiting for samples",
       series: [
         { kind: "line", label: "estimate (mitigated)", color: "rgba(47, 211, 123, 0.75)", width: 4, data: pts.map((p) => [p.k, p.e]) },
-        { kind: "line", label: "measured ỹ", color: "#f2f4f6", width: 1.2, data: pts.map((p) => [p.k, p.y]) },
-        { kind: "line", label: "forecast ŷ", color: "#4aa3ff", dash: [5, 3], width: 1.4, data: pts.map((p) => [p.k, p.f]) },
+        { kind: "line", label: "measurement y", color: "#f2f4f6", width: 1.2, data: pts.map((p) => [p.k, p.y]) },
+        { kind: "line", label: "forecast y_hat", color: "#4aa3ff", dash: [5, 3], width: 1.4, data: pts.map((p) => [p.k, p.f]) },
       ],
     });
     $("ch-plot").dataset.points = String(pts.filter((p) => p.y !== null).length);
@@ -358,8 +358,8 @@
         : st.phase === "online" ? `T_c = ${c.T_c} (done)` : `T_c = ${c.T_c} (after warmup)`],
       ["threshold", `${c.threshold} (α_s = ${st.config ? st.config.alpha_s : "?"})`],
       ["τ_s", fmt(c.tau_s, 4)],
-      ["σ̂ diagonal", diag ? diag.slice(0, 8).map((v) => fmt(v, 4)).join(", ") + (diag.length > 8 ? ` … (${diag.length})` : "") : "—", true],
-      ["log det σ̂", fmt(c.sigma_hat_logdet, 3)],
+      ["σ_hat diagonal", diag ? diag.slice(0, 8).map((v) => fmt(v, 4)).join(", ") + (diag.length > 8 ? ` … (${diag.length})` : "") : "—", true],
+      ["log det σ_hat", fmt(c.sigma_hat_logdet, 3)],
       ["calibrations", c.calibrations ?? 0],
       ["calibrated at", at, true],
       ...(c.error ? [["error", c.error]] : []),
