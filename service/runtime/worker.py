@@ -555,7 +555,7 @@ class Runtime:
         listeners = self._listeners
         for sid, payload in errors:
             if sink is not None:
-                sink.error(sid, payload)
+                self._put(sink.error, sid, payload, "error")
         binary = self.estimates_encoding == "binary"
         for st, seq, step, t, recv_t in published:
             fields = (
@@ -565,8 +565,9 @@ class Runtime:
             payload = (encode_estimate_binary if binary else encode_estimate)(*fields)
             if sink is not None:
                 if step.alarm:
-                    sink.alarm(st.id, encode_estimate(*fields) if binary else payload)
-                sink.estimate(st.id, payload)
+                    alarm = encode_estimate(*fields) if binary else payload
+                    self._put(sink.alarm, st.id, alarm, "alarm")
+                self._put(sink.estimate, st.id, payload, "estimate")
             pub_t = time.time()
             if recv_t is not None:
                 self.metrics.sample_to_publish.observe(pub_t - recv_t)
@@ -578,6 +579,16 @@ class Runtime:
         for st, _, _, _, _ in published:
             st.metrics[3].set(st.lag_samples)
             st.metrics[4].set(st.lag_s)
+
+    @staticmethod
+    def _put(fn, sid: str, payload: bytes, what: str) -> None:
+        """Publish; a failure (e.g. the stream's publisher undeclared by a concurrent DELETE, or
+        a closed session) is logged, never fatal: alarms are in the durable log already."""
+        try:
+            fn(sid, payload)
+        except Exception as exc:
+            level = logging.ERROR if what == "alarm" else logging.WARNING
+            log.log(level, "stream %s: publishing its %s failed: %s", sid, what, exc)
 
     # ------------------------------------------------------------------ snapshots
     def _snapshot(self, states: list[StreamState]) -> None:
