@@ -384,10 +384,13 @@ def test_browser_controls_honour_the_token(dash_service, feed, open_page, tmp_pa
     page.page.fill('#configure input[name="T_c"]', "25")
     page.page.fill('#configure input[name="L"]', "40")
     page.page.fill('#configure input[name="T_w"]', "41")
+    page.page.select_option('#configure select[name="forecaster"]', "persistence")
     page.page.click('[data-testid="configure-submit"]')
     page.page.wait_for_selector(f'{result}[data-status="200"]')
     cfg = httpx.get(f"{svc.url}/streams/plant/status").json()["config"]
-    assert (cfg["L"], cfg["T_w"], cfg["T_c"]) == (40, 41, 25)
+    assert (cfg["L"], cfg["T_w"], cfg["T_c"], cfg["forecaster"]) == (40, 41, 25, "persistence")
+    cell = 'tr[data-stream="plant"] td[data-col="forecaster"]'
+    page.page.wait_for_selector(f'{cell}:text-is("persistence")')  # the list follows
     assert page.errors == []
 
 

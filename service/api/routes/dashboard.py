@@ -59,6 +59,7 @@ from fastapi.responses import FileResponse, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from ...engine import Step
+from ...forecasters import NAMES as FORECASTERS
 from ...runtime import EstimateEvent, Runtime, UnknownStream
 
 log = logging.getLogger("fmguard.dashboard")
@@ -641,6 +642,7 @@ async def stream_events(
                 "alarms": alarms + durable,
                 "primary": [primary_point(p) for p in hist.primary],
                 "status": first_status,
+                "forecasters": list(FORECASTERS),
             },
         )
         next_status = time.monotonic() + STATUS_EVERY_S

@@ -155,6 +155,10 @@
       merge(S.pts, d.alarms, true);
       S.prim = [];
       merge(S.prim, d.primary);
+      const fsel = $("configure").elements.forecaster;
+      if (d.forecasters && fsel.options.length !== d.forecasters.length + 1) {
+        for (const name of d.forecasters) fsel.appendChild(el("option", { value: name }, name));
+      }
       setStatus(d.status);
       S.updates++;
       S.dirty = true;
@@ -351,7 +355,7 @@
   function renderInfo(st) {
     const c = st.calibration || {};
     const diag = c.sigma_hat_diag;
-    const at = c.at ? Object.entries(c.at).map(([k, v]) => `${k}=${typeof v === "number" ? fmt(v, 3) : v}`).join(" ") : "—";
+    const at = c.at ? `k=${c.at.seq} (step ${c.at.step})` + (c.at.t ? `, ${new Date(c.at.t * 1000).toLocaleTimeString()}` : "") : "—";
     kv($("calibration"), [
       ["phase", st.phase],
       ["residuals", st.phase === "calibration" ? `${c.progress ?? 0} / ${c.T_c} collected`
@@ -432,7 +436,7 @@
     for (const k of ["L", "T_w", "T_c"]) if (f[k].value !== "") body[k] = parseInt(f[k].value, 10);
     for (const k of ["alpha_s", "theta"]) if (f[k].value !== "") body[k] = parseFloat(f[k].value);
     body.threshold = f.threshold.value;
-    if (f.forecaster.value.trim()) body.forecaster = f.forecaster.value.trim();
+    if (f.forecaster.value) body.forecaster = f.forecaster.value;
     const r = await call("PUT", `/streams/${encodeURIComponent(id)}`, body);
     if (r.ok) { r.text = `Configuration of ${id} applied (${r.status}): warmup restarted.`; setStatus(r.data); S.dirty = true; }
     showResult(r);
