@@ -26,7 +26,7 @@ import httpx
 import numpy as np
 import pytest
 
-from service.api.routes.dashboard import STATIC_DIR, Rec, decimate, point, record
+from service.api.routes.dashboard import STATIC_DIR, Rec, decimate, install, point, record
 from service.engine import Phase, Step
 from service.payloads import encode_json
 
@@ -583,8 +583,11 @@ def test_dashboard_routes_and_errors(dash_service, feed, wait_for):
     for bad in ("index.html.bak", "..%2Fdashboard.py", "nope.js"):
         assert httpx.get(f"{svc.url}/dashboard/static/{bad}").status_code == 404
     assert httpx.get(f"{svc.url}/streams/ghost/events").status_code == 404
+    hub = install(svc.app)  # what an app factory may call to record history from the start
+    assert install(svc.app) is hub is svc.app.state.dashboard_hub
     feed(svc, "plant", rate=100.0, primary=False)
     wait_for(lambda: httpx.get(f"{svc.url}/streams/plant/status").status_code == 200, 10)
+    wait_for(lambda: len(hub.cursor_at_end("plant", 20)[1].steps) == 20, 10, what="history")
     r = httpx.get(f"{svc.url}/streams/plant/events", params={"channel": 3})  # m = 3
     assert r.status_code == 422 and "channel 3" in r.json()["detail"]
     assert httpx.get(f"{svc.url}/streams/plant/events", params={"rate": 50}).status_code == 422

@@ -32,8 +32,8 @@ validate, and those of streams this service does not have (with ``--keys`` sever
 split a feed), are counted by reason in :attr:`DashboardHub.primary_rejected`, never raised.
 
 The hub is created on the first request to any dashboard route (the service runs uvicorn with
-``lifespan="off"``), so history starts when the dashboard is first opened; alarms from before
-that come from the durable alarm log when the store has them.
+``lifespan="off"``, so a router lifespan would never run), or by :func:`install` called from
+the app factory; history starts then, and alarms from before come from the durable alarm log.
 
 Reads are open, like ``GET /streams``; the page's controls call the token-guarded API
 (``POST /streams/{id}/recalibrate``, ``PUT /streams/{id}``) with the operator's token.
@@ -456,9 +456,10 @@ def sse(event: str, data: Any) -> bytes:
 _hub_lock = threading.Lock()
 
 
-def get_hub(request: Request) -> DashboardHub:
-    """The app's hub, created and registered with the runtime on first use."""
-    app = request.app
+def install(app: Any) -> DashboardHub:
+    """The app's hub (``app.state.dashboard_hub``), created and registered with the runtime on
+    first use. Routes call it lazily; an app factory may call it right after building the app
+    so that history is recorded before the dashboard is first opened."""
     hub = getattr(app.state, "dashboard_hub", None)
     if hub is None:
         with _hub_lock:
@@ -469,6 +470,10 @@ def get_hub(request: Request) -> DashboardHub:
                 hub = DashboardHub(app.state.runtime, prefix=prefix).attach()
                 app.state.dashboard_hub = hub
     return hub
+
+
+def get_hub(request: Request) -> DashboardHub:
+    return install(request.app)
 
 
 def stream_rows(runtime: Runtime, hub: DashboardHub) -> list[dict[str, Any]]:
