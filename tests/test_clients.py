@@ -25,7 +25,7 @@ def matched_pub(session, key: str):
     helper tests the status object itself, which is always truthy), plus a short settle."""
     import zenoh
 
-    from tests.conftest import wait_for
+    from simulators.processes.launch import wait_until as wait_for
 
     pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
     wait_for(lambda: pub.matching_status.matching, 10, what=f"a subscriber of {key}")

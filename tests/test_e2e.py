@@ -13,7 +13,6 @@ the lockstep pipeline makes the bus run equal the in-process one (checked below)
 
 from __future__ import annotations
 
-import signal
 import time
 
 import numpy as np
@@ -49,16 +48,20 @@ def pipeline(zenoh_router, tmp_path_factory):
 
     from clients.client import Client
     from service.zenoh_flags import make_config
-    from tests.conftest import Collector, ServiceProcess
+    from simulators.processes.launch import JsonCollector as Collector
+    from simulators.processes.launch import free_port, wait_http
 
     tmp = tmp_path_factory.mktemp("e2e")
     z = ["-m", "client", "-e", zenoh_router]
-    svc = ServiceProcess(tmp / "svc.db", zenoh_router).wait_ready(60)
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    svc = Proc("service", ["serve", *z, "--db", str(tmp / "svc.db"), "--http-port", str(port)], tmp)
+    wait_http(url, svc, timeout=60)
     session = zenoh.open(make_config("client", connect=[zenoh_router]))
     procs: dict[str, Proc] = {}
     cols: dict[str, Collector] = {}
     try:
-        client = Client(svc.url)
+        client = Client(url)
         for sid in SIDS:
             client.configure(sid, channels=3, **MODEL_DEFAULTS["mass-spring"]["detector"])
             kinds = ["estimates", "alarms", "primary", "injected", "truth", "primary_state"]
@@ -121,7 +124,7 @@ def pipeline(zenoh_router, tmp_path_factory):
         # every process exits cleanly on SIGTERM
         codes = {n: p.stop(timeout=15) for n, p in procs.items() if n.startswith(("att", "op"))}
         killed = [n for n, p in procs.items() if p.killed]
-        svc_rc = svc.kill(signal.SIGTERM)
+        svc_rc = svc.stop(timeout=30)
         yield {
             "cols": {k: c.snapshot() for k, c in cols.items()},
             "status": statuses,
@@ -130,6 +133,7 @@ def pipeline(zenoh_router, tmp_path_factory):
             "killed": killed,
             "service_rc": svc_rc,
             "service_log": svc.log_path.read_text(errors="replace"),
+            "service_killed": svc.killed,
             "plant_rc": plant_rc,
         }
     finally:
@@ -137,13 +141,12 @@ def pipeline(zenoh_router, tmp_path_factory):
             c.close()
         for p in procs.values():
             p.stop(timeout=5)
-        if svc.proc.poll() is None:
-            svc.kill()
+        svc.stop(timeout=5)
         session.close()
 
 
 def test_every_process_exits_cleanly_on_sigterm(pipeline):
-    assert pipeline["killed"] == []
+    assert pipeline["killed"] == [] and not pipeline["service_killed"]
     assert pipeline["plant_rc"] == dict.fromkeys(SIDS, 0)
     assert set(pipeline["codes"].values()) == {0}, pipeline["codes"]
     assert pipeline["service_rc"] == 0, pipeline["service_log"][-2000:]

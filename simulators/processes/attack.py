@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -88,6 +89,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--adapt-rho", type=float, default=0.5, help="adaptive: g_s/tau_s target")
     parser.add_argument("--adapt-eta", type=float, default=0.3, help="adaptive: step of s")
     parser.add_argument(
+        "--adapt-wait", type=float, default=1.0,
+        help="adaptive: seconds to wait for the g_s of step k-1 before injecting at k (1)",
+    )  # fmt: skip
+    parser.add_argument(
         "--wait-subscriber", type=float, default=30.0,
         help="seconds to wait for the service before relaying anyway (30)",
     )  # fmt: skip
@@ -126,12 +131,17 @@ class Adaptive:
         self.k_a, self.T = inner.k_a, inner.T
         self._seen: int = -1
 
+    @property
+    def last_seen(self) -> int:
+        """The last step whose g_s was observed (-1: none)."""
+        return self._seen
+
     def observe(self, k: int, g_s: float | None, tau_s: float | None) -> None:
         """One published (g_s, tau_s) of step ``k`` of the service (in order, once each)."""
-        if k <= self._seen or g_s is None or not tau_s:
+        if k <= self._seen:
             return
         self._seen = k
-        if not self.active(k):
+        if g_s is None or not tau_s or not self.active(k):
             return
         if g_s > self.rho * tau_s:
             self.scale *= 1.0 - self.eta
@@ -234,6 +244,7 @@ def main(
     model: str | None = None,
     options: dict[str, Any] | None = None,
     wait_subscriber: float = 30.0,
+    adapt_wait: float = 1.0,
 ) -> int:
     import zenoh
 
@@ -275,6 +286,8 @@ def main(
                     bad += 1
                     log.warning("unreadable raw sample (%s)", exc)
                     continue
+                if adaptive:
+                    _await_g_s(adaptive, inbox, meas.k, adapt_wait, stop)
                 y_tilde, active = relay.apply(meas.k, meas.y)
                 put_measurement(pub, meas.k, y_tilde, meas.t)
                 scale = adaptive[0].scale if adaptive else None
@@ -290,6 +303,31 @@ def main(
             session.close()
     log.info("relayed %d samples (%d unreadable, %d attack errors)", relayed, bad, relay.errors)
     return 0
+
+
+def _await_g_s(adaptive: list[Adaptive], inbox: Inbox, k: int, wait: float, stop) -> None:
+    """Query access: before injecting at step k, wait up to ``wait`` s for the service's g_s
+    of step k-1 (it travels a different path than the raw sample k, so it may come second).
+    Raw samples taken meanwhile go back to the queue's front, in order."""
+    if not any(a.active(k) and a.last_seen < k - 1 for a in adaptive):
+        return
+    deadline = time.monotonic() + wait
+    held = []
+    while any(a.active(k) and a.last_seen < k - 1 for a in adaptive) and not stop.stopped:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            log.warning("no g_s for k=%d after %.2fs: injecting with the last scale", k - 1, wait)
+            break
+        item = inbox.get(timeout=min(left, 0.05))
+        if item is None:
+            continue
+        if item[0].endswith("/estimates"):
+            _observe(adaptive, item[1])
+        else:
+            held.append(item)
+    if held:
+        with inbox.q.mutex:
+            inbox.q.queue.extendleft(reversed(held))
 
 
 def _observe(adaptive: list[Adaptive], payload: bytes) -> None:
@@ -313,6 +351,7 @@ def run(args: argparse.Namespace) -> int:
         return main(
             zenoh_config(a), stream=a.stream, specs=specs_from_args(a), prefix=a.prefix,
             model=a.model, options=options, wait_subscriber=a.wait_subscriber,
+            adapt_wait=a.adapt_wait,
         )  # fmt: skip
 
     return run_guarded("attack", go, args)

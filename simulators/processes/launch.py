@@ -94,3 +94,43 @@ def wait_http(url: str, proc: Proc, timeout: float = 60.0) -> None:
         if time.monotonic() > deadline:
             raise TimeoutError(f"{proc.name} not ready after {timeout}s:\n{proc.log()[-3000:]}")
         time.sleep(0.1)
+
+
+def wait_until(cond, timeout: float = 10.0, interval: float = 0.02, what: str = ""):
+    """Poll ``cond`` until truthy; returns its value or raises ``TimeoutError``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        v = cond()
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"timed out after {timeout}s waiting for {what or cond}")
+        time.sleep(interval)
+
+
+class JsonCollector:
+    """A subscriber keeping every sample's decoded JSON (callback appends under a lock)."""
+
+    def __init__(self, session, key_expr: str) -> None:
+        import json
+        import threading
+
+        self._json = json
+        self._lock = threading.Lock()
+        self.items: list[dict] = []
+        self.sub = session.declare_subscriber(key_expr, self._on)
+
+    def _on(self, sample) -> None:
+        d = self._json.loads(sample.payload.to_bytes())
+        with self._lock:
+            self.items.append(d)
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def snapshot(self) -> list[dict]:
+        with self._lock:
+            return list(self.items)
+
+    def close(self) -> None:
+        self.sub.undeclare()
