@@ -33,6 +33,7 @@ import logging
 import math
 import os
 import platform
+import resource
 import subprocess
 import sys
 import tempfile
@@ -361,12 +362,20 @@ def bench_service(
         cmd += ["--closed-loop-ticks", str(closed_loop_ticks)]
     repo = Path(__file__).resolve().parents[2]
     env = dict(os.environ, PYTHONPATH=str(repo) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    cpu0, wall0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
     try:
         proc = subprocess.run(cmd, cwd=repo, env=env, capture_output=True, text=True)
         if proc.returncode != 0:
             raise RuntimeError(f"load generator failed:\n{proc.stderr[-4000:]}")
         gen = json.loads(out_file.read_text())
         runtime.drain(30)
+        cpu1, wall = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter() - wall0
+        child = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = {
+            "wall_s": wall,
+            "service_cpu_s": cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime,
+            "loadgen_cpu_s": child.ru_utime + child.ru_stime,
+        }
     finally:
         bus.close()
         runtime.stop()
@@ -420,6 +429,7 @@ def bench_service(
         "forecast_share_of_round_time": (f_sum / r_sum) if r_sum else None,
         "phases": _phase_counts(states),
         "send_s": gen["send_s"],
+        "cpu": cpu,
         "machine": {
             "cpus": os.cpu_count(),
             "platform": platform.platform(),
