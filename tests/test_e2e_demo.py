@@ -41,6 +41,11 @@ def test_demo_runs_end_to_end_and_writes_its_outputs(tmp_path):
     assert p["replay"]["g_s"]["detected"] and p["replay"]["g_s"]["alarm_rate"] > 0.9
     # Theorem 2 is stealthy against the operator's EKF by construction
     assert not p["stealthy"]["g_p"]["detected"]
+    # deterministic: the plant is gated on the demo's acks; re-armed after k = 575, the new
+    # stream starts at 576 and is online 310 steps later
+    assert doc["timeline"]["rearmed_at"] == 575
+    series = doc["series"]["g_s"]
+    assert series["k"][0] == 310 and 576 + 310 in series["k"] and 576 + 309 not in series["k"]
     assert doc["detector"] == {"L": 100, "T_w": 110, "T_c": 200, "theta": 1.0, "alpha_s": 0.001}
     # every process exited 0 on SIGTERM, none had to be killed
     assert doc["exit_codes"] == {"plant": 0, "attack": 0, "operator": 0, "service": 0}

@@ -9,11 +9,15 @@ alpha_s=0.001) by ``PUT /streams/{id}`` before the plant starts. Timeline (plant
     0 .. 309     warmup (110) and calibration (200) of the service's detector
     310 .. 509   nominal
     510 .. 569   replay attack (eq. 6): y[499..509] replayed in a loop
-    ~575         re-arm: the stream is deleted and configured again (new warmup and
+    575          re-arm: the stream is deleted and configured again (new warmup and
                  calibration). The detector writes its forecasts to the buffer on an alarm,
                  so after an attack ends it keeps alarming until it is re-armed.
     950 .. 1000  Theorem 2 stealthy attack against the EKF (Delta tau* = 5.87)
     1001 .. 1020 tail (the attack has stopped)
+
+The plant runs in lockstep on the demo's own acknowledgements (``--ack-key demo_ack``): the
+demo forwards each of the service's estimates to the plant, so the re-arm happens at exactly
+k = 575 and the whole run is deterministic for a seed.
 
 For each phase and detector (g_s: the service, g_p: the operator's EKF) it reports the alarm
 rate, whether the attack was *detected* and the delay. Detected means the number of alarms in
@@ -36,6 +40,7 @@ import argparse
 import json
 import logging
 import math
+import queue
 import shutil
 import sys
 import threading
@@ -141,12 +146,14 @@ class Recorder:
         self.injected: list[dict] = []
         self.max_est_k = -1
         self.max_primary_k = -1
+        self.new_k: queue.Queue[int] = queue.Queue()
 
     def on_est(self, sample) -> None:
         d = json.loads(sample.payload.to_bytes())
         with self.lock:
             self.est.append(d)
             self.max_est_k = max(self.max_est_k, d.get("k", -1))
+        self.new_k.put(d.get("k", -1))
 
     def on_primary(self, sample) -> None:
         d = json.loads(sample.payload.to_bytes())
@@ -172,7 +179,7 @@ def main(
     from clients.client import Client
     from service.zenoh_flags import make_config
 
-    from .common import MODEL_DEFAULTS, Keys, wait_alive
+    from .common import MODEL_DEFAULTS, Keys, json_publisher, put_json, wait_alive
     from .launch import Proc, free_port, wait_http
 
     logging.getLogger("httpx").setLevel(logging.WARNING)
@@ -240,27 +247,35 @@ def main(
         procs["plant"] = Proc(
             "plant",
             ["plant", *z, "--stream", STREAM, "--model", "ieee14", "--lockstep",
-             "--seed", str(seed), "--steps", str(tl.steps)],
+             "--ack-key", "demo_ack", "--seed", str(seed), "--steps", str(tl.steps)],
             logs,
         )  # fmt: skip
         print(f"[demo] plant: ieee14, seed {seed}, {tl.steps} steps in lockstep")
         last_report = -1
         deadline = time.monotonic() + 150
+        # the plant waits for the demo's ack of step k (not the service's estimate), so the
+        # re-arm happens at exactly k = rearm_at: the run is deterministic for a seed
+        ack = json_publisher(session, keys("demo_ack"))
         while procs["plant"].poll() is None:
-            k = rec.max_est_k
-            if rearmed_at is None and k >= tl.rearm_at:
-                client.delete(STREAM)
-                client.configure(STREAM, channels=34, **params)
-                rearmed_at = k
-                print(f"[demo] k={k}: replay over; stream re-armed (new warmup + calibration)")
-            if k // 200 > last_report:
-                last_report = k // 200
-                print(f"[demo] k={k} ({time.monotonic() - t0:.0f} s)")
+            try:
+                k = rec.new_k.get(timeout=0.05)
+            except queue.Empty:
+                k = None
+            if k is not None:
+                if rearmed_at is None and k >= tl.rearm_at:
+                    client.delete(STREAM)
+                    client.configure(STREAM, channels=34, **params)
+                    rearmed_at = k
+                    print(f"[demo] k={k}: replay over; stream re-armed (new warmup + calibration)")
+                put_json(ack, {"k": k})
+                if k // 200 > last_report:
+                    last_report = k // 200
+                    print(f"[demo] k={k} ({time.monotonic() - t0:.0f} s)")
             if time.monotonic() > deadline:
                 print("[demo] plant did not finish in 150 s; stopping", file=sys.stderr)
                 rc = 1
                 break
-            time.sleep(0.05)
+        ack.undeclare()
         end = time.monotonic() + 10
         while (
             rec.max_est_k < tl.steps - 1 or rec.max_primary_k < tl.steps - 1
@@ -303,6 +318,14 @@ def main(
         },  # fmt: skip
         "detection_rule": f"binomial tail P(X >= alarms | n, alpha) < {DETECTION_P}",
         "phases": results,
+        "series": {
+            name: {
+                "k": sorted(series[name]),
+                name: [series[name][k][0] for k in sorted(series[name])],
+                "tau": [series[name][k][1] for k in sorted(series[name])],
+            }
+            for name in ("g_s", "g_p")
+        },
         "exit_codes": codes,
         "killed": hung,
         "wall_s": round(time.monotonic() - t0, 1),

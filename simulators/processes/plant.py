@@ -52,6 +52,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )
     pace.add_argument("--lockstep", action="store_true", help="wait for the service's estimate")
     parser.add_argument("--lockstep-timeout", type=float, default=10.0, help="seconds per step")
+    parser.add_argument(
+        "--ack-key", default="estimates", metavar="KIND",
+        help="lockstep: the key <prefix>/<id>/KIND whose k acknowledges a step (estimates); "
+        "an orchestrator can gate the plant through a key of its own",
+    )  # fmt: skip
     parser.add_argument("--seed", type=int, default=None, help="noise seed")
     parser.add_argument("--steps", type=int, default=None, help="stop after N samples (forever)")
     parser.add_argument(
@@ -77,11 +82,13 @@ def main(
     steps: int | None = None,
     direct: bool = False,
     wait_subscriber: float = 30.0,
+    ack_key: str = "estimates",
 ) -> int:
     """Run the plant until ``steps`` samples are sent or a signal arrives."""
     import zenoh
 
     check_stream_id(stream)
+    check_stream_id(ack_key)
     if steps is not None and steps < 0:
         raise ProcessError(f"--steps must be >= 0, got {steps}")
     if rate < 0 or lockstep_timeout <= 0:
@@ -100,7 +107,7 @@ def main(
             subs = []
             if lockstep:
                 subs = [
-                    session.declare_subscriber(keys("estimates"), acks),
+                    session.declare_subscriber(keys(ack_key), acks),
                     session.declare_subscriber(keys("errors"), acks),
                 ]
             token = declare_alive(session, keys, "plant")
@@ -159,6 +166,7 @@ def run(args: argparse.Namespace) -> int:
             zenoh_config(a), model=a.model, stream=a.stream, prefix=a.prefix, rate=rate,
             lockstep=a.lockstep, lockstep_timeout=a.lockstep_timeout, seed=a.seed,
             steps=a.steps, direct=a.direct, wait_subscriber=a.wait_subscriber,
+            ack_key=a.ack_key,
         )  # fmt: skip
 
     return run_guarded("plant", go, args)
