@@ -86,9 +86,10 @@ def test_buffer_protection_keeps_a_burst_out_of_the_context():
         assert np.array_equal(det.last_buffered, step.y_hat)
         assert np.array_equal(step.estimate, step.y_hat)  # mitigated estimate
         assert np.abs(det.context()).max() < 2.0  # never near the +5 burst
-    # the forecasts stayed on the true trajectory, so the stream is clean again at once
+    # the forecasts stayed near the true trajectory, so the stream is clean again within a
+    # few steps (a short transient while the 30 self-fed forecasts are replaced)
     after = [det.step(y_k, ar) for y_k in y[71:100]]
-    assert sum(s.alarm for s in after) <= 3
+    assert not any(s.alarm for s in after[5:])
 
 
 def test_line_12_blend_on_no_alarm():

@@ -83,3 +83,29 @@ def test_unknown_forecaster_and_bad_options():
         ARForecaster(order=0)
     with pytest.raises(ForecasterError):
         make_forecaster("ar").forecast([np.ones(5)], horizon=0)
+
+
+def test_ar_fed_its_own_forecasts_stays_bounded():
+    """A protected buffer in a long alarm run holds only forecasts: no blow-up (module doc)."""
+    rng = np.random.default_rng(3)
+    worst = 0.0
+    for trial in range(20):
+        k = np.arange(50)
+        ctx = np.cos(0.3 * k + trial) + rng.normal(0, 0.05, 50) + 0.3 * rng.normal(size=50).cumsum()
+        scale = np.abs(ctx - ctx.mean()).max()
+        ar = ARForecaster(order=8)
+        for _ in range(400):
+            ctx = np.append(ctx[1:], ar.forecast(ctx[None, :]).point[0, 0])
+        worst = max(worst, np.abs(ctx - ctx.mean()).max() / scale)
+    assert worst < 3.0
+
+
+def test_2d_block_equals_list_of_rows():
+    rng = np.random.default_rng(4)
+    Y = rng.normal(size=(40, 60)).cumsum(axis=1)
+    for name in ("ar", "persistence"):
+        f = make_forecaster(name)
+        assert np.array_equal(f.forecast(Y).point, f.forecast(list(Y)).point)
+    with pytest.raises(ForecasterError, match="context 3"):
+        Y[3, 5] = np.nan
+        make_forecaster("ar").forecast(Y)

@@ -25,9 +25,10 @@ def step_batch(
     place in the result and leaves its detector untouched; every other pair is processed.
     """
     results: list[Step | DetectorError | None] = [None] * len(pairs)
-    contexts: list[np.ndarray] = []
+    blocks: list[np.ndarray] = []
     slots: list[tuple[int, int, int]] = []  # (pair index, first row, channels)
     checked: list[np.ndarray | None] = []
+    rows = 0
     for i, (det, y) in enumerate(pairs):
         try:
             checked.append(det._check("y_tilde", y))
@@ -36,14 +37,30 @@ def step_batch(
             results[i] = exc
             continue
         if det.needs_forecast:
-            slots.append((i, len(contexts), det.m))
-            contexts.extend(det.context())
-    point = forecaster.forecast(contexts, horizon=1).point[:, 0] if contexts else np.empty(0)
-    y_hats: dict[int, np.ndarray] = {i: point[a : a + m] for i, a, m in slots}
+            slots.append((i, rows, det.m))
+            blocks.append(det._context_view())
+            rows += det.m
+    point = _forecast_once(blocks, forecaster)
+    for i, a, m in slots:
+        if not np.isfinite(point[a : a + m]).all():
+            results[i] = DetectorError(f"{forecaster.name} returned a non-finite forecast")
+    y_hats = {i: point[a : a + m] for i, a, m in slots}
     for i, (det, _) in enumerate(pairs):
         if results[i] is not None:
             continue
         y = checked[i]
         y_hat = y_hats.get(i)
-        results[i] = det.skip(y_hat) if y is None else det.update(y, y_hat)
+        results[i] = det.skip(y_hat) if y is None else det._advance(y, y_hat)
     return results  # type: ignore[return-value]
+
+
+def _forecast_once(blocks: list[np.ndarray], forecaster: Forecaster) -> np.ndarray:
+    """One forecaster call for all ``[m, n]`` context blocks: one 2-D array when every context
+    has the same length (the steady state), else a list of rows."""
+    if not blocks:
+        return np.empty(0)
+    if len({b.shape[1] for b in blocks}) == 1:
+        contexts: np.ndarray | list[np.ndarray] = np.concatenate(blocks, axis=0)
+    else:
+        contexts = [row for b in blocks for row in b]
+    return forecaster.forecast(contexts, horizon=1).point[:, 0]

@@ -195,8 +195,11 @@ class StreamDetector:
     # ------------------------------------------------------------------ buffer
     def context(self) -> np.ndarray:
         """``B[k-L:k-1]`` as an ``[m, n]`` array (``n <= L``), oldest first."""
+        return self._context_view().copy()
+
+    def _context_view(self) -> np.ndarray:
         L, h, n = self.config.L, self._head, self._n_B
-        return self._ring[:, h + L - n : h + L].copy()
+        return self._ring[:, h + L - n : h + L]
 
     @property
     def last_buffered(self) -> np.ndarray | None:
@@ -226,8 +229,10 @@ class StreamDetector:
     # ------------------------------------------------------------------ Algorithm 1
     def update(self, y_tilde: np.ndarray, y_hat: np.ndarray | None = None) -> Step:
         """Consume sample ``k = self.k + 1`` given its forecast ``y_hat`` from :meth:`context`."""
-        y_tilde = self._check("y_tilde", y_tilde)
-        y_hat = self._check("y_hat", y_hat)
+        return self._advance(self._check("y_tilde", y_tilde), self._check("y_hat", y_hat))
+
+    def _advance(self, y_tilde: np.ndarray, y_hat: np.ndarray | None) -> Step:
+        """:meth:`update` on already validated arrays (the batched path validates once)."""
         phase = self.phase
         if phase is not Phase.WARMUP and y_hat is None:
             raise DetectorError(f"a forecast is needed in the {phase.value} phase")

@@ -15,6 +15,19 @@ The fit is vectorised over the whole batch: the normal equations
 coefficients keeps it scale-free. Each window is centred on its mean first (for conditioning;
 the intercept absorbs what the centring leaves).
 
+Stability: least squares does not guarantee a stable fit, and a context made mostly of the
+detector's own forecasts (a stream in a long run of alarms, whose buffer is protected) then
+grows without bound, step after step (measured: 4e4 times its scale after 400 self-fed steps).
+So every fit is checked: the Schur-Cohn step-down recursion (``O(p^2)`` per context,
+vectorised) flags fits that may have a root on or outside the unit circle, only those get an
+eigenvalue computation, and the roots of a fit that lie outside the unit circle are projected
+onto it (``r <- r / |r|``; the other roots are kept): an oscillation is kept, an exponential
+blow-up is not. (Scaling all roots at once would also damp the true oscillation and raise
+false alarms.) And if a fit's long-run level ``c / (1 - sum beta)`` lies outside
+its window's range, the intercept is dropped, so that the forecast reverts towards the window
+instead of drifting to a far fixed point (the cost: on a steep trend the forecast lags by
+about one slope).
+
 A noise-free sampled sinusoid satisfies ``y[t] = 2 cos(omega) y[t-1] - y[t-2]`` exactly, so the
 mass-spring outputs of the paper are forecast to round-off for any ``p >= 2``.
 
@@ -54,6 +67,9 @@ class ARForecaster(Forecaster):
     def describe(self) -> dict:
         return {"name": self.name, "order": self.order, "ridge": self.ridge}
 
+    def _forecast_block(self, Y: np.ndarray, horizon: int) -> Forecast:
+        return Forecast(point=self._forecast_equal(Y, horizon))
+
     def _forecast(self, contexts: list[np.ndarray], horizon: int) -> Forecast:
         out = np.empty((len(contexts), horizon))
         lengths = np.fromiter((c.size for c in contexts), dtype=np.int64, count=len(contexts))
@@ -88,7 +104,12 @@ class ARForecaster(Forecaster):
         lam = np.maximum(lam, np.finfo(float).tiny)
         lags = np.arange(1, p + 1)
         XtX[:, lags, lags] += lam[:, None]
+        # a constant window (G = 0) has nothing to fit: its forecast is its mean (beta = 0)
+        flat = ~(np.trace(G[:, 1:, 1:], axis1=1, axis2=2) > 1e-300)
+        XtX[flat] = np.eye(p + 1)
+        Xty[flat] = 0.0
         beta = np.linalg.solve(XtX, Xty[..., None])[..., 0]  # [N, 1 + p]
+        self._stabilise(beta, Z)
         # iterate the fitted recursion for multi-step forecasts
         hist = np.concatenate([np.ones((N, 1)), Z[:, ::-1][:, :p]], axis=1)  # [1, z[n-1], ...]
         pred = np.empty((N, horizon))
@@ -97,3 +118,56 @@ class ARForecaster(Forecaster):
             pred[:, h] = z_next
             hist = np.concatenate([hist[:, :1], z_next[:, None], hist[:, 1:-1]], axis=1)
         return pred + mu
+
+    @staticmethod
+    def _stabilise(beta: np.ndarray, Z: np.ndarray) -> None:
+        """Keep every fit stable and its long-run level within its window (module docstring).
+
+        The Schur-Cohn step-down recursion (reflection coefficients, ``O(N p^2)``) finds the
+        fits that may be unstable; only those pay for an eigenvalue computation.
+        """
+        p = beta.shape[1] - 1
+        maybe = np.flatnonzero(_maybe_unstable(beta[:, 1:]))
+        if maybe.size:
+            companion = np.zeros((maybe.size, p, p))
+            companion[:, 0, :] = beta[maybe, 1:]
+            companion[:, np.arange(1, p), np.arange(p - 1)] = 1.0
+            roots = np.linalg.eigvals(companion)  # [M, p]
+            modulus = np.abs(roots)
+            unstable = (modulus > 1.0 + 1e-6).any(axis=1)
+            if unstable.any():
+                # project only the roots outside onto the unit circle; the others are kept
+                r = roots[unstable]
+                r = np.where(np.abs(r) > 1.0, r / np.abs(r), r)
+                beta[maybe[unstable], 1:] = _coefficients_from_roots(r)
+        # the fit's long-run level c / (1 - sum beta) must lie within the window's range
+        with np.errstate(divide="ignore", invalid="ignore"):
+            level = beta[:, 0] / (1.0 - beta[:, 1:].sum(axis=1))
+        away = ~(np.abs(level) <= np.abs(Z).max(axis=1))
+        beta[away, 0] = 0.0
+
+
+def _coefficients_from_roots(roots: np.ndarray) -> np.ndarray:
+    """``beta`` [M, p] of ``z^p - sum beta_i z^(p-i) = prod_j (z - r_j)`` (rows of roots)."""
+    M, p = roots.shape
+    poly = np.zeros((M, p + 1), dtype=complex)
+    poly[:, 0] = 1.0
+    for j in range(p):  # multiply by (z - r_j)
+        poly[:, 1 : j + 2] = poly[:, 1 : j + 2] - roots[:, j : j + 1] * poly[:, : j + 1]
+    return -poly[:, 1:].real
+
+
+def _maybe_unstable(beta: np.ndarray) -> np.ndarray:
+    """Rows of AR coefficients whose polynomial ``1 - sum beta_i z^-i`` may have a root on or
+    outside the unit circle: some reflection coefficient of the step-down recursion has
+    ``|k| >= 1`` (vectorised over rows)."""
+    a = -beta.copy()  # a_1..a_p of A(z) = 1 + sum a_i z^-i
+    bad = np.zeros(a.shape[0], dtype=bool)
+    for m in range(a.shape[1], 0, -1):
+        k = a[:, m - 1]
+        bad |= ~(np.abs(k) < 1.0)
+        if m == 1:
+            break
+        denom = np.where(bad, 1.0, 1.0 - k * k)
+        a = (a[:, : m - 1] - k[:, None] * a[:, m - 2 :: -1]) / denom[:, None]
+    return bad

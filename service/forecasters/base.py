@@ -2,9 +2,11 @@
 
 Every backend (``timesfm``, ``ar``, ``persistence``) implements :class:`Forecaster`. A context
 is one channel's past values, oldest first, as a 1-D float array; contexts in one batch may have
-different lengths. TimesFM is univariate (paper, Sec. II-C): each channel of each stream is an
-independent series, so a detection step over S streams of m channels is one call with S*m
-contexts.
+different lengths. A 2-D array ``[N, n]`` is accepted too, for ``N`` contexts of one length
+``n`` (validated in one pass; a backend may override :meth:`Forecaster._forecast_block` to use
+it without splitting it into rows). TimesFM is univariate (paper, Sec. II-C): each channel of
+each stream is an independent series, so a detection step over S streams of m channels is one
+call with S*m contexts.
 """
 
 from __future__ import annotations
@@ -42,10 +44,16 @@ class Forecaster(ABC):
     @abstractmethod
     def _forecast(self, contexts: list[np.ndarray], horizon: int) -> Forecast: ...
 
-    def forecast(self, contexts: Sequence[np.ndarray], horizon: int = 1) -> Forecast:
+    def _forecast_block(self, Y: np.ndarray, horizon: int) -> Forecast:
+        """Contexts of one length as a validated ``[N, n]`` array (default: split into rows)."""
+        return self._forecast(list(Y), horizon)
+
+    def forecast(self, contexts: Sequence[np.ndarray] | np.ndarray, horizon: int = 1) -> Forecast:
         """Forecast ``horizon`` steps ahead for every context (validated; never written to)."""
         if horizon < 1:
             raise ForecasterError(f"horizon must be >= 1, got {horizon}")
+        if isinstance(contexts, np.ndarray) and contexts.ndim == 2:
+            return self._forecast_array(contexts, horizon)
         batch: list[np.ndarray] = []
         for i, c in enumerate(contexts):
             a = np.asarray(c, dtype=np.float64)
@@ -65,6 +73,25 @@ class Forecaster(ABC):
         if out.point.shape != (len(batch), horizon):
             raise RuntimeError(
                 f"{self.name} returned shape {out.point.shape}, expected {(len(batch), horizon)}"
+            )
+        return out
+
+    def _forecast_array(self, contexts: np.ndarray, horizon: int) -> Forecast:
+        Y = np.asarray(contexts, dtype=np.float64)
+        N, n = Y.shape
+        if N == 0:
+            return Forecast(point=np.empty((0, horizon)))
+        if n < self.min_context:
+            raise ForecasterError(
+                f"contexts have {n} values, {self.name} needs >= {self.min_context}"
+            )
+        if not np.isfinite(Y).all():
+            bad = int(np.flatnonzero(~np.isfinite(Y).all(axis=1))[0])
+            raise ForecasterError(f"context {bad} contains NaN or inf")
+        out = self._forecast_block(Y, horizon)
+        if out.point.shape != (N, horizon):
+            raise RuntimeError(
+                f"{self.name} returned shape {out.point.shape}, expected {(N, horizon)}"
             )
         return out
 
