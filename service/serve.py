@@ -173,6 +173,8 @@ class Service:
             log_level="warning",
             access_log=False,
             lifespan="off",
+            # open dashboard feeds (SSE) must not hold a shutdown for longer than this
+            timeout_graceful_shutdown=2,
         )
         self.server = uvicorn.Server(config)
 

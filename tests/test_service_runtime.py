@@ -198,3 +198,18 @@ def test_sequence_restart_at_zero_is_counted_not_rejected():
     st = rt.status("z")
     assert st["sequence_restarts"] == 1 and st["rejected"] == {} and st["gaps"] == 0
     assert st["samples"] == 65 and st["last_seq"] == 4 and st["phase"] == "online"
+
+
+def test_readmit_after_is_configurable_and_consecutive_alarms_in_status():
+    spec = StreamSpec(channels=3, readmit_after=25)
+    assert spec.detector_config().readmit_after == 25
+    with pytest.raises(ValueError):
+        StreamSpec(channels=3, readmit_after=0)
+    rt = Runtime(None, ListSink(), defaults={"L": 30, "T_c": 20})
+    feed(rt, "a", range(60))
+    feed(rt, "a", range(60, 70), bias=3.0)  # ten alarms in a row
+    run_all(rt)
+    status = rt.status("a")
+    assert status["phase"] == "online"
+    assert status["consecutive_alarms"] == 10
+    assert status["config"]["readmit_after"] is None

@@ -69,6 +69,7 @@ class StreamStatus(BaseModel):
     recent_alarm_rate: float | None
     last_g_s: float | None
     tau_s: float | None
+    consecutive_alarms: int
     calibration: Calibration
     lag: Lag
     forecaster: dict[str, Any]

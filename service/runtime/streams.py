@@ -28,6 +28,7 @@ class StreamSpec(BaseModel):
     Defaults (for ``PUT`` without them, and for a stream first seen on the bus, where
     ``channels`` is the length of its first valid sample): ``L=50``, ``T_w=L+1``,
     ``T_c=max(20, 3*channels)``, ``alpha_s=0.005``, ``theta=0.8``, ``threshold="exact"``,
+    ``readmit_after=None`` (the buffer stays protected for as long as the alarms last),
     ``forecaster`` = the service's ``--forecaster`` (``ar``).
     """
 
@@ -42,6 +43,11 @@ class StreamSpec(BaseModel):
     alpha_s: float = Field(default=0.005, gt=0.0, lt=1.0, description="nominal false-alarm rate")
     theta: float = Field(default=0.8, ge=0.0, le=1.0, description="buffer blend (line 12)")
     threshold: Literal["exact", "chi2"] = "exact"
+    readmit_after: int | None = Field(
+        default=None,
+        ge=1,
+        description="write measurements to the buffer again after this many alarms in a row",
+    )
     forecaster: str | None = Field(default=None, description=f"one of {', '.join(FORECASTERS)}")
 
     @model_validator(mode="after")
@@ -70,6 +76,7 @@ class StreamSpec(BaseModel):
             alpha_s=self.alpha_s,
             theta=self.theta,
             threshold=self.threshold,
+            readmit_after=self.readmit_after,
         )
 
 
@@ -153,6 +160,7 @@ class StreamState:
             "recent_alarm_rate": self.recent_alarm_rate if online else None,
             "last_g_s": self.last_g_s,
             "tau_s": det.tau_s,
+            "consecutive_alarms": det.consecutive_alarms,
             "calibration": {
                 "T_c": det.config.T_c,
                 "progress": det.calibration_progress,
