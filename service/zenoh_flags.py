@@ -48,7 +48,10 @@ def add_zenoh_args(parser: argparse.ArgumentParser, *, default_listen: bool = Tr
     they connect to :data:`DEFAULT_ENDPOINT` instead of listening on it.
     """
     g = parser.add_argument_group("zenoh")
-    g.add_argument("-m", "--mode", choices=MODES, default="peer", help="session mode (peer)")
+    g.add_argument(
+        "-m", "--mode", choices=MODES, default=None,
+        help="session mode (default: the config file's, else peer)",
+    )  # fmt: skip
     g.add_argument(
         "-e", "--connect", action="append", default=[], metavar="ENDPOINT",
         help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
@@ -74,7 +77,7 @@ def add_zenoh_args(parser: argparse.ArgumentParser, *, default_listen: bool = Tr
 
 
 def make_config(
-    mode: str = "peer",
+    mode: str | None = None,
     connect: Sequence[str] = (),
     listen: Sequence[str] | None = None,
     config_file: str | None = None,
@@ -82,10 +85,17 @@ def make_config(
     multicast_scouting: bool = False,
     default_listen: bool = True,
 ) -> zenoh.Config:
-    """A :class:`zenoh.Config` from plain arguments (see the module docstring for defaults)."""
+    """A :class:`zenoh.Config` from plain arguments (see the module docstring for defaults).
+
+    With a ``config_file``, its mode and endpoints stand unless flags override them; without
+    one, the mode defaults to ``peer`` and the endpoints to loopback. Multicast scouting is set
+    from ``multicast_scouting`` (off) either way.
+    """
     import zenoh
 
-    if mode not in MODES:
+    if mode is None and not config_file:
+        mode = "peer"
+    if mode is not None and mode not in MODES:
         raise ZenohConfigError(f"mode must be one of {MODES}, got {mode!r}")
     if config_file:
         if not os.path.exists(config_file):
@@ -95,17 +105,19 @@ def make_config(
         conf = zenoh.Config()
     connect = list(connect)
     listen = list(listen or [])
-    if not listen and not connect:
-        if default_listen:
-            listen = [DEFAULT_ENDPOINT]
-        else:
-            connect = [DEFAULT_ENDPOINT]
-    if not listen and mode != "client" and not config_file:
-        listen = ["tcp/127.0.0.1:0"]  # never Zenoh's default of all interfaces
-    conf.insert_json5("mode", json.dumps(mode))
+    if not config_file:
+        if not listen and not connect:
+            if default_listen:
+                listen = [DEFAULT_ENDPOINT]
+            else:
+                connect = [DEFAULT_ENDPOINT]
+        if not listen and mode != "client":
+            listen = ["tcp/127.0.0.1:0"]  # never Zenoh's default of all interfaces
+    if mode is not None:
+        conf.insert_json5("mode", json.dumps(mode))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
-    if mode != "client" and (listen or not config_file):
+    if listen and mode != "client":
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
     for item in cfg:

@@ -61,7 +61,7 @@ def matched_publisher(session, key: str, timeout: float = 10.0, **kw):
 
     kw.setdefault("congestion_control", zenoh.CongestionControl.BLOCK)
     pub = session.declare_publisher(key, **kw)
-    wait_for(lambda: pub.matching_status, timeout, what=f"a subscriber matching {key}")
+    wait_for(lambda: pub.matching_status.matching, timeout, what=f"a subscriber matching {key}")
     time.sleep(0.2)
     return pub
 

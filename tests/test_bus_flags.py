@@ -50,6 +50,21 @@ def test_flags_config_file_and_cfg(tmp_path):
     assert get(parse("--no-multicast-scouting"), "scouting/multicast/enabled") is False
 
 
+def test_config_file_mode_and_endpoints_stand_unless_flags_override(tmp_path):
+    f = tmp_path / "client.json5"
+    f.write_text(
+        '{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7501", "tcp/127.0.0.1:7502"] },'
+        " scouting: { multicast: { enabled: true } } }"
+    )
+    conf = parse("-c", str(f), default_listen=False)
+    assert get(conf, "mode") == "client"
+    assert get(conf, "connect/endpoints") == ["tcp/127.0.0.1:7501", "tcp/127.0.0.1:7502"]
+    assert get(conf, "scouting/multicast/enabled") is False  # off unless asked for
+    conf = parse("-c", str(f), "-m", "peer", "-e", "tcp/127.0.0.1:7600")
+    assert get(conf, "mode") == "peer"
+    assert get(conf, "connect/endpoints") == ["tcp/127.0.0.1:7600"]
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
