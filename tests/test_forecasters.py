@@ -109,3 +109,19 @@ def test_2d_block_equals_list_of_rows():
     with pytest.raises(ForecasterError, match="context 3"):
         Y[3, 5] = np.nan
         make_forecaster("ar").forecast(Y)
+
+
+def test_schur_cohn_screen_agrees_with_eigenvalues():
+    from service.forecasters.ar import _coefficients_from_roots, _maybe_unstable
+
+    rng = np.random.default_rng(5)
+    for p in (1, 2, 5, 8):
+        beta = rng.normal(size=(3000, p)) * 0.7
+        companion = np.zeros((3000, p, p))
+        companion[:, 0, :] = beta
+        companion[:, np.arange(1, p), np.arange(p - 1)] = 1.0
+        roots = np.linalg.eigvals(companion)
+        rho = np.abs(roots).max(axis=1)
+        clear = np.abs(rho - 1.0) > 1e-9
+        assert np.array_equal(_maybe_unstable(beta)[clear], (rho >= 1.0)[clear])
+        assert np.allclose(_coefficients_from_roots(roots), beta, atol=1e-8)

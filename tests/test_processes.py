@@ -44,7 +44,7 @@ def parse(*argv: str) -> argparse.Namespace:
 
 def test_cli_registers_the_process_commands():
     a = parse("plant", "--model", "ieee14", "--stream", "g", "--lockstep", "--steps", "5")
-    assert a.model == "ieee14" and a.lockstep and a.steps == 5 and a.mode == "peer"
+    assert a.model == "ieee14" and a.lockstep and a.steps == 5 and a.mode is None
     assert a.connect == [] and a._zenoh_default_listen is False  # clients of the service
     a = parse("attack", "--stream", "g", "--kind", "replay", "--start", "5", "--kind", "bias",
               "--start", "9", "--stop", "12")  # fmt: skip

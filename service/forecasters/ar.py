@@ -168,6 +168,6 @@ def _maybe_unstable(beta: np.ndarray) -> np.ndarray:
         bad |= ~(np.abs(k) < 1.0)
         if m == 1:
             break
-        denom = np.where(bad, 1.0, 1.0 - k * k)
-        a = (a[:, : m - 1] - k[:, None] * a[:, m - 2 :: -1]) / denom[:, None]
+        k = np.where(bad, 0.0, k)  # a row already found unstable stops changing
+        a = (a[:, : m - 1] - k[:, None] * a[:, m - 2 :: -1]) / (1.0 - k * k)[:, None]
     return bad
