@@ -1,4 +1,4 @@
-"""Shared errors and the named-matrix shape checker (python-control style)."""
+"""Shared errors, the named-matrix shape checker (python-control style) and the plant base."""
 
 from __future__ import annotations
 
@@ -24,3 +24,24 @@ def as_matrix(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:
     if not np.all(np.isfinite(a)):
         raise SimulatorError(f"{name} contains NaN or inf")
     return a
+
+
+class Plant:
+    """A steppable plant of the form (1): subclasses set ``x`` (state [n] or [B, n]) and
+    ``trials`` (``None`` or B) and define :meth:`step`, which returns y[k] and advances x."""
+
+    x: np.ndarray
+    trials: int | None
+
+    def step(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def simulate(self, N: int) -> tuple[np.ndarray, np.ndarray]:
+        """Run N steps; return true states X [.., N, n] (x[k] before step k) and outputs
+        Y [.., N, m] (the trial axis first when ``trials`` is set)."""
+        X, Y = [], []
+        for _ in range(N):
+            X.append(self.x.copy())
+            Y.append(self.step())
+        axis = 0 if self.trials is None else 1
+        return np.stack(X, axis=axis), np.stack(Y, axis=axis)

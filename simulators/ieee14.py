@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import SimulatorError, as_matrix
+from .base import Plant, SimulatorError, as_matrix
 
 N_BUS = 14
 N_LINE = 20
@@ -69,7 +69,7 @@ def case14_network() -> dict:
     return {"lines": lines, "x": x, "B": 1.0 / x, "angles": va - va[0], "baseMVA": case["baseMVA"]}
 
 
-class IEEE14:
+class IEEE14(Plant):
     """The 14-bus swing model: f, h, their Jacobians, and a steppable noisy plant.
 
     Parameters
@@ -196,12 +196,3 @@ class IEEE14:
         self.x = self.f(self.x) + self._noise(np.sqrt(np.diag(self.Sigma_w)))
         self.k += 1
         return y
-
-    def simulate(self, N: int) -> tuple[np.ndarray, np.ndarray]:
-        """Run N steps; return true states X (x[k] before step k) and outputs Y."""
-        X, Y = [], []
-        for _ in range(N):
-            X.append(self.x.copy())
-            Y.append(self.step())
-        axis = 0 if self.trials is None else 1
-        return np.stack(X, axis=axis), np.stack(Y, axis=axis)

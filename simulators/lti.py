@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import SimulatorError, as_matrix
+from .base import Plant, SimulatorError, as_matrix
 
 #: the three sensors of Sec. IV-A
 C_THREE = np.array([[1.0, 0.0], [0.31, -0.48], [-0.21, 0.43]])
@@ -30,7 +30,7 @@ def mass_spring_A(omega: float = 0.3, dt: float = 1.0) -> np.ndarray:
     return np.array([[c, s / omega], [-omega * s, c]])
 
 
-class MassSpring:
+class MassSpring(Plant):
     """Mass-spring plant, steppable and batchable over independent trials.
 
     Parameters
@@ -102,12 +102,3 @@ class MassSpring:
         self.x = self.x @ self.A.T + self._noise(self.sigma_w, self.nstates)
         self.k += 1
         return y
-
-    def simulate(self, N: int) -> tuple[np.ndarray, np.ndarray]:
-        """Run N steps; return true states X [.., N, 2] (x[k] before step k) and outputs Y."""
-        X, Y = [], []
-        for _ in range(N):
-            X.append(self.x.copy())
-            Y.append(self.step())
-        axis = 0 if self.trials is None else 1
-        return np.stack(X, axis=axis), np.stack(Y, axis=axis)
