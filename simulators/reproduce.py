@@ -404,14 +404,8 @@ class Reproduction:
     def lti_theorem1(self, g: dict):
         from .attacks import StealthyLTIAttack
 
-        p = g["primary"]
-        return StealthyLTIAttack(
-            p.A,
-            p.C,
-            p.K,
-            p.Sigma_p,
-            tau_p=p.tau_p,
-            alpha_p=LTI["alpha_p"],
+        return StealthyLTIAttack.from_observer(
+            g["primary"],
             delta_alpha_p=LTI["delta_alpha_p"],
             w=LTI["w"],
             k_a=LTI["stealthy"]["k_a"],

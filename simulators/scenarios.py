@@ -87,13 +87,8 @@ def build(name: str, seed: int = 0, bias: float | None = None) -> Scenario:
             window = (attack.k_a, N)
         elif name in ("lti-stealthy", "lti-mitigation"):
             st = LTI["stealthy"]
-            attack = StealthyLTIAttack(
-                plant.A,
-                plant.C,
-                primary.K,
-                primary.Sigma_p,
-                tau_p=primary.tau_p,
-                alpha_p=LTI["alpha_p"],
+            attack = StealthyLTIAttack.from_observer(
+                primary,
                 delta_alpha_p=LTI["delta_alpha_p"],
                 w=LTI["w"],
                 k_a=st["k_a"],

@@ -212,9 +212,8 @@ def test_bus_run_equals_in_process_run(pipeline):
 
     plant = make_plant("mass-spring", 0)
     op = primary_detector("mass-spring")
-    att = StealthyLTIAttack(
-        op.A, op.C, op.K, op.Sigma_p, tau_p=op.tau_p, alpha_p=op.alpha_p,
-        delta_alpha_p=MODEL_DEFAULTS["mass-spring"]["delta_alpha_p"], w=[1.0, 0.0],
+    att = StealthyLTIAttack.from_observer(
+        op, delta_alpha_p=MODEL_DEFAULTS["mass-spring"]["delta_alpha_p"], w=[1.0, 0.0],
         k_a=STEALTHY[0], T=STEALTHY[1],
     )  # fmt: skip
     cfg = DetectorConfig(m=3, **MODEL_DEFAULTS["mass-spring"]["detector"])

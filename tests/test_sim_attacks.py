@@ -67,12 +67,8 @@ def test_budget_matches_ncx2_definition():
 def _theorem1(trials=None, seed=0, k_a=81, T=101):
     plant = MassSpring(trials=trials, seed=seed)
     obs = LuenbergerObserver(plant.A, plant.C, Sigma_v=plant.Sigma_v, trials=trials)
-    att = StealthyLTIAttack(
-        plant.A,
-        plant.C,
-        obs.K,
-        obs.Sigma_p,
-        tau_p=obs.tau_p,
+    att = StealthyLTIAttack.from_observer(
+        obs,
         alpha_p=0.005,
         delta_alpha_p=0.004431,
         w=[1.0, 0.0],

@@ -122,6 +122,32 @@ class StealthyLTIAttack:
         # a*[k] = C eps_p[k] + delta*[k]
         self.a = self.eps[:-1] @ self.C.T + self.delta
 
+    @classmethod
+    def from_observer(
+        cls,
+        observer,
+        *,
+        delta_alpha_p: float,
+        w,
+        k_a: int,
+        T: int,
+        alpha_p: float | None = None,
+    ) -> StealthyLTIAttack:
+        """The attack against ``observer`` (a :class:`simulators.observer.LuenbergerObserver`),
+        whose A, C, K, Sigma_p, tau_p and (unless ``alpha_p`` is given) alpha_p it knows."""
+        return cls(
+            observer.A,
+            observer.C,
+            observer.K,
+            observer.Sigma_p,
+            tau_p=observer.tau_p,
+            alpha_p=observer.alpha_p if alpha_p is None else alpha_p,
+            delta_alpha_p=delta_alpha_p,
+            w=w,
+            k_a=k_a,
+            T=T,
+        )
+
     @property
     def expected_deviation(self) -> float:
         """E[w' eps_p[T]] = sum_k c[k]' delta*[k] (closed form of Theorem 1)."""

@@ -191,10 +191,9 @@ def build_attack(spec: AttackSpec, *, model: str | None, options: dict[str, Any]
         w = _weights(model, options.get("w"))
         det = primary_detector(model)
         if model == "mass-spring":
-            inner = StealthyLTIAttack(
-                det.A, det.C, det.K, det.Sigma_p, tau_p=det.tau_p, alpha_p=det.alpha_p,
-                delta_alpha_p=d_alpha, w=w, k_a=spec.start, T=spec.stop,
-            )  # fmt: skip
+            inner = StealthyLTIAttack.from_observer(
+                det, delta_alpha_p=d_alpha, w=w, k_a=spec.start, T=spec.stop
+            )
         else:
             if spec.kind == "adaptive":
                 raise ProcessError("--kind adaptive is for --model mass-spring (Theorem 1)")
