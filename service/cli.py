@@ -12,10 +12,11 @@ must keep heavy imports (torch, timesfm, zenoh) inside functions.
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import os
 import sys
+
+from service.optional import import_optional
 
 #: subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -36,12 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fmguard", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module_name, help_text) in COMMANDS.items():
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name and module_name.startswith(exc.name):
-                continue  # subcommand not built yet
-            raise
+        module = import_optional(module_name)
+        if module is None:
+            continue  # subcommand not built yet
         p = sub.add_parser(name, help=help_text, description=help_text)
         configure = getattr(module, f"configure_{name}_parser", None) or module.configure_parser
         configure(p)

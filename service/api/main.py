@@ -9,11 +9,11 @@ asyncio-safe, for Server-Sent Events).
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Sequence
 
 from fastapi import APIRouter, FastAPI
 
+from ..optional import import_optional
 from ..runtime import Fanout, Runtime
 from .config import Settings
 from .routes import health, metrics, streams
@@ -25,16 +25,8 @@ OPTIONAL_ROUTERS: tuple[str, ...] = ("service.api.routes.dashboard",)
 
 
 def _optional_routers() -> list[APIRouter]:
-    out = []
-    for name in OPTIONAL_ROUTERS:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name and name.startswith(exc.name):
-                continue
-            raise
-        out.append(module.router)
-    return out
+    modules = (import_optional(name) for name in OPTIONAL_ROUTERS)
+    return [module.router for module in modules if module is not None]
 
 
 def create_app(

@@ -6,7 +6,8 @@ Each benchmark module exposes ``configure_parser(parser)`` and ``run(args) -> in
 from __future__ import annotations
 
 import argparse
-import importlib
+
+from ..optional import import_optional
 
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "forecast": ("service.bench.forecast", "forecaster seconds per detection step"),
@@ -17,12 +18,9 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="benchmark", metavar="BENCHMARK", required=True)
     for name, (module_name, help_text) in BENCHMARKS.items():
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name and module_name.startswith(exc.name):
-                continue
-            raise
+        module = import_optional(module_name)
+        if module is None:
+            continue
         p = sub.add_parser(name, help=help_text, description=help_text)
         module.configure_parser(p)
         p.set_defaults(_bench_run=module.run)
