@@ -19,13 +19,10 @@ Fixtures
 
 from __future__ import annotations
 
-import json
 import os
 import signal
-import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -33,25 +30,11 @@ from typing import Any
 
 import pytest
 
+from simulators.processes.launch import JsonCollector as Collector
+from simulators.processes.launch import free_port as _free_port
+from simulators.processes.launch import wait_until as wait_for
+
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(cond: Callable[[], Any], timeout: float = 10.0, interval: float = 0.02, what=""):
-    """Poll ``cond`` until truthy; returns its value or raises ``TimeoutError``."""
-    deadline = time.monotonic() + timeout
-    while True:
-        v = cond()
-        if v:
-            return v
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"timed out after {timeout}s waiting for {what or cond}")
-        time.sleep(interval)
 
 
 def matched_publisher(session, key: str, timeout: float = 10.0, **kw):
@@ -64,32 +47,6 @@ def matched_publisher(session, key: str, timeout: float = 10.0, **kw):
     wait_for(lambda: pub.matching_status.matching, timeout, what=f"a subscriber matching {key}")
     time.sleep(0.2)
     return pub
-
-
-class Collector:
-    """Subscriber that keeps every sample's decoded JSON (thread-safe list ``items``)."""
-
-    def __init__(self, session, key_expr: str) -> None:
-        self.items: list[dict] = []
-        self.keys: list[str] = []
-        self._lock = threading.Lock()
-        self.sub = session.declare_subscriber(key_expr, self._on)
-
-    def _on(self, sample) -> None:
-        d = json.loads(sample.payload.to_bytes())
-        with self._lock:
-            self.items.append(d)
-            self.keys.append(str(sample.key_expr))
-
-    def __len__(self) -> int:
-        return len(self.items)
-
-    def snapshot(self) -> list[dict]:
-        with self._lock:
-            return list(self.items)
-
-    def close(self) -> None:
-        self.sub.undeclare()
 
 
 @pytest.fixture(name="free_port", scope="session")
@@ -115,11 +72,8 @@ def zenoh_router():
     from service.zenoh_flags import make_config
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    session = zenoh.open(make_config("router", listen=[endpoint]))
-    try:
+    with zenoh.open(make_config("router", listen=[endpoint])):  # closed on exit
         yield endpoint
-    finally:
-        session.close()
 
 
 @pytest.fixture
@@ -128,11 +82,8 @@ def zenoh_session(zenoh_router):
 
     from service.zenoh_flags import make_config
 
-    session = zenoh.open(make_config("client", connect=[zenoh_router]))
-    try:
+    with zenoh.open(make_config("client", connect=[zenoh_router])) as session:
         yield session
-    finally:
-        session.close()
 
 
 @pytest.fixture

@@ -109,7 +109,8 @@ def wait_until(cond, timeout: float = 10.0, interval: float = 0.02, what: str = 
 
 
 class JsonCollector:
-    """A subscriber keeping every sample's decoded JSON (callback appends under a lock)."""
+    """A subscriber keeping every sample's decoded JSON and its key (``items``, ``keys``;
+    the callback appends under a lock)."""
 
     def __init__(self, session, key_expr: str) -> None:
         import json
@@ -118,12 +119,14 @@ class JsonCollector:
         self._json = json
         self._lock = threading.Lock()
         self.items: list[dict] = []
+        self.keys: list[str] = []
         self.sub = session.declare_subscriber(key_expr, self._on)
 
     def _on(self, sample) -> None:
         d = self._json.loads(sample.payload.to_bytes())
         with self._lock:
             self.items.append(d)
+            self.keys.append(str(sample.key_expr))
 
     def __len__(self) -> int:
         return len(self.items)
