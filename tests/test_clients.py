@@ -20,19 +20,6 @@ from service.payloads import encode_json
 CFG = {"L": 20, "T_w": 21, "T_c": 10, "theta": 0.8, "alpha_s": 0.005}
 
 
-def matched_pub(session, key: str):
-    """A BLOCK publisher that has a subscriber (``matching_status.matching``; the conftest
-    helper tests the status object itself, which is always truthy), plus a short settle."""
-    import zenoh
-
-    from simulators.processes.launch import wait_until as wait_for
-
-    pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-    wait_for(lambda: pub.matching_status.matching, 10, what=f"a subscriber of {key}")
-    time.sleep(0.2)
-    return pub
-
-
 def feed(pub, start: int, n: int, *, bias_from: int | None = None, seed: int = 0) -> None:
     """Mass-spring-like samples k = start..start+n-1 (a big bias from ``bias_from`` on)."""
     from simulators.lti import MassSpring
@@ -48,14 +35,14 @@ def feed(pub, start: int, n: int, *, bias_from: int | None = None, seed: int = 0
         pub.put(payload, encoding=enc)
 
 
-def test_sync_client_round_trip_typed(service, zenoh_session, wait_for):
+def test_sync_client_round_trip_typed(service, zenoh_session, matched_publisher, wait_for):
     svc = service()
     with Client(svc.url) as c:
         assert c.health().status == "ok"
         created = c.configure("c-1", channels=3, **CFG)
         assert isinstance(created, StreamStatus)
         assert created.phase == "warmup" and created.config["L"] == 20
-        pub = matched_pub(zenoh_session, "fmguard/c-1/measurements")
+        pub = matched_publisher(zenoh_session, "fmguard/c-1/measurements")
         feed(pub, 0, 60, bias_from=45)
         wait_for(lambda: c.status("c-1").samples == 60, 10, what="60 samples")
         st = c.status("c-1")
@@ -122,7 +109,7 @@ def test_async_client(service):
 
 
 def test_alarm_listener_iterator_and_callback_see_every_alarm(
-    service, zenoh_router, zenoh_session, wait_for
+    service, zenoh_router, zenoh_session, matched_publisher, wait_for
 ):
     svc = service()
     with Client(svc.url) as c:
@@ -132,7 +119,7 @@ def test_alarm_listener_iterator_and_callback_see_every_alarm(
     it = AlarmListener(session=zenoh_session, stream="*")
     try:
         time.sleep(0.3)  # let both subscriptions propagate to the router
-        pub = matched_pub(zenoh_session, "fmguard/l-1/measurements")
+        pub = matched_publisher(zenoh_session, "fmguard/l-1/measurements")
         feed(pub, 0, 60, bias_from=50)
         with Client(svc.url) as c:
             wait_for(lambda: c.status("l-1").samples == 60, 10, what="60 samples")
@@ -171,7 +158,9 @@ def test_status_and_streams_commands(service, capsys):
     assert fmguard(["streams", "--url", "http://127.0.0.1:9"]) == 1  # nothing listens there
 
 
-def test_watch_command_shows_g_s_against_tau_s_and_alarms(service, zenoh_router, zenoh_session):
+def test_watch_command_shows_g_s_against_tau_s_and_alarms(
+    service, zenoh_router, zenoh_session, matched_publisher
+):
     from simulators.processes.launch import REPO
 
     svc = service()
@@ -186,7 +175,7 @@ def test_watch_command_shows_g_s_against_tau_s_and_alarms(service, zenoh_router,
     try:
         assert proc.stdout.readline().startswith("watching fmguard/w-1")
         time.sleep(0.5)
-        pub = matched_pub(zenoh_session, "fmguard/w-1/measurements")
+        pub = matched_publisher(zenoh_session, "fmguard/w-1/measurements")
         feed(pub, 0, 40, bias_from=35)
         out, err = proc.communicate(timeout=30)
     finally:

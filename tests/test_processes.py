@@ -25,19 +25,6 @@ from simulators.processes.demo import binom_tail, format_table, phase_metrics
 from simulators.processes.launch import REPO, Proc
 
 
-def matched_pub(session, key: str):
-    """A BLOCK publisher that has a subscriber (``matching_status.matching``; the conftest
-    helper tests the status object itself, which is always truthy), plus a short settle."""
-    import zenoh
-
-    from simulators.processes.launch import wait_until as wait_for
-
-    pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-    wait_for(lambda: pub.matching_status.matching, 10, what=f"a subscriber of {key}")
-    time.sleep(0.2)
-    return pub
-
-
 def parse(*argv: str) -> argparse.Namespace:
     return build_parser().parse_args(list(argv))
 
@@ -186,7 +173,7 @@ def test_operator_over_the_bus_equals_the_in_process_observer(
 
 
 def test_bad_samples_are_counted_and_never_crash_attacker_or_operator(
-    zenoh_router, zenoh_session, collector, tmp_path, wait_for
+    zenoh_router, zenoh_session, collector, matched_publisher, tmp_path, wait_for
 ):
     from service.payloads import encode_json
 
@@ -200,7 +187,7 @@ def test_bad_samples_are_counted_and_never_crash_attacker_or_operator(
                    "--bias", "0.5"], tmp_path,
     )  # fmt: skip
     wait_alive(zenoh_session, Keys("fmguard", sid), ["attack"], timeout=60)
-    raw = matched_pub(zenoh_session, f"fmguard/{sid}/raw")
+    raw = matched_publisher(zenoh_session, f"fmguard/{sid}/raw")
     try:
         for junk in (b"", b"{not json", b'{"k": 0, "y": [1, "x", 3]}', b'{"k": 0, "y": [NaN]}'):
             raw.put(junk, encoding="application/json")
