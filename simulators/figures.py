@@ -27,6 +27,19 @@ def _band(ax, values, color, label, log=True):
     ax.fill_between(k, lower, mean + std, color=color, alpha=0.25, lw=0)
 
 
+def _shade_attack(ax, attack_window: tuple[int, int]) -> None:
+    """The attack window k_a..T-1 as a light red band."""
+    ax.axvspan(*attack_window, color="tab:red", alpha=0.08)
+
+
+def _save(plt, fig, path: Path) -> Path:
+    """Lay out, write the PNG at ``path`` (90 dpi) and close the figure."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
 def detection_figure(
     path: Path,
     title: str,
@@ -61,14 +74,11 @@ def detection_figure(
             ax.set_yscale("log")
             ax.legend(loc="upper right", fontsize=7)
     for ax in axes[:, 1]:
-        ax.axvspan(*attack_window, color="tab:red", alpha=0.08)
+        _shade_attack(ax, attack_window)
     for ax in axes[-1]:
         ax.set_xlabel("k")
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def mitigation_figure(
@@ -83,15 +93,12 @@ def mitigation_figure(
     fig, ax = plt.subplots(figsize=(7, 3.5))
     _band(ax, err_unprotected, "tab:red", "unprotected observer")
     _band(ax, err_protected, "tab:blue", f"protected by the g_s ({forecaster}) estimate")
-    ax.axvspan(*attack_window, color="tab:red", alpha=0.08)
+    _shade_attack(ax, attack_window)
     ax.set_xlabel("k")
     ax.set_ylabel("|x_hat[k] - x[k]|")
     ax.set_yscale("log")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def adaptive_figure(
@@ -109,7 +116,7 @@ def adaptive_figure(
     _band(ax, g_s_oblivious, "tab:red", "oblivious (Theorem 1)")
     _band(ax, g_s_adaptive, "tab:blue", "adaptive (SPSA)")
     ax.axhline(tau_s, color="k", ls="--", lw=1, label="tau_s")
-    ax.axvspan(*attack_window, color="tab:red", alpha=0.08)
+    _shade_attack(ax, attack_window)
     ax.set_yscale("log")
     ax.set_title(f"g_s ({forecaster})")
     ax.set_xlabel("k")
@@ -117,7 +124,4 @@ def adaptive_figure(
     names = list(deviations)
     bx.bar(names, [float(np.mean(np.abs(deviations[n]))) for n in names], color=["r", "b"])
     bx.set_title("mean |w' eps_p[T]|")
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
