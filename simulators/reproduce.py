@@ -245,22 +245,8 @@ class Reproduction:
                 )
 
             primary = factory(1)
-            g_p, x_hat = run_observer(factory, Y)
-            det = dict(LTI["detector"], threshold=self.threshold)
-            g = {
-                "plant": plant,
-                "X": X,
-                "Y": Y,
-                "g_p": g_p,
-                "x_hat": x_hat,
-                "N": N,
-                "factory": factory,
-                "primary": primary,
-                "tau_p": primary.tau_p,
-                "detector": det,
-                "online": det["T_w"] + det["T_c"],
-                "run_primary": lambda Yt, f=factory: run_observer(f, Yt),
-            }
+            g = self._primary_group(plant, X, Y, factory, run_observer, LTI, primary.tau_p)
+            g["primary"] = primary
         elif name == "ieee14":
             from .ekf import ekf_for
 
@@ -272,23 +258,8 @@ class Reproduction:
             def factory(model=model):
                 return ekf_for(model, alpha_p=IEEE["alpha_p"])
 
-            g_p, x_hat = run_ekf(factory, Y)
-            z_p0 = np.array([ekf_step[1] for ekf_step in map(factory().update, Y[0])])
-            det = dict(IEEE["detector"], threshold=self.threshold)
-            g = {
-                "plant": model,
-                "X": X,
-                "Y": Y,
-                "g_p": g_p,
-                "x_hat": x_hat,
-                "N": N,
-                "factory": factory,
-                "tau_p": factory().tau_p,
-                "detector": det,
-                "online": det["T_w"] + det["T_c"],
-                "run_primary": lambda Yt, f=factory: run_ekf(f, Yt),
-                "z_p0": z_p0,
-            }
+            g = self._primary_group(model, X, Y, factory, run_ekf, IEEE, factory().tau_p)
+            g["z_p0"] = np.array([ekf_step[1] for ekf_step in map(factory().update, Y[0])])
         else:
             raise SimulatorError(f"unknown plant group {name!r}")
         t = time.perf_counter()
@@ -301,6 +272,25 @@ class Reproduction:
         log.info("%s nominal secondary run: %.1f s", name, time.perf_counter() - t)
         self._groups[name] = g
         return g
+
+    def _primary_group(self, plant, X, Y, factory, run, params: dict, tau_p: float) -> dict:
+        """The nominal run of one plant group: true states X, outputs Y [B, N, m], the primary
+        detector (``factory`` for ``run``) over Y, and the secondary detector's config."""
+        g_p, x_hat = run(factory, Y)
+        det = dict(params["detector"], threshold=self.threshold)
+        return {
+            "plant": plant,
+            "X": X,
+            "Y": Y,
+            "g_p": g_p,
+            "x_hat": x_hat,
+            "N": params["N"],
+            "factory": factory,
+            "tau_p": tau_p,
+            "detector": det,
+            "online": det["T_w"] + det["T_c"],
+            "run_primary": lambda Yt: run(factory, Yt),
+        }
 
     # ------------------------------------------------------------------ rows
     def rows(
