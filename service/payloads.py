@@ -12,9 +12,10 @@ Two measurement encodings, chosen by the Zenoh sample's encoding (never inferred
 
 Estimates are JSON by default (:func:`encode_estimate`); a service started with
 ``--estimates-encoding binary`` sends :data:`ESTIMATE_HEADER` followed by ``y_hat`` and
-``estimate`` as little-endian float64 (NaN where absent), which costs ~2 us instead of ~70 us
-per 34-channel step here (float formatting dominates JSON). :func:`decode_estimate` reads both.
-Alarms are always JSON.
+``estimate`` as little-endian float64 (NaN where absent), which costs ~2 us per 34-channel
+step. The JSON form is written by pydantic-core's serializer (shortest round-trip float
+repr, ~5 us per 34-channel step here, against ~35-70 us for the standard library's ``json``;
+the same document, parsed). :func:`decode_estimate` reads both. Alarms are always JSON.
 
 Every rejection raises :class:`PayloadError` carrying one of :data:`REASONS`; the service
 counts rejections by reason and answers each on ``<prefix>/<id>/errors``. The encoders
@@ -31,6 +32,7 @@ from typing import Annotated, Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic_core import to_json
 
 JSON_ENCODING = "application/json"
 BINARY_ENCODING = "application/octet-stream"
@@ -215,7 +217,7 @@ def encode_estimate(
     ``k`` is the sample's sequence number as published; ``step`` the detector's own count
     (they differ by the samples seen before the stream's first, and by dropped gaps).
     """
-    return json.dumps(
+    return to_json(
         {
             "stream": stream,
             "k": seq,
@@ -229,8 +231,15 @@ def encode_estimate(
             "alarm": alarm,
             "missing": missing,
         },
-        separators=(",", ":"),
-    ).encode()
+        fallback=_plain,
+    )
+
+
+def _plain(x: Any) -> Any:
+    """numpy scalars (``np.float64`` is a float already) as Python numbers for :func:`to_json`."""
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(f"cannot encode {type(x).__name__} in an estimate")
 
 
 def _nan(x: float | None) -> float:

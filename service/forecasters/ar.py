@@ -10,8 +10,9 @@ series: no model of the plant, its structure or its order (model-structure-free 
 paper's sense).
 
 The fit is vectorised over the whole batch: the normal equations
-``(X'X + lambda D) beta = X'y`` are formed with one ``einsum`` and solved with one batched
-``np.linalg.solve`` per context length; ``lambda = ridge * trace(X'X) / p`` on the lag
+``(X'X + lambda D) beta = X'y`` are formed with one batched product of lagged windows (a
+strided view of the context, no copy) and solved with one batched ``np.linalg.solve`` per
+context length; ``lambda = ridge * trace(X'X) / p`` on the lag
 coefficients keeps it scale-free. Each window is centred on its mean first (for conditioning;
 the intercept absorbs what the centring leaves).
 
@@ -31,10 +32,17 @@ about one slope).
 A noise-free sampled sinusoid satisfies ``y[t] = 2 cos(omega) y[t-1] - y[t-2]`` exactly, so the
 mass-spring outputs of the paper are forecast to round-off for any ``p >= 2``.
 
-Cost: about ``N (n - p) p^2`` multiply-adds per batch of ``N`` contexts.
+Cost: about ``N (n - p) p^2`` multiply-adds per batch of ``N`` contexts, plus one ``p x p``
+eigenvalue problem per fit the screen flags. Every context is fitted on its own, so a large
+batch is split into row blocks fitted in parallel threads (numpy's BLAS/LAPACK calls release
+the GIL); the results are the same as one block's, row for row.
 """
 
 from __future__ import annotations
+
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
@@ -51,24 +59,48 @@ class ARForecaster(Forecaster):
         AR order ``p``; contexts too short for it use ``min(p, (n - 1) // 2)``.
     ridge
         relative ridge penalty ``lambda / (trace(X'X) / p)``.
+    threads
+        fit batches of at least ``min_rows_per_thread`` contexts per thread in this many
+        threads (``None``: ``min(2, cpu count)``; 1: in the caller's thread only).
     """
 
     name = "ar"
     min_context = 1
+    #: below this many contexts per thread, splitting costs more than it saves
+    min_rows_per_thread = 512
 
-    def __init__(self, order: int = 8, ridge: float = 1e-10) -> None:
+    def __init__(self, order: int = 8, ridge: float = 1e-10, threads: int | None = None) -> None:
         if order < 1:
             raise ForecasterError(f"order must be >= 1, got {order}")
         if ridge < 0:
             raise ForecasterError(f"ridge must be >= 0, got {ridge}")
+        if threads is not None and threads < 1:
+            raise ForecasterError(f"threads must be >= 1, got {threads}")
         self.order = order
         self.ridge = ridge
+        self.threads = min(2, os.cpu_count() or 1) if threads is None else threads
+        self._pool: ThreadPoolExecutor | None = None
+        self._pool_lock = threading.Lock()
 
     def describe(self) -> dict:
         return {"name": self.name, "order": self.order, "ridge": self.ridge}
 
     def _forecast_block(self, Y: np.ndarray, horizon: int) -> Forecast:
-        return Forecast(point=self._forecast_equal(Y, horizon))
+        return Forecast(point=self._forecast_rows(Y, horizon))
+
+    def _forecast_rows(self, Y: np.ndarray, horizon: int) -> np.ndarray:
+        """:meth:`_forecast_equal`, on row blocks in parallel threads when the batch is large."""
+        N = Y.shape[0]
+        parts = min(self.threads, N // self.min_rows_per_thread)
+        if parts < 2:
+            return self._forecast_equal(Y, horizon)
+        with self._pool_lock:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="fmguard-ar")
+            pool = self._pool
+        bounds = np.linspace(0, N, parts + 1).astype(int)
+        blocks = [Y[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        return np.concatenate(list(pool.map(self._forecast_equal, blocks, [horizon] * parts)))
 
     def _forecast(self, contexts: list[np.ndarray], horizon: int) -> Forecast:
         out = np.empty((len(contexts), horizon))
@@ -76,7 +108,7 @@ class ARForecaster(Forecaster):
         for n in np.unique(lengths):
             idx = np.flatnonzero(lengths == n)
             Y = np.stack([contexts[i] for i in idx])  # [N, n]
-            out[idx] = self._forecast_equal(Y, horizon)
+            out[idx] = self._forecast_rows(Y, horizon)
         return Forecast(point=out)
 
     def _forecast_equal(self, Y: np.ndarray, horizon: int) -> np.ndarray:
@@ -86,9 +118,7 @@ class ARForecaster(Forecaster):
             return np.repeat(Y[:, -1:], horizon, axis=1)  # too short: persistence
         mu = Y.mean(axis=1, keepdims=True)
         Z = Y - mu
-        # rows t = p..n-1 of W hold [z[t], z[t-1], ..., z[t-p]]
-        W = np.ascontiguousarray(sliding_window_view(Z, p + 1, axis=1)[:, :, ::-1])
-        G = W.transpose(0, 2, 1) @ W  # G[i, j] = sum_t z[t-i] z[t-j]
+        G = _lag_gram(Z, p)  # G[i, j] = sum_{t=p}^{n-1} z[t-i] z[t-j]
         # s[i] = sum_{t=p}^{n-1} z[t-i], from one cumulative sum
         c = np.concatenate([np.zeros((N, 1)), np.cumsum(Z, axis=1)], axis=1)
         q = np.arange(p + 1)
@@ -145,6 +175,16 @@ class ARForecaster(Forecaster):
             level = beta[:, 0] / (1.0 - beta[:, 1:].sum(axis=1))
         away = ~(np.abs(level) <= np.abs(Z).max(axis=1))
         beta[away, 0] = 0.0
+
+
+def _lag_gram(Z: np.ndarray, p: int) -> np.ndarray:
+    """``G[:, i, j] = sum_{t=p}^{n-1} z[t-i] z[t-j]`` (``i, j = 0..p``) for rows ``z`` of ``Z``.
+
+    ``V[a, v] = z[a + v]`` (``a = 0..p``, ``v = 0..n-p-1``) is a strided view of ``Z`` (no
+    copy), and ``G[i, j] = sum_v V[p-i, v] V[p-j, v]``: one batched product.
+    """
+    V = sliding_window_view(Z, Z.shape[1] - p, axis=1)  # [N, p + 1, n - p]
+    return (V @ V.transpose(0, 2, 1))[:, ::-1, ::-1]
 
 
 def _coefficients_from_roots(roots: np.ndarray) -> np.ndarray:
