@@ -111,10 +111,8 @@ def bar(g: float | None, tau: float | None, width: int) -> str:
 def run_watch(args: argparse.Namespace) -> int:
     import json as _json
 
-    import zenoh
-
     from service.zenoh_flags import zenoh_config
-    from simulators.processes.common import Inbox, Stopper
+    from simulators.processes.common import Inbox, bus_session, undeclare
 
     try:
         conf = zenoh_config(args)
@@ -123,39 +121,34 @@ def run_watch(args: argparse.Namespace) -> int:
     base = f"{args.prefix}/{args.stream}"
     shown = 0
     last_p: dict | None = None
-    with Stopper() as stop:
-        session = zenoh.open(conf)
-        try:
-            inbox = Inbox()
-            subs = [
-                session.declare_subscriber(f"{base}/estimates", inbox),
-                session.declare_subscriber(f"{base}/primary", inbox),
-            ]
-            print(f"watching {base} (Ctrl-C to stop); bar: g/tau, '|' = threshold", flush=True)
-            while not stop.stopped and (args.count is None or shown < args.count):
-                item = inbox.get(timeout=0.2)
-                if item is None:
-                    continue
-                try:
-                    d = _json.loads(item[1])
-                except ValueError:
-                    continue
-                if item[0].endswith("/primary"):
-                    last_p = d
-                    continue
-                g, tau = d.get("g_s"), d.get("tau_s")
-                gs = "   -    " if g is None else f"{g:8.2f}"
-                ts = "   -    " if tau is None else f"{tau:8.2f}"
-                line = f"k={d.get('k'):>7} {d.get('phase', '?'):<11} g_s {gs} / {ts} "
-                line += bar(g, tau, args.width)
-                line += "  ALARM" if d.get("alarm") else "       "
-                if last_p is not None:
-                    flag = " ALARM" if last_p.get("alarm") else ""
-                    line += f"  g_p[{last_p['k']}] {last_p['g_p']:.2f}/{last_p['tau_p']:.2f}{flag}"
-                print(line, flush=True)
-                shown += 1
-            for s in subs:
-                s.undeclare()
-        finally:
-            session.close()
+    with bus_session(conf) as (stop, session):
+        inbox = Inbox()
+        subs = [
+            session.declare_subscriber(f"{base}/estimates", inbox),
+            session.declare_subscriber(f"{base}/primary", inbox),
+        ]
+        print(f"watching {base} (Ctrl-C to stop); bar: g/tau, '|' = threshold", flush=True)
+        while not stop.stopped and (args.count is None or shown < args.count):
+            item = inbox.get(timeout=0.2)
+            if item is None:
+                continue
+            try:
+                d = _json.loads(item[1])
+            except ValueError:
+                continue
+            if item[0].endswith("/primary"):
+                last_p = d
+                continue
+            g, tau = d.get("g_s"), d.get("tau_s")
+            gs = "   -    " if g is None else f"{g:8.2f}"
+            ts = "   -    " if tau is None else f"{tau:8.2f}"
+            line = f"k={d.get('k'):>7} {d.get('phase', '?'):<11} g_s {gs} / {ts} "
+            line += bar(g, tau, args.width)
+            line += "  ALARM" if d.get("alarm") else "       "
+            if last_p is not None:
+                flag = " ALARM" if last_p.get("alarm") else ""
+                line += f"  g_p[{last_p['k']}] {last_p['g_p']:.2f}/{last_p['tau_p']:.2f}{flag}"
+            print(line, flush=True)
+            shown += 1
+        undeclare(*subs)
     return 0

@@ -46,8 +46,8 @@ from .common import (
     Inbox,
     Keys,
     ProcessError,
-    Stopper,
     add_common_args,
+    bus_session,
     check_stream_id,
     declare_alive,
     json_publisher,
@@ -55,6 +55,7 @@ from .common import (
     put_json,
     put_measurement,
     run_guarded,
+    undeclare,
     wait_matching,
 )
 
@@ -245,8 +246,6 @@ def main(
     wait_subscriber: float = 30.0,
     adapt_wait: float = 1.0,
 ) -> int:
-    import zenoh
-
     from service.payloads import PayloadError, decode
 
     check_stream_id(stream)
@@ -256,50 +255,44 @@ def main(
     adaptive = [a for a in attacks if isinstance(a, Adaptive)]
     keys = Keys(prefix, stream)
     relayed = bad = 0
-    with Stopper() as stop:
-        session = zenoh.open(conf)
-        try:
-            pub = json_publisher(session, keys("measurements"))
-            injected = json_publisher(session, keys("injected"))
-            wait_matching(pub, stop, wait_subscriber, keys("measurements"))
-            inbox = Inbox()
-            subs = [session.declare_subscriber(keys("raw"), inbox)]
+    with bus_session(conf) as (stop, session):
+        pub = json_publisher(session, keys("measurements"))
+        injected = json_publisher(session, keys("injected"))
+        wait_matching(pub, stop, wait_subscriber, keys("measurements"))
+        inbox = Inbox()
+        subs = [session.declare_subscriber(keys("raw"), inbox)]
+        if adaptive:
+            subs.append(session.declare_subscriber(keys("estimates"), inbox))
+        token = declare_alive(session, keys, "attack")
+        log.info(
+            "relay %s -> %s: %s", keys("raw"), keys("measurements"),
+            ", ".join(f"{s.kind}[{s.start},{s.stop})" for s in specs),
+        )  # fmt: skip
+        while not stop.stopped:
+            item = inbox.get(timeout=0.1)
+            if item is None:
+                continue
+            key, payload, encoding, att = item
+            if key.endswith("/estimates"):
+                _observe(adaptive, payload)
+                continue
+            try:
+                meas = decode(payload, encoding, att)
+            except PayloadError as exc:
+                bad += 1
+                log.warning("unreadable raw sample (%s)", exc)
+                continue
             if adaptive:
-                subs.append(session.declare_subscriber(keys("estimates"), inbox))
-            token = declare_alive(session, keys, "attack")
-            log.info(
-                "relay %s -> %s: %s", keys("raw"), keys("measurements"),
-                ", ".join(f"{s.kind}[{s.start},{s.stop})" for s in specs),
-            )  # fmt: skip
-            while not stop.stopped:
-                item = inbox.get(timeout=0.1)
-                if item is None:
-                    continue
-                key, payload, encoding, att = item
-                if key.endswith("/estimates"):
-                    _observe(adaptive, payload)
-                    continue
-                try:
-                    meas = decode(payload, encoding, att)
-                except PayloadError as exc:
-                    bad += 1
-                    log.warning("unreadable raw sample (%s)", exc)
-                    continue
-                if adaptive:
-                    _await_g_s(adaptive, inbox, meas.k, adapt_wait, stop)
-                y_tilde, active = relay.apply(meas.k, meas.y)
-                put_measurement(pub, meas.k, y_tilde, meas.t)
-                scale = adaptive[0].scale if adaptive else None
-                put_json(
-                    injected,
-                    {"k": meas.k, "a": y_tilde - meas.y, "active": active, "scale": scale},
-                )
-                relayed += 1
-            token.undeclare()
-            for s in subs:
-                s.undeclare()
-        finally:
-            session.close()
+                _await_g_s(adaptive, inbox, meas.k, adapt_wait, stop)
+            y_tilde, active = relay.apply(meas.k, meas.y)
+            put_measurement(pub, meas.k, y_tilde, meas.t)
+            scale = adaptive[0].scale if adaptive else None
+            put_json(
+                injected,
+                {"k": meas.k, "a": y_tilde - meas.y, "active": active, "scale": scale},
+            )
+            relayed += 1
+        undeclare(token, *subs)
     log.info("relayed %d samples (%d unreadable, %d attack errors)", relayed, bad, relay.errors)
     return 0
 

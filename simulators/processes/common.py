@@ -29,6 +29,8 @@ import queue
 import signal
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -126,6 +128,26 @@ class Stopper:
     def sleep(self, seconds: float) -> bool:
         """Sleep up to ``seconds``; True if a stop was requested meanwhile."""
         return self.event.wait(max(0.0, seconds))
+
+
+@contextmanager
+def bus_session(conf) -> Iterator[tuple[Stopper, Any]]:
+    """A process's Zenoh session: yields ``(stop, session)`` with SIGINT/SIGTERM caught by a
+    :class:`Stopper`, and closes the session explicitly on the way out (process rules above)."""
+    import zenoh
+
+    with Stopper() as stop:
+        session = zenoh.open(conf)
+        try:
+            yield stop, session
+        finally:
+            session.close()
+
+
+def undeclare(*entities) -> None:
+    """Undeclare liveliness tokens and subscribers, in order (before the session closes)."""
+    for e in entities:
+        e.undeclare()
 
 
 class Inbox:

@@ -31,14 +31,15 @@ from .common import (
     MODELS,
     Inbox,
     Keys,
-    Stopper,
     add_common_args,
+    bus_session,
     check_stream_id,
     declare_alive,
     json_publisher,
     primary_detector,
     put_json,
     run_guarded,
+    undeclare,
 )
 
 log = logging.getLogger("fmguard.operator")
@@ -87,8 +88,6 @@ def main(
     alpha_p: float | None = None,
     mitigated: bool = False,
 ) -> int:
-    import zenoh
-
     from simulators.base import SimulatorError
 
     check_stream_id(stream)
@@ -96,50 +95,43 @@ def main(
     keys = Keys(prefix, stream)
     steps = alarms = gaps = bad = 0
     last_k: int | None = None
-    with Stopper() as stop:
-        session = zenoh.open(conf)
-        try:
-            suffix = "_mitigated" if mitigated else ""
-            primary = json_publisher(session, keys("primary" + suffix))
-            state = json_publisher(session, keys("primary_state" + suffix))
-            inbox = Inbox()
-            sub = session.declare_subscriber(
-                keys("estimates" if mitigated else "measurements"), inbox
-            )
-            token = declare_alive(session, keys, "operator-mitigated" if mitigated else "operator")
-            log.info("%s primary detector on %s, tau_p=%.3f", model, sub.key_expr, det.tau_p)
-            while not stop.stopped:
-                item = inbox.get(timeout=0.1)
-                if item is None:
-                    continue
-                got = _sample(item[1], item[2], item[3], mitigated)
-                if got is None:
-                    bad += 1
-                    continue
-                k, y = got
-                if last_k is not None and k <= last_k:
-                    bad += 1  # duplicate or out of order: the filter cannot go back
-                    continue
-                if last_k is not None and k > last_k + 1:
-                    gaps += 1
-                    log.warning("gap: k=%d after k=%d", k, last_k)
-                last_k = k
-                try:
-                    x_hat, _, g_p = det.update(y)[:3]
-                except SimulatorError as exc:  # wrong number of channels
-                    bad += 1
-                    log.warning("sample k=%d unusable: %s", k, exc)
-                    continue
-                g_p = float(g_p)
-                alarm = bool(g_p > det.tau_p)
-                steps += 1
-                alarms += alarm
-                put_json(primary, {"k": k, "g_p": g_p, "tau_p": det.tau_p, "alarm": alarm})
-                put_json(state, {"k": k, "x_hat": x_hat})
-            token.undeclare()
-            sub.undeclare()
-        finally:
-            session.close()
+    with bus_session(conf) as (stop, session):
+        suffix = "_mitigated" if mitigated else ""
+        primary = json_publisher(session, keys("primary" + suffix))
+        state = json_publisher(session, keys("primary_state" + suffix))
+        inbox = Inbox()
+        sub = session.declare_subscriber(keys("estimates" if mitigated else "measurements"), inbox)
+        token = declare_alive(session, keys, "operator-mitigated" if mitigated else "operator")
+        log.info("%s primary detector on %s, tau_p=%.3f", model, sub.key_expr, det.tau_p)
+        while not stop.stopped:
+            item = inbox.get(timeout=0.1)
+            if item is None:
+                continue
+            got = _sample(item[1], item[2], item[3], mitigated)
+            if got is None:
+                bad += 1
+                continue
+            k, y = got
+            if last_k is not None and k <= last_k:
+                bad += 1  # duplicate or out of order: the filter cannot go back
+                continue
+            if last_k is not None and k > last_k + 1:
+                gaps += 1
+                log.warning("gap: k=%d after k=%d", k, last_k)
+            last_k = k
+            try:
+                x_hat, _, g_p = det.update(y)[:3]
+            except SimulatorError as exc:  # wrong number of channels
+                bad += 1
+                log.warning("sample k=%d unusable: %s", k, exc)
+                continue
+            g_p = float(g_p)
+            alarm = bool(g_p > det.tau_p)
+            steps += 1
+            alarms += alarm
+            put_json(primary, {"k": k, "g_p": g_p, "tau_p": det.tau_p, "alarm": alarm})
+            put_json(state, {"k": k, "x_hat": x_hat})
+        undeclare(token, sub)
     log.info("operator: %d steps, %d alarms, %d gaps, %d unusable", steps, alarms, gaps, bad)
     return 0
 

@@ -27,8 +27,8 @@ from .common import (
     Inbox,
     Keys,
     ProcessError,
-    Stopper,
     add_common_args,
+    bus_session,
     check_stream_id,
     declare_alive,
     json_publisher,
@@ -37,6 +37,7 @@ from .common import (
     put_json,
     put_measurement,
     run_guarded,
+    undeclare,
     wait_matching,
 )
 
@@ -85,8 +86,6 @@ def main(
     ack_key: str = "estimates",
 ) -> int:
     """Run the plant until ``steps`` samples are sent or a signal arrives."""
-    import zenoh
-
     check_stream_id(stream)
     check_stream_id(ack_key)
     if steps is not None and steps < 0:
@@ -98,53 +97,47 @@ def main(
     keys = Keys(prefix, stream)
     out_key = keys("measurements" if direct else "raw")
     sent = timeouts = 0
-    with Stopper() as stop:
-        session = zenoh.open(conf)
-        try:
-            pub = json_publisher(session, out_key)
-            truth = json_publisher(session, keys("truth"))
-            acks = Inbox()
-            subs = []
+    with bus_session(conf) as (stop, session):
+        pub = json_publisher(session, out_key)
+        truth = json_publisher(session, keys("truth"))
+        acks = Inbox()
+        subs = []
+        if lockstep:
+            subs = [
+                session.declare_subscriber(keys(ack_key), acks),
+                session.declare_subscriber(keys("errors"), acks),
+            ]
+        token = declare_alive(session, keys, "plant")
+        wait_matching(pub, stop, wait_subscriber, out_key)
+        log.info(
+            "%s plant %r -> %s (%s)", model, stream, out_key,
+            "lockstep" if lockstep else f"{rate:g} Hz",
+        )  # fmt: skip
+        acked = -1
+        t_next = time.monotonic()
+        k = 0
+        while not stop.stopped and (steps is None or k < steps):
+            x = plant.x.copy()
+            y = plant.step()
+            t = time.time()
+            put_json(truth, {"k": k, "x": x, "y": y, "t": t})
+            put_measurement(pub, k, y, t)
+            sent += 1
             if lockstep:
-                subs = [
-                    session.declare_subscriber(keys(ack_key), acks),
-                    session.declare_subscriber(keys("errors"), acks),
-                ]
-            token = declare_alive(session, keys, "plant")
-            wait_matching(pub, stop, wait_subscriber, out_key)
-            log.info(
-                "%s plant %r -> %s (%s)", model, stream, out_key,
-                "lockstep" if lockstep else f"{rate:g} Hz",
-            )  # fmt: skip
-            acked = -1
-            t_next = time.monotonic()
-            k = 0
-            while not stop.stopped and (steps is None or k < steps):
-                x = plant.x.copy()
-                y = plant.step()
-                t = time.time()
-                put_json(truth, {"k": k, "x": x, "y": y, "t": t})
-                put_measurement(pub, k, y, t)
-                sent += 1
-                if lockstep:
-                    deadline = time.monotonic() + lockstep_timeout
-                    while acked < k and not stop.stopped:
-                        item = acks.get(timeout=min(0.1, max(deadline - time.monotonic(), 0)))
-                        if item is not None:
-                            acked = max(acked, _ack_k(item[1]))
-                        elif time.monotonic() >= deadline:
-                            timeouts += 1
-                            log.warning("no estimate for k=%d after %.1fs", k, lockstep_timeout)
-                            break
-                elif rate > 0:
-                    t_next += 1.0 / rate
-                    stop.sleep(t_next - time.monotonic())
-                k += 1
-            token.undeclare()
-            for s in subs:
-                s.undeclare()
-        finally:
-            session.close()
+                deadline = time.monotonic() + lockstep_timeout
+                while acked < k and not stop.stopped:
+                    item = acks.get(timeout=min(0.1, max(deadline - time.monotonic(), 0)))
+                    if item is not None:
+                        acked = max(acked, _ack_k(item[1]))
+                    elif time.monotonic() >= deadline:
+                        timeouts += 1
+                        log.warning("no estimate for k=%d after %.1fs", k, lockstep_timeout)
+                        break
+            elif rate > 0:
+                t_next += 1.0 / rate
+                stop.sleep(t_next - time.monotonic())
+            k += 1
+        undeclare(token, *subs)
     log.info("plant %r sent %d samples (%d lockstep timeouts)", stream, sent, timeouts)
     return 0
 
