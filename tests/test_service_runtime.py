@@ -213,3 +213,48 @@ def test_readmit_after_is_configurable_and_consecutive_alarms_in_status():
     assert status["phase"] == "online"
     assert status["consecutive_alarms"] == 10
     assert status["config"]["readmit_after"] is None
+
+
+def _samples(registry, name):
+    return {
+        (s.name, tuple(sorted(s.labels.items()))): s.value
+        for metric in registry.collect()
+        for s in metric.samples
+        if s.name.startswith(name) and not s.name.endswith("_created")
+    }
+
+
+def test_observe_many_counts_like_one_observe_per_value():
+    from prometheus_client import CollectorRegistry, Histogram
+
+    from service.runtime.metrics import observe_many
+
+    bounds = (0.001, 0.01, 0.1, 1.0)
+    values = [0.0005, 0.001, 0.0010001, 0.05, 0.1, 3.0, 0.2, 0.01]  # on and between bounds
+    regs = [CollectorRegistry(), CollectorRegistry()]
+    one, many = (Histogram("lat", "x", buckets=bounds, registry=r) for r in regs)
+    for v in values:
+        one.observe(v)
+    observe_many(many, values)
+    observe_many(many, [])
+    a, b = (_samples(r, "lat") for r in regs)
+    assert a == b
+    assert a[("lat_bucket", (("le", "0.01"),))] == 4 and a[("lat_count", ())] == 8
+
+
+def test_lag_gauges_follow_the_streams_at_scrape_time():
+    rt = Runtime(None, ListSink(), defaults={"L": 30, "T_c": 20})
+    feed(rt, "a", range(5))
+    feed(rt, "b", range(3))
+    rt.run_round()  # a has 4 queued behind its sample, b 2
+    lag = _samples(rt.metrics.registry, "fmguard_lag_samples")
+    assert lag == {
+        ("fmguard_lag_samples", (("stream", "a"),)): 4,
+        ("fmguard_lag_samples", (("stream", "b"),)): 2,
+    }
+    run_all(rt)
+    rt.delete("b")
+    lag = _samples(rt.metrics.registry, "fmguard_lag_samples")
+    assert lag == {("fmguard_lag_samples", (("stream", "a"),)): 0}
+    hist = _samples(rt.metrics.registry, "fmguard_sample_to_publish_seconds_count")
+    assert hist[("fmguard_sample_to_publish_seconds_count", ())] == 8

@@ -1,13 +1,71 @@
-"""Prometheus metrics of one service (own registry, so several services can share a process)."""
+"""Prometheus metrics of one service (own registry, so several services can share a process).
+
+The worker touches these once per round, not once per sample, where it can: the
+sample-to-publish latencies of a round go into their histogram in one
+:func:`observe_many`, and the per-stream lag gauges are read from the stream states at scrape
+time (:class:`LagCollector`) instead of being set for every stream in every round.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable, Sequence
+
+import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client.core import GaugeMetricFamily
 
 _LATENCY_BUCKETS = (
     0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0,
 )  # fmt: skip
 _BATCH_BUCKETS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
+
+#: ``() -> [(stream, queued samples, age of the sample being processed in s)]``
+LagSource = Callable[[], Iterable[tuple[str, int, float]]]
+
+
+class LagCollector:
+    """``fmguard_lag_samples`` / ``fmguard_lag_seconds`` per stream, read when scraped."""
+
+    def __init__(self) -> None:
+        self.source: LagSource | None = None
+
+    def describe(self):
+        return [
+            GaugeMetricFamily("fmguard_lag_samples", "samples queued behind the one being "
+                              "processed", labels=["stream"]),
+            GaugeMetricFamily("fmguard_lag_seconds", "age of the sample being processed",
+                              labels=["stream"]),
+        ]  # fmt: skip
+
+    def collect(self):
+        samples, seconds = self.describe()
+        for sid, queued, age in self.source() if self.source is not None else ():
+            samples.add_metric([sid], queued)
+            seconds.add_metric([sid], age)
+        return [samples, seconds]
+
+
+def observe_many(hist: Histogram, values: Sequence[float]) -> None:
+    """``hist.observe(v)`` for every ``v``, counted per bucket in one pass.
+
+    Uses the (long-stable) internals of a prometheus-client histogram child (``_upper_bounds``,
+    ``_buckets``, ``_sum``); falls back to one ``observe`` per value if they are not there.
+    """
+    if not len(values):
+        return
+    bounds = getattr(hist, "_upper_bounds", None)
+    buckets = getattr(hist, "_buckets", None)
+    total = getattr(hist, "_sum", None)
+    if bounds is None or buckets is None or total is None or len(bounds) != len(buckets):
+        for v in values:
+            hist.observe(v)
+        return
+    v = np.asarray(values, dtype=float)
+    # observe() puts v into the first bucket with v <= bound (the last bound is +Inf)
+    counts = np.bincount(np.searchsorted(bounds, v, side="left"), minlength=len(bounds))
+    for i in np.flatnonzero(counts[: len(bounds)]):
+        buckets[i].inc(int(counts[i]))
+    total.inc(float(v.sum()))
 
 
 class Metrics:
@@ -44,11 +102,7 @@ class Metrics:
             "from a sample's arrival at the service to the publication of its estimate",
             buckets=_LATENCY_BUCKETS, registry=r,
         )  # fmt: skip
-        self.lag_samples = Gauge(
-            "fmguard_lag_samples", "samples queued behind the one being processed", ["stream"],
-            registry=r,
-        )  # fmt: skip
-        self.lag_seconds = Gauge(
-            "fmguard_lag_seconds", "age of the sample being processed", ["stream"], registry=r
-        )
+        #: per-stream lag gauges; the runtime sets ``lag.source``
+        self.lag = LagCollector()
+        r.register(self.lag)
         self.streams = Gauge("fmguard_streams", "streams known to the service", registry=r)

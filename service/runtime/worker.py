@@ -44,7 +44,7 @@ from ..payloads import (
 )
 from ..store import AlarmRecord, Store
 from .events import EstimateEvent
-from .metrics import Metrics
+from .metrics import Metrics, observe_many
 from .streams import StreamSpec, StreamState
 
 log = logging.getLogger("fmguard.runtime")
@@ -157,6 +157,7 @@ class Runtime:
         #: guards ``streams`` and every detector (worker rounds, API calls, status queries)
         self.lock = threading.RLock()
         self.streams: dict[str, StreamState] = {}
+        self.metrics.lag.source = self._lags
         self._forecasters: dict[str, _TimedForecaster] = {}
         # intake: raw samples per stream, guarded by a lock held only for deque operations
         self._intake_lock = threading.Lock()
@@ -216,8 +217,16 @@ class Runtime:
             else:
                 q.append((payload, encoding, attachment, recv_t))
                 ok = True
-        self._wake.set()
+        # appended before the check: a worker that clears the flag after we saw it set still
+        # finds this sample in its next round
+        if not self._wake.is_set():
+            self._wake.set()
         return ok
+
+    def _lags(self) -> list[tuple[str, int, float]]:
+        """Per-stream lag for the metrics (read at scrape time, under the lock)."""
+        with self.lock:
+            return [(s.id, s.lag_samples, s.lag_s) for s in self.streams.values()]
 
     def pending(self) -> int:
         with self._intake_lock:
@@ -304,13 +313,7 @@ class Runtime:
         st = StreamState(sid, spec, name)
         st.rejected.update(self._orphan_rejects.pop(sid, {}))  # rejected before it existed
         m = self.metrics
-        st.metrics = (
-            m.samples.labels(sid),
-            m.alarms.labels(sid),
-            m.missing.labels(sid),
-            m.lag_samples.labels(sid),
-            m.lag_seconds.labels(sid),
-        )
+        st.metrics = (m.samples.labels(sid), m.alarms.labels(sid), m.missing.labels(sid))
         self.streams[sid] = st
         return st
 
@@ -557,12 +560,14 @@ class Runtime:
             if sink is not None:
                 self._put(sink.error, sid, payload, "error")
         binary = self.estimates_encoding == "binary"
+        encode = encode_estimate_binary if binary else encode_estimate
+        latencies: list[float] = []
         for st, seq, step, t, recv_t in published:
             fields = (
                 st.id, seq, step.k, step.phase.value, step.y_hat, step.estimate,
                 step.g_s, step.tau_s, step.alarm, step.missing, t,
             )  # fmt: skip
-            payload = (encode_estimate_binary if binary else encode_estimate)(*fields)
+            payload = encode(*fields)
             if sink is not None:
                 if step.alarm:
                     alarm = encode_estimate(*fields) if binary else payload
@@ -570,15 +575,13 @@ class Runtime:
                 self._put(sink.estimate, st.id, payload, "estimate")
             pub_t = time.time()
             if recv_t is not None:
-                self.metrics.sample_to_publish.observe(pub_t - recv_t)
+                latencies.append(pub_t - recv_t)
             for fn in listeners:
                 try:
                     fn(EstimateEvent(st.id, seq, step, payload, t, recv_t, pub_t))
                 except Exception:
                     log.exception("estimate listener failed")
-        for st, _, _, _, _ in published:
-            st.metrics[3].set(st.lag_samples)
-            st.metrics[4].set(st.lag_s)
+        observe_many(self.metrics.sample_to_publish, latencies)  # one pass per round
 
     @staticmethod
     def _put(fn, sid: str, payload: bytes, what: str) -> None:
