@@ -164,7 +164,7 @@ def decode(
         elif math.isinf(t):
             raise PayloadError("non_finite", "t is infinite", k)
         y = np.frombuffer(payload, dtype="<f8").astype(np.float64)
-        if not np.all(np.isfinite(y)):
+        if not np.isfinite(y).all():
             raise PayloadError("non_finite", "y contains NaN or inf", k)
     else:
         raise PayloadError(

@@ -31,6 +31,9 @@ def test_bench_service_small(tmp_path):
     for key in ("p50_latency_ms", "p99_latency_ms", "max_lag_s", "forecast_ms_per_round"):
         assert res[key] is not None and res[key] >= 0
     assert res["p50_latency_ms"] <= res["p99_latency_ms"]
+    # alarms are counted among the online steps (3 streams x the steps after T_w + T_c)
+    assert 0 <= res["alarms"] <= res["online_steps"] <= 3 * 60
+    assert res["online_steps"] > 0 and 0 <= res["alarm_rate_online"] <= 1
 
 
 def test_bench_service_timesfm_small_random_weights(tmp_path):

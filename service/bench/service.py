@@ -13,6 +13,8 @@ does (runtime + bus + SQLite store; no HTTP). Reported (and saved with ``--json`
                             generator (adds the return hop)
 ``max_lag_s``/``max_queued`` worst age of a sample when processed / deepest queue
 ``lost``                    samples published but never processed (must be 0)
+``alarms``/``alarm_rate_online``  alarms raised / their share of online steps (an alarm costs
+                            more than a plain step: alarm-log commit, a second publication)
 ``forecast_ms_per_round``   mean in-service forecaster call; ``forecast_ms_full_batch`` the same
                             forecaster on one batch of ``S*m`` contexts of length ``L`` (offline)
 
@@ -383,6 +385,8 @@ def bench_service(
     with runtime.lock:
         states = list(runtime.streams.values())
     accepted = sum(s.counters["accepted"] for s in states)
+    alarms = sum(s.counters["alarms"] for s in states)
+    online_steps = sum(s.counters["online_steps"] for s in states)
     rejected = sum(sum(s.rejected.values()) for s in states)
     store.close()
     span = (rec.last - rec.first) if rec.count > 1 else float("nan")
@@ -418,6 +422,10 @@ def bench_service(
         "p99_latency_online_ms": 1e3 * _pct(rec.latency_online, 99) if rec.latency_online else None,
         "p50_e2e_ms": gen["p50_e2e_ms"],
         "p99_e2e_ms": gen["p99_e2e_ms"],
+        # alarms cost more than plain steps (alarm log commit, a second publication)
+        "alarms": alarms,
+        "online_steps": online_steps,
+        "alarm_rate_online": alarms / online_steps if online_steps else None,
         "max_lag_s": max((s.max_lag_s for s in states), default=0.0),
         "max_queued": max((s.max_queued for s in states), default=0),
         "rounds": runtime.rounds,
