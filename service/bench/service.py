@@ -78,6 +78,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         help="timesfm: the small 2-layer configuration instead of full size (CI checks)",
     )  # fmt: skip
     parser.add_argument(
+        "--ar-threads", type=int, default=None,
+        help="ar: threads for large batches (default: the forecaster's, min(2, cpus))",
+    )  # fmt: skip
+    parser.add_argument(
         "--estimates-encoding", choices=("json", "binary"), default="json",
         help="how the service publishes estimates (json is the service default)",
     )  # fmt: skip
@@ -117,6 +121,7 @@ def round_cost(
     T_c: int | None = None,
     rounds: int = 40,
     estimates_encoding: str = "binary",
+    forecaster_options: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The worker's cost per round with every stream online, in-process (no Zenoh, no store).
 
@@ -138,6 +143,7 @@ def round_cost(
     rt = Runtime(
         None, _Null(), forecaster=forecaster, defaults={"L": L, "T_c": T_c},
         estimates_encoding=estimates_encoding,
+        forecaster_options={forecaster: dict(forecaster_options or {})},
     )  # fmt: skip
     rng = np.random.default_rng(0)
     freqs = rng.uniform(0.01, 0.2, size=(streams, channels))
@@ -322,6 +328,7 @@ def bench_service(
     closed_loop_ticks: int | None = None,
     batch_wait_s: float = 0.0,
     estimates_encoding: str = "json",
+    forecaster_options: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Run the service here and the load generator in a subprocess; return the figures."""
     import zenoh
@@ -343,6 +350,7 @@ def bench_service(
     runtime = Runtime(
         store, None, forecaster=forecaster, defaults=defaults, queue_size=100_000,
         batch_wait_s=batch_wait_s, estimates_encoding=estimates_encoding,
+        forecaster_options={forecaster: dict(forecaster_options or {})},
     )  # fmt: skip
     if forecaster_instance is not None:
         runtime.register_forecaster(forecaster, forecaster_instance)
@@ -569,17 +577,23 @@ def run(args: argparse.Namespace) -> int:
         )
     else:
         wait = 0.0 if args.batch_wait_ms is None else args.batch_wait_ms / 1e3
+        options = {}
+        if args.ar_threads is not None and args.forecaster == "ar":
+            options["threads"] = args.ar_threads
         results = []
         for S in streams:
             r = bench_service(
                 S, args.rate, args.duration, args.channels, args.forecaster, L=args.L,
                 T_c=args.T_c, encoding=args.encoding, batch_wait_s=wait,
-                estimates_encoding=args.estimates_encoding,
+                estimates_encoding=args.estimates_encoding, forecaster_options=options,
             )  # fmt: skip
             print(_summary(r), flush=True)
             if args.round_cost:
-                rc = round_cost(S, args.channels, args.L, args.forecaster, args.T_c)
-                rc["estimates_encoding"] = "binary"
+                rc = round_cost(
+                    S, args.channels, args.L, args.forecaster, args.T_c,
+                    estimates_encoding=args.estimates_encoding, forecaster_options=options,
+                )  # fmt: skip
+                rc["estimates_encoding"] = args.estimates_encoding
                 r["round_cost_in_process"] = rc
                 print(
                     f"  in-process round at S={S}: {rc['round_ms']:.1f} ms = forecast "

@@ -83,7 +83,8 @@ class ARForecaster(Forecaster):
         self._pool_lock = threading.Lock()
 
     def describe(self) -> dict:
-        return {"name": self.name, "order": self.order, "ridge": self.ridge}
+        d = {"name": self.name, "order": self.order, "ridge": self.ridge}
+        return {**d, "threads": self.threads}
 
     def _forecast_block(self, Y: np.ndarray, horizon: int) -> Forecast:
         return Forecast(point=self._forecast_rows(Y, horizon))
