@@ -97,11 +97,14 @@ class ARForecaster(Forecaster):
             return self._forecast_equal(Y, horizon)
         with self._pool_lock:
             if self._pool is None:
-                self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="fmguard-ar")
+                self._pool = ThreadPoolExecutor(self.threads - 1, thread_name_prefix="fmguard-ar")
             pool = self._pool
         bounds = np.linspace(0, N, parts + 1).astype(int)
         blocks = [Y[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
-        return np.concatenate(list(pool.map(self._forecast_equal, blocks, [horizon] * parts)))
+        # the caller's thread fits the first block while the pool fits the others
+        futures = [pool.submit(self._forecast_equal, B, horizon) for B in blocks[1:]]
+        first = self._forecast_equal(blocks[0], horizon)
+        return np.concatenate([first, *(f.result() for f in futures)])
 
     def _forecast(self, contexts: list[np.ndarray], horizon: int) -> Forecast:
         out = np.empty((len(contexts), horizon))
