@@ -29,7 +29,10 @@ def reference_forecast(Y, order=8, ridge=1e-10):
     lam = ridge * np.trace(XtX[:, 1:, 1:], axis1=1, axis2=2) / p
     XtX[:, np.arange(1, p + 1), np.arange(1, p + 1)] += lam[:, None]
     beta = np.linalg.solve(XtX, Xty[..., None])[..., 0]
-    ARForecaster._stabilise(beta, Z)
+    changed = ARForecaster._stabilise(beta)
+    # refit the intercept of stabilised fits given their new lags
+    resid = Z[:, rows][changed] - np.einsum("nti,ni->nt", X[changed, :, 1:], beta[changed, 1:])
+    beta[changed, 0] = resid.mean(axis=1)
     hist = np.concatenate([np.ones((N, 1)), Z[:, ::-1][:, :p]], axis=1)
     return np.einsum("ni,ni->n", beta, hist) + mu[:, 0]
 
