@@ -24,11 +24,14 @@ corrupted ever enters it, so a sustained attack cannot drag the forecast towards
 cost is that after a true change of the plant, or once an undetected attack has been absorbed
 into ``B`` and then stops, the forecasts stay on the old trajectory and the stream keeps
 alarming (measured with ``ar`` on the paper's single-sensor mitigation run: the alarms never
-stop after the attack ends). Two ways out, both explicit: :meth:`StreamDetector.recalibrate`
-(or reconfigure) by the operator, or ``readmit_after=N`` in the config, which writes the
-measurement again (line 12's blend) once ``N`` alarms in a row have passed. ``readmit_after``
-is off by default because it hands the buffer back to an attacker who keeps attacking for
-``N`` steps; the run of consecutive alarms is reported either way (``consecutive_alarms``).
+stop after the attack ends). A false alarm can start the same lock-in where the forecaster's
+forecasts of its own forecasts drift (seen with ``ar`` on slow oscillations whose period is
+longer than ``L``: 3 of 10 synthetic 34-channel streams). Two ways out, both explicit:
+:meth:`StreamDetector.recalibrate` (or reconfigure) by the operator, or ``readmit_after=N`` in
+the config, which writes the measurement again (line 12's blend) once ``N`` alarms in a row
+have passed. ``readmit_after`` is off by default because it hands the buffer back to an
+attacker who keeps attacking for ``N`` steps; the run of consecutive alarms is reported
+either way (``consecutive_alarms``).
 
 Calibration samples are written to ``B`` as received (line 5, "update B"): the calibration
 window is assumed clean, as in the paper.
