@@ -34,6 +34,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from pydantic_core import to_json
 
+from .engine import Step
+
 JSON_ENCODING = "application/json"
 BINARY_ENCODING = "application/octet-stream"
 #: binary attachment: int64 sequence number k, float64 timestamp t (NaN = none)
@@ -199,19 +201,7 @@ def encode_error(stream: str, reason: str, detail: str, k: int | None = None) ->
     return json.dumps({"stream": stream, "k": k, "reason": reason, "detail": detail}).encode()
 
 
-def encode_estimate(
-    stream: str,
-    seq: int,
-    step_k: int,
-    phase: str,
-    y_hat: np.ndarray | None,
-    estimate: np.ndarray | None,
-    g_s: float | None,
-    tau_s: float | None,
-    alarm: bool,
-    missing: bool,
-    t: float | None,
-) -> bytes:
+def encode_estimate(stream: str, seq: int, step: Step, t: float | None) -> bytes:
     """The JSON message on ``<prefix>/<id>/estimates`` (and ``/alarms``) for one step.
 
     ``k`` is the sample's sequence number as published; ``step`` the detector's own count
@@ -221,15 +211,15 @@ def encode_estimate(
         {
             "stream": stream,
             "k": seq,
-            "step": step_k,
-            "phase": phase,
+            "step": step.k,
+            "phase": step.phase.value,
             "t": t,
-            "y_hat": None if y_hat is None else y_hat.tolist(),
-            "estimate": None if estimate is None else estimate.tolist(),
-            "g_s": g_s,
-            "tau_s": tau_s,
-            "alarm": alarm,
-            "missing": missing,
+            "y_hat": None if step.y_hat is None else step.y_hat.tolist(),
+            "estimate": None if step.estimate is None else step.estimate.tolist(),
+            "g_s": step.g_s,
+            "tau_s": step.tau_s,
+            "alarm": step.alarm,
+            "missing": step.missing,
         },
         fallback=_plain,
     )
@@ -246,23 +236,19 @@ def _nan(x: float | None) -> float:
     return math.nan if x is None else x
 
 
-def encode_estimate_binary(
-    stream: str,
-    seq: int,
-    step_k: int,
-    phase: str,
-    y_hat: np.ndarray | None,
-    estimate: np.ndarray | None,
-    g_s: float | None,
-    tau_s: float | None,
-    alarm: bool,
-    missing: bool,
-    t: float | None,
-) -> bytes:
+def encode_estimate_binary(stream: str, seq: int, step: Step, t: float | None) -> bytes:
     """The binary form of :func:`encode_estimate` (``stream`` is in the key, not the payload)."""
+    y_hat, estimate = step.y_hat, step.estimate
     m = (y_hat if y_hat is not None else estimate).size
     head = ESTIMATE_HEADER.pack(
-        seq, step_k, _nan(t), _nan(g_s), _nan(tau_s), PHASES.index(phase), alarm, missing
+        seq,
+        step.k,
+        _nan(t),
+        _nan(step.g_s),
+        _nan(step.tau_s),
+        PHASES.index(step.phase.value),
+        step.alarm,
+        step.missing,
     )
     nan = np.full(m, np.nan)
     y_hat = nan if y_hat is None else y_hat

@@ -92,8 +92,15 @@ def test_wrong_length_against_the_stream(encoder):
     assert info.value.reason == "wrong_length" and info.value.k == 7
 
 
+def _step(k, phase, y_hat, estimate, g_s, tau_s, alarm, missing):
+    from service.engine import Phase, Step
+
+    return Step(k, Phase(phase), None, y_hat, None, g_s, tau_s, alarm, estimate, missing)
+
+
 def test_estimate_message_is_json():
-    d = json.loads(encode_estimate("s", 9, 3, "online", Y, Y, 1.5, 12.8, True, False, None))
+    step = _step(3, "online", Y, Y, 1.5, 12.8, True, False)
+    d = json.loads(encode_estimate("s", 9, step, None))
     assert d["k"] == 9 and d["step"] == 3 and d["alarm"] is True
     assert d["y_hat"] == Y.tolist() and d["stream"] == "s"
 
@@ -101,11 +108,13 @@ def test_estimate_message_is_json():
 def test_binary_estimate_round_trip_matches_json():
     from service.payloads import decode_estimate, encode_estimate_binary
 
-    for args in [
-        ("s", 9, 3, "online", Y, Y * 2, 1.5, 12.8, True, False, 17.25),
-        ("s", 1, 1, "warmup", None, Y, None, None, False, False, None),
-        ("s", 4, 4, "calibration", Y, None, None, None, False, True, None),
+    for seq, step, t in [
+        (9, _step(3, "online", Y, Y * 2, 1.5, 12.8, True, False), 17.25),
+        (1, _step(1, "warmup", None, Y, None, None, False, False), None),
+        (4, _step(4, "calibration", Y, None, None, None, False, True), None),
     ]:
-        as_json = json.loads(encode_estimate(*args))
+        as_json = json.loads(encode_estimate("s", seq, step, t))
         del as_json["stream"]
-        assert decode_estimate(encode_estimate_binary(*args), BINARY_ENCODING) == as_json
+        assert (
+            decode_estimate(encode_estimate_binary("s", seq, step, t), BINARY_ENCODING) == as_json
+        )

@@ -563,14 +563,10 @@ class Runtime:
         encode = encode_estimate_binary if binary else encode_estimate
         latencies: list[float] = []
         for st, seq, step, t, recv_t in published:
-            fields = (
-                st.id, seq, step.k, step.phase.value, step.y_hat, step.estimate,
-                step.g_s, step.tau_s, step.alarm, step.missing, t,
-            )  # fmt: skip
-            payload = encode(*fields)
+            payload = encode(st.id, seq, step, t)
             if sink is not None:
                 if step.alarm:
-                    alarm = encode_estimate(*fields) if binary else payload
+                    alarm = encode_estimate(st.id, seq, step, t) if binary else payload
                     self._put(sink.alarm, st.id, alarm, "alarm")
                 self._put(sink.estimate, st.id, payload, "estimate")
             pub_t = time.time()
