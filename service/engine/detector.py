@@ -285,20 +285,17 @@ class StreamDetector:
         """
         y_hat = self._check("y_hat", y_hat)
         phase = self.phase
-        self.k += 1
-        if y_hat is not None:
-            self._push(y_hat)
-        elif self._n_B:
-            self._push(self.last_buffered)
-        else:
-            self.k -= 1  # nothing to stand in; warmup lasts one sample longer
+        stand_in = y_hat if y_hat is not None else self.last_buffered
+        if stand_in is not None:  # else nothing to stand in: warmup lasts one sample longer
+            self.k += 1
+            self._push(stand_in)
         return Step(self.k, phase, None, y_hat, None, None, self.tau_s, False, y_hat, missing=True)
 
     def step(self, y_tilde: np.ndarray, forecaster) -> Step:
         """Forecast from this detector's own context, then :meth:`update` (single stream)."""
         if not self.needs_forecast:
             return self.update(y_tilde, None)
-        point = forecaster.forecast(list(self.context()), horizon=1).point[:, 0]
+        point = forecaster.forecast(self.context(), horizon=1).point[:, 0]  # one [m, n] block
         return self.update(y_tilde, point)
 
     def _finish_calibration(self) -> None:

@@ -68,15 +68,9 @@ class StreamSpec(BaseModel):
         return self
 
     def detector_config(self) -> DetectorConfig:
+        # every Algorithm 1 field passes through by name (DetectorConfig forbids extras)
         return DetectorConfig(
-            m=self.channels,
-            L=self.L,
-            T_w=self.T_w,
-            T_c=self.T_c,
-            alpha_s=self.alpha_s,
-            theta=self.theta,
-            threshold=self.threshold,
-            readmit_after=self.readmit_after,
+            m=self.channels, **self.model_dump(exclude={"channels", "forecaster"})
         )
 
 
