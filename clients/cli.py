@@ -34,7 +34,7 @@ def configure_streams_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def configure_watch_parser(parser: argparse.ArgumentParser) -> None:
-    from service.zenoh_flags import add_zenoh_args
+    from fmguard.zenoh_flags import add_zenoh_args
 
     parser.add_argument("stream", metavar="ID", help="stream id")
     parser.add_argument("--prefix", default="fmguard", help="key prefix (fmguard)")
@@ -111,8 +111,8 @@ def bar(g: float | None, tau: float | None, width: int) -> str:
 def run_watch(args: argparse.Namespace) -> int:
     import json as _json
 
-    from service.zenoh_flags import zenoh_config
-    from simulators.processes.common import Inbox, bus_session, undeclare
+    from fmguard.zenoh_flags import zenoh_config
+    from fmguard.simulators.processes.common import Inbox, bus_session, undeclare
 
     try:
         conf = zenoh_config(args)

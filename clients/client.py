@@ -1,12 +1,12 @@
 """HTTP clients of the fmguard service (httpx, sync and async), typed with its pydantic models.
 
-    from clients.client import Client
+    from fmguard.clients.client import Client
     with Client("http://127.0.0.1:8000", token=None) as c:
         c.configure("grid", channels=34, L=100, T_w=110, T_c=200, theta=1, alpha_s=0.001)
         print(c.status("grid").phase, c.streams().count)
         for a in c.alarms("grid", since=500).data: ...
 
-Every call returns the service's response model (:mod:`service.api.schemas`): ``streams`` ->
+Every call returns the service's response model (:mod:`fmguard.api.schemas`): ``streams`` ->
 :class:`StreamsPublic`, ``status``/``configure``/``recalibrate`` -> :class:`StreamStatus`,
 ``alarms`` -> :class:`AlarmsPublic`. An error answer raises :class:`ServiceError` carrying the
 HTTP status and the service's ``detail`` (404 unknown stream, 401/403 token, 422 bad config);
@@ -20,7 +20,7 @@ from typing import Any
 
 import httpx
 
-from service.api.schemas import AlarmsPublic, Health, StreamConfig, StreamsPublic, StreamStatus
+from fmguard.api.schemas import AlarmsPublic, Health, StreamConfig, StreamsPublic, StreamStatus
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 

@@ -1,6 +1,6 @@
 """Alarm listener on Zenoh: a callback or an iterator over ``<prefix>/<id>/alarms``.
 
-    from clients.listener import AlarmListener
+    from fmguard.clients.listener import AlarmListener
     with AlarmListener(endpoint="tcp/127.0.0.1:7447", stream="grid") as alarms:
         for a in alarms.iter(timeout=5.0):     # stops after 5 s without an alarm
             print(a.stream, a.k, a.g_s, a.tau_s)
@@ -24,7 +24,7 @@ from pydantic import BaseModel, ConfigDict, ValidationError
 
 
 class AlarmEvent(BaseModel):
-    """One alarm (or estimate) message of the service (service.payloads.encode_estimate)."""
+    """One alarm (or estimate) message of the service (fmguard.payloads.encode_estimate)."""
 
     model_config = ConfigDict(extra="allow")
 
@@ -64,7 +64,7 @@ class AlarmListener:
     ) -> None:
         import zenoh
 
-        from service.zenoh_flags import make_config
+        from fmguard.zenoh_flags import make_config
 
         if (session is None) == (endpoint is None):
             raise ValueError("give exactly one of session or endpoint")

@@ -2,7 +2,7 @@
 
 Keys (``prefix`` defaults to ``fmguard``)::
 
-    <prefix>/<id>/measurements   in   samples (see service.payloads); --keys narrows/splits it
+    <prefix>/<id>/measurements   in   samples (see fmguard.payloads); --keys narrows/splits it
     <prefix>/<id>/estimates      out  every step (JSON, or binary with estimates_encoding)
     <prefix>/<id>/alarms         out  every alarm (JSON, congestion control BLOCK: never dropped)
     <prefix>/<id>/errors         out  every rejected sample with its reason (JSON, BLOCK)

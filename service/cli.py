@@ -16,20 +16,20 @@ import logging
 import os
 import sys
 
-from service.optional import import_optional
+from fmguard.optional import import_optional
 
 #: subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "bench": ("service.bench.cli", "benchmarks (forecast, service)"),
-    "serve": ("service.serve", "run the detector service (Zenoh in, alarms out, HTTP API)"),
-    "reproduce": ("simulators.reproduce", "reproduce the paper's experiments in-process"),
-    "plant": ("simulators.processes.plant", "simulate a plant and publish its outputs"),
-    "attack": ("simulators.processes.attack", "man-in-the-middle attacker relay"),
-    "operator": ("simulators.processes.operator", "the operator's primary model-based detector"),
-    "demo": ("simulators.processes.demo", "one-command end-to-end demo"),
-    "status": ("clients.cli", "status of one stream"),
-    "streams": ("clients.cli", "list streams"),
-    "watch": ("clients.cli", "live terminal view of one stream"),
+    "bench": ("fmguard.bench.cli", "benchmarks (forecast, service)"),
+    "serve": ("fmguard.serve", "run the detector service (Zenoh in, alarms out, HTTP API)"),
+    "reproduce": ("fmguard.simulators.reproduce", "reproduce the paper's experiments in-process"),
+    "plant": ("fmguard.simulators.processes.plant", "simulate a plant and publish its outputs"),
+    "attack": ("fmguard.simulators.processes.attack", "man-in-the-middle attacker relay"),
+    "operator": ("fmguard.simulators.processes.operator", "the operator's primary model-based detector"),
+    "demo": ("fmguard.simulators.processes.demo", "one-command end-to-end demo"),
+    "status": ("fmguard.clients.cli", "status of one stream"),
+    "streams": ("fmguard.clients.cli", "list streams"),
+    "watch": ("fmguard.clients.cli", "live terminal view of one stream"),
 }
 
 

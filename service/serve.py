@@ -1,8 +1,8 @@
 """``fmguard serve``: the detector service (Zenoh in, alarms and estimates out, HTTP control).
 
-One process: a Zenoh session (:mod:`service.bus`), the inference worker
-(:mod:`service.runtime`), the SQLite state (:mod:`service.store`) and the FastAPI app
-(:mod:`service.api`) on uvicorn. On start every stream in the database resumes in its phase
+One process: a Zenoh session (:mod:`fmguard.bus`), the inference worker
+(:mod:`fmguard.runtime`), the SQLite state (:mod:`fmguard.store`) and the FastAPI app
+(:mod:`fmguard.api`) on uvicorn. On start every stream in the database resumes in its phase
 with its calibration. SIGINT/SIGTERM stop it cleanly (final snapshots, session closed).
 
 Examples::
@@ -51,7 +51,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     g.add_argument(
         "--estimates-encoding", choices=("json", "binary"), default=None,
-        help="estimates as JSON (default) or binary (service.payloads.encode_estimate_binary)",
+        help="estimates as JSON (default) or binary (fmguard.payloads.encode_estimate_binary)",
     )  # fmt: skip
     d = parser.add_argument_group("defaults for streams first seen on the bus")
     d.add_argument("--L", type=int, default=None, dest="L", help="context length (50)")

@@ -89,7 +89,7 @@ class LuenbergerObserver:
 
     Examples
     --------
-    >>> from simulators.lti import MassSpring
+    >>> from fmguard.simulators.lti import MassSpring
     >>> plant = MassSpring(seed=1)
     >>> obs = LuenbergerObserver(plant.A, plant.C, Sigma_v=plant.Sigma_v, x_hat0=plant.x0)
     >>> round(obs.tau_p, 3)

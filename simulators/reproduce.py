@@ -14,9 +14,9 @@ ieee14-stealthy     Theorem 2 attack, Delta tau* = 5.87 (Delta alpha_p = 0.00924
                     + 310
 ==================  ==========================================================================
 
-The secondary detector is the engine's :class:`service.engine.StreamDetector` (Algorithm 1)
+The secondary detector is the engine's :class:`fmguard.engine.StreamDetector` (Algorithm 1)
 with the chosen forecaster; all trials' detectors (nominal and attacked runs) are stepped
-together by :func:`service.engine.step_batch`, one forecaster call per time step. It never sees
+together by :func:`fmguard.engine.step_batch`, one forecaster call per time step. It never sees
 the attack times, and its threshold comes from its configuration alone (``--threshold``:
 the engine's ``exact`` finite-sample threshold by default, ``chi2`` for Prop. 1).
 
@@ -108,7 +108,7 @@ class SecondaryRun:
 
 def run_secondary(Y: np.ndarray, config: dict, forecaster, snapshot_at=()) -> SecondaryRun:
     """Step one detector per run of ``Y`` [R, N, m] with :func:`step_batch`."""
-    from service.engine import DetectorConfig, StreamDetector, step_batch
+    from fmguard.engine import DetectorConfig, StreamDetector, step_batch
 
     R, N, m = Y.shape
     cfg = DetectorConfig(m=m, **config)
@@ -139,7 +139,7 @@ def run_secondary(Y: np.ndarray, config: dict, forecaster, snapshot_at=()) -> Se
 def query_g_s(snapshots, Y_window: np.ndarray, forecaster):
     """The adaptive attacker's black-box oracle: g_s of candidate offsets from a detector
     snapshot taken at k_a (copies; the operator's detector is untouched)."""
-    from service.engine import step_batch
+    from fmguard.engine import step_batch
 
     def query(a: np.ndarray, rows: np.ndarray) -> np.ndarray:
         clones = [copy.deepcopy(snapshots[r]) for r in rows]
@@ -689,7 +689,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.forecasters import make_forecaster
+    from fmguard.forecasters import make_forecaster
 
     if args.trials is not None and args.trials < 1:
         raise SystemExit("--trials must be >= 1")

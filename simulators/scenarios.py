@@ -8,7 +8,7 @@
 >>> s.detector["T_w"], s.attack_window
 (51, (81, 101))
 
-Same parameters as :mod:`simulators.reproduce` (paper, Sec. IV). Names: the reproduce
+Same parameters as :mod:`fmguard.simulators.reproduce` (paper, Sec. IV). Names: the reproduce
 scenarios except ``lti-adaptive`` (its attacker plans offline with query access), plus
 ``lti-nominal``, ``lti-bias``, ``ieee14-nominal`` and ``ieee14-bias`` (a constant offset of
 ``bias`` on every channel from k_a on, for demos). ``lti-mitigation`` is the single-sensor
@@ -59,7 +59,7 @@ class NoAttack:
 class Scenario:
     """Streaming parts of one trial: ``plant.step()``, ``attack.apply(k, y)``,
     ``primary.update(y_tilde)`` and the secondary detector's configuration (for
-    :class:`service.engine.DetectorConfig`, ``m`` included)."""
+    :class:`fmguard.engine.DetectorConfig`, ``m`` included)."""
 
     name: str
     plant: Any

@@ -9,7 +9,7 @@ Fixtures
 ``zenoh_router``         endpoint string ``tcp/127.0.0.1:PORT`` of a router session (module scope)
 ``zenoh_session``        a client session connected to the router (closed afterwards)
 ``service``              factory: ``service(db=..., token=..., **settings)`` -> running in-thread
-                         :class:`service.serve.Service` (stopped afterwards), HTTP base ``.url``
+                         :class:`fmguard.serve.Service` (stopped afterwards), HTTP base ``.url``
 ``service_process``      factory: ``service_process(db, *extra_args)`` -> :class:`ServiceProcess`
                          (``fmguard serve`` as a subprocess; killed afterwards)
 ``collector``            factory: ``collector(session, key_expr)`` -> :class:`Collector`
@@ -30,9 +30,9 @@ from typing import Any
 
 import pytest
 
-from simulators.processes.launch import JsonCollector as Collector
-from simulators.processes.launch import free_port as _free_port
-from simulators.processes.launch import wait_until as wait_for
+from fmguard.simulators.processes.launch import JsonCollector as Collector
+from fmguard.simulators.processes.launch import free_port as _free_port
+from fmguard.simulators.processes.launch import wait_until as wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -69,7 +69,7 @@ def zenoh_router():
     """A Zenoh router on a free loopback port; yields its endpoint."""
     import zenoh
 
-    from service.zenoh_flags import make_config
+    from fmguard.zenoh_flags import make_config
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     with zenoh.open(make_config("router", listen=[endpoint])):  # closed on exit
@@ -80,7 +80,7 @@ def zenoh_router():
 def zenoh_session(zenoh_router):
     import zenoh
 
-    from service.zenoh_flags import make_config
+    from fmguard.zenoh_flags import make_config
 
     with zenoh.open(make_config("client", connect=[zenoh_router])) as session:
         yield session
@@ -106,9 +106,9 @@ def collector():
 @pytest.fixture
 def service(zenoh_router, tmp_path):
     """Factory of in-thread services connected (client mode) to the test router."""
-    from service.api.config import Settings
-    from service.serve import Service
-    from service.zenoh_flags import make_config
+    from fmguard.api.config import Settings
+    from fmguard.serve import Service
+    from fmguard.zenoh_flags import make_config
 
     started: list[Service] = []
 
@@ -138,7 +138,7 @@ class ServiceProcess:
         self.url = f"http://127.0.0.1:{self.port}"
         self.log_path = Path(str(db) + f".{self.port}.log")
         cmd = [
-            sys.executable, "-m", "service.cli", "serve", "-m", "client", "-e", zenoh_endpoint,
+            sys.executable, "-m", "fmguard.cli", "serve", "-m", "client", "-e", zenoh_endpoint,
             "--db", str(db), "--http-port", str(self.port), *args,
         ]  # fmt: skip
         if token:

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from service.api.config import Settings
-from service.payloads import encode_json
+from fmguard.api.config import Settings
+from fmguard.payloads import encode_json
 
 REPO = Path(__file__).resolve().parents[1]
 TOKEN = "t0ken"
@@ -21,8 +21,8 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 @pytest.fixture(scope="module")
 def api(zenoh_router, tmp_path_factory, free_port, wait_for):
-    from service.serve import Service
-    from service.zenoh_flags import make_config
+    from fmguard.serve import Service
+    from fmguard.zenoh_flags import make_config
 
     port = free_port()
     s = Settings(db=str(tmp_path_factory.mktemp("api") / "api.db"), http_port=port, token=TOKEN)
@@ -143,7 +143,7 @@ def test_settings_refuse_public_bind_without_token(monkeypatch):
 
 def test_serve_refuses_public_bind_at_start(tmp_path):
     r = subprocess.run(
-        [sys.executable, "-m", "service.cli", "serve", "--http-host", "0.0.0.0",
+        [sys.executable, "-m", "fmguard.cli", "serve", "--http-host", "0.0.0.0",
          "--db", str(tmp_path / "x.db")],
         capture_output=True, text=True, timeout=60, cwd=REPO, env={"PYTHONPATH": str(REPO)},
     )  # fmt: skip

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from service.forecasters import ForecasterError
-from service.forecasters.ar import ARForecaster, _lag_gram
+from fmguard.forecasters import ForecasterError
+from fmguard.forecasters.ar import ARForecaster, _lag_gram
 
 
 def noisy_sinusoids(N, n, seed=0):

@@ -10,8 +10,8 @@ import json
 
 import numpy as np
 
-from service.cli import main
-from service.forecasters.timesfm_backend import SMALL_SIZE, save_random_checkpoint
+from fmguard.cli import main
+from fmguard.forecasters.timesfm_backend import SMALL_SIZE, save_random_checkpoint
 
 KEYS = {
     "weights",

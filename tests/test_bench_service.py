@@ -14,7 +14,7 @@ REPO = Path(__file__).resolve().parents[1]
 def test_bench_service_small(tmp_path):
     out = tmp_path / "bench.json"
     cmd = [
-        sys.executable, "-m", "service.cli", "bench", "service", "--streams", "3", "--rate", "20",
+        sys.executable, "-m", "fmguard.cli", "bench", "service", "--streams", "3", "--rate", "20",
         "--duration", "3", "--channels", "4", "--L", "20", "--T-c", "20", "--json", str(out),
     ]  # fmt: skip
     env = dict(os.environ, PYTHONPATH=str(REPO), FMGUARD_LOG="WARNING")
@@ -40,7 +40,7 @@ def test_bench_service_timesfm_small_random_weights(tmp_path):
     """The TimesFM closed-loop path (small random weights: timings of the code path only)."""
     out = tmp_path / "tfm.json"
     cmd = [
-        sys.executable, "-m", "service.cli", "bench", "service", "--forecaster", "timesfm",
+        sys.executable, "-m", "fmguard.cli", "bench", "service", "--forecaster", "timesfm",
         "--random-weights", "--small", "--streams", "1,2", "--ticks", "3", "--L", "32",
         "--channels", "4", "--json", str(out),
     ]  # fmt: skip

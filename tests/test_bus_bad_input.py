@@ -15,7 +15,7 @@ from collections import Counter
 import httpx
 import numpy as np
 
-from service.payloads import BINARY_ENCODING, JSON_ENCODING, encode_binary, encode_json
+from fmguard.payloads import BINARY_ENCODING, JSON_ENCODING, encode_binary, encode_json
 
 M = 4
 STREAMS = 10

@@ -1,4 +1,4 @@
-"""The common Zenoh flags (service.zenoh_flags): loopback defaults, multicast off, overrides."""
+"""The common Zenoh flags (fmguard.zenoh_flags): loopback defaults, multicast off, overrides."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from service.zenoh_flags import ZenohConfigError, add_zenoh_args, make_config, zenoh_config
+from fmguard.zenoh_flags import ZenohConfigError, add_zenoh_args, make_config, zenoh_config
 
 
 def parse(*argv: str, default_listen: bool = True):

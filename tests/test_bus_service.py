@@ -7,7 +7,7 @@ import json
 import httpx
 import numpy as np
 
-from service.payloads import encode_binary, encode_json
+from fmguard.payloads import encode_binary, encode_json
 
 TOKEN = "s3cret"
 

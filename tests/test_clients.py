@@ -11,18 +11,18 @@ import time
 import pytest
 from pydantic import ValidationError
 
-from clients.client import AsyncClient, Client, ServiceError
-from clients.listener import AlarmEvent, AlarmListener
-from service.api.schemas import AlarmsPublic, StreamsPublic, StreamStatus
-from service.cli import main as fmguard
-from service.payloads import encode_json
+from fmguard.clients.client import AsyncClient, Client, ServiceError
+from fmguard.clients.listener import AlarmEvent, AlarmListener
+from fmguard.api.schemas import AlarmsPublic, StreamsPublic, StreamStatus
+from fmguard.cli import main as fmguard
+from fmguard.payloads import encode_json
 
 CFG = {"L": 20, "T_w": 21, "T_c": 10, "theta": 0.8, "alpha_s": 0.005}
 
 
 def feed(pub, start: int, n: int, *, bias_from: int | None = None, seed: int = 0) -> None:
     """Mass-spring-like samples k = start..start+n-1 (a big bias from ``bias_from`` on)."""
-    from simulators.lti import MassSpring
+    from fmguard.simulators.lti import MassSpring
 
     plant = MassSpring(seed=seed)
     for k in range(start + n):
@@ -161,13 +161,13 @@ def test_status_and_streams_commands(service, capsys):
 def test_watch_command_shows_g_s_against_tau_s_and_alarms(
     service, zenoh_router, zenoh_session, matched_publisher
 ):
-    from simulators.processes.launch import REPO
+    from fmguard.simulators.processes.launch import REPO
 
     svc = service()
     with Client(svc.url) as c:
         c.configure("w-1", channels=3, **CFG)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "watch", "w-1", "--count", "40",
+        [sys.executable, "-m", "fmguard.cli", "watch", "w-1", "--count", "40",
          "-m", "client", "-e", zenoh_router],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"},
@@ -191,7 +191,7 @@ def test_watch_command_shows_g_s_against_tau_s_and_alarms(
 
 
 def test_bar_marks_the_threshold():
-    from clients.cli import bar
+    from fmguard.clients.cli import bar
 
     assert bar(0.0, 1.0, 10) == "[.....|....]"  # '|' is tau, the bar's full scale is 2 tau
     assert bar(1.0, 1.0, 10) == "[#####|....]"

@@ -2,9 +2,9 @@
 
 Real parts only: the service (``conftest.service``: uvicorn, runtime, SQLite) connected to a
 Zenoh router on loopback; a feeder thread publishing the paper's mass-spring plant
-(:class:`simulators.lti.MassSpring`) with its Luenberger primary detector
-(:class:`simulators.observer.LuenbergerObserver`, published on ``<prefix>/<id>/primary``) and
-a bias attack (:class:`simulators.attacks.bias.BiasAttack`) over its own Zenoh session; Debian's
+(:class:`fmguard.simulators.lti.MassSpring`) with its Luenberger primary detector
+(:class:`fmguard.simulators.observer.LuenbergerObserver`, published on ``<prefix>/<id>/primary``) and
+a bias attack (:class:`fmguard.simulators.attacks.bias.BiasAttack`) over its own Zenoh session; Debian's
 ``chromium`` driven by Playwright for Python (``FMGUARD_CHROMIUM`` overrides the path). No
 browser means a failure saying how to install it, not a skip.
 
@@ -26,9 +26,9 @@ import httpx
 import numpy as np
 import pytest
 
-from service.api.routes.dashboard import STATIC_DIR, Rec, decimate, install, point, record
-from service.engine import Phase, Step
-from service.payloads import encode_json
+from fmguard.api.routes.dashboard import STATIC_DIR, Rec, decimate, install, point, record
+from fmguard.engine import Phase, Step
+from fmguard.payloads import encode_json
 
 TOKEN = "dash-t0ken"
 CHROMIUM = os.environ.get("FMGUARD_CHROMIUM", "/usr/bin/chromium")
@@ -57,9 +57,9 @@ class Feeder(threading.Thread):
         super().__init__(name=f"feeder-{sid}", daemon=True)
         import zenoh
 
-        from simulators.attacks.bias import BiasAttack
-        from simulators.lti import MassSpring
-        from simulators.observer import LuenbergerObserver
+        from fmguard.simulators.attacks.bias import BiasAttack
+        from fmguard.simulators.lti import MassSpring
+        from fmguard.simulators.observer import LuenbergerObserver
 
         self._bias_cls = BiasAttack
         self.plant = MassSpring(seed=seed)
@@ -237,8 +237,8 @@ def bus_processes(zenoh_router, zenoh_session, tmp_path):
     """Factory: ``bus_processes(svc, sid, attack_args)`` starts ``fmguard operator`` and
     ``fmguard attack`` (the relay ``raw -> measurements``), waits until both are alive, then
     ``fmguard plant --rate 50``; returns the :class:`Proc` objects. SIGTERM afterwards."""
-    from simulators.processes.common import Keys, wait_alive
-    from simulators.processes.launch import Proc
+    from fmguard.simulators.processes.common import Keys, wait_alive
+    from fmguard.simulators.processes.launch import Proc
 
     made: dict[str, Proc] = {}
 
@@ -470,7 +470,7 @@ def test_feeds_end_after_their_lifetime(dash_service, feed, wait_for):
 
 def test_service_stops_with_a_dashboard_open(dash_service, wait_for):
     """An open feed (default lifetime) does not keep a stopping service waiting for long."""
-    from service.api.routes.dashboard import SSE_LIFETIME_S
+    from fmguard.api.routes.dashboard import SSE_LIFETIME_S
 
     svc = dash_service
     got: list[str] = []

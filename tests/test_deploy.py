@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from service.cli import build_parser
+from fmguard.cli import build_parser
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 ZENOH_FILES = sorted((DEPLOY / "zenoh").glob("*.json5"))
@@ -93,7 +93,7 @@ def test_mesh_configs_route_a_sample_from_router_a_to_router_b(free_port, wait_f
     """Open both routers from their files (endpoints moved to loopback) and route through."""
     import zenoh
 
-    from service.zenoh_flags import make_config
+    from fmguard.zenoh_flags import make_config
 
     pa, pb = free_port(), free_port()
     confs = []
@@ -157,7 +157,7 @@ def test_service_unit_keeps_state_in_var_lib_and_reads_the_env_file():
 
 
 def test_env_file_is_a_valid_service_configuration(monkeypatch):
-    from service.api.config import Settings
+    from fmguard.api.config import Settings
 
     values = {}
     for line in (DEPLOY / "fmguard.env").read_text().splitlines():

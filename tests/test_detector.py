@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from service.engine import DetectorConfig, DetectorError, Phase, StreamDetector, step_batch
-from service.forecasters import Forecast, Forecaster, make_forecaster
+from fmguard.engine import DetectorConfig, DetectorError, Phase, StreamDetector, step_batch
+from fmguard.forecasters import Forecast, Forecaster, make_forecaster
 
 
 class ConstantForecaster(Forecaster):

@@ -18,9 +18,9 @@ import time
 import numpy as np
 import pytest
 
-from simulators.processes.common import MODEL_DEFAULTS, Keys, wait_alive
-from simulators.processes.demo import phase_metrics
-from simulators.processes.launch import Proc
+from fmguard.simulators.processes.common import MODEL_DEFAULTS, Keys, wait_alive
+from fmguard.simulators.processes.demo import phase_metrics
+from fmguard.simulators.processes.launch import Proc
 
 pytestmark = pytest.mark.slow
 
@@ -46,10 +46,10 @@ def pipeline(zenoh_router, tmp_path_factory):
     """Run both scenarios once; yield what was collected, processes already stopped."""
     import zenoh
 
-    from clients.client import Client
-    from service.zenoh_flags import make_config
-    from simulators.processes.launch import JsonCollector as Collector
-    from simulators.processes.launch import free_port, wait_http
+    from fmguard.clients.client import Client
+    from fmguard.zenoh_flags import make_config
+    from fmguard.simulators.processes.launch import JsonCollector as Collector
+    from fmguard.simulators.processes.launch import free_port, wait_http
 
     tmp = tmp_path_factory.mktemp("e2e")
     z = ["-m", "client", "-e", zenoh_router]
@@ -205,10 +205,10 @@ def test_client_reads_the_bus_counts_from_status(pipeline):
 
 def test_bus_run_equals_in_process_run(pipeline):
     """The lockstep bus pipeline computes exactly what the in-process simulators compute."""
-    from service.engine import DetectorConfig, StreamDetector
-    from service.forecasters import make_forecaster
-    from simulators.attacks import StealthyLTIAttack
-    from simulators.processes.common import make_plant, primary_detector
+    from fmguard.engine import DetectorConfig, StreamDetector
+    from fmguard.forecasters import make_forecaster
+    from fmguard.simulators.attacks import StealthyLTIAttack
+    from fmguard.simulators.processes.common import make_plant, primary_detector
 
     plant = make_plant("mass-spring", 0)
     op = primary_detector("mass-spring")

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from simulators.processes.launch import REPO
+from fmguard.simulators.processes.launch import REPO
 
 pytestmark = pytest.mark.slow
 
@@ -18,7 +18,7 @@ def test_demo_runs_end_to_end_and_writes_its_outputs(tmp_path):
     env = {"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin", "FMGUARD_LOG": "WARNING"}
     t0 = time.monotonic()
     r = subprocess.run(
-        [sys.executable, "-m", "service.cli", "demo", "--out", str(tmp_path / "out")],
+        [sys.executable, "-m", "fmguard.cli", "demo", "--out", str(tmp_path / "out")],
         cwd=REPO, capture_output=True, text=True, timeout=180, env=env,
     )  # fmt: skip
     wall = time.monotonic() - t0

@@ -12,9 +12,9 @@ import time
 
 import pytest
 
-from clients.client import Client
-from simulators.processes.common import Keys, wait_alive
-from simulators.processes.launch import Proc
+from fmguard.clients.client import Client
+from fmguard.simulators.processes.common import Keys, wait_alive
+from fmguard.simulators.processes.launch import Proc
 
 pytestmark = pytest.mark.slow
 

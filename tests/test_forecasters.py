@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from service.forecasters import ForecasterError, make_forecaster
-from service.forecasters.ar import ARForecaster
+from fmguard.forecasters import ForecasterError, make_forecaster
+from fmguard.forecasters.ar import ARForecaster
 
 OMEGA, DT = 0.3, 1.0
 A = np.array(
@@ -112,7 +112,7 @@ def test_2d_block_equals_list_of_rows():
 
 
 def test_schur_cohn_screen_agrees_with_eigenvalues():
-    from service.forecasters.ar import _coefficients_from_roots, _maybe_unstable
+    from fmguard.forecasters.ar import _coefficients_from_roots, _maybe_unstable
 
     rng = np.random.default_rng(5)
     for p in (1, 2, 5, 8):

@@ -7,8 +7,8 @@ forecaster whose self-fed forecasts drift then keeps the stream alarming. Measur
 
 import numpy as np
 
-from service.engine import DetectorConfig, StreamDetector, step_batch
-from service.forecasters.ar import ARForecaster
+from fmguard.engine import DetectorConfig, StreamDetector, step_batch
+from fmguard.forecasters.ar import ARForecaster
 
 
 def test_34_noisy_sinusoids_keep_their_far():

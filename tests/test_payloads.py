@@ -9,7 +9,7 @@ import struct
 import numpy as np
 import pytest
 
-from service.payloads import (
+from fmguard.payloads import (
     BINARY_ENCODING,
     JSON_ENCODING,
     REASONS,
@@ -93,7 +93,7 @@ def test_wrong_length_against_the_stream(encoder):
 
 
 def _step(k, phase, y_hat, estimate, g_s, tau_s, alarm, missing):
-    from service.engine import Phase, Step
+    from fmguard.engine import Phase, Step
 
     return Step(k, Phase(phase), None, y_hat, None, g_s, tau_s, alarm, estimate, missing)
 
@@ -106,7 +106,7 @@ def test_estimate_message_is_json():
 
 
 def test_binary_estimate_round_trip_matches_json():
-    from service.payloads import decode_estimate, encode_estimate_binary
+    from fmguard.payloads import decode_estimate, encode_estimate_binary
 
     for seq, step, t in [
         (9, _step(3, "online", Y, Y * 2, 1.5, 12.8, True, False), 17.25),

@@ -11,18 +11,18 @@ import time
 import numpy as np
 import pytest
 
-from service.cli import build_parser
-from simulators.processes import attack as attack_mod
-from simulators.processes.attack import AttackSpec, Relay, build_attack, specs_from_args
-from simulators.processes.common import (
+from fmguard.cli import build_parser
+from fmguard.simulators.processes import attack as attack_mod
+from fmguard.simulators.processes.attack import AttackSpec, Relay, build_attack, specs_from_args
+from fmguard.simulators.processes.common import (
     Keys,
     ProcessError,
     check_stream_id,
     primary_detector,
     wait_alive,
 )
-from simulators.processes.demo import binom_tail, format_table, phase_metrics
-from simulators.processes.launch import REPO, Proc
+from fmguard.simulators.processes.demo import binom_tail, format_table, phase_metrics
+from fmguard.simulators.processes.launch import REPO, Proc
 
 
 def parse(*argv: str) -> argparse.Namespace:
@@ -65,7 +65,7 @@ def test_attack_flags_are_checked():
 
 def test_bad_flags_exit_2_with_a_message_not_a_traceback():
     r = subprocess.run(
-        [sys.executable, "-m", "service.cli", "attack", "--stream", "a/b", "--kind", "bias",
+        [sys.executable, "-m", "fmguard.cli", "attack", "--stream", "a/b", "--kind", "bias",
          "--start", "0", "-m", "client", "-e", "tcp/127.0.0.1:1"],
         cwd=REPO, capture_output=True, text=True, timeout=60,
         env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"},
@@ -136,7 +136,7 @@ def test_operator_over_the_bus_equals_the_in_process_observer(
     zenoh_router, zenoh_session, collector, tmp_path, wait_for
 ):
     """plant --direct at a fixed rate -> operator: every g_p equals the in-process value."""
-    from simulators.processes.common import make_plant
+    from fmguard.simulators.processes.common import make_plant
 
     z = ["-m", "client", "-e", zenoh_router]
     sid = "ms-op"
@@ -175,7 +175,7 @@ def test_operator_over_the_bus_equals_the_in_process_observer(
 def test_bad_samples_are_counted_and_never_crash_attacker_or_operator(
     zenoh_router, zenoh_session, collector, matched_publisher, tmp_path, wait_for
 ):
-    from service.payloads import encode_json
+    from fmguard.payloads import encode_json
 
     z = ["-m", "client", "-e", zenoh_router]
     sid = "ms-bad"

@@ -14,7 +14,7 @@ import time
 import httpx
 import numpy as np
 
-from service.payloads import encode_binary
+from fmguard.payloads import encode_binary
 
 
 class Feeder(threading.Thread):

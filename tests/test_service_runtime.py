@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from service.payloads import encode_binary, encode_json
-from service.runtime import Runtime, StreamSpec, UnknownStream
-from service.store import Store
+from fmguard.payloads import encode_binary, encode_json
+from fmguard.runtime import Runtime, StreamSpec, UnknownStream
+from fmguard.store import Store
 
 
 class ListSink:
@@ -167,7 +167,7 @@ def test_restore_resumes_phase_and_calibration(tmp_path):
 def test_fanout_delivers_steps_to_asyncio_subscribers():
     import asyncio
 
-    from service.runtime import Fanout
+    from fmguard.runtime import Fanout
 
     rt = Runtime(None, ListSink(), defaults={"L": 30, "T_c": 20})
     fan = Fanout(maxsize=5)
@@ -227,7 +227,7 @@ def _samples(registry, name):
 def test_observe_many_counts_like_one_observe_per_value():
     from prometheus_client import CollectorRegistry, Histogram
 
-    from service.runtime.metrics import observe_many
+    from fmguard.runtime.metrics import observe_many
 
     bounds = (0.001, 0.01, 0.1, 1.0)
     values = [0.0005, 0.001, 0.0010001, 0.05, 0.1, 3.0, 0.2, 0.01]  # on and between bounds

@@ -4,17 +4,17 @@ import numpy as np
 import pytest
 from scipy.stats import chi2, ncx2
 
-from simulators.attacks import (
+from fmguard.simulators.attacks import (
     BiasAttack,
     ReplayAttack,
     StealthyLTIAttack,
     attack_budget,
     budget_alarm_probability,
 )
-from simulators.attacks.stealthy_lti import optimal_delta
-from simulators.base import SimulatorError
-from simulators.lti import MassSpring
-from simulators.observer import LuenbergerObserver
+from fmguard.simulators.attacks.stealthy_lti import optimal_delta
+from fmguard.simulators.base import SimulatorError
+from fmguard.simulators.lti import MassSpring
+from fmguard.simulators.observer import LuenbergerObserver
 
 
 def test_replay_records_and_loops_modulo_T():

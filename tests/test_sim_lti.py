@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from simulators.base import ShapeError, SimulatorError
-from simulators.lti import C_SINGLE, C_THREE, MassSpring, mass_spring_A
-from simulators.observer import (
+from fmguard.simulators.base import ShapeError, SimulatorError
+from fmguard.simulators.lti import C_SINGLE, C_THREE, MassSpring, mass_spring_A
+from fmguard.simulators.observer import (
     LuenbergerObserver,
     chi2_tau,
     luenberger_gain,

@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from service.cli import main
-from simulators.base import SimulatorError
-from simulators.metrics import alarm_metrics
+from fmguard.cli import main
+from fmguard.simulators.base import SimulatorError
+from fmguard.simulators.metrics import alarm_metrics
 
 KEYS = {
     "scenario",

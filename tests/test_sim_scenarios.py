@@ -5,16 +5,16 @@ import doctest
 import numpy as np
 import pytest
 
-import simulators.attacks.replay
-import simulators.lti
-import simulators.observer
-import simulators.scenarios
-from simulators.base import SimulatorError
-from simulators.scenarios import NAMES, build
+import fmguard.simulators.attacks.replay
+import fmguard.simulators.lti
+import fmguard.simulators.observer
+import fmguard.simulators.scenarios
+from fmguard.simulators.base import SimulatorError
+from fmguard.simulators.scenarios import NAMES, build
 
 
 @pytest.mark.parametrize(
-    "module", [simulators.lti, simulators.observer, simulators.attacks.replay, simulators.scenarios]
+    "module", [fmguard.simulators.lti, fmguard.simulators.observer, fmguard.simulators.attacks.replay, fmguard.simulators.scenarios]
 )
 def test_doctests(module):
     result = doctest.testmod(module)

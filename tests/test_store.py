@@ -6,9 +6,9 @@ import sqlite3
 
 import numpy as np
 
-from service.engine import DetectorConfig, StreamDetector
-from service.forecasters import make_forecaster
-from service.store import AlarmRecord, Store
+from fmguard.engine import DetectorConfig, StreamDetector
+from fmguard.forecasters import make_forecaster
+from fmguard.store import AlarmRecord, Store
 
 
 def test_wal_mode_and_reopen(tmp_path):

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from service.engine import DetectorConfig, ThresholdError, chi2_threshold, exact_threshold
-from service.engine.detector import sigma_hat_from_residuals
+from fmguard.engine import DetectorConfig, ThresholdError, chi2_threshold, exact_threshold
+from fmguard.engine.detector import sigma_hat_from_residuals
 
 
 def test_prop1_numbers_from_the_paper():

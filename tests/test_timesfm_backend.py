@@ -21,9 +21,9 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from service.forecasters import ForecasterError, make_forecaster
-from service.forecasters.ar import ARForecaster
-from service.forecasters.timesfm_backend import (
+from fmguard.forecasters import ForecasterError, make_forecaster
+from fmguard.forecasters.ar import ARForecaster
+from fmguard.forecasters.timesfm_backend import (
     ENV_CHECKPOINT,
     FULL_SIZE,
     N_QUANTILES,
@@ -273,7 +273,7 @@ def test_factory_builds_timesfm(ckpt_dir):
 
 def test_auto_falls_back_to_ar_with_a_warning(monkeypatch, caplog, tmp_path):
     monkeypatch.delenv(ENV_CHECKPOINT, raising=False)
-    with caplog.at_level(logging.WARNING, logger="service.forecasters"):
+    with caplog.at_level(logging.WARNING, logger="fmguard.forecasters"):
         f = make_forecaster("auto")
     assert isinstance(f, ARForecaster) and f.name == "ar"
     warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
@@ -284,7 +284,7 @@ def test_auto_falls_back_to_ar_with_a_warning(monkeypatch, caplog, tmp_path):
 
     caplog.clear()
     monkeypatch.setenv(ENV_CHECKPOINT, str(tmp_path / "missing"))
-    with caplog.at_level(logging.WARNING, logger="service.forecasters"):
+    with caplog.at_level(logging.WARNING, logger="fmguard.forecasters"):
         f = make_forecaster("auto", ar_options={"order": 4})
     warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1 and "missing" in warnings[0].getMessage()
@@ -293,7 +293,7 @@ def test_auto_falls_back_to_ar_with_a_warning(monkeypatch, caplog, tmp_path):
 
 def test_auto_picks_timesfm_when_the_checkpoint_loads(monkeypatch, caplog, ckpt_dir):
     monkeypatch.setenv(ENV_CHECKPOINT, str(ckpt_dir))
-    with caplog.at_level(logging.WARNING, logger="service.forecasters"):
+    with caplog.at_level(logging.WARNING, logger="fmguard.forecasters"):
         f = make_forecaster("auto", max_context=100, device="cpu")
     assert isinstance(f, TimesFMForecaster)
     assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
@@ -304,7 +304,7 @@ def test_auto_picks_timesfm_when_the_checkpoint_loads(monkeypatch, caplog, ckpt_
 def test_engine_batch_step_equals_per_stream_steps(fc):
     """step_batch (one TimesFM call per step for all channels of all streams, contexts of
     different lengths) forecasts what each stream's own call forecasts."""
-    from service.engine import DetectorConfig, Phase, StreamDetector, step_batch
+    from fmguard.engine import DetectorConfig, Phase, StreamDetector, step_batch
 
     cfgs = [DetectorConfig(m=3, L=50, T_w=10, T_c=8), DetectorConfig(m=1, L=30, T_w=14, T_c=5)]
     batched = [StreamDetector(c) for c in cfgs]

@@ -1,1 +1,1 @@
-"""The HTTP control and metrics API (FastAPI): ``create_app`` in :mod:`service.api.main`."""
+"""The HTTP control and metrics API (FastAPI): ``create_app`` in :mod:`fmguard.api.main`."""

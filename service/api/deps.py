@@ -1,7 +1,7 @@
 """Dependencies of the routes: ``RuntimeDep``, ``StoreDep``, ``SettingsDep``, ``TokenDep``.
 
 ``TokenDep`` guards every mutating endpoint: no ``Authorization: Bearer`` header is 401, a wrong
-token is 403. With no token configured (loopback only, see :mod:`service.api.config`) it lets
+token is 403. With no token configured (loopback only, see :mod:`fmguard.api.config`) it lets
 every request through.
 """
 

@@ -3,7 +3,7 @@
 Adding a router (for example the dashboard): create ``service/api/routes/<name>.py`` exposing
 ``router`` and list its module in :data:`OPTIONAL_ROUTERS` (already listed modules that do not
 exist yet are skipped), or pass it to :func:`create_app` in ``extra_routers``. A live view can
-subscribe to per-step estimates through ``app.state.fanout`` (:class:`service.runtime.Fanout`,
+subscribe to per-step estimates through ``app.state.fanout`` (:class:`fmguard.runtime.Fanout`,
 asyncio-safe, for Server-Sent Events).
 """
 
@@ -21,7 +21,7 @@ from .routes import health, metrics, streams
 #: routers every app mounts
 ROUTERS: list[APIRouter] = [health.router, streams.router, metrics.router]
 #: modules with a ``router`` attribute, mounted when they exist
-OPTIONAL_ROUTERS: tuple[str, ...] = ("service.api.routes.dashboard",)
+OPTIONAL_ROUTERS: tuple[str, ...] = ("fmguard.api.routes.dashboard",)
 
 
 def _optional_routers() -> list[APIRouter]:

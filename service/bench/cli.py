@@ -10,8 +10,8 @@ import argparse
 from ..optional import import_optional
 
 BENCHMARKS: dict[str, tuple[str, str]] = {
-    "forecast": ("service.bench.forecast", "forecaster seconds per detection step"),
-    "service": ("service.bench.service", "end-to-end service throughput and latency over Zenoh"),
+    "forecast": ("fmguard.bench.forecast", "forecaster seconds per detection step"),
+    "service": ("fmguard.bench.service", "end-to-end service throughput and latency over Zenoh"),
 }
 
 

@@ -8,10 +8,10 @@ the IEEE 14-bus case 34 series of context L = 100. In the same run this times
   field at its default (``per_core_batch_size=1``, ``force_flip_invariance=True``), one
   ``forecast(horizon=1, inputs=[all series])`` call per step, which the package decodes one
   series at a time (slightly kinder than one call per channel: one Python call per step);
-* **fmguard's pattern**: :class:`~service.forecasters.timesfm_backend.TimesFMForecaster` with
+* **fmguard's pattern**: :class:`~fmguard.forecasters.timesfm_backend.TimesFMForecaster` with
   its defaults, one batched forward pass with max_context = L rounded up to 32 (flip
   invariance off); and the same with flip invariance on, to show what that option costs;
-* the embedded ``ar`` forecaster (:class:`~service.forecasters.ar.ARForecaster`), as channel
+* the embedded ``ar`` forecaster (:class:`~fmguard.forecasters.ar.ARForecaster`), as channel
   steps per second.
 
 Unless ``--checkpoint`` is given, TimesFM runs with **random weights** of the full TimesFM 2.5
@@ -129,8 +129,8 @@ def bench(
 
     from timesfm import ForecastConfig
 
-    from service.forecasters.ar import ARForecaster
-    from service.forecasters.timesfm_backend import (
+    from fmguard.forecasters.ar import ARForecaster
+    from fmguard.forecasters.timesfm_backend import (
         FULL_SIZE,
         SMALL_SIZE,
         TimesFMForecaster,

@@ -196,7 +196,7 @@ def loadgen(
 ) -> dict[str, Any]:
     """Publish ``streams`` x ``channels`` at ``rate`` Hz; collect the estimates that come back.
 
-    Runs in its own process (``python -m service.bench.service --loadgen ...``).
+    Runs in its own process (``python -m fmguard.bench.service --loadgen ...``).
     """
     import zenoh
 
@@ -364,7 +364,7 @@ def bench_service(
     bus.start()
     out_file = Path(tmp) / "loadgen.json"
     cmd = [
-        sys.executable, "-m", "service.bench.service", "--loadgen", "--endpoint", endpoint,
+        sys.executable, "-m", "fmguard.bench.service", "--loadgen", "--endpoint", endpoint,
         "--streams", str(streams), "--rate", str(rate), "--duration", str(duration),
         "--channels", str(channels), "--encoding", encoding, "--out", str(out_file),
     ]  # fmt: skip
@@ -612,7 +612,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _loadgen_main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="service.bench.service --loadgen")
+    p = argparse.ArgumentParser(prog="fmguard.bench.service --loadgen")
     p.add_argument("--loadgen", action="store_true")
     p.add_argument("--endpoint", required=True)
     p.add_argument("--streams", type=int, required=True)

@@ -12,7 +12,7 @@ Symbols (paper, Sec. IV, Algorithm 1):
 ``B``        context buffer, one value per time step, last ``L`` kept
 ``y_hat``    one-step forecast of ``y_tilde[k]`` from ``B[k-L:k-1]`` (lines 5, 9)
 ``g_s``      ``(y_tilde - y_hat)' sigma_hat^-1 (y_tilde - y_hat)`` (line 10)
-``tau_s``    threshold from :mod:`service.engine.thresholds` (line 7)
+``tau_s``    threshold from :mod:`fmguard.engine.thresholds` (line 7)
 ===========  ==================================================================
 
 The buffer on an alarm: Algorithm 1 writes nothing to ``B`` on an alarm (line 12 updates it
@@ -132,7 +132,7 @@ def sigma_hat_from_residuals(R: np.ndarray) -> np.ndarray:
     """Algorithm 1, line 7: ``sigma_hat = 1/(T_c - 1) sum_k r[k] r[k]'`` for ``R`` [T_c, m].
 
     Not centred, exactly as the paper writes it; the ``"exact"`` threshold is derived for this
-    estimator (:mod:`service.engine.thresholds`). Batched over leading axes.
+    estimator (:mod:`fmguard.engine.thresholds`). Batched over leading axes.
     """
     R = np.asarray(R, dtype=np.float64)
     T_c = R.shape[-2]
@@ -142,7 +142,7 @@ def sigma_hat_from_residuals(R: np.ndarray) -> np.ndarray:
 class StreamDetector:
     """Algorithm 1 for one stream, split into a pure :meth:`context` and an :meth:`update`.
 
-    The split lets one forecaster call serve many streams (:func:`service.engine.step_batch`).
+    The split lets one forecaster call serve many streams (:func:`fmguard.engine.step_batch`).
 
     Examples
     --------
@@ -150,7 +150,7 @@ class StreamDetector:
     calibration is an alarm:
 
     >>> import numpy as np
-    >>> from service.forecasters.ar import ARForecaster
+    >>> from fmguard.forecasters.ar import ARForecaster
     >>> det = StreamDetector(DetectorConfig(m=1, L=30, T_w=31, T_c=20, alpha_s=0.005))
     >>> ar = ARForecaster(order=2)
     >>> noise = np.random.default_rng(0).normal(0, 0.01, 80)

@@ -52,7 +52,7 @@ def make_auto_forecaster(
     that fails to load, the result is ``ar`` (built with ``ar_options``) and one WARNING is
     logged saying why. The choice is visible to callers: the returned forecaster's ``name``
     (``"timesfm"`` or ``"ar"``) and ``describe()["selection"]`` (requested, chosen, reason).
-    ``timesfm_options`` go to :class:`~service.forecasters.timesfm_backend.TimesFMForecaster`.
+    ``timesfm_options`` go to :class:`~fmguard.forecasters.timesfm_backend.TimesFMForecaster`.
     """
     from .timesfm_backend import ENV_CHECKPOINT
 

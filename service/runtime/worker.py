@@ -113,7 +113,7 @@ class Runtime:
     max_gap_fill
         most missing steps filled with forecasts per gap (``None``: the stream's ``L``).
     estimates_encoding
-        ``"json"`` (default) or ``"binary"`` (:func:`service.payloads.encode_estimate_binary`);
+        ``"json"`` (default) or ``"binary"`` (:func:`fmguard.payloads.encode_estimate_binary`);
         alarms are always JSON.
     batch_wait_s
         when > 0, a round waits up to this long after its oldest sample arrived for every known

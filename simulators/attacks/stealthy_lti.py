@@ -13,7 +13,7 @@ Window: the attack acts on k_a <= k <= T - 1 and the objective is eps_p at T (th
 x_hat_p[T] depends on z_p up to T - 1). The paper's "k_a = 81 to k_2 = 100" is k_a = 81,
 T = 101. After T - 1 the attacker stops (y~ = y): the deviation it leaves gives
 z_p = z - C eps_p for a few steps (decaying as (A - K C)^k), which g_p sees; the metrics of
-:mod:`simulators.reproduce` count the attack window only, and the figures show the exit.
+:mod:`fmguard.simulators.reproduce` count the attack window only, and the figures show the exit.
 """
 
 from __future__ import annotations
@@ -133,7 +133,7 @@ class StealthyLTIAttack:
         T: int,
         alpha_p: float | None = None,
     ) -> StealthyLTIAttack:
-        """The attack against ``observer`` (a :class:`simulators.observer.LuenbergerObserver`),
+        """The attack against ``observer`` (a :class:`fmguard.simulators.observer.LuenbergerObserver`),
         whose A, C, K, Sigma_p, tau_p and (unless ``alpha_p`` is given) alpha_p it knows."""
         return cls(
             observer.A,

@@ -172,8 +172,8 @@ def _weights(model: str, w: str | None) -> np.ndarray:
 
 def build_attack(spec: AttackSpec, *, model: str | None, options: dict[str, Any]):
     """The simulators' attack object for one spec (raises ProcessError on bad values)."""
-    from simulators.attacks import BiasAttack, ReplayAttack, StealthyEKFAttack, StealthyLTIAttack
-    from simulators.base import SimulatorError
+    from fmguard.simulators.attacks import BiasAttack, ReplayAttack, StealthyEKFAttack, StealthyLTIAttack
+    from fmguard.simulators.base import SimulatorError
 
     try:
         if spec.kind == "replay":
@@ -215,7 +215,7 @@ class Relay:
         self.errors = 0
 
     def apply(self, k: int, y: np.ndarray) -> tuple[np.ndarray, list[str]]:
-        from simulators.base import SimulatorError
+        from fmguard.simulators.base import SimulatorError
 
         y_cur = y
         active: list[str] = []
@@ -246,7 +246,7 @@ def main(
     wait_subscriber: float = 30.0,
     adapt_wait: float = 1.0,
 ) -> int:
-    from service.payloads import PayloadError, decode
+    from fmguard.payloads import PayloadError, decode
 
     check_stream_id(stream)
     options = options or {}
@@ -333,7 +333,7 @@ def _observe(adaptive: list[Adaptive], payload: bytes) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.zenoh_flags import zenoh_config
+    from fmguard.zenoh_flags import zenoh_config
 
     def go(a: argparse.Namespace) -> int:
         options = {

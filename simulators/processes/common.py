@@ -2,13 +2,13 @@
 
 Keys of one stream ``<prefix>/<id>/...`` (``prefix`` defaults to ``fmguard``)::
 
-    raw           plant -> attacker     the true outputs y[k] (service.payloads JSON)
+    raw           plant -> attacker     the true outputs y[k] (fmguard.payloads JSON)
     measurements  -> service, operator  y~[k], what the service hears (same format)
     truth         plant                 {"k", "x": true state x[k], "y": true y[k]}
     injected      attacker              {"k", "a": y~[k] - y[k], "active": [kinds], "scale"}
     primary       operator              {"k", "g_p", "tau_p", "alarm"} (the dashboard reads it)
     primary_state operator              {"k", "x_hat": x_hat_p[k]} (estimation, for mitigation)
-    estimates     service               every step (service.payloads.encode_estimate)
+    estimates     service               every step (fmguard.payloads.encode_estimate)
     errors        service               every rejected sample (reason, k)
     alive/<role>  every process         a liveliness token, declared once its subscribers are
                                         up: orchestrators wait for it before starting the plant
@@ -84,7 +84,7 @@ def check_stream_id(sid: str) -> str:
 
 def add_common_args(parser: argparse.ArgumentParser) -> None:
     """The common Zenoh flags (clients by default) plus ``--stream`` and ``--prefix``."""
-    from service.zenoh_flags import add_zenoh_args
+    from fmguard.zenoh_flags import add_zenoh_args
 
     parser.add_argument("--stream", required=True, help="stream id (one key chunk)")
     parser.add_argument("--prefix", default="fmguard", help="key prefix (fmguard)")
@@ -94,7 +94,7 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
 def open_session(args: argparse.Namespace):
     import zenoh
 
-    from service.zenoh_flags import zenoh_config
+    from fmguard.zenoh_flags import zenoh_config
 
     return zenoh.open(zenoh_config(args))
 
@@ -189,8 +189,8 @@ def put_json(pub, obj: dict[str, Any]) -> None:
 
 
 def put_measurement(pub, k: int, y: np.ndarray, t: float | None) -> None:
-    """Publish y in the service's JSON measurement format (service.payloads.encode_json)."""
-    from service.payloads import encode_json
+    """Publish y in the service's JSON measurement format (fmguard.payloads.encode_json)."""
+    from fmguard.payloads import encode_json
 
     payload, _, _ = encode_json(k, y, t)
     pub.put(payload)
@@ -224,11 +224,11 @@ def wait_matching(pub, stop: Stopper, timeout: float, what: str) -> bool:
 def make_plant(model: str, seed: int | None):
     """The simulated plant: mass-spring (3 sensors) or IEEE 14-bus (34 outputs)."""
     if model == "mass-spring":
-        from simulators.lti import MassSpring
+        from fmguard.simulators.lti import MassSpring
 
         return MassSpring(seed=seed)
     if model == "ieee14":
-        from simulators.ieee14 import IEEE14
+        from fmguard.simulators.ieee14 import IEEE14
 
         return IEEE14(seed=seed)
     raise ProcessError(f"model must be one of {', '.join(MODELS)}, got {model!r}")
@@ -245,13 +245,13 @@ def primary_detector(model: str, alpha_p: float | None = None):
     alpha = MODEL_DEFAULTS[model]["alpha_p"] if alpha_p is None else alpha_p
     plant = make_plant(model, seed=None)
     if model == "mass-spring":
-        from simulators.observer import LuenbergerObserver
+        from fmguard.simulators.observer import LuenbergerObserver
 
         return LuenbergerObserver(
             plant.A, plant.C, Sigma_v=plant.Sigma_v, Sigma_w=plant.Sigma_w,
             alpha_p=alpha, x_hat0=plant.x0,
         )  # fmt: skip
-    from simulators.ekf import ekf_for
+    from fmguard.simulators.ekf import ekf_for
 
     return ekf_for(plant, alpha_p=alpha)
 

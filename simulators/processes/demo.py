@@ -176,8 +176,8 @@ def main(
 ) -> int:
     import zenoh
 
-    from clients.client import Client
-    from service.zenoh_flags import make_config
+    from fmguard.clients.client import Client
+    from fmguard.zenoh_flags import make_config
 
     from .common import MODEL_DEFAULTS, Keys, json_publisher, put_json, wait_alive
     from .launch import Proc, free_port, wait_http

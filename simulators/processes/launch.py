@@ -1,6 +1,6 @@
 """Starting and stopping fmguard processes as subprocesses (the demo and the end-to-end tests).
 
-:class:`Proc` runs ``python -m service.cli <command> ...`` in its own process group with its
+:class:`Proc` runs ``python -m fmguard.cli <command> ...`` in its own process group with its
 output in a log file; :meth:`Proc.stop` sends SIGTERM and waits, and only if the process does not
 exit in time sends SIGKILL (recorded in :attr:`Proc.killed`, so a hang is visible, never hidden).
 """
@@ -29,7 +29,7 @@ class Proc:
 
     def __init__(self, name: str, argv: list[str], log_dir: Path, env: dict | None = None):
         self.name = name
-        self.argv = [sys.executable, "-m", "service.cli", *argv]
+        self.argv = [sys.executable, "-m", "fmguard.cli", *argv]
         self.log_path = Path(log_dir) / f"{name}.log"
         self.killed = False
         penv = dict(os.environ)

@@ -70,7 +70,7 @@ def _sample(payload: bytes, encoding: str, att: bytes | None, mitigated: bool):
             return None
         y = np.asarray(est, dtype=np.float64)
         return (k, y) if np.all(np.isfinite(y)) else None
-    from service.payloads import PayloadError, decode
+    from fmguard.payloads import PayloadError, decode
 
     try:
         m = decode(payload, encoding, att)
@@ -88,7 +88,7 @@ def main(
     alpha_p: float | None = None,
     mitigated: bool = False,
 ) -> int:
-    from simulators.base import SimulatorError
+    from fmguard.simulators.base import SimulatorError
 
     check_stream_id(stream)
     det = primary_detector(model, alpha_p)
@@ -137,7 +137,7 @@ def main(
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.zenoh_flags import zenoh_config
+    from fmguard.zenoh_flags import zenoh_config
 
     def go(a: argparse.Namespace) -> int:
         return main(

@@ -151,7 +151,7 @@ def _ack_k(payload: bytes) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.zenoh_flags import zenoh_config
+    from fmguard.zenoh_flags import zenoh_config
 
     def go(a: argparse.Namespace) -> int:
         rate = 10.0 if a.rate is None else a.rate

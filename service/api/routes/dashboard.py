@@ -11,7 +11,7 @@ Routes::
                                       (at most ``rate`` per second, 10 by default)
 
 Where the data comes from. A :class:`DashboardHub` is registered as a listener of the
-service's runtime (:meth:`service.runtime.Runtime.add_listener`, called in the inference worker
+service's runtime (:meth:`fmguard.runtime.Runtime.add_listener`, called in the inference worker
 thread after each step is published). Per stream it keeps the last ``history`` steps and,
 separately, the last ``alarm_history`` alarms, in bounded deques: an append under a short lock,
 nothing else, so the worker is never held up. Each SSE client reads from the hub on its own
@@ -27,7 +27,7 @@ how many it missed (``alarms_skipped``) rather than shown a silently thinned vie
 
 The operator's primary detector (``<prefix>/<id>/primary``, JSON
 ``{"k": int, "g_p": float, "tau_p": float, "alarm": bool}``) is subscribed to on the service's
-own Zenoh session (``runtime.sink.session``, the :class:`service.bus.Bus`); payloads that do not
+own Zenoh session (``runtime.sink.session``, the :class:`fmguard.bus.Bus`); payloads that do not
 validate, and those of streams this service does not have (with ``--keys`` several instances
 split a feed), are counted by reason in :attr:`DashboardHub.primary_rejected`, never raised.
 
@@ -160,7 +160,7 @@ def _tail(dq: deque, total: int, since: int) -> tuple[list, int]:
 class DashboardHub:
     """Per-stream recent steps, alarms and primary-detector points for the dashboard.
 
-    Call it with an :class:`~service.runtime.EstimateEvent` (it is a runtime listener); read
+    Call it with an :class:`~fmguard.runtime.EstimateEvent` (it is a runtime listener); read
     with :meth:`read`. Thread-safe: the worker appends, the event loop reads.
     """
 
@@ -344,7 +344,7 @@ class Rec(NamedTuple):
     """One published step as the hub keeps it: scalars, plus ``vec`` = [y~, y^, estimate]
     (float32, ``3 m`` values, NaN where there is none) when ``m <= MAX_PLOTTED_CHANNELS``.
 
-    A compact copy, not the :class:`~service.engine.Step`: a step's ``y_hat`` is a view of its
+    A compact copy, not the :class:`~fmguard.engine.Step`: a step's ``y_hat`` is a view of its
     round's whole batched forecast, which holding the step would keep alive.
     """
 
