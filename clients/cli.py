@@ -111,8 +111,8 @@ def bar(g: float | None, tau: float | None, width: int) -> str:
 def run_watch(args: argparse.Namespace) -> int:
     import json as _json
 
-    from fmguard.zenoh_flags import zenoh_config
     from fmguard.simulators.processes.common import Inbox, bus_session, undeclare
+    from fmguard.zenoh_flags import zenoh_config
 
     try:
         conf = zenoh_config(args)

@@ -19,7 +19,6 @@ from __future__ import annotations
 from typing import Any
 
 import httpx
-
 from fmguard.api.schemas import AlarmsPublic, Health, StreamConfig, StreamsPublic, StreamStatus
 
 DEFAULT_URL = "http://127.0.0.1:8000"

@@ -63,7 +63,6 @@ class AlarmListener:
         kind: str = "alarms",
     ) -> None:
         import zenoh
-
         from fmguard.zenoh_flags import make_config
 
         if (session is None) == (endpoint is None):

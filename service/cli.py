@@ -25,7 +25,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "reproduce": ("fmguard.simulators.reproduce", "reproduce the paper's experiments in-process"),
     "plant": ("fmguard.simulators.processes.plant", "simulate a plant and publish its outputs"),
     "attack": ("fmguard.simulators.processes.attack", "man-in-the-middle attacker relay"),
-    "operator": ("fmguard.simulators.processes.operator", "the operator's primary model-based detector"),
+    "operator": (
+        "fmguard.simulators.processes.operator",
+        "the operator's primary model-based detector",
+    ),
     "demo": ("fmguard.simulators.processes.demo", "one-command end-to-end demo"),
     "status": ("fmguard.clients.cli", "status of one stream"),
     "streams": ("fmguard.clients.cli", "list streams"),

@@ -138,7 +138,8 @@ class ExtendedKalmanFilter:
 
 
 def ekf_for(plant, alpha_p: float = 0.001, x_hat0=None, P0=None) -> ExtendedKalmanFilter:
-    """The operator's EKF for an :class:`fmguard.simulators.ieee14.IEEE14` plant (knows the model)."""
+    """The operator's EKF for an :class:`~fmguard.simulators.ieee14.IEEE14` plant (knows the
+    model)."""
     return ExtendedKalmanFilter(
         plant.f,
         plant.h_out,

@@ -29,7 +29,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
 from fmguard.simulators.processes.launch import JsonCollector as Collector
 from fmguard.simulators.processes.launch import free_port as _free_port
 from fmguard.simulators.processes.launch import wait_until as wait_for
@@ -68,7 +67,6 @@ def matched_publisher_fixture():
 def zenoh_router():
     """A Zenoh router on a free loopback port; yields its endpoint."""
     import zenoh
-
     from fmguard.zenoh_flags import make_config
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
@@ -79,7 +77,6 @@ def zenoh_router():
 @pytest.fixture
 def zenoh_session(zenoh_router):
     import zenoh
-
     from fmguard.zenoh_flags import make_config
 
     with zenoh.open(make_config("client", connect=[zenoh_router])) as session:

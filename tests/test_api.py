@@ -9,10 +9,9 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from pydantic import ValidationError
-
 from fmguard.api.config import Settings
 from fmguard.payloads import encode_json
+from pydantic import ValidationError
 
 REPO = Path(__file__).resolve().parents[1]
 TOKEN = "t0ken"

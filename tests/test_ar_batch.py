@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from fmguard.forecasters import ForecasterError
 from fmguard.forecasters.ar import ARForecaster, _lag_gram
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-
 from fmguard.cli import main
 from fmguard.forecasters.timesfm_backend import SMALL_SIZE, save_random_checkpoint
 

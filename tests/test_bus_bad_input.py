@@ -14,7 +14,6 @@ from collections import Counter
 
 import httpx
 import numpy as np
-
 from fmguard.payloads import BINARY_ENCODING, JSON_ENCODING, encode_binary, encode_json
 
 M = 4

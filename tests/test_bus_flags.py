@@ -6,7 +6,6 @@ import argparse
 import json
 
 import pytest
-
 from fmguard.zenoh_flags import ZenohConfigError, add_zenoh_args, make_config, zenoh_config
 
 

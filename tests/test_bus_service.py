@@ -6,7 +6,6 @@ import json
 
 import httpx
 import numpy as np
-
 from fmguard.payloads import encode_binary, encode_json
 
 TOKEN = "s3cret"

@@ -9,13 +9,12 @@ import sys
 import time
 
 import pytest
-from pydantic import ValidationError
-
-from fmguard.clients.client import AsyncClient, Client, ServiceError
-from fmguard.clients.listener import AlarmEvent, AlarmListener
 from fmguard.api.schemas import AlarmsPublic, StreamsPublic, StreamStatus
 from fmguard.cli import main as fmguard
+from fmguard.clients.client import AsyncClient, Client, ServiceError
+from fmguard.clients.listener import AlarmEvent, AlarmListener
 from fmguard.payloads import encode_json
+from pydantic import ValidationError
 
 CFG = {"L": 20, "T_w": 21, "T_c": 10, "theta": 0.8, "alpha_s": 0.005}
 

@@ -3,8 +3,9 @@
 Real parts only: the service (``conftest.service``: uvicorn, runtime, SQLite) connected to a
 Zenoh router on loopback; a feeder thread publishing the paper's mass-spring plant
 (:class:`fmguard.simulators.lti.MassSpring`) with its Luenberger primary detector
-(:class:`fmguard.simulators.observer.LuenbergerObserver`, published on ``<prefix>/<id>/primary``) and
-a bias attack (:class:`fmguard.simulators.attacks.bias.BiasAttack`) over its own Zenoh session; Debian's
+(:class:`~fmguard.simulators.observer.LuenbergerObserver`, published on
+``<prefix>/<id>/primary``) and a bias attack (:class:`~fmguard.simulators.attacks.bias.BiasAttack`)
+over its own Zenoh session; Debian's
 ``chromium`` driven by Playwright for Python (``FMGUARD_CHROMIUM`` overrides the path). No
 browser means a failure saying how to install it, not a skip.
 
@@ -25,7 +26,6 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-
 from fmguard.api.routes.dashboard import STATIC_DIR, Rec, decimate, install, point, record
 from fmguard.engine import Phase, Step
 from fmguard.payloads import encode_json
@@ -56,7 +56,6 @@ class Feeder(threading.Thread):
     ) -> None:  # fmt: skip
         super().__init__(name=f"feeder-{sid}", daemon=True)
         import zenoh
-
         from fmguard.simulators.attacks.bias import BiasAttack
         from fmguard.simulators.lti import MassSpring
         from fmguard.simulators.observer import LuenbergerObserver

@@ -14,7 +14,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 from fmguard.cli import build_parser
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
@@ -92,7 +91,6 @@ def test_the_two_routers_form_a_mesh():
 def test_mesh_configs_route_a_sample_from_router_a_to_router_b(free_port, wait_for):
     """Open both routers from their files (endpoints moved to loopback) and route through."""
     import zenoh
-
     from fmguard.zenoh_flags import make_config
 
     pa, pb = free_port(), free_port()

@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import pytest
-
 from fmguard.engine import DetectorConfig, DetectorError, Phase, StreamDetector, step_batch
 from fmguard.forecasters import Forecast, Forecaster, make_forecaster
 

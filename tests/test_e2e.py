@@ -17,7 +17,6 @@ import time
 
 import numpy as np
 import pytest
-
 from fmguard.simulators.processes.common import MODEL_DEFAULTS, Keys, wait_alive
 from fmguard.simulators.processes.demo import phase_metrics
 from fmguard.simulators.processes.launch import Proc
@@ -45,11 +44,10 @@ def _alarms(items, key="alarm", phase_online=True):
 def pipeline(zenoh_router, tmp_path_factory):
     """Run both scenarios once; yield what was collected, processes already stopped."""
     import zenoh
-
     from fmguard.clients.client import Client
-    from fmguard.zenoh_flags import make_config
     from fmguard.simulators.processes.launch import JsonCollector as Collector
     from fmguard.simulators.processes.launch import free_port, wait_http
+    from fmguard.zenoh_flags import make_config
 
     tmp = tmp_path_factory.mktemp("e2e")
     z = ["-m", "client", "-e", zenoh_router]

@@ -8,7 +8,6 @@ import sys
 import time
 
 import pytest
-
 from fmguard.simulators.processes.launch import REPO
 
 pytestmark = pytest.mark.slow

@@ -11,7 +11,6 @@ import signal
 import time
 
 import pytest
-
 from fmguard.clients.client import Client
 from fmguard.simulators.processes.common import Keys, wait_alive
 from fmguard.simulators.processes.launch import Proc

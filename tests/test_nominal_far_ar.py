@@ -6,7 +6,6 @@ forecaster whose self-fed forecasts drift then keeps the stream alarming. Measur
 """
 
 import numpy as np
-
 from fmguard.engine import DetectorConfig, StreamDetector, step_batch
 from fmguard.forecasters.ar import ARForecaster
 

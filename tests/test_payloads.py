@@ -8,7 +8,6 @@ import struct
 
 import numpy as np
 import pytest
-
 from fmguard.payloads import (
     BINARY_ENCODING,
     JSON_ENCODING,

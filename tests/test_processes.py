@@ -10,7 +10,6 @@ import time
 
 import numpy as np
 import pytest
-
 from fmguard.cli import build_parser
 from fmguard.simulators.processes import attack as attack_mod
 from fmguard.simulators.processes.attack import AttackSpec, Relay, build_attack, specs_from_args

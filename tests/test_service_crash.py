@@ -13,7 +13,6 @@ import time
 
 import httpx
 import numpy as np
-
 from fmguard.payloads import encode_binary
 
 

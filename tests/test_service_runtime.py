@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-
 from fmguard.payloads import encode_binary, encode_json
 from fmguard.runtime import Runtime, StreamSpec, UnknownStream
 from fmguard.store import Store
@@ -225,9 +224,8 @@ def _samples(registry, name):
 
 
 def test_observe_many_counts_like_one_observe_per_value():
-    from prometheus_client import CollectorRegistry, Histogram
-
     from fmguard.runtime.metrics import observe_many
+    from prometheus_client import CollectorRegistry, Histogram
 
     bounds = (0.001, 0.01, 0.1, 1.0)
     values = [0.0005, 0.001, 0.0010001, 0.05, 0.1, 3.0, 0.2, 0.01]  # on and between bounds

@@ -2,8 +2,6 @@
 
 import numpy as np
 import pytest
-from scipy.stats import chi2, ncx2
-
 from fmguard.simulators.attacks import (
     BiasAttack,
     ReplayAttack,
@@ -15,6 +13,7 @@ from fmguard.simulators.attacks.stealthy_lti import optimal_delta
 from fmguard.simulators.base import SimulatorError
 from fmguard.simulators.lti import MassSpring
 from fmguard.simulators.observer import LuenbergerObserver
+from scipy.stats import chi2, ncx2
 
 
 def test_replay_records_and_loops_modulo_T():

@@ -2,12 +2,11 @@
 
 import numpy as np
 import pytest
-from scipy.stats import chi2
-
 from fmguard.simulators.attacks import StealthyEKFAttack
 from fmguard.simulators.base import SimulatorError
 from fmguard.simulators.ekf import ekf_for
 from fmguard.simulators.ieee14 import IEEE14, N_OUT, N_STATE, case14_network
+from scipy.stats import chi2
 
 
 def test_network_equals_pypower_case14():

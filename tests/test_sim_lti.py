@@ -2,8 +2,6 @@
 
 import numpy as np
 import pytest
-from scipy.stats import chi2
-
 from fmguard.simulators.base import ShapeError, SimulatorError
 from fmguard.simulators.lti import C_SINGLE, C_THREE, MassSpring, mass_spring_A
 from fmguard.simulators.observer import (
@@ -12,6 +10,7 @@ from fmguard.simulators.observer import (
     luenberger_gain,
     residual_covariance,
 )
+from scipy.stats import chi2
 
 
 def test_tau_p_prop1_values():

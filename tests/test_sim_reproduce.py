@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import pytest
-
 from fmguard.cli import main
 from fmguard.simulators.base import SimulatorError
 from fmguard.simulators.metrics import alarm_metrics

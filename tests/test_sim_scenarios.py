@@ -2,19 +2,24 @@
 
 import doctest
 
-import numpy as np
-import pytest
-
 import fmguard.simulators.attacks.replay
 import fmguard.simulators.lti
 import fmguard.simulators.observer
 import fmguard.simulators.scenarios
+import numpy as np
+import pytest
 from fmguard.simulators.base import SimulatorError
 from fmguard.simulators.scenarios import NAMES, build
 
 
 @pytest.mark.parametrize(
-    "module", [fmguard.simulators.lti, fmguard.simulators.observer, fmguard.simulators.attacks.replay, fmguard.simulators.scenarios]
+    "module",
+    [
+        fmguard.simulators.lti,
+        fmguard.simulators.observer,
+        fmguard.simulators.attacks.replay,
+        fmguard.simulators.scenarios,
+    ],
 )
 def test_doctests(module):
     result = doctest.testmod(module)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import sqlite3
 
 import numpy as np
-
 from fmguard.engine import DetectorConfig, StreamDetector
 from fmguard.forecasters import make_forecaster
 from fmguard.store import AlarmRecord, Store

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from fmguard.engine import DetectorConfig, ThresholdError, chi2_threshold, exact_threshold
 from fmguard.engine.detector import sigma_hat_from_residuals
 

@@ -19,8 +19,6 @@ import logging
 import numpy as np
 import pytest
 import torch
-from safetensors.torch import save_file
-
 from fmguard.forecasters import ForecasterError, make_forecaster
 from fmguard.forecasters.ar import ARForecaster
 from fmguard.forecasters.timesfm_backend import (
@@ -34,6 +32,7 @@ from fmguard.forecasters.timesfm_backend import (
     round_up,
     save_random_checkpoint,
 )
+from safetensors.torch import save_file
 
 RTOL = 1e-4
 ATOL_REL = 1e-4

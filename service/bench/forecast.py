@@ -127,8 +127,6 @@ def bench(
     """Run the benchmark and return the results (see the module docstring)."""
     from importlib.metadata import version
 
-    from timesfm import ForecastConfig
-
     from fmguard.forecasters.ar import ARForecaster
     from fmguard.forecasters.timesfm_backend import (
         FULL_SIZE,
@@ -139,6 +137,7 @@ def bench(
         random_model,
         resolve_device,
     )
+    from timesfm import ForecastConfig
 
     if series < 1 or context < 1 or repeats < 1:
         raise ValueError("--series, --context and --repeats must be >= 1")

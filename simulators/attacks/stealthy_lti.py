@@ -133,8 +133,9 @@ class StealthyLTIAttack:
         T: int,
         alpha_p: float | None = None,
     ) -> StealthyLTIAttack:
-        """The attack against ``observer`` (a :class:`fmguard.simulators.observer.LuenbergerObserver`),
-        whose A, C, K, Sigma_p, tau_p and (unless ``alpha_p`` is given) alpha_p it knows."""
+        """The attack against ``observer`` (a
+        :class:`~fmguard.simulators.observer.LuenbergerObserver`), whose A, C, K, Sigma_p, tau_p
+        and (unless ``alpha_p`` is given) alpha_p it knows."""
         return cls(
             observer.A,
             observer.C,

@@ -172,7 +172,12 @@ def _weights(model: str, w: str | None) -> np.ndarray:
 
 def build_attack(spec: AttackSpec, *, model: str | None, options: dict[str, Any]):
     """The simulators' attack object for one spec (raises ProcessError on bad values)."""
-    from fmguard.simulators.attacks import BiasAttack, ReplayAttack, StealthyEKFAttack, StealthyLTIAttack
+    from fmguard.simulators.attacks import (
+        BiasAttack,
+        ReplayAttack,
+        StealthyEKFAttack,
+        StealthyLTIAttack,
+    )
     from fmguard.simulators.base import SimulatorError
 
     try:

@@ -93,7 +93,6 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
 
 def open_session(args: argparse.Namespace):
     import zenoh
-
     from fmguard.zenoh_flags import zenoh_config
 
     return zenoh.open(zenoh_config(args))

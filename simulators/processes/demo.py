@@ -175,7 +175,6 @@ def main(
     forecaster_options: str | None = None,
 ) -> int:
     import zenoh
-
     from fmguard.clients.client import Client
     from fmguard.zenoh_flags import make_config
 
