@@ -31,14 +31,14 @@ def step_batch(
     rows = 0
     for i, (det, y) in enumerate(pairs):
         try:
-            checked.append(det._check("y_tilde", y))
+            checked.append(det.validate(y) if y is not None else None)
         except DetectorError as exc:
             checked.append(None)
             results[i] = exc
             continue
         if det.needs_forecast:
             slots.append((i, rows, det.m))
-            blocks.append(det._context_view())
+            blocks.append(det.context_view())
             rows += det.m
     point = _forecast_once(blocks, forecaster)
     for i, a, m in slots:
@@ -50,7 +50,7 @@ def step_batch(
             continue
         y = checked[i]
         y_hat = y_hats.get(i)
-        results[i] = det.skip(y_hat) if y is None else det._advance(y, y_hat)
+        results[i] = det.skip(y_hat) if y is None else det.advance(y, y_hat)
     return results  # type: ignore[return-value]
 
 

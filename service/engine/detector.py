@@ -198,9 +198,10 @@ class StreamDetector:
     # ------------------------------------------------------------------ buffer
     def context(self) -> np.ndarray:
         """``B[k-L:k-1]`` as an ``[m, n]`` array (``n <= L``), oldest first."""
-        return self._context_view().copy()
+        return self.context_view().copy()
 
-    def _context_view(self) -> np.ndarray:
+    def context_view(self) -> np.ndarray:
+        """:meth:`context` without the copy (read-only use within one step: batching)."""
         L, h, n = self.config.L, self._head, self._n_B
         return self._ring[:, h + L - n : h + L]
 
@@ -219,6 +220,11 @@ class StreamDetector:
         self._head = (h + 1) % L
         self._n_B = min(self._n_B + 1, L)
 
+    def validate(self, y_tilde: np.ndarray) -> np.ndarray:
+        """``y_tilde`` as a float64 vector of this stream's shape; :class:`DetectorError` if it
+        has the wrong shape or a NaN or inf. :meth:`advance` takes what this returns."""
+        return self._check("y_tilde", y_tilde)  # type: ignore[return-value]
+
     def _check(self, name: str, v: np.ndarray | None) -> np.ndarray | None:
         if v is None:
             return None
@@ -232,10 +238,11 @@ class StreamDetector:
     # ------------------------------------------------------------------ Algorithm 1
     def update(self, y_tilde: np.ndarray, y_hat: np.ndarray | None = None) -> Step:
         """Consume sample ``k = self.k + 1`` given its forecast ``y_hat`` from :meth:`context`."""
-        return self._advance(self._check("y_tilde", y_tilde), self._check("y_hat", y_hat))
+        return self.advance(self.validate(y_tilde), self._check("y_hat", y_hat))
 
-    def _advance(self, y_tilde: np.ndarray, y_hat: np.ndarray | None) -> Step:
-        """:meth:`update` on already validated arrays (the batched path validates once)."""
+    def advance(self, y_tilde: np.ndarray, y_hat: np.ndarray | None) -> Step:
+        """:meth:`update` on arrays already validated (by :meth:`validate`, and a finite
+        forecast of shape ``(m,)``): the batched path validates each sample once."""
         phase = self.phase
         if phase is not Phase.WARMUP and y_hat is None:
             raise DetectorError(f"a forecast is needed in the {phase.value} phase")
