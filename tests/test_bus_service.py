@@ -32,7 +32,8 @@ def query_status(session, selector: str) -> list[dict]:
 def test_estimates_alarms_and_status_agree(
     service, zenoh_session, collector, matched_publisher, wait_for
 ):
-    svc = service(token=TOKEN, defaults={"L": 30, "T_c": 20})
+    # Algorithm 1 as written: each biased sample alarms with g_s > tau_s
+    svc = service(token=TOKEN, defaults={"L": 30, "T_c": 20, "profile": "paper"})
     est = collector(zenoh_session, "fmguard/plant/estimates")
     alarms = collector(zenoh_session, "fmguard/plant/alarms")
     pub = matched_publisher(zenoh_session, "fmguard/plant/measurements")

@@ -29,7 +29,7 @@ def run(det, ys, forecaster):
 
 
 def test_phase_transitions_follow_algorithm_1():
-    cfg = DetectorConfig(m=2, L=5, T_w=7, T_c=4, alpha_s=0.01, theta=1.0)
+    cfg = DetectorConfig(profile="paper", m=2, L=5, T_w=7, T_c=4, alpha_s=0.01, theta=1.0)
     det = StreamDetector(cfg)
     rng = np.random.default_rng(1)
     steps = run(det, rng.normal(size=(15, 2)), ConstantForecaster())
@@ -46,7 +46,7 @@ def test_phase_transitions_follow_algorithm_1():
 
 
 def test_sigma_hat_is_line_7_of_the_residuals():
-    cfg = DetectorConfig(m=2, L=5, T_w=3, T_c=6)
+    cfg = DetectorConfig(profile="paper", m=2, L=5, T_w=3, T_c=6)
     det = StreamDetector(cfg)
     rng = np.random.default_rng(2)
     ys = rng.normal(size=(9, 2))
@@ -57,7 +57,7 @@ def test_sigma_hat_is_line_7_of_the_residuals():
 
 
 def test_g_s_and_alarm_are_the_chi_square_test():
-    cfg = DetectorConfig(m=2, L=5, T_w=3, T_c=6, alpha_s=0.01)
+    cfg = DetectorConfig(profile="paper", m=2, L=5, T_w=3, T_c=6, alpha_s=0.01)
     det = StreamDetector(cfg)
     rng = np.random.default_rng(3)
     run(det, rng.normal(size=(9, 2)), ConstantForecaster())
@@ -69,7 +69,7 @@ def test_g_s_and_alarm_are_the_chi_square_test():
 
 def test_buffer_protection_keeps_a_burst_out_of_the_context():
     """While alarmed, no part of a corrupted sample enters B: the forecast stands in."""
-    cfg = DetectorConfig(m=1, L=20, T_w=21, T_c=20, alpha_s=0.005, theta=0.8)
+    cfg = DetectorConfig(profile="paper", m=1, L=20, T_w=21, T_c=20, alpha_s=0.005, theta=0.8)
     det = StreamDetector(cfg)
     ar = make_forecaster("ar", order=2)
     rng = np.random.default_rng(4)
@@ -92,7 +92,7 @@ def test_buffer_protection_keeps_a_burst_out_of_the_context():
 
 
 def test_line_12_blend_on_no_alarm():
-    cfg = DetectorConfig(m=1, L=5, T_w=3, T_c=4, alpha_s=0.001, theta=0.8)
+    cfg = DetectorConfig(profile="paper", m=1, L=5, T_w=3, T_c=4, alpha_s=0.001, theta=0.8)
     det = StreamDetector(cfg)
     rng = np.random.default_rng(5)
     run(det, rng.normal(size=(7, 1)), ConstantForecaster(0.0))
@@ -103,7 +103,7 @@ def test_line_12_blend_on_no_alarm():
 
 
 def test_bad_samples_are_rejected_and_change_nothing():
-    det = StreamDetector(DetectorConfig(m=3, L=5, T_w=3, T_c=4))
+    det = StreamDetector(DetectorConfig(profile="paper", m=3, L=5, T_w=3, T_c=4))
     run(det, np.zeros((2, 3)), ConstantForecaster())
     before = det.to_state()
     for bad in (np.zeros(2), np.array([0.0, np.nan, 1.0]), np.array([np.inf, 0, 0])):
@@ -113,14 +113,14 @@ def test_bad_samples_are_rejected_and_change_nothing():
 
 
 def test_forecast_required_after_warmup():
-    det = StreamDetector(DetectorConfig(m=1, L=5, T_w=2, T_c=4))
+    det = StreamDetector(DetectorConfig(profile="paper", m=1, L=5, T_w=2, T_c=4))
     run(det, np.zeros((2, 1)), ConstantForecaster())
     with pytest.raises(DetectorError, match="forecast is needed"):
         det.update(np.zeros(1), None)
 
 
 def test_skip_keeps_one_value_per_step():
-    det = StreamDetector(DetectorConfig(m=1, L=10, T_w=3, T_c=4))
+    det = StreamDetector(DetectorConfig(profile="paper", m=1, L=10, T_w=3, T_c=4))
     run(det, np.ones((3, 1)), ConstantForecaster())
     step = det.skip(np.array([2.0]))
     assert step.missing and step.k == 4 and not step.alarm
@@ -129,7 +129,7 @@ def test_skip_keeps_one_value_per_step():
 
 
 def test_recalibrate_returns_to_calibration_and_keeps_buffer():
-    det = StreamDetector(DetectorConfig(m=1, L=10, T_w=3, T_c=4))
+    det = StreamDetector(DetectorConfig(profile="paper", m=1, L=10, T_w=3, T_c=4))
     rng = np.random.default_rng(6)
     run(det, rng.normal(size=(8, 1)), ConstantForecaster())
     assert det.phase is Phase.ONLINE
@@ -142,7 +142,7 @@ def test_recalibrate_returns_to_calibration_and_keeps_buffer():
 
 
 def test_state_round_trips_through_json():
-    cfg = DetectorConfig(m=2, L=6, T_w=4, T_c=5, alpha_s=0.01, theta=0.9, threshold="chi2")
+    cfg = DetectorConfig(profile="paper", m=2, L=6, T_w=4, T_c=5, alpha_s=0.01, theta=0.9, threshold="chi2")
     rng = np.random.default_rng(7)
     ys = rng.normal(size=(30, 2))
     for cut in (2, 6, 12):  # warmup, calibration, online
@@ -159,9 +159,9 @@ def test_step_batch_is_one_call_and_equals_single_stream_steps():
     ar = make_forecaster("ar", order=3)
     rng = np.random.default_rng(8)
     cfgs = [
-        DetectorConfig(m=3, L=20, T_w=21, T_c=10),
-        DetectorConfig(m=2, L=30, T_w=15, T_c=10, theta=1.0),  # contexts of other lengths
-        DetectorConfig(m=1, L=25, T_w=40, T_c=10),
+        DetectorConfig(profile="paper", m=3, L=20, T_w=21, T_c=10),
+        DetectorConfig(profile="paper", m=2, L=30, T_w=15, T_c=10, theta=1.0),  # contexts of other lengths
+        DetectorConfig(profile="paper", m=1, L=25, T_w=40, T_c=10),
     ]
     batched = [StreamDetector(c) for c in cfgs]
     single = [StreamDetector(c) for c in cfgs]
@@ -192,7 +192,7 @@ def test_step_batch_is_one_call_and_equals_single_stream_steps():
 
 
 def test_step_batch_isolates_a_bad_sample_and_handles_missing():
-    dets = [StreamDetector(DetectorConfig(m=2, L=5, T_w=2, T_c=4)) for _ in range(3)]
+    dets = [StreamDetector(DetectorConfig(profile="paper", m=2, L=5, T_w=2, T_c=4)) for _ in range(3)]
     f = ConstantForecaster()
     for _ in range(3):
         step_batch([(d, np.ones(2)) for d in dets], f)
@@ -203,7 +203,7 @@ def test_step_batch_isolates_a_bad_sample_and_handles_missing():
 
 
 def test_noiseless_channel_does_not_calibrate_and_says_why():
-    det = StreamDetector(DetectorConfig(m=1, L=10, T_w=3, T_c=4))
+    det = StreamDetector(DetectorConfig(profile="paper", m=1, L=10, T_w=3, T_c=4))
     run(det, np.zeros((7, 1)), ConstantForecaster(0.0))
     assert det.phase is Phase.CALIBRATION
     assert "ill-conditioned" in det.calibration_error
@@ -216,7 +216,7 @@ def test_nominal_far_through_the_detector():
     alarms = tests = 0
     f = ConstantForecaster(0.0)
     dets = [
-        StreamDetector(DetectorConfig(m=m, L=4, T_w=2, T_c=T_c, alpha_s=alpha)) for _ in range(400)
+        StreamDetector(DetectorConfig(profile="paper", m=m, L=4, T_w=2, T_c=T_c, alpha_s=alpha)) for _ in range(400)
     ]
     for _ in range(2 + T_c + 100):
         out = step_batch([(d, rng.standard_normal(m)) for d in dets], f)
@@ -231,7 +231,7 @@ def test_readmit_after_hands_the_buffer_back_after_n_alarms_in_a_row():
     """Off by default (lock-in is the paper's protection); with N set, sample N+1 is written."""
     ys = np.random.default_rng(10).normal(0, 0.01, size=(30, 1))
     for readmit_after, expect_written in ((None, False), (3, True)):
-        cfg = DetectorConfig(m=1, L=10, T_w=3, T_c=6, alpha_s=0.01, readmit_after=readmit_after)
+        cfg = DetectorConfig(profile="paper", m=1, L=10, T_w=3, T_c=6, alpha_s=0.01, readmit_after=readmit_after)
         det = StreamDetector(cfg)
         run(det, ys[:9], ConstantForecaster(0.0))
         steps = run(det, np.full((4, 1), 5.0), ConstantForecaster(0.0))  # a level shift

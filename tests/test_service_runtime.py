@@ -65,7 +65,8 @@ def test_one_forecaster_call_per_round_for_all_streams():
 def test_bias_after_calibration_raises_alarms_and_logs_them_first(tmp_path):
     sink = ListSink()
     store = Store(tmp_path / "a.db")
-    rt = Runtime(store, sink, defaults={"L": 30, "T_c": 20})
+    # Algorithm 1 as written: every biased sample is an alarm with g_s > tau_s
+    rt = Runtime(store, sink, defaults={"L": 30, "T_c": 20, "profile": "paper"})
     logged_before_publish = []
     rt.after_alarm_commit = lambda rows: logged_before_publish.append(
         (len(store.alarms("p")[0]), len(sink.alarms))
@@ -128,7 +129,8 @@ def test_configure_validation_and_unknown_streams():
     with pytest.raises(ValueError, match="forecaster"):
         StreamSpec(channels=3, forecaster="nope")
     spec = StreamSpec(channels=34)
-    assert spec.T_c == 102 and spec.T_w == 51
+    assert spec.T_c == 680 and spec.T_w == 51  # the default profile: max(500, 20 m)
+    assert StreamSpec(channels=34, profile="paper").T_c == 102  # Algorithm 1: max(20, 3 m)
     _, created = rt.configure("c", spec)
     _, again = rt.configure("c", StreamSpec(channels=34))
     assert created and not again

@@ -30,7 +30,7 @@ def test_wal_mode_and_reopen(tmp_path):
 
 def test_snapshot_round_trip_keeps_calibration(tmp_path):
     rng = np.random.default_rng(1)
-    det = StreamDetector(DetectorConfig(m=2, L=20, T_w=21, T_c=10))
+    det = StreamDetector(DetectorConfig(profile="paper", m=2, L=20, T_w=21, T_c=10))
     ar = make_forecaster("ar", order=2)
     for k in range(40):
         det.step(np.array([np.sin(0.2 * k), np.cos(0.2 * k)]) + rng.normal(0, 0.01, 2), ar)

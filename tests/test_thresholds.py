@@ -22,7 +22,7 @@ def test_singular_calibration_window_is_rejected(m, T_c):
     with pytest.raises(ThresholdError, match="singular"):
         exact_threshold(m, T_c, 0.01)
     with pytest.raises(ValueError, match="singular"):
-        DetectorConfig(m=m, T_c=T_c)
+        DetectorConfig(profile="paper", m=m, T_c=T_c)
 
 
 @pytest.mark.parametrize("alpha", [0.0, 1.0, -0.1, 2.0])

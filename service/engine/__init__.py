@@ -1,10 +1,22 @@
 """The pure detection engine: Algorithm 1 and its thresholds (numpy only, no I/O)."""
 
 from .batch import step_batch
-from .detector import DetectorConfig, DetectorError, Phase, Step, StreamDetector
+from .detector import (
+    BUDGET,
+    TESTS,
+    DetectorConfig,
+    DetectorError,
+    DetectorParams,
+    Phase,
+    Step,
+    StreamDetector,
+)
 from .thresholds import ThresholdError, chi2_threshold, exact_threshold, threshold
 
 __all__ = [
+    "BUDGET",
+    "TESTS",
+    "DetectorParams",
     "DetectorConfig",
     "DetectorError",
     "Phase",

@@ -37,9 +37,16 @@ def step_batch(
             results[i] = exc
             continue
         if det.needs_forecast:
-            slots.append((i, rows, det.m))
-            blocks.append(det.context_view())
-            rows += det.m
+            if det.needs_raw_forecast and y is not None:
+                # quarantined: the raw buffer's forecast rides in the same call
+                slots.append((i, rows, 2 * det.m))
+                blocks.append(det.context_view())
+                blocks.append(det.raw_context_view())
+                rows += 2 * det.m
+            else:
+                slots.append((i, rows, det.m))
+                blocks.append(det.context_view())
+                rows += det.m
     point = _forecast_once(blocks, forecaster)
     for i, a, m in slots:
         if not np.isfinite(point[a : a + m]).all():
@@ -50,7 +57,12 @@ def step_batch(
             continue
         y = checked[i]
         y_hat = y_hats.get(i)
-        results[i] = det.skip(y_hat) if y is None else det.advance(y, y_hat)
+        if y is None:
+            results[i] = det.skip(y_hat)
+        elif y_hat is not None and y_hat.size == 2 * det.m:
+            results[i] = det.advance(y, y_hat[: det.m], y_hat[det.m :])
+        else:
+            results[i] = det.advance(y, y_hat)
     return results  # type: ignore[return-value]
 
 

@@ -35,18 +35,85 @@ either way (``consecutive_alarms``).
 
 Calibration samples are written to ``B`` as received (line 5, "update B"): the calibration
 window is assumed clean, as in the paper.
+
+Two profiles
+------------
+``profile="paper"`` is Algorithm 1 as written (kept for ``fmguard reproduce``): ``sigma_hat``
+of line 7, the ``exact`` (or Prop. 1) threshold, the one per-step test, the protected buffer.
+
+``profile="default"`` is what holds on feeds the detector was not built on (measured by
+``fmguard evaluate``). Measured on what the paper profile does there (field notes 6): the
+first false alarm locks the stream in (99.96 % alarms on independent IEEE-14 trajectories),
+and the Gaussian threshold fires at 10-86x its rate. The default profile changes four things:
+
+1. *Calibration that holds* (:mod:`.covariance`, :mod:`.thresholds`): ``T_c = max(500, 20 m)``;
+   ``sigma_hat`` shrunk (Ledoit-Wolf); the threshold from the calibration scores themselves,
+   cross-fitted over 5 contiguous folds (each fold scored with the covariance of the others,
+   so the scores are out-of-sample): conformal where the window has enough scores for
+   ``alpha``, a peaks-over-threshold tail fit where not, and never below the ``exact`` F
+   value; ``sigma_hat`` then follows the plant slowly on non-alarmed residuals.
+2. *More tests, one budget* (:mod:`.sequential`, :mod:`.subspace`, :mod:`.replay`): beside the
+   per-step ``g_s`` (``step``), an upper CUSUM on the normal scores of ``g_s`` (``cusum``:
+   sustained small shifts, ramps), a lower one (``lower``: frozen sensors, replayed constants,
+   vanished noise), the measurement against the channel subspace of calibration
+   (``subspace`` per step and ``subspace_cusum``: a bias on a few coupled channels, for as
+   long as it lasts), and a replay fingerprint (``replay``). ``alpha_s`` is the budget of all
+   of them together: each gets a share (:data:`BUDGET`), so by the union bound the stream's
+   nominal alarm rate is at most ``alpha_s`` under the tests' assumptions (exchangeable,
+   independent calibration-like scores). Each alarm names the tests that fired.
+3. *No lock-in* (quarantine and re-synchronisation): the protected buffer ``B`` keeps
+   forecasts in place of alarmed samples, and a raw buffer keeps the measurements. While
+   alarms last, the forecaster also runs on the raw buffer; once ``resync_after``
+   consecutive samples are explained by their own recent past (``g`` from the raw forecast
+   within ``tau_s``, and no test that does not depend on the buffer firing: ``lower``,
+   ``subspace``, ``replay``, ``constant``), ``B`` is re-synchronised from the raw buffer
+   and a ``resync`` event is raised. Leakage, stated: an attacker whose corrupted trajectory
+   is self-consistent (forecastable from its own past) and invisible to the cross-channel,
+   lower-tail and replay tests is re-admitted after ``resync_after`` alarmed steps, with a
+   ``resync`` event the operator sees. A bias on coupled channels stays visible through the
+   subspace tests, a replay through the fingerprint, a freeze through the lower CUSUM.
+4. *Degenerate channels*: a channel the forecaster predicts exactly over calibration
+   (constant, or noiseless) is set aside (``degenerate``, reported) instead of restarting
+   calibration forever on a singular ``sigma_hat``; if it then moves, the ``constant`` test
+   fires once and calibration restarts with it included (event ``recalibrate``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .thresholds import ThresholdKind, threshold
+from .covariance import CovarianceTracker, ledoit_wolf, sample_covariance
+from .replay import ReplayFingerprint
+from .sequential import Cusum, NormalScores
+from .subspace import Subspace
+from .thresholds import ThresholdKind, empirical_threshold, threshold
+
+#: kept under its first name for callers of the paper's estimator
+sigma_hat_from_residuals = sample_covariance
+
+Profile = Literal["default", "paper"]
+TestName = Literal["step", "cusum", "lower", "subspace", "subspace_cusum", "replay"]
+#: every test a stream can run; ``constant`` (a degenerate channel moved) is always on
+TESTS: tuple[str, ...] = ("step", "cusum", "lower", "subspace", "subspace_cusum", "replay")
+#: share of ``alpha_s`` each test of the default profile gets (they add up to 1: union bound)
+BUDGET: dict[str, float] = {
+    "step": 0.5,
+    "cusum": 0.15,
+    "lower": 0.1,
+    "subspace": 0.1,
+    "subspace_cusum": 0.1,
+    "replay": 0.05,
+}
+FOLDS = 5
+#: fewest calibration scores for the ``empirical`` threshold (below: the ``exact`` F value)
+MIN_EMPIRICAL = 40
+#: fewest calibration samples to learn the channel subspace and the replay near-match rate
+MIN_STRUCTURE = 100
 
 
 class DetectorError(ValueError):
@@ -59,45 +126,112 @@ class Phase(StrEnum):
     ONLINE = "online"
 
 
-class DetectorConfig(BaseModel):
-    """Hyper-parameters of Algorithm 1 for one stream (kept verbatim, as river does).
+class DetectorParams(BaseModel):
+    """A stream's detector parameters (Algorithm 1 plus the default profile's), without ``m``.
 
-    Defaults are the paper's mass-spring values (Sec. IV-A) with ``m`` taken from the stream.
+    ``None`` means "the profile's default", resolved by :class:`DetectorConfig` once ``m`` is
+    known: ``T_w = L + 1``; ``T_c`` = ``max(20, 3 m)`` (paper) or ``max(500, 20 m)`` (default);
+    ``threshold`` = ``exact`` (paper) or ``empirical`` (default); ``tests`` = ``("step",)``
+    (paper) or all of :data:`TESTS` (default); ``resync_after`` = off (paper) or 3 (default);
+    ``track_halflife`` = off (paper) or ``10 T_c`` steps (default). The service's stream
+    configuration embeds these fields (``fmguard.runtime.StreamSpec``).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    m: int = Field(ge=1, le=4096, description="channels per sample")
+    profile: Profile = Field(default="default", description="'default', or 'paper' (Algorithm 1)")
     L: int = Field(default=50, ge=2, le=16384, description="context length")
-    T_w: int = Field(default=51, ge=2, description="warmup samples")
-    T_c: int = Field(default=20, ge=2, description="calibration residuals")
-    alpha_s: float = Field(default=0.005, gt=0.0, lt=1.0, description="nominal FAR")
+    T_w: int | None = Field(default=None, ge=2, description="warmup samples (default L+1)")
+    T_c: int | None = Field(default=None, ge=2, description="calibration residuals")
+    alpha_s: float = Field(default=0.005, gt=0.0, lt=1.0, description="nominal FAR budget")
     theta: float = Field(default=0.8, ge=0.0, le=1.0, description="buffer blend (line 12)")
-    threshold: ThresholdKind = Field(default="exact", description="'exact' (F) or 'chi2' (Prop. 1)")
+    threshold: ThresholdKind | None = Field(
+        default=None, description="'empirical' (default profile), 'exact' (F) or 'chi2'"
+    )
     readmit_after: int | None = Field(
         default=None,
         ge=1,
         description="write measurements to B again after this many alarms in a row (off: None)",
     )
+    resync_after: int | None = Field(
+        default=None,
+        ge=0,
+        description="re-synchronise B after this many self-consistent alarmed samples (0: off)",
+    )
+    track_halflife: float | None = Field(
+        default=None, ge=0.0, description="half-life of sigma_hat tracking in steps (0: off)"
+    )
+    tests: tuple[TestName, ...] | None = Field(default=None, description="tests to run")
+    cusum_kappa: float = Field(default=0.5, gt=0.0, le=3.0, description="CUSUM reference")
+    replay_history: int = Field(default=250, ge=2, le=5000, description="replay lags H")
+    replay_window: int = Field(default=4, ge=2, le=1000, description="replay run W")
+
+
+class DetectorConfig(DetectorParams):
+    """:class:`DetectorParams` for a stream of ``m`` channels, every default resolved."""
+
+    m: int = Field(ge=1, le=4096, description="channels per sample")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _resolve(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        d = dict(data)
+        paper = d.get("profile", "default") == "paper"
+        m = int(d.get("m", 1))
+        L = int(d.get("L", 50))
+        defaults = {
+            "T_w": L + 1,
+            "T_c": max(20, 3 * m) if paper else max(500, 20 * m),
+            "threshold": "exact" if paper else "empirical",
+            "tests": ("step",) if paper else TESTS,
+            "resync_after": 0 if paper else 3,
+        }
+        for key, value in defaults.items():
+            if d.get(key) is None:
+                d[key] = value
+        if d.get("track_halflife") is None:
+            d["track_halflife"] = 0.0 if paper else 10.0 * int(d["T_c"])
+        return d
 
     @model_validator(mode="after")
     def _check(self) -> DetectorConfig:
-        if self.T_c <= self.m:
+        if self.T_c <= self.m:  # type: ignore[operator]
             raise ValueError(
                 f"T_c={self.T_c} must exceed m={self.m}: a covariance estimated from T_c "
                 f"residuals is singular otherwise"
             )
+        if self.profile == "paper" and set(self.tests or ()) - {"step"}:
+            raise ValueError("profile 'paper' runs Algorithm 1's one test: tests=('step',)")
         return self
 
     @property
     def tau_s(self) -> float:
-        """The threshold this configuration implies (Prop. 1 or the exact F form)."""
-        return threshold(self.threshold, self.m, self.alpha_s, self.T_c)
+        """The parametric threshold (Prop. 1 or the exact F form); for ``empirical`` its floor."""
+        return threshold(
+            self.threshold,
+            self.m,
+            self.alpha(  # type: ignore[arg-type]
+                "step"
+            ),
+            self.T_c,
+        )  # type: ignore[arg-type]
+
+    def alpha(self, test: str) -> float:
+        """The share of ``alpha_s`` test ``test`` runs at (all of it in the paper profile)."""
+        if self.profile == "paper":
+            return self.alpha_s
+        return self.alpha_s * BUDGET[test]
 
 
 @dataclass(frozen=True)
 class Step:
-    """What one call of Algorithm 1's loop produced for sample ``k`` (1-based, as the paper)."""
+    """What one call of Algorithm 1's loop produced for sample ``k`` (1-based, as the paper).
+
+    ``tests`` names the tests that fired (empty when there is no alarm); ``events`` what the
+    detector did beside testing (``resync``, ``recalibrate``).
+    """
 
     k: int
     phase: Phase
@@ -109,6 +243,13 @@ class Step:
     alarm: bool
     estimate: np.ndarray | None
     missing: bool = False
+    tests: tuple[str, ...] = ()
+    events: tuple[str, ...] = ()
+
+    @property
+    def test(self) -> str | None:
+        """The tests that fired, joined by ``+`` (``None`` without an alarm)."""
+        return "+".join(self.tests) if self.tests else None
 
     def to_dict(self) -> dict[str, Any]:
         def vec(a: np.ndarray | None) -> list[float] | None:
@@ -125,18 +266,54 @@ class Step:
             "alarm": self.alarm,
             "estimate": vec(self.estimate),
             "missing": self.missing,
+            "tests": list(self.tests),
+            "events": list(self.events),
         }
 
 
-def sigma_hat_from_residuals(R: np.ndarray) -> np.ndarray:
-    """Algorithm 1, line 7: ``sigma_hat = 1/(T_c - 1) sum_k r[k] r[k]'`` for ``R`` [T_c, m].
+class _Ring:
+    """The last ``L`` buffer values, stored twice so a context is one slice."""
 
-    Not centred, exactly as the paper writes it; the ``"exact"`` threshold is derived for this
-    estimator (:mod:`fmguard.engine.thresholds`). Batched over leading axes.
-    """
-    R = np.asarray(R, dtype=np.float64)
-    T_c = R.shape[-2]
-    return np.swapaxes(R, -1, -2) @ R / (T_c - 1)
+    def __init__(self, m: int, L: int) -> None:
+        self.L = L
+        self.data = np.zeros((m, 2 * L))
+        self.head = 0  # next write position in [0, L)
+        self.n = 0  # filled slots (<= L)
+
+    def view(self) -> np.ndarray:
+        L, h, n = self.L, self.head, self.n
+        return self.data[:, h + L - n : h + L]
+
+    def push(self, value: np.ndarray) -> None:
+        L, h = self.L, self.head
+        self.data[:, h] = value
+        self.data[:, h + L] = value
+        self.head = (h + 1) % L
+        self.n = min(self.n + 1, L)
+
+    def copy_from(self, other: _Ring) -> None:
+        self.data[:] = other.data
+        self.head, self.n = other.head, other.n
+
+
+class _Online:
+    """What calibration learned (default profile): active channels, tests and their state."""
+
+    def __init__(self) -> None:
+        self.active: np.ndarray = np.zeros(0, dtype=bool)  # channels in sigma_hat
+        self.degenerate_tol: np.ndarray = np.zeros(0)  # |r_i| allowed on set-aside channels
+        self.scores: NormalScores | None = None
+        self.cusum: Cusum | None = None
+        self.tracker: CovarianceTracker | None = None
+        self.subspace: Subspace | None = None
+        self.subspace_tau: float | None = None
+        self.subspace_scores: NormalScores | None = None
+        self.subspace_cusum: Cusum | None = None
+        self.replay: ReplayFingerprint | None = None
+        self.off: dict[str, str] = {}  # test -> why it is off
+        self.sigma_cal: np.ndarray | None = None
+        self.mismatch = 1.0  # tr(sigma_cal^-1 sigma_now) / m, checked every 100 steps
+        self.steps = 0
 
 
 class StreamDetector:
@@ -147,11 +324,12 @@ class StreamDetector:
     Examples
     --------
     A noiseless sinusoid is forecast exactly by the embedded AR forecaster, so a bias after
-    calibration is an alarm:
+    calibration is an alarm (Algorithm 1 as written: ``profile="paper"``):
 
     >>> import numpy as np
     >>> from fmguard.forecasters.ar import ARForecaster
-    >>> det = StreamDetector(DetectorConfig(m=1, L=30, T_w=31, T_c=20, alpha_s=0.005))
+    >>> cfg = DetectorConfig(m=1, L=30, T_w=31, T_c=20, alpha_s=0.005, profile="paper")
+    >>> det = StreamDetector(cfg)
     >>> ar = ARForecaster(order=2)
     >>> noise = np.random.default_rng(0).normal(0, 0.01, 80)
     >>> y = [np.array([np.cos(0.3 * k) + noise[k]]) for k in range(80)]
@@ -164,24 +342,26 @@ class StreamDetector:
 
     def __init__(self, config: DetectorConfig) -> None:
         self.config = config
-        # learned state, kept apart from the hyper-parameters
         self.k = 0
-        # ring of the last L buffer values, stored twice so a context is one slice
-        self._ring = np.zeros((config.m, 2 * config.L))
-        self._head = 0  # next write position in [0, L)
-        self._n_B = 0  # how many buffer slots are filled (<= L)
+        self._B = _Ring(config.m, config.L)  # the protected buffer of Algorithm 1
+        self._B_raw = _Ring(config.m, config.L)  # the measurements (quarantine, resync)
         self._r: list[np.ndarray] = []  # calibration residuals r[k]
+        self._y: list[np.ndarray] = []  # calibration measurements (subspace, replay)
         self.sigma_hat: np.ndarray | None = None
         self.sigma_hat_inv: np.ndarray | None = None
         self.tau_s: float | None = None
         self.calibration_error: str | None = None
         self.consecutive_alarms = 0
+        self._consistent = 0  # self-consistent samples in a row while quarantined
+        self._on: _Online | None = None
+        self.resyncs = 0
+        self.alarms_by_test: dict[str, int] = {}
 
     # ------------------------------------------------------------------ phases
     @property
     def phase(self) -> Phase:
         """Phase of the *next* sample: warmup, calibration, or online."""
-        if self.k < self.config.T_w:
+        if self.k < self.config.T_w:  # type: ignore[operator]
             return Phase.WARMUP
         if self.sigma_hat is None:
             return Phase.CALIBRATION
@@ -192,8 +372,17 @@ class StreamDetector:
         return self.phase is not Phase.WARMUP
 
     @property
+    def needs_raw_forecast(self) -> bool:
+        """Quarantined (an alarm run with resynchronisation on): forecast the raw buffer too."""
+        return bool(self.config.resync_after) and self.consecutive_alarms > 0
+
+    @property
     def m(self) -> int:
         return self.config.m
+
+    @property
+    def paper(self) -> bool:
+        return self.config.profile == "paper"
 
     # ------------------------------------------------------------------ buffer
     def context(self) -> np.ndarray:
@@ -202,23 +391,22 @@ class StreamDetector:
 
     def context_view(self) -> np.ndarray:
         """:meth:`context` without the copy (read-only use within one step: batching)."""
-        L, h, n = self.config.L, self._head, self._n_B
-        return self._ring[:, h + L - n : h + L]
+        return self._B.view()
+
+    def raw_context_view(self) -> np.ndarray:
+        """The last ``L`` measurements (forecasts only where samples were missing)."""
+        return self._B_raw.view()
 
     @property
     def last_buffered(self) -> np.ndarray | None:
         """The newest buffer value ``B[k]`` (None while empty)."""
-        if not self._n_B:
+        if not self._B.n:
             return None
-        L, h = self.config.L, self._head
-        return self._ring[:, h + L - 1].copy()
+        return self._B.view()[:, -1].copy()
 
-    def _push(self, value: np.ndarray) -> None:
-        L, h = self.config.L, self._head
-        self._ring[:, h] = value
-        self._ring[:, h + L] = value
-        self._head = (h + 1) % L
-        self._n_B = min(self._n_B + 1, L)
+    def _push(self, value: np.ndarray, raw: np.ndarray | None = None) -> None:
+        self._B.push(value)
+        self._B_raw.push(value if raw is None else raw)
 
     def validate(self, y_tilde: np.ndarray) -> np.ndarray:
         """``y_tilde`` as a float64 vector of this stream's shape; :class:`DetectorError` if it
@@ -236,13 +424,18 @@ class StreamDetector:
         return a
 
     # ------------------------------------------------------------------ Algorithm 1
-    def update(self, y_tilde: np.ndarray, y_hat: np.ndarray | None = None) -> Step:
-        """Consume sample ``k = self.k + 1`` given its forecast ``y_hat`` from :meth:`context`."""
-        return self.advance(self.validate(y_tilde), self._check("y_hat", y_hat))
+    def update(self, y_tilde: np.ndarray, y_hat: np.ndarray | None = None, y_hat_raw=None) -> Step:
+        """Consume sample ``k = self.k + 1`` given its forecast ``y_hat`` from :meth:`context`
+        (and ``y_hat_raw`` from :meth:`raw_context_view` when :attr:`needs_raw_forecast`)."""
+        return self.advance(
+            self.validate(y_tilde), self._check("y_hat", y_hat), self._check("y_hat", y_hat_raw)
+        )
 
-    def advance(self, y_tilde: np.ndarray, y_hat: np.ndarray | None) -> Step:
-        """:meth:`update` on arrays already validated (by :meth:`validate`, and a finite
-        forecast of shape ``(m,)``): the batched path validates each sample once."""
+    def advance(
+        self, y_tilde: np.ndarray, y_hat: np.ndarray | None, y_hat_raw: np.ndarray | None = None
+    ) -> Step:
+        """:meth:`update` on arrays already validated (by :meth:`validate`, and finite
+        forecasts of shape ``(m,)``): the batched path validates each sample once."""
         phase = self.phase
         if phase is not Phase.WARMUP and y_hat is None:
             raise DetectorError(f"a forecast is needed in the {phase.value} phase")
@@ -259,11 +452,20 @@ class StreamDetector:
         if phase is Phase.CALIBRATION:
             # line 5: collect r[k]; update B (calibration window assumed clean)
             self._r.append(r)
+            self._y.append(y_tilde)
             self._push(y_tilde)
+            events: tuple[str, ...] = ()
             if len(self._r) == cfg.T_c:
                 self._finish_calibration()
-            return Step(self.k, phase, y_tilde, y_hat, r, None, None, False, y_tilde)
+            return Step(self.k, phase, y_tilde, y_hat, r, None, None, False, y_tilde, False, (),
+                        events)  # fmt: skip
 
+        if self.paper:
+            return self._online_paper(y_tilde, y_hat, r)
+        return self._online(y_tilde, y_hat, r, y_hat_raw)
+
+    def _online_paper(self, y_tilde: np.ndarray, y_hat: np.ndarray, r: np.ndarray) -> Step:
+        cfg = self.config
         # line 10: g_s[k] = r' sigma_hat^-1 r
         g_s = float(r @ self.sigma_hat_inv @ r)
         alarm = g_s > self.tau_s  # line 11
@@ -271,17 +473,120 @@ class StreamDetector:
         readmit = cfg.readmit_after is not None and self.consecutive_alarms > cfg.readmit_after
         if alarm and not readmit:
             # protected buffer: the forecast stands in for the corrupted sample (module doc)
-            self._push(y_hat)
+            self._push(y_hat, y_tilde)
             estimate = y_hat
         elif alarm:
             # readmission after readmit_after alarms in a row (module doc); still an alarm
-            self._push(cfg.theta * y_tilde + (1.0 - cfg.theta) * y_hat)
+            self._push(cfg.theta * y_tilde + (1.0 - cfg.theta) * y_hat, y_tilde)
             estimate = y_hat
         else:
             # line 12: B <- theta y~[k] + (1 - theta) y_hat[k]
-            self._push(cfg.theta * y_tilde + (1.0 - cfg.theta) * y_hat)
+            self._push(cfg.theta * y_tilde + (1.0 - cfg.theta) * y_hat, y_tilde)
             estimate = y_tilde
-        return Step(self.k, phase, y_tilde, y_hat, r, g_s, self.tau_s, alarm, estimate)
+        tests = ("step",) if alarm else ()
+        if alarm:
+            self.alarms_by_test["step"] = self.alarms_by_test.get("step", 0) + 1
+        return Step(self.k, Phase.ONLINE, y_tilde, y_hat, r, g_s, self.tau_s, alarm, estimate,
+                    False, tests)  # fmt: skip
+
+    def _g(self, r: np.ndarray) -> tuple[float, np.ndarray]:
+        on = self._on
+        ra = r[on.active]  # type: ignore[union-attr]
+        inv = on.tracker.inv if on.tracker is not None else self.sigma_hat_inv  # type: ignore[union-attr]
+        u = inv @ ra
+        return float(ra @ u), u
+
+    def _online(
+        self, y_tilde: np.ndarray, y_hat: np.ndarray, r: np.ndarray, y_hat_raw: np.ndarray | None
+    ) -> Step:
+        cfg, on = self.config, self._on
+        assert on is not None
+        on.steps += 1
+        fired: list[str] = []
+        events: list[str] = []
+        # the per-step test (line 10-11) on the shrunk, tracked sigma_hat
+        g_s, u = self._g(r)
+        step_alarm = g_s > self.tau_s
+        if step_alarm and "step" in cfg.tests:
+            fired.append("step")
+        if on.cusum is not None:
+            up, low = on.cusum.update(on.scores(g_s))  # type: ignore[misc]
+            if up:
+                fired.append("cusum")
+            if low:
+                fired.append("lower")
+        # buffer-independent tests
+        independent: list[str] = []
+        if on.subspace is not None:
+            q = on.subspace.score(y_tilde)
+            if q > on.subspace_tau:  # type: ignore[operator]
+                independent.append("subspace")
+            if on.subspace_cusum is not None:
+                s_up, _ = on.subspace_cusum.update(on.subspace_scores(q))  # type: ignore[misc]
+                if s_up:
+                    independent.append("subspace_cusum")
+        if on.replay is not None:
+            hit, _, _ = on.replay.update(y_tilde)
+            if hit:
+                independent.append("replay")
+        moved = not on.active.all() and bool(
+            np.any(np.abs(r[~on.active]) > on.degenerate_tol)
+        )  # fmt: skip
+        if moved:
+            independent.append("constant")
+        fired += independent
+        if "lower" in fired:
+            independent.append("lower")
+
+        # quarantine: does the sample explain itself from the raw buffer? (module doc, 3.)
+        resync = False
+        if y_hat_raw is not None and self.consecutive_alarms > 0:
+            g_raw, _ = self._g(y_tilde - y_hat_raw)
+            consistent = g_raw <= self.tau_s and not independent
+            self._consistent = self._consistent + 1 if consistent else 0
+            if self._consistent >= cfg.resync_after:  # type: ignore[operator]
+                resync = True
+                self._B.copy_from(self._B_raw)
+                if on.cusum is not None:
+                    on.cusum.reset()
+                self.resyncs += 1
+                self._consistent = 0
+                events.append("resync")
+                fired = [t for t in fired if t in independent]
+                y_hat, r, g_s = y_hat_raw, y_tilde - y_hat_raw, g_raw
+
+        alarm = bool(fired)
+        self.consecutive_alarms = self.consecutive_alarms + 1 if alarm else 0
+        if not alarm:
+            self._consistent = 0
+        for t in fired:
+            self.alarms_by_test[t] = self.alarms_by_test.get(t, 0) + 1
+        if alarm:
+            self._push(y_hat, y_tilde)  # protected buffer: the forecast stands in
+            estimate = y_hat
+        else:
+            self._push(cfg.theta * y_tilde + (1.0 - cfg.theta) * y_hat, y_tilde)  # line 12
+            estimate = y_tilde
+            self._track(r, g_s, u, y_tilde, resync)
+        step = Step(self.k, Phase.ONLINE, y_tilde, y_hat, r, g_s, self.tau_s, alarm, estimate,
+                    False, tuple(fired), tuple(events))  # fmt: skip
+        if moved:
+            # a set-aside channel moved: calibrate again with it (module doc, 4.)
+            self.recalibrate()
+            step = replace(step, events=(*step.events, "recalibrate"))
+        return step
+
+    def _track(self, r: np.ndarray, g_s: float, u: np.ndarray, y: np.ndarray, resync: bool):
+        on = self._on
+        assert on is not None
+        if on.tracker is None or resync:
+            return
+        on.tracker.update(r[on.active], g_s, u)
+        if on.subspace is not None:
+            on.subspace.track(y, on.tracker.lam)
+        if on.steps % 100 == 0 and on.sigma_cal is not None:
+            on.mismatch = float(np.trace(np.linalg.solve(on.sigma_cal, on.tracker.sigma)))
+            on.mismatch /= on.sigma_cal.shape[0]
 
     def skip(self, y_hat: np.ndarray | None = None) -> Step:
         """A missing sample ``k``: the forecast stands in the buffer (one value per step).
@@ -299,16 +604,30 @@ class StreamDetector:
         return Step(self.k, phase, None, y_hat, None, None, self.tau_s, False, y_hat, missing=True)
 
     def step(self, y_tilde: np.ndarray, forecaster) -> Step:
-        """Forecast from this detector's own context, then :meth:`update` (single stream)."""
+        """Forecast from this detector's own context(s), then :meth:`update` (single stream)."""
         if not self.needs_forecast:
             return self.update(y_tilde, None)
+        if self.needs_raw_forecast:
+            both = np.concatenate([self.context_view(), self.raw_context_view()])
+            point = forecaster.forecast(both, horizon=1).point[:, 0]
+            return self.update(y_tilde, point[: self.m], point[self.m :])
         point = forecaster.forecast(self.context(), horizon=1).point[:, 0]  # one [m, n] block
         return self.update(y_tilde, point)
 
+    # ------------------------------------------------------------------ calibration
     def _finish_calibration(self) -> None:
-        # line 7: sigma_hat = 1/(T_c - 1) sum r r'
-        sigma_hat = sigma_hat_from_residuals(np.asarray(self._r))
+        R = np.asarray(self._r)
+        Y = np.asarray(self._y)
         self._r.clear()
+        self._y.clear()
+        if self.paper:
+            self._calibrate_paper(R)
+        else:
+            self._calibrate(R, Y)
+
+    def _calibrate_paper(self, R: np.ndarray) -> None:
+        # line 7: sigma_hat = 1/(T_c - 1) sum r r'
+        sigma_hat = sample_covariance(R)
         if not np.all(np.isfinite(sigma_hat)) or np.linalg.cond(sigma_hat) > 1e12:
             # a constant or perfectly forecast channel: the test would be meaningless, so
             # calibration starts over on the next window and the reason is reported
@@ -317,12 +636,113 @@ class StreamDetector:
                 "a constant or perfectly forecast channel? calibration restarted"
             )
             return
-        inv = np.linalg.inv(sigma_hat)
         self.calibration_error = None
         self.sigma_hat = sigma_hat
-        self.sigma_hat_inv = inv
+        self.sigma_hat_inv = np.linalg.inv(sigma_hat)
         # line 7: tau_s via Proposition 1 (or its exact finite-sample form)
         self.tau_s = self.config.tau_s
+
+    def _calibrate(self, R: np.ndarray, Y: np.ndarray) -> None:
+        cfg = self.config
+        on = _Online()
+        n = R.shape[0]
+        rms_r = np.sqrt(np.mean(R * R, axis=0))
+        scale = 1.0 + np.max(np.abs(Y), axis=0)
+        on.active = rms_r > 1e-9 * scale
+        on.degenerate_tol = 1e-6 * scale[~on.active]
+        self.calibration_error = None
+        if not on.active.any():
+            # every channel forecast exactly: only the ``constant`` test can fire
+            self.sigma_hat = np.zeros((0, 0))
+            self.sigma_hat_inv = np.zeros((0, 0))
+            self.tau_s = float("inf")
+            on.off = {t: "every channel is constant or forecast exactly" for t in TESTS}
+            self._on = on
+            return
+        Ra = R[:, on.active]
+        ma = Ra.shape[1]
+        sigma_hat, _ = ledoit_wolf(Ra)
+        # cross-fitted scores: each fold under the covariance of the other folds
+        scores = np.empty(n)
+        edges = np.linspace(0, n, FOLDS + 1).astype(int)
+        for a, b in zip(edges[:-1], edges[1:], strict=True):
+            S_r, _ = ledoit_wolf(np.concatenate([Ra[:a], Ra[b:]]))
+            X = Ra[a:b]
+            scores[a:b] = np.einsum("ij,ij->i", X @ np.linalg.inv(S_r), X)
+        tau_floor = threshold("exact", ma, cfg.alpha("step"), n)
+        if cfg.threshold == "empirical" and n >= MIN_EMPIRICAL:
+            self.tau_s = max(empirical_threshold(scores, cfg.alpha("step")), tau_floor)
+        elif cfg.threshold == "empirical":
+            self.tau_s = tau_floor  # too few scores for a tail: the exact F value
+            on.off["empirical"] = f"T_c={n} < {MIN_EMPIRICAL}: the exact threshold is used"
+        else:
+            self.tau_s = threshold(cfg.threshold, ma, cfg.alpha("step"), n)  # type: ignore[arg-type]
+        self.sigma_hat = sigma_hat
+        self.sigma_hat_inv = np.linalg.inv(sigma_hat)
+        on.sigma_cal = sigma_hat
+        on.scores = NormalScores(scores)
+        tests = set(cfg.tests or ())
+        if "cusum" in tests or "lower" in tests:
+            on.cusum = Cusum(
+                n,
+                cfg.cusum_kappa,
+                cfg.alpha("cusum") if "cusum" in tests else None,
+                cfg.alpha("lower") if "lower" in tests else None,
+            )
+        if cfg.track_halflife:
+            on.tracker = CovarianceTracker(sigma_hat, cfg.track_halflife)
+        d = np.ones(self.m)
+        d[on.active] = np.sqrt(np.diag(sigma_hat))
+        d[~on.active] = scale[~on.active]
+        if n < MIN_STRUCTURE:
+            for t in ("subspace", "subspace_cusum", "replay"):
+                if t in tests:
+                    on.off[t] = f"T_c={n} < {MIN_STRUCTURE}: too few samples to learn it"
+            tests -= {"subspace", "subspace_cusum", "replay"}
+        if "subspace" in tests or "subspace_cusum" in tests:
+            sub, q_scores, why = Subspace.fit(Y[:, on.active], d[on.active])
+            if sub is None:
+                on.off["subspace"] = on.off["subspace_cusum"] = why  # type: ignore[assignment]
+            else:
+                full = Subspace(np.zeros(self.m), d, np.zeros((self.m, sub.q)))
+                full.mu[on.active] = sub.mu
+                full.mu[~on.active] = Y[-1, ~on.active]
+                full.P[on.active] = sub.P
+                on.subspace = full
+                on.subspace_tau = empirical_threshold(q_scores, cfg.alpha("subspace"))
+                if "subspace_cusum" in tests:
+                    on.subspace_scores = NormalScores(q_scores)
+                    on.subspace_cusum = Cusum(n, cfg.cusum_kappa, cfg.alpha("subspace_cusum"),
+                                              None)  # fmt: skip
+        if "replay" in tests:
+            eps = 1e-2
+            p0 = ReplayFingerprint.near_match_rate(Y, d, cfg.replay_history, eps)
+            if p0 > 1e-3:
+                on.off["replay"] = f"samples repeat in calibration (near-match rate {p0:.2g})"
+            else:
+                on.replay = ReplayFingerprint(d, cfg.replay_history, cfg.replay_window, eps)
+                for y in Y[-cfg.replay_history :]:
+                    on.replay.update(y)
+                on.replay.reset()
+        self._on = on
+
+    @property
+    def degenerate_channels(self) -> list[int]:
+        """Channels set aside at calibration (constant or forecast exactly), by index."""
+        if self._on is None:
+            return []
+        return [int(i) for i in np.flatnonzero(~self._on.active)]
+
+    @property
+    def tests_off(self) -> dict[str, str]:
+        """Tests of the configuration that calibration turned off, with the reason."""
+        return {} if self._on is None else dict(self._on.off)
+
+    @property
+    def calibration_mismatch(self) -> float:
+        """``tr(sigma_cal^-1 sigma_now) / m``: ~1 while the plant looks like its calibration
+        window; well above 1 when the window was quieter than what followed (reported)."""
+        return 1.0 if self._on is None else self._on.mismatch
 
     def recalibrate(self) -> None:
         """Start a new calibration window from the next sample; the buffer is kept."""
@@ -330,7 +750,12 @@ class StreamDetector:
         self.sigma_hat_inv = None
         self.tau_s = None
         self.consecutive_alarms = 0
+        self._consistent = 0
+        self._on = None
         self._r.clear()
+        self._y.clear()
+        if not self.paper:  # calibrate on measurements, not on quarantine forecasts
+            self._B.copy_from(self._B_raw)
 
     @property
     def calibration_progress(self) -> int:
@@ -340,30 +765,128 @@ class StreamDetector:
     # ------------------------------------------------------------------ persistence
     def to_state(self) -> dict[str, Any]:
         """JSON-able learned state (with the config), for snapshots."""
-        return {
-            "config": self.config.model_dump(),
+        state: dict[str, Any] = {
+            "config": self.config.model_dump(mode="json"),
             "k": self.k,
             "buffer": self.context().tolist(),
+            "raw_buffer": self.raw_context_view().tolist(),
             "calibration_residuals": [r.tolist() for r in self._r],
+            "calibration_measurements": [y.tolist() for y in self._y],
             "sigma_hat": None if self.sigma_hat is None else self.sigma_hat.tolist(),
             "tau_s": self.tau_s,
             "consecutive_alarms": self.consecutive_alarms,
+            "consistent": self._consistent,
+            "resyncs": self.resyncs,
+            "alarms_by_test": dict(self.alarms_by_test),
         }
+        on = self._on
+        if on is not None:
+            state["online"] = _online_state(on)
+        return state
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> StreamDetector:
         det = cls(DetectorConfig(**state["config"]))
         det.k = int(state["k"])
         buf = np.asarray(state["buffer"], dtype=np.float64).reshape(det.m, -1)
+        raw = np.asarray(state.get("raw_buffer", buf), dtype=np.float64).reshape(det.m, -1)
         n = buf.shape[1]
-        if n > det.config.L:
+        if n > det.config.L or raw.shape[1] != n:
             raise DetectorError(f"state buffer holds {n} values, more than L={det.config.L}")
         for j in range(n):
-            det._push(buf[:, j])
+            det._push(buf[:, j], raw[:, j])
         det._r = [np.asarray(r, dtype=np.float64) for r in state.get("calibration_residuals", [])]
+        det._y = [
+            np.asarray(y, dtype=np.float64) for y in state.get("calibration_measurements", [])
+        ]
         det.consecutive_alarms = int(state.get("consecutive_alarms", 0))
+        det._consistent = int(state.get("consistent", 0))
+        det.resyncs = int(state.get("resyncs", 0))
+        det.alarms_by_test = {str(k): int(v) for k, v in state.get("alarms_by_test", {}).items()}
         if state.get("sigma_hat") is not None:
             det.sigma_hat = np.asarray(state["sigma_hat"], dtype=np.float64)
-            det.sigma_hat_inv = np.linalg.inv(det.sigma_hat)
             det.tau_s = float(state["tau_s"])
+            if det.sigma_hat.size:
+                det.sigma_hat_inv = np.linalg.inv(det.sigma_hat)
+            else:
+                det.sigma_hat_inv = np.zeros((0, 0))
+            if state.get("online") is not None:
+                det._on = _online_from_state(state["online"], det.config)
         return det
+
+
+def _arr(a: np.ndarray | None) -> list | None:
+    return None if a is None else np.asarray(a).tolist()
+
+
+def _online_state(on: _Online) -> dict[str, Any]:
+    s: dict[str, Any] = {
+        "active": on.active.tolist(),
+        "degenerate_tol": on.degenerate_tol.tolist(),
+        "scores": _arr(on.scores.sorted) if on.scores is not None else None,
+        "off": on.off,
+        "sigma_cal": _arr(on.sigma_cal),
+        "mismatch": on.mismatch,
+        "steps": on.steps,
+    }
+    if on.cusum is not None:
+        s["cusum"] = [on.cusum.up, on.cusum.low]
+    if on.tracker is not None:
+        s["tracker"] = {"sigma": on.tracker.sigma.tolist(), "updates": on.tracker.updates}
+    if on.subspace is not None:
+        sub = on.subspace
+        s["subspace"] = {"mu": _arr(sub.mu), "d": _arr(sub.d), "P": _arr(sub.P),
+                         "tau": on.subspace_tau}  # fmt: skip
+        if on.subspace_scores is not None and on.subspace_cusum is not None:
+            s["subspace"]["scores"] = _arr(on.subspace_scores.sorted)
+            s["subspace"]["cusum"] = on.subspace_cusum.up
+    if on.replay is not None:
+        rp = on.replay
+        s["replay"] = {"d": _arr(rp.d), "eps": rp.eps, "hist": _arr(rp._hist), "n": rp._n,
+                       "head": rp._head, "run": _arr(rp._run)}  # fmt: skip
+    return s
+
+
+def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
+    on = _Online()
+    on.active = np.asarray(s["active"], dtype=bool)
+    on.degenerate_tol = np.asarray(s["degenerate_tol"], dtype=np.float64)
+    on.off = dict(s.get("off", {}))
+    on.mismatch = float(s.get("mismatch", 1.0))
+    on.steps = int(s.get("steps", 0))
+    if s.get("sigma_cal") is not None:
+        on.sigma_cal = np.asarray(s["sigma_cal"], dtype=np.float64)
+    if s.get("scores") is not None:
+        on.scores = NormalScores(np.asarray(s["scores"]))
+    tests = set(cfg.tests or ())
+    if "cusum" in s and on.scores is not None:
+        n = on.scores.n
+        on.cusum = Cusum(
+            n,
+            cfg.cusum_kappa,
+            cfg.alpha("cusum") if "cusum" in tests else None,
+            cfg.alpha("lower") if "lower" in tests else None,
+        )
+        on.cusum.up, on.cusum.low = (float(v) for v in s["cusum"])
+    if "tracker" in s:
+        on.tracker = CovarianceTracker(np.asarray(s["tracker"]["sigma"]), cfg.track_halflife)  # type: ignore[arg-type]
+        on.tracker.updates = int(s["tracker"]["updates"])
+    if "subspace" in s:
+        sub = s["subspace"]
+        on.subspace = Subspace(np.asarray(sub["mu"]), np.asarray(sub["d"]), np.asarray(sub["P"]))
+        on.subspace_tau = float(sub["tau"])
+        if "scores" in sub:
+            on.subspace_scores = NormalScores(np.asarray(sub["scores"]))
+            on.subspace_cusum = Cusum(
+                on.subspace_scores.n, cfg.cusum_kappa, cfg.alpha("subspace_cusum"), None
+            )
+            on.subspace_cusum.up = float(sub["cusum"])
+    if "replay" in s:
+        rp = s["replay"]
+        on.replay = ReplayFingerprint(
+            np.asarray(rp["d"]), cfg.replay_history, cfg.replay_window, float(rp["eps"])
+        )
+        on.replay._hist = np.asarray(rp["hist"], dtype=np.float64)
+        on.replay._n, on.replay._head = int(rp["n"]), int(rp["head"])
+        on.replay._run = np.asarray(rp["run"], dtype=np.int64)
+    return on

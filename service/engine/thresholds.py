@@ -28,9 +28,10 @@ from __future__ import annotations
 
 from typing import Literal
 
+import numpy as np
 from scipy import stats
 
-ThresholdKind = Literal["exact", "chi2"]
+ThresholdKind = Literal["exact", "chi2", "empirical"]
 
 
 class ThresholdError(ValueError):
@@ -75,9 +76,87 @@ def exact_threshold(m: int, T_c: int, alpha: float) -> float:
 
 
 def threshold(kind: ThresholdKind, m: int, alpha: float, T_c: int) -> float:
-    """``tau_s`` for the chosen ``kind`` (``"exact"`` or ``"chi2"``)."""
+    """``tau_s`` for a parametric ``kind`` (``"exact"`` or ``"chi2"``): known before any data.
+
+    ``"empirical"`` needs the calibration scores (:func:`empirical_threshold`); for it this
+    returns the ``"exact"`` value, its floor (the detector uses the larger of the two).
+    """
     if kind == "chi2":
         return chi2_threshold(m, alpha)
-    if kind == "exact":
+    if kind in ("exact", "empirical"):
         return exact_threshold(m, T_c, alpha)
-    raise ThresholdError(f"unknown threshold kind {kind!r}; use 'exact' or 'chi2'")
+    raise ThresholdError(f"unknown threshold kind {kind!r}; use 'exact', 'chi2' or 'empirical'")
+
+
+# ---------------------------------------------------------------------------- calibrated
+# Thresholds from the calibration statistics themselves (the ``"empirical"`` kind, default of
+# the ``default`` profile). Real forecast residuals are heavy-tailed (load steps: excess
+# kurtosis ~12, field notes 6) and the covariance of later minutes differs from the
+# calibration window's, so the Gaussian F form above does not hold there.
+
+
+def conformal_threshold(scores: np.ndarray, alpha: float) -> float | None:
+    """The ``ceil((n + 1)(1 - alpha))``-th smallest of ``n`` calibration scores.
+
+    Guarantee (split conformal, Vovk et al. 2005; Angelopoulos & Bates 2021): if a fresh
+    online score is exchangeable with the ``n`` calibration scores, ``P(g > tau) <= alpha``,
+    and ``>= alpha - 1/(n + 1)`` without ties, whatever their distribution. ``None`` when
+    ``n`` is too small for that order statistic to exist (``(n + 1) alpha < 1``).
+
+    >>> conformal_threshold(np.arange(1.0, 100.0), 0.05)  # n = 99: the 95th smallest
+    95.0
+    """
+    _check_alpha(alpha)
+    s = np.sort(np.asarray(scores, dtype=np.float64).ravel())
+    n = s.size
+    j = int(np.ceil((n + 1) * (1.0 - alpha)))
+    if j > n or n == 0:
+        return None
+    return float(s[j - 1])
+
+
+def gpd_threshold(scores: np.ndarray, alpha: float, tail: float = 0.1) -> float:
+    """Peaks over threshold: a generalised Pareto tail fitted above the ``1 - tail`` quantile.
+
+    For a threshold ``u`` high enough, ``P(g > u + y | g > u) ~ (1 + xi y / sigma)^(-1/xi)``
+    (Pickands-Balkema-de Haan), so ``tau = u + sigma/xi ((tail/alpha)^xi - 1)`` (``xi -> 0``:
+    ``u + sigma log(tail/alpha)``). ``xi`` and ``sigma`` by the method of moments of the
+    exceedances (Hosking & Wallis 1987 recommend it over maximum likelihood for fewer than
+    ~500 exceedances), ``xi`` clipped to [-0.25, 0.45] so a short sample cannot give an
+    absurd tail. An asymptotic, not a finite-sample, guarantee: used where ``alpha`` is too
+    small for :func:`conformal_threshold` to have ``1/alpha`` scores to work with.
+
+    >>> rng = np.random.default_rng(0)
+    >>> round(gpd_threshold(rng.exponential(size=20000), 0.001), 1)  # exact: log(1000) = 6.9
+    6.9
+    """
+    _check_alpha(alpha)
+    s = np.sort(np.asarray(scores, dtype=np.float64).ravel())
+    if s.size < 20:
+        raise ThresholdError(f"a tail fit needs at least 20 scores, got {s.size}")
+    if alpha >= tail:
+        return float(np.quantile(s, 1.0 - alpha))
+    u = float(np.quantile(s, 1.0 - tail))
+    y = s[s > u] - u
+    if y.size < 5 or not np.any(y > 0):
+        return u
+    mean, var = float(y.mean()), float(y.var(ddof=1)) if y.size > 1 else 0.0
+    if var <= 0.0:
+        return u + mean
+    xi = float(np.clip(0.5 * (1.0 - mean * mean / var), -0.25, 0.45))
+    sigma = mean * (1.0 - xi)  # E[Y] = sigma / (1 - xi)
+    ratio = tail / alpha
+    if abs(xi) < 1e-6:
+        return u + sigma * float(np.log(ratio))
+    return u + sigma / xi * (ratio**xi - 1.0)
+
+
+def empirical_threshold(scores: np.ndarray, alpha: float, min_exceedances: float = 5.0) -> float:
+    """``tau`` from the calibration scores: conformal where ``n alpha >= min_exceedances``,
+    else the peaks-over-threshold tail fit (:func:`gpd_threshold`)."""
+    s = np.asarray(scores, dtype=np.float64).ravel()
+    if s.size * alpha >= min_exceedances:
+        tau = conformal_threshold(s, alpha)
+        if tau is not None:
+            return tau
+    return gpd_threshold(s, alpha)

@@ -2,7 +2,7 @@
 
 from .events import EstimateEvent
 from .fanout import Fanout, Subscription
-from .streams import StreamSpec, StreamState, default_T_c
+from .streams import StreamSpec, StreamState
 from .worker import Runtime, Sink, UnknownStream
 
 __all__ = [
@@ -14,5 +14,4 @@ __all__ = [
     "StreamState",
     "Subscription",
     "UnknownStream",
-    "default_T_c",
 ]

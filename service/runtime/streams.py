@@ -4,71 +4,50 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from typing import Any, Literal
+from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import ConfigDict, Field, ValidationError, model_validator
 
-from ..engine import DetectorConfig, Phase, StreamDetector
+from ..engine import DetectorConfig, DetectorParams, Phase, StreamDetector
 from ..forecasters import NAMES as FORECASTERS
 from ..payloads import MAX_CHANNELS
 
 
-def default_T_c(m: int) -> int:
-    """Documented default calibration window: ``max(20, 3 m)`` residuals.
-
-    Algorithm 1 needs ``T_c > m`` for a non-singular ``sigma_hat`` (line 7); three residuals
-    per channel keep the estimate usable while the exact (F) threshold accounts for its error.
-    """
-    return max(20, 3 * m)
-
-
-class StreamSpec(BaseModel):
-    """A stream's configuration: Algorithm 1's hyper-parameters plus its forecaster.
+class StreamSpec(DetectorParams):
+    """A stream's configuration: the detector's parameters (:class:`DetectorParams`, one
+    model for the engine and the service) plus ``channels`` and the stream's forecaster.
 
     Defaults (for ``PUT`` without them, and for a stream first seen on the bus, where
-    ``channels`` is the length of its first valid sample): ``L=50``, ``T_w=L+1``,
-    ``T_c=max(20, 3*channels)``, ``alpha_s=0.005``, ``theta=0.8``, ``threshold="exact"``,
-    ``readmit_after=None`` (the buffer stays protected for as long as the alarms last),
-    ``forecaster`` = the service's ``--forecaster`` (``ar``).
+    ``channels`` is the length of its first valid sample) are the detector's, resolved once
+    ``channels`` is known and filled in here so status shows them: ``profile="default"``,
+    ``L=50``, ``T_w=L+1``, ``T_c=max(500, 20*channels)`` (``max(20, 3*channels)`` under
+    ``profile="paper"``), ``alpha_s=0.005``, ``theta=0.8``, ``forecaster`` = the service's
+    ``--forecaster`` (``ar``).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", frozen=False)
 
     channels: int = Field(ge=1, le=MAX_CHANNELS, description="m, channels per sample")
-    L: int = Field(default=50, ge=2, le=16384, description="context length")
-    T_w: int | None = Field(default=None, ge=2, description="warmup samples (default L+1)")
-    T_c: int | None = Field(
-        default=None, ge=2, description="calibration residuals (default max(20, 3*channels))"
-    )
-    alpha_s: float = Field(default=0.005, gt=0.0, lt=1.0, description="nominal false-alarm rate")
-    theta: float = Field(default=0.8, ge=0.0, le=1.0, description="buffer blend (line 12)")
-    threshold: Literal["exact", "chi2"] = "exact"
-    readmit_after: int | None = Field(
-        default=None,
-        ge=1,
-        description="write measurements to the buffer again after this many alarms in a row",
-    )
     forecaster: str | None = Field(default=None, description=f"one of {', '.join(FORECASTERS)}")
 
     @model_validator(mode="after")
     def _fill_and_check(self) -> StreamSpec:
-        if self.T_w is None:
-            self.T_w = self.L + 1
-        if self.T_c is None:
-            self.T_c = default_T_c(self.channels)
         if self.forecaster is not None and self.forecaster not in FORECASTERS:
             raise ValueError(
                 f"forecaster {self.forecaster!r} is not one of {', '.join(FORECASTERS)}"
             )
         try:
-            self.detector_config()  # DetectorConfig's own checks (e.g. T_c > m) -> 422
+            cfg = self.detector_config()  # DetectorConfig's own checks (e.g. T_c > m) -> 422
         except ValidationError as exc:
             msgs = "; ".join(e["msg"] for e in exc.errors(include_url=False))
             raise ValueError(msgs) from None
+        for name in DetectorParams.model_fields:
+            if getattr(self, name) is None and getattr(cfg, name) is not None:
+                object.__setattr__(self, name, getattr(cfg, name))
         return self
 
     def detector_config(self) -> DetectorConfig:
-        # every Algorithm 1 field passes through by name (DetectorConfig forbids extras)
+        # every detector field passes through by name (DetectorConfig forbids extras)
         return DetectorConfig(
             m=self.channels, **self.model_dump(exclude={"channels", "forecaster"})
         )

@@ -1,0 +1,98 @@
+"""The residual covariance ``sigma_hat``: Algorithm 1's estimator, shrinkage, slow tracking.
+
+Algorithm 1, line 7 estimates ``sigma_hat = 1/(T_c - 1) sum r r'`` from ``T_c`` residuals
+(:func:`sample_covariance`, the ``paper`` profile). With ``m = 34`` channels and a few hundred
+residuals its smallest eigenvalues are biased low, and the test ``g_s = r' sigma_hat^-1 r``
+weighs those directions most: measured on IEEE-14 trajectories, the smallest-eigenvalue
+directions carried 1.4-2.5x their calibrated variance in the minutes after calibration (field
+notes 6). :func:`ledoit_wolf` shrinks the correlation matrix towards the identity with the
+Ledoit-Wolf (2004) intensity, which is estimated from the data and tends to 0 as ``T_c``
+grows; channels keep their own variances. :class:`CovarianceTracker` follows a slowly
+changing covariance on non-alarmed residuals (an exponentially weighted estimate whose
+inverse is updated by Sherman-Morrison in ``O(m^2)`` per step).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def sample_covariance(R: np.ndarray) -> np.ndarray:
+    """Algorithm 1, line 7: ``sigma_hat = 1/(T_c - 1) sum_k r[k] r[k]'`` for ``R`` [T_c, m].
+
+    Not centred, exactly as the paper writes it; the ``"exact"`` threshold is derived for this
+    estimator (:mod:`fmguard.engine.thresholds`). Batched over leading axes.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    T_c = R.shape[-2]
+    return np.swapaxes(R, -1, -2) @ R / (T_c - 1)
+
+
+def ledoit_wolf(R: np.ndarray) -> tuple[np.ndarray, float]:
+    """Ledoit-Wolf shrinkage of the (uncentred) residual correlation towards the identity.
+
+    With ``Z = R D^-1`` (``D`` the channels' residual sd), ``S = Z'Z / n`` and ``F = I``:
+    ``rho = min(b2, d2) / d2`` with ``d2 = ||S - I||_F^2 / m`` and
+    ``b2 = 1/n^2 sum_k ||z_k z_k' - S||_F^2 / m`` (Ledoit & Wolf 2004, Lemma 3.2 and
+    Theorem 3.2 with the identity target, exact here since ``diag(S) = 1``); returns
+    ``(D ((1 - rho) S + rho I) D, rho)``. Scale-equivariant per channel; positive definite
+    whenever ``rho > 0``.
+
+    >>> rng = np.random.default_rng(0)
+    >>> R = rng.normal(size=(40, 30))  # fewer samples than 2 m: strong shrinkage
+    >>> S, rho = ledoit_wolf(R)
+    >>> bool(0.3 < rho < 1.0), bool(np.linalg.cond(S) < np.linalg.cond(R.T @ R))
+    (True, True)
+    """
+    R = np.asarray(R, dtype=np.float64)
+    n, m = R.shape
+    d = np.sqrt(np.mean(R * R, axis=0))
+    d = np.where(d > 0, d, 1.0)
+    Z = R / d
+    S = Z.T @ Z / n
+    if m == 1:
+        return np.array([[d[0] ** 2]]), 0.0
+    d2 = float(np.sum((S - np.eye(m)) ** 2)) / m
+    # sum_k ||z_k z_k' - S||^2 = sum_k ||z_k||^4 - n ||S||^2
+    b2 = (float(np.sum(np.sum(Z * Z, axis=1) ** 2)) - n * float(np.sum(S * S))) / (n * n * m)
+    rho = 0.0 if d2 <= 0 else float(np.clip(b2 / d2, 0.0, 1.0))
+    shrunk = (1.0 - rho) * S + rho * np.eye(m)
+    return shrunk * np.outer(d, d), rho
+
+
+class CovarianceTracker:
+    """``sigma_hat`` and its inverse followed on non-alarmed residuals (exponential forgetting).
+
+    ``sigma <- (1 - lam) sigma + lam r r'`` with ``lam = 1 - 2^(-1/halflife)``; by
+    Sherman-Morrison, with ``u = sigma^-1 r``, ``g = r' u`` and ``c = lam / (1 - lam)``,
+    ``sigma^-1 <- (sigma^-1 - c u u' / (1 + c g)) / (1 - lam)``: ``O(m^2)``, and ``g`` is the
+    test statistic already computed for the step. The inverse is recomputed from ``sigma``
+    every ``refresh`` updates so round-off cannot accumulate.
+
+    The trade-off (stated, and measured by ``fmguard evaluate``'s slow attacks): an attacker
+    who grows the residual covariance more slowly than ``halflife`` allows, and never trips a
+    test on the way, is absorbed. Residuals of alarmed steps are never used.
+    """
+
+    def __init__(self, sigma: np.ndarray, halflife: float, refresh: int = 1000) -> None:
+        self.sigma = np.array(sigma, dtype=np.float64)
+        self.inv = np.linalg.inv(self.sigma)
+        self.lam = 1.0 - 2.0 ** (-1.0 / halflife)
+        self.refresh = refresh
+        self.updates = 0
+
+    def update(self, r: np.ndarray, g: float, u: np.ndarray | None = None) -> None:
+        """Fold in residual ``r`` whose statistic ``g = r' sigma^-1 r`` the caller computed
+        (``u = sigma^-1 r`` too, when it has it)."""
+        lam = self.lam
+        self.sigma *= 1.0 - lam
+        self.sigma += lam * np.outer(r, r)
+        self.updates += 1
+        if self.updates % self.refresh == 0:
+            self.inv = np.linalg.inv(self.sigma)
+            return
+        if u is None:
+            u = self.inv @ r
+        c = lam / (1.0 - lam)
+        self.inv -= (c / (1.0 + c * g)) * np.outer(u, u)
+        self.inv /= 1.0 - lam

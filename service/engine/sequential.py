@@ -1,0 +1,109 @@
+"""Sequential tests beside the per-step ``g_s``: CUSUMs on the calibration normal scores.
+
+The per-step test ``g_s > tau_s`` of Algorithm 1 (line 11) sees one sample at a time. A
+sustained small shift or a slow ramp (each ``g_s`` a little above its nominal mean) and a
+frozen sensor or a replayed constant (each ``g_s`` far *below* it: the residuals vanish)
+never cross ``tau_s``. Two one-sided CUSUMs (Page 1954) see them:
+
+    S+[k] = max(0, S+[k-1] + z[k] - kappa),    S-[k] = max(0, S-[k-1] - z[k] - kappa),
+
+on the normal score ``z[k] = Phi^-1((j + 1/2) / (n + 1))`` of ``g_s[k]``, where ``j`` is the
+(mid-)rank of ``g_s[k]`` among the ``n`` cross-fitted calibration scores
+(:class:`NormalScores`). If an online score is exchangeable with the calibration scores and
+independent of the past ones, ``j`` is uniform on ``0..n`` whatever the residuals'
+distribution, so the law of ``S`` is known exactly and the threshold ``h`` giving a per-step
+alarm rate ``alpha`` is computed once (:func:`cusum_threshold`), with no Gaussian assumption.
+
+The alarm is ``S > h``; ``S`` is not reset by an alarm, so a persistent shift keeps the test
+alarming for as long as it lasts, and a nominal excursion ends once ``S`` falls back
+(``S`` drifts down by ``kappa`` per step on average).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+from scipy import optimize, special
+
+
+class NormalScores:
+    """``x -> Phi^-1((j + 1/2)/(n + 1))``, ``j`` the mid-rank of ``x`` among calibration scores.
+
+    >>> ns = NormalScores(np.arange(99.0))
+    >>> round(ns(49.0), 6), ns(-1.0) < -2.5, ns(1e9) > 2.5
+    (0.0, True, True)
+    """
+
+    def __init__(self, scores: np.ndarray) -> None:
+        self.sorted = np.sort(np.asarray(scores, dtype=np.float64).ravel())
+        self.n = self.sorted.size
+
+    def rank(self, x: float) -> float:
+        lo = np.searchsorted(self.sorted, x, side="left")
+        hi = np.searchsorted(self.sorted, x, side="right")
+        return 0.5 * float(lo + hi)
+
+    def __call__(self, x: float) -> float:
+        return float(special.ndtri((self.rank(x) + 0.5) / (self.n + 1)))
+
+
+def _score_table(n: int) -> np.ndarray:
+    return special.ndtri((np.arange(n + 1) + 0.5) / (n + 1))
+
+
+@lru_cache(maxsize=256)
+def cusum_threshold(n: int, kappa: float, alpha: float, seed: int = 20261216) -> float:
+    """``h`` with ``P(S > h) = alpha`` in the stationary regime, for ``z`` uniform on the
+    ``n + 1`` normal scores of :class:`NormalScores` (the nominal law; module docstring).
+
+    The stationary tail of a reflected random walk with increments ``X = z - kappa`` is
+    exponential, ``P(S > h) ~ C exp(-theta h)`` with ``theta > 0`` solving
+    ``E exp(theta X) = 1`` (Cramer-Lundberg; Siegmund 1985, ch. X). ``C`` comes from a
+    Monte Carlo run at a rate ``p0 = 2e-3`` that it resolves well (5 M steps), and the
+    exponential tail carries it to ``alpha``: ``h = h0 + log(p0 / alpha) / theta``. Cached per
+    ``(n, kappa, alpha)``; deterministic (fixed seed).
+    """
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"alpha must lie in (0, 1), got {alpha}")
+    z = _score_table(n) - kappa
+    theta = optimize.brentq(lambda t: float(np.mean(np.exp(t * z))) - 1.0, 1e-6, 50.0)
+    rng = np.random.default_rng(seed)
+    chains, steps, burn = 2000, 2700, 200
+    S = np.zeros(chains)
+    kept = np.empty((steps - burn, chains))
+    for t in range(steps):
+        S = np.maximum(0.0, S + z[rng.integers(0, n + 1, size=chains)])
+        if t >= burn:
+            kept[t - burn] = S
+    flat = kept.ravel()
+    p0 = 2e-3
+    if alpha >= p0:
+        return float(np.quantile(flat, 1.0 - alpha))
+    h0 = float(np.quantile(flat, 1.0 - p0))
+    return h0 + float(np.log(p0 / alpha)) / theta
+
+
+class Cusum:
+    """The two one-sided CUSUMs on normal scores (module docstring); ``update`` per step."""
+
+    def __init__(
+        self, n: int, kappa: float, alpha_up: float | None, alpha_low: float | None
+    ) -> None:
+        """``alpha_up`` / ``alpha_low``: per-step rate of each side (``None``: that side off)."""
+        self.kappa = kappa
+        inf = float("inf")
+        self.h_up = inf if alpha_up is None else cusum_threshold(n, kappa, alpha_up)
+        self.h_low = inf if alpha_low is None else cusum_threshold(n, kappa, alpha_low)
+        self.up = 0.0
+        self.low = 0.0
+
+    def update(self, z: float) -> tuple[bool, bool]:
+        """Fold in ``z``; returns ``(upper alarm, lower alarm)``."""
+        self.up = max(0.0, self.up + z - self.kappa)
+        self.low = max(0.0, self.low - z - self.kappa)
+        return self.up > self.h_up, self.low > self.h_low
+
+    def reset(self) -> None:
+        self.up = 0.0
+        self.low = 0.0
