@@ -142,7 +142,9 @@ def test_recalibrate_returns_to_calibration_and_keeps_buffer():
 
 
 def test_state_round_trips_through_json():
-    cfg = DetectorConfig(profile="paper", m=2, L=6, T_w=4, T_c=5, alpha_s=0.01, theta=0.9, threshold="chi2")
+    cfg = DetectorConfig(
+        profile="paper", m=2, L=6, T_w=4, T_c=5, alpha_s=0.01, theta=0.9, threshold="chi2"
+    )
     rng = np.random.default_rng(7)
     ys = rng.normal(size=(30, 2))
     for cut in (2, 6, 12):  # warmup, calibration, online
@@ -160,7 +162,9 @@ def test_step_batch_is_one_call_and_equals_single_stream_steps():
     rng = np.random.default_rng(8)
     cfgs = [
         DetectorConfig(profile="paper", m=3, L=20, T_w=21, T_c=10),
-        DetectorConfig(profile="paper", m=2, L=30, T_w=15, T_c=10, theta=1.0),  # contexts of other lengths
+        DetectorConfig(
+            profile="paper", m=2, L=30, T_w=15, T_c=10, theta=1.0
+        ),  # contexts of other lengths
         DetectorConfig(profile="paper", m=1, L=25, T_w=40, T_c=10),
     ]
     batched = [StreamDetector(c) for c in cfgs]
@@ -192,7 +196,9 @@ def test_step_batch_is_one_call_and_equals_single_stream_steps():
 
 
 def test_step_batch_isolates_a_bad_sample_and_handles_missing():
-    dets = [StreamDetector(DetectorConfig(profile="paper", m=2, L=5, T_w=2, T_c=4)) for _ in range(3)]
+    dets = [
+        StreamDetector(DetectorConfig(profile="paper", m=2, L=5, T_w=2, T_c=4)) for _ in range(3)
+    ]
     f = ConstantForecaster()
     for _ in range(3):
         step_batch([(d, np.ones(2)) for d in dets], f)
@@ -216,7 +222,8 @@ def test_nominal_far_through_the_detector():
     alarms = tests = 0
     f = ConstantForecaster(0.0)
     dets = [
-        StreamDetector(DetectorConfig(profile="paper", m=m, L=4, T_w=2, T_c=T_c, alpha_s=alpha)) for _ in range(400)
+        StreamDetector(DetectorConfig(profile="paper", m=m, L=4, T_w=2, T_c=T_c, alpha_s=alpha))
+        for _ in range(400)
     ]
     for _ in range(2 + T_c + 100):
         out = step_batch([(d, rng.standard_normal(m)) for d in dets], f)
@@ -231,7 +238,9 @@ def test_readmit_after_hands_the_buffer_back_after_n_alarms_in_a_row():
     """Off by default (lock-in is the paper's protection); with N set, sample N+1 is written."""
     ys = np.random.default_rng(10).normal(0, 0.01, size=(30, 1))
     for readmit_after, expect_written in ((None, False), (3, True)):
-        cfg = DetectorConfig(profile="paper", m=1, L=10, T_w=3, T_c=6, alpha_s=0.01, readmit_after=readmit_after)
+        cfg = DetectorConfig(
+            profile="paper", m=1, L=10, T_w=3, T_c=6, alpha_s=0.01, readmit_after=readmit_after
+        )
         det = StreamDetector(cfg)
         run(det, ys[:9], ConstantForecaster(0.0))
         steps = run(det, np.full((4, 1), 5.0), ConstantForecaster(0.0))  # a level shift

@@ -16,7 +16,9 @@ def test_34_noisy_sinusoids_keep_their_far():
     freqs = rng.uniform(0.01, 0.2, size=(S, m))
     phases = rng.uniform(0, 2 * np.pi, size=(S, m))
     scale = rng.uniform(0.5, 2.0, size=(S, m))
-    cfg = DetectorConfig(profile="paper", m=m, L=50, T_w=51, T_c=102, alpha_s=0.005)  # the service defaults
+    cfg = DetectorConfig(
+        profile="paper", m=m, L=50, T_w=51, T_c=102, alpha_s=0.005
+    )  # the service defaults
     dets = [StreamDetector(cfg) for _ in range(S)]
     ar = ARForecaster()
     alarms = online = 0

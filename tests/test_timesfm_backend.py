@@ -305,7 +305,10 @@ def test_engine_batch_step_equals_per_stream_steps(fc):
     different lengths) forecasts what each stream's own call forecasts."""
     from fmguard.engine import DetectorConfig, Phase, StreamDetector, step_batch
 
-    cfgs = [DetectorConfig(profile="paper", m=3, L=50, T_w=10, T_c=8), DetectorConfig(profile="paper", m=1, L=30, T_w=14, T_c=5)]
+    cfgs = [
+        DetectorConfig(profile="paper", m=3, L=50, T_w=10, T_c=8),
+        DetectorConfig(profile="paper", m=1, L=30, T_w=14, T_c=5),
+    ]
     batched = [StreamDetector(c) for c in cfgs]
     alone = [StreamDetector(c) for c in cfgs]
     rng = np.random.default_rng(10)

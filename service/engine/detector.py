@@ -90,26 +90,42 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from .covariance import CovarianceTracker, ledoit_wolf, sample_covariance
 from .replay import ReplayFingerprint
 from .sequential import Cusum, NormalScores
-from .subspace import Subspace
+from .subspace import Subspace, WindowMean
 from .thresholds import ThresholdKind, empirical_threshold, threshold
 
 #: kept under its first name for callers of the paper's estimator
 sigma_hat_from_residuals = sample_covariance
 
 Profile = Literal["default", "paper"]
-TestName = Literal["step", "cusum", "lower", "subspace", "subspace_cusum", "replay"]
-#: every test a stream can run; ``constant`` (a degenerate channel moved) is always on
-TESTS: tuple[str, ...] = ("step", "cusum", "lower", "subspace", "subspace_cusum", "replay")
-#: share of ``alpha_s`` each test of the default profile gets (they add up to 1: union bound)
+TestName = Literal[
+    "step", "cusum", "lower", "subspace", "subspace_mean", "subspace_cusum", "replay"
+]
+#: the tests of the default profile; ``constant`` (a degenerate channel moved) is always on
+TESTS: tuple[str, ...] = ("step", "cusum", "lower", "subspace", "replay")
+#: share of ``alpha_s`` each test gets; the default set adds up to 1 (union bound).
+#: ``subspace_mean`` and ``subspace_cusum`` (opt-in) add 0.1 each: measured on the realistic
+#: IEEE-14 plant (OU loads, 2 min, 4 seeds), both follow slow load-driven motion in the
+#: directions calibration saw as quiet and locked streams in (91 % and 21 % nominal alarms),
+#: so they are not in the default set; they suit plants whose minor directions carry noise
+#: only.
 BUDGET: dict[str, float] = {
-    "step": 0.5,
+    "step": 0.55,
     "cusum": 0.15,
     "lower": 0.1,
-    "subspace": 0.1,
-    "subspace_cusum": 0.1,
+    "subspace": 0.15,
     "replay": 0.05,
+    "subspace_mean": 0.1,
+    "subspace_cusum": 0.1,
 }
+#: samples averaged by the windowed subspace test (0.5 s at 50 Hz)
+SUBSPACE_WINDOW = 25
 FOLDS = 5
+#: reference of the lower CUSUM: a frozen sensor drives z to its minimum (about -3.3 for
+#: T_c = 680), so a large reference loses little delay and makes the lower side robust to
+#: the small downward shift of online scores against the cross-fitted ones (about -0.1)
+LOWER_KAPPA = 1.0
+#: half-life (steps) of the subspace test's level tracking on non-alarmed samples
+SUBSPACE_HALFLIFE = 250.0
 #: fewest calibration scores for the ``empirical`` threshold (below: the ``exact`` F value)
 MIN_EMPIRICAL = 40
 #: fewest calibration samples to learn the channel subspace and the replay near-match rate
@@ -309,6 +325,7 @@ class _Online:
         self.subspace_tau: float | None = None
         self.subspace_scores: NormalScores | None = None
         self.subspace_cusum: Cusum | None = None
+        self.subspace_mean: WindowMean | None = None
         self.replay: ReplayFingerprint | None = None
         self.off: dict[str, str] = {}  # test -> why it is off
         self.sigma_cal: np.ndarray | None = None
@@ -518,9 +535,12 @@ class StreamDetector:
         # buffer-independent tests
         independent: list[str] = []
         if on.subspace is not None:
-            q = on.subspace.score(y_tilde)
+            v = on.subspace.project(y_tilde)
+            q = float(v @ v)
             if q > on.subspace_tau:  # type: ignore[operator]
                 independent.append("subspace")
+            if on.subspace_mean is not None and on.subspace_mean.update(v)[0]:
+                independent.append("subspace_mean")
             if on.subspace_cusum is not None:
                 s_up, _ = on.subspace_cusum.update(on.subspace_scores(q))  # type: ignore[misc]
                 if s_up:
@@ -583,7 +603,7 @@ class StreamDetector:
             return
         on.tracker.update(r[on.active], g_s, u)
         if on.subspace is not None:
-            on.subspace.track(y, on.tracker.lam)
+            on.subspace.track(y, 1.0 - 2.0 ** (-1.0 / SUBSPACE_HALFLIFE))
         if on.steps % 100 == 0 and on.sigma_cal is not None:
             on.mismatch = float(np.trace(np.linalg.solve(on.sigma_cal, on.tracker.sigma)))
             on.mismatch /= on.sigma_cal.shape[0]
@@ -683,33 +703,34 @@ class StreamDetector:
         on.scores = NormalScores(scores)
         tests = set(cfg.tests or ())
         if "cusum" in tests or "lower" in tests:
-            on.cusum = Cusum(
-                n,
-                cfg.cusum_kappa,
-                cfg.alpha("cusum") if "cusum" in tests else None,
-                cfg.alpha("lower") if "lower" in tests else None,
-            )
+            on.cusum = _cusum(n, cfg, tests)
         if cfg.track_halflife:
             on.tracker = CovarianceTracker(sigma_hat, cfg.track_halflife)
         d = np.ones(self.m)
         d[on.active] = np.sqrt(np.diag(sigma_hat))
         d[~on.active] = scale[~on.active]
         if n < MIN_STRUCTURE:
-            for t in ("subspace", "subspace_cusum", "replay"):
+            for t in ("subspace", "subspace_mean", "subspace_cusum", "replay"):
                 if t in tests:
                     on.off[t] = f"T_c={n} < {MIN_STRUCTURE}: too few samples to learn it"
-            tests -= {"subspace", "subspace_cusum", "replay"}
-        if "subspace" in tests or "subspace_cusum" in tests:
+            tests -= {"subspace", "subspace_mean", "subspace_cusum", "replay"}
+        sub_tests = {"subspace", "subspace_mean", "subspace_cusum"} & tests
+        if sub_tests:
             sub, q_scores, why = Subspace.fit(Y[:, on.active], d[on.active])
             if sub is None:
-                on.off["subspace"] = on.off["subspace_cusum"] = why  # type: ignore[assignment]
+                for t in sub_tests:
+                    on.off[t] = why  # type: ignore[assignment]
             else:
-                full = Subspace(np.zeros(self.m), d, np.zeros((self.m, sub.q)))
+                full = Subspace(np.zeros(self.m), d, np.zeros((self.m, sub.q)), sub.var)
                 full.mu[on.active] = sub.mu
                 full.mu[~on.active] = Y[-1, ~on.active]
                 full.P[on.active] = sub.P
                 on.subspace = full
                 on.subspace_tau = empirical_threshold(q_scores, cfg.alpha("subspace"))
+                if "subspace_mean" in tests:
+                    on.subspace_mean = WindowMean(
+                        sub.q, SUBSPACE_WINDOW, sub.var, cfg.alpha("subspace_mean")
+                    )
                 if "subspace_cusum" in tests:
                     on.subspace_scores = NormalScores(q_scores)
                     on.subspace_cusum = Cusum(n, cfg.cusum_kappa, cfg.alpha("subspace_cusum"),
@@ -815,6 +836,16 @@ class StreamDetector:
         return det
 
 
+def _cusum(n: int, cfg: DetectorConfig, tests: set[str]) -> Cusum:
+    return Cusum(
+        n,
+        cfg.cusum_kappa,
+        cfg.alpha("cusum") if "cusum" in tests else None,
+        cfg.alpha("lower") if "lower" in tests else None,
+        kappa_low=LOWER_KAPPA,
+    )
+
+
 def _arr(a: np.ndarray | None) -> list | None:
     return None if a is None else np.asarray(a).tolist()
 
@@ -836,7 +867,10 @@ def _online_state(on: _Online) -> dict[str, Any]:
     if on.subspace is not None:
         sub = on.subspace
         s["subspace"] = {"mu": _arr(sub.mu), "d": _arr(sub.d), "P": _arr(sub.P),
-                         "tau": on.subspace_tau}  # fmt: skip
+                         "var": sub.var, "tau": on.subspace_tau}  # fmt: skip
+        if on.subspace_mean is not None:
+            wm = on.subspace_mean
+            s["subspace"]["window"] = {"ring": _arr(wm._ring), "head": wm._head, "n": wm._n}
         if on.subspace_scores is not None and on.subspace_cusum is not None:
             s["subspace"]["scores"] = _arr(on.subspace_scores.sorted)
             s["subspace"]["cusum"] = on.subspace_cusum.up
@@ -861,20 +895,25 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
     tests = set(cfg.tests or ())
     if "cusum" in s and on.scores is not None:
         n = on.scores.n
-        on.cusum = Cusum(
-            n,
-            cfg.cusum_kappa,
-            cfg.alpha("cusum") if "cusum" in tests else None,
-            cfg.alpha("lower") if "lower" in tests else None,
-        )
+        on.cusum = _cusum(n, cfg, tests)
         on.cusum.up, on.cusum.low = (float(v) for v in s["cusum"])
     if "tracker" in s:
         on.tracker = CovarianceTracker(np.asarray(s["tracker"]["sigma"]), cfg.track_halflife)  # type: ignore[arg-type]
         on.tracker.updates = int(s["tracker"]["updates"])
     if "subspace" in s:
         sub = s["subspace"]
-        on.subspace = Subspace(np.asarray(sub["mu"]), np.asarray(sub["d"]), np.asarray(sub["P"]))
+        on.subspace = Subspace(
+            np.asarray(sub["mu"]), np.asarray(sub["d"]), np.asarray(sub["P"]), float(sub["var"])
+        )
         on.subspace_tau = float(sub["tau"])
+        if "window" in sub:
+            w = sub["window"]
+            wm = WindowMean(on.subspace.q, SUBSPACE_WINDOW, on.subspace.var,
+                            cfg.alpha("subspace_mean"))  # fmt: skip
+            wm._ring = np.asarray(w["ring"], dtype=np.float64)
+            wm._head, wm._n = int(w["head"]), int(w["n"])
+            wm._sum = wm._ring.sum(axis=0)
+            on.subspace_mean = wm
         if "scores" in sub:
             on.subspace_scores = NormalScores(np.asarray(sub["scores"]))
             on.subspace_cusum = Cusum(

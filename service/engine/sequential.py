@@ -88,20 +88,27 @@ class Cusum:
     """The two one-sided CUSUMs on normal scores (module docstring); ``update`` per step."""
 
     def __init__(
-        self, n: int, kappa: float, alpha_up: float | None, alpha_low: float | None
+        self,
+        n: int,
+        kappa: float,
+        alpha_up: float | None,
+        alpha_low: float | None,
+        kappa_low: float | None = None,
     ) -> None:
-        """``alpha_up`` / ``alpha_low``: per-step rate of each side (``None``: that side off)."""
+        """``alpha_up`` / ``alpha_low``: per-step rate of each side (``None``: that side off);
+        ``kappa_low``: the lower side's reference (default ``kappa``)."""
         self.kappa = kappa
+        self.kappa_low = kappa if kappa_low is None else kappa_low
         inf = float("inf")
         self.h_up = inf if alpha_up is None else cusum_threshold(n, kappa, alpha_up)
-        self.h_low = inf if alpha_low is None else cusum_threshold(n, kappa, alpha_low)
+        self.h_low = inf if alpha_low is None else cusum_threshold(n, self.kappa_low, alpha_low)
         self.up = 0.0
         self.low = 0.0
 
     def update(self, z: float) -> tuple[bool, bool]:
         """Fold in ``z``; returns ``(upper alarm, lower alarm)``."""
         self.up = max(0.0, self.up + z - self.kappa)
-        self.low = max(0.0, self.low - z - self.kappa)
+        self.low = max(0.0, self.low - z - self.kappa_low)
         return self.up > self.h_up, self.low > self.h_low
 
     def reset(self) -> None:
