@@ -863,7 +863,8 @@ def _online_state(on: _Online) -> dict[str, Any]:
     if on.cusum is not None:
         s["cusum"] = [on.cusum.up, on.cusum.low]
     if on.tracker is not None:
-        s["tracker"] = {"sigma": on.tracker.sigma.tolist(), "updates": on.tracker.updates}
+        s["tracker"] = {"sigma": on.tracker.sigma.tolist(), "inv": on.tracker.inv.tolist(),
+                        "updates": on.tracker.updates}  # fmt: skip
     if on.subspace is not None:
         sub = on.subspace
         s["subspace"] = {"mu": _arr(sub.mu), "d": _arr(sub.d), "P": _arr(sub.P),
@@ -900,6 +901,7 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
     if "tracker" in s:
         on.tracker = CovarianceTracker(np.asarray(s["tracker"]["sigma"]), cfg.track_halflife)  # type: ignore[arg-type]
         on.tracker.updates = int(s["tracker"]["updates"])
+        on.tracker.inv = np.asarray(s["tracker"]["inv"], dtype=np.float64)
     if "subspace" in s:
         sub = s["subspace"]
         on.subspace = Subspace(

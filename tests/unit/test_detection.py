@@ -1,0 +1,184 @@
+"""The default profile's tests and thresholds against their stated false-alarm rates (Monte
+Carlo), no lock-in after injected false alarms, and persistent attacks flagged throughout."""
+
+import numpy as np
+import pytest
+from fmguard.engine import DetectorConfig, StreamDetector, step_batch
+from fmguard.engine.sequential import NormalScores, cusum_threshold
+from fmguard.engine.thresholds import conformal_threshold, gpd_threshold
+from fmguard.forecasters import Forecast, Forecaster, make_forecaster
+
+
+class Zero(Forecaster):
+    """Forecasts 0: the residuals are exactly the samples."""
+
+    name = "zero"
+
+    def _forecast(self, contexts, horizon):
+        return Forecast(point=np.zeros((len(contexts), horizon)))
+
+
+def longest_run(a) -> int:
+    best = cur = 0
+    for v in a:
+        cur = cur + 1 if v else 0
+        best = max(best, cur)
+    return best
+
+
+def test_conformal_threshold_keeps_alpha_whatever_the_distribution():
+    rng = np.random.default_rng(0)
+    n, alpha, reps = 499, 0.02, 2000
+    cal = rng.standard_t(3, size=(reps, n)) ** 2  # heavy-tailed scores
+    fresh = rng.standard_t(3, size=(reps, 50)) ** 2
+    far = np.mean(
+        [np.mean(f > conformal_threshold(c, alpha)) for c, f in zip(cal, fresh, strict=True)]
+    )
+    assert alpha - 1 / (n + 1) - 0.002 <= far <= alpha + 0.002  # P(g > tau) <= alpha
+
+
+@pytest.mark.parametrize("dist", ["chi2", "t"])
+def test_gpd_threshold_holds_a_small_alpha_from_a_short_window(dist):
+    rng = np.random.default_rng(1)
+    alpha, n = 1e-3, 680  # the default window for m = 34: fewer than 1/alpha scores
+    draw = {
+        "chi2": lambda size: rng.chisquare(34, size),
+        "t": lambda size: np.sum(rng.standard_t(5, size=(*np.atleast_1d(size), 34)) ** 2, -1),
+    }[dist]
+    fars = [np.mean(draw(20_000) > gpd_threshold(draw(n), alpha)) for _ in range(40)]
+    assert 0.5 * alpha <= np.mean(fars) <= 2 * alpha
+
+
+@pytest.mark.parametrize("alpha", [1e-2, 1e-3])
+def test_cusum_threshold_gives_its_per_step_rate_on_exchangeable_scores(alpha):
+    n, kappa = 300, 0.5
+    h = cusum_threshold(n, kappa, alpha)
+    rng = np.random.default_rng(2)
+    cal = rng.normal(size=n)
+    ns = NormalScores(cal)
+    chains, steps = 400, 6000
+    x = rng.normal(size=(steps, chains))  # fresh scores, exchangeable with cal
+    z = np.vectorize(ns)(x)
+    S = np.zeros(chains)
+    hits = 0
+    for t in range(steps):
+        S = np.maximum(0.0, S + z[t] - kappa)
+        if t >= 200:
+            hits += int(np.sum(S > h))
+    rate = hits / ((steps - 200) * chains)
+    assert 0.5 * alpha <= rate <= 2 * alpha
+
+
+@pytest.mark.parametrize("alpha_s", [0.005, 0.02])
+def test_default_profile_keeps_alpha_s_on_iid_residuals(alpha_s):
+    """Union bound: every test of the default profile together within [0.5, 2] x alpha_s."""
+    m, S, n_online = 6, 24, 1500
+    cfg = DetectorConfig(m=m, L=10, T_w=11, T_c=300, alpha_s=alpha_s)
+    dets = [StreamDetector(cfg) for _ in range(S)]
+    rng = np.random.default_rng(3)
+    alarms, runs = [], []
+    for _ in range(cfg.T_w + cfg.T_c):
+        step_batch([(d, rng.standard_t(6, m)) for d in dets], Zero())
+    hist = np.zeros((S, n_online), dtype=bool)
+    for t in range(n_online):
+        for i, s in enumerate(step_batch([(d, rng.standard_t(6, m)) for d in dets], Zero())):
+            hist[i, t] = s.alarm
+    alarms = hist.mean()
+    runs = max(longest_run(h) for h in hist)
+    assert 0.5 * alpha_s <= alarms <= 2 * alpha_s, alarms
+    # a nominal CUSUM excursion above h lasts a few steps; longer at a larger alpha_s
+    assert runs <= (5 if alpha_s <= 0.005 else 10)
+
+
+def ou_channels(n, m, rng, tau=30.0, noise=0.05):
+    """m noisy channels of one slow Ornstein-Uhlenbeck process each (a plant with inertia)."""
+    a = np.exp(-1 / tau)
+    x = np.zeros((n, m))
+    e = rng.normal(size=(n, m)) * np.sqrt(1 - a * a)
+    for k in range(1, n):
+        x[k] = a * x[k - 1] + e[k]
+    return x + rng.normal(0, noise, (n, m))
+
+
+def test_no_lock_in_after_injected_false_alarms():
+    """Spikes force alarms on nominal data; the default profile is back to its nominal rate
+    within a few steps (quarantine + resync); Algorithm 1 as written locks in."""
+    rng = np.random.default_rng(4)
+    m, n = 4, 2600
+    y = ou_channels(n, m, rng)
+    spikes = np.arange(900, n, 300)
+    y[spikes] += 2.0  # one corrupted sample each: 40 noise sd
+    ar = make_forecaster("ar")
+    out = {}
+    for profile in ("default", "paper"):
+        det = StreamDetector(DetectorConfig(m=m, L=50, T_c=400, alpha_s=0.005, profile=profile))
+        out[profile] = np.array([det.step(v, ar).alarm for v in y])
+    after = [out["default"][s : s + 300] for s in spikes]
+    assert all(a[0] for a in after)  # each spike is an alarm
+    assert max(longest_run(a) for a in after) <= 5
+    assert np.mean(np.concatenate([a[20:] for a in after])) < 0.02
+    assert np.mean(out["paper"][spikes[0] :]) > 0.5  # the paper's buffer locks in
+
+
+def test_persistent_replay_and_freeze_are_flagged_throughout():
+    rng = np.random.default_rng(5)
+    m, n, k_a = 4, 1800, 1200
+    ar = make_forecaster("ar")
+    nominal = ou_channels(n, m, rng)
+    replay, freeze = nominal.copy(), nominal.copy()
+    for k in range(k_a, n):
+        replay[k] = nominal[k_a - 100 + (k - k_a) % 100]  # the previous 2 s, in a loop
+        freeze[k] = nominal[k_a - 1]
+    for y, tests in ((replay, {"replay"}), (freeze, {"lower", "replay"})):
+        det = StreamDetector(DetectorConfig(m=m, L=50, T_c=400, alpha_s=0.005))
+        steps = [det.step(v, ar) for v in y]
+        att = steps[k_a:]
+        assert np.mean([s.alarm for s in att]) >= 0.9, tests
+        assert sum(bool(tests & set(s.tests)) for s in att) >= 0.8 * len(att)
+        assert "lower" in att[5].tests or y is replay  # a freeze: the lower CUSUM, at once
+
+
+def test_bias_on_coupled_channels_stays_visible():
+    """Six channels driven by two latent states: a bias on two of them leaves the channel
+    subspace of calibration, and the subspace test flags it for as long as it lasts."""
+    rng = np.random.default_rng(6)
+    n, k_a = 1800, 1200
+    x = ou_channels(n, 2, rng, noise=0.0) * 5
+    A = rng.normal(size=(6, 2))
+    y = x @ A.T + rng.normal(0, 0.05, (n, 6))
+    y[k_a:, :2] += 0.3  # 6 noise sd on two channels
+    det = StreamDetector(DetectorConfig(m=6, L=50, T_c=400, alpha_s=0.005))
+    ar = make_forecaster("ar")
+    steps = [det.step(v, ar) for v in y]
+    att = steps[k_a:]
+    assert np.mean([s.alarm for s in att]) >= 0.9
+    assert np.mean(["subspace" in s.tests for s in att]) >= 0.9
+    assert np.mean([s.alarm for s in steps[det.config.T_w + det.config.T_c : k_a]]) < 0.02
+
+
+def test_constant_channel_is_set_aside_and_alarms_when_it_moves():
+    rng = np.random.default_rng(7)
+    n = 800
+    y = np.c_[rng.normal(size=n), np.full(n, 3.0)]
+    y[700, 1] = 3.5
+    det = StreamDetector(DetectorConfig(m=2, L=20, T_c=200, alpha_s=0.01))
+    ar = make_forecaster("ar")  # forecasts the constant channel exactly
+    steps = [det.step(v, ar) for v in y]
+    assert det.degenerate_channels == [] and steps[-1].phase.value == "calibration"
+    assert steps[650].phase.value == "online"
+    assert "constant" in steps[700].tests and "recalibrate" in steps[700].events
+    assert steps[701].phase.value == "calibration"  # calibrating again, channel included
+
+
+def test_state_round_trip_continues_identically():
+    rng = np.random.default_rng(8)
+    y = ou_channels(900, 3, rng)
+    ar = make_forecaster("ar")
+    cfg = DetectorConfig(m=3, L=40, T_c=300, alpha_s=0.01)
+    a = StreamDetector(cfg)
+    for v in y[:600]:
+        a.step(v, ar)
+    b = StreamDetector.from_state(a.to_state())
+    for v in y[600:]:
+        sa, sb = a.step(v, ar), b.step(v, ar)
+        assert sa.to_dict() == sb.to_dict()
