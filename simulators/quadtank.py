@@ -47,6 +47,7 @@ import math
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from .base import SimulatorError, as_matrix
 from .disturbances import (
     BLOCK,
     BlockPlant,
@@ -202,7 +203,9 @@ class QuadTank(BlockPlant):
         self.noise_sd = np.array(sd)
         self._quant = np.array(q)
         init = block_rng(self.entropy, _INIT, 0)
-        self._offset = c.setpoint_step * (init.integers(-1, 2, 2) if c.setpoint_steps else 0)
+        self._offset = c.setpoint_step * (
+            init.integers(-1, 2, 2) if c.setpoint_steps else np.zeros(2)
+        )
         self._u_last = None
         self._streams = BlockStream(self._draw)
         self.u_trace = np.empty((0, 2))
@@ -211,7 +214,9 @@ class QuadTank(BlockPlant):
         v = steady_voltage(c, tuple(r)) if c.control else np.array(c.v0)
         # integral state that makes the PI command equal v at zero error
         self._I = [Ti * (vi - v0) / K for Ti, vi, v0, K in zip(c.Ti, v, c.v0, c.K, strict=True)]
-        self.x = steady_state(c, tuple(v)) if x0 is None else np.asarray(x0, dtype=np.float64)
+        self.x = steady_state(c, tuple(v)) if x0 is None else as_matrix("x0", x0, (4,))
+        if np.any(self.x < 0):
+            raise SimulatorError("tank levels x0 must be >= 0")
         self._burn_in(int(round(c.burn_in_s / c.dt)))
 
     # -------------------------------------------------------------- disturbances

@@ -45,7 +45,7 @@ What is added (every term on/off and sized in :class:`RealisticIEEE14Config`):
 
 Size at the defaults (one hour, seed 1, noise-free outputs): line-flow sd 0.6-4.3 sigma_f
 (median 1.3), frequency sd ~0.4-0.6 sigma_omega, largest branch angle 14 degrees, |omega| <
-0.12; an hour of 50 Hz data takes ~3 s.
+0.12; an hour of 50 Hz data takes 3-7 s (2 shared cores).
 
 The inertia and damping values, the load-process parameters and all the defaults below are our
 choices (documented per field), not from data; pypower case14 is the source of the network and

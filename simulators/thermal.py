@@ -32,7 +32,9 @@ quantised to ``quant_T`` = 0.0625 degC (the 12-bit resolution of a DS18B20 digit
 thermometer, Maxim datasheet), heater power meters with sd ``sigma_u``, bad-data spikes.
 
 x = [T_1, T_2, T_3, E_1, E_2, E_3] (degC); y = [T_1, T_2, T_3] measured (+ [u_1, u_2, u_3]
-in kW when ``measure_power``, the default). Default rate 50 Hz to match the service.
+in kW when ``measure_power``, the default). Default rate 50 Hz to match the service. The
+default 30-minute burn-in (90,000 samples) makes construction take 2-3 s; pass a shorter
+``burn_in_s`` in tests.
 """
 
 from __future__ import annotations
