@@ -5,8 +5,8 @@ Each subcommand lives in its own module, which exposes::
     def configure_parser(parser: argparse.ArgumentParser) -> None
     def run(args: argparse.Namespace) -> int
 
-Modules are listed in :data:`COMMANDS`; they are imported when the parser is built, so they
-must keep heavy imports (torch, timesfm, zenoh) inside functions.
+Modules are listed in :data:`COMMANDS` and imported with this one, so they must keep heavy
+imports (torch, timesfm, zenoh) inside functions.
 """
 
 from __future__ import annotations
@@ -15,34 +15,33 @@ import argparse
 import logging
 import os
 import sys
+from types import ModuleType
 
-from fmguard.optional import import_optional
+from fmguard import serve
+from fmguard.bench import cli as bench
+from fmguard.clients import cli as clients
+from fmguard.simulators import reproduce
+from fmguard.simulators.processes import attack, demo, operator, plant
 
 #: subcommand -> (module, one-line help)
-COMMANDS: dict[str, tuple[str, str]] = {
-    "bench": ("fmguard.bench.cli", "benchmarks (forecast, service)"),
-    "serve": ("fmguard.serve", "run the detector service (Zenoh in, alarms out, HTTP API)"),
-    "reproduce": ("fmguard.simulators.reproduce", "reproduce the paper's experiments in-process"),
-    "plant": ("fmguard.simulators.processes.plant", "simulate a plant and publish its outputs"),
-    "attack": ("fmguard.simulators.processes.attack", "man-in-the-middle attacker relay"),
-    "operator": (
-        "fmguard.simulators.processes.operator",
-        "the operator's primary model-based detector",
-    ),
-    "demo": ("fmguard.simulators.processes.demo", "one-command end-to-end demo"),
-    "status": ("fmguard.clients.cli", "status of one stream"),
-    "streams": ("fmguard.clients.cli", "list streams"),
-    "watch": ("fmguard.clients.cli", "live terminal view of one stream"),
+COMMANDS: dict[str, tuple[ModuleType, str]] = {
+    "bench": (bench, "benchmarks (forecast, service)"),
+    "serve": (serve, "run the detector service (Zenoh in, alarms out, HTTP API)"),
+    "reproduce": (reproduce, "reproduce the paper's experiments in-process"),
+    "plant": (plant, "simulate a plant and publish its outputs"),
+    "attack": (attack, "man-in-the-middle attacker relay"),
+    "operator": (operator, "the operator's primary model-based detector"),
+    "demo": (demo, "one-command end-to-end demo"),
+    "status": (clients, "status of one stream"),
+    "streams": (clients, "list streams"),
+    "watch": (clients, "live terminal view of one stream"),
 }
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fmguard", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, (module_name, help_text) in COMMANDS.items():
-        module = import_optional(module_name)
-        if module is None:
-            continue  # subcommand not built yet
+    for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         configure = getattr(module, f"configure_{name}_parser", None) or module.configure_parser
         configure(p)

@@ -163,32 +163,6 @@ def test_restore_resumes_phase_and_calibration(tmp_path):
         assert len(store.calibrations("r")) == 1  # no recalibration
 
 
-def test_fanout_delivers_steps_to_asyncio_subscribers():
-    import asyncio
-
-    from fmguard.runtime import Fanout
-
-    rt = Runtime(None, ListSink(), defaults={"L": 30, "T_c": 20})
-    fan = Fanout(maxsize=5)
-    rt.add_listener(fan)
-
-    async def main():
-        loop = asyncio.get_running_loop()
-        only_a = fan.subscribe(loop, streams={"a"})
-        feed(rt, "a", range(8))
-        feed(rt, "b", range(8))
-        await loop.run_in_executor(None, run_all, rt)
-        await asyncio.sleep(0.05)
-        got = [only_a.queue.get_nowait() for _ in range(only_a.queue.qsize())]
-        fan.unsubscribe(only_a)
-        return got, only_a.dropped
-
-    got, dropped = asyncio.run(main())
-    assert [e.seq for e in got] == [3, 4, 5, 6, 7] and dropped == 3  # bounded: oldest dropped
-    assert all(e.stream == "a" and json.loads(e.payload)["k"] == e.seq for e in got)
-    assert fan.subscribers == 0
-
-
 def test_sequence_restart_at_zero_is_counted_not_rejected():
     rt = Runtime(None, ListSink(), defaults={"L": 30, "T_c": 20})
     feed(rt, "z", range(60))

@@ -1,11 +1,4 @@
-"""The app factory: builds the FastAPI app and mounts the routers listed in one place.
-
-Adding a router (for example the dashboard): create ``service/api/routes/<name>.py`` exposing
-``router`` and list its module in :data:`OPTIONAL_ROUTERS` (already listed modules that do not
-exist yet are skipped), or pass it to :func:`create_app` in ``extra_routers``. A live view can
-subscribe to per-step estimates through ``app.state.fanout`` (:class:`fmguard.runtime.Fanout`,
-asyncio-safe, for Server-Sent Events).
-"""
+"""The app factory: builds the FastAPI app and mounts the routers listed in one place."""
 
 from __future__ import annotations
 
@@ -13,20 +6,12 @@ from collections.abc import Sequence
 
 from fastapi import APIRouter, FastAPI
 
-from ..optional import import_optional
-from ..runtime import Fanout, Runtime
+from ..runtime import Runtime
 from .config import Settings
-from .routes import health, metrics, streams
+from .routes import dashboard, health, metrics, streams
 
 #: routers every app mounts
-ROUTERS: list[APIRouter] = [health.router, streams.router, metrics.router]
-#: modules with a ``router`` attribute, mounted when they exist
-OPTIONAL_ROUTERS: tuple[str, ...] = ("fmguard.api.routes.dashboard",)
-
-
-def _optional_routers() -> list[APIRouter]:
-    modules = (import_optional(name) for name in OPTIONAL_ROUTERS)
-    return [module.router for module in modules if module is not None]
+ROUTERS: list[APIRouter] = [health.router, streams.router, metrics.router, dashboard.router]
 
 
 def create_app(
@@ -44,8 +29,6 @@ def create_app(
     )
     app.state.runtime = runtime
     app.state.settings = settings
-    app.state.fanout = Fanout()
-    runtime.add_listener(app.state.fanout)
-    for router in [*ROUTERS, *_optional_routers(), *extra_routers]:
+    for router in [*ROUTERS, *extra_routers]:
         app.include_router(router)
     return app

@@ -6,21 +6,19 @@ Each benchmark module exposes ``configure_parser(parser)`` and ``run(args) -> in
 from __future__ import annotations
 
 import argparse
+from types import ModuleType
 
-from ..optional import import_optional
+from . import forecast, service
 
-BENCHMARKS: dict[str, tuple[str, str]] = {
-    "forecast": ("fmguard.bench.forecast", "forecaster seconds per detection step"),
-    "service": ("fmguard.bench.service", "end-to-end service throughput and latency over Zenoh"),
+BENCHMARKS: dict[str, tuple[ModuleType, str]] = {
+    "forecast": (forecast, "forecaster seconds per detection step"),
+    "service": (service, "end-to-end service throughput and latency over Zenoh"),
 }
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="benchmark", metavar="BENCHMARK", required=True)
-    for name, (module_name, help_text) in BENCHMARKS.items():
-        module = import_optional(module_name)
-        if module is None:
-            continue
+    for name, (module, help_text) in BENCHMARKS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         module.configure_parser(p)
         p.set_defaults(_bench_run=module.run)
