@@ -7,6 +7,8 @@ Keys (``prefix`` defaults to ``fmguard``)::
     <prefix>/<id>/alarms         out  every alarm (JSON, congestion control BLOCK: never dropped)
     <prefix>/<id>/errors         out  every rejected sample with its reason (JSON, BLOCK)
     <prefix>/<id>/status         queryable: the same document as GET /streams/{id}/status
+    <prefix>/<id>/primary        in   the operator's primary detector, for the dashboard
+                                      (:meth:`Bus.subscribe_primary`)
 
 The stream id is the chunk before ``measurements``. Pitfalls handled here (field notes, sec. 4):
 the sample callback only enqueues (``Runtime.submit``); so does the queryable callback, and a
@@ -22,6 +24,7 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from .payloads import JSON_ENCODING
@@ -73,7 +76,9 @@ class Bus:
         self._queryable = None
         self._query_thread: threading.Thread | None = None
         self._queries: queue.Queue = queue.Queue()  # the queryable callback only enqueues
+        self._primary_subs: list[Any] = []
         self.bad_keys = 0
+        self.primary_errors = 0
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Bus:
@@ -105,6 +110,8 @@ class Bus:
     def close(self) -> None:
         """Undeclare everything this bus declared (the session stays open)."""
         self.stop_intake()
+        for sub in list(self._primary_subs):
+            self._undeclare_primary(sub)
         with self._pub_lock:
             for pub in self._pubs.values():
                 try:
@@ -129,6 +136,40 @@ class Bus:
             None if att is None else att.to_bytes(),
             recv_t,
         )
+
+    # ------------------------------------------------------------------ the primary feed
+    def subscribe_primary(self, callback: Callable[[str, bytes], None]) -> Callable[[], None]:
+        """Call ``callback(stream_id, payload)`` for every ``<prefix>/<id>/primary`` sample (the
+        operator's model-based detector); returns the function that unsubscribes.
+
+        ``callback`` runs in a Zenoh thread: it must be quick; an exception it raises is logged
+        and counted in ``primary_errors``, never passed to Zenoh.
+        """
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            sid = stream_id(str(sample.key_expr))
+            if sid is None:
+                self.bad_keys += 1
+                return
+            try:
+                callback(sid, sample.payload.to_bytes())
+            except Exception:  # a Zenoh callback must never raise
+                log.exception("primary sample of %s failed", sid)
+                self.primary_errors += 1
+
+        key = f"{self.prefix}/*/primary"
+        sub = self.session.declare_subscriber(key, on_sample)
+        self._primary_subs.append(sub)
+        log.info("subscribed to %s", key)
+        return lambda: self._undeclare_primary(sub)
+
+    def _undeclare_primary(self, sub: Any) -> None:
+        if sub in self._primary_subs:
+            self._primary_subs.remove(sub)
+            try:
+                sub.undeclare()
+            except Exception:  # session already closed
+                pass
 
     # ------------------------------------------------------------------ status queryable
     def _serve_queries(self) -> None:
