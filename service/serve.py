@@ -165,15 +165,16 @@ class Service:
 
         from .api.main import create_app
 
-        self.app = create_app(self.runtime, self.settings)
+        self.app = create_app(self.runtime, self.settings, bus=self.bus)
         config = uvicorn.Config(
             self.app,
             host=self.settings.http_host,
             port=self.settings.http_port,
             log_level="warning",
             access_log=False,
-            lifespan="off",
-            # open dashboard feeds (SSE) must not hold a shutdown for longer than this
+            lifespan="on",
+            # a response still open after this long does not hold a shutdown up (the dashboard's
+            # feeds end on their own when ``app.state.stopping`` is set or on SIGTERM)
             timeout_graceful_shutdown=2,
         )
         self.server = uvicorn.Server(config)
@@ -189,6 +190,8 @@ class Service:
         return None
 
     def stop(self) -> None:
+        if self.app is not None:
+            self.app.state.stopping.set()  # open dashboard feeds end
         if self.server is not None:
             self.server.should_exit = True
             if self._http_thread is not None:

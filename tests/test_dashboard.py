@@ -26,7 +26,9 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from fmguard.api.routes.dashboard import STATIC_DIR, Rec, decimate, install, point, record
+from fmguard.api.hub import Rec, decimate, record
+from fmguard.api.routes.dashboard import STATIC_DIR
+from fmguard.api.wire import point
 from fmguard.engine import Phase, Step
 from fmguard.payloads import encode_json
 
@@ -312,19 +314,19 @@ def test_browser_stream_online_plot_updates_and_attack_raises_alarm(
     page.page.wait_for_selector(f'{row}[data-alarm="1"]', timeout=10_000)
     assert "ALARM" in page.page.inner_text("#alarm-indicator")
     page.wait_js(
-        f"window.fmguard.pts.filter(p => p.a && p.k >= {K_A}).length >= 40", timeout=20_000
+        f"window.fmguard.pts.filter(p => p.alarm && p.k >= {K_A}).length >= 40", timeout=20_000
     )
     time.sleep(0.5)  # one more status tick so the tables show the attack too
     shot = page.screenshot(tmp_path / "dashboard-attack.png")
     assert shot.stat().st_size > 20_000
 
     # every alarm the page marks is in the service's durable alarm log
-    shown = page.page.evaluate("window.fmguard.pts.filter(p => p.a).map(p => p.k)")
+    shown = page.page.evaluate("window.fmguard.pts.filter(p => p.alarm).map(p => p.k)")
     logged = httpx.get(f"{svc.url}/streams/plant/alarms", params={"since": 0}).json()
     assert set(shown) <= {a["k"] for a in logged["data"]}
     # the primary detector sees the bias too, and the page shows it
     wait_for(
-        lambda: page.page.evaluate(f"window.fmguard.prim.some(p => p.a && p.k >= {K_A})"),
+        lambda: page.page.evaluate(f"window.fmguard.prim.some(p => p.alarm && p.k >= {K_A})"),
         10, what="primary alarm drawn",
     )  # fmt: skip
 
@@ -340,11 +342,11 @@ def test_browser_controls_honour_the_token(dash_service, feed, open_page, tmp_pa
     svc = dash_service
     feed(svc, "plant", rate=50.0, primary=False)
     page = open_page(svc.url)
-    page.page.goto(svc.url + "/?lifetime=1#/stream/plant")  # feeds end every second
+    page.page.goto(svc.url + "/#/stream/plant")
     page.page.wait_for_selector('#live-phase:text-is("online")', timeout=30_000)
     result = "#result"
-    # the page reconnects when the service ends a feed and keeps plotting
-    page.wait_js("window.fmguard.connects >= 3")
+    # the feed keeps plotting
+    page.wait_js("window.fmguard.connects >= 1")
     k1 = int(page.attr("#gs-plot", "data-last-k"))
     page.wait_js(f"Number(document.getElementById('gs-plot').dataset.lastK) >= {k1 + 50}")
     assert page.attr("#conn", "data-state") == "live"
@@ -454,42 +456,35 @@ def test_stream_events_are_rate_bounded_and_keep_every_alarm(dash_service, feed,
     assert logged_k <= alarms, sorted(logged_k - alarms)[:10]
 
 
-def test_feeds_end_after_their_lifetime(dash_service, feed, wait_for):
-    """Each SSE response ends (``bye``), so a stopping service never waits on a dashboard."""
+def test_service_stops_with_dashboards_open(dash_service, feed, wait_for):
+    """Open feeds (both kinds) end as the service stops: no wait for uvicorn's 2 s cap."""
     svc = dash_service
     feed(svc, "plant", rate=50.0, primary=False)
     wait_for(lambda: httpx.get(f"{svc.url}/streams/plant/status").status_code == 200, 10)
-    for path in ("/events", "/streams/plant/events"):
-        t0 = time.monotonic()
-        with httpx.stream("GET", svc.url + path, params={"lifetime": 1}, timeout=10) as resp:
-            events = [e for e, _, _ in _sse_messages(resp, t0 + 8)]
-        assert events[-1] == "bye" and 0.9 < time.monotonic() - t0 < 3, (path, events)
-    assert httpx.get(f"{svc.url}/events", params={"lifetime": 0.5}).status_code == 422
+    got: dict[str, list[str]] = {"/events": [], "/streams/plant/events": []}
+    ended: dict[str, BaseException | None] = {}
 
-
-def test_service_stops_with_a_dashboard_open(dash_service, wait_for):
-    """An open feed (default lifetime) does not keep a stopping service waiting for long."""
-    from fmguard.api.routes.dashboard import SSE_LIFETIME_S
-
-    svc = dash_service
-    got: list[str] = []
-
-    def reader():
+    def reader(path: str) -> None:
         try:
-            with httpx.stream("GET", svc.url + "/events", timeout=30) as resp:
+            with httpx.stream("GET", svc.url + path, timeout=30) as resp:
                 for event, _, _ in _sse_messages(resp, time.monotonic() + 30):
-                    got.append(event)
-        except httpx.HTTPError:
-            pass
+                    got[path].append(event)
+            ended[path] = None
+        except httpx.HTTPError as exc:
+            ended[path] = exc
 
-    t = threading.Thread(target=reader, daemon=True)
-    t.start()
-    wait_for(lambda: got, 5, what="the first stream-list message")
+    threads = [threading.Thread(target=reader, args=(p,), daemon=True) for p in got]
+    for t in threads:
+        t.start()
+    wait_for(lambda: all(got.values()), 5, what="the first message of each feed")
     t0 = time.monotonic()
     svc.stop()
-    assert time.monotonic() - t0 < SSE_LIFETIME_S + 1.5
+    assert time.monotonic() - t0 < 1.5
     assert not svc._http_thread.is_alive()  # uvicorn really finished
-    t.join(5)
+    for t in threads:
+        t.join(5)
+    assert ended == {"/events": None, "/streams/plant/events": None}  # clean ends of stream
+    assert got["/streams/plant/events"][0] == "history"
 
 
 def _rows(url: str) -> dict:
@@ -535,8 +530,7 @@ def test_primary_feed_is_validated_counted_and_served(
 
     svc = dash_service
     prefix = svc.settings.prefix
-    assert httpx.get(svc.url + "/dashboard").status_code == 200  # creates the hub
-    hub = svc.app.state.dashboard_hub
+    hub = svc.app.state.dashboard_hub  # started with the app (its lifespan)
     feed(svc, "plant", rate=100.0, primary=False)
     wait_for(lambda: httpx.get(f"{svc.url}/streams/plant/status").status_code == 200, 10)
     pub = matched_publisher(
@@ -558,8 +552,7 @@ def test_primary_feed_is_validated_counted_and_served(
     with httpx.stream("GET", f"{svc.url}/streams/plant/events", timeout=10) as resp:
         event, d, _ = next(_sse_messages(resp, time.monotonic() + 5))
     assert event == "history"
-    assert d["primary"] == [{"k": g["k"], "g": g["g_p"], "t": g["tau_p"], "a": g["alarm"]}
-                            for g in good]  # fmt: skip
+    assert d["primary"] == good  # as published
     rows = None
     with httpx.stream("GET", f"{svc.url}/events", timeout=10) as resp:
         for event, d, _ in _sse_messages(resp, time.monotonic() + 5):
@@ -582,8 +575,7 @@ def test_dashboard_routes_and_errors(dash_service, feed, wait_for):
     for bad in ("index.html.bak", "..%2Fdashboard.py", "nope.js"):
         assert httpx.get(f"{svc.url}/dashboard/static/{bad}").status_code == 404
     assert httpx.get(f"{svc.url}/streams/ghost/events").status_code == 404
-    hub = install(svc.app)  # what an app factory may call to record history from the start
-    assert install(svc.app) is hub is svc.app.state.dashboard_hub
+    hub = svc.app.state.dashboard_hub  # started with the app, recording from the start
     feed(svc, "plant", rate=100.0, primary=False)
     wait_for(lambda: httpx.get(f"{svc.url}/streams/plant/status").status_code == 200, 10)
     wait_for(lambda: len(hub.cursor_at_end("plant", 20)[1].steps) == 20, 10, what="history")
@@ -626,11 +618,14 @@ def test_record_copies_the_step_and_point_reads_one_channel():
     alarm = Step(7, Phase.ONLINE, y_tilde, y_hat, y_tilde - y_hat, 40.0, 12.8, True, y_hat)
     r = record(70, alarm)
     assert not np.shares_memory(r.vec, batch)  # holding r does not hold the round's batch
-    assert point(r, 1) == {"k": 70, "s": 7, "p": "online", "g": 40.0, "t": 12.8, "a": True,
-                           "m": False, "y": 2.0, "f": 4.0, "e": 4.0}  # fmt: skip
+    assert point(r, 1) == {"k": 70, "step": 7, "phase": "online", "g_s": 40.0, "tau_s": 12.8,
+                           "alarm": True, "missing": False, "y": 2.0, "y_hat": 4.0,
+                           "estimate": 4.0}  # fmt: skip
     warm = record(0, Step(1, Phase.WARMUP, y_tilde, None, None, None, None, False, y_tilde))
     p = point(warm, 2)
-    assert (p["y"], p["f"], p["e"], p["g"], p["p"]) == (3.0, None, 3.0, None, "warmup")
+    assert (p["y"], p["y_hat"], p["estimate"], p["g_s"], p["phase"]) == (
+        3.0, None, 3.0, None, "warmup"
+    )  # fmt: skip
     assert point(warm, 5)["y"] is None  # a channel the stream does not have
     inf = record(1, Step(2, Phase.ONLINE, y_tilde, y_hat, y_tilde, math.inf, 1.0, True, y_hat))
-    assert point(inf, 0)["g"] is None  # JSON has no inf: shown as a gap, never a crash
+    assert point(inf, 0)["g_s"] is None  # JSON has no inf: shown as a gap, never a crash

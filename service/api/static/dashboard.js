@@ -7,9 +7,6 @@
   const IDLE_S = 5;  // a stream with no step for this long is flagged idle in the list
   const TOKEN_KEY = "fmguard.token";
   const $ = (id) => document.getElementById(id);
-  // ?lifetime=SECONDS: how long each SSE response lasts before the browser reconnects
-  const LIFETIME = new URLSearchParams(location.search).get("lifetime");
-  const life = (q) => { if (LIFETIME) q.set("lifetime", LIFETIME); return q; };
 
   const S = {
     rows: new Map(),      // id -> <tr>
@@ -17,15 +14,15 @@
     channel: 0,
     N: 300,
     log: true,
-    pts: [],              // points sorted by k: {k, s, p, g, t, a, m, y, f, e}
-    prim: [],             // primary points sorted by k: {k, g, t, a}
+    pts: [],              // points sorted by k: {k, step, phase, g_s, tau_s, alarm, missing, y, y_hat, estimate}
+    prim: [],             // primary points sorted by k: {k, g_p, tau_p, alarm}
     status: null,
     alarmState: null,
     lastAlarmSeenMs: -Infinity,
     es: null,
     listEs: null,
     updates: 0,           // SSE messages received for the selected stream
-    connects: 0,          // live-view feeds opened (the service ends each after its lifetime)
+    connects: 0,          // live-view feeds opened (the browser reconnects after a drop)
     dirty: false,
     cfgFilled: false,
   };
@@ -60,12 +57,10 @@
 
   // ------------------------------------------------------------------ stream list
   function connectList() {
-    const es = new EventSource("/events?" + life(new URLSearchParams()));
+    const es = new EventSource("/events");
     S.listEs = es;
-    let bye = false;  // the service ends each feed now and then; the browser reconnects
-    es.addEventListener("open", () => { bye = false; setConn("live", "live"); });
-    es.addEventListener("bye", () => { bye = true; });
-    es.addEventListener("error", () => { if (!bye) setConn("down", "disconnected: retrying…"); });
+    es.addEventListener("open", () => { setConn("live", "live"); });
+    es.addEventListener("error", () => { setConn("down", "disconnected: retrying…"); });
     es.addEventListener("streams", (ev) => {
       setConn("live", "live · " + new Date().toLocaleTimeString());
       renderList(JSON.parse(ev.data).streams);
@@ -144,7 +139,7 @@
     if (S.es) S.es.close();
     S.pts = []; S.prim = []; S.updates = 0; S.lastAlarmSeenMs = -Infinity; S.alarmState = null;
     const id = S.selected;
-    const q = life(new URLSearchParams({ channel: S.channel, n: S.N }));
+    const q = new URLSearchParams({ channel: S.channel, n: S.N });
     const es = new EventSource(`/streams/${encodeURIComponent(id)}/events?${q}`);
     S.es = es;
     es.addEventListener("history", (ev) => {
@@ -223,11 +218,11 @@
 
   // the status's alarm count plus the alarms pushed since that status was taken
   function liveAlarms(st) {
-    return st.alarms + S.pts.filter((p) => p.a && p.k > (st.last_seq ?? Infinity)).length;
+    return st.alarms + S.pts.filter((p) => p.alarm && p.k > (st.last_seq ?? Infinity)).length;
   }
 
   function lastAlarmPoint() {
-    for (let i = S.pts.length - 1; i >= 0; i--) if (S.pts[i].a) return S.pts[i];
+    for (let i = S.pts.length - 1; i >= 0; i--) if (S.pts[i].alarm) return S.pts[i];
     return null;
   }
 
@@ -235,7 +230,7 @@
     const out = [];
     let run = null;
     for (const p of pts) {
-      if (!p.a) continue;
+      if (!p.alarm) continue;
       if (run && p.k - run[1] <= 1) run[1] = p.k;
       else { if (run) out.push(run); run = [p.k, p.k]; }
     }
@@ -252,9 +247,9 @@
     const out = [];
     let z = null;
     for (const p of pts) {
-      if (z && z.phase === p.p) { z.x1 = p.k; continue; }
+      if (z && z.phase === p.phase) { z.x1 = p.k; continue; }
       if (z && ZONE[z.phase]) out.push(Object.assign({}, ZONE[z.phase], { x0: z.x0, x1: z.x1 }));
-      z = { phase: p.p, x0: p.k, x1: p.k };
+      z = { phase: p.phase, x0: p.k, x1: p.k };
     }
     if (z && ZONE[z.phase]) out.push(Object.assign({}, ZONE[z.phase], { x0: z.x0, x1: z.x1 }));
     return out;
@@ -274,13 +269,13 @@
     ind.textContent = on ? "ALARM" : phase === "online" ? "NORMAL" : "NOT ARMED (" + phase + ")";
     const lastAlarm = lastAlarmPoint();
     $("alarm-detail").textContent = lastAlarm
-      ? `last alarm k=${lastAlarm.k} (g_s ${fmt(lastAlarm.g, 2)} > τ_s ${fmt(lastAlarm.t, 2)})`
+      ? `last alarm k=${lastAlarm.k} (g_s ${fmt(lastAlarm.g_s, 2)} > τ_s ${fmt(lastAlarm.tau_s, 2)})`
       : phase === "online" ? "no alarm in view" : "alarms start once calibrated";
 
     const pts = S.pts;
     const last = pts.length ? pts[pts.length - 1] : null;
     const x1 = last ? last.k : 1, x0 = Math.max(0, x1 - S.N + 1);
-    const g = last && last.g, tau = (last && last.t) ?? st.tau_s;
+    const g = last && last.g_s, tau = (last && last.tau_s) ?? st.tau_s;
     $("readout").innerHTML = "";
     const parts = [["k", last ? last.k : "—"], ["g_s", fmt(g)], ["τ_s", fmt(tau)],
       ["g_s/τ_s", g !== null && g !== undefined && tau ? fmt(g / tau, 2) : "—"],
@@ -295,7 +290,7 @@
 
     const bands = bandsOf(pts);
     const zones = zonesOf(pts);
-    const gsData = pts.map((p) => [p.k, p.g]);
+    const gsData = pts.map((p) => [p.k, p.g_s]);
     const gsEmpty = phase === "online" ? "waiting for steps"
       : phase === "calibration" ? `calibrating: ${st.calibration.progress}/${st.calibration.T_c} residuals, g_s starts online`
       : `warmup: filling the context buffer (k=${st.k})`;
@@ -304,14 +299,14 @@
       x0, x1, bands, zones, empty: gsEmpty,
       series: [
         { kind: "line", label: "g_s", color: "#4aa3ff", width: 1.6, data: gsData },
-        { kind: "step", label: "τ_s", color: "#ffb020", dash: [6, 4], width: 1.6, data: pts.map((p) => [p.k, p.t]) },
-        { kind: "dots", label: "alarm", color: "#ff3b30", radius: 3, data: pts.filter((p) => p.a).map((p) => [p.k, p.g]) },
+        { kind: "step", label: "τ_s", color: "#ffb020", dash: [6, 4], width: 1.6, data: pts.map((p) => [p.k, p.tau_s]) },
+        { kind: "dots", label: "alarm", color: "#ff3b30", radius: 3, data: pts.filter((p) => p.alarm).map((p) => [p.k, p.g_s]) },
       ],
     });
     const gsCanvas = $("gs-plot");
-    gsCanvas.dataset.points = String(pts.filter((p) => p.g !== null).length);
+    gsCanvas.dataset.points = String(pts.filter((p) => p.g_s !== null).length);
     gsCanvas.dataset.lastK = last ? String(last.k) : "";
-    gsCanvas.dataset.alarms = String(pts.filter((p) => p.a).length);
+    gsCanvas.dataset.alarms = String(pts.filter((p) => p.alarm).length);
 
     const pr = S.prim;
     const plast = pr.length ? pr[pr.length - 1].k : 1;
@@ -320,9 +315,9 @@
       x0: Math.max(0, plast - S.N + 1), x1: plast, bands: bandsOf(pr),
       empty: `no primary detector publishing on …/${S.selected}/primary`,
       series: [
-        { kind: "line", label: "g_p", color: "#c08cff", width: 1.6, data: pr.map((p) => [p.k, p.g]) },
-        { kind: "step", label: "τ_p", color: "#ffb020", dash: [6, 4], width: 1.6, data: pr.map((p) => [p.k, p.t]) },
-        { kind: "dots", label: "alarm", color: "#ff3b30", radius: 3, data: pr.filter((p) => p.a).map((p) => [p.k, p.g]) },
+        { kind: "line", label: "g_p", color: "#c08cff", width: 1.6, data: pr.map((p) => [p.k, p.g_p]) },
+        { kind: "step", label: "τ_p", color: "#ffb020", dash: [6, 4], width: 1.6, data: pr.map((p) => [p.k, p.tau_p]) },
+        { kind: "dots", label: "alarm", color: "#ff3b30", radius: 3, data: pr.filter((p) => p.alarm).map((p) => [p.k, p.g_p]) },
       ],
     });
     $("gp-plot").dataset.points = String(pr.length);
@@ -331,9 +326,9 @@
     plots.ch.draw({
       x0, x1, bands, zones, empty: "waiting for samples",
       series: [
-        { kind: "line", label: "estimate (mitigated)", color: "rgba(47, 211, 123, 0.75)", width: 4, data: pts.map((p) => [p.k, p.e]) },
+        { kind: "line", label: "estimate (mitigated)", color: "rgba(47, 211, 123, 0.75)", width: 4, data: pts.map((p) => [p.k, p.estimate]) },
         { kind: "line", label: "measurement y", color: "#f2f4f6", width: 1.2, data: pts.map((p) => [p.k, p.y]) },
-        { kind: "line", label: "forecast y_hat", color: "#4aa3ff", dash: [5, 3], width: 1.4, data: pts.map((p) => [p.k, p.f]) },
+        { kind: "line", label: "forecast y_hat", color: "#4aa3ff", dash: [5, 3], width: 1.4, data: pts.map((p) => [p.k, p.y_hat]) },
       ],
     });
     $("ch-plot").dataset.points = String(pts.filter((p) => p.y !== null).length);
