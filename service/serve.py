@@ -104,7 +104,10 @@ class Service:
         *,
         defaults: dict[str, Any] | None = None,
         forecaster_options: dict[str, dict[str, Any]] | None = None,
+        forecasters: dict[str, Any] | None = None,
     ) -> None:
+        """``forecasters``: already built forecasters by name (e.g. TimesFM on random weights,
+        for the benchmark), used instead of building them from ``forecaster_options``."""
         from .runtime import Runtime
         from .store import Store
 
@@ -122,6 +125,8 @@ class Service:
             estimates_encoding=settings.estimates_encoding,
             batch_wait_s=settings.batch_wait_ms / 1e3,
         )
+        for name, instance in (forecasters or {}).items():
+            self.runtime.register_forecaster(name, instance)
         # validate the stream defaults now, not on the first sample
         self.runtime._default_spec(1)
         self.runtime.forecaster()

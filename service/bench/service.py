@@ -2,7 +2,8 @@
 
 ``S`` streams of ``m`` (34) channels at ``R`` Hz are published from a separate process (the load
 generator, :func:`loadgen`) over Zenoh into the service, which runs here as ``fmguard serve``
-does (runtime + bus + SQLite store; no HTTP). Reported (and saved with ``--json``):
+runs it (:class:`fmguard.serve.Service`: runtime, bus, SQLite store; no HTTP). Reported (and
+saved with ``--json``):
 
 ``channel_samples_per_s``   channel-samples processed per second (sustained)
 ``offered_channel_samples_per_s``  ``S * R * m``
@@ -330,13 +331,14 @@ def bench_service(
     estimates_encoding: str = "json",
     forecaster_options: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Run the service here and the load generator in a subprocess; return the figures."""
-    import zenoh
+    """Run the service here and the load generator in a subprocess; return the figures.
 
-    from ..bus import Bus
-    from ..runtime import Runtime
+    The service is :class:`fmguard.serve.Service`, built as ``fmguard serve`` builds it (store,
+    runtime, bus on its own Zenoh session), without HTTP.
+    """
+    from ..api.config import Settings
     from ..runtime.streams import default_T_c
-    from ..store import Store
+    from ..serve import Service
     from ..zenoh_flags import make_config
 
     T_c = T_c or default_T_c(channels)
@@ -346,22 +348,21 @@ def bench_service(
     load_before = os.getloadavg()
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     tmp = tempfile.mkdtemp(prefix="fmguard-bench-")
-    store = Store(Path(tmp) / "bench.db")
-    runtime = Runtime(
-        store, None, forecaster=forecaster, defaults=defaults, queue_size=100_000,
-        batch_wait_s=batch_wait_s, estimates_encoding=estimates_encoding,
-        forecaster_options={forecaster: dict(forecaster_options or {})},
+    settings = Settings(
+        db=str(Path(tmp) / "bench.db"), prefix="bench", http=False, forecaster=forecaster,
+        queue_size=100_000, batch_wait_ms=1e3 * batch_wait_s,
+        estimates_encoding=estimates_encoding,
     )  # fmt: skip
-    if forecaster_instance is not None:
-        runtime.register_forecaster(forecaster, forecaster_instance)
+    service = Service(
+        settings, make_config("peer", listen=[endpoint]), defaults=defaults,
+        forecaster_options={forecaster: dict(forecaster_options or {})},
+        forecasters=None if forecaster_instance is None else {forecaster: forecaster_instance},
+    )  # fmt: skip
+    runtime = service.runtime
     fc = runtime.forecaster(forecaster)
     rec = _Recorder()
     runtime.add_listener(rec)
-    session = zenoh.open(make_config("peer", listen=[endpoint]))
-    bus = Bus(session, runtime, prefix="bench", estimates_encoding=estimates_encoding)
-    runtime.sink = bus
-    runtime.start()
-    bus.start()
+    service.start()
     out_file = Path(tmp) / "loadgen.json"
     cmd = [
         sys.executable, "-m", "fmguard.bench.service", "--loadgen", "--endpoint", endpoint,
@@ -387,16 +388,13 @@ def bench_service(
             "loadgen_cpu_s": child.ru_utime + child.ru_stime,
         }
     finally:
-        bus.close()
-        runtime.stop()
-        session.close()
+        service.stop()
     with runtime.lock:
         states = list(runtime.streams.values())
     accepted = sum(s.counters["accepted"] for s in states)
     alarms = sum(s.counters["alarms"] for s in states)
     online_steps = sum(s.counters["online_steps"] for s in states)
     rejected = sum(sum(s.rejected.values()) for s in states)
-    store.close()
     span = (rec.last - rec.first) if rec.count > 1 else float("nan")
     hist = fc.hist  # the forecaster's latency histogram child
     f_sum, f_count = _hist_sum_count(hist)
