@@ -197,6 +197,7 @@ def test_lifespan_registers_the_hub_and_the_primary_feed(runtime, bus):
         feed(runtime, "h", range(5))
         assert len(hub.cursor_at_end("h", 100)[1].steps) == 5  # a listener of the runtime
     assert bus.callbacks == [] and app.state.stopping.is_set()
+    assert TestClient(create_app(runtime)).get("/events").status_code == 503  # no lifespan run
     feed(runtime, "h", range(5, 8))
     assert len(hub.cursor_at_end("h", 100)[1].steps) == 5  # no longer
 

@@ -56,7 +56,10 @@ router = APIRouter(tags=["dashboard"])
 
 
 def get_hub(request: Request) -> DashboardHub:
-    return request.app.state.dashboard_hub
+    hub = getattr(request.app.state, "dashboard_hub", None)
+    if hub is None:  # an app whose lifespan did not run (a TestClient used without ``with``)
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, detail="dashboard not started")
+    return hub
 
 
 def get_stopping(request: Request) -> threading.Event:
