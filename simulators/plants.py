@@ -10,6 +10,7 @@ Names:
 - ``"mass-spring"``: :class:`~fmguard.simulators.lti.MassSpring` (paper Sec. IV-A; dt = 1).
 - ``"ieee14"``: :class:`~fmguard.simulators.ieee14.IEEE14` (paper Sec. IV-B, as built).
 - ``"ieee14-realistic"``: :class:`~fmguard.simulators.realistic.RealisticIEEE14`.
+- ``"ieee14-pmu"``: the same with PMU-grade sensors (noise 10 % of each channel's spread).
 - ``"quadtank"``: :class:`~fmguard.simulators.quadtank.QuadTank` (Johansson 2000).
 - ``"thermal"``: :class:`~fmguard.simulators.thermal.ThermalZones` (3-zone RC building).
 
@@ -50,6 +51,8 @@ _FACTORIES: dict[str, Callable[..., Plant]] = {
     "mass-spring": _mass_spring,
     "ieee14": _ieee14,
     "ieee14-realistic": lambda seed, **kw: RealisticIEEE14(seed=seed, **kw),
+    # the same grid with PMU-grade sensors: noise 10 % of each channel's spread
+    "ieee14-pmu": lambda seed, **kw: RealisticIEEE14(seed=seed, **{"noise_fraction": 0.1, **kw}),
     "quadtank": lambda seed, **kw: QuadTank(seed=seed, **kw),
     "thermal": lambda seed, **kw: ThermalZones(seed=seed, **kw),
 }

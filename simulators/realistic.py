@@ -108,6 +108,13 @@ class RealisticIEEE14Config(BaseModel):
     spike_prob: float = Field(1e-5, ge=0, le=1, description="spike probability per sample.")
     spike_size: float = Field(10.0, ge=0, description="spike size in noise sd.")
     burn_in_s: float = Field(60.0, ge=0, description="seconds run before sample 0.")
+    noise_fraction: float | None = Field(
+        None,
+        gt=0,
+        description="sensor sd as this fraction of each channel's noise-free sd (PMU-grade "
+        "sensors; None: sigma_omega, sigma_f); quantisation steps become half a sensor sd",
+    )
+    pilot_s: float = Field(600.0, gt=0, description="noise-free run that sizes noise_fraction.")
 
 
 def channel_names_ieee14(lines) -> tuple[str, ...]:
@@ -169,6 +176,22 @@ class RealisticIEEE14(BlockPlant):
         self.nstates, self.noutputs = N_STATE, N_OUT
         self.channel_names = channel_names_ieee14(self.base.lines)
         self.noise_sd = np.r_[np.full(N_BUS, c.sigma_omega), np.full(N_LINE, c.sigma_f)]
+        self.quant = np.r_[np.full(N_BUS, c.quant_omega), np.full(N_LINE, c.quant_flow)]
+        if c.noise_fraction is not None:
+            # PMU-grade sensors: each channel's noise a fixed fraction of its own spread, measured
+            # on a noise-free run of the same plant (its own seed: the spread, not the path)
+            quiet = c.model_copy(
+                update={
+                    "noise_fraction": None,
+                    "sigma_omega": 0.0,
+                    "sigma_f": 0.0,
+                    "spikes": False,
+                    "quantise": False,
+                }  # fmt: skip
+            )
+            spread = RealisticIEEE14(quiet, seed=seed).simulate(int(c.pilot_s / c.dt))[1].std(0)
+            self.noise_sd = c.noise_fraction * spread
+            self.quant = 0.5 * self.noise_sd
         P0, self.Pd = case14_injections()
         self.load_mask = self.Pd > 0
         self.P0 = P0 if c.loaded else np.zeros(N_BUS)
@@ -290,5 +313,5 @@ class RealisticIEEE14(BlockPlant):
         self.P_trace = P
         Y = Yc + v
         if c.quantise:
-            Y = quantise(Y, np.r_[np.full(N_BUS, c.quant_omega), np.full(N_LINE, c.quant_flow)])
+            Y = quantise(Y, self.quant)
         return X, Y

@@ -13,7 +13,7 @@ instead of from a model:
 
 ``d`` the channels' one-step residual sd, ``mu`` the calibration mean and ``P`` the ``q``
 eigenvectors of the standardised calibration covariance with eigenvalue below ``floor``
-(default 1: directions in which the plant moved no more over the calibration window than
+(default 0.5: directions in which the measurement varied less over the calibration window than
 one-step noise explains). Memoryless, so the buffer policy cannot absorb what it sees. Where no
 such direction exists (``m = 1``; every direction excited) the test is off and says so.
 
@@ -54,7 +54,7 @@ class Subspace:
 
     @classmethod
     def fit(
-        cls, Y: np.ndarray, d: np.ndarray, floor: float = 1.0, folds: int = 5
+        cls, Y: np.ndarray, d: np.ndarray, floor: float = 0.5, folds: int = 5
     ) -> tuple[Subspace | None, np.ndarray | None, str | None]:
         """``(subspace, cross-fitted scores, None)``, or ``(None, None, reason)`` when off."""
         Y = np.asarray(Y, dtype=np.float64)
