@@ -20,6 +20,7 @@ import threading
 from collections.abc import Callable, Iterator
 from typing import Any
 
+from fmguard.keys import stream_key
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 
@@ -73,7 +74,7 @@ class AlarmListener:
         self.session = (
             zenoh.open(make_config("client", connect=[endpoint])) if self._own else session
         )
-        self.key = f"{prefix.rstrip('/')}/{stream}/{kind}"
+        self.key = stream_key(prefix, stream, kind)
         self.bad = 0
         self.received = 0
         self._q: queue.Queue = queue.Queue()

@@ -24,6 +24,7 @@ import threading
 import time
 from typing import TYPE_CHECKING, Any
 
+from .keys import stream_id, stream_key
 from .payloads import JSON_ENCODING
 from .runtime import Runtime, UnknownStream
 
@@ -31,12 +32,6 @@ if TYPE_CHECKING:
     import zenoh
 
 log = logging.getLogger("fmguard.bus")
-
-
-def stream_id(key: str) -> str | None:
-    """``fmguard/plant-1/measurements`` -> ``plant-1`` (the chunk before the last)."""
-    parts = key.split("/")
-    return parts[-2] if len(parts) >= 2 and parts[-2] else None
 
 
 class Bus:
@@ -58,7 +53,7 @@ class Bus:
         self.session = session
         self.runtime = runtime
         self.prefix = prefix.rstrip("/")
-        self.keys = keys or f"{self.prefix}/*/measurements"
+        self.keys = keys or stream_key(self.prefix, "*", "measurements")
         self._cc_estimates = (
             zenoh.CongestionControl.BLOCK if estimates_block else zenoh.CongestionControl.DROP
         )
@@ -79,7 +74,7 @@ class Bus:
     def start(self) -> Bus:
         self._sub = self.session.declare_subscriber(self.keys, self._on_sample)
         self._queryable = self.session.declare_queryable(
-            f"{self.prefix}/*/status", self._queries.put
+            stream_key(self.prefix, "*", "status"), self._queries.put
         )
         self._query_thread = threading.Thread(
             target=self._serve_queries, name="fmguard-status", daemon=True
@@ -150,7 +145,7 @@ class Bus:
             ids = list(self.runtime.streams)
         matched = 0
         for sid in ids:
-            key = f"{self.prefix}/{sid}/status"
+            key = stream_key(self.prefix, sid, "status")
             if not target.intersects(z.KeyExpr(key)):
                 continue
             try:
@@ -176,7 +171,7 @@ class Bus:
                 pub = self._pubs.get((sid, kind))
                 if pub is None:
                     pub = self.session.declare_publisher(
-                        f"{self.prefix}/{sid}/{kind}",
+                        stream_key(self.prefix, sid, kind),
                         encoding=enc,
                         congestion_control=cc,
                     )

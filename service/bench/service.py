@@ -200,6 +200,7 @@ def loadgen(
     """
     import zenoh
 
+    from ..keys import stream_id
     from ..payloads import decode_estimate, encode_binary, encode_json
     from ..zenoh_flags import make_config
 
@@ -214,7 +215,7 @@ def loadgen(
     def on_estimate(sample) -> None:
         now = time.time()
         d = decode_estimate(sample.payload.to_bytes(), str(sample.encoding))
-        s = int(str(sample.key_expr).split("/")[-2][1:])
+        s = int(stream_id(str(sample.key_expr))[1:])
         with lock:
             received[s] += 1
             if d["k"] <= last_k[s]:

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from fmguard.keys import last_chunk
 
 log = logging.getLogger("fmguard.processes")
 
@@ -268,7 +269,7 @@ def wait_alive(session, keys: Keys, roles: list[str], timeout: float = 30.0) -> 
         seen = set()
         for reply in session.liveliness().get(f"{keys.prefix}/{keys.stream}/alive/*", timeout=2):
             if reply.ok is not None:
-                seen.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+                seen.add(last_chunk(str(reply.ok.key_expr)))
         missing -= seen
         if not missing:
             return

@@ -60,6 +60,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from ...engine import Step
 from ...forecasters import NAMES as FORECASTERS
+from ...keys import stream_id
 from ...runtime import EstimateEvent, Runtime, UnknownStream
 
 log = logging.getLogger("fmguard.dashboard")
@@ -254,8 +255,7 @@ class DashboardHub:
     def _on_primary(self, sample: Any) -> None:
         """Zenoh callback for ``<prefix>/<id>/primary``: validate, append, never raise."""
         try:
-            parts = str(sample.key_expr).split("/")
-            sid = parts[-2] if len(parts) >= 2 else ""
+            sid = stream_id(str(sample.key_expr))
             if not sid:
                 self._reject_primary("bad_key")
                 return
