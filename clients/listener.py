@@ -14,32 +14,17 @@ consumer never stalls the session. A message that does not parse is counted (``b
 
 from __future__ import annotations
 
-import json
 import queue
 import threading
 from collections.abc import Callable, Iterator
 from typing import Any
 
 from fmguard.keys import stream_key
-from pydantic import BaseModel, ConfigDict, ValidationError
+from fmguard.models import EstimateMessage
+from pydantic import ValidationError
 
-
-class AlarmEvent(BaseModel):
-    """One alarm (or estimate) message of the service (fmguard.payloads.encode_estimate)."""
-
-    model_config = ConfigDict(extra="allow")
-
-    stream: str
-    k: int
-    step: int
-    phase: str
-    t: float | None = None
-    y_hat: list[float] | None = None
-    estimate: list[float] | None = None
-    g_s: float | None = None
-    tau_s: float | None = None
-    alarm: bool
-    missing: bool = False
+#: one alarm (or estimate) message of the service: :class:`fmguard.models.EstimateMessage`
+AlarmEvent = EstimateMessage
 
 
 _STOP = object()
@@ -88,8 +73,8 @@ class AlarmListener:
 
     def _on_sample(self, sample) -> None:
         try:
-            event = AlarmEvent.model_validate(json.loads(sample.payload.to_bytes()))
-        except (ValueError, ValidationError):
+            event = EstimateMessage.model_validate_json(sample.payload.to_bytes())
+        except ValidationError:
             self.bad += 1
             return
         self.received += 1

@@ -204,6 +204,8 @@ def encode_error(stream: str, reason: str, detail: str, k: int | None = None) ->
 def encode_estimate(stream: str, seq: int, step: Step, t: float | None) -> bytes:
     """The JSON message on ``<prefix>/<id>/estimates`` (and ``/alarms``) for one step.
 
+    The document is :class:`fmguard.models.EstimateMessage`, written from a dict with exactly
+    its fields (a model instance per step would cost more than the encoding itself).
     ``k`` is the sample's sequence number as published; ``step`` the detector's own count
     (they differ by the samples seen before the stream's first, and by dropped gaps).
     """

@@ -23,11 +23,14 @@ import sqlite3
 import threading
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from pydantic_core import to_json
+
+from .models import AlarmRecord
+
+__all__ = ["AlarmRecord", "Store"]
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS streams (
@@ -74,22 +77,6 @@ def _dumps(obj) -> str:
     a third of the worker's time at 100 streams. Same text as ``json.dumps`` but for spacing
     (NaN is written as ``NaN``, as ``json.dumps`` writes it, and ``json.loads`` reads it)."""
     return to_json(obj).decode()
-
-
-@dataclass(frozen=True)
-class AlarmRecord:
-    """One row of the alarm log (``k`` is the sample's sequence number, ``step`` the detector's)."""
-
-    stream: str
-    k: int
-    step: int
-    t: float | None
-    g_s: float
-    tau_s: float
-    y_tilde: list[float] | None
-    y_hat: list[float] | None
-    at: float
-    id: int | None = None
 
 
 class Store:

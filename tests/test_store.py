@@ -16,7 +16,20 @@ def test_wal_mode_and_reopen(tmp_path):
         st.put_stream("a", {"channels": 3, "L": 50})
         st.put_stream("a", {"channels": 3, "L": 60})  # upsert
         st.add_alarms(
-            [AlarmRecord("a", k, k + 1, None, 20.0 + k, 12.8, [1.0], [0.0], 0.0) for k in (5, 3)]
+            [
+                AlarmRecord(
+                    stream="a",
+                    k=k,
+                    step=k + 1,
+                    t=None,
+                    g_s=20.0 + k,
+                    tau_s=12.8,
+                    y_tilde=[1.0],
+                    y_hat=[0.0],
+                    at=0.0,
+                )  # fmt: skip
+                for k in (5, 3)
+            ]
         )
     assert sqlite3.connect(path).execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     with Store(path) as st:

@@ -9,6 +9,8 @@ time (:class:`LagCollector`) instead of being set for every stream in every roun
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
@@ -68,6 +70,16 @@ def observe_many(hist: Histogram, values: Sequence[float]) -> None:
     total.inc(float(v.sum()))
 
 
+@dataclass(frozen=True, slots=True)
+class StreamCounters:
+    """One stream's labelled children of the per-stream counters (looked up once per stream,
+    not once per sample): ``samples`` accepted, ``alarms`` raised, ``missing`` from gaps."""
+
+    samples: Any
+    alarms: Any
+    missing: Any
+
+
 class Metrics:
     """The service's counters, gauges and histograms (``/metrics`` exposes :attr:`registry`)."""
 
@@ -106,3 +118,9 @@ class Metrics:
         self.lag = LagCollector()
         r.register(self.lag)
         self.streams = Gauge("fmguard_streams", "streams known to the service", registry=r)
+
+    def for_stream(self, sid: str) -> StreamCounters:
+        """The per-stream counters of ``sid``."""
+        return StreamCounters(
+            self.samples.labels(sid), self.alarms.labels(sid), self.missing.labels(sid)
+        )

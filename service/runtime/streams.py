@@ -10,7 +10,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from ..engine import DetectorConfig, Phase, StreamDetector
 from ..forecasters import NAMES as FORECASTERS
+from ..models import Calibration, Lag, StreamStatus
 from ..payloads import MAX_CHANNELS
+from .metrics import StreamCounters
 
 
 def default_T_c(m: int) -> int:
@@ -96,7 +98,8 @@ class StreamState:
         self.snapshot_phase: str | None = None
         self.snapshot_at: float | None = None
         self.dirty = False
-        self.metrics: Any = None  # labelled metric children, set by the runtime
+        #: this stream's labelled metric children, set by the runtime
+        self.metrics: StreamCounters | None = None
 
     RATE_WINDOW = 1000
 
@@ -130,56 +133,57 @@ class StreamState:
         self.max_lag_s = float(d.get("max_lag_s", 0.0))
         self.calibrated_at = d.get("calibrated_at")
 
-    def status(self, forecaster_info: dict[str, Any]) -> dict[str, Any]:
+    def status(self, forecaster_info: dict[str, Any]) -> StreamStatus:
         """The status document shared by ``GET /streams/{id}/status`` and the Zenoh queryable."""
         det, c = self.det, self.counters
         sigma = det.sigma_hat
         online = c["online_steps"]
-        return {
-            "id": self.id,
-            "phase": det.phase.value,
-            "k": det.k,
-            "last_seq": self.last_seq,
-            "samples": c["accepted"],
-            "received": c["accepted"] + sum(self.rejected.values()),
-            "rejected": dict(sorted(self.rejected.items())),
-            "rejected_total": sum(self.rejected.values()),
-            "gaps": c["gaps"],
-            "missing": c["missing"],
-            "filled": c["filled"],
-            "sequence_restarts": c["sequence_restarts"],
-            "alarms": c["alarms"],
-            "online_steps": online,
-            "alarm_rate": (c["online_alarms"] / online) if online else None,
-            "recent_alarm_rate": self.recent_alarm_rate if online else None,
-            "last_g_s": self.last_g_s,
-            "tau_s": det.tau_s,
-            "consecutive_alarms": det.consecutive_alarms,
-            "calibration": {
-                "T_c": det.config.T_c,
-                "progress": det.calibration_progress,
-                "tau_s": det.tau_s,
-                "threshold": det.config.threshold,
-                "sigma_hat_diag": None if sigma is None else [float(v) for v in sigma.diagonal()],
-                "sigma_hat_logdet": None if sigma is None else _finite_or_none(_logdet(sigma)),
-                "calibrations": c["calibrations"],
-                "at": self.calibrated_at,
-                "error": det.calibration_error,
-            },
-            "lag": {
-                "queued": self.lag_samples,
-                "lag_s": self.lag_s,
-                "max_lag_s": self.max_lag_s,
-                "max_queued": self.max_queued,
-            },
-            "forecaster": forecaster_info,
-            "config": self.spec.model_dump(),
-            "snapshot": {
+        rejected_total = sum(self.rejected.values())
+        return StreamStatus(
+            id=self.id,
+            phase=det.phase.value,
+            k=det.k,
+            last_seq=self.last_seq,
+            samples=c["accepted"],
+            received=c["accepted"] + rejected_total,
+            rejected=dict(sorted(self.rejected.items())),
+            rejected_total=rejected_total,
+            gaps=c["gaps"],
+            missing=c["missing"],
+            filled=c["filled"],
+            sequence_restarts=c["sequence_restarts"],
+            alarms=c["alarms"],
+            online_steps=online,
+            alarm_rate=(c["online_alarms"] / online) if online else None,
+            recent_alarm_rate=self.recent_alarm_rate if online else None,
+            last_g_s=self.last_g_s,
+            tau_s=det.tau_s,
+            consecutive_alarms=det.consecutive_alarms,
+            calibration=Calibration(
+                T_c=det.config.T_c,
+                progress=det.calibration_progress,
+                tau_s=det.tau_s,
+                threshold=det.config.threshold,
+                sigma_hat_diag=None if sigma is None else [float(v) for v in sigma.diagonal()],
+                sigma_hat_logdet=None if sigma is None else _finite_or_none(_logdet(sigma)),
+                calibrations=c["calibrations"],
+                at=self.calibrated_at,
+                error=det.calibration_error,
+            ),
+            lag=Lag(
+                queued=self.lag_samples,
+                lag_s=self.lag_s,
+                max_lag_s=self.max_lag_s,
+                max_queued=self.max_queued,
+            ),
+            forecaster=forecaster_info,
+            config=self.spec.model_dump(),
+            snapshot={
                 "seq": self.snapshot_seq,
                 "phase": self.snapshot_phase,
                 "at": self.snapshot_at,
             },
-        }
+        )
 
 
 def _logdet(a: Any) -> float:

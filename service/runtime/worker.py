@@ -313,7 +313,7 @@ class Runtime:
         st = StreamState(sid, spec, name)
         st.rejected.update(self._orphan_rejects.pop(sid, {}))  # rejected before it existed
         m = self.metrics
-        st.metrics = (m.samples.labels(sid), m.alarms.labels(sid), m.missing.labels(sid))
+        st.metrics = m.for_stream(sid)
         self.streams[sid] = st
         return st
 
@@ -363,9 +363,10 @@ class Runtime:
         return st
 
     def status(self, sid: str) -> dict[str, Any]:
+        """The status document of ``sid`` (:class:`fmguard.models.StreamStatus`) as a dict."""
         with self.lock:
             st = self.get(sid)
-            return st.status(self._forecasters[st.forecaster].describe())
+            return st.status(self._forecasters[st.forecaster].describe()).model_dump()
 
     def list_streams(self) -> list[dict[str, Any]]:
         with self.lock:
@@ -460,7 +461,7 @@ class Runtime:
                     if G > 0:
                         st.counters["gaps"] += 1
                         st.counters["missing"] += G
-                        st.metrics[2].inc(G)
+                        st.metrics.missing.inc(G)
                         fill = min(G, self.max_gap_fill or st.det.config.L)
                         gaps.append((st, k - fill, fill))
                 st.last_seq = k
@@ -521,7 +522,7 @@ class Runtime:
     ) -> None:
         c = st.counters
         c["accepted"] += 1
-        st.metrics[0].inc()
+        st.metrics.samples.inc()
         st.dirty = True
         if step.g_s is not None:
             st.last_g_s = step.g_s
@@ -531,7 +532,7 @@ class Runtime:
             if step.alarm:
                 c["alarms"] += 1
                 c["online_alarms"] += 1
-                st.metrics[1].inc()
+                st.metrics.alarms.inc()
                 alarms.append(
                     AlarmRecord(
                         stream=st.id,

@@ -74,4 +74,5 @@ def stream_alarms(
     if store is None:
         return AlarmsPublic(data=[], count=0)
     rows, total = store.alarms(sid, since=since, limit=limit)
-    return AlarmsPublic(data=[AlarmPublic(**r.__dict__) for r in rows], count=total)
+    data = [AlarmPublic.model_validate(r, from_attributes=True) for r in rows]
+    return AlarmsPublic(data=data, count=total)

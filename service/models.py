@@ -1,0 +1,118 @@
+"""The documents fmguard writes and reads, one pydantic model per fact (pydantic only).
+
+===================  ==========================================================================
+:class:`AlarmRecord`     one row of the alarm log: written by the runtime, stored by
+                         :mod:`fmguard.store`, served by ``GET /streams/{id}/alarms``
+                         (:class:`fmguard.api.schemas.AlarmPublic` is it with ``id`` required)
+:class:`EstimateMessage` the JSON message on ``<prefix>/<id>/estimates`` and ``/alarms``:
+                         written by :func:`fmguard.payloads.encode_estimate`, parsed by
+                         :class:`fmguard.clients.listener.AlarmListener`
+:class:`StreamStatus`    the status document: built by :meth:`fmguard.runtime.StreamState.status`,
+                         served by ``GET /streams/{id}/status`` and the Zenoh queryable
+                         ``<prefix>/<id>/status``, read by the clients and the dashboard
+===================  ==========================================================================
+
+``k`` is always the sample's sequence number as published, ``step`` the detector's own count
+(Algorithm 1's ``k``, 1-based). Field names are the wire format: renaming one breaks clients.
+
+The estimate encoder does not go through :class:`EstimateMessage` (a model instance per step
+would double the ~5 us it costs at 170k channel-samples/s); it writes a dict with exactly this
+model's fields, which ``tests/unit/test_models.py`` checks.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict
+
+
+class AlarmRecord(BaseModel):
+    """One alarm of the log (``id`` is the store's row id, None before it is stored)."""
+
+    model_config = ConfigDict(frozen=True)
+
+    id: int | None = None
+    stream: str
+    k: int
+    step: int
+    t: float | None
+    g_s: float
+    tau_s: float
+    y_tilde: list[float] | None
+    y_hat: list[float] | None
+    at: float
+
+
+class EstimateMessage(BaseModel):
+    """One step of one stream as published (``alarm``: ``g_s > tau_s``; ``missing``: a gap
+    filled with the forecast). Unknown fields are kept, so an older client reads a newer
+    service's messages."""
+
+    model_config = ConfigDict(extra="allow")
+
+    stream: str
+    k: int
+    step: int
+    phase: str
+    t: float | None = None
+    y_hat: list[float] | None = None
+    estimate: list[float] | None = None
+    g_s: float | None = None
+    tau_s: float | None = None
+    alarm: bool
+    missing: bool = False
+
+
+class Calibration(BaseModel):
+    """Algorithm 1's calibration (lines 4-7): progress of the window and its result."""
+
+    T_c: int
+    progress: int
+    tau_s: float | None
+    threshold: str
+    sigma_hat_diag: list[float] | None
+    sigma_hat_logdet: float | None
+    calibrations: int
+    at: dict[str, Any] | None
+    error: str | None
+
+
+class Lag(BaseModel):
+    """How far the worker is behind this stream's publisher."""
+
+    queued: int
+    lag_s: float
+    max_lag_s: float
+    max_queued: int
+
+
+class StreamStatus(BaseModel):
+    """The status document (the Zenoh queryable ``<prefix>/<id>/status`` returns the same)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    id: str
+    phase: str
+    k: int
+    last_seq: int | None
+    samples: int
+    received: int
+    rejected: dict[str, int]
+    rejected_total: int
+    gaps: int
+    missing: int
+    filled: int
+    sequence_restarts: int
+    alarms: int
+    online_steps: int
+    alarm_rate: float | None
+    recent_alarm_rate: float | None
+    last_g_s: float | None
+    tau_s: float | None
+    consecutive_alarms: int
+    calibration: Calibration
+    lag: Lag
+    forecaster: dict[str, Any]
+    config: dict[str, Any]
+    snapshot: dict[str, Any]
