@@ -66,6 +66,7 @@ REASONS = (
     "out_of_order",  # k older than the newest seen
     "queue_full",  # the stream's bounded queue is full (the service is behind)
     "bad_key",  # the key does not name a stream
+    "forecast_failed",  # the forecaster returned a non-finite forecast for a valid sample
 )
 
 

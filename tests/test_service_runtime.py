@@ -62,14 +62,30 @@ def test_one_forecaster_call_per_round_for_all_streams():
     assert all(rt.status(f"s{s}")["phase"] == "online" for s in range(5))
 
 
+class OrderLog:
+    """One list of what a store committed and a sink published, in the order it happened."""
+
+    def __init__(self, path):
+        self.events: list[tuple[str, int]] = []
+        log = self.events
+
+        class LoggingStore(Store):
+            def add_alarms(self, alarms):
+                super().add_alarms(alarms)
+                log.extend(("commit", a.k) for a in alarms)
+
+        class LoggingSink(ListSink):
+            def alarm(self, stream, payload):
+                super().alarm(stream, payload)
+                log.append(("publish", json.loads(payload)["k"]))
+
+        self.store, self.sink = LoggingStore(path), LoggingSink()
+
+
 def test_bias_after_calibration_raises_alarms_and_logs_them_first(tmp_path):
-    sink = ListSink()
-    store = Store(tmp_path / "a.db")
+    order = OrderLog(tmp_path / "a.db")
+    store, sink = order.store, order.sink
     rt = Runtime(store, sink, defaults={"L": 30, "T_c": 20})
-    logged_before_publish = []
-    rt.after_alarm_commit = lambda rows: logged_before_publish.append(
-        (len(store.alarms("p")[0]), len(sink.alarms))
-    )
     feed(rt, "p", range(80))
     feed(rt, "p", range(80, 100), bias=0.5)
     run_all(rt)
@@ -77,8 +93,9 @@ def test_bias_after_calibration_raises_alarms_and_logs_them_first(tmp_path):
     assert st["alarms"] == 20 and st["alarm_rate"] > 0
     assert [a["k"] for _, a in sink.alarms] == list(range(80, 100))
     assert all(a["alarm"] and a["g_s"] > a["tau_s"] for _, a in sink.alarms)
-    # each commit happened while the alarms of that round were not yet published
-    assert all(n_logged > n_pub for n_logged, n_pub in logged_before_publish)
+    # every alarm was committed to the log before it was published
+    for k in range(80, 100):
+        assert order.events.index(("commit", k)) < order.events.index(("publish", k))
     assert [r.k for r in store.alarms("p")[0]] == list(range(80, 100))
     store.close()
 

@@ -16,13 +16,21 @@ from .detector import DetectorError, Step, StreamDetector
 
 
 def step_batch(
-    pairs: Sequence[tuple[StreamDetector, np.ndarray | None]], forecaster: Forecaster
+    pairs: Sequence[tuple[StreamDetector, np.ndarray | None]],
+    forecaster: Forecaster,
+    *,
+    validated: bool = False,
 ) -> list[Step | DetectorError]:
     """Run one step of Algorithm 1 for every ``(detector, y_tilde)`` pair.
 
     ``y_tilde=None`` marks a missing sample: the forecast stands in (:meth:`StreamDetector.skip`).
     A pair whose sample is invalid (wrong length, NaN) gets its :class:`DetectorError` in its
     place in the result and leaves its detector untouched; every other pair is processed.
+    A pair whose forecast is not finite gets a :class:`DetectorError` too.
+
+    ``validated=True`` says every ``y_tilde`` is already what :meth:`StreamDetector.validate`
+    returns for its detector (a finite float64 vector of shape ``(m,)``, e.g. decoded by
+    :func:`fmguard.payloads.decode` with the stream's ``m``): the check is not repeated.
     """
     results: list[Step | DetectorError | None] = [None] * len(pairs)
     blocks: list[np.ndarray] = []
@@ -31,7 +39,7 @@ def step_batch(
     rows = 0
     for i, (det, y) in enumerate(pairs):
         try:
-            checked.append(det.validate(y) if y is not None else None)
+            checked.append(y if validated or y is None else det.validate(y))
         except DetectorError as exc:
             checked.append(None)
             results[i] = exc

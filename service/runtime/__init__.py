@@ -1,6 +1,6 @@
 """The service runtime: stream registry, bounded queues, the micro-batching inference worker."""
 
-from .events import EstimateEvent
+from .events import EstimateEvent, StepRecord
 from .fanout import Fanout, Subscription
 from .streams import StreamSpec, StreamState, default_T_c
 from .worker import Runtime, Sink, UnknownStream
@@ -11,6 +11,7 @@ __all__ = [
     "Runtime",
     "Sink",
     "StreamSpec",
+    "StepRecord",
     "StreamState",
     "Subscription",
     "UnknownStream",

@@ -1,4 +1,5 @@
-"""What the runtime hands to in-process listeners after each published step."""
+"""What one round produces for each stream: a :class:`StepRecord`, published and then handed
+to in-process listeners as an :class:`EstimateEvent`."""
 
 from __future__ import annotations
 
@@ -8,17 +9,47 @@ from ..engine import Step
 
 
 @dataclass(frozen=True, slots=True)
-class EstimateEvent:
-    """One published step of one stream: ``payload`` is the JSON sent on ``/estimates``.
+class StepRecord:
+    """One step of one stream with the sample's identity.
 
-    ``t`` is the sample's own timestamp (sender's clock, None if it had none or the step is a
-    filled gap), ``recv_t`` when the service received it, ``pub_t`` when it was published.
+    ``seq`` is the sample's sequence number as published (``k`` of the payload; for a filled
+    gap, the missing sample's), ``step.k`` the detector's own count. ``t`` is the sample's
+    timestamp (sender's clock; None if it had none or the step is a filled gap), ``recv_t``
+    when the service received it (None for a filled gap).
     """
 
     stream: str
     seq: int
+    t: float | None
+    recv_t: float | None
     step: Step
+
+
+@dataclass(frozen=True, slots=True)
+class EstimateEvent:
+    """One published step: its :class:`StepRecord`, the ``payload`` sent on ``/estimates`` and
+    ``pub_t``, when it was published."""
+
+    record: StepRecord
     payload: bytes
-    t: float | None = None
-    recv_t: float | None = None
-    pub_t: float | None = None
+    pub_t: float
+
+    @property
+    def stream(self) -> str:
+        return self.record.stream
+
+    @property
+    def seq(self) -> int:
+        return self.record.seq
+
+    @property
+    def step(self) -> Step:
+        return self.record.step
+
+    @property
+    def t(self) -> float | None:
+        return self.record.t
+
+    @property
+    def recv_t(self) -> float | None:
+        return self.record.recv_t

@@ -1,10 +1,15 @@
 """The detector runtime: bounded per-stream queues and one micro-batching inference worker.
 
-Data path::
+Data path (one round, :meth:`Runtime.run_round`; each part is a module of its own)::
 
-    Zenoh callback --submit()--> per-stream deque (bounded) --run_round()--> decode, sequence
-    checks --> engine.step_batch (ONE forecaster call for every stream with a sample) -->
-    alarm log commit (SQLite) --> publish alarms / estimates / errors --> listeners
+    Zenoh callback --submit()--> intake (bounded per-stream queues)         intake.py
+      --> decode (payloads.decode: the only validation of a sample)       payloads.py
+      --> sequence checks, gap plan (sequence())                          sequencing.py
+      --> gap fills, then the samples, grouped by forecaster: ONE
+          step_batch per forecaster for every stream with a sample        stepping.py
+      --> counters, alarm records, rejections (a Ledger)                  accounting.py
+      --> alarm log commit (SQLite), then publish errors / alarms /
+          estimates and call listeners                                    publishing.py
 
 ``submit`` only appends raw bytes under a short lock (never the runtime lock), so a slow round
 never stalls a Zenoh session. Each round takes the next sample of every stream that has one.
@@ -30,37 +35,36 @@ import logging
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable
-from typing import Any, Protocol
+from typing import Any
 
-from ..engine import DetectorError, Phase, Step, StreamDetector, step_batch
+from ..engine import DetectorError, Phase, StreamDetector
 from ..forecasters import Forecaster, make_forecaster
-from ..payloads import (
-    PayloadError,
-    decode,
-    encode_error,
-    encode_estimate,
-    encode_estimate_binary,
+from ..payloads import PayloadError, decode
+from ..store import Store
+from .accounting import (
+    Ledger,
+    Rejection,
+    account_fill,
+    account_step,
+    count_lag,
+    count_rejection,
+    count_sequence,
 )
-from ..store import AlarmRecord, Store
-from .events import EstimateEvent
+from .events import StepRecord
+from .intake import Intake, QueuedSample, Taken
 from .metrics import Metrics, observe_many
+from .publishing import Listener, Publisher, Sink
+from .sequencing import sequence
+from .stepping import Admitted, GapFill, fill_layers, group_by, step_admitted, step_missing
 from .streams import StreamSpec, StreamState
+
+__all__ = ["Runtime", "Sink", "UnknownStream"]
 
 log = logging.getLogger("fmguard.runtime")
 
 
 class UnknownStream(KeyError):
     """No stream with this id."""
-
-
-class Sink(Protocol):
-    """Where the runtime publishes (the Zenoh bus; a list in unit tests)."""
-
-    def estimate(self, stream: str, payload: bytes) -> None: ...
-    def alarm(self, stream: str, payload: bytes) -> None: ...
-    def error(self, stream: str, payload: bytes) -> None: ...
-    def forget(self, stream: str) -> None: ...
 
 
 class _TimedForecaster:
@@ -138,7 +142,6 @@ class Runtime:
         estimates_encoding: str = "json",
     ) -> None:
         self.store = store
-        self.sink = sink
         self.default_forecaster = forecaster
         self.forecaster_options = forecaster_options or {}
         self.defaults = dict(defaults or {})
@@ -148,25 +151,20 @@ class Runtime:
         self.max_gap_fill = max_gap_fill
         self.max_payload_bytes = max_payload_bytes
         self.batch_wait_s = batch_wait_s
-        if estimates_encoding not in ("json", "binary"):
-            raise ValueError(
-                f"estimates_encoding must be json or binary, not {estimates_encoding!r}"
-            )
-        self.estimates_encoding = estimates_encoding
+        #: encodes and puts each round's output on the sink (:attr:`sink`)
+        self.publisher = Publisher(sink, estimates_encoding)
         self.metrics = Metrics()
         #: guards ``streams`` and every detector (worker rounds, API calls, status queries)
         self.lock = threading.RLock()
         self.streams: dict[str, StreamState] = {}
         self.metrics.lag.source = self._lags
         self._forecasters: dict[str, _TimedForecaster] = {}
-        # intake: raw samples per stream, guarded by a lock held only for deque operations
-        self._intake_lock = threading.Lock()
-        self._queues: dict[str, deque] = {}
-        self._overflow: list[tuple[str, float]] = []
+        #: raw samples per stream, guarded by a lock of its own held only for deque operations
+        self.intake = Intake(queue_size)
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._listeners: list[Callable[[EstimateEvent], None]] = []
+        self._listeners: list[Listener] = []
         self._snapshot_due: deque[str] = deque()
         self._snapshot_urgent: deque[str] = deque()
         self._last_sweep = time.monotonic()
@@ -174,8 +172,19 @@ class Runtime:
         #: rejections of streams never seen with a valid sample (no state to count them in)
         self._orphan_rejects: dict[str, Counter[str]] = {}
         self.started_at = time.time()
-        # test hook: called inside the worker after each alarm commit, before publishing
-        self.after_alarm_commit: Callable[[list[AlarmRecord]], None] | None = None
+
+    @property
+    def sink(self) -> Sink | None:
+        """Where rounds publish; may be set after construction (the service's bus)."""
+        return self.publisher.sink
+
+    @sink.setter
+    def sink(self, sink: Sink | None) -> None:
+        self.publisher.sink = sink
+
+    @property
+    def estimates_encoding(self) -> str:
+        return self.publisher.encoding
 
     # ------------------------------------------------------------------ forecasters
     def register_forecaster(self, name: str, forecaster: Forecaster) -> None:
@@ -207,16 +216,7 @@ class Runtime:
         Called from Zenoh callback threads: only deque operations under a short lock.
         """
         recv_t = time.time() if recv_t is None else recv_t
-        with self._intake_lock:
-            q = self._queues.get(stream)
-            if q is None:
-                q = self._queues[stream] = deque()
-            if len(q) >= self.queue_size:
-                self._overflow.append((stream, recv_t))
-                ok = False
-            else:
-                q.append((payload, encoding, attachment, recv_t))
-                ok = True
+        ok = self.intake.submit(stream, QueuedSample(payload, encoding, attachment, recv_t))
         # appended before the check: a worker that clears the flag after we saw it set still
         # finds this sample in its next round
         if not self._wake.is_set():
@@ -229,15 +229,14 @@ class Runtime:
             return [(s.id, s.lag_samples, s.lag_s) for s in self.streams.values()]
 
     def pending(self) -> int:
-        with self._intake_lock:
-            return sum(len(q) for q in self._queues.values()) + len(self._overflow)
+        return self.intake.pending()
 
     # ------------------------------------------------------------------ listeners
-    def add_listener(self, fn: Callable[[EstimateEvent], None]) -> None:
+    def add_listener(self, fn: Listener) -> None:
         """Call ``fn(event)`` in the worker thread after every published step (keep it fast)."""
         self._listeners = [*self._listeners, fn]
 
-    def remove_listener(self, fn: Callable[[EstimateEvent], None]) -> None:
+    def remove_listener(self, fn: Listener) -> None:
         self._listeners = [f for f in self._listeners if f is not fn]
 
     # ------------------------------------------------------------------ lifecycle
@@ -348,8 +347,7 @@ class Runtime:
         with self.lock:
             self.get(sid)
             del self.streams[sid]
-            with self._intake_lock:
-                self._queues.pop(sid, None)
+            self.intake.forget(sid)
             if self.store is not None:
                 self.store.delete_stream(sid)
             if self.sink is not None:
@@ -383,212 +381,122 @@ class Runtime:
             ]
 
     # ------------------------------------------------------------------ the round
-    def _reject(self, st: StreamState | None, sid: str, reason: str, detail: str, k, out) -> None:
+    def run_round(self) -> int:
+        """Process the next sample of every stream that has one; returns how many were taken.
+
+        intake -> decode and sequence checks (:meth:`_admit`) -> gap fills (:meth:`_fill`) ->
+        one step per sample, one forecaster call per forecaster (:meth:`_step`) -> alarm log
+        commit -> publish -> snapshots.
+        """
+        if self.batch_wait_s > 0:
+            self._wait_for_batch()
+        taken, overflow = self.intake.take()
+        if not taken and not overflow:
+            return 0
+        t_start = time.perf_counter()
+        ledger = Ledger()
+        with self.lock:
+            self.rounds += 1
+            admitted, gaps = self._admit(taken, ledger, now=time.time())
+            for sid in overflow:  # after admission, which may have created the stream
+                detail = f"queue of {self.queue_size} samples is full: the service is behind"
+                self._reject(self.streams.get(sid), Rejection(sid, "queue_full", detail), ledger)
+            self._fill(gaps, ledger)
+            self._step(admitted, ledger)
+            self.metrics.batch_size.observe(len(ledger.records))
+            # the alarm log is committed before any alarm leaves the process
+            if ledger.alarms and self.store is not None:
+                self.store.add_alarms(ledger.alarms)
+            self._snapshot_urgent.extend(ledger.phase_changes)
+        latencies = self.publisher.publish(ledger.records, ledger.rejections, self._listeners)
+        observe_many(self.metrics.sample_to_publish, latencies)  # one pass per round
+        self.metrics.round_latency.observe(time.perf_counter() - t_start)
+        self._snapshot_tick()
+        return len(taken) + len(overflow)
+
+    def _admit(
+        self, taken: list[Taken], ledger: Ledger, *, now: float
+    ) -> tuple[list[Admitted], list[GapFill]]:
+        """Decode each sample (its only validation) and check its sequence number; a stream
+        first seen with a valid sample is created. Returns the samples to step and the gaps
+        to fill before them."""
+        admitted: list[Admitted] = []
+        gaps: list[GapFill] = []
+        for item in taken:
+            sid, s = item.stream, item.sample
+            st = self.streams.get(sid)
+            try:
+                meas = decode(
+                    s.payload, s.encoding, s.attachment,
+                    m=None if st is None else st.m, max_bytes=self.max_payload_bytes,
+                )  # fmt: skip
+            except PayloadError as exc:
+                self._reject(st, Rejection(sid, exc.reason, exc.detail, exc.k), ledger)
+                continue
+            if st is None:
+                st = self._new_state(sid, self._default_spec(meas.y.size))
+                if self.store is not None:
+                    self.store.put_stream(sid, st.spec.model_dump())
+                self.metrics.streams.set(len(self.streams))
+            d = sequence(st.last_seq, meas.k, max_fill=self.max_gap_fill or st.det.config.L)
+            if not d.accepted:
+                self._reject(st, Rejection(sid, d.verdict.value, d.detail, meas.k), ledger)
+                continue
+            count_sequence(st, d)
+            if d.fill:
+                gaps.append(GapFill(st, d.first_filled, d.fill))
+            count_lag(st, item.depth, now - s.recv_t)
+            admitted.append(Admitted(st, meas, s.recv_t))
+        return admitted, gaps
+
+    def _fill(self, gaps: list[GapFill], ledger: Ledger) -> None:
+        """Step the last missing samples of each gap with forecasts (module docstring)."""
+        for layer in fill_layers(gaps):
+            for name, items in group_by(layer, lambda item: item[0].forecaster).items():
+                for st, seq, step in step_missing(items, self.forecaster(name)):
+                    if isinstance(step, DetectorError):  # a non-finite forecast: not filled
+                        continue
+                    account_fill(st, StepRecord(st.id, seq, None, None, step), ledger)
+
+    def _step(self, admitted: list[Admitted], ledger: Ledger) -> None:
+        """One step of every admitted sample: one forecaster call per forecaster."""
+        for name, items in group_by(admitted, lambda a: a.state.forecaster).items():
+            results = step_admitted(items, self.forecaster(name))
+            now = time.time()
+            for a, before, step in results:
+                st, meas = a.state, a.meas
+                if isinstance(step, DetectorError):  # decoded samples are valid: the forecast
+                    rej = Rejection(st.id, "forecast_failed", str(step), meas.k)
+                    self._reject(st, rej, ledger)
+                    continue
+                rec = StepRecord(st.id, meas.k, meas.t, a.recv_t, step)
+                account_step(st, rec, before, ledger, now=now)
+
+    def _reject(self, st: StreamState | None, rej: Rejection, ledger: Ledger) -> None:
+        """Count a rejection in its stream (or, for a stream never seen with a valid sample,
+        until it is created) and queue its answer on the errors key."""
         if st is not None:
-            st.rejected[reason] += 1
+            rejected = st.rejected
         else:
-            self._orphan_rejects.setdefault(sid, Counter())[reason] += 1
-        self.metrics.rejected.labels(sid, reason).inc()
-        out.append((sid, encode_error(sid, reason, detail, k)))
+            rejected = self._orphan_rejects.setdefault(rej.stream, Counter())
+        count_rejection(rejected, self.metrics, rej, ledger)
 
     def _default_spec(self, m: int) -> StreamSpec:
         return StreamSpec(channels=m, **self.defaults)
 
     def _wait_for_batch(self) -> None:
+        """Wait up to ``batch_wait_s`` after the oldest queued sample for every known stream to
+        have one (constructor docstring)."""
         deadline = None
         while True:
-            with self._intake_lock:
-                heads = [q[0][3] for q in self._queues.values() if q]
-                if not heads or len(heads) == len(self._queues):
-                    return
-                if deadline is None:
-                    deadline = min(heads) + self.batch_wait_s
+            heads, known = self.intake.heads()
+            if not heads or len(heads) == known:
+                return
+            if deadline is None:
+                deadline = min(heads) + self.batch_wait_s
             if time.time() >= deadline:
                 return
             time.sleep(0.0005)
-
-    def run_round(self) -> int:
-        """Process the next sample of every stream that has one; returns how many were taken."""
-        if self.batch_wait_s > 0:
-            self._wait_for_batch()
-        with self._intake_lock:
-            batch = []
-            for sid, q in self._queues.items():
-                if q:
-                    batch.append((sid, q.popleft(), len(q)))
-            overflow, self._overflow = self._overflow, []
-        if not batch and not overflow:
-            return 0
-        t_start = time.perf_counter()
-        errors: list[tuple[str, bytes]] = []
-        published: list[tuple[StreamState, int, Step, float | None, float]] = []
-        alarms: list[AlarmRecord] = []
-        with self.lock:
-            self.rounds += 1
-            groups: dict[str, list[tuple[StreamState, Any, float]]] = {}
-            gaps: list[tuple[StreamState, int, int]] = []  # (state, first seq filled, count)
-            now = time.time()
-            for sid, (payload, enc, att, recv_t), depth in batch:
-                st = self.streams.get(sid)
-                try:
-                    meas = decode(
-                        payload, enc, att,
-                        m=None if st is None else st.m, max_bytes=self.max_payload_bytes,
-                    )  # fmt: skip
-                except PayloadError as exc:
-                    self._reject(st, sid, exc.reason, exc.detail, exc.k, errors)
-                    continue
-                if st is None:
-                    st = self._new_state(sid, self._default_spec(meas.y.size))
-                    if self.store is not None:
-                        self.store.put_stream(sid, st.spec.model_dump())
-                    self.metrics.streams.set(len(self.streams))
-                k = meas.k
-                if k == 0 and st.last_seq:
-                    # the publisher restarted its sequence: counted, not a gap or a reject
-                    st.counters["sequence_restarts"] += 1
-                    st.last_seq = None
-                if st.last_seq is not None:
-                    if k == st.last_seq:
-                        self._reject(st, sid, "duplicate", f"k={k} already processed", k, errors)
-                        continue
-                    if k < st.last_seq:
-                        self._reject(
-                            st, sid, "out_of_order", f"k={k} after k={st.last_seq}", k, errors
-                        )
-                        continue
-                    G = k - st.last_seq - 1
-                    if G > 0:
-                        st.counters["gaps"] += 1
-                        st.counters["missing"] += G
-                        st.metrics.missing.inc(G)
-                        fill = min(G, self.max_gap_fill or st.det.config.L)
-                        gaps.append((st, k - fill, fill))
-                st.last_seq = k
-                st.lag_samples = depth
-                st.max_queued = max(st.max_queued, depth)
-                st.lag_s = now - recv_t
-                st.max_lag_s = max(st.max_lag_s, st.lag_s)
-                groups.setdefault(st.forecaster, []).append((st, meas, recv_t))
-
-            for sid, _recv in overflow:  # after the batch, which may have created the stream
-                self._reject(
-                    self.streams.get(sid), sid, "queue_full",
-                    f"queue of {self.queue_size} samples is full: the service is behind", None,
-                    errors,
-                )  # fmt: skip
-            if gaps:
-                self._fill_gaps(gaps, published)
-            for name, items in groups.items():
-                pairs = [(st.det, meas.y) for st, meas, _ in items]
-                phases = [st.det.phase for st, _, _ in items]
-                steps = step_batch(pairs, self.forecaster(name))
-                for (st, meas, recv_t), before, step in zip(items, phases, steps, strict=True):
-                    if isinstance(step, DetectorError):  # validated above; kept for safety
-                        self._reject(st, st.id, "wrong_length", str(step), meas.k, errors)
-                        continue
-                    self._account(st, step, before, meas.k, meas.t, alarms)
-                    published.append((st, meas.k, step, meas.t, recv_t))
-            self.metrics.batch_size.observe(len(published))
-            # the alarm log is committed before any alarm leaves the process
-            if alarms and self.store is not None:
-                self.store.add_alarms(alarms)
-            if alarms and self.after_alarm_commit is not None:
-                self.after_alarm_commit(alarms)
-        self._publish(published, errors)
-        self.metrics.round_latency.observe(time.perf_counter() - t_start)
-        self._snapshot_tick()
-        return len(batch) + len(overflow)
-
-    def _fill_gaps(self, gaps, published) -> None:
-        """Step the last missing samples of each gap with forecasts (module docstring)."""
-        depth = max(n for _, _, n in gaps)
-        for j in range(depth):
-            by_fc: dict[str, list[tuple[StreamState, int]]] = {}
-            for st, first, n in gaps:
-                if j < n:
-                    by_fc.setdefault(st.forecaster, []).append((st, first + j))
-            for name, items in by_fc.items():
-                steps = step_batch([(st.det, None) for st, _ in items], self.forecaster(name))
-                for (st, seq), step in zip(items, steps, strict=True):
-                    if isinstance(step, DetectorError):
-                        continue
-                    st.counters["filled"] += 1
-                    st.dirty = True
-                    published.append((st, seq, step, None, None))
-
-    def _account(
-        self, st: StreamState, step: Step, before: Phase, seq: int, t: float | None, alarms
-    ) -> None:
-        c = st.counters
-        c["accepted"] += 1
-        st.metrics.samples.inc()
-        st.dirty = True
-        if step.g_s is not None:
-            st.last_g_s = step.g_s
-        if before is Phase.ONLINE:
-            c["online_steps"] += 1
-            st.count_alarm_rate(step.alarm)
-            if step.alarm:
-                c["alarms"] += 1
-                c["online_alarms"] += 1
-                st.metrics.alarms.inc()
-                alarms.append(
-                    AlarmRecord(
-                        stream=st.id,
-                        k=seq,
-                        step=step.k,
-                        t=t,
-                        g_s=float(step.g_s),
-                        tau_s=float(step.tau_s),
-                        y_tilde=step.y_tilde.tolist(),
-                        y_hat=step.y_hat.tolist(),
-                        at=time.time(),
-                    )  # fmt: skip
-                )
-        after = st.det.phase
-        if after is not before:
-            if after is Phase.ONLINE:
-                c["calibrations"] += 1
-                st.calibrated_at = {"step": st.det.k, "seq": seq, "t": time.time()}
-                log.info("stream %s online at k=%d: tau_s=%.4g", st.id, st.det.k, st.det.tau_s)
-            self._snapshot_urgent.append(st.id)
-
-    def _publish(self, published, errors) -> None:
-        sink = self.sink
-        listeners = self._listeners
-        for sid, payload in errors:
-            if sink is not None:
-                self._put(sink.error, sid, payload, "error")
-        binary = self.estimates_encoding == "binary"
-        encode = encode_estimate_binary if binary else encode_estimate
-        latencies: list[float] = []
-        for st, seq, step, t, recv_t in published:
-            payload = encode(st.id, seq, step, t)
-            if sink is not None:
-                if step.alarm:
-                    alarm = encode_estimate(st.id, seq, step, t) if binary else payload
-                    self._put(sink.alarm, st.id, alarm, "alarm")
-                self._put(sink.estimate, st.id, payload, "estimate")
-            pub_t = time.time()
-            if recv_t is not None:
-                latencies.append(pub_t - recv_t)
-            for fn in listeners:
-                try:
-                    fn(EstimateEvent(st.id, seq, step, payload, t, recv_t, pub_t))
-                except Exception:
-                    log.exception("estimate listener failed")
-        observe_many(self.metrics.sample_to_publish, latencies)  # one pass per round
-
-    @staticmethod
-    def _put(fn, sid: str, payload: bytes, what: str) -> None:
-        """Publish; a failure (e.g. the stream's publisher undeclared by a concurrent DELETE, or
-        a closed session) is logged, never fatal: alarms are in the durable log already."""
-        try:
-            fn(sid, payload)
-        except Exception as exc:
-            level = logging.ERROR if what == "alarm" else logging.WARNING
-            log.log(level, "stream %s: publishing its %s failed: %s", sid, what, exc)
 
     # ------------------------------------------------------------------ snapshots
     def _snapshot(self, states: list[StreamState]) -> None:

@@ -1,0 +1,91 @@
+"""Publishing: a round's rejections and step records encoded and handed to the sink, then to
+in-process listeners.
+
+Order within a round: every rejection's answer (errors key), then each step record's alarm
+(if it alarmed; always JSON) and estimate (JSON or binary). The runtime commits the round's
+alarms to the store *before* calling :meth:`Publisher.publish`, so an alarm seen on the bus is
+always in the log. A failed put is logged, never fatal (the alarm is in the log already).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from typing import Protocol
+
+from ..payloads import encode_error, encode_estimate, encode_estimate_binary
+from .accounting import Rejection
+from .events import EstimateEvent, StepRecord
+
+log = logging.getLogger("fmguard.runtime")
+
+Listener = Callable[[EstimateEvent], None]
+
+
+class Sink(Protocol):
+    """Where the runtime publishes (the Zenoh bus; a list in unit tests)."""
+
+    def estimate(self, stream: str, payload: bytes) -> None: ...
+    def alarm(self, stream: str, payload: bytes) -> None: ...
+    def error(self, stream: str, payload: bytes) -> None: ...
+    def forget(self, stream: str) -> None: ...
+
+
+class Publisher:
+    """Encodes with ``encoding`` (``"json"`` or ``"binary"`` estimates) and puts on ``sink``
+    (``None``: listeners only). ``clock`` stamps ``pub_t`` (``time.time``; fixed in tests)."""
+
+    def __init__(
+        self, sink: Sink | None, encoding: str = "json", clock: Callable[[], float] = time.time
+    ) -> None:
+        if encoding not in ("json", "binary"):
+            raise ValueError(f"estimates_encoding must be json or binary, not {encoding!r}")
+        self.sink = sink
+        self.encoding = encoding
+        self.clock = clock
+        self._encode = encode_estimate_binary if encoding == "binary" else encode_estimate
+
+    def publish(
+        self,
+        records: Sequence[StepRecord],
+        rejections: Sequence[Rejection] = (),
+        listeners: Sequence[Listener] = (),
+    ) -> list[float]:
+        """Publish a round; returns the sample-to-publish latency of every received sample."""
+        sink, encode, clock = self.sink, self._encode, self.clock
+        binary = self.encoding == "binary"
+        if sink is not None:
+            for rej in rejections:
+                payload = encode_error(rej.stream, rej.reason, rej.detail, rej.k)
+                _put(sink.error, rej.stream, payload, "error")
+        latencies: list[float] = []
+        for rec in records:
+            step = rec.step
+            payload = encode(rec.stream, rec.seq, step, rec.t)
+            if sink is not None:
+                if step.alarm:
+                    alarm = encode_estimate(rec.stream, rec.seq, step, rec.t) if binary else payload
+                    _put(sink.alarm, rec.stream, alarm, "alarm")
+                _put(sink.estimate, rec.stream, payload, "estimate")
+            pub_t = clock()
+            if rec.recv_t is not None:
+                latencies.append(pub_t - rec.recv_t)
+            if listeners:
+                event = EstimateEvent(rec, payload, pub_t)
+                for fn in listeners:
+                    try:
+                        fn(event)
+                    except Exception:
+                        log.exception("estimate listener failed")
+        return latencies
+
+
+def _put(fn: Callable[[str, bytes], None], sid: str, payload: bytes, what: str) -> None:
+    """Publish; a failure (e.g. the stream's publisher undeclared by a concurrent DELETE, or a
+    closed session) is logged, never fatal: alarms are in the durable log already."""
+    try:
+        fn(sid, payload)
+    except Exception as exc:
+        level = logging.ERROR if what == "alarm" else logging.WARNING
+        log.log(level, "stream %s: publishing its %s failed: %s", sid, what, exc)
