@@ -2,10 +2,14 @@
 
 Two measurement encodings, chosen by the Zenoh sample's encoding (never inferred):
 
-``application/json``
+``application/json`` (or ``text/json``)
     ``{"k": <sequence int >= 0>, "t": <seconds since the epoch, optional>, "y": [floats]}``;
     unknown fields are rejected, numbers must be finite (NaN/Infinity literals are refused),
     ``k`` must be an integer (not ``true``, not ``1.0``).
+    A sample published with one of Zenoh's default encodings (:data:`DEFAULT_ENCODINGS`: what
+    a plain ``session.put(key, json_text)`` sends) is read as this JSON form too; if its
+    payload is not JSON at all it is rejected as ``unsupported_encoding`` (a JSON document
+    that breaks the schema gets the schema's reason, as with ``application/json``).
 ``application/octet-stream``
     the payload is ``y`` as little-endian float64 (``8*m`` bytes); the attachment is 16 bytes,
     ``struct.pack("<qd", k, t)`` (int64 sequence number, float64 timestamp, NaN for none).
@@ -38,6 +42,11 @@ from .engine import Step
 
 JSON_ENCODING = "application/json"
 BINARY_ENCODING = "application/octet-stream"
+#: encodings read as JSON measurements
+JSON_ENCODINGS = (JSON_ENCODING, "text/json")
+#: Zenoh's defaults (``zenoh.Encoding.ZENOH_BYTES``, ``ZENOH_STRING``, ``TEXT_PLAIN``, none):
+#: read as JSON measurements when the payload is JSON
+DEFAULT_ENCODINGS = ("zenoh/bytes", "zenoh/string", "text/plain", "")
 #: binary attachment: int64 sequence number k, float64 timestamp t (NaN = none)
 ATTACHMENT = struct.Struct("<qd")
 #: binary estimate header: k, step (int64), t, g_s, tau_s (float64, NaN = none),
@@ -52,7 +61,7 @@ MAX_CHANNELS = 4096
 REASONS = (
     "empty",  # zero-length payload
     "oversized",  # payload above the size cap
-    "unsupported_encoding",  # neither application/json nor application/octet-stream
+    "unsupported_encoding",  # not JSON nor binary (or a default encoding, not JSON)
     "invalid_json",  # not parseable JSON
     "not_an_object",  # JSON but not an object
     "unknown_field",  # a field other than k, t, y
@@ -143,11 +152,18 @@ def decode(
     if n > max_bytes:
         raise PayloadError("oversized", f"{n} bytes > limit {max_bytes}")
     enc = base_encoding(encoding)
-    if enc == JSON_ENCODING or enc == "text/json":
+    if enc in JSON_ENCODINGS or enc in DEFAULT_ENCODINGS:
         try:
             msg = MeasurementJSON.model_validate_json(payload)
         except ValidationError as exc:
-            raise PayloadError(*_reason_of(exc)) from None
+            reason, detail = _reason_of(exc)
+            if reason == "invalid_json" and enc in DEFAULT_ENCODINGS:
+                raise PayloadError(
+                    "unsupported_encoding",
+                    f"encoding {encoding!r} (a Zenoh default) is read as JSON, and this payload "
+                    f"is not JSON ({detail}); publish binary samples with {BINARY_ENCODING}",
+                ) from None
+            raise PayloadError(reason, detail) from None
         y = np.asarray(msg.y, dtype=np.float64)
         k, t = msg.k, msg.t
     elif enc == BINARY_ENCODING:
@@ -172,7 +188,8 @@ def decode(
     else:
         raise PayloadError(
             "unsupported_encoding",
-            f"encoding {encoding!r}; publish with encoding {JSON_ENCODING} or {BINARY_ENCODING}",
+            f"encoding {encoding!r}; publish with encoding {JSON_ENCODING} or {BINARY_ENCODING}"
+            " (or JSON with a Zenoh default encoding)",
         )
     if y.size == 0 or y.size > MAX_CHANNELS:
         raise PayloadError("wrong_length", f"y has {y.size} channels (1..{MAX_CHANNELS})", k)

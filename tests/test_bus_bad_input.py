@@ -50,7 +50,8 @@ BAD_KINDS = [
     ("unknown_field", lambda k: (b'{"k":%d,"y":[1,2,3,4],"evil":1}' % k, JSON_ENCODING, None)),
     ("missing_field", lambda k: (b'{"y":[1,2,3,4]}', JSON_ENCODING, None)),
     ("not_an_object", lambda k: (b"[1,2,3,4]", JSON_ENCODING, None)),
-    ("unsupported_encoding", lambda k: (b'{"k":%d,"y":[1,2,3,4]}' % k, "text/plain", None)),
+    ("unsupported_encoding", lambda k: (b'{"k":%d,"y":[1,2,3,4]}' % k, "image/png", None)),
+    ("unsupported_encoding", lambda k: (b"1,2,3,4", "text/plain", None)),  # a default, not JSON
     ("duplicate", None),  # the previous good sample again
 ]
 OVERSIZED = b'{"k":1,"y":[' + b"1.0," * 80_000 + b"1.0]}"  # ~320 kB > 256 kB limit

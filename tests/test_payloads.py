@@ -42,11 +42,26 @@ def test_encoding_parameters_are_ignored():
     assert decode(payload, "application/json;schema=fmguard", None).k == 3
 
 
+@pytest.mark.parametrize(
+    "encoding", ["zenoh/bytes", "zenoh/string", "text/plain", "text/plain;charset=utf-8", ""]
+)
+def test_json_with_a_zenoh_default_encoding_is_read(encoding):
+    payload, _, _ = encode_json(5, Y, 1.5)
+    m = decode(payload, encoding, None, m=4)
+    assert m.k == 5 and m.t == 1.5
+    np.testing.assert_array_equal(m.y, Y)
+
+
 BAD = [
     (b"", JSON_ENCODING, None, "empty"),
     (b" " * 300_000, JSON_ENCODING, None, "oversized"),
-    (b'{"k":1,"y":[1]}', "text/plain", None, "unsupported_encoding"),
-    (b'{"k":1,"y":[1]}', "zenoh/bytes", None, "unsupported_encoding"),
+    (b'{"k":1,"y":[1]}', "image/png", None, "unsupported_encoding"),
+    (b'{"k":1,"y":[1]}', "application/cbor", None, "unsupported_encoding"),
+    (struct.pack("<2d", 1, 2), "zenoh/bytes", struct.pack("<qd", 1, 0.0), "unsupported_encoding"),
+    (b"1,2,3", "text/plain", None, "unsupported_encoding"),
+    (b'{"k":1,"y":[1,', "zenoh/string", None, "unsupported_encoding"),
+    (b'{"k":1,"y":[NaN]}', "zenoh/bytes", None, "non_finite"),  # JSON: the schema's reason
+    (b'{"y":[1]}', "text/plain", None, "missing_field"),
     (b'{"k":1,"y":[1,', JSON_ENCODING, None, "invalid_json"),
     (b"\xff\xfe", JSON_ENCODING, None, "invalid_json"),
     (b"[1, 2]", JSON_ENCODING, None, "not_an_object"),
