@@ -145,7 +145,6 @@ class Runtime:
         self.default_forecaster = forecaster
         self.forecaster_options = forecaster_options or {}
         self.defaults = dict(defaults or {})
-        self.queue_size = queue_size
         self.snapshot_interval = snapshot_interval
         self.snapshots_per_round = snapshots_per_round
         self.max_gap_fill = max_gap_fill
@@ -399,7 +398,7 @@ class Runtime:
             self.rounds += 1
             admitted, gaps = self._admit(taken, ledger, now=time.time())
             for sid in overflow:  # after admission, which may have created the stream
-                detail = f"queue of {self.queue_size} samples is full: the service is behind"
+                detail = f"queue of {self.intake.queue_size} samples is full: the service is behind"
                 self._reject(self.streams.get(sid), Rejection(sid, "queue_full", detail), ledger)
             self._fill(gaps, ledger)
             self._step(admitted, ledger)

@@ -267,3 +267,28 @@ def test_publish_survives_a_failing_sink_and_listener():
     assert pub.publish([filled], listeners=[bad_listener]) == []
     with pytest.raises(ValueError, match="json or binary"):
         Publisher(None, "cbor")
+
+
+# ------------------------------------------------------------------ the round composed
+def test_a_non_finite_forecast_is_answered_as_forecast_failed():
+    from fmguard.forecasters.base import Forecast, Forecaster
+    from fmguard.runtime import Runtime
+
+    class NaNForecaster(Forecaster):
+        name = "ar"
+
+        def _forecast(self, contexts, horizon):
+            return Forecast(point=np.full((len(contexts), horizon), np.nan))
+
+    sink = RecordingSink()
+    rt = Runtime(None, sink, defaults={"L": 10, "T_c": 8})
+    rt.register_forecaster("ar", NaNForecaster())
+    for meas in measurements(12):
+        rt.submit("s", *encode_json(meas.k, meas.y), recv_t=0.0)
+    while rt.run_round():
+        pass
+    status = rt.status("s")
+    assert status["k"] == 11 and status["phase"] == "calibration"  # untouched by sample 11
+    assert status["rejected"] == {"forecast_failed": 1} and status["samples"] == 11
+    (err,) = [json.loads(p) for what, _, p in sink.puts if what == "error"]
+    assert err["reason"] == "forecast_failed" and err["k"] == 11
