@@ -15,22 +15,12 @@ from dataclasses import dataclass, field
 
 from ..engine import Phase
 from ..models import AlarmRecord
-from .events import StepRecord
+from .events import Rejection, StepRecord
 from .metrics import Metrics
 from .sequencing import SeqDecision, Verdict
 from .streams import StreamState
 
 log = logging.getLogger("fmguard.runtime")
-
-
-@dataclass(frozen=True, slots=True)
-class Rejection:
-    """A sample the round refused: ``reason`` is one of :data:`fmguard.payloads.REASONS`."""
-
-    stream: str
-    reason: str
-    detail: str
-    k: int | None = None
 
 
 @dataclass(slots=True)
@@ -43,7 +33,9 @@ class Ledger:
     phase_changes: list[str] = field(default_factory=list)
 
 
-def count_rejection(rejected: Counter[str], metrics: Metrics, rej: Rejection, ledger: Ledger):
+def count_rejection(
+    rejected: Counter[str], metrics: Metrics, rej: Rejection, ledger: Ledger
+) -> None:
     """Count ``rej`` in ``rejected`` (a stream's, or the runtime's for a stream not yet known)
     and in the metrics, and queue its answer."""
     rejected[rej.reason] += 1

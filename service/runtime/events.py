@@ -1,5 +1,6 @@
-"""What one round produces for each stream: a :class:`StepRecord`, published and then handed
-to in-process listeners as an :class:`EstimateEvent`."""
+"""What one round produces for each stream: a :class:`StepRecord` per step (published, then
+handed to in-process listeners as an :class:`EstimateEvent`) or a :class:`Rejection` per
+refused sample (answered on the errors key)."""
 
 from __future__ import annotations
 
@@ -23,6 +24,17 @@ class StepRecord:
     t: float | None
     recv_t: float | None
     step: Step
+
+
+@dataclass(frozen=True, slots=True)
+class Rejection:
+    """A sample the round refused: ``reason`` is one of :data:`fmguard.payloads.REASONS`,
+    ``k`` its sequence number when it could be read."""
+
+    stream: str
+    reason: str
+    detail: str
+    k: int | None = None
 
 
 @dataclass(frozen=True, slots=True)

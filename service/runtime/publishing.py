@@ -15,8 +15,7 @@ from collections.abc import Callable, Sequence
 from typing import Protocol
 
 from ..payloads import encode_error, encode_estimate, encode_estimate_binary
-from .accounting import Rejection
-from .events import EstimateEvent, StepRecord
+from .events import EstimateEvent, Rejection, StepRecord
 
 log = logging.getLogger("fmguard.runtime")
 

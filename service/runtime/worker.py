@@ -43,14 +43,13 @@ from ..payloads import PayloadError, decode
 from ..store import Store
 from .accounting import (
     Ledger,
-    Rejection,
     account_fill,
     account_step,
     count_lag,
     count_rejection,
     count_sequence,
 )
-from .events import StepRecord
+from .events import Rejection, StepRecord
 from .intake import Intake, QueuedSample, Taken
 from .metrics import Metrics, observe_many
 from .publishing import Listener, Publisher, Sink

@@ -19,13 +19,13 @@ from fmguard.payloads import BINARY_ENCODING, decode, decode_estimate, encode_js
 from fmguard.runtime import StepRecord, StreamSpec, StreamState, sequencing, stepping
 from fmguard.runtime.accounting import (
     Ledger,
-    Rejection,
     account_fill,
     account_step,
     count_lag,
     count_rejection,
     count_sequence,
 )
+from fmguard.runtime.events import Rejection
 from fmguard.runtime.intake import Intake, QueuedSample
 from fmguard.runtime.metrics import Metrics
 from fmguard.runtime.publishing import Publisher
