@@ -43,6 +43,8 @@ class StreamsPublic(BaseModel):
 
 
 class AlarmPublic(AlarmRecord):
+    # the alarm record as served: always stored, so with its row id (no docstring: the
+    # OpenAPI schema stays as it was)
     id: int
 
 
