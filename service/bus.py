@@ -27,6 +27,7 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
+from .keys import stream_id, stream_key
 from .payloads import JSON_ENCODING
 from .runtime import Runtime, UnknownStream
 
@@ -34,12 +35,6 @@ if TYPE_CHECKING:
     import zenoh
 
 log = logging.getLogger("fmguard.bus")
-
-
-def stream_id(key: str) -> str | None:
-    """``fmguard/plant-1/measurements`` -> ``plant-1`` (the chunk before the last)."""
-    parts = key.split("/")
-    return parts[-2] if len(parts) >= 2 and parts[-2] else None
 
 
 class Bus:
@@ -61,7 +56,7 @@ class Bus:
         self.session = session
         self.runtime = runtime
         self.prefix = prefix.rstrip("/")
-        self.keys = keys or f"{self.prefix}/*/measurements"
+        self.keys = keys or stream_key(self.prefix, "*", "measurements")
         self._cc_estimates = (
             zenoh.CongestionControl.BLOCK if estimates_block else zenoh.CongestionControl.DROP
         )
@@ -84,7 +79,7 @@ class Bus:
     def start(self) -> Bus:
         self._sub = self.session.declare_subscriber(self.keys, self._on_sample)
         self._queryable = self.session.declare_queryable(
-            f"{self.prefix}/*/status", self._queries.put
+            stream_key(self.prefix, "*", "status"), self._queries.put
         )
         self._query_thread = threading.Thread(
             target=self._serve_queries, name="fmguard-status", daemon=True
@@ -191,7 +186,7 @@ class Bus:
             ids = list(self.runtime.streams)
         matched = 0
         for sid in ids:
-            key = f"{self.prefix}/{sid}/status"
+            key = stream_key(self.prefix, sid, "status")
             if not target.intersects(z.KeyExpr(key)):
                 continue
             try:
@@ -217,7 +212,7 @@ class Bus:
                 pub = self._pubs.get((sid, kind))
                 if pub is None:
                     pub = self.session.declare_publisher(
-                        f"{self.prefix}/{sid}/{kind}",
+                        stream_key(self.prefix, sid, kind),
                         encoding=enc,
                         congestion_control=cc,
                     )

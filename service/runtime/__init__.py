@@ -1,6 +1,6 @@
 """The service runtime: stream registry, bounded queues, the micro-batching inference worker."""
 
-from .events import EstimateEvent
+from .events import EstimateEvent, StepRecord
 from .streams import StreamSpec, StreamState
 from .worker import Runtime, Sink, UnknownStream
 
@@ -9,6 +9,7 @@ __all__ = [
     "Runtime",
     "Sink",
     "StreamSpec",
+    "StepRecord",
     "StreamState",
     "UnknownStream",
 ]
