@@ -39,7 +39,8 @@ CHROMIUM_ARGS = [
     "--disable-background-networking", "--disable-component-update", "--disable-sync",
 ]  # fmt: skip
 #: small windows so a test reaches online quickly: T_w = 31 samples, then T_c = 20 residuals
-DEFAULTS = {"L": 30, "T_c": 20, "alpha_s": 0.001}
+#: Algorithm 1 as written (the paper profile): its per-step test alarms on every biased sample
+DEFAULTS = {"L": 30, "T_c": 20, "alpha_s": 0.001, "profile": "paper"}
 
 
 # --------------------------------------------------------------------------- the feed
@@ -306,7 +307,7 @@ def test_browser_stream_online_plot_updates_and_attack_raises_alarm(
         )
     )
     assert abs(float(cal["τ_s"]) - status["tau_s"]) < 1e-3
-    assert cal["threshold"].startswith("exact")
+    assert cal["threshold"].startswith(status["config"]["threshold"])  # empirical by default
     page.screenshot(tmp_path / "dashboard-online.png")
 
     # the attack (from the attacker process at k_a)

@@ -156,7 +156,7 @@ class StreamState:
                 max_queued=self.max_queued,
             ),
             forecaster=forecaster_info,
-            config=self.spec.model_dump(),
+            config=self.spec.model_dump(mode="json"),
             snapshot={
                 "seq": self.snapshot_seq,
                 "phase": self.snapshot_phase,

@@ -16,7 +16,7 @@ from fmguard.api.main import create_app
 from fmguard.api.routes.dashboard import STATIC_DIR
 from fmguard.engine import Phase, Step
 from fmguard.payloads import encode_json
-from fmguard.runtime import EstimateEvent, Runtime
+from fmguard.runtime import EstimateEvent, Runtime, StepRecord
 from fmguard.store import Store
 
 TOKEN = "unit-t0ken"
@@ -240,7 +240,7 @@ def test_stream_feed_history_in_readable_keys(client, runtime):
 def _event(seq: int, g_s: float, tau_s: float) -> EstimateEvent:
     y = np.array([float(seq)])
     step = Step(seq, Phase.ONLINE, y, y, y * 0, g_s, tau_s, g_s > tau_s, y)
-    return EstimateEvent("s", seq, step, b"{}")
+    return EstimateEvent(StepRecord("s", seq, None, None, step), b"{}", 0.0)
 
 
 def test_hub_decimation_keeps_each_buckets_peak_and_every_alarm(runtime):

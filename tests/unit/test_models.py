@@ -43,7 +43,7 @@ def test_status_document_is_the_stream_status_model():
     doc = st.status({"name": "ar"})
     assert isinstance(doc, StreamStatus)
     d = doc.model_dump()
-    assert d["id"] == "s" and d["phase"] == "warmup" and d["calibration"]["T_c"] == 20
+    assert d["id"] == "s" and d["phase"] == "warmup" and d["calibration"]["T_c"] == 500
     assert list(d) == list(StreamStatus.model_fields)
     assert StreamStatus.model_validate_json(doc.model_dump_json()) == doc
 

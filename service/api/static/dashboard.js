@@ -203,7 +203,7 @@
     }
     if (!S.cfgFilled && st.config) {
       const f = $("configure");
-      for (const k of ["L", "T_w", "T_c", "alpha_s", "theta", "threshold"]) {
+      for (const k of ["profile", "L", "T_w", "T_c", "alpha_s", "theta", "threshold"]) {
         if (f.elements[k]) f.elements[k].value = st.config[k] ?? "";
       }
       f.elements.forecaster.value = st.config.forecaster ?? "";
@@ -430,7 +430,8 @@
     const body = { channels: S.status.config.channels };
     for (const k of ["L", "T_w", "T_c"]) if (f[k].value !== "") body[k] = parseInt(f[k].value, 10);
     for (const k of ["alpha_s", "theta"]) if (f[k].value !== "") body[k] = parseFloat(f[k].value);
-    body.threshold = f.threshold.value;
+    body.profile = f.profile.value;
+    if (f.threshold.value) body.threshold = f.threshold.value;
     if (f.forecaster.value) body.forecaster = f.forecaster.value;
     const r = await call("PUT", `/streams/${encodeURIComponent(id)}`, body);
     if (r.ok) { r.text = `Configuration of ${id} applied (${r.status}): warmup restarted.`; setStatus(r.data); S.dirty = true; }
