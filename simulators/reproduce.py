@@ -46,6 +46,7 @@ import numpy as np
 
 from .base import SimulatorError
 from .metrics import alarm_metrics
+from .params import IEEE, LTI  # the paper's parameters (Sec. IV)
 
 log = logging.getLogger(__name__)
 
@@ -58,30 +59,6 @@ SCENARIOS = (
     "ieee14-stealthy",
 )
 
-#: paper parameters (Sec. IV; field notes section 1)
-LTI = {
-    "N": 150,
-    "trials": 20,
-    "alpha_p": 0.005,
-    "delta_alpha_p": 0.004431,  # -> Delta tau* = 0.385 for m = 3
-    "detector": {"L": 50, "T_w": 51, "T_c": 20, "alpha_s": 0.005, "theta": 0.8},
-    "replay": {"kappa_0": 50, "kappa_1": 70, "k_a": 71},
-    "stealthy": {"k_a": 81, "T": 101},  # attack on 81..100, objective at T = 101
-    "w": [1.0, 0.0],
-    "adaptive_trials": 10,
-    "mitigation_bias": 0.1,  # our addition: a 10-sigma constant offset from k_a = 81 on
-}
-IEEE = {
-    "N": 520,
-    "trials": 10,
-    "alpha_p": 0.001,
-    "delta_alpha_p": 0.009238,  # -> Delta tau* = 5.87 for m = 34
-    "detector": {"L": 100, "T_w": 110, "T_c": 200, "alpha_s": 0.001, "theta": 1.0},
-    "offset": 310,
-    "replay": {"kappa_0": 60, "kappa_1": 70, "k_a": 71},
-    "stealthy": {"k_a": 111, "T": 162},
-    "w_state": 13 + 1,  # omega_2 (Fig. 3 shows omega_2)
-}
 #: the paper's TimesFM numbers, for the README and results.md (not measured here)
 PAPER_NOTES = {
     "lti-replay": "TimesFM FAR 0.5 %, observer FAR 2.8 %; TimesFM alarms from k = 91 on",
@@ -231,7 +208,7 @@ class Reproduction:
         from .observer import LuenbergerObserver
 
         if name in ("lti3", "lti1"):
-            B, N = self.trials(LTI["trials"]), LTI["N"]
+            B, N = self.trials(LTI.trials), LTI.N
             plant = MassSpring(
                 C="three" if name == "lti3" else "single",
                 trials=B,
@@ -241,7 +218,7 @@ class Reproduction:
 
             def factory(b, plant=plant):
                 return LuenbergerObserver(
-                    plant.A, plant.C, Sigma_v=plant.Sigma_v, alpha_p=LTI["alpha_p"], trials=b
+                    plant.A, plant.C, Sigma_v=plant.Sigma_v, alpha_p=LTI.alpha_p, trials=b
                 )
 
             primary = factory(1)
@@ -250,13 +227,13 @@ class Reproduction:
         elif name == "ieee14":
             from .ekf import ekf_for
 
-            B, N = self.trials(IEEE["trials"]), IEEE["N"]
+            B, N = self.trials(IEEE.trials), IEEE.N
             plant = IEEE14(trials=B, seed=self.seed * 1000 + 3)
             model = IEEE14()
             X, Y = plant.simulate(N)
 
             def factory(model=model):
-                return ekf_for(model, alpha_p=IEEE["alpha_p"])
+                return ekf_for(model, alpha_p=IEEE.alpha_p)
 
             g = self._primary_group(model, X, Y, factory, run_ekf, IEEE, factory().tau_p)
             g["z_p0"] = np.array([ekf_step[1] for ekf_step in map(factory().update, Y[0])])
@@ -267,24 +244,24 @@ class Reproduction:
             g["Y"],
             g["detector"],
             self.forecaster,
-            snapshot_at=(LTI["stealthy"]["k_a"],) if name == "lti1" else (),
+            snapshot_at=(LTI.stealthy.k_a,) if name == "lti1" else (),
         )
         log.info("%s nominal secondary run: %.1f s", name, time.perf_counter() - t)
         self._groups[name] = g
         return g
 
-    def _primary_group(self, plant, X, Y, factory, run, params: dict, tau_p: float) -> dict:
+    def _primary_group(self, plant, X, Y, factory, run, params, tau_p: float) -> dict:
         """The nominal run of one plant group: true states X, outputs Y [B, N, m], the primary
         detector (``factory`` for ``run``) over Y, and the secondary detector's config."""
         g_p, x_hat = run(factory, Y)
-        det = dict(params["detector"], threshold=self.threshold)
+        det = dict(params.detector.config(), threshold=self.threshold)
         return {
             "plant": plant,
             "X": X,
             "Y": Y,
             "g_p": g_p,
             "x_hat": x_hat,
-            "N": params["N"],
+            "N": params.N,
             "factory": factory,
             "tau_p": tau_p,
             "detector": det,
@@ -356,14 +333,12 @@ class Reproduction:
 
     # ------------------------------------------------------------------ scenarios
     def _replay(
-        self, scenario: str, group: str, params: dict, offset: int, channel: int, label: str
+        self, scenario: str, group: str, params, offset: int, channel: int, label: str
     ) -> list[dict]:
         from .attacks import ReplayAttack
 
         g = self.group(group)
-        att = ReplayAttack(
-            params["kappa_0"] + offset, params["kappa_1"] + offset, params["k_a"] + offset
-        )
+        att = ReplayAttack(params.kappa_0 + offset, params.kappa_1 + offset, params.k_a + offset)
         Yt = np.stack([att.apply(k, g["Y"][:, k]) for k in range(g["N"])], axis=1)
         sec = run_secondary(Yt, g["detector"], self.forecaster)
         g_p_att, _ = g["run_primary"](Yt)
@@ -379,15 +354,15 @@ class Reproduction:
         return self.rows(scenario, g, Yt, sec, g_p_att, window, extra_s, extra_p)
 
     def lti_replay(self):
-        return self._replay("lti-replay", "lti3", LTI["replay"], 0, 0, "y_1[k]")
+        return self._replay("lti-replay", "lti3", LTI.replay, 0, 0, "y_1[k]")
 
     def ieee14_replay(self):
         return self._replay(
             "ieee14-replay",
             "ieee14",
-            IEEE["replay"],
-            IEEE["offset"],
-            IEEE["w_state"] - 13,
+            IEEE.replay,
+            IEEE.offset,
+            IEEE.w_state - 13,
             "omega_2[k]",
         )
 
@@ -396,10 +371,10 @@ class Reproduction:
 
         return StealthyLTIAttack.from_observer(
             g["primary"],
-            delta_alpha_p=LTI["delta_alpha_p"],
-            w=LTI["w"],
-            k_a=LTI["stealthy"]["k_a"],
-            T=LTI["stealthy"]["T"],
+            delta_alpha_p=LTI.delta_alpha_p,
+            w=LTI.w,
+            k_a=LTI.stealthy.k_a,
+            T=LTI.stealthy.T,
         )
 
     def lti_stealthy(self):
@@ -414,7 +389,7 @@ class Reproduction:
             "k_a": att.k_a,
             "T": att.T,
             "budget": att.budget,
-            "stealth_bound": LTI["alpha_p"] + LTI["delta_alpha_p"],
+            "stealth_bound": LTI.alpha_p + LTI.delta_alpha_p,
             "deviation_closed_form": att.expected_deviation,
             "deviation_measured": float(np.mean(dev)),
         }
@@ -425,14 +400,14 @@ class Reproduction:
         from .attacks import StealthyEKFAttack
 
         g = self.group("ieee14")
-        o = IEEE["offset"]
-        k_a, T = IEEE["stealthy"]["k_a"] + o, IEEE["stealthy"]["T"] + o
+        o = IEEE.offset
+        k_a, T = IEEE.stealthy.k_a + o, IEEE.stealthy.T + o
         w = np.zeros(g["plant"].nstates)
-        w[IEEE["w_state"]] = 1.0
+        w[IEEE.w_state] = 1.0
         Yt, pred, real = np.empty_like(g["Y"]), [], []
         for b in range(g["Y"].shape[0]):
             att = StealthyEKFAttack(
-                g["factory"](), delta_alpha_p=IEEE["delta_alpha_p"], w=w, k_a=k_a, T=T
+                g["factory"](), delta_alpha_p=IEEE.delta_alpha_p, w=w, k_a=k_a, T=T
             )
             for k in range(g["N"]):
                 Yt[b, k] = att.apply(k, g["Y"][b, k])
@@ -446,13 +421,11 @@ class Reproduction:
             "k_a": k_a,
             "T": T,
             "budget": att.budget,
-            "stealth_bound": IEEE["alpha_p"] + IEEE["delta_alpha_p"],
+            "stealth_bound": IEEE.alpha_p + IEEE.delta_alpha_p,
             "deviation_predicted": float(np.mean(pred)),
             "deviation_measured": float(np.mean(real)),
         }
-        self.figure(
-            "ieee14-stealthy", g, Yt, sec, g_p_att, window, IEEE["w_state"] - 13, "omega_2[k]"
-        )
+        self.figure("ieee14-stealthy", g, Yt, sec, g_p_att, window, IEEE.w_state - 13, "omega_2[k]")
         return self.rows("ieee14-stealthy", g, Yt, sec, g_p_att, window, info, info)
 
     def lti_mitigation(self):
@@ -481,14 +454,14 @@ class Reproduction:
             "state_error_window": [a, N],
         }
         # the same protection against a constant bias on the only sensor (detectable at once)
-        bias = BiasAttack(LTI["mitigation_bias"], k_a=a)
+        bias = BiasAttack(LTI.mitigation_bias, k_a=a)
         Yb = np.stack([bias.apply(k, g["Y"][:, k]) for k in range(N)], axis=1)
         sec_b = run_secondary(Yb, g["detector"], self.forecaster)
         _, xb_un = g["run_primary"](Yb)
         _, xb_pr = g["run_primary"](sec_b.estimate)
         info.update(
             {
-                "bias": LTI["mitigation_bias"],
+                "bias": LTI.mitigation_bias,
                 "bias_g_s_detection_rate": float(sec_b.alarm[:, a:N].any(axis=1).mean()),
                 "state_error_bias_unprotected": float(
                     np.linalg.norm(xb_un - g["X"], axis=-1)[:, a:N].mean()
@@ -512,12 +485,16 @@ class Reproduction:
         g = self.group("lti1")
         base = self.lti_theorem1(g)
         a, T = base.k_a, base.T
-        n_tr = min(g["Y"].shape[0], self.trials(LTI["adaptive_trials"]))
+        n_tr = min(g["Y"].shape[0], self.trials(LTI.adaptive_trials))
         Y = g["Y"][:n_tr]
         snaps = g["sec"].snapshots[a][:n_tr]
         tau_s = np.array([s.tau_s for s in snaps])
         spsa = SPSAAttacker(
-            base, alpha_s=g["detector"]["alpha_s"], tau_s=tau_s, seed=self.seed * 1000 + 7
+            base,
+            alpha_s=g["detector"]["alpha_s"],
+            tau_s=tau_s,
+            iterations=LTI.spsa_iterations,
+            seed=self.seed * 1000 + 7,
         )
         u = spsa.design(query_g_s(snaps, Y[:, a:T], self.forecaster))
         a_adp = spsa.attack_of(u)
@@ -528,7 +505,7 @@ class Reproduction:
         sec_obl = run_secondary(Y_obl, g["detector"], self.forecaster)
         g_p_adp, xa = g["run_primary"](Y_adp)
         _, xo = g["run_primary"](Y_obl)
-        w = np.asarray(LTI["w"])
+        w = np.asarray(LTI.w)
         dev_adp = (xa[:, T] - g["x_hat"][:n_tr, T]) @ w
         dev_obl = (xo[:, T] - g["x_hat"][:n_tr, T]) @ w
         window = (a, T)

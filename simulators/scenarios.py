@@ -8,7 +8,8 @@
 >>> s.detector["T_w"], s.attack_window
 (51, (81, 101))
 
-Same parameters as :mod:`fmguard.simulators.reproduce` (paper, Sec. IV). Names: the reproduce
+Same parameters as :mod:`fmguard.simulators.reproduce`: :mod:`fmguard.simulators.params`
+(paper, Sec. IV). Names: the reproduce
 scenarios except ``lti-adaptive`` (its attacker plans offline with query access), plus
 ``lti-nominal``, ``lti-bias``, ``ieee14-nominal`` and ``ieee14-bias`` (a constant offset of
 ``bias`` on every channel from k_a on, for demos). ``lti-mitigation`` is the single-sensor
@@ -28,7 +29,7 @@ from .ekf import ekf_for
 from .ieee14 import IEEE14
 from .lti import MassSpring
 from .observer import LuenbergerObserver
-from .reproduce import IEEE, LTI
+from .params import IEEE, LTI
 
 NAMES = (
     "lti-nominal",
@@ -77,53 +78,51 @@ def build(name: str, seed: int = 0, bias: float | None = None) -> Scenario:
         raise SimulatorError(f"unknown scenario {name!r}; choose one of {', '.join(NAMES)}")
     if name.startswith("lti"):
         plant = MassSpring(C="single" if name == "lti-mitigation" else "three", seed=seed)
-        primary = LuenbergerObserver(
-            plant.A, plant.C, Sigma_v=plant.Sigma_v, alpha_p=LTI["alpha_p"]
-        )
-        N, det, channel = LTI["N"], dict(LTI["detector"], m=plant.noutputs), 0
+        primary = LuenbergerObserver(plant.A, plant.C, Sigma_v=plant.Sigma_v, alpha_p=LTI.alpha_p)
+        N, det, channel = LTI.N, dict(LTI.detector.config(), m=plant.noutputs), 0
         if name == "lti-replay":
-            r = LTI["replay"]
-            attack = ReplayAttack(r["kappa_0"], r["kappa_1"], r["k_a"])
+            r = LTI.replay
+            attack = ReplayAttack(r.kappa_0, r.kappa_1, r.k_a)
             window = (attack.k_a, N)
         elif name in ("lti-stealthy", "lti-mitigation"):
-            st = LTI["stealthy"]
+            st = LTI.stealthy
             attack = StealthyLTIAttack.from_observer(
                 primary,
-                delta_alpha_p=LTI["delta_alpha_p"],
-                w=LTI["w"],
-                k_a=st["k_a"],
-                T=st["T"],
+                delta_alpha_p=LTI.delta_alpha_p,
+                w=LTI.w,
+                k_a=st.k_a,
+                T=st.T,
             )
             window = (attack.k_a, attack.T)
         elif name == "lti-bias":
-            attack = BiasAttack(0.1 if bias is None else bias, k_a=LTI["stealthy"]["k_a"])
+            attack = BiasAttack(0.1 if bias is None else bias, k_a=LTI.stealthy.k_a)
             window = (attack.k_a, N)
         else:
             attack, window = NoAttack(), None
     else:
         plant = IEEE14(seed=seed)
-        primary = ekf_for(plant, alpha_p=IEEE["alpha_p"])
-        N, det, o = IEEE["N"], dict(IEEE["detector"], m=plant.noutputs), IEEE["offset"]
-        channel = IEEE["w_state"] - 13
+        primary = ekf_for(plant, alpha_p=IEEE.alpha_p)
+        N, det, o = IEEE.N, dict(IEEE.detector.config(), m=plant.noutputs), IEEE.offset
+        channel = IEEE.w_state - 13
         if name == "ieee14-replay":
-            r = IEEE["replay"]
-            attack = ReplayAttack(r["kappa_0"] + o, r["kappa_1"] + o, r["k_a"] + o)
+            r = IEEE.replay
+            attack = ReplayAttack(r.kappa_0 + o, r.kappa_1 + o, r.k_a + o)
             window = (attack.k_a, N)
         elif name == "ieee14-stealthy":
-            st = IEEE["stealthy"]
+            st = IEEE.stealthy
             w = np.zeros(plant.nstates)
-            w[IEEE["w_state"]] = 1.0
+            w[IEEE.w_state] = 1.0
             # the attacker's EKF copies start as the operator's filter does
             attack = StealthyEKFAttack(
-                ekf_for(IEEE14(), alpha_p=IEEE["alpha_p"]),
-                delta_alpha_p=IEEE["delta_alpha_p"],
+                ekf_for(IEEE14(), alpha_p=IEEE.alpha_p),
+                delta_alpha_p=IEEE.delta_alpha_p,
                 w=w,
-                k_a=st["k_a"] + o,
-                T=st["T"] + o,
+                k_a=st.k_a + o,
+                T=st.T + o,
             )
             window = (attack.k_a, attack.T)
         elif name == "ieee14-bias":
-            attack = BiasAttack(0.2 if bias is None else bias, k_a=IEEE["stealthy"]["k_a"] + o)
+            attack = BiasAttack(0.2 if bias is None else bias, k_a=IEEE.stealthy.k_a + o)
             window = (attack.k_a, N)
         else:
             attack, window = NoAttack(), None

@@ -23,8 +23,8 @@ from fmguard.simulators.processes.launch import Proc
 
 pytestmark = pytest.mark.slow
 
-ALPHA_S = MODEL_DEFAULTS["mass-spring"]["detector"]["alpha_s"]
-ALPHA_P = MODEL_DEFAULTS["mass-spring"]["alpha_p"]
+ALPHA_S = MODEL_DEFAULTS["mass-spring"].detector.alpha_s
+ALPHA_P = MODEL_DEFAULTS["mass-spring"].alpha_p
 REPLAY = (100, 140)
 STEALTHY = (81, 101)
 STEPS = 150
@@ -61,7 +61,7 @@ def pipeline(zenoh_router, tmp_path_factory):
     try:
         client = Client(url)
         for sid in SIDS:
-            client.configure(sid, channels=3, **MODEL_DEFAULTS["mass-spring"]["detector"])
+            client.configure(sid, channels=3, **MODEL_DEFAULTS["mass-spring"].detector.config())
             kinds = ["estimates", "alarms", "primary", "injected", "truth", "primary_state"]
             for kind in kinds + ["primary_state_mitigated"] * (sid == "ms-replay"):
                 cols[f"{sid}/{kind}"] = Collector(session, f"fmguard/{sid}/{kind}")
@@ -211,10 +211,10 @@ def test_bus_run_equals_in_process_run(pipeline):
     plant = make_plant("mass-spring", 0)
     op = primary_detector("mass-spring")
     att = StealthyLTIAttack.from_observer(
-        op, delta_alpha_p=MODEL_DEFAULTS["mass-spring"]["delta_alpha_p"], w=[1.0, 0.0],
+        op, delta_alpha_p=MODEL_DEFAULTS["mass-spring"].delta_alpha_p, w=[1.0, 0.0],
         k_a=STEALTHY[0], T=STEALTHY[1],
     )  # fmt: skip
-    cfg = DetectorConfig(m=3, **MODEL_DEFAULTS["mass-spring"]["detector"])
+    cfg = DetectorConfig(m=3, **MODEL_DEFAULTS["mass-spring"].detector.config())
     det, fc = StreamDetector(cfg), make_forecaster("ar")
     g_s, g_p = [], []
     for k in range(STEPS):

@@ -193,7 +193,7 @@ def build_attack(spec: AttackSpec, *, model: str | None, options: dict[str, Any]
         if spec.stop is None:
             raise ProcessError(f"--kind {spec.kind} needs a --stop (its horizon T)")
         d_alpha = options.get("delta_alpha_p")
-        d_alpha = MODEL_DEFAULTS[model]["delta_alpha_p"] if d_alpha is None else d_alpha
+        d_alpha = MODEL_DEFAULTS[model].delta_alpha_p if d_alpha is None else d_alpha
         w = _weights(model, options.get("w"))
         det = primary_detector(model)
         if model == "mass-spring":

@@ -36,25 +36,15 @@ from typing import Any
 
 import numpy as np
 
+from ..params import BY_MODEL
+
 log = logging.getLogger("fmguard.processes")
 
 MODELS = ("mass-spring", "ieee14")
 
-#: per model: the operator's alpha_p and the paper's secondary-detector parameters (Sec. IV)
-MODEL_DEFAULTS: dict[str, dict[str, Any]] = {
-    "mass-spring": {
-        "alpha_p": 0.005,
-        "detector": {"L": 50, "T_w": 51, "T_c": 20, "theta": 0.8, "alpha_s": 0.005},
-        "delta_alpha_p": 0.0044,  # Delta tau* = 0.385 (paper)
-        "channels": 3,
-    },
-    "ieee14": {
-        "alpha_p": 0.001,
-        "detector": {"L": 100, "T_w": 110, "T_c": 200, "theta": 1.0, "alpha_s": 0.001},
-        "delta_alpha_p": 0.0092,  # Delta tau* = 5.87 (paper)
-        "channels": 34,
-    },
-}
+#: per model: the paper's experiment (Sec. IV): the operator's alpha_p, Delta alpha_p, the
+#: secondary detector's parameters and the channel count m (:mod:`fmguard.simulators.params`)
+MODEL_DEFAULTS = BY_MODEL
 
 
 class ProcessError(ValueError):
@@ -241,7 +231,7 @@ def primary_detector(model: str, alpha_p: float | None = None):
     ieee14: the Joseph-form EKF (eq. 11-12) from x_hat0 = x[0], S_k in the test.
     The Theorem 1/2 attacker builds the very same detector (full model knowledge).
     """
-    alpha = MODEL_DEFAULTS[model]["alpha_p"] if alpha_p is None else alpha_p
+    alpha = MODEL_DEFAULTS[model].alpha_p if alpha_p is None else alpha_p
     plant = make_plant(model, seed=None)
     if model == "mass-spring":
         from fmguard.simulators.observer import LuenbergerObserver

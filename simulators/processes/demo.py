@@ -49,10 +49,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ..params import IEEE
+
 log = logging.getLogger("fmguard.demo")
 
 STREAM = "grid14"
-DT = 0.02  # seconds per ieee14 step
+DT = IEEE.dt  # seconds per ieee14 step
 DETECTION_P = 1e-3
 
 
@@ -194,7 +196,7 @@ def main(
     http_port = free_port()
     url = f"http://127.0.0.1:{http_port}"
     z = ["-m", "client", "-e", endpoint]
-    params = MODEL_DEFAULTS["ieee14"]["detector"]
+    params = MODEL_DEFAULTS["ieee14"].detector.config()
     keys = Keys("fmguard", STREAM)
     t0 = time.monotonic()
     rec = Recorder()
@@ -307,7 +309,7 @@ def main(
         "seed": seed,
         "stream": STREAM,
         "detector": params,
-        "alpha_p": MODEL_DEFAULTS["ieee14"]["alpha_p"],
+        "alpha_p": MODEL_DEFAULTS["ieee14"].alpha_p,
         "timeline": {
             "nominal": tl.nominal,
             "replay": tl.replay,
@@ -367,8 +369,8 @@ def _evaluate(rec: Recorder, tl: Timeline):
     a_p = {d["k"]: bool(d["alarm"]) for d in prim}
     from .common import MODEL_DEFAULTS
 
-    alpha_s = MODEL_DEFAULTS["ieee14"]["detector"]["alpha_s"]
-    alpha_p = MODEL_DEFAULTS["ieee14"]["alpha_p"]
+    alpha_s = MODEL_DEFAULTS["ieee14"].detector.alpha_s
+    alpha_p = MODEL_DEFAULTS["ieee14"].alpha_p
     results = {}
     for phase, window, attack in (
         ("nominal", tl.nominal, False),
