@@ -160,8 +160,8 @@ def dash_service(service):
 def browser():
     if not (os.path.isfile(CHROMIUM) and os.access(CHROMIUM, os.X_OK)):
         pytest.fail(
-            f"no Chromium at {CHROMIUM}: install Debian's browser (apt-get install -y chromium, "
-            "as .ci/run does) or point FMGUARD_CHROMIUM at one"
+            f"no Chromium at {CHROMIUM}: run 'sudo apt-get update && sudo apt-get install -y "
+            "chromium' (make test does it as root) or point FMGUARD_CHROMIUM at one"
         )
     from playwright.sync_api import sync_playwright
 

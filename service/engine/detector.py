@@ -41,7 +41,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -254,6 +254,7 @@ class StreamDetector:
             self._push(y_tilde)
             return Step(self.k, phase, y_tilde, None, None, None, None, False, y_tilde)
 
+        y_hat = cast(np.ndarray, y_hat)  # past warmup: not None (checked above)
         # lines 5 / 9-10: r[k] = y~[k] - y_hat[k]
         r = y_tilde - y_hat
         if phase is Phase.CALIBRATION:
@@ -266,7 +267,7 @@ class StreamDetector:
 
         # line 10: g_s[k] = r' sigma_hat^-1 r
         g_s = float(r @ self.sigma_hat_inv @ r)
-        alarm = g_s > self.tau_s  # line 11
+        alarm = g_s > cast(float, self.tau_s)  # line 11 (tau_s is set once online)
         self.consecutive_alarms = self.consecutive_alarms + 1 if alarm else 0
         readmit = cfg.readmit_after is not None and self.consecutive_alarms > cfg.readmit_after
         if alarm and not readmit:

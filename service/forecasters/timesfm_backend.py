@@ -373,6 +373,8 @@ class TimesFMForecaster(Forecaster):
 
     name = "timesfm"
     min_context = 1
+    #: set by the ``auto`` factory (requested, chosen, reason); unset otherwise
+    selection: dict[str, Any]
 
     def __init__(
         self,
