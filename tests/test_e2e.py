@@ -13,13 +13,11 @@ the lockstep pipeline makes the bus run equal the in-process one (checked below)
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from fmguard.simulators.processes.common import MODEL_DEFAULTS, Keys, wait_alive
 from fmguard.simulators.processes.demo import phase_metrics
-from fmguard.simulators.processes.launch import Proc
+from fmguard.simulators.processes.launch import Proc, wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -106,16 +104,18 @@ def pipeline(zenoh_router, tmp_path_factory):
             p = procs[f"plant-{sid}"]
             plant_rc[sid] = p.wait(120)
             assert plant_rc[sid] == 0, p.log()
-        deadline = time.monotonic() + 10
-        while (
-            time.monotonic() < deadline
-            and any(
-                len(cols[f"{sid}/primary"]) < STEPS or len(cols[f"{sid}/estimates"]) < STEPS
-                for sid in attacks
-            )
-            or len(cols["ms-replay/primary_state_mitigated"]) < STEPS
-        ):
-            time.sleep(0.05)
+        # every step's g_p and estimate, and the mitigated operator's state, are on the bus
+        wait_until(
+            lambda: (
+                all(
+                    len(cols[f"{sid}/primary"]) >= STEPS and len(cols[f"{sid}/estimates"]) >= STEPS
+                    for sid in attacks
+                )
+                and len(cols["ms-replay/primary_state_mitigated"]) >= STEPS
+            ),
+            60,
+            what="every step's messages",
+        )
         statuses = {sid: client.status(sid) for sid in attacks}
         alarm_log = {sid: client.alarms(sid) for sid in attacks}
         client.close()

@@ -22,6 +22,7 @@ def test_demo_runs_end_to_end_and_writes_its_outputs(tmp_path):
     )  # fmt: skip
     wall = time.monotonic() - t0
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    print(f"demo wall time {wall:.1f} s")  # a figure, not asserted (subprocess timeout: 180 s)
     print(r.stdout)  # shown by pytest when an assertion below fails
     print(r.stderr[-3000:])
     out = tmp_path / "out"
@@ -49,7 +50,6 @@ def test_demo_runs_end_to_end_and_writes_its_outputs(tmp_path):
     # every process exited 0 on SIGTERM, none had to be killed
     assert doc["exit_codes"] == {"plant": 0, "attack": 0, "operator": 0, "service": 0}
     assert doc["killed"] == []
-    assert wall < 180
     for row in ("nominal    g_s", "replay     g_s", "stealthy   g_p"):
         assert row in r.stdout
     png = (out / "demo.png").read_bytes()

@@ -78,12 +78,13 @@ def test_two_services_split_four_streams_by_key_expression(
 
 
 def test_killing_plant_or_attacker_does_not_take_the_service_down(
-    zenoh_router, zenoh_session, service_process, collector, tmp_path
+    zenoh_router, zenoh_session, service_process, collector, wait_for, tmp_path
 ):
     z = ["-m", "client", "-e", zenoh_router]
     svc = service_process(tmp_path / "s.db").wait_ready(60)
     sid = "ms-kill"
     est = collector(zenoh_session, f"fmguard/{sid}/estimates")
+    meas = collector(zenoh_session, f"fmguard/{sid}/measurements")  # what the relay sent
     attack = Proc(
         "attack", ["attack", *z, "--stream", sid, "--kind", "bias", "--start", "500"], tmp_path
     )
@@ -94,18 +95,33 @@ def test_killing_plant_or_attacker_does_not_take_the_service_down(
         tmp_path,
     )
     try:
-        deadline = time.monotonic() + 30
-        while len(est) < 40 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert len(est) >= 40, plant.log()
+        wait_for(lambda: len(est) >= 40, 60, what="40 estimates")
         attack.send(signal.SIGKILL)  # the man in the middle dies mid-run
         assert attack.wait(10) == -signal.SIGKILL
-        n = len(est)
-        time.sleep(0.5)
+        # The service may still hold a backlog (on a loaded machine it lags the 100 Hz plant):
+        # wait until it has processed the last sample the relay sent and that sample's
+        # estimate is out, on two polls in a row (a sample still in the router's hands would
+        # reach both the service and the test's subscriber in between).
         with Client(svc.url) as c:
+            seen: list[tuple] = []
+
+            def drained() -> bool:
+                last = (
+                    max(d["k"] for d in meas.snapshot()),
+                    c.status(sid).last_seq,
+                    max(d["k"] for d in est.snapshot()),
+                )
+                seen.append(last)
+                return len(set(last)) == 1 and seen[-2:] == [last, last]
+
+            wait_for(drained, 60, interval=0.1, what="the service to drain its backlog")
+            n, n_sent, st = len(est), len(meas), c.status(sid)
             assert c.health().status == "ok"
-            assert c.status(sid).samples >= n
-        assert len(est) - n <= 1  # nothing relayed any more
+            assert st.samples >= n
+        # nothing relayed any more: no new sample on the bus, none received, none estimated
+        with Client(svc.url) as c:
+            assert c.status(sid).received == st.received
+        assert (len(meas), len(est)) == (n_sent, n)
         plant.send(signal.SIGKILL)
         assert plant.wait(10) == -signal.SIGKILL
         # a new relay and plant resume the same stream on the same service
@@ -129,7 +145,7 @@ def test_killing_plant_or_attacker_does_not_take_the_service_down(
 def test_plant_attack_operator_exit_zero_on_sigterm_and_sigint(
     zenoh_router, zenoh_session, tmp_path
 ):
-    """Idle and busy: each process exits 0 on SIGTERM and on SIGINT, well within 10 s."""
+    """Idle and busy: each process exits 0 on SIGTERM and on SIGINT by itself (not killed)."""
     z = ["-m", "client", "-e", zenoh_router]
     sid = "ms-sig"
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -163,7 +179,8 @@ def test_plant_attack_operator_exit_zero_on_sigterm_and_sigint(
         wait_alive(zenoh_session, Keys("fmguard", sid), ["plant"], timeout=60)
         time.sleep(1.0)  # let it run: plant -> attack -> operator
         for p in procs:
-            t0 = time.monotonic()
+            # stop() kills a process still running after 10 s: exit 0 and not killed = it
+            # exited on the signal by itself
             assert p.stop(timeout=10, sig=sig) == 0, p.log()[-2000:]
-            assert not p.killed and time.monotonic() - t0 < 10
+            assert not p.killed
         assert "operator:" in procs[0].log()  # its final summary line

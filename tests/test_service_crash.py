@@ -68,7 +68,9 @@ def test_sigkill_and_restart_resumes_online(
         wait_for(lambda: len(alarms) >= 10, 30, what="10 alarms on the bus")
         assert svc.kill(signal.SIGKILL) == -signal.SIGKILL
         seen = sorted(a["k"] for a in alarms.snapshot())  # nothing arrives after the kill
-        time.sleep(0.3)  # samples keep coming while the service is down
+        k_killed = feeder.k
+        # samples keep coming while the service is down: at least 30 of them
+        wait_for(lambda: feeder.k >= k_killed + 30, 30, what="30 samples while down")
         k_down = feeder.k
 
         svc2 = service_process(db, *args).wait_ready()
@@ -90,7 +92,8 @@ def test_sigkill_and_restart_resumes_online(
         )  # fmt: skip
         st = http2.get("/streams/crash/status").json()
         assert st["phase"] == "online" and st["calibration"]["calibrations"] == 1
-        assert st["gaps"] >= 1 and st["missing"] >= 0.3 * 200 * 0.5  # the downtime is a gap
+        # the downtime is a gap: at least the samples sent while no service was up
+        assert st["gaps"] >= 1 and st["missing"] >= k_down - k_killed - 2, (st, k_killed, k_down)
     finally:
         feeder.halt.set()
         feeder.join(5)
