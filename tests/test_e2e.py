@@ -13,18 +13,16 @@ the lockstep pipeline makes the bus run equal the in-process one (checked below)
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from fmguard.simulators.processes.common import MODEL_DEFAULTS, Keys, wait_alive
 from fmguard.simulators.processes.demo import phase_metrics
-from fmguard.simulators.processes.launch import Proc
+from fmguard.simulators.processes.launch import Proc, wait_until
 
 pytestmark = pytest.mark.slow
 
-ALPHA_S = MODEL_DEFAULTS["mass-spring"]["detector"]["alpha_s"]
-ALPHA_P = MODEL_DEFAULTS["mass-spring"]["alpha_p"]
+ALPHA_S = MODEL_DEFAULTS["mass-spring"].detector.alpha_s
+ALPHA_P = MODEL_DEFAULTS["mass-spring"].alpha_p
 REPLAY = (100, 140)
 STEALTHY = (81, 101)
 STEPS = 150
@@ -61,7 +59,7 @@ def pipeline(zenoh_router, tmp_path_factory):
     try:
         client = Client(url)
         for sid in SIDS:
-            client.configure(sid, channels=3, **MODEL_DEFAULTS["mass-spring"]["detector"])
+            client.configure(sid, channels=3, **MODEL_DEFAULTS["mass-spring"].detector.config())
             kinds = ["estimates", "alarms", "primary", "injected", "truth", "primary_state"]
             for kind in kinds + ["primary_state_mitigated"] * (sid == "ms-replay"):
                 cols[f"{sid}/{kind}"] = Collector(session, f"fmguard/{sid}/{kind}")
@@ -106,16 +104,18 @@ def pipeline(zenoh_router, tmp_path_factory):
             p = procs[f"plant-{sid}"]
             plant_rc[sid] = p.wait(120)
             assert plant_rc[sid] == 0, p.log()
-        deadline = time.monotonic() + 10
-        while (
-            time.monotonic() < deadline
-            and any(
-                len(cols[f"{sid}/primary"]) < STEPS or len(cols[f"{sid}/estimates"]) < STEPS
-                for sid in attacks
-            )
-            or len(cols["ms-replay/primary_state_mitigated"]) < STEPS
-        ):
-            time.sleep(0.05)
+        # every step's g_p and estimate, and the mitigated operator's state, are on the bus
+        wait_until(
+            lambda: (
+                all(
+                    len(cols[f"{sid}/primary"]) >= STEPS and len(cols[f"{sid}/estimates"]) >= STEPS
+                    for sid in attacks
+                )
+                and len(cols["ms-replay/primary_state_mitigated"]) >= STEPS
+            ),
+            60,
+            what="every step's messages",
+        )
         statuses = {sid: client.status(sid) for sid in attacks}
         alarm_log = {sid: client.alarms(sid) for sid in attacks}
         client.close()
@@ -211,10 +211,10 @@ def test_bus_run_equals_in_process_run(pipeline):
     plant = make_plant("mass-spring", 0)
     op = primary_detector("mass-spring")
     att = StealthyLTIAttack.from_observer(
-        op, delta_alpha_p=MODEL_DEFAULTS["mass-spring"]["delta_alpha_p"], w=[1.0, 0.0],
+        op, delta_alpha_p=MODEL_DEFAULTS["mass-spring"].delta_alpha_p, w=[1.0, 0.0],
         k_a=STEALTHY[0], T=STEALTHY[1],
     )  # fmt: skip
-    cfg = DetectorConfig(m=3, **MODEL_DEFAULTS["mass-spring"]["detector"])
+    cfg = DetectorConfig(m=3, **MODEL_DEFAULTS["mass-spring"].detector.config())
     det, fc = StreamDetector(cfg), make_forecaster("ar")
     g_s, g_p = [], []
     for k in range(STEPS):
