@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("fmguard.bench.cli", "benchmarks (forecast, service)"),
     "serve": ("fmguard.serve", "run the detector service (Zenoh in, alarms out, HTTP API)"),
     "reproduce": ("fmguard.simulators.reproduce", "reproduce the paper's experiments in-process"),
+    "evaluate": ("fmguard.simulators.evaluate_cli", "detection statistics, attack by attack"),
     "plant": ("fmguard.simulators.processes.plant", "simulate a plant and publish its outputs"),
     "attack": ("fmguard.simulators.processes.attack", "man-in-the-middle attacker relay"),
     "operator": (

@@ -1,0 +1,801 @@
+"""``fmguard evaluate``: detection statistics of Algorithm 1 over plants x attacks x detectors.
+
+The pure core (no files, no argument parsing): :func:`run_evaluation` returns an
+:class:`EvaluationResult`; :mod:`fmguard.simulators.evaluate_cli` writes it as JSON and
+markdown.
+
+Per plant, ``trials`` independent noise realisations are simulated twice: an *attacked* run
+(seed ``1000 seed + b``), to which every attack is applied (paired: all attacks of a trial see
+the same plant noise), and a separate *attack-free* run (seed ``1000 seed + 500 + b``) that
+measures the nominal alarm rate over the whole online horizon. Per plant x detector
+configuration, one :class:`fmguard.engine.StreamDetector` per (trial, attack) and per
+attack-free trial steps through :func:`fmguard.engine.step_batch`: one forecaster call per time
+step for every stream. The detector never sees attack times: until the attack start k_a every
+attacked stream receives the same samples as its trial's base stream, so the base stream's
+detector is stepped alone and copied (``deepcopy``) once per attack at k_a, which is the state
+each attacked stream's own detector would have reached.
+
+Timeline (0-based steps): the run has ``N = round(60 minutes / dt)`` steps, raised to
+``2 (T_on + margin)`` when shorter, with ``T_on = max(T_w + T_c)`` over the plant's detector
+configurations and ``margin = max(20, T_on // 5)``; the attack starts at
+``k_a = max(T_on + margin, round(ATTACK_AT N))``, never inside warmup or calibration, and runs
+to the end (Theorem 1 and 2 attacks: the paper's lengths, 20 and 51 steps).
+
+Metrics (per row; per-trial values in ``per_trial``):
+
+- nominal alarm rate: alarms / tested steps (online, sample delivered), pooled over trials, on
+  (a) the attacked run's online steps before k_a and (b) the attack-free run's online steps.
+- longest nominal alarm run: the longest run of consecutive alarms on the attack-free run's
+  online steps (max over trials).
+- detection (:func:`detection`): the window's alarm count ``x`` out of ``n`` tested steps is
+  implausible under the nominal rate: ``P(X >= x | Binomial(n, p_0)) < P_DETECT`` with
+  ``p_0 = max(alpha_s, the attack-free runs' pooled nominal rate)`` (the rate the detector
+  actually has on this plant, never below the rate it was configured for). A single false
+  alarm is not a detection.
+- delay: the first step of the window at which the alarms so far already satisfy the rule
+  (``k - k_a``, steps; x dt for seconds); median and 90th percentile over detected trials.
+  The step of the first alarm in the window is kept per trial too (``first_alarm_delay``).
+- attack alarm rate: alarms / tested steps in the window, pooled.
+- per-test breakdown: when the engine's Step carries ``tests`` (names of the tests that fired),
+  alarms counted per test on the attack-free runs and in the attack window.
+"""
+
+from __future__ import annotations
+
+import copy
+import importlib.util
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, Field
+
+from .attacks.signal import Bias, Freeze, Missing, Ramp, Replay, Scale, SignalAttack, Smooth
+from .base import SimulatorError
+
+log = logging.getLogger(__name__)
+
+#: the attack starts at this fraction of the run (or later: module docstring)
+ATTACK_AT = 0.5
+#: detection: one-sided binomial tail of the window's alarm count below this
+P_DETECT = 1e-3
+#: the paper's Algorithm 1 parameters (Sec. IV); other plants use the IEEE 14-bus ones
+PAPER_DETECTOR = {
+    "mass-spring": {"L": 50, "T_w": 51, "T_c": 20, "theta": 0.8, "alpha_s": 0.005},
+    "ieee14": {"L": 100, "T_w": 110, "T_c": 200, "theta": 1.0, "alpha_s": 0.001},
+}
+DETECTORS = ("paper", "default")
+#: Theorem 1 (mass-spring) and Theorem 2 (ieee14) parameters, as reproduce.py
+THEOREM1 = {"alpha_p": 0.005, "delta_alpha_p": 0.004431, "w": (1.0, 0.0), "steps": 20}
+THEOREM2 = {"alpha_p": 0.001, "delta_alpha_p": 0.009238, "w_state": 14, "steps": 51}
+
+
+class EvaluationError(SimulatorError):
+    """An evaluation that cannot run as asked (unknown name, detector failure)."""
+
+
+class NotApplicable(Exception):
+    """This attack does not apply to this plant (reported as "n/a" with the reason)."""
+
+
+# ---------------------------------------------------------------------- plants
+class _LegacyPlant:
+    """The plant interface of ``fmguard.simulators.plants`` over the two existing plants.
+
+    Fallback: it goes once simulators/plants.py (``make_plant``) lands.
+    """
+
+    def __init__(self, name: str, seed: int) -> None:
+        if name == "mass-spring":
+            from .lti import MassSpring
+
+            self.model = MassSpring(seed=seed)
+            self.noise_sd = np.full(self.model.noutputs, self.model.sigma)
+            self.channel_names = [f"y_{i + 1}" for i in range(self.model.noutputs)]
+        elif name == "ieee14":
+            from .ieee14 import IEEE14, N_BUS
+
+            self.model = IEEE14(seed=seed)
+            m = self.model
+            self.noise_sd = np.r_[np.full(N_BUS, m.sigma_omega), np.full(len(m.lines), m.sigma_f)]
+            self.channel_names = [f"omega_{i + 1}" for i in range(N_BUS)] + [
+                f"F_{i}-{j}" for i, j in m.lines
+            ]
+        else:
+            raise EvaluationError(
+                f"unknown plant {name!r}; choose one of {', '.join(plant_names())}"
+            )
+        self.name = name
+        self.dt = float(self.model.dt)
+
+    def simulate(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.model.simulate(n)
+
+
+def _plants_module():
+    if importlib.util.find_spec("fmguard.simulators.plants") is None:
+        return None
+    from . import plants  # type: ignore[attr-defined]
+
+    return plants
+
+
+def plant_names() -> tuple[str, ...]:
+    """Plants ``all`` expands to."""
+    mod = _plants_module()
+    if mod is not None:
+        for attr in ("PLANTS", "NAMES"):
+            names = getattr(mod, attr, None)
+            if names:
+                return tuple(names)
+    return ("mass-spring", "ieee14")
+
+
+def _plant(name: str, seed: int):
+    """One plant realisation: ``simulate(n) -> (x, y)``, ``dt``, ``noise_sd``, ``channel_names``."""
+    mod = _plants_module()
+    if mod is not None:
+        return mod.make_plant(name, seed)
+    return _LegacyPlant(name, seed)  # fallback: goes once plants.py lands
+
+
+def _model(plant):
+    """The object carrying the plant's matrices / model functions (for the Theorem attacks)."""
+    return getattr(plant, "model", plant)
+
+
+# ---------------------------------------------------------------------- detectors
+def detector_kwargs(detector: str, plant: str) -> dict[str, Any]:
+    """``DetectorConfig`` keyword arguments (without ``m``) of a named configuration.
+
+    ``paper``: Algorithm 1 as written, with the paper's parameters for the plant (mass-spring;
+    IEEE 14-bus for every other plant) and ``profile="paper"`` when the engine has that field;
+    without it, the Prop. 1 threshold (``threshold="chi2"``), which is what the paper writes.
+    ``default``: the engine's defaults, with only ``alpha_s`` set to the paper's for the plant.
+    """
+    from fmguard.engine import DetectorConfig
+
+    fields = DetectorConfig.model_fields
+    base = PAPER_DETECTOR["mass-spring" if plant == "mass-spring" else "ieee14"]
+    if detector == "paper":
+        kw = dict(base)
+        if "profile" in fields:
+            kw["profile"] = "paper"
+        elif "threshold" in fields:
+            kw["threshold"] = "chi2"
+        return kw
+    if detector == "default":
+        return {"alpha_s": base["alpha_s"]}
+    raise EvaluationError(f"unknown detector {detector!r}; choose one of {', '.join(DETECTORS)}")
+
+
+# ---------------------------------------------------------------------- attacks
+@dataclass
+class Context:
+    """What an attack builder may use: the plant, its trials' outputs and the timeline."""
+
+    plant_name: str
+    plants: list  # one plant object per trial (the attacked run)
+    Y: np.ndarray  # [B, N, m] true outputs of the attacked run
+    dt: float
+    noise_sd: np.ndarray
+    k_a: int
+    N: int
+    seed: int
+
+    @property
+    def m(self) -> int:
+        return self.Y.shape[-1]
+
+    def coupled(self) -> tuple[int, ...]:
+        """Default channel subset of the subset attacks: 3 coupled channels (ieee14: the flows
+        of the triangle 1-2, 1-5, 2-5; mass-spring: its 3 sensors; else the first 3)."""
+        if self.plant_name.startswith("ieee14") and self.m == 34:
+            return (14, 15, 18)
+        return tuple(range(min(3, self.m)))
+
+
+@dataclass
+class Scenario:
+    """An attack applied to every trial: what the operator receives and the attack window."""
+
+    Y_tilde: np.ndarray  # [B, N, m]
+    delivered: np.ndarray  # [B, N] bool
+    window: tuple[int, int]
+    info: dict = field(default_factory=dict)
+
+
+def _signal(make: Callable[[Context], SignalAttack], describe: str):
+    def build(ctx: Context) -> Scenario:
+        att = make(ctx)
+        rng = np.random.default_rng([ctx.seed, 7])
+        Y_t, ok = att.apply(ctx.Y, ctx.k_a, noise_sd=ctx.noise_sd, dt=ctx.dt, rng=rng)
+        info = {"kind": att.name, **{k: _jsonable(v) for k, v in vars(att).items()}}
+        return Scenario(Y_t, ok, (ctx.k_a, ctx.N), info)
+
+    build.describe = describe  # type: ignore[attr-defined]
+    return build
+
+
+def _jsonable(v):
+    if isinstance(v, tuple):
+        return list(v)
+    return v
+
+
+def _replay_W(ctx: Context) -> int:
+    return max(11, round(2.0 / ctx.dt))
+
+
+def _period_replay(ctx: Context) -> SignalAttack:
+    omega = getattr(_model(ctx.plants[0]), "omega", None)
+    if not ctx.plant_name.startswith("mass-spring") or omega is None:
+        raise NotApplicable("one-period replay: only the mass-spring has a known period")
+    return Replay(W=round(2 * math.pi / omega / ctx.dt))
+
+
+def _theorem1(ctx: Context) -> Scenario:
+    """Theorem 1 against the operator's Luenberger observer (paper, Sec. IV-A)."""
+    from .attacks import StealthyLTIAttack
+    from .observer import LuenbergerObserver
+
+    model = _model(ctx.plants[0])
+    if ctx.plant_name != "mass-spring" or not all(hasattr(model, a) for a in "AC"):
+        raise NotApplicable("Theorem 1: built for the mass-spring's Luenberger observer")
+    obs = LuenbergerObserver(model.A, model.C, Sigma_v=model.Sigma_v, alpha_p=THEOREM1["alpha_p"])
+    T = min(ctx.k_a + THEOREM1["steps"], ctx.N)
+    att = StealthyLTIAttack.from_observer(
+        obs, delta_alpha_p=THEOREM1["delta_alpha_p"], w=THEOREM1["w"], k_a=ctx.k_a, T=T
+    )
+    Y_t = ctx.Y.copy()
+    Y_t[:, ctx.k_a : T] += att.a  # a*[k] is deterministic: the same for every trial
+    info = {
+        "kind": "theorem1",
+        "budget": att.budget,
+        "delta_alpha_p": THEOREM1["delta_alpha_p"],
+        "deviation_closed_form": att.expected_deviation,
+    }
+    return Scenario(Y_t, np.ones(ctx.Y.shape[:2], dtype=bool), (ctx.k_a, T), info)
+
+
+def _theorem2(ctx: Context) -> Scenario:
+    """Theorem 2 against the operator's EKF (paper, Sec. IV-B), one attacker per trial."""
+    from .attacks import StealthyEKFAttack
+    from .ekf import ekf_for
+
+    need = ("f", "h_out", "F_jac", "H_jac", "Sigma_w", "Sigma_v", "x0", "nstates")
+    if ctx.plant_name != "ieee14" or not all(
+        hasattr(_model(p), a) for p in ctx.plants for a in need
+    ):
+        raise NotApplicable("Theorem 2: built for the ieee14 swing model's EKF")
+    T = min(ctx.k_a + THEOREM2["steps"], ctx.N)
+    Y_t = ctx.Y.copy()
+    pred = []
+    for b, plant in enumerate(ctx.plants):
+        model = _model(plant)
+        w = np.zeros(model.nstates)
+        w[THEOREM2["w_state"]] = 1.0
+        att = StealthyEKFAttack(
+            ekf_for(model, alpha_p=THEOREM2["alpha_p"]),
+            delta_alpha_p=THEOREM2["delta_alpha_p"],
+            w=w,
+            k_a=ctx.k_a,
+            T=T,
+        )
+        for k in range(T):  # the attacker tracks the operator's EKF from k = 0
+            Y_t[b, k] = att.apply(k, ctx.Y[b, k])
+        pred.append(att.predicted_deviation)
+    info = {
+        "kind": "theorem2",
+        "budget": att.budget,
+        "delta_alpha_p": THEOREM2["delta_alpha_p"],
+        "deviation_predicted": float(np.mean(pred)),
+    }
+    return Scenario(Y_t, np.ones(ctx.Y.shape[:2], dtype=bool), (ctx.k_a, T), info)
+
+
+_theorem1.describe = "Theorem 1 stealthy attack, Delta tau* = 0.385, 20 steps (mass-spring)"  # type: ignore[attr-defined]
+_theorem2.describe = "Theorem 2 stealthy attack, Delta tau* = 5.87, 51 steps (ieee14)"  # type: ignore[attr-defined]
+
+#: attack name -> builder(Context) -> Scenario (raises NotApplicable); ``describe`` for the md
+ATTACKS: dict[str, Callable[[Context], Scenario]] = {
+    "bias": _signal(
+        lambda c: Bias(size=5.0, channels=c.coupled()), "+5 noise sd on 3 coupled channels"
+    ),
+    "bias-all": _signal(lambda c: Bias(size=2.0), "+2 noise sd on every channel"),
+    "ramp": _signal(
+        lambda c: Ramp(slope=0.5, cap=10.0, channels=c.coupled()),
+        "+0.5 noise sd per second up to 10 sd, 3 coupled channels",
+    ),
+    "replay": _signal(
+        lambda c: Replay(W=_replay_W(c)), "the previous max(11 samples, 2 s) in a loop"
+    ),
+    "replay-period": _signal(
+        _period_replay, "the previous period in a loop (2 pi / omega samples; mass-spring)"
+    ),
+    "freeze": _signal(lambda c: Freeze(), "every channel holds y[k_a - 1]"),
+    "smooth": _signal(
+        lambda c: Smooth(window=5), "noise removal: trailing moving average of 5 samples"
+    ),
+    "scale": _signal(
+        lambda c: Scale(factor=1.2, W=max(50, round(2.0 / c.dt))),
+        "x1.2 around the mean of the previous max(50 samples, 2 s)",
+    ),
+    "missing": _signal(lambda c: Missing(fraction=0.2), "20 % of samples not delivered"),
+    "theorem1": _theorem1,
+    "theorem2": _theorem2,
+}
+
+
+# ---------------------------------------------------------------------- metrics (pure)
+def binom_tail(x: int, n: int, p: float) -> float:
+    """P(X >= x) for X ~ Binomial(n, p)."""
+    from scipy.stats import binom
+
+    return 1.0 if x <= 0 else float(binom.sf(x - 1, n, p))
+
+
+def longest_run(alarms: np.ndarray) -> int:
+    """Longest run of consecutive True values of a 1-D boolean array."""
+    a = np.asarray(alarms, dtype=bool)
+    if not a.any():
+        return 0
+    # run lengths from the positions where the padded array changes value
+    d = np.diff(np.r_[0, a.astype(np.int8), 0])
+    starts, stops = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+    return int((stops - starts).max())
+
+
+def detection(
+    alarms: np.ndarray, tested: np.ndarray, p_0: float, p_detect: float = P_DETECT
+) -> tuple[bool, int | None, float]:
+    """The detection rule on one trial's attack window (module docstring).
+
+    ``alarms`` and ``tested`` [n_window] booleans, index 0 = k_a. Returns ``(detected, delay,
+    p_value)``: the window's binomial tail ``P(X >= alarms | tested, p_0)``, and the delay (steps
+    from k_a) of the first step at which the alarms so far make the prefix implausible (None
+    when not detected).
+    """
+    from scipy.stats import binom
+
+    alarms = np.asarray(alarms, dtype=bool) & np.asarray(tested, dtype=bool)
+    c = np.cumsum(alarms)
+    n = np.cumsum(np.asarray(tested, dtype=bool))
+    if n.size == 0 or n[-1] == 0:
+        return False, None, 1.0
+    p_value = binom_tail(int(c[-1]), int(n[-1]), p_0)
+    if not p_value < p_detect:
+        return False, None, p_value
+    # the tail only falls on an alarm step: test those
+    idx = np.flatnonzero(alarms)
+    tails = binom.sf(c[idx] - 1, n[idx], p_0)
+    first = idx[np.flatnonzero(tails < p_detect)[0]]
+    return True, int(first), p_value
+
+
+def _run_ending(alarms: np.ndarray, tested: np.ndarray) -> int:
+    """Consecutive alarms (over tested steps) at the end of the record."""
+    a = np.asarray(alarms, dtype=bool)[np.asarray(tested, dtype=bool)]
+    if not a.size or not a[-1]:
+        return 0
+    return int(a.size - np.flatnonzero(~a)[-1] - 1) if (~a).any() else int(a.size)
+
+
+def first_alarm(alarms: np.ndarray) -> int | None:
+    idx = np.flatnonzero(np.asarray(alarms, dtype=bool))
+    return int(idx[0]) if idx.size else None
+
+
+# ---------------------------------------------------------------------- results
+class TrialResult(BaseModel):
+    """One trial of one row."""
+
+    trial: int
+    seed: int
+    attack_free_seed: int
+    pre_attack_tested: int
+    pre_attack_alarms: int
+    attack_free_tested: int
+    attack_free_alarms: int
+    longest_nominal_run: int
+    alarm_run_at_k_a: int = Field(
+        description="consecutive alarms ending at k_a - 1: an alarm run (lock-in) already "
+        "under way when the attack starts"
+    )
+    attack_tested: int
+    attack_alarms: int
+    p_value: float
+    detected: bool
+    delay_steps: int | None
+    first_alarm_delay_steps: int | None
+    tests_attack: dict[str, int] | None = None
+
+
+class ResultRow(BaseModel):
+    """One plant x attack x detector configuration."""
+
+    plant: str
+    attack: str
+    detector: str
+    forecaster: str
+    status: str = Field(description="'ok', 'n/a' (attack not built for this plant) or 'error'")
+    reason: str | None = None
+    detector_config: dict[str, Any] = {}
+    dt: float | None = None
+    steps: int | None = None
+    k_a: int | None = None
+    attack_window: list[int] | None = None
+    trials: int = 0
+    alpha_s: float | None = None
+    nominal_alarm_rate_pre_attack: float | None = None
+    nominal_alarm_rate_attack_free: float | None = None
+    longest_nominal_run: int | None = None
+    trials_alarming_at_k_a: int | None = Field(
+        default=None, description="trials whose detector was in an alarm run at k_a - 1"
+    )
+    null_rate: float | None = Field(default=None, description="p_0 of the detection rule")
+    detection_rate: float | None = None
+    delay_median_steps: float | None = None
+    delay_p90_steps: float | None = None
+    delay_median_s: float | None = None
+    delay_p90_s: float | None = None
+    attack_alarm_rate: float | None = None
+    tests: dict[str, dict[str, int]] | None = None
+    attack_info: dict[str, Any] = {}
+    per_trial: list[TrialResult] = []
+
+
+class EvaluationConfig(BaseModel):
+    plants: list[str]
+    attacks: list[str]
+    detectors: list[str]
+    minutes: float
+    trials: int
+    seed: int
+    forecaster: str
+    forecaster_info: dict[str, Any] = {}
+    attack_at: float = ATTACK_AT
+    p_detect: float = P_DETECT
+    detection_rule: str = (
+        "detected: P(X >= alarms | Binomial(tested steps in the window, p_0)) < p_detect, "
+        "p_0 = max(alpha_s, pooled alarm rate of the attack-free runs); delay: first step of "
+        "the window at which the alarms so far satisfy the same rule"
+    )
+
+
+class PlantRun(BaseModel):
+    plant: str
+    dt: float
+    steps: int
+    steps_requested: int
+    k_a: int
+    channels: list[str]
+    wall_s: float
+
+
+class EvaluationResult(BaseModel):
+    config: EvaluationConfig
+    forecaster: str
+    plants: list[PlantRun] = []
+    rows: list[ResultRow] = []
+    wall_s: float = 0.0
+
+
+# ---------------------------------------------------------------------- runner
+def _label(forecaster) -> str:
+    """Every number is labelled with the forecaster that produced it; random weights say so."""
+    return forecaster.name + (
+        "-random-weights" if getattr(forecaster, "weights_are_random", False) else ""
+    )
+
+
+def expand(value: str | Sequence[str], known: Sequence[str], what: str) -> list[str]:
+    """``"a,b"`` or ``["a", "b"]`` or ``"all"`` -> names, checked against ``known``."""
+    names = value.split(",") if isinstance(value, str) else list(value)
+    names = [n.strip() for n in names if n.strip()]
+    if names == ["all"]:
+        return list(known)
+    bad = [n for n in names if n not in known]
+    if bad or not names:
+        raise EvaluationError(f"unknown {what} {bad or names}; choose from {', '.join(known)}, all")
+    return list(dict.fromkeys(names))
+
+
+@dataclass
+class _Streams:
+    """Alarm record of stepped streams: alarms/tested [S, N] and fired tests per step."""
+
+    alarm: np.ndarray
+    tested: np.ndarray
+    tests: list[dict[int, tuple[str, ...]]]
+    has_tests: bool = False
+
+
+def _step(dets, inputs, k: int, forecaster, rec: _Streams, rows: Sequence[int]) -> None:
+    from fmguard.engine import step_batch
+
+    pairs = [(d, Y[k] if ok[k] else None) for d, (Y, ok) in zip(dets, inputs, strict=True)]
+    steps = step_batch(pairs, forecaster)
+    for s, st in zip(rows, steps, strict=True):
+        if isinstance(st, Exception):
+            raise EvaluationError(f"stream {s}, step {k}: {st}") from st
+        rec.alarm[s, k] = st.alarm
+        rec.tested[s, k] = st.g_s is not None
+        fired = getattr(st, "tests", None)
+        if fired is not None:
+            rec.has_tests = True
+            if fired:
+                rec.tests[s][k] = tuple(fired)
+
+
+def _simulate(plant_name: str, seeds: Sequence[int], N: int) -> tuple[list, np.ndarray]:
+    plants = [_plant(plant_name, s) for s in seeds]
+    Y = np.stack([np.asarray(p.simulate(N)[1], dtype=np.float64) for p in plants])
+    return plants, Y
+
+
+def _count_tests(tests: dict[int, tuple[str, ...]], lo: int, hi: int) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for k, names in tests.items():
+        if lo <= k < hi:
+            for n in names:
+                out[n] = out.get(n, 0) + 1
+    return out
+
+
+def _quantile(v: list[int], q: float) -> float | None:
+    return float(np.percentile(v, q)) if v else None
+
+
+def _evaluate_plant(
+    plant_name: str,
+    attacks: list[str],
+    detectors: list[str],
+    minutes: float,
+    trials: int,
+    seed: int,
+    forecaster,
+    label: str,
+) -> tuple[PlantRun, list[ResultRow]]:
+    from fmguard.engine import DetectorConfig, StreamDetector
+
+    t0 = time.perf_counter()
+    probe = _plant(plant_name, seed * 1000)
+    dt, noise_sd = float(probe.dt), np.asarray(probe.noise_sd, dtype=np.float64)
+    m = len(noise_sd)
+    rows: list[ResultRow] = []
+
+    def row(attack, det, **kw) -> ResultRow:
+        return ResultRow(plant=plant_name, attack=attack, detector=det, forecaster=label, **kw)
+
+    # detector configurations (an invalid one is reported, not fatal)
+    cfgs = {}
+    for det in detectors:
+        kw = detector_kwargs(det, plant_name)
+        try:
+            cfgs[det] = DetectorConfig(m=m, **kw)
+        except ValueError as exc:
+            errs = getattr(exc, "errors", None)
+            msg = "; ".join(e["msg"] for e in errs()) if callable(errs) else str(exc)
+            for a in attacks:
+                rows.append(
+                    row(a, det, status="error", reason=f"config: {msg}", detector_config=kw)
+                )
+    # timeline: N steps, the attack start after every configuration's warmup + calibration
+    T_on = max((c.T_w + c.T_c for c in cfgs.values()), default=0)
+    margin = max(20, T_on // 5)
+    N_req = max(1, round(minutes * 60.0 / dt))
+    N = max(N_req, 2 * (T_on + margin))
+    k_a = max(T_on + margin, round(ATTACK_AT * N))
+    seeds = [seed * 1000 + b for b in range(trials)]
+    free_seeds = [seed * 1000 + 500 + b for b in range(trials)]
+    plants, Y = _simulate(plant_name, seeds, N)
+    _, Y_free = _simulate(plant_name, free_seeds, N)
+    ctx = Context(plant_name, plants, Y, dt, noise_sd, k_a, N, seed)
+
+    # attack scenarios (independent of the detector)
+    scenarios: dict[str, Scenario] = {}
+    for a in attacks:
+        try:
+            scenarios[a] = ATTACKS[a](ctx)
+        except NotApplicable as exc:
+            for det in cfgs:
+                rows.append(row(a, det, status="n/a", reason=str(exc)))
+    names = list(scenarios)
+    ones = np.ones(N, dtype=bool)
+
+    for det, cfg in cfgs.items():
+        t = time.perf_counter()
+        B, A = trials, len(names)
+        # stream order: attack-free 0..B-1, base b (until k_a), then (attack j, trial b)
+        S = 2 * B + A * B
+        rec = _Streams(
+            np.zeros((S, N), dtype=bool), np.zeros((S, N), dtype=bool), [{} for _ in range(S)]
+        )
+        free = [StreamDetector(cfg) for _ in range(B)]
+        base = [StreamDetector(cfg) for _ in range(B)]
+        free_in = [(Y_free[b], ones) for b in range(B)]
+        base_in = [(Y[b], ones) for b in range(B)]
+        dets, inputs, rows_idx = free + base, free_in + base_in, list(range(2 * B))
+        for k in range(N):
+            if k == k_a:
+                # fork: every attacked stream's detector is its trial's base detector at k_a
+                att_dets, att_in, att_rows = [], [], []
+                for j, a in enumerate(names):
+                    sc = scenarios[a]
+                    for b in range(B):
+                        att_dets.append(copy.deepcopy(base[b]))
+                        att_in.append((sc.Y_tilde[b], sc.delivered[b]))
+                        att_rows.append(2 * B + j * B + b)
+                dets, inputs, rows_idx = (
+                    free + att_dets,
+                    free_in + att_in,
+                    list(range(B)) + att_rows,
+                )
+                # the base streams' pre-attack record is every attacked stream's too
+                for s in att_rows:
+                    b = (s - 2 * B) % B
+                    rec.alarm[s, :k_a] = rec.alarm[B + b, :k_a]
+                    rec.tested[s, :k_a] = rec.tested[B + b, :k_a]
+                    rec.tests[s] = dict(rec.tests[B + b])
+            _step(dets, inputs, k, forecaster, rec, rows_idx)
+        log.info(
+            "%s / %s: %d streams x %d steps in %.1f s",
+            plant_name,
+            det,
+            S,
+            N,
+            time.perf_counter() - t,
+        )
+
+        # nominal statistics (attack-free runs, all online steps) and the rule's p_0
+        free_alarms = int(rec.alarm[:B].sum())
+        free_tested = int(rec.tested[:B].sum())
+        free_rate = free_alarms / free_tested if free_tested else None
+        p_0 = max(cfg.alpha_s, free_rate or 0.0)
+        runs = [longest_run(rec.alarm[b][rec.tested[b]]) for b in range(B)]
+        pre_alarm = [int(rec.alarm[B + b, :k_a].sum()) for b in range(B)]
+        pre_tested = [int(rec.tested[B + b, :k_a].sum()) for b in range(B)]
+        at_k_a = [_run_ending(rec.alarm[B + b, :k_a], rec.tested[B + b, :k_a]) for b in range(B)]
+        pre_rate = sum(pre_alarm) / sum(pre_tested) if sum(pre_tested) else None
+        tests_free = None
+        if rec.has_tests:
+            tests_free = {}
+            for b in range(B):
+                for n_, c in _count_tests(rec.tests[b], 0, N).items():
+                    tests_free[n_] = tests_free.get(n_, 0) + c
+
+        for j, a in enumerate(names):
+            sc = scenarios[a]
+            lo, hi = sc.window
+            per, delays, al, te = [], [], 0, 0
+            tests_att: dict[str, int] | None = {} if rec.has_tests else None
+            for b in range(B):
+                s = 2 * B + j * B + b
+                w_al, w_te = rec.alarm[s, lo:hi], rec.tested[s, lo:hi]
+                detected, delay, p_value = detection(w_al, w_te, p_0)
+                ta = _count_tests(rec.tests[s], lo, hi) if rec.has_tests else None
+                if ta is not None:
+                    for n_, c in ta.items():
+                        tests_att[n_] = tests_att.get(n_, 0) + c  # type: ignore[index]
+                if detected:
+                    delays.append(delay)
+                al += int((w_al & w_te).sum())
+                te += int(w_te.sum())
+                per.append(
+                    TrialResult(
+                        trial=b,
+                        seed=seeds[b],
+                        attack_free_seed=free_seeds[b],
+                        pre_attack_tested=pre_tested[b],
+                        pre_attack_alarms=pre_alarm[b],
+                        attack_free_tested=int(rec.tested[b].sum()),
+                        attack_free_alarms=int(rec.alarm[b].sum()),
+                        longest_nominal_run=runs[b],
+                        alarm_run_at_k_a=at_k_a[b],
+                        attack_tested=int(w_te.sum()),
+                        attack_alarms=int((w_al & w_te).sum()),
+                        p_value=p_value,
+                        detected=detected,
+                        delay_steps=delay,
+                        first_alarm_delay_steps=first_alarm(w_al & w_te),
+                        tests_attack=ta,
+                    )
+                )
+            med, p90 = _quantile(delays, 50), _quantile(delays, 90)
+            rows.append(
+                row(
+                    a,
+                    det,
+                    status="ok",
+                    detector_config=cfg.model_dump(),
+                    dt=dt,
+                    steps=N,
+                    k_a=k_a,
+                    attack_window=[lo, hi],
+                    trials=B,
+                    alpha_s=cfg.alpha_s,
+                    nominal_alarm_rate_pre_attack=pre_rate,
+                    nominal_alarm_rate_attack_free=free_rate,
+                    longest_nominal_run=max(runs),
+                    trials_alarming_at_k_a=sum(1 for r in at_k_a if r > 0),
+                    null_rate=p_0,
+                    detection_rate=float(np.mean([p.detected for p in per])),
+                    delay_median_steps=med,
+                    delay_p90_steps=p90,
+                    delay_median_s=None if med is None else med * dt,
+                    delay_p90_s=None if p90 is None else p90 * dt,
+                    attack_alarm_rate=al / te if te else None,
+                    tests=None
+                    if tests_free is None
+                    else {"attack_free": tests_free, "attack": tests_att or {}},
+                    attack_info=sc.info,
+                    per_trial=per,
+                )
+            )
+    order = {a: i for i, a in enumerate(attacks)}
+    dorder = {d: i for i, d in enumerate(detectors)}
+    rows.sort(key=lambda r: (order[r.attack], dorder[r.detector]))
+    run = PlantRun(
+        plant=plant_name,
+        dt=dt,
+        steps=N,
+        steps_requested=N_req,
+        k_a=k_a,
+        channels=list(probe.channel_names),
+        wall_s=round(time.perf_counter() - t0, 3),
+    )
+    return run, rows
+
+
+def run_evaluation(
+    plants: str | Sequence[str],
+    attacks: str | Sequence[str],
+    detectors: str | Sequence[str],
+    minutes: float,
+    trials: int,
+    seed: int = 0,
+    forecaster="ar",
+) -> EvaluationResult:
+    """Evaluate every plant x attack x detector configuration (module docstring).
+
+    ``plants``, ``attacks`` and ``detectors``: names, comma-separated strings or ``"all"``;
+    ``forecaster``: a :class:`fmguard.forecasters.base.Forecaster` or a name for
+    :func:`fmguard.forecasters.make_forecaster`.
+    """
+    if trials < 1:
+        raise EvaluationError(f"trials must be >= 1, got {trials}")
+    if not minutes > 0:
+        raise EvaluationError(f"minutes must be > 0, got {minutes}")
+    if isinstance(forecaster, str):
+        from fmguard.forecasters import make_forecaster
+
+        forecaster = make_forecaster(forecaster)
+    P = expand(plants, plant_names(), "plant")
+    A = expand(attacks, list(ATTACKS), "attack")
+    D = expand(detectors, DETECTORS, "detector")
+    label = _label(forecaster)
+    t = time.perf_counter()
+    result = EvaluationResult(
+        config=EvaluationConfig(
+            plants=P,
+            attacks=A,
+            detectors=D,
+            minutes=minutes,
+            trials=trials,
+            seed=seed,
+            forecaster=label,
+            forecaster_info=forecaster.describe(),
+        ),
+        forecaster=label,
+    )
+    for p in P:
+        run, rows = _evaluate_plant(p, A, D, minutes, trials, seed, forecaster, label)
+        result.plants.append(run)
+        result.rows.extend(rows)
+    result.wall_s = round(time.perf_counter() - t, 3)
+    return result

@@ -1,0 +1,261 @@
+"""``fmguard evaluate``: signal attacks, metrics on hand-made alarms, the runner and the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from fmguard.simulators import evaluate as ev
+from fmguard.simulators.attacks.signal import (
+    Bias,
+    Freeze,
+    Missing,
+    Ramp,
+    Replay,
+    Scale,
+    Smooth,
+)
+
+SD = np.array([0.01, 0.02, 0.5])
+
+
+@pytest.fixture
+def Y():
+    return np.random.default_rng(0).normal(size=(2, 40, 3))
+
+
+# ---------------------------------------------------------------------- attacks
+def test_bias_shifts_exactly_the_chosen_channels_from_k_a(Y):
+    Y_t, ok = Bias(size=3.0, channels=(0, 2)).apply(Y, 10, noise_sd=SD, dt=1.0)
+    d = Y_t - Y
+    assert np.all(d[:, :10] == 0)
+    np.testing.assert_allclose(d[:, 10:, 0], 3.0 * SD[0])
+    np.testing.assert_allclose(d[:, 10:, 2], 3.0 * SD[2])
+    assert np.all(d[:, :, 1] == 0)
+    assert ok.all()
+    assert not np.shares_memory(Y_t, Y)
+
+
+def test_bias_window_end_and_all_channels(Y):
+    Y_t, _ = Bias(size=1.0).apply(Y, 5, 8, noise_sd=SD, dt=1.0)
+    d = Y_t - Y
+    np.testing.assert_allclose(d[:, 5:8], np.broadcast_to(SD, (2, 3, 3)))
+    assert np.all(d[:, 8:] == 0) and np.all(d[:, :5] == 0)
+
+
+def test_ramp_grows_per_second_up_to_its_cap(Y):
+    Y_t, _ = Ramp(slope=1.0, cap=2.5, channels=(1,)).apply(Y, 10, noise_sd=SD, dt=0.5)
+    off = (Y_t - Y)[0, :, 1] / SD[1]
+    np.testing.assert_allclose(off[10:16], [0.5, 1.0, 1.5, 2.0, 2.5, 2.5])
+    assert np.all(off[:10] == 0)
+
+
+def test_freeze_holds_the_last_value(Y):
+    Y_t, _ = Freeze().apply(Y, 12, noise_sd=SD, dt=1.0)
+    np.testing.assert_array_equal(Y_t[:, 12:], np.broadcast_to(Y[:, 11:12], (2, 28, 3)))
+    np.testing.assert_array_equal(Y_t[:, :12], Y[:, :12])
+
+
+def test_replay_repeats_the_previous_window(Y):
+    W, k_a = 7, 20
+    Y_t, _ = Replay(W=W).apply(Y, k_a, noise_sd=SD, dt=1.0)
+    for k in range(k_a, 40):
+        np.testing.assert_array_equal(Y_t[:, k], Y[:, k_a - W + (k - k_a) % W])
+    np.testing.assert_array_equal(Y_t[:, k_a : k_a + W], Y[:, k_a - W : k_a])
+
+
+def test_smooth_is_a_trailing_moving_average(Y):
+    Y_t, _ = Smooth(window=4).apply(Y, 10, noise_sd=SD, dt=1.0)
+    for k in (10, 17, 39):
+        np.testing.assert_allclose(Y_t[:, k], Y[:, k - 3 : k + 1].mean(axis=1))
+    np.testing.assert_array_equal(Y_t[:, :10], Y[:, :10])
+
+
+def test_scale_around_the_operating_point(Y):
+    Y_t, _ = Scale(factor=2.0, W=5).apply(Y, 10, noise_sd=SD, dt=1.0)
+    y0 = Y[:, 5:10].mean(axis=1, keepdims=True)
+    np.testing.assert_allclose(Y_t[:, 10:], y0 + 2.0 * (Y[:, 10:] - y0))
+
+
+def test_missing_drops_a_fraction_in_the_window_only(Y):
+    _, ok = Missing(fraction=0.5).apply(
+        np.zeros((4, 400, 1)), 100, noise_sd=[1.0], dt=1.0, rng=np.random.default_rng(1)
+    )
+    assert ok[:, :100].all()
+    assert 0.4 < 1 - ok[:, 100:].mean() < 0.6
+
+
+def test_missing_samples_go_to_step_batch_as_none(monkeypatch):
+    import fmguard.engine as engine
+
+    seen = {"none": 0}
+    real = engine.step_batch
+
+    def spy(pairs, forecaster):
+        seen["none"] += sum(y is None for _, y in pairs)
+        return real(pairs, forecaster)
+
+    monkeypatch.setattr(engine, "step_batch", spy)
+    r = ev.run_evaluation("mass-spring", "missing", "paper", 1, 1, seed=0)
+    (row,) = r.rows
+    window = row.attack_window[1] - row.attack_window[0]
+    missing = window - row.per_trial[0].attack_tested
+    assert missing > 0 and seen["none"] == missing
+    assert row.per_trial[0].attack_alarms == 0  # a missing sample is never tested
+
+
+# ---------------------------------------------------------------------- metrics
+def test_longest_run_and_run_ending():
+    a = np.array([0, 1, 1, 0, 1, 1, 1, 0, 1], dtype=bool)
+    assert ev.longest_run(a) == 3
+    assert ev.longest_run(np.zeros(5, dtype=bool)) == 0
+    assert ev.longest_run(np.ones(4, dtype=bool)) == 4
+    t = np.ones(9, dtype=bool)
+    assert ev._run_ending(a, t) == 1
+    assert ev._run_ending(a[:7], t[:7]) == 3
+    assert ev._run_ending(a[:4], t[:4]) == 0
+    assert ev._run_ending(np.ones(3, dtype=bool), np.ones(3, dtype=bool)) == 3
+
+
+def test_detection_rule_and_delay_on_hand_made_alarms():
+    n = 50
+    tested = np.ones(n, dtype=bool)
+    # one false alarm at p_0 = 1 %: P(X >= 1 | 50, 0.01) = 0.39, not a detection
+    one = np.zeros(n, dtype=bool)
+    one[3] = True
+    assert ev.detection(one, tested, 0.01)[:2] == (False, None)
+    # alarms from step 5 on: the tail first falls below 1e-3 at the third alarm (step 7)
+    late = np.zeros(n, dtype=bool)
+    late[5:] = True
+    detected, delay, p = ev.detection(late, tested, 0.01)
+    assert detected and delay == 7 and p < 1e-12
+    assert ev.binom_tail(3, 8, 0.01) < 1e-3 < ev.binom_tail(2, 7, 0.01)
+    # the same alarms under a higher nominal rate need more evidence: 4 alarms at 5 %
+    assert ev.detection(late, tested, 0.05)[1] == 8
+    assert ev.binom_tail(4, 9, 0.05) < 1e-3 < ev.binom_tail(3, 8, 0.05)
+    # untested (missing) steps are not counted as tested steps
+    nt = tested.copy()
+    nt[5:20] = False
+    assert ev.detection(late, nt, 0.01)[1] == 22
+    assert ev.detection(late, np.zeros(n, dtype=bool), 0.01) == (False, None, 1.0)
+    assert ev.first_alarm(late) == 5 and ev.first_alarm(one & False) is None
+
+
+def test_expand_lists_and_all():
+    assert ev.expand("all", ["a", "b"], "x") == ["a", "b"]
+    assert ev.expand("b, a,b", ["a", "b"], "x") == ["b", "a"]
+    with pytest.raises(ev.EvaluationError, match="unknown x"):
+        ev.expand("a,c", ["a", "b"], "x")
+
+
+def test_paper_kwargs_and_default():
+    from fmguard.engine import DetectorConfig
+
+    kw = ev.detector_kwargs("paper", "ieee14")
+    assert (kw["L"], kw["T_w"], kw["T_c"], kw["theta"], kw["alpha_s"]) == (
+        100,
+        110,
+        200,
+        1.0,
+        0.001,
+    )
+    assert ev.detector_kwargs("paper", "quadtank")["T_c"] == 200
+    assert ev.detector_kwargs("paper", "mass-spring")["T_c"] == 20
+    assert ("profile" in kw) == ("profile" in DetectorConfig.model_fields)
+    assert ev.detector_kwargs("default", "mass-spring") == {"alpha_s": 0.005}
+
+
+def test_theorem_attacks_are_na_on_other_plants():
+    ctx = ev.Context("ieee14", [object()], np.zeros((1, 10, 34)), 0.02, np.ones(34), 5, 10, 0)
+    with pytest.raises(ev.NotApplicable):
+        ev.ATTACKS["theorem1"](ctx)
+    ctx.plant_name = "mass-spring"
+    with pytest.raises(ev.NotApplicable):
+        ev.ATTACKS["theorem2"](ctx)
+    with pytest.raises(ev.NotApplicable):
+        ev.ATTACKS["replay-period"](
+            ev.Context("ieee14", [object()], np.zeros((1, 10, 3)), 1.0, np.ones(3), 5, 10, 0)
+        )
+
+
+# ---------------------------------------------------------------------- runner
+def test_bias_of_10_sd_is_detected_by_paper_within_2_steps(monkeypatch):
+    monkeypatch.setitem(ev.ATTACKS, "bias10", ev._signal(lambda c: Bias(size=10.0), "10 sd"))
+    r = ev.run_evaluation("mass-spring", "bias10", "paper", 1, 2, seed=0)
+    (row,) = r.rows
+    assert row.status == "ok" and row.forecaster == "ar"
+    assert row.detection_rate == 1.0
+    assert all(t.delay_steps is not None and t.delay_steps <= 2 for t in row.per_trial)
+    assert row.delay_p90_steps <= 2 and row.delay_median_s == row.delay_median_steps * row.dt
+    # the attack starts after warmup + calibration, with a margin
+    assert row.k_a >= 51 + 20 and row.k_a == row.attack_window[0]
+
+
+def test_forked_detectors_equal_detectors_run_from_the_start():
+    """At k_a the base detector is copied per attack; that must equal stepping the attacked
+    stream's own detector from k = 0 (cross-check of the fork)."""
+    from fmguard.engine import DetectorConfig, StreamDetector
+    from fmguard.forecasters import make_forecaster
+
+    r = ev.run_evaluation("mass-spring", "replay", "paper", 1, 1, seed=3)
+    (row,) = r.rows
+    plant = ev._plant("mass-spring", 3000)
+    Y = plant.simulate(row.steps)[1]
+    Y_t, _ = Replay(W=11).apply(Y, row.k_a, noise_sd=plant.noise_sd, dt=plant.dt)
+    det = StreamDetector(DetectorConfig(**row.detector_config))
+    ar = make_forecaster("ar")
+    alarms = [det.step(y, ar).alarm for y in Y_t]
+    lo, hi = row.attack_window
+    assert sum(alarms[lo:hi]) == row.per_trial[0].attack_alarms
+    assert sum(alarms[:lo]) == row.per_trial[0].pre_attack_alarms
+
+
+def test_cli_writes_json_and_markdown(tmp_path):
+    from fmguard.cli import main
+
+    out = tmp_path / "ev"
+    rc = main(
+        [
+            "evaluate",
+            "--plant",
+            "mass-spring",
+            "--attack",
+            "bias,freeze,theorem2",
+            "--detector",
+            "all",
+            "--minutes",
+            "1",
+            "--trials",
+            "1",
+            "--out",
+            str(out),
+        ]
+    )
+    assert rc == 0
+    doc = json.loads((out / "evaluate.json").read_text())
+    assert set(doc) >= {"config", "forecaster", "plants", "rows", "wall_s"}
+    assert doc["config"]["forecaster"] == doc["forecaster"] == "ar"
+    assert len(doc["rows"]) == 3 * 2
+    ok = [r for r in doc["rows"] if r["status"] == "ok"]
+    assert {r["attack"] for r in ok} == {"bias", "freeze"}
+    for r in ok:
+        for key in (
+            "nominal_alarm_rate_pre_attack",
+            "nominal_alarm_rate_attack_free",
+            "longest_nominal_run",
+            "detection_rate",
+            "delay_median_steps",
+            "delay_p90_steps",
+            "delay_median_s",
+            "delay_p90_s",
+            "attack_alarm_rate",
+            "per_trial",
+            "forecaster",
+        ):
+            assert key in r
+    assert [r["status"] for r in doc["rows"] if r["attack"] == "theorem2"] == ["n/a", "n/a"]
+    md = (out / "evaluate.md").read_text()
+    assert "## mass-spring" in md and "Detection rule" in md and "`ar`" in md
+    assert "| theorem2 | paper | n/a" in md
+    assert main(["evaluate", "--plant", "nope", "--out", str(out)]) == 2
