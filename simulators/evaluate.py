@@ -47,7 +47,7 @@ import importlib.util
 import logging
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -61,6 +61,8 @@ log = logging.getLogger(__name__)
 
 #: the attack starts at this fraction of the run (or later: module docstring)
 ATTACK_AT = 0.5
+#: attacked samples are generated this many steps at a time
+CHUNK = 4096
 #: detection: one-sided binomial tail of the window's alarm count below this
 P_DETECT = 1e-3
 #: the paper's Algorithm 1 parameters (Sec. IV); other plants use the IEEE 14-bus ones
@@ -201,21 +203,43 @@ class Context:
 
 @dataclass
 class Scenario:
-    """An attack applied to every trial: what the operator receives and the attack window."""
+    """An attack applied to every trial: the attack window, what the operator receives.
 
-    Y_tilde: np.ndarray  # [B, N, m]
-    delivered: np.ndarray  # [B, N] bool
+    ``blocks(chunk)`` yields ``(lo, hi, Y_tilde [B, hi-lo, m], delivered [B, hi-lo])`` from k_a
+    to the end of the run, ``chunk`` steps at a time (a fresh, identical sequence on every call,
+    so every detector configuration sees the same samples), so that a long run never holds an
+    attacked copy of the whole record.
+    """
+
     window: tuple[int, int]
+    blocks: Callable[[int], Iterator[Block]]
     info: dict = field(default_factory=dict)
+
+    def materialise(self, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The whole attacked record ``(Y_tilde [B, N, m], delivered [B, N])`` (for tests)."""
+        Y_t, ok = Y.copy(), np.ones(Y.shape[:2], dtype=bool)
+        for lo, hi, y, d in self.blocks(4096):
+            Y_t[:, lo:hi], ok[:, lo:hi] = y, d
+        return Y_t, ok
+
+
+Block = tuple[int, int, np.ndarray, np.ndarray]
 
 
 def _signal(make: Callable[[Context], SignalAttack], describe: str):
     def build(ctx: Context) -> Scenario:
         att = make(ctx)
-        rng = np.random.default_rng([ctx.seed, 7])
-        Y_t, ok = att.apply(ctx.Y, ctx.k_a, noise_sd=ctx.noise_sd, dt=ctx.dt, rng=rng)
+
+        def blocks(chunk: int) -> Iterator[Block]:
+            rng = np.random.default_rng([ctx.seed, 7])  # the same draws for every detector
+            for lo in range(ctx.k_a, ctx.N, chunk):
+                hi = min(lo + chunk, ctx.N)
+                kw = {"noise_sd": ctx.noise_sd, "dt": ctx.dt, "rng": rng}
+                Y_t, ok = att.block(ctx.Y, ctx.k_a, None, lo, hi, **kw)
+                yield lo, hi, Y_t, ok
+
         info = {"kind": att.name, **{k: _jsonable(v) for k, v in vars(att).items()}}
-        return Scenario(Y_t, ok, (ctx.k_a, ctx.N), info)
+        return Scenario((ctx.k_a, ctx.N), blocks, info)
 
     build.describe = describe  # type: ignore[attr-defined]
     return build
@@ -251,15 +275,31 @@ def _theorem1(ctx: Context) -> Scenario:
     att = StealthyLTIAttack.from_observer(
         obs, delta_alpha_p=THEOREM1["delta_alpha_p"], w=THEOREM1["w"], k_a=ctx.k_a, T=T
     )
-    Y_t = ctx.Y.copy()
-    Y_t[:, ctx.k_a : T] += att.a  # a*[k] is deterministic: the same for every trial
+    # a*[k] is deterministic: the same for every trial
+    Y_win = ctx.Y[:, ctx.k_a : T] + att.a
     info = {
         "kind": "theorem1",
         "budget": att.budget,
         "delta_alpha_p": THEOREM1["delta_alpha_p"],
         "deviation_closed_form": att.expected_deviation,
     }
-    return Scenario(Y_t, np.ones(ctx.Y.shape[:2], dtype=bool), (ctx.k_a, T), info)
+    return _overlay(ctx, (ctx.k_a, T), Y_win, info)
+
+
+def _overlay(ctx: Context, window: tuple[int, int], Y_win: np.ndarray, info: dict) -> Scenario:
+    """A scenario that replaces the window's samples by ``Y_win`` [B, T - k_a, m]."""
+    a, T = window
+
+    def blocks(chunk: int) -> Iterator[Block]:
+        for lo in range(ctx.k_a, ctx.N, chunk):
+            hi = min(lo + chunk, ctx.N)
+            Y_t = ctx.Y[:, lo:hi].copy()
+            s0, s1 = max(lo, a), min(hi, T)
+            if s0 < s1:
+                Y_t[:, s0 - lo : s1 - lo] = Y_win[:, s0 - a : s1 - a]
+            yield lo, hi, Y_t, np.ones(Y_t.shape[:2], dtype=bool)
+
+    return Scenario(window, blocks, info)
 
 
 def _theorem2(ctx: Context) -> Scenario:
@@ -273,7 +313,7 @@ def _theorem2(ctx: Context) -> Scenario:
     ):
         raise NotApplicable("Theorem 2: built for the ieee14 swing model's EKF")
     T = min(ctx.k_a + THEOREM2["steps"], ctx.N)
-    Y_t = ctx.Y.copy()
+    Y_win = ctx.Y[:, ctx.k_a : T].copy()
     pred = []
     for b, plant in enumerate(ctx.plants):
         model = _model(plant)
@@ -287,7 +327,9 @@ def _theorem2(ctx: Context) -> Scenario:
             T=T,
         )
         for k in range(T):  # the attacker tracks the operator's EKF from k = 0
-            Y_t[b, k] = att.apply(k, ctx.Y[b, k])
+            y_t = att.apply(k, ctx.Y[b, k])
+            if k >= ctx.k_a:
+                Y_win[b, k - ctx.k_a] = y_t
         pred.append(att.predicted_deviation)
     info = {
         "kind": "theorem2",
@@ -295,7 +337,7 @@ def _theorem2(ctx: Context) -> Scenario:
         "delta_alpha_p": THEOREM2["delta_alpha_p"],
         "deviation_predicted": float(np.mean(pred)),
     }
-    return Scenario(Y_t, np.ones(ctx.Y.shape[:2], dtype=bool), (ctx.k_a, T), info)
+    return _overlay(ctx, (ctx.k_a, T), Y_win, info)
 
 
 _theorem1.describe = "Theorem 1 stealthy attack, Delta tau* = 0.385, 20 steps (mass-spring)"  # type: ignore[attr-defined]
@@ -516,9 +558,13 @@ class _Streams:
 
 
 def _step(dets, inputs, k: int, forecaster, rec: _Streams, rows: Sequence[int]) -> None:
+    """One :func:`step_batch` over every stream; ``inputs[s] = (Y, delivered, offset)`` holds
+    stream s's samples from step ``offset`` on (a missing sample goes in as ``None``)."""
     from fmguard.engine import step_batch
 
-    pairs = [(d, Y[k] if ok[k] else None) for d, (Y, ok) in zip(dets, inputs, strict=True)]
+    pairs = [
+        (d, Y[k - o] if ok[k - o] else None) for d, (Y, ok, o) in zip(dets, inputs, strict=True)
+    ]
     steps = step_batch(pairs, forecaster)
     for s, st in zip(rows, steps, strict=True):
         if isinstance(st, Exception):
@@ -618,30 +664,34 @@ def _evaluate_plant(
         )
         free = [StreamDetector(cfg) for _ in range(B)]
         base = [StreamDetector(cfg) for _ in range(B)]
-        free_in = [(Y_free[b], ones) for b in range(B)]
-        base_in = [(Y[b], ones) for b in range(B)]
+        free_in = [(Y_free[b], ones, 0) for b in range(B)]
+        base_in = [(Y[b], ones, 0) for b in range(B)]
         dets, inputs, rows_idx = free + base, free_in + base_in, list(range(2 * B))
+        gens, hi = [], N
         for k in range(N):
             if k == k_a:
                 # fork: every attacked stream's detector is its trial's base detector at k_a
-                att_dets, att_in, att_rows = [], [], []
-                for j, a in enumerate(names):
-                    sc = scenarios[a]
+                att_dets, att_rows = [], []
+                for j in range(A):
                     for b in range(B):
                         att_dets.append(copy.deepcopy(base[b]))
-                        att_in.append((sc.Y_tilde[b], sc.delivered[b]))
                         att_rows.append(2 * B + j * B + b)
-                dets, inputs, rows_idx = (
-                    free + att_dets,
-                    free_in + att_in,
-                    list(range(B)) + att_rows,
-                )
+                dets, rows_idx = free + att_dets, list(range(B)) + att_rows
+                gens = [scenarios[a].blocks(CHUNK) for a in names]
+                hi = k
                 # the base streams' pre-attack record is every attacked stream's too
                 for s in att_rows:
                     b = (s - 2 * B) % B
                     rec.alarm[s, :k_a] = rec.alarm[B + b, :k_a]
                     rec.tested[s, :k_a] = rec.tested[B + b, :k_a]
                     rec.tests[s] = dict(rec.tests[B + b])
+            if k >= k_a and k == hi:
+                # the attacked samples of the next chunk, for every (attack, trial)
+                att_in = []
+                for g in gens:
+                    lo, hi, Y_t, ok = next(g)
+                    att_in += [(Y_t[b], ok[b], lo) for b in range(B)]
+                inputs = free_in + att_in
             _step(dets, inputs, k, forecaster, rec, rows_idx)
         log.info(
             "%s / %s: %d streams x %d steps in %.1f s",

@@ -259,3 +259,26 @@ def test_cli_writes_json_and_markdown(tmp_path):
     assert "## mass-spring" in md and "Detection rule" in md and "`ar`" in md
     assert "| theorem2 | paper | n/a" in md
     assert main(["evaluate", "--plant", "nope", "--out", str(out)]) == 2
+
+
+@pytest.mark.parametrize("att", [Missing(0.3), Smooth(4), Replay(5), Ramp(1.0, 3.0)])
+def test_blocks_equal_one_apply(Y, att):
+    full, ok = att.apply(Y, 10, noise_sd=SD, dt=0.5, rng=np.random.default_rng(2))
+    rng = np.random.default_rng(2)
+    parts = [att.block(Y, 10, None, lo, min(lo + 7, 40), noise_sd=SD, dt=0.5, rng=rng)
+             for lo in range(10, 40, 7)]  # fmt: skip
+    np.testing.assert_array_equal(np.concatenate([p[0] for p in parts], axis=1), full[:, 10:])
+    np.testing.assert_array_equal(np.concatenate([p[1] for p in parts], axis=1), ok[:, 10:])
+
+
+def test_results_do_not_depend_on_the_chunk(monkeypatch):
+    args = ("mass-spring", "replay,missing,theorem1", "paper,default", 1, 2)
+    ref = ev.run_evaluation(*args, seed=1)
+    monkeypatch.setattr(ev, "CHUNK", 7)
+    small = ev.run_evaluation(*args, seed=1)
+    assert [r.model_dump() for r in ref.rows] == [r.model_dump() for r in small.rows]
+    # every detector configuration sees the same missing samples
+    miss = [r for r in ref.rows if r.attack == "missing"]
+    assert [t.attack_tested for t in miss[0].per_trial] == [
+        t.attack_tested for t in miss[1].per_trial
+    ]

@@ -36,6 +36,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 from ..base import SimulatorError
 
@@ -81,16 +82,44 @@ class SignalAttack:
         dt: float,
         rng: np.random.Generator | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
+        """The whole run: ``(Y_tilde [..., N, m], delivered [..., N])``."""
+        return self.block(Y, k_a, k_end, 0, np.shape(Y)[-2], noise_sd=noise_sd, dt=dt, rng=rng)
+
+    def block(
+        self,
+        Y,
+        k_a: int,
+        k_end: int | None,
+        lo: int,
+        hi: int,
+        *,
+        noise_sd,
+        dt: float,
+        rng: np.random.Generator | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Steps ``lo..hi-1`` only: ``(Y_tilde[..., lo:hi, :], delivered[..., lo:hi])``.
+
+        Consecutive blocks give the same values as one :meth:`apply` (the random draws of
+        :class:`Missing` are made in time order), so a long run never holds a whole attacked
+        copy of ``Y`` in memory.
+        """
         Y, sd = _prepare(Y, noise_sd)
         if dt <= 0:
             raise SimulatorError(f"dt must be > 0, got {dt}")
         a, b = _window(Y.shape[-2], k_a, k_end)
-        Y_t = Y.copy()
-        delivered = np.ones(Y.shape[:-1], dtype=bool)
-        self.corrupt(Y, Y_t, delivered, a, b, sd, dt, rng)
-        return Y_t, delivered
+        if not 0 <= lo < hi <= Y.shape[-2]:
+            raise SimulatorError(f"need 0 <= lo < hi <= N, got lo={lo}, hi={hi}")
+        out = Y[..., lo:hi, :].copy()
+        delivered = np.ones(out.shape[:-1], dtype=bool)
+        s0, s1 = max(lo, a), min(hi, b)
+        if s0 < s1:
+            part, ok = out[..., s0 - lo : s1 - lo, :], delivered[..., s0 - lo : s1 - lo]
+            self.corrupt(Y, part, ok, a, s0, s1, sd, dt, rng)
+        return out, delivered
 
-    def corrupt(self, Y, Y_t, delivered, a, b, sd, dt, rng) -> None:
+    def corrupt(self, Y, out, delivered, a, s0, s1, sd, dt, rng) -> None:
+        """Write y~[s0..s1-1] into ``out`` (and ``delivered``), the attack having started at
+        ``a``; ``Y`` is the whole true record (read only)."""
         raise NotImplementedError
 
 
@@ -102,10 +131,10 @@ class Bias(SignalAttack):
     channels: tuple[int, ...] | None = None
     name = "bias"
 
-    def corrupt(self, Y, Y_t, delivered, a, b, sd, dt, rng) -> None:
+    def corrupt(self, Y, out, delivered, a, s0, s1, sd, dt, rng) -> None:
         idx = _channels(self.channels, Y.shape[-1])
         # y~ = y + size * sd
-        Y_t[..., a:b, idx] += self.size * sd[idx]
+        out[..., idx] += self.size * sd[idx]
 
 
 @dataclass(frozen=True)
@@ -117,12 +146,11 @@ class Ramp(SignalAttack):
     channels: tuple[int, ...] | None = None
     name = "ramp"
 
-    def corrupt(self, Y, Y_t, delivered, a, b, sd, dt, rng) -> None:
+    def corrupt(self, Y, out, delivered, a, s0, s1, sd, dt, rng) -> None:
         idx = _channels(self.channels, Y.shape[-1])
         # offset[k] = min(slope * (k - k_a + 1) dt, cap) sd: nonzero from k_a on
-        t = (np.arange(b - a) + 1) * dt
-        off = np.minimum(self.slope * t, self.cap)[:, None] * sd[idx]
-        Y_t[..., a:b, idx] += off
+        t = (np.arange(s0, s1) - a + 1) * dt
+        out[..., idx] += np.minimum(self.slope * t, self.cap)[:, None] * sd[idx]
 
 
 @dataclass(frozen=True)
@@ -132,12 +160,12 @@ class Replay(SignalAttack):
     W: int = 11
     name = "replay"
 
-    def corrupt(self, Y, Y_t, delivered, a, b, sd, dt, rng) -> None:
+    def corrupt(self, Y, out, delivered, a, s0, s1, sd, dt, rng) -> None:
         if not 1 <= self.W <= a:
             raise SimulatorError(f"replay needs 1 <= W <= k_a, got W={self.W}, k_a={a}")
         # y~[k] = y[kappa_0 + (k - k_a) mod W], kappa_0 = k_a - W
-        src = a - self.W + (np.arange(a, b) - a) % self.W
-        Y_t[..., a:b, :] = Y[..., src, :]
+        src = a - self.W + (np.arange(s0, s1) - a) % self.W
+        out[...] = Y[..., src, :]
 
 
 @dataclass(frozen=True)
@@ -146,10 +174,10 @@ class Freeze(SignalAttack):
 
     name = "freeze"
 
-    def corrupt(self, Y, Y_t, delivered, a, b, sd, dt, rng) -> None:
+    def corrupt(self, Y, out, delivered, a, s0, s1, sd, dt, rng) -> None:
         if a < 1:
             raise SimulatorError("freeze needs k_a >= 1 (a value to hold)")
-        Y_t[..., a:b, :] = Y[..., a - 1 : a, :]
+        out[...] = Y[..., a - 1 : a, :]
 
 
 @dataclass(frozen=True)
@@ -159,15 +187,14 @@ class Smooth(SignalAttack):
     window: int = 5
     name = "smooth"
 
-    def corrupt(self, Y, Y_t, delivered, a, b, sd, dt, rng) -> None:
+    def corrupt(self, Y, out, delivered, a, s0, s1, sd, dt, rng) -> None:
         w = self.window
         if not 1 <= w <= a + 1:
             raise SimulatorError(f"smooth needs 1 <= window <= k_a + 1, got {w}")
-        # y~[k] = (1/w) sum_{j=0}^{w-1} y[k - j], by a cumulative sum over [k_a - w + 1, k_end)
-        seg = Y[..., a - w + 1 : b, :]
-        c = np.cumsum(seg, axis=-2)
-        c = np.concatenate([np.zeros_like(c[..., :1, :]), c], axis=-2)
-        Y_t[..., a:b, :] = (c[..., w:, :] - c[..., :-w, :]) / w
+        # y~[k] = (1/w) sum_{j=0}^{w-1} y[k - j]; each window summed on its own (not by a running
+        # sum), so a block gives bit-for-bit the values of the whole run
+        win = sliding_window_view(Y[..., s0 - w + 1 : s1, :], w, axis=-2)
+        out[...] = win.mean(axis=-1)
 
 
 @dataclass(frozen=True)
@@ -178,12 +205,12 @@ class Scale(SignalAttack):
     W: int = 50
     name = "scale"
 
-    def corrupt(self, Y, Y_t, delivered, a, b, sd, dt, rng) -> None:
+    def corrupt(self, Y, out, delivered, a, s0, s1, sd, dt, rng) -> None:
         W = min(self.W, a)
         if W < 1:
             raise SimulatorError("scale needs k_a >= 1 (an operating point)")
         y0 = Y[..., a - W : a, :].mean(axis=-2, keepdims=True)
-        Y_t[..., a:b, :] = y0 + self.factor * (Y[..., a:b, :] - y0)
+        out[...] = y0 + self.factor * (out - y0)
 
 
 @dataclass(frozen=True)
@@ -193,11 +220,13 @@ class Missing(SignalAttack):
     fraction: float = 0.2
     name = "missing"
 
-    def corrupt(self, Y, Y_t, delivered, a, b, sd, dt, rng) -> None:
+    def corrupt(self, Y, out, delivered, a, s0, s1, sd, dt, rng) -> None:
         if not 0 <= self.fraction <= 1:
             raise SimulatorError(f"fraction must be in [0, 1], got {self.fraction}")
         rng = np.random.default_rng() if rng is None else rng
-        delivered[..., a:b] = rng.random(delivered[..., a:b].shape) >= self.fraction
+        # drawn in time order (time axis first), so consecutive blocks equal one apply
+        u = np.moveaxis(rng.random((s1 - s0,) + delivered.shape[:-1]), 0, -1)
+        delivered[...] = u >= self.fraction
 
 
 __all__ = ["Bias", "Freeze", "Missing", "Ramp", "Replay", "Scale", "SignalAttack", "Smooth"]
