@@ -31,7 +31,10 @@ Metrics (per row; per-trial values in ``per_trial``):
   implausible under the nominal rate: ``P(X >= x | Binomial(n, p_0)) < P_DETECT`` with
   ``p_0 = max(alpha_s, the attack-free runs' pooled nominal rate)`` (the rate the detector
   actually has on this plant, never below the rate it was configured for). A single false
-  alarm is not a detection.
+  alarm is not a detection. Paired control (:func:`paired_detection`): each trial's base
+  detector also goes on past k_a on the unattacked samples; when that control satisfies the
+  rule on the same window as early as the attacked stream, the trial is *confounded* (a
+  lock-in or a burst the detector would have had anyway) and does not count as detected.
 - delay: the first step of the window at which the alarms so far already satisfy the rule
   (``k - k_a``, steps; x dt for seconds); median and 90th percentile over detected trials.
   The step of the first alarm in the window is kept per trial too (``first_alarm_delay``).
@@ -402,21 +405,52 @@ def detection(
     from k_a) of the first step at which the alarms so far make the prefix implausible (None
     when not detected).
     """
+    alarms = np.asarray(alarms, dtype=bool) & np.asarray(tested, dtype=bool)
+    n = int(np.asarray(tested, dtype=bool).sum())
+    if n == 0:
+        return False, None, 1.0
+    p_value = binom_tail(int(alarms.sum()), n, p_0)
+    if not p_value < p_detect:
+        return False, None, p_value
+    return True, first_crossing(alarms, tested, p_0, p_detect), p_value
+
+
+def first_crossing(
+    alarms: np.ndarray, tested: np.ndarray, p_0: float, p_detect: float = P_DETECT
+) -> int | None:
+    """First index j at which the alarms of ``[0, j]`` are implausible under ``p_0``
+    (binomial tail over the tested steps so far below ``p_detect``); None if never."""
     from scipy.stats import binom
 
     alarms = np.asarray(alarms, dtype=bool) & np.asarray(tested, dtype=bool)
     c = np.cumsum(alarms)
     n = np.cumsum(np.asarray(tested, dtype=bool))
-    if n.size == 0 or n[-1] == 0:
-        return False, None, 1.0
-    p_value = binom_tail(int(c[-1]), int(n[-1]), p_0)
-    if not p_value < p_detect:
-        return False, None, p_value
     # the tail only falls on an alarm step: test those
     idx = np.flatnonzero(alarms)
-    tails = binom.sf(c[idx] - 1, n[idx], p_0)
-    first = idx[np.flatnonzero(tails < p_detect)[0]]
-    return True, int(first), p_value
+    if not idx.size:
+        return None
+    hit = np.flatnonzero(binom.sf(c[idx] - 1, n[idx], p_0) < p_detect)
+    return int(idx[hit[0]]) if hit.size else None
+
+
+def paired_detection(
+    alarms: np.ndarray,
+    tested: np.ndarray,
+    control_alarms: np.ndarray,
+    control_tested: np.ndarray,
+    p_0: float,
+    p_detect: float = P_DETECT,
+) -> tuple[bool, int | None, float, int | None]:
+    """:func:`detection` on the attacked window, unless the paired control (the same trial's
+    detector on the same noise without the attack) satisfies the rule on the same window as
+    early or earlier: then the alarms are not the attack's doing (a lock-in already under way,
+    say), and the trial is *confounded*, not detected. Returns ``(detected, delay, p_value,
+    control_delay)``."""
+    hit, delay, p_value = detection(alarms, tested, p_0, p_detect)
+    ctl = first_crossing(control_alarms, control_tested, p_0, p_detect)
+    if hit and ctl is not None and ctl <= delay:  # type: ignore[operator]
+        return False, None, p_value, ctl
+    return hit, delay, p_value, ctl
 
 
 def _run_ending(alarms: np.ndarray, tested: np.ndarray) -> int:
@@ -452,6 +486,13 @@ class TrialResult(BaseModel):
     attack_alarms: int
     p_value: float
     detected: bool
+    confounded: bool = Field(
+        description="the window's count is implausible, but the paired control reaches the "
+        "rule as early: not counted as a detection"
+    )
+    control_tested: int
+    control_alarms: int
+    control_delay_steps: int | None
     delay_steps: int | None
     first_alarm_delay_steps: int | None
     tests_attack: dict[str, int] | None = None
@@ -486,6 +527,11 @@ class ResultRow(BaseModel):
     delay_median_s: float | None = None
     delay_p90_s: float | None = None
     attack_alarm_rate: float | None = None
+    control_alarm_rate: float | None = Field(
+        default=None,
+        description="alarm rate over the window of the paired controls (same trials, no attack)",
+    )
+    trials_confounded: int | None = None
     tests: dict[str, dict[str, int]] | None = None
     attack_info: dict[str, Any] = {}
     per_trial: list[TrialResult] = []
@@ -504,8 +550,10 @@ class EvaluationConfig(BaseModel):
     p_detect: float = P_DETECT
     detection_rule: str = (
         "detected: P(X >= alarms | Binomial(tested steps in the window, p_0)) < p_detect, "
-        "p_0 = max(alpha_s, pooled alarm rate of the attack-free runs); delay: first step of "
-        "the window at which the alarms so far satisfy the same rule"
+        "p_0 = max(alpha_s, pooled alarm rate of the attack-free runs), unless the paired "
+        "control (same trial and noise, no attack) satisfies the rule on the window as early "
+        "(confounded); delay: first step of the window at which the alarms so far satisfy "
+        "the same rule"
     )
 
 
@@ -676,7 +724,8 @@ def _evaluate_plant(
                     for b in range(B):
                         att_dets.append(copy.deepcopy(base[b]))
                         att_rows.append(2 * B + j * B + b)
-                dets, rows_idx = free + att_dets, list(range(B)) + att_rows
+                # the base streams go on unattacked: each trial's paired control
+                dets, rows_idx = free + base + att_dets, list(range(2 * B)) + att_rows
                 gens = [scenarios[a].blocks(CHUNK) for a in names]
                 hi = k
                 # the base streams' pre-attack record is every attacked stream's too
@@ -691,7 +740,7 @@ def _evaluate_plant(
                 for g in gens:
                     lo, hi, Y_t, ok = next(g)
                     att_in += [(Y_t[b], ok[b], lo) for b in range(B)]
-                inputs = free_in + att_in
+                inputs = free_in + base_in + att_in
             _step(dets, inputs, k, forecaster, rec, rows_idx)
         log.info(
             "%s / %s: %d streams x %d steps in %.1f s",
@@ -723,11 +772,17 @@ def _evaluate_plant(
             sc = scenarios[a]
             lo, hi = sc.window
             per, delays, al, te = [], [], 0, 0
+            n_conf, c_alarms, c_tested = 0, 0, 0
             tests_att: dict[str, int] | None = {} if rec.has_tests else None
             for b in range(B):
                 s = 2 * B + j * B + b
                 w_al, w_te = rec.alarm[s, lo:hi], rec.tested[s, lo:hi]
-                detected, delay, p_value = detection(w_al, w_te, p_0)
+                c_al, c_te = rec.alarm[B + b, lo:hi], rec.tested[B + b, lo:hi]
+                detected, delay, p_value, c_delay = paired_detection(w_al, w_te, c_al, c_te, p_0)
+                confounded = not detected and c_delay is not None and p_value < P_DETECT
+                n_conf += confounded
+                c_alarms += int((c_al & c_te).sum())
+                c_tested += int(c_te.sum())
                 ta = _count_tests(rec.tests[s], lo, hi) if rec.has_tests else None
                 if ta is not None:
                     for n_, c in ta.items():
@@ -751,6 +806,10 @@ def _evaluate_plant(
                         attack_alarms=int((w_al & w_te).sum()),
                         p_value=p_value,
                         detected=detected,
+                        confounded=confounded,
+                        control_tested=int(c_te.sum()),
+                        control_alarms=int((c_al & c_te).sum()),
+                        control_delay_steps=c_delay,
                         delay_steps=delay,
                         first_alarm_delay_steps=first_alarm(w_al & w_te),
                         tests_attack=ta,
@@ -780,6 +839,8 @@ def _evaluate_plant(
                     delay_median_s=None if med is None else med * dt,
                     delay_p90_s=None if p90 is None else p90 * dt,
                     attack_alarm_rate=al / te if te else None,
+                    control_alarm_rate=c_alarms / c_tested if c_tested else None,
+                    trials_confounded=n_conf,
                     tests=None
                     if tests_free is None
                     else {"attack_free": tests_free, "attack": tests_att or {}},

@@ -50,13 +50,15 @@ def evaluation_markdown(result: EvaluationResult) -> str:
         f"P(X >= alarms | Binomial(n, p_0)) < {c.p_detect:g}, n the tested steps in the window "
         "(online, sample delivered), p_0 = max(alpha_s, pooled alarm rate of the attack-free "
         "runs of the same plant and detector). A single false alarm is not a detection. "
+        "**Paired control**: each trial's detector also runs on past k_a without the attack "
+        "(same noise); if that control satisfies the rule on the window as early as the "
+        "attacked stream, the trial is *confounded* (e.g. a lock-in already under way) and "
+        "is not counted as detected; the control's alarm rate over the window is shown. "
         "**Delay**: steps from the attack start k_a to the first step at which the alarms so "
         "far already satisfy the rule (median and 90th percentile over detected trials; seconds "
         "= steps x dt). **Nominal rates**: alarms per tested step on the attacked run before "
         "k_a (pre-attack) and on a separate attack-free run (other seed) over all its online "
-        "steps; **longest run**: the longest run of consecutive alarms on the attack-free run; "
-        "**alarming at k_a**: trials whose detector was already in a run of alarms when the "
-        "attack started (a lock-in: its detections are not the attack's doing).",
+        "steps; **longest run**: the longest run of consecutive alarms on the attack-free run.",
         "",
         "Detectors: `paper` = Algorithm 1 with the paper's parameters for the plant "
         "(mass-spring L=50, T_w=51, T_c=20, theta=0.8, alpha_s=0.005; every other plant the "
@@ -80,25 +82,26 @@ def evaluation_markdown(result: EvaluationResult) -> str:
             f"{run.wall_s:.1f} s.",
             "",
             "| attack | detector | nominal rate pre-attack | nominal rate attack-free "
-            "| longest nominal run | alarming at k_a | p_0 | detection rate | delay median "
-            "| delay p90 | attack alarm rate |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
+            "| longest nominal run | p_0 | detection rate | confounded | delay median "
+            "| delay p90 | attack alarm rate | control alarm rate |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         has_tests = False
         for r in rows:
             if r.status != "ok":
                 reason = (r.reason or "").splitlines()
                 short = " ".join(s.strip() for s in reason[:3])[:160]
-                lines.append(f"| {r.attack} | {r.detector} | {r.status}: {short} |||||||||")
+                lines.append(f"| {r.attack} | {r.detector} | {r.status}: {short} ||||||||||")
                 continue
             has_tests = has_tests or r.tests is not None
             lines.append(
                 f"| {r.attack} | {r.detector} | {_pct(r.nominal_alarm_rate_pre_attack)} "
                 f"| {_pct(r.nominal_alarm_rate_attack_free)} | {r.longest_nominal_run} "
-                f"| {r.trials_alarming_at_k_a}/{r.trials} | {_pct(r.null_rate)} "
-                f"| {r.detection_rate:.2f} "
+                f"| {_pct(r.null_rate)} | {r.detection_rate:.2f} "
+                f"| {r.trials_confounded}/{r.trials} "
                 f"| {_delay(r.delay_median_steps, r.delay_median_s)} "
-                f"| {_delay(r.delay_p90_steps, r.delay_p90_s)} | {_pct(r.attack_alarm_rate)} |"
+                f"| {_delay(r.delay_p90_steps, r.delay_p90_s)} | {_pct(r.attack_alarm_rate)} "
+                f"| {_pct(r.control_alarm_rate)} |"
             )
         if has_tests:
             lines += ["", "Alarms by test (attack-free runs / attack window, all trials):", ""]

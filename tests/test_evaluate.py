@@ -257,6 +257,7 @@ def test_cli_writes_json_and_markdown(tmp_path):
     assert [r["status"] for r in doc["rows"] if r["attack"] == "theorem2"] == ["n/a", "n/a"]
     md = (out / "evaluate.md").read_text()
     assert "## mass-spring" in md and "Detection rule" in md and "`ar`" in md
+    assert "confounded" in md and "control alarm rate" in md
     assert "| theorem2 | paper | n/a" in md
     assert main(["evaluate", "--plant", "nope", "--out", str(out)]) == 2
 
@@ -282,3 +283,22 @@ def test_results_do_not_depend_on_the_chunk(monkeypatch):
     assert [t.attack_tested for t in miss[0].per_trial] == [
         t.attack_tested for t in miss[1].per_trial
     ]
+
+
+def test_paired_control_confounds_a_lock_in():
+    n = 30
+    t = np.ones(n, dtype=bool)
+    on = np.ones(n, dtype=bool)
+    quiet = np.zeros(n, dtype=bool)
+    # the attacked stream alarms throughout; its control is quiet: detected at the 2nd alarm
+    assert ev.binom_tail(2, 2, 0.01) < 1e-3 < ev.binom_tail(1, 1, 0.01)
+    assert ev.paired_detection(on, t, quiet, t, 0.01) == (True, 1, ev.binom_tail(n, n, 0.01), None)
+    # the control alarms throughout too (a lock-in under way at k_a): confounded, not detected
+    det, delay, p, ctl = ev.paired_detection(on, t, on, t, 0.01)
+    assert (det, delay, ctl) == (False, None, 1) and p < 1e-3
+    # a control that only locks in later does not cancel an earlier detection
+    late = np.zeros(n, dtype=bool)
+    late[20:] = True
+    assert ev.paired_detection(on, t, late, t, 0.01)[:2] == (True, 1)
+    assert ev.binom_tail(4, 24, 0.01) < 1e-3 < ev.binom_tail(3, 23, 0.01)
+    assert ev.first_crossing(late, t, 0.01) == 23 and ev.first_crossing(quiet, t, 0.01) is None

@@ -11,6 +11,9 @@ Every attack has ``apply(Y, k_a, k_end=None, *, noise_sd, dt, rng=None) -> (Y_ti
 delivered)``: ``Y_tilde`` a new array (``Y`` is not modified) and ``delivered`` a boolean
 [..., N] mask, False where the sample never reaches the operator (only :class:`Missing` drops
 samples; the evaluation passes those steps to ``step_batch`` as ``None``).
+``block(Y, k_a, k_end, lo, hi, ...)`` returns steps ``lo..hi-1`` only, bit for bit what
+``apply`` gives there when the blocks are taken in time order, so a long run is attacked
+chunk by chunk.
 
 ===========  =====================================================================
 Bias         y~ = y + size * sd on ``channels`` (default: all)
