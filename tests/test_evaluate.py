@@ -302,3 +302,30 @@ def test_paired_control_confounds_a_lock_in():
     assert ev.paired_detection(on, t, late, t, 0.01)[:2] == (True, 1)
     assert ev.binom_tail(4, 24, 0.01) < 1e-3 < ev.binom_tail(3, 23, 0.01)
     assert ev.first_crossing(late, t, 0.01) == 23 and ev.first_crossing(quiet, t, 0.01) is None
+
+
+def test_per_test_breakdown_when_steps_name_their_tests(monkeypatch):
+    """The new engine's Step will carry ``tests``; counted per test when present."""
+    import dataclasses
+
+    import fmguard.engine as engine
+
+    @dataclasses.dataclass(frozen=True)
+    class NamedStep:
+        alarm: bool
+        g_s: float | None
+        tests: tuple[str, ...]
+
+    real = engine.step_batch
+
+    def with_tests(pairs, forecaster):
+        return [
+            NamedStep(s.alarm, s.g_s, ("chi2",) if s.alarm else ()) for s in real(pairs, forecaster)
+        ]
+
+    monkeypatch.setattr(engine, "step_batch", with_tests)
+    (row,) = ev.run_evaluation("mass-spring", "bias", "paper", 1, 2, seed=0).rows
+    alarms = sum(t.attack_alarms for t in row.per_trial)
+    free = sum(t.attack_free_alarms for t in row.per_trial)
+    assert row.tests == {"attack_free": {"chi2": free} if free else {}, "attack": {"chi2": alarms}}
+    assert sum(t.tests_attack["chi2"] for t in row.per_trial) == alarms
