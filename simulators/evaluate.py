@@ -13,7 +13,9 @@ attack-free trial steps through :func:`fmguard.engine.step_batch`: one forecaste
 step for every stream. The detector never sees attack times: until the attack start k_a every
 attacked stream receives the same samples as its trial's base stream, so the base stream's
 detector is stepped alone and copied (``deepcopy``) once per attack at k_a, which is the state
-each attacked stream's own detector would have reached.
+each attacked stream's own detector would have reached; the base stream itself goes on
+unattacked as the trial's paired control. Attacked samples are generated ``CHUNK`` steps at a
+time, so an hour-long run holds the true records but no attacked copy of them.
 
 Timeline (0-based steps): the run has ``N = round(60 minutes / dt)`` steps, raised to
 ``2 (T_on + margin)`` when shorter, with ``T_on = max(T_w + T_c)`` over the plant's detector
@@ -37,7 +39,7 @@ Metrics (per row; per-trial values in ``per_trial``):
   lock-in or a burst the detector would have had anyway) and does not count as detected.
 - delay: the first step of the window at which the alarms so far already satisfy the rule
   (``k - k_a``, steps; x dt for seconds); median and 90th percentile over detected trials.
-  The step of the first alarm in the window is kept per trial too (``first_alarm_delay``).
+  The step of the first alarm in the window is kept per trial too (``first_alarm_delay_steps``).
 - attack alarm rate: alarms / tested steps in the window, pooled.
 - per-test breakdown: when the engine's Step carries ``tests`` (names of the tests that fired),
   alarms counted per test on the attack-free runs and in the attack window.
@@ -538,6 +540,8 @@ class ResultRow(BaseModel):
 
 
 class EvaluationConfig(BaseModel):
+    """What was asked for, and the detection rule (every result carries its forecaster)."""
+
     plants: list[str]
     attacks: list[str]
     detectors: list[str]
@@ -558,6 +562,8 @@ class EvaluationConfig(BaseModel):
 
 
 class PlantRun(BaseModel):
+    """The timeline one plant ran on (shared by its attacks and detector configurations)."""
+
     plant: str
     dt: float
     steps: int
@@ -568,6 +574,8 @@ class PlantRun(BaseModel):
 
 
 class EvaluationResult(BaseModel):
+    """Everything ``fmguard evaluate`` writes to evaluate.json."""
+
     config: EvaluationConfig
     forecaster: str
     plants: list[PlantRun] = []
@@ -645,6 +653,60 @@ def _quantile(v: list[int], q: float) -> float | None:
     return float(np.percentile(v, q)) if v else None
 
 
+def _run_streams(
+    cfg, Y: np.ndarray, Y_free: np.ndarray, scenarios: Sequence[Scenario], k_a: int, forecaster
+) -> _Streams:
+    """Step every stream of one plant x detector configuration, one :func:`step_batch` per step.
+
+    Stream order: attack-free runs ``0..B-1``, base streams ``B..2B-1`` (the attacked run's
+    trials; unattacked, so after k_a they are the paired controls), then attack ``j``, trial
+    ``b`` at ``2B + jB + b``, forked from base ``b`` at k_a (module docstring).
+    """
+    from fmguard.engine import StreamDetector
+
+    B, N = Y.shape[0], Y.shape[1]
+    A = len(scenarios)
+    S = 2 * B + A * B
+    rec = _Streams(
+        np.zeros((S, N), dtype=bool), np.zeros((S, N), dtype=bool), [{} for _ in range(S)]
+    )
+    ones = np.ones(N, dtype=bool)
+    free = [StreamDetector(cfg) for _ in range(B)]
+    base = [StreamDetector(cfg) for _ in range(B)]
+    free_in = [(Y_free[b], ones, 0) for b in range(B)]
+    base_in = [(Y[b], ones, 0) for b in range(B)]
+    dets, inputs, rows_idx = free + base, free_in + base_in, list(range(2 * B))
+    gens: list[Iterator[Block]] = []
+    hi = N
+    for k in range(N):
+        if k == k_a:
+            # fork: every attacked stream's detector is its trial's base detector at k_a
+            att_dets, att_rows = [], []
+            for j in range(A):
+                for b in range(B):
+                    att_dets.append(copy.deepcopy(base[b]))
+                    att_rows.append(2 * B + j * B + b)
+            # the base streams go on unattacked: each trial's paired control
+            dets, rows_idx = free + base + att_dets, list(range(2 * B)) + att_rows
+            gens = [sc.blocks(CHUNK) for sc in scenarios]
+            hi = k
+            # the base streams' pre-attack record is every attacked stream's too
+            for s in att_rows:
+                b = (s - 2 * B) % B
+                rec.alarm[s, :k_a] = rec.alarm[B + b, :k_a]
+                rec.tested[s, :k_a] = rec.tested[B + b, :k_a]
+                rec.tests[s] = dict(rec.tests[B + b])
+        if k >= k_a and k == hi:
+            # the attacked samples of the next chunk, for every (attack, trial)
+            att_in = []
+            for g in gens:
+                lo, hi, Y_t, ok = next(g)
+                att_in += [(Y_t[b], ok[b], lo) for b in range(B)]
+            inputs = free_in + base_in + att_in
+        _step(dets, inputs, k, forecaster, rec, rows_idx)
+    return rec
+
+
 def _evaluate_plant(
     plant_name: str,
     attacks: list[str],
@@ -655,7 +717,7 @@ def _evaluate_plant(
     forecaster,
     label: str,
 ) -> tuple[PlantRun, list[ResultRow]]:
-    from fmguard.engine import DetectorConfig, StreamDetector
+    from fmguard.engine import DetectorConfig
 
     t0 = time.perf_counter()
     probe = _plant(plant_name, seed * 1000)
@@ -700,56 +762,13 @@ def _evaluate_plant(
             for det in cfgs:
                 rows.append(row(a, det, status="n/a", reason=str(exc)))
     names = list(scenarios)
-    ones = np.ones(N, dtype=bool)
 
     for det, cfg in cfgs.items():
         t = time.perf_counter()
-        B, A = trials, len(names)
-        # stream order: attack-free 0..B-1, base b (until k_a), then (attack j, trial b)
-        S = 2 * B + A * B
-        rec = _Streams(
-            np.zeros((S, N), dtype=bool), np.zeros((S, N), dtype=bool), [{} for _ in range(S)]
-        )
-        free = [StreamDetector(cfg) for _ in range(B)]
-        base = [StreamDetector(cfg) for _ in range(B)]
-        free_in = [(Y_free[b], ones, 0) for b in range(B)]
-        base_in = [(Y[b], ones, 0) for b in range(B)]
-        dets, inputs, rows_idx = free + base, free_in + base_in, list(range(2 * B))
-        gens, hi = [], N
-        for k in range(N):
-            if k == k_a:
-                # fork: every attacked stream's detector is its trial's base detector at k_a
-                att_dets, att_rows = [], []
-                for j in range(A):
-                    for b in range(B):
-                        att_dets.append(copy.deepcopy(base[b]))
-                        att_rows.append(2 * B + j * B + b)
-                # the base streams go on unattacked: each trial's paired control
-                dets, rows_idx = free + base + att_dets, list(range(2 * B)) + att_rows
-                gens = [scenarios[a].blocks(CHUNK) for a in names]
-                hi = k
-                # the base streams' pre-attack record is every attacked stream's too
-                for s in att_rows:
-                    b = (s - 2 * B) % B
-                    rec.alarm[s, :k_a] = rec.alarm[B + b, :k_a]
-                    rec.tested[s, :k_a] = rec.tested[B + b, :k_a]
-                    rec.tests[s] = dict(rec.tests[B + b])
-            if k >= k_a and k == hi:
-                # the attacked samples of the next chunk, for every (attack, trial)
-                att_in = []
-                for g in gens:
-                    lo, hi, Y_t, ok = next(g)
-                    att_in += [(Y_t[b], ok[b], lo) for b in range(B)]
-                inputs = free_in + base_in + att_in
-            _step(dets, inputs, k, forecaster, rec, rows_idx)
-        log.info(
-            "%s / %s: %d streams x %d steps in %.1f s",
-            plant_name,
-            det,
-            S,
-            N,
-            time.perf_counter() - t,
-        )
+        B = trials
+        rec = _run_streams(cfg, Y, Y_free, [scenarios[a] for a in names], k_a, forecaster)
+        wall = time.perf_counter() - t
+        log.info("%s / %s: %d streams x %d steps, %.1f s", plant_name, det, len(rec.tests), N, wall)
 
         # nominal statistics (attack-free runs, all online steps) and the rule's p_0
         free_alarms = int(rec.alarm[:B].sum())
