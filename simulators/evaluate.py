@@ -282,13 +282,32 @@ def _theorem1(ctx: Context) -> Scenario:
     )
     # a*[k] is deterministic: the same for every trial
     Y_win = ctx.Y[:, ctx.k_a : T] + att.a
+    # the operator's primary detector g_p on y~ (one observer per trial, as reproduce.py)
+    primary = LuenbergerObserver(
+        model.A, model.C, Sigma_v=model.Sigma_v, alpha_p=THEOREM1["alpha_p"], trials=len(ctx.Y)
+    )
+    Y_t = np.concatenate([ctx.Y[:, : ctx.k_a], Y_win], axis=1)
+    g_p = np.stack([primary.update(Y_t[:, k]).g_p for k in range(T)], axis=1)
     info = {
         "kind": "theorem1",
         "budget": att.budget,
         "delta_alpha_p": THEOREM1["delta_alpha_p"],
         "deviation_closed_form": att.expected_deviation,
+        **_primary_info(g_p > primary.tau_p, ctx.k_a, primary.tau_p, THEOREM1),
     }
     return _overlay(ctx, (ctx.k_a, T), Y_win, info)
+
+
+def _primary_info(alarm_p: np.ndarray, k_a: int, tau_p: float, params: dict) -> dict:
+    """The operator's chi-square detector g_p under a Theorem attack: its alarm rate in the
+    window (stealthy: at most alpha_p + Delta alpha_p in expectation) and before it (steps
+    k_a // 2 .. k_a - 1, past the filter's start-up)."""
+    return {
+        "primary_tau_p": float(tau_p),
+        "primary_stealth_bound": params["alpha_p"] + params["delta_alpha_p"],
+        "primary_alarm_rate_attack": float(alarm_p[:, k_a:].mean()),
+        "primary_alarm_rate_before": float(alarm_p[:, k_a // 2 : k_a].mean()),
+    }
 
 
 def _overlay(ctx: Context, window: tuple[int, int], Y_win: np.ndarray, info: dict) -> Scenario:
@@ -319,6 +338,7 @@ def _theorem2(ctx: Context) -> Scenario:
         raise NotApplicable("Theorem 2: built for the ieee14 swing model's EKF")
     T = min(ctx.k_a + THEOREM2["steps"], ctx.N)
     Y_win = ctx.Y[:, ctx.k_a : T].copy()
+    g_p = np.empty((len(ctx.plants), T))
     pred = []
     for b, plant in enumerate(ctx.plants):
         model = _model(plant)
@@ -333,6 +353,8 @@ def _theorem2(ctx: Context) -> Scenario:
         )
         for k in range(T):  # the attacker tracks the operator's EKF from k = 0
             y_t = att.apply(k, ctx.Y[b, k])
+            # its attacked EKF copy is exactly the operator's filter, fed y~
+            g_p[b, k] = att.attacked.last.g_p
             if k >= ctx.k_a:
                 Y_win[b, k - ctx.k_a] = y_t
         pred.append(att.predicted_deviation)
@@ -341,6 +363,7 @@ def _theorem2(ctx: Context) -> Scenario:
         "budget": att.budget,
         "delta_alpha_p": THEOREM2["delta_alpha_p"],
         "deviation_predicted": float(np.mean(pred)),
+        **_primary_info(g_p > att.attacked.tau_p, ctx.k_a, att.attacked.tau_p, THEOREM2),
     }
     return _overlay(ctx, (ctx.k_a, T), Y_win, info)
 

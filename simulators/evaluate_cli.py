@@ -103,6 +103,17 @@ def evaluation_markdown(result: EvaluationResult) -> str:
                 f"| {_delay(r.delay_p90_steps, r.delay_p90_s)} | {_pct(r.attack_alarm_rate)} "
                 f"| {_pct(r.control_alarm_rate)} |"
             )
+        primary = {r.attack: r.attack_info for r in rows if "primary_tau_p" in r.attack_info}
+        if primary:
+            lines.append("")
+        for attack, info in primary.items():
+            lines.append(
+                f"- `{attack}` against the operator's chi-square detector g_p (tau_p = "
+                f"{info['primary_tau_p']:.3f}, budget Delta tau* = {info['budget']:.3g}): g_p "
+                f"alarm rate {_pct(info['primary_alarm_rate_attack'])} in the window (stealth "
+                f"bound alpha_p + Delta alpha_p = {_pct(info['primary_stealth_bound'])}), "
+                f"{_pct(info['primary_alarm_rate_before'])} before it."
+            )
         if has_tests:
             lines += ["", "Alarms by test (attack-free runs / attack window, all trials):", ""]
             for r in rows:

@@ -329,3 +329,19 @@ def test_per_test_breakdown_when_steps_name_their_tests(monkeypatch):
     free = sum(t.attack_free_alarms for t in row.per_trial)
     assert row.tests == {"attack_free": {"chi2": free} if free else {}, "attack": {"chi2": alarms}}
     assert sum(t.tests_attack["chi2"] for t in row.per_trial) == alarms
+
+
+def test_theorem1_adds_a_star_on_its_window_and_stays_stealthy_against_g_p():
+    plants = [ev._plant("mass-spring", s) for s in (0, 1)]
+    Y = np.stack([p.simulate(200)[1] for p in plants])
+    ctx = ev.Context("mass-spring", plants, Y, 1.0, plants[0].noise_sd, 100, 200, 0)
+    sc = ev.ATTACKS["theorem1"](ctx)
+    assert sc.window == (100, 120)
+    Y_t, ok = sc.materialise(Y)
+    d = Y_t - Y
+    assert np.all(d[:, :100] == 0) and np.all(d[:, 120:] == 0) and ok.all()
+    np.testing.assert_allclose(d[0, 100:120], d[1, 100:120])  # deterministic a*[k]
+    assert np.abs(d[:, 100:120]).max() > 0
+    info = sc.info
+    assert info["budget"] == pytest.approx(0.385, abs=1e-3)
+    assert info["primary_alarm_rate_attack"] <= 0.1  # 2 x 20 steps at a bound of 0.94 %
