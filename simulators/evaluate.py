@@ -193,6 +193,7 @@ class Context:
     k_a: int
     N: int
     seed: int
+    channel_names: Sequence[str] | None = None
 
     @property
     def m(self) -> int:
@@ -200,9 +201,18 @@ class Context:
 
     def coupled(self) -> tuple[int, ...]:
         """Default channel subset of the subset attacks: 3 coupled channels (ieee14: the flows
-        of the triangle 1-2, 1-5, 2-5; mass-spring: its 3 sensors; else the first 3)."""
-        if self.plant_name.startswith("ieee14") and self.m == 34:
-            return (14, 15, 18)
+        of the triangle 1-2, 1-5, 2-5, found by channel name, else at their places in the
+        legacy order; mass-spring: its 3 sensors; else the first 3)."""
+        if self.plant_name.startswith("ieee14"):
+            names = list(self.channel_names or [])
+            found = [
+                next((i for i, n in enumerate(names) if n.endswith(line)), None)
+                for line in ("1-2", "1-5", "2-5")
+            ]
+            if None not in found:
+                return tuple(found)  # type: ignore[arg-type]
+            if self.m == 34:
+                return (14, 15, 18)
         return tuple(range(min(3, self.m)))
 
 
@@ -774,7 +784,7 @@ def _evaluate_plant(
     free_seeds = [seed * 1000 + 500 + b for b in range(trials)]
     plants, Y = _simulate(plant_name, seeds, N)
     _, Y_free = _simulate(plant_name, free_seeds, N)
-    ctx = Context(plant_name, plants, Y, dt, noise_sd, k_a, N, seed)
+    ctx = Context(plant_name, plants, Y, dt, noise_sd, k_a, N, seed, list(probe.channel_names))
 
     # attack scenarios (independent of the detector)
     scenarios: dict[str, Scenario] = {}

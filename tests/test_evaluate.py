@@ -266,8 +266,8 @@ def test_cli_writes_json_and_markdown(tmp_path):
 def test_blocks_equal_one_apply(Y, att):
     full, ok = att.apply(Y, 10, noise_sd=SD, dt=0.5, rng=np.random.default_rng(2))
     rng = np.random.default_rng(2)
-    parts = [att.block(Y, 10, None, lo, min(lo + 7, 40), noise_sd=SD, dt=0.5, rng=rng)
-             for lo in range(10, 40, 7)]  # fmt: skip
+    kw = {"noise_sd": SD, "dt": 0.5, "rng": rng}
+    parts = [att.block(Y, 10, None, lo, min(lo + 7, 40), **kw) for lo in range(10, 40, 7)]
     np.testing.assert_array_equal(np.concatenate([p[0] for p in parts], axis=1), full[:, 10:])
     np.testing.assert_array_equal(np.concatenate([p[1] for p in parts], axis=1), ok[:, 10:])
 
@@ -345,3 +345,15 @@ def test_theorem1_adds_a_star_on_its_window_and_stays_stealthy_against_g_p():
     info = sc.info
     assert info["budget"] == pytest.approx(0.385, abs=1e-3)
     assert info["primary_alarm_rate_attack"] <= 0.1  # 2 x 20 steps at a bound of 0.94 %
+
+
+def test_coupled_channels_of_the_grid():
+    plant = ev._plant("ieee14", 0)
+    Y = np.zeros((1, 5, 34))
+    ctx = ev.Context("ieee14", [plant], Y, 0.02, plant.noise_sd, 2, 5, 0, plant.channel_names)
+    idx = ctx.coupled()
+    assert [plant.channel_names[i] for i in idx] == ["F_1-2", "F_1-5", "F_2-5"]
+    ctx.channel_names = None
+    assert ctx.coupled() == idx
+    ms = ev.Context("mass-spring", [], np.zeros((1, 5, 3)), 1.0, np.ones(3), 2, 5, 0)
+    assert ms.coupled() == (0, 1, 2)
