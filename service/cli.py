@@ -20,7 +20,7 @@ from types import ModuleType
 from fmguard import serve
 from fmguard.bench import cli as bench
 from fmguard.clients import cli as clients
-from fmguard.simulators import reproduce
+from fmguard.simulators import evaluate_cli, reproduce
 from fmguard.simulators.processes import attack, demo, operator, plant
 
 #: subcommand -> (module, one-line help)
@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[ModuleType, str]] = {
     "bench": (bench, "benchmarks (forecast, service)"),
     "serve": (serve, "run the detector service (Zenoh in, alarms out, HTTP API)"),
     "reproduce": (reproduce, "reproduce the paper's experiments in-process"),
+    "evaluate": (evaluate_cli, "detection statistics, plant x attack x detector"),
     "plant": (plant, "simulate a plant and publish its outputs"),
     "attack": (attack, "man-in-the-middle attacker relay"),
     "operator": (operator, "the operator's primary model-based detector"),
