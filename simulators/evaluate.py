@@ -48,7 +48,6 @@ Metrics (per row; per-trial values in ``per_trial``):
 from __future__ import annotations
 
 import copy
-import importlib.util
 import logging
 import math
 import time
@@ -61,6 +60,7 @@ from pydantic import BaseModel, Field
 
 from .attacks.signal import Bias, Freeze, Missing, Ramp, Replay, Scale, SignalAttack, Smooth
 from .base import SimulatorError
+from .plants import PLANT_NAMES, make_plant
 
 log = logging.getLogger(__name__)
 
@@ -90,64 +90,17 @@ class NotApplicable(Exception):
 
 
 # ---------------------------------------------------------------------- plants
-class _LegacyPlant:
-    """The plant interface of ``fmguard.simulators.plants`` over the two existing plants.
-
-    Fallback: it goes once simulators/plants.py (``make_plant``) lands.
-    """
-
-    def __init__(self, name: str, seed: int) -> None:
-        if name == "mass-spring":
-            from .lti import MassSpring
-
-            self.model = MassSpring(seed=seed)
-            self.noise_sd = np.full(self.model.noutputs, self.model.sigma)
-            self.channel_names = [f"y_{i + 1}" for i in range(self.model.noutputs)]
-        elif name == "ieee14":
-            from .ieee14 import IEEE14, N_BUS
-
-            self.model = IEEE14(seed=seed)
-            m = self.model
-            self.noise_sd = np.r_[np.full(N_BUS, m.sigma_omega), np.full(len(m.lines), m.sigma_f)]
-            self.channel_names = [f"omega_{i + 1}" for i in range(N_BUS)] + [
-                f"F_{i}-{j}" for i, j in m.lines
-            ]
-        else:
-            raise EvaluationError(
-                f"unknown plant {name!r}; choose one of {', '.join(plant_names())}"
-            )
-        self.name = name
-        self.dt = float(self.model.dt)
-
-    def simulate(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        return self.model.simulate(n)
-
-
-def _plants_module():
-    if importlib.util.find_spec("fmguard.simulators.plants") is None:
-        return None
-    from . import plants  # type: ignore[attr-defined]
-
-    return plants
-
-
 def plant_names() -> tuple[str, ...]:
-    """Plants ``all`` expands to."""
-    mod = _plants_module()
-    if mod is not None:
-        for attr in ("PLANTS", "NAMES"):
-            names = getattr(mod, attr, None)
-            if names:
-                return tuple(names)
-    return ("mass-spring", "ieee14")
+    """Plants ``all`` expands to (:data:`fmguard.simulators.plants.PLANT_NAMES`)."""
+    return PLANT_NAMES
 
 
 def _plant(name: str, seed: int):
     """One plant realisation: ``simulate(n) -> (x, y)``, ``dt``, ``noise_sd``, ``channel_names``."""
-    mod = _plants_module()
-    if mod is not None:
-        return mod.make_plant(name, seed)
-    return _LegacyPlant(name, seed)  # fallback: goes once plants.py lands
+    try:
+        return make_plant(name, seed)
+    except SimulatorError as exc:
+        raise EvaluationError(str(exc)) from None
 
 
 def _model(plant):
@@ -159,22 +112,13 @@ def _model(plant):
 def detector_kwargs(detector: str, plant: str) -> dict[str, Any]:
     """``DetectorConfig`` keyword arguments (without ``m``) of a named configuration.
 
-    ``paper``: Algorithm 1 as written, with the paper's parameters for the plant (mass-spring;
-    IEEE 14-bus for every other plant) and ``profile="paper"`` when the engine has that field;
-    without it, the Prop. 1 threshold (``threshold="chi2"``), which is what the paper writes.
+    ``paper``: Algorithm 1 as written (``profile="paper"``), with the paper's parameters for the
+    plant (mass-spring; IEEE 14-bus for every other plant).
     ``default``: the engine's defaults, with only ``alpha_s`` set to the paper's for the plant.
     """
-    from fmguard.engine import DetectorConfig
-
-    fields = DetectorConfig.model_fields
     base = PAPER_DETECTOR["mass-spring" if plant == "mass-spring" else "ieee14"]
     if detector == "paper":
-        kw = dict(base)
-        if "profile" in fields:
-            kw["profile"] = "paper"
-        elif "threshold" in fields:
-            kw["threshold"] = "chi2"
-        return kw
+        return {**base, "profile": "paper"}
     if detector == "default":
         return {"alpha_s": base["alpha_s"]}
     raise EvaluationError(f"unknown detector {detector!r}; choose one of {', '.join(DETECTORS)}")

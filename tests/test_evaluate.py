@@ -16,6 +16,7 @@ from fmguard.simulators.attacks.signal import (
     Scale,
     Smooth,
 )
+from fmguard.simulators.plants import PLANT_NAMES
 
 SD = np.array([0.01, 0.02, 0.5])
 
@@ -359,37 +360,9 @@ def test_coupled_channels_of_the_grid():
     assert ms.coupled() == (0, 1, 2)
 
 
-def test_plants_module_is_used_when_it_exists(monkeypatch):
-    """Written against ``fmguard.simulators.plants.make_plant(name, seed)``: a stand-in module
-    with one toy plant of that interface drives the whole run."""
-    import importlib.machinery
-    import sys
-    import types
-
-    class Toy:
-        dt = 0.5
-        noise_sd = np.array([0.1, 0.2])
-        channel_names = ["a", "b"]
-
-        def __init__(self, seed):
-            self.rng = np.random.default_rng(seed)
-
-        def simulate(self, n):
-            t = np.arange(n) * self.dt
-            x = np.stack([np.sin(0.2 * t), np.cos(0.2 * t)], axis=1)
-            return x, x + self.noise_sd * self.rng.standard_normal((n, 2))
-
-    mod = types.ModuleType("fmguard.simulators.plants")
-    mod.__spec__ = importlib.machinery.ModuleSpec("fmguard.simulators.plants", None)
-    mod.PLANTS = ("toy",)
-    mod.make_plant = lambda name, seed, **kw: Toy(seed)
-    monkeypatch.setitem(sys.modules, "fmguard.simulators.plants", mod)
-    import fmguard.simulators as sims
-
-    monkeypatch.setattr(sims, "plants", mod, raising=False)
-    assert ev.plant_names() == ("toy",)
-    r = ev.run_evaluation("all", "bias,theorem1", "paper", 1, 1, seed=0)
+def test_every_plant_of_the_registry_is_evaluated():
+    assert ev.plant_names() == PLANT_NAMES
+    r = ev.run_evaluation("quadtank", "bias,theorem1", "paper", 1, 1, seed=0)
     bias, thm = r.rows
-    assert (bias.plant, bias.status, thm.status) == ("toy", "ok", "n/a")
+    assert (bias.plant, bias.status, thm.status) == ("quadtank", "ok", "n/a")
     assert bias.detector_config["T_c"] == 200  # every plant but the mass-spring: ieee14 values
-    assert bias.k_a >= 110 + 200 and bias.dt == 0.5 and bias.detection_rate == 1.0
