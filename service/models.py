@@ -42,12 +42,16 @@ class AlarmRecord(BaseModel):
     y_tilde: list[float] | None
     y_hat: list[float] | None
     at: float
+    test: str | None = None  # the tests that fired, joined by "+" (EstimateMessage.test)
 
 
 class EstimateMessage(BaseModel):
-    """One step of one stream as published (``alarm``: ``g_s > tau_s``; ``missing``: a gap
-    filled with the forecast). Unknown fields are kept, so an older client reads a newer
-    service's messages."""
+    """One step of one stream as published (``alarm``: a test fired, ``test`` names which,
+    joined by ``+``: ``step`` is ``g_s > tau_s``, the others are the default profile's
+    sequential, lower-tail, subspace, replay and constant-channel tests; ``events``: what the
+    detector did beside testing, ``resync`` or ``recalibrate``; ``missing``: a gap filled with
+    the forecast). Unknown fields are kept, so an older client reads a newer service's
+    messages."""
 
     model_config = ConfigDict(extra="allow")
 
@@ -62,6 +66,25 @@ class EstimateMessage(BaseModel):
     tau_s: float | None = None
     alarm: bool
     missing: bool = False
+    test: str | None = None
+    events: list[str] = []
+
+
+class Detection(BaseModel):
+    """What the detector runs and what it did (``fmguard.engine.detector``, default profile):
+    the tests configured, those calibration turned off (with the reason), alarms counted by
+    the test that fired, re-synchronisations of the protected buffer, channels set aside as
+    constant, and ``calibration_mismatch`` = tr(sigma_cal^-1 sigma_now)/m (about 1 while the
+    plant looks like its calibration window; a warning when it is far above)."""
+
+    profile: str
+    tests: list[str]
+    tests_off: dict[str, str]
+    alarms_by_test: dict[str, int]
+    resyncs: int
+    degenerate_channels: list[int]
+    calibration_mismatch: float
+    warning: str | None = None
 
 
 class Calibration(BaseModel):
@@ -116,3 +139,4 @@ class StreamStatus(BaseModel):
     forecaster: dict[str, Any]
     config: dict[str, Any]
     snapshot: dict[str, Any]
+    detection: Detection | None = None

@@ -50,9 +50,27 @@ DEFAULT_ENCODINGS = ("zenoh/bytes", "zenoh/string", "text/plain", "")
 #: binary attachment: int64 sequence number k, float64 timestamp t (NaN = none)
 ATTACHMENT = struct.Struct("<qd")
 #: binary estimate header: k, step (int64), t, g_s, tau_s (float64, NaN = none),
-#: phase (0 warmup, 1 calibration, 2 online), alarm, missing (uint8), 5 pad bytes
-ESTIMATE_HEADER = struct.Struct("<qqdddBBB5x")
+#: phase (0 warmup, 1 calibration, 2 online), alarm, missing (uint8), the tests that fired
+#: (uint16, bit i = :data:`TEST_BITS` [i]), events (uint8, bit i = :data:`EVENT_BITS` [i]),
+#: 2 pad bytes (48 bytes in all, as before tests were named: readers of the old layout read
+#: the same fields)
+ESTIMATE_HEADER = struct.Struct("<qqdddBBBHB2x")
 PHASES = ("warmup", "calibration", "online")
+TEST_BITS = (
+    "step", "cusum", "lower", "subspace", "subspace_mean", "subspace_cusum", "replay",
+    "constant",
+)  # fmt: skip
+EVENT_BITS = ("resync", "recalibrate")
+
+
+def _bits(names: tuple[str, ...], table: tuple[str, ...]) -> int:
+    return sum(1 << table.index(n) for n in names)
+
+
+def _names(bits: int, table: tuple[str, ...]) -> list[str]:
+    return [n for i, n in enumerate(table) if bits >> i & 1]
+
+
 #: default cap on a measurement payload (a 4096-channel JSON sample is ~100 kB)
 MAX_PAYLOAD_BYTES = 256 * 1024
 MAX_CHANNELS = 4096
@@ -240,6 +258,8 @@ def encode_estimate(stream: str, seq: int, step: Step, t: float | None) -> bytes
             "tau_s": step.tau_s,
             "alarm": step.alarm,
             "missing": step.missing,
+            "test": step.test,
+            "events": step.events,
         },
         fallback=_plain,
     )
@@ -269,6 +289,8 @@ def encode_estimate_binary(stream: str, seq: int, step: Step, t: float | None) -
         PHASES.index(step.phase.value),
         step.alarm,
         step.missing,
+        _bits(step.tests, TEST_BITS),
+        _bits(step.events, EVENT_BITS),
     )
     nan = np.full(m, np.nan)
     y_hat = nan if y_hat is None else y_hat
@@ -280,7 +302,9 @@ def decode_estimate(payload: bytes, encoding: str = JSON_ENCODING) -> dict[str, 
     """An estimate message (JSON or binary) as the JSON form's dict (binary: no ``stream``)."""
     if base_encoding(encoding) != BINARY_ENCODING:
         return json.loads(payload)
-    k, step, t, g_s, tau_s, phase, alarm, missing = ESTIMATE_HEADER.unpack_from(payload)
+    k, step, t, g_s, tau_s, phase, alarm, missing, tests, events = ESTIMATE_HEADER.unpack_from(
+        payload
+    )
     vec = np.frombuffer(payload, "<f8", offset=ESTIMATE_HEADER.size).reshape(2, -1)
 
     def opt(x: float) -> float | None:
@@ -300,4 +324,6 @@ def decode_estimate(payload: bytes, encoding: str = JSON_ENCODING) -> dict[str, 
         "tau_s": opt(tau_s),
         "alarm": bool(alarm),
         "missing": bool(missing),
+        "test": "+".join(_names(tests, TEST_BITS)) or None,
+        "events": _names(events, EVENT_BITS),
     }

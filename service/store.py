@@ -58,7 +58,8 @@ CREATE TABLE IF NOT EXISTS alarms (
     tau_s REAL NOT NULL,
     y_tilde TEXT,
     y_hat TEXT,
-    at REAL NOT NULL
+    at REAL NOT NULL,
+    test TEXT
 );
 CREATE INDEX IF NOT EXISTS alarms_stream ON alarms (stream, k);
 CREATE TABLE IF NOT EXISTS snapshots (
@@ -92,6 +93,9 @@ class Store:
         self._db.execute("PRAGMA synchronous=NORMAL")
         self._db.execute("PRAGMA busy_timeout=5000")
         self._db.executescript(SCHEMA)
+        cols = {row[1] for row in self._db.execute("PRAGMA table_info(alarms)")}
+        if "test" not in cols:  # a database written before alarms named their test
+            self._db.execute("ALTER TABLE alarms ADD COLUMN test TEXT")
 
     def close(self) -> None:
         with self._lock:
@@ -170,8 +174,8 @@ class Store:
         if not alarms:
             return
         self._write(
-            "INSERT INTO alarms (stream, k, step, t, g_s, tau_s, y_tilde, y_hat, at) "
-            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            "INSERT INTO alarms (stream, k, step, t, g_s, tau_s, y_tilde, y_hat, at, test) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
             [
                 (
                     a.stream,
@@ -183,6 +187,7 @@ class Store:
                     None if a.y_tilde is None else _dumps(a.y_tilde),
                     None if a.y_hat is None else _dumps(a.y_hat),
                     a.at,
+                    a.test,
                 )  # fmt: skip
                 for a in alarms
             ],
@@ -198,7 +203,7 @@ class Store:
             "SELECT COUNT(*) FROM alarms WHERE stream = ? AND k >= ?", (stream, lo)
         )[0]
         rows = self._read(
-            "SELECT id, stream, k, step, t, g_s, tau_s, y_tilde, y_hat, at FROM alarms "
+            "SELECT id, stream, k, step, t, g_s, tau_s, y_tilde, y_hat, at, test FROM alarms "
             "WHERE stream = ? AND k >= ? ORDER BY k, id LIMIT ?",
             (stream, lo, limit),
         )
@@ -214,8 +219,9 @@ class Store:
                 y_tilde=None if yt is None else json.loads(yt),
                 y_hat=None if yh is None else json.loads(yh),
                 at=at,
+                test=test,
             )  # fmt: skip
-            for i, s, k, st, t, g, tau, yt, yh, at in rows
+            for i, s, k, st, t, g, tau, yt, yh, at, test in rows
         ]
         return out, int(total)
 

@@ -73,6 +73,7 @@ class Rec(NamedTuple):
     missing: bool
     m: int
     vec: np.ndarray | None
+    test: str | None = None  # the tests that fired (Step.test)
 
 
 def _vec(v: np.ndarray | None, m: int) -> np.ndarray:
@@ -89,7 +90,7 @@ def record(seq: int, step: Step) -> Rec:
             vec = np.concatenate(parts).astype(np.float32)
     return Rec(
         seq, step.k, step.phase.value, step.g_s, step.tau_s, bool(step.alarm),
-        bool(step.missing), m, vec,
+        bool(step.missing), m, vec, step.test,
     )  # fmt: skip
 
 

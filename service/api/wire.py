@@ -76,6 +76,7 @@ def point(r: Rec, ch: int) -> Point:
         "tau_s": _num(r.tau_s),
         "alarm": r.alarm,
         "missing": r.missing,
+        "test": r.test,
         "y": _num(v[ch]) if have else None,
         "y_hat": _num(v[m + ch]) if have else None,
         "estimate": _num(v[2 * m + ch]) if have else None,
@@ -92,6 +93,7 @@ def logged_alarm_point(a: Any, ch: int) -> Point:
         "tau_s": _num(a.tau_s),
         "alarm": True,
         "missing": False,
+        "test": a.test,
         "y": _chan(a.y_tilde, ch),
         "y_hat": _chan(a.y_hat, ch),
         "estimate": _chan(a.y_hat, ch),  # on an alarm the mitigated estimate is the forecast

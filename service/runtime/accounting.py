@@ -87,6 +87,8 @@ def account_step(
             c["alarms"] += 1
             c["online_alarms"] += 1
             st.metrics.alarms.inc()
+            for test in step.tests:
+                st.metrics.alarms_by_test(test).inc()
             ledger.alarms.append(alarm_record(rec, at=now))
     ledger.records.append(rec)
     after = st.det.phase
@@ -112,4 +114,5 @@ def alarm_record(rec: StepRecord, *, at: float) -> AlarmRecord:
         y_tilde=step.y_tilde.tolist(),
         y_hat=step.y_hat.tolist(),
         at=at,
+        test=step.test,
     )

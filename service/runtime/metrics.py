@@ -78,6 +78,10 @@ class StreamCounters:
     samples: Any
     alarms: Any
     missing: Any
+    by_test: Any = None  # the labelled counter fmguard_alarms_by_test
+
+    def alarms_by_test(self, test: str) -> Any:
+        return self.by_test.labels(test)
 
 
 class Metrics:
@@ -89,8 +93,12 @@ class Metrics:
             "fmguard_samples", "samples accepted and processed", ["stream"], registry=r
         )
         self.alarms = Counter(
-            "fmguard_alarms", "alarms raised (g_s > tau_s)", ["stream"], registry=r
+            "fmguard_alarms", "alarms raised (any test fired)", ["stream"], registry=r
         )
+        self.alarms_by_test = Counter(
+            "fmguard_alarms_by_test", "alarms raised, by the test that fired (several per alarm "
+            "when several fired)", ["stream", "test"], registry=r,
+        )  # fmt: skip
         self.rejected = Counter(
             "fmguard_rejected", "samples rejected, by reason", ["stream", "reason"], registry=r
         )
@@ -121,6 +129,17 @@ class Metrics:
 
     def for_stream(self, sid: str) -> StreamCounters:
         """The per-stream counters of ``sid``."""
+        by_test = _Bound(self.alarms_by_test, sid)
         return StreamCounters(
-            self.samples.labels(sid), self.alarms.labels(sid), self.missing.labels(sid)
+            self.samples.labels(sid), self.alarms.labels(sid), self.missing.labels(sid), by_test
         )
+
+
+class _Bound:
+    """A two-label counter with its first label (the stream) bound: ``.labels(test)``."""
+
+    def __init__(self, counter: Any, sid: str) -> None:
+        self.counter, self.sid = counter, sid
+
+    def labels(self, test: str) -> Any:
+        return self.counter.labels(self.sid, test)

@@ -10,7 +10,7 @@ from pydantic import ConfigDict, Field, ValidationError, model_validator
 
 from ..engine import DetectorConfig, DetectorParams, Phase, StreamDetector
 from ..forecasters import NAMES as FORECASTERS
-from ..models import Calibration, Lag, StreamStatus
+from ..models import Calibration, Detection, Lag, StreamStatus
 from ..payloads import MAX_CHANNELS
 from .metrics import StreamCounters
 
@@ -162,7 +162,32 @@ class StreamState:
                 "phase": self.snapshot_phase,
                 "at": self.snapshot_at,
             },
+            detection=_detection(det),
         )
+
+
+#: calibration_mismatch above this is reported as a warning (the window was quieter)
+MISMATCH_WARNING = 2.0
+
+
+def _detection(det: StreamDetector) -> Detection:
+    mismatch = det.calibration_mismatch
+    warning = None
+    if mismatch > MISMATCH_WARNING:
+        warning = (
+            f"the residual covariance is {mismatch:.2g}x its calibrated size: the calibration "
+            "window was quieter than what followed (recalibrate, or keep tracking on)"
+        )
+    return Detection(
+        profile=det.config.profile,
+        tests=list(det.config.tests or ()),
+        tests_off=det.tests_off,
+        alarms_by_test=dict(det.alarms_by_test),
+        resyncs=det.resyncs,
+        degenerate_channels=det.degenerate_channels,
+        calibration_mismatch=mismatch,
+        warning=warning,
+    )
 
 
 def _logdet(a: Any) -> float:

@@ -14,7 +14,7 @@
     channel: 0,
     N: 300,
     log: true,
-    pts: [],              // points sorted by k: {k, step, phase, g_s, tau_s, alarm, missing, y, y_hat, estimate}
+    pts: [],              // points sorted by k: {k, step, phase, g_s, tau_s, alarm, missing, test, y, y_hat, estimate}
     prim: [],             // primary points sorted by k: {k, g_p, tau_p, alarm}
     status: null,
     alarmState: null,
@@ -269,7 +269,7 @@
     ind.textContent = on ? "ALARM" : phase === "online" ? "NORMAL" : "NOT ARMED (" + phase + ")";
     const lastAlarm = lastAlarmPoint();
     $("alarm-detail").textContent = lastAlarm
-      ? `last alarm k=${lastAlarm.k} (g_s ${fmt(lastAlarm.g_s, 2)} > τ_s ${fmt(lastAlarm.tau_s, 2)})`
+      ? `last alarm k=${lastAlarm.k}: ${lastAlarm.test || "step"} (g_s ${fmt(lastAlarm.g_s, 2)}, τ_s ${fmt(lastAlarm.tau_s, 2)})`
       : phase === "online" ? "no alarm in view" : "alarms start once calibrated";
 
     const pts = S.pts;
@@ -347,6 +347,21 @@
     }
   }
 
+  // the detection section of the status: tests, alarms by test, resyncs, what is off and why
+  function detectionRows(d) {
+    if (!d) return [];
+    const byTest = Object.entries(d.alarms_by_test || {}).map(([k, v]) => `${k} ${v}`).join(", ");
+    const off = Object.entries(d.tests_off || {}).map(([k, v]) => `${k}: ${v}`).join("; ");
+    return [
+      ["profile / tests", `${d.profile}: ${d.tests.join(", ")}`, true],
+      ["alarms by test", byTest || "—", true],
+      ["resyncs", d.resyncs],
+      ...(off ? [["tests off", off, true]] : []),
+      ...(d.degenerate_channels.length ? [["constant channels", d.degenerate_channels.join(", ")]] : []),
+      ...(d.warning ? [["warning", d.warning, true]] : []),
+    ];
+  }
+
   function renderInfo(st) {
     const c = st.calibration || {};
     const diag = c.sigma_hat_diag;
@@ -362,6 +377,7 @@
       ["calibrations", c.calibrations ?? 0],
       ["calibrated at", at, true],
       ...(c.error ? [["error", c.error]] : []),
+      ...detectionRows(st.detection),
     ]);
     const lag = st.lag || {};
     const fc = st.forecaster || {};
