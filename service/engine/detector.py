@@ -55,12 +55,14 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
 2. *More tests, one budget* (:mod:`.sequential`, :mod:`.subspace`, :mod:`.replay`): beside the
    per-step ``g_s`` (``step``), an upper CUSUM on the normal scores of ``g_s`` (``cusum``:
    sustained small shifts, ramps), a lower one (``lower``: frozen sensors, replayed constants,
-   vanished noise), the measurement against the channel subspace of calibration
-   (``subspace`` per step and ``subspace_cusum``: a bias on a few coupled channels, for as
-   long as it lasts), and a replay fingerprint (``replay``). ``alpha_s`` is the budget of all
-   of them together: each gets a share (:data:`BUDGET`), so by the union bound the stream's
-   nominal alarm rate is at most ``alpha_s`` under the tests' assumptions (exchangeable,
-   independent calibration-like scores). Each alarm names the tests that fired.
+   vanished noise) and a replay fingerprint (``replay``); opt-in, the measurement against
+   the channel subspace of calibration (``subspace`` per step, ``subspace_mean`` windowed,
+   ``subspace_cusum``: a bias on a few coupled channels, for as long as it lasts; not in the
+   default set, see :data:`BUDGET` for what they cost on plants whose calibration window
+   does not span their operating range). ``alpha_s`` is the budget of the default tests
+   together: each gets a share (:data:`BUDGET`), so by the union bound the stream's nominal
+   alarm rate is at most ``alpha_s`` under the tests' assumptions (exchangeable, independent
+   calibration-like scores). Each alarm names the tests that fired.
 3. *No lock-in* (quarantine and re-synchronisation): the protected buffer ``B`` keeps
    forecasts in place of alarmed samples, and a raw buffer keeps the measurements. While
    alarms last, the forecaster also runs on the raw buffer; once ``resync_after``
@@ -101,19 +103,21 @@ TestName = Literal[
     "step", "cusum", "lower", "subspace", "subspace_mean", "subspace_cusum", "replay"
 ]
 #: the tests of the default profile; ``constant`` (a degenerate channel moved) is always on
-TESTS: tuple[str, ...] = ("step", "cusum", "lower", "subspace", "replay")
-#: share of ``alpha_s`` each test gets; the default set adds up to 1 (union bound).
-#: ``subspace_mean`` and ``subspace_cusum`` (opt-in) add 0.1 each: measured on the realistic
-#: IEEE-14 plant (OU loads, 2 min, 4 seeds), both follow slow load-driven motion in the
-#: directions calibration saw as quiet and locked streams in (91 % and 21 % nominal alarms),
-#: so they are not in the default set; they suit plants whose minor directions carry noise
-#: only.
+TESTS: tuple[str, ...] = ("step", "cusum", "lower", "replay")
+#: share of ``alpha_s`` each test gets; the default set adds up to 1 (union bound). The
+#: subspace tests are opt-in (``tests=(..., "subspace")``) and each adds its share on top:
+#: they see a bias on a few coupled channels for as long as it lasts, but measured by
+#: ``fmguard evaluate`` they also alarm, for as long as it lasts, on a legitimate move of the
+#: plant into a direction its calibration window never visited (a thermal setpoint change:
+#: one trial of two in alarm for 2,587 steps; on the realistic IEEE-14 grid ``subspace_mean``
+#: and ``subspace_cusum`` followed slow load-driven motion: 91 % and 21 % nominal alarms).
+#: They suit plants whose calibration spans their operating range.
 BUDGET: dict[str, float] = {
-    "step": 0.55,
-    "cusum": 0.15,
-    "lower": 0.1,
-    "subspace": 0.15,
+    "step": 0.6,
+    "cusum": 0.2,
+    "lower": 0.15,
     "replay": 0.05,
+    "subspace": 0.15,
     "subspace_mean": 0.1,
     "subspace_cusum": 0.1,
 }

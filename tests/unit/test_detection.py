@@ -86,8 +86,9 @@ def test_default_profile_keeps_alpha_s_on_iid_residuals(alpha_s):
     alarms = hist.mean()
     runs = max(longest_run(h) for h in hist)
     assert 0.5 * alpha_s <= alarms <= 2 * alpha_s, alarms
-    # a nominal CUSUM excursion above h lasts a few steps; longer at a larger alpha_s
-    assert runs <= (5 if alpha_s <= 0.005 else 10)
+    # a nominal CUSUM excursion above h lasts a few steps (S falls back by kappa per step on
+    # average; it is not reset by an alarm, so a persistent shift stays flagged)
+    assert runs <= 10
 
 
 def ou_channels(n, m, rng, tau=30.0, noise=0.05):
@@ -147,7 +148,8 @@ def test_bias_on_coupled_channels_stays_visible():
     A = rng.normal(size=(6, 2))
     y = x @ A.T + rng.normal(0, 0.05, (n, 6))
     y[k_a:, :2] += 0.3  # 6 noise sd on two channels
-    det = StreamDetector(DetectorConfig(m=6, L=50, T_c=400, alpha_s=0.005))
+    tests = ("step", "cusum", "lower", "replay", "subspace")  # the subspace test is opt-in
+    det = StreamDetector(DetectorConfig(m=6, L=50, T_c=400, alpha_s=0.005, tests=tests))
     ar = make_forecaster("ar")
     steps = [det.step(v, ar) for v in y]
     att = steps[k_a:]
