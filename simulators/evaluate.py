@@ -693,6 +693,7 @@ def _evaluate_plant(
     seed: int,
     forecaster,
     label: str,
+    alpha_s: float | None = None,
 ) -> tuple[PlantRun, list[ResultRow]]:
     from fmguard.engine import DetectorConfig
 
@@ -709,6 +710,8 @@ def _evaluate_plant(
     cfgs = {}
     for det in detectors:
         kw = detector_kwargs(det, plant_name)
+        if alpha_s is not None:
+            kw["alpha_s"] = alpha_s
         try:
             cfgs[det] = DetectorConfig(m=m, **kw)
         except ValueError as exc:
@@ -867,6 +870,7 @@ def run_evaluation(
     trials: int,
     seed: int = 0,
     forecaster="ar",
+    alpha_s: float | None = None,
 ) -> EvaluationResult:
     """Evaluate every plant x attack x detector configuration (module docstring).
 
@@ -901,7 +905,7 @@ def run_evaluation(
         forecaster=label,
     )
     for p in P:
-        run, rows = _evaluate_plant(p, A, D, minutes, trials, seed, forecaster, label)
+        run, rows = _evaluate_plant(p, A, D, minutes, trials, seed, forecaster, label, alpha_s)
         result.plants.append(run)
         result.rows.extend(rows)
     result.wall_s = round(time.perf_counter() - t, 3)

@@ -163,6 +163,12 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="output directory")
     parser.add_argument("--seed", type=int, default=0, help="base seed (0)")
     parser.add_argument(
+        "--alpha-s",
+        type=float,
+        default=None,
+        help="nominal false-alarm rate of every detector (default: the paper's per plant)",
+    )
+    parser.add_argument(
         "--forecaster",
         default="ar",
         choices=("ar", "timesfm", "persistence", "auto"),
@@ -187,6 +193,7 @@ def run(args: argparse.Namespace) -> int:
             args.trials,
             args.seed,
             forecaster,
+            alpha_s=args.alpha_s,
         )
     except EvaluationError as exc:
         log.error("%s", exc)

@@ -181,6 +181,7 @@ class Reproduction:
         threshold: str,
         out: Path,
         figures: bool = True,
+        profile: str = "default",
     ) -> None:
         self.forecaster = forecaster
         # every number is labelled with the forecaster that produced it; random weights say so
@@ -191,6 +192,7 @@ class Reproduction:
         self.trials_override = trials
         self.seed = seed
         self.threshold = threshold
+        self.profile = profile
         self.out = out
         self.figures = figures
         self._groups: dict[str, dict] = {}
@@ -254,7 +256,11 @@ class Reproduction:
         """The nominal run of one plant group: true states X, outputs Y [B, N, m], the primary
         detector (``factory`` for ``run``) over Y, and the secondary detector's config."""
         g_p, x_hat = run(factory, Y)
-        det = dict(params.detector.config(), threshold=self.threshold)
+        # the paper's windows; the profile decides the rest (``paper``: Algorithm 1 with the
+        # chosen threshold; ``default``: the engine's default tests and calibrated threshold)
+        det = dict(params.detector.config(), profile=self.profile)
+        if self.profile == "paper":
+            det["threshold"] = self.threshold
         return {
             "plant": plant,
             "X": X,
@@ -302,7 +308,8 @@ class Reproduction:
                 }
             )
             if det == "g_s":
-                row["threshold_kind"] = self.threshold
+                row["threshold_kind"] = self.threshold if self.profile == "paper" else "empirical"
+                row["profile"] = self.profile
                 row.update(extra_gs or {})
             else:
                 row.update(extra_gp or {})
@@ -580,7 +587,8 @@ def results_markdown(rows: list[dict], meta: dict) -> str:
         f"# fmguard reproduce: results (forecaster `{meta['forecaster']}`)",
         "",
         f"Measured on this machine with the `{meta['forecaster']}` forecaster as the secondary "
-        f"detector g_s; seed {meta['seed']}, threshold `{meta['threshold']}`, "
+        f"detector g_s; profile `{meta.get('profile', 'default')}`, seed {meta['seed']}, "
+        f"threshold `{meta['threshold']}` (paper profile), "
         f"total {meta['wall_s']:.1f} s. These are not TimesFM numbers unless the forecaster "
         "says `timesfm` (and TimesFM with random weights is not TimesFM).",
         "",
@@ -662,6 +670,12 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         default="exact",
         help="tau_s: engine's finite-sample 'exact' (default) or Prop. 1 'chi2'",
     )
+    parser.add_argument(
+        "--profile",
+        choices=("default", "paper"),
+        default="default",
+        help="secondary detector: the engine's default profile, or Algorithm 1 as written",
+    )
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
 
@@ -677,7 +691,13 @@ def run(args: argparse.Namespace) -> int:
         log.error("cannot build the %r forecaster: %s", args.forecaster, exc)
         return 2
     rep = Reproduction(
-        forecaster, args.trials, args.seed, args.threshold, args.out, figures=not args.no_figures
+        forecaster,
+        args.trials,
+        args.seed,
+        args.threshold,
+        args.out,
+        figures=not args.no_figures,
+        profile=args.profile,
     )
     names = SCENARIOS if args.scenario == "all" else (args.scenario,)
     t = time.perf_counter()
@@ -689,6 +709,7 @@ def run(args: argparse.Namespace) -> int:
         "forecaster_info": rep.forecaster_info,
         "seed": args.seed,
         "threshold": args.threshold,
+        "profile": args.profile,
         "wall_s": time.perf_counter() - t,
     }
     (args.out / "results.json").write_text(json.dumps(rows, indent=2))
