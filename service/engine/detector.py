@@ -132,8 +132,10 @@ LOWER_KAPPA = 1.0
 SUBSPACE_HALFLIFE = 250.0
 #: fewest calibration scores for the ``empirical`` threshold (below: the ``exact`` F value)
 MIN_EMPIRICAL = 40
-#: fewest calibration samples to learn the channel subspace and the replay near-match rate
+#: fewest calibration samples to learn the channel subspace
 MIN_STRUCTURE = 100
+#: fewest calibration samples to measure the replay near-match rate (every pair within H)
+MIN_REPLAY = 20
 
 
 class DetectorError(ValueError):
@@ -715,10 +717,13 @@ class StreamDetector:
         d[on.active] = np.sqrt(np.diag(sigma_hat))
         d[~on.active] = scale[~on.active]
         if n < MIN_STRUCTURE:
-            for t in ("subspace", "subspace_mean", "subspace_cusum", "replay"):
+            for t in ("subspace", "subspace_mean", "subspace_cusum"):
                 if t in tests:
                     on.off[t] = f"T_c={n} < {MIN_STRUCTURE}: too few samples to learn it"
-            tests -= {"subspace", "subspace_mean", "subspace_cusum", "replay"}
+            tests -= {"subspace", "subspace_mean", "subspace_cusum"}
+        if n < MIN_REPLAY and "replay" in tests:
+            on.off["replay"] = f"T_c={n} < {MIN_REPLAY}: too few samples to learn it"
+            tests.discard("replay")
         sub_tests = {"subspace", "subspace_mean", "subspace_cusum"} & tests
         if sub_tests:
             sub, q_scores, why = Subspace.fit(Y[:, on.active], d[on.active])
