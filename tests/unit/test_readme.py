@@ -17,6 +17,7 @@ def test_engine_example_runs_and_detects_the_bias():
     with contextlib.redirect_stdout(out):
         exec(compile(code, "README.md", "exec"), scope)
     alarms = scope["alarms"]
-    assert alarms and min(alarms) >= 101  # no false alarm before the attack (k is 1-based)
-    assert len(alarms) >= 45  # the bias is caught on (nearly) every attacked step
+    assert alarms and min(alarms) >= 701  # no false alarm before the attack (k is 1-based)
+    assert len(alarms) >= 90  # the replay is caught on (nearly) every attacked step
+    assert "replay" in scope["tests"]
     assert "tau_s = " in out.getvalue()
