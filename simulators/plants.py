@@ -13,6 +13,8 @@ Names:
 - ``"ieee14-pmu"``: the same with PMU-grade sensors (noise 10 % of each channel's spread).
 - ``"quadtank"``: :class:`~fmguard.simulators.quadtank.QuadTank` (Johansson 2000).
 - ``"thermal"``: :class:`~fmguard.simulators.thermal.ThermalZones` (3-zone RC building).
+- ``"metric"``: :class:`~fmguard.simulators.metrics_feed.MetricFeed` (a univariate field
+  metric: slow cycle, level shifts, flat stretches, heavy tails, integer counts; no physics).
 
 For the first two (whose classes predate this registry) ``noise_sd`` and ``channel_names``
 are set on the instance here: sqrt(diag(Sigma_v)), and ``y1..ym`` / ``omega_i``, ``F_i-j``.
@@ -28,6 +30,7 @@ import numpy as np
 from .base import Plant, SimulatorError
 from .ieee14 import IEEE14
 from .lti import MassSpring
+from .metrics_feed import MetricFeed
 from .quadtank import QuadTank
 from .realistic import RealisticIEEE14, channel_names_ieee14
 from .thermal import ThermalZones
@@ -55,6 +58,7 @@ _FACTORIES: dict[str, Callable[..., Plant]] = {
     "ieee14-pmu": lambda seed, **kw: RealisticIEEE14(seed=seed, **{"noise_fraction": 0.1, **kw}),
     "quadtank": lambda seed, **kw: QuadTank(seed=seed, **kw),
     "thermal": lambda seed, **kw: ThermalZones(seed=seed, **kw),
+    "metric": lambda seed, **kw: MetricFeed(seed=seed, **kw),
 }
 
 #: the names :func:`make_plant` accepts

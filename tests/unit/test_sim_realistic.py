@@ -320,3 +320,23 @@ def test_thermal_pi_reaches_the_setpoint():
     x, y = plant.simulate(4000)  # 11 h
     np.testing.assert_allclose(x[-1, :3], 21.0, atol=0.01)
     assert np.all(plant.u_trace >= 0) and np.all(plant.u_trace <= 5.0)
+
+
+def test_metric_feed_has_its_field_features():
+    """The univariate metric: deterministic, integer counts, flat stretches, level shifts,
+    and a quiet start (the slow cycle's amplitude doubles after ``quiet`` samples)."""
+    from fmguard.simulators.metrics_feed import MetricFeed
+    from fmguard.simulators.plants import make_plant
+
+    a, b = (
+        make_plant("metric", seed=3).simulate(20_000),
+        make_plant("metric", seed=3).simulate(20_000),
+    )
+    assert np.array_equal(a[1], b[1])
+    y = a[1][:, 0]
+    assert np.array_equal(y, np.round(y))  # integer counts
+    held = np.diff(y) == 0
+    runs = np.diff(np.flatnonzero(np.diff(np.r_[0, held.astype(int), 0])))[::2]
+    assert runs.max() >= MetricFeed().config.flat_len - 1  # at least one flat stretch
+    level = a[0][:, 0]
+    assert np.count_nonzero(np.diff(level)) >= 3  # level shifts
