@@ -48,13 +48,15 @@ demo: setup
 	$(VENV)/bin/fmguard demo
 
 # fast deterministic tier (tests/unit: engine, payloads, simulators, doctests; no bus, no
-# threads, no subprocess): under 30 s on a 2-core CPU
+# threads, no subprocess): under 30 s on a 2-core CPU; its long Monte Carlo and hour-long
+# runs (marked slow) run with the integration tier
 test-fast: setup
-	$(PY) -m pytest -q tests/unit
+	$(PY) -m pytest -q tests/unit -m "not slow"
 
 # everything else: Zenoh, subprocesses, the service, the dashboard in Chromium, end to end
 test-integration: setup browser
 	$(PY) -m pytest -q tests --ignore=tests/unit
+	$(PY) -m pytest -q tests/unit -m slow
 
 test: test-fast test-integration
 

@@ -47,6 +47,12 @@ class NormalScores:
     def __call__(self, x: float) -> float:
         return float(special.ndtri((self.rank(x) + 0.5) / (self.n + 1)))
 
+    def many(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`__call__` on an array (vectorised)."""
+        lo = np.searchsorted(self.sorted, x, side="left")
+        hi = np.searchsorted(self.sorted, x, side="right")
+        return special.ndtri((0.5 * (lo + hi) + 0.5) / (self.n + 1))
+
 
 def _score_table(n: int) -> np.ndarray:
     return special.ndtri((np.arange(n + 1) + 0.5) / (n + 1))

@@ -224,7 +224,7 @@ def test_stream_feed_history_in_readable_keys(client, runtime):
     assert event == "history" and d["stream"] == "p" and d["channel"] == 1
     assert [p["k"] for p in d["points"]] == list(range(22, 42))
     last = d["points"][-1]
-    assert set(last) == {"k", "step", "phase", "g_s", "tau_s", "alarm", "missing", "y",
+    assert set(last) == {"k", "step", "phase", "g_s", "tau_s", "alarm", "missing", "test", "y",
                          "y_hat", "estimate"}  # fmt: skip
     assert last["alarm"] and last["phase"] == "online" and last["g_s"] > last["tau_s"]
     assert [a["k"] for a in d["alarms"]] == [40, 41]

@@ -58,7 +58,7 @@ def test_cusum_threshold_gives_its_per_step_rate_on_exchangeable_scores(alpha):
     ns = NormalScores(cal)
     chains, steps = 400, 6000
     x = rng.normal(size=(steps, chains))  # fresh scores, exchangeable with cal
-    z = np.vectorize(ns)(x)
+    z = ns.many(x)
     S = np.zeros(chains)
     hits = 0
     for t in range(steps):
@@ -69,6 +69,7 @@ def test_cusum_threshold_gives_its_per_step_rate_on_exchangeable_scores(alpha):
     assert 0.5 * alpha <= rate <= 2 * alpha
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("alpha_s", [0.005, 0.02])
 def test_default_profile_keeps_alpha_s_on_iid_residuals(alpha_s):
     """Union bound: every test of the default profile together within [0.5, 2] x alpha_s."""

@@ -300,6 +300,7 @@ def test_auto_picks_timesfm_when_the_checkpoint_loads(monkeypatch, caplog, ckpt_
     assert sel["chosen"] == "timesfm" and ENV_CHECKPOINT in sel["reason"]
 
 
+@pytest.mark.slow
 def test_engine_batch_step_equals_per_stream_steps(fc):
     """step_batch (one TimesFM call per step for all channels of all streams, contexts of
     different lengths) forecasts what each stream's own call forecasts."""
