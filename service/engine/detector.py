@@ -91,7 +91,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from .covariance import CovarianceTracker, ledoit_wolf, sample_covariance
 from .replay import ReplayFingerprint
-from .sequential import Cusum, NormalScores
+from .sequential import Cusum, NormalScores, long_run_factor
 from .subspace import Subspace, WindowMean
 from .thresholds import ThresholdKind, empirical_threshold, threshold
 
@@ -710,7 +710,8 @@ class StreamDetector:
         on.scores = NormalScores(scores)
         tests = set(cfg.tests or ())
         if "cusum" in tests or "lower" in tests:
-            on.cusum = _cusum(n, cfg, tests)
+            # the calibration scores are in time order: their serial correlation sizes v
+            on.cusum = _cusum(n, cfg, tests, long_run_factor(on.scores.many(scores)))
         if cfg.track_halflife:
             on.tracker = CovarianceTracker(sigma_hat, cfg.track_halflife)
         d = np.ones(self.m)
@@ -846,13 +847,14 @@ class StreamDetector:
         return det
 
 
-def _cusum(n: int, cfg: DetectorConfig, tests: set[str]) -> Cusum:
+def _cusum(n: int, cfg: DetectorConfig, tests: set[str], v: float) -> Cusum:
     return Cusum(
         n,
         cfg.cusum_kappa,
         cfg.alpha("cusum") if "cusum" in tests else None,
         cfg.alpha("lower") if "lower" in tests else None,
         kappa_low=LOWER_KAPPA,
+        v=v,
     )
 
 
@@ -872,6 +874,7 @@ def _online_state(on: _Online) -> dict[str, Any]:
     }
     if on.cusum is not None:
         s["cusum"] = [on.cusum.up, on.cusum.low]
+        s["cusum_v"] = on.cusum.v
     if on.tracker is not None:
         s["tracker"] = {"sigma": on.tracker.sigma.tolist(), "inv": on.tracker.inv.tolist(),
                         "updates": on.tracker.updates}  # fmt: skip
@@ -906,7 +909,7 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
     tests = set(cfg.tests or ())
     if "cusum" in s and on.scores is not None:
         n = on.scores.n
-        on.cusum = _cusum(n, cfg, tests)
+        on.cusum = _cusum(n, cfg, tests, float(s.get("cusum_v", 1.0)))
         on.cusum.up, on.cusum.low = (float(v) for v in s["cusum"])
     if "tracker" in s:
         on.tracker = CovarianceTracker(np.asarray(s["tracker"]["sigma"]), cfg.track_halflife)  # type: ignore[arg-type]

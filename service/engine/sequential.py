@@ -17,6 +17,15 @@ alarm rate ``alpha`` is computed once (:func:`cusum_threshold`), with no Gaussia
 The alarm is ``S > h``; ``S`` is not reset by an alarm, so a persistent shift keeps the test
 alarming for as long as it lasts, and a nominal excursion ends once ``S`` falls back
 (``S`` drifts down by ``kappa`` per step on average).
+
+Serial correlation: one-step residuals of a real plant are not quite white, and a CUSUM sums
+scores, so positively correlated scores cross ``h`` far more often than independent ones
+(measured by ``fmguard evaluate`` before this correction: 3-25x the CUSUM's share of
+``alpha_s`` on the realistic plants). The scores are therefore divided by the square root of
+their long-run variance factor ``v = (1 + rho) / (1 - rho)``, ``rho`` the lag-1
+autocorrelation of the calibration window's normal scores in time order (the AR(1)
+approximation of the sum's variance; ``rho`` clipped to [0, 0.9]), so the sums have the
+spread the threshold assumes.
 """
 
 from __future__ import annotations
@@ -52,6 +61,18 @@ class NormalScores:
         lo = np.searchsorted(self.sorted, x, side="left")
         hi = np.searchsorted(self.sorted, x, side="right")
         return special.ndtri((0.5 * (lo + hi) + 0.5) / (self.n + 1))
+
+
+def long_run_factor(z: np.ndarray) -> float:
+    """``v = (1 + rho) / (1 - rho)``, ``rho`` the lag-1 autocorrelation of ``z`` in [0, 0.9]."""
+    z = np.asarray(z, dtype=np.float64)
+    if z.size < 10:
+        return 1.0
+    zc = z - z.mean()
+    den = float(zc @ zc)
+    rho = 0.0 if den <= 0 else float(zc[1:] @ zc[:-1]) / den
+    rho = min(max(rho, 0.0), 0.9)
+    return (1.0 + rho) / (1.0 - rho)
 
 
 def _score_table(n: int) -> np.ndarray:
@@ -100,10 +121,14 @@ class Cusum:
         alpha_up: float | None,
         alpha_low: float | None,
         kappa_low: float | None = None,
+        v: float = 1.0,
     ) -> None:
         """``alpha_up`` / ``alpha_low``: per-step rate of each side (``None``: that side off);
-        ``kappa_low``: the lower side's reference (default ``kappa``)."""
+        ``kappa_low``: the lower side's reference (default ``kappa``); ``v``: the scores'
+        long-run variance factor (:func:`long_run_factor`; 1 for independent scores)."""
         self.kappa = kappa
+        self.v = v
+        self._scale = 1.0 / float(np.sqrt(v))
         self.kappa_low = kappa if kappa_low is None else kappa_low
         inf = float("inf")
         self.h_up = inf if alpha_up is None else cusum_threshold(n, kappa, alpha_up)
@@ -113,6 +138,7 @@ class Cusum:
 
     def update(self, z: float) -> tuple[bool, bool]:
         """Fold in ``z``; returns ``(upper alarm, lower alarm)``."""
+        z *= self._scale
         self.up = max(0.0, self.up + z - self.kappa)
         self.low = max(0.0, self.low - z - self.kappa_low)
         return self.up > self.h_up, self.low > self.h_low
