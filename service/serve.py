@@ -64,7 +64,34 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     h.add_argument("--http-host", default=None, help="bind address (127.0.0.1)")
     h.add_argument("--http-port", type=int, default=None, help="port (8000; 0 = any free)")
     h.add_argument("--no-http", action="store_true", help="no HTTP API (bus only)")
-    h.add_argument("--token", default=None, help="bearer token (or FMGUARD_TOKEN)")
+    h.add_argument("--token", default=None, help="bearer token, 16+ characters (FMGUARD_TOKEN)")
+    h.add_argument("--max-body-bytes", type=int, default=None, help="body limit (65536; 413)")
+    h.add_argument("--header-timeout", type=float, default=None, help="seconds for headers (10)")
+    h.add_argument("--body-timeout", type=float, default=None, help="seconds for a body (10)")
+    h.add_argument("--timeout-keep-alive", type=int, default=None, help="idle seconds (5)")
+    h.add_argument("--max-header-bytes", type=int, default=None, help="headers (16384; 400)")
+    h.add_argument(
+        "--limit-concurrency", type=int, default=None,
+        help="connections or requests at once (128; 503 beyond)",
+    )  # fmt: skip
+    h.add_argument("--max-sse-clients", type=int, default=None, help="live feeds (32; 503)")
+    h.add_argument(
+        "--rate-limit-per-s", type=float, default=None,
+        help="mutating requests per second per client IP (20; 429 beyond; 0 off)",
+    )  # fmt: skip
+    h.add_argument("--rate-limit-burst", type=int, default=None, help="bucket size (40)")
+    h.add_argument(
+        "--allowed-hosts", default=None, metavar="H1,H2",
+        help="Host header names accepted besides the bind address and localhost ('*' any)",
+    )  # fmt: skip
+    h.add_argument(
+        "--cors-origins", default=None, metavar="O1,O2",
+        help="foreign origins (scheme://host[:port]) allowed to call mutating endpoints",
+    )  # fmt: skip
+    lim = parser.add_argument_group("limits (shared with the bus side)")
+    lim.add_argument("--max-L", type=int, default=None, dest="max_L", help="largest L (16384)")
+    lim.add_argument("--max-T-w", type=int, default=None, dest="max_T_w", help="(100000)")
+    lim.add_argument("--max-T-c", type=int, default=None, dest="max_T_c", help="(100000)")
 
 
 def settings_from_args(args: argparse.Namespace):
@@ -74,7 +101,10 @@ def settings_from_args(args: argparse.Namespace):
     overrides: dict[str, Any] = {}
     for name in (
         "http_host", "http_port", "token", "db", "prefix", "keys", "forecaster", "queue_size",
-        "snapshot_interval", "estimates_encoding", "batch_wait_ms",
+        "snapshot_interval", "estimates_encoding", "batch_wait_ms", "max_body_bytes",
+        "header_timeout", "body_timeout", "timeout_keep_alive", "max_header_bytes",
+        "limit_concurrency", "max_sse_clients", "rate_limit_per_s", "rate_limit_burst",
+        "allowed_hosts", "cors_origins", "max_L", "max_T_w", "max_T_c",
     ):  # fmt: skip
         v = getattr(args, name, None)
         if v is not None:
@@ -128,7 +158,16 @@ class Service:
         for name, instance in (forecasters or {}).items():
             self.runtime.register_forecaster(name, instance)
         # validate the stream defaults now, not on the first sample
-        self.runtime._default_spec(1)
+        spec = self.runtime._default_spec(1)
+        for name, cap in (
+            ("L", settings.max_L),
+            ("T_w", settings.max_T_w),
+            ("T_c", settings.max_T_c),
+        ):
+            if getattr(spec, name) is not None and getattr(spec, name) > cap:
+                raise ValueError(
+                    f"--{name.replace('_', '-')} {getattr(spec, name)} exceeds the limit {cap}"
+                )
         self.runtime.forecaster()
         self.session = None
         self.bus = None
@@ -169,6 +208,7 @@ class Service:
         import uvicorn
 
         from .api.main import create_app
+        from .api.server import uvicorn_config
 
         self.app = create_app(self.runtime, self.settings, bus=self.bus)
         config = uvicorn.Config(
@@ -181,6 +221,8 @@ class Service:
             # a response still open after this long does not hold a shutdown up (the dashboard's
             # feeds end on their own when ``app.state.stopping`` is set or on SIGTERM)
             timeout_graceful_shutdown=2,
+            # connections, keep-alive, header size and header timeout (README, "Limits")
+            **uvicorn_config(self.settings),
         )
         self.server = uvicorn.Server(config)
 
@@ -256,13 +298,12 @@ def main(
 def run(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
-    from .api.config import UnsafeBindError
+    from .api.config import UnsafeBindError, one_line
 
     try:
         settings = settings_from_args(args)
     except (UnsafeBindError, ValidationError) as exc:
-        msg = str(exc)
-        print(f"fmguard serve: {msg}", file=sys.stderr)
+        print(f"fmguard serve: {one_line(exc)}", file=sys.stderr)
         return 2
     try:
         options = json.loads(args.forecaster_options) if args.forecaster_options else None

@@ -14,7 +14,7 @@ from fmguard.payloads import encode_json
 from pydantic import ValidationError
 
 REPO = Path(__file__).resolve().parents[1]
-TOKEN = "t0ken"
+TOKEN = "t0ken-0123456789abc"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
@@ -132,12 +132,12 @@ def test_metrics_are_prometheus(api):
 def test_settings_refuse_public_bind_without_token(monkeypatch):
     with pytest.raises(ValidationError, match="refusing to bind 0.0.0.0"):
         Settings(http_host="0.0.0.0")
-    assert Settings(http_host="0.0.0.0", token="x").token == "x"
+    assert Settings(http_host="0.0.0.0", token="x" * 16).token == "x" * 16
     assert Settings(http_host="::1").http_host == "::1"
-    monkeypatch.setenv("FMGUARD_TOKEN", "fromenv")
+    monkeypatch.setenv("FMGUARD_TOKEN", "fromenv-0123456789")
     monkeypatch.setenv("FMGUARD_HTTP_PORT", "9999")
     s = Settings(http_host="10.1.2.3")
-    assert s.token == "fromenv" and s.http_port == 9999
+    assert s.token == "fromenv-0123456789" and s.http_port == 9999
 
 
 def test_serve_refuses_public_bind_at_start(tmp_path):

@@ -8,7 +8,7 @@ import httpx
 import numpy as np
 from fmguard.payloads import encode_binary, encode_json
 
-TOKEN = "s3cret"
+TOKEN = "s3cret-0123456789ab"
 
 
 def plant(k: int, rng) -> np.ndarray:

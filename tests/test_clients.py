@@ -74,7 +74,7 @@ def test_bad_config_fails_locally_before_any_request(service):
 
 
 def test_token_is_sent_and_enforced(service):
-    svc = service(token="s3cret")
+    svc = service(token="s3cret-0123456789ab")
     with Client(svc.url) as anon:
         with pytest.raises(ServiceError) as err:
             anon.configure("t", channels=3)
@@ -84,7 +84,7 @@ def test_token_is_sent_and_enforced(service):
         with pytest.raises(ServiceError) as err:
             bad.configure("t", channels=3)
         assert err.value.status_code == 403
-    with Client(svc.url, token="s3cret") as ok:
+    with Client(svc.url, token="s3cret-0123456789ab") as ok:
         assert ok.configure("t", channels=3).id == "t"
 
 

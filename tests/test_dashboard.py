@@ -32,7 +32,7 @@ from fmguard.api.wire import point
 from fmguard.engine import Phase, Step
 from fmguard.payloads import encode_json
 
-TOKEN = "dash-t0ken"
+TOKEN = "dash-t0ken-0123456789"
 CHROMIUM = os.environ.get("FMGUARD_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_ARGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

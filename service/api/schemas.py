@@ -6,8 +6,10 @@ re-exported here under the API's names.
 
 from __future__ import annotations
 
-from pydantic import BaseModel
+from pydantic import BaseModel, ConfigDict, Field
 
+from ..engine import DetectorParams
+from ..engine.detector import TestName
 from ..models import AlarmRecord, Calibration, Lag, StreamStatus
 from ..runtime import StreamSpec
 
@@ -25,7 +27,20 @@ __all__ = [
 
 
 class StreamConfig(StreamSpec):
-    """``PUT /streams/{id}`` body: ``channels`` (m) plus optional Algorithm 1 parameters."""
+    """``PUT /streams/{id}`` body: ``channels`` (m) plus optional Algorithm 1 parameters.
+
+    Stricter than the runtime's :class:`~fmguard.runtime.StreamSpec`: integers must be JSON
+    integers (not ``true``, ``3.0``, ``1e30`` or ``"3"``), numbers finite (no ``NaN`` or
+    ``Infinity``); each is 422 with the field named. The windows' upper limits
+    (``--max-L``, ``--max-T-w``, ``--max-T-c``) are the service's settings, checked by the route.
+    """
+
+    model_config = ConfigDict(strict=True, allow_inf_nan=False)
+
+    # a JSON list is a valid tuple of test names (strict mode would want a Python tuple)
+    tests: tuple[TestName, ...] | None = Field(
+        default=None, strict=False, description=DetectorParams.model_fields["tests"].description
+    )
 
 
 class StreamSummary(BaseModel):

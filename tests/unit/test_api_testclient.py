@@ -19,7 +19,7 @@ from fmguard.payloads import encode_json
 from fmguard.runtime import EstimateEvent, Runtime, StepRecord
 from fmguard.store import Store
 
-TOKEN = "unit-t0ken"
+TOKEN = "unit-t0ken-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 #: T_w = 21 samples of warmup, then T_c = 10 residuals: online from the 32nd sample
 CONFIG = {"channels": 2, "L": 20, "T_c": 10}
@@ -74,7 +74,9 @@ def bus():
 @pytest.fixture
 def client(runtime, bus):
     app = create_app(runtime, Settings(token=TOKEN, db=":memory:"), bus=bus)
-    with TestClient(app) as c:  # runs the lifespan: the hub is registered on start
+    with TestClient(
+        app, base_url="http://127.0.0.1"
+    ) as c:  # runs the lifespan: the hub is registered on start
         yield c
 
 
@@ -197,7 +199,8 @@ def test_lifespan_registers_the_hub_and_the_primary_feed(runtime, bus):
         feed(runtime, "h", range(5))
         assert len(hub.cursor_at_end("h", 100)[1].steps) == 5  # a listener of the runtime
     assert bus.callbacks == [] and app.state.stopping.is_set()
-    assert TestClient(create_app(runtime)).get("/events").status_code == 503  # no lifespan run
+    bare = TestClient(create_app(runtime), base_url="http://127.0.0.1")
+    assert bare.get("/events").status_code == 503  # no lifespan run
     feed(runtime, "h", range(5, 8))
     assert len(hub.cursor_at_end("h", 100)[1].steps) == 5  # no longer
 

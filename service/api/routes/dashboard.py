@@ -17,7 +17,9 @@ client disconnects, and on a SIGTERM the end of every feed. A service stopped fr
 code (:meth:`fmguard.serve.Service.stop`) sets ``app.state.stopping`` first, which every feed
 polls, so open dashboards never hold a shutdown up.
 
-Reads are open, like ``GET /streams``; the page's controls call the token-guarded API
+At most ``--max-sse-clients`` feeds are open at once (:class:`FeedSlots`, in
+``app.state.feed_slots``); one more is 503 with ``Retry-After``. Reads are open, like
+``GET /streams``; the page's controls call the token-guarded API
 (``POST /streams/{id}/recalibrate``, ``PUT /streams/{id}``) with the operator's token.
 """
 
@@ -36,7 +38,7 @@ from sse_starlette import EventSourceResponse
 
 from ...forecasters import NAMES as FORECASTERS
 from ...runtime import Runtime, UnknownStream
-from ..deps import RuntimeDep
+from ..deps import RuntimeDep, StreamIdDep
 from ..hub import MAX_PLOTTED_CHANNELS, DashboardHub, decimate
 from ..wire import logged_alarm_point, message, point, primary_point, stream_rows
 
@@ -81,8 +83,50 @@ async def _pause(seconds: float, stopping: threading.Event) -> bool:
     return True
 
 
-def _feed(gen) -> EventSourceResponse:
-    return EventSourceResponse(gen, ping=HEARTBEAT_S, headers={"Cache-Control": "no-cache"})
+class FeedSlots:
+    """How many Server-Sent Events feeds are open, at most ``limit`` (each one ticks, reading
+    the runtime and the hub: 1,000 feeds took a core)."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self.open = 0
+        self._lock = threading.Lock()
+
+    def take(self) -> bool:
+        with self._lock:
+            if self.open >= self.limit:
+                return False
+            self.open += 1
+            return True
+
+    def give_back(self) -> None:
+        with self._lock:
+            self.open -= 1
+
+
+class _SlotFeed(EventSourceResponse):
+    """A feed that gives its slot back when its response ends, however it ends."""
+
+    def __init__(self, gen, slots: FeedSlots) -> None:
+        super().__init__(gen, ping=HEARTBEAT_S, headers={"Cache-Control": "no-cache"})
+        self._slots = slots
+
+    async def __call__(self, scope, receive, send) -> None:
+        try:
+            await super().__call__(scope, receive, send)
+        finally:
+            self._slots.give_back()
+
+
+def _feed(request: Request, gen) -> EventSourceResponse:
+    slots: FeedSlots = request.app.state.feed_slots
+    if not slots.take():
+        raise HTTPException(
+            status.HTTP_503_SERVICE_UNAVAILABLE,
+            detail=f"too many live feeds open (at most {slots.limit}, --max-sse-clients)",
+            headers={"Retry-After": "5"},
+        )
+    return _SlotFeed(gen, slots)
 
 
 def _logged_alarms(runtime: Runtime, sid: str, since: int, limit: int, ch: int) -> list:
@@ -109,6 +153,7 @@ async def dashboard_page() -> FileResponse:
 
 @router.get("/events", summary="SSE: the stream list (phase, alarm state, rate, lag)")
 async def streams_events(
+    request: Request,
     runtime: RuntimeDep,
     hub: HubDep,
     stopping: StoppingDep,
@@ -125,12 +170,17 @@ async def streams_events(
             if await _pause(1.0 / rate, stopping):
                 return
 
-    return _feed(gen())
+    return _feed(request, gen())
 
 
-@router.get("/streams/{sid}/events", summary="SSE: one stream's live view (decimated)")
+@router.get(
+    "/streams/{sid}/events",
+    summary="SSE: one stream's live view (decimated)",
+    dependencies=[StreamIdDep],
+)
 async def stream_events(
     sid: str,
+    request: Request,
     runtime: RuntimeDep,
     hub: HubDep,
     stopping: StoppingDep,
@@ -213,4 +263,4 @@ async def stream_events(
             if msg:
                 yield message("update", msg)
 
-    return _feed(gen())
+    return _feed(request, gen())

@@ -1,14 +1,33 @@
-"""``/streams``: list, status, configure, recalibrate, delete, alarm log. Unknown ids are 404."""
+"""``/streams``: list, status, configure, recalibrate, delete, alarm log. Unknown ids are 404;
+an id that is not one safe Zenoh key chunk is 422 (:func:`fmguard.keys.check_stream_id`)."""
 
 from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException, Query, Response, status
 
+from ...limits import INT64_MAX, INT64_MIN, Limits
 from ...runtime import UnknownStream
-from ..deps import RuntimeDep, StoreDep, TokenDep
+from ..deps import RuntimeDep, SettingsDep, StoreDep, StreamIdDep, TokenDep
 from ..schemas import AlarmPublic, AlarmsPublic, StreamConfig, StreamsPublic, StreamStatus
 
-router = APIRouter(prefix="/streams", tags=["streams"])
+router = APIRouter(prefix="/streams", tags=["streams"], dependencies=[StreamIdDep])
+
+
+def _unprocessable(detail: str) -> HTTPException:
+    return HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, detail=detail)
+
+
+def _over_limits(config: StreamConfig, limits: Limits) -> str | None:
+    """Why ``config`` (defaults filled in) exceeds the service's window limits, or None."""
+    for name, cap, flag in (
+        ("L", limits.max_L, "--max-L"),
+        ("T_w", limits.max_T_w, "--max-T-w"),
+        ("T_c", limits.max_T_c, "--max-T-c"),
+    ):
+        value = getattr(config, name)
+        if value is not None and value > cap:
+            return f"{name}={value} exceeds this service's limit {cap} ({flag})"
+    return None
 
 
 def _not_found(sid: str) -> HTTPException:
@@ -31,13 +50,15 @@ def stream_status(sid: str, runtime: RuntimeDep) -> dict:
 
 @router.put("/{sid}", response_model=StreamStatus, dependencies=[TokenDep])
 def configure_stream(
-    sid: str, config: StreamConfig, runtime: RuntimeDep, response: Response
+    sid: str, config: StreamConfig, runtime: RuntimeDep, settings: SettingsDep, response: Response
 ) -> dict:
     """Create or reconfigure a stream (201 when created; a changed config restarts warmup)."""
+    if (why := _over_limits(config, settings)) is not None:
+        raise _unprocessable(why)
     try:
         _, created = runtime.configure(sid, StreamConfig.model_validate(config.model_dump()))
     except ValueError as exc:  # e.g. a forecaster that cannot be built
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, detail=str(exc)) from None
+        raise _unprocessable(str(exc)) from None
     response.status_code = status.HTTP_201_CREATED if created else status.HTTP_200_OK
     return runtime.status(sid)
 
@@ -69,6 +90,8 @@ def stream_alarms(
     limit: int = Query(default=1000, ge=1, le=100_000),
 ) -> AlarmsPublic:
     """The durable alarm log (oldest first); ``count`` is the total matching ``since``."""
+    if since is not None and not INT64_MIN <= since <= INT64_MAX:
+        raise _unprocessable(f"since={since} is outside int64 (sequence numbers are int64)")
     if sid not in runtime.streams:
         raise _not_found(sid)
     if store is None:
