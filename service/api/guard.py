@@ -3,6 +3,8 @@
 In this order, each answering with ``{"detail": ...}`` and closing the connection when a body
 is left unread:
 
+0. The headers total at most ``--max-header-bytes``, or 431 (h11 enforces the same size only
+   on headers still incomplete; a request arriving in one read passes it).
 1. ``Host`` is one of the accepted names (the bind address, localhost, 127.0.0.1, ``::1`` and
    ``--allowed-hosts``), or 400: a DNS-rebinding page cannot reach the API under its own name.
 2. On a mutating method (POST, PUT, PATCH, DELETE), in this order:
@@ -138,6 +140,10 @@ class Guard:
                 scope, receive, send
             )
 
+        header_bytes = sum(len(k) + len(v) for k, v in scope["headers"])
+        if header_bytes > self.settings.max_header_bytes:
+            await reject(431, f"request headers over {self.settings.max_header_bytes} bytes")
+            return
         host = split_host(headers.get("host", ""))
         if host is None or not host_allowed(host[0], self.hosts):
             await reject(400, "invalid Host header")
