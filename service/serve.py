@@ -69,7 +69,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     h.add_argument("--header-timeout", type=float, default=None, help="seconds for headers (10)")
     h.add_argument("--body-timeout", type=float, default=None, help="seconds for a body (10)")
     h.add_argument("--timeout-keep-alive", type=int, default=None, help="idle seconds (5)")
-    h.add_argument("--max-header-bytes", type=int, default=None, help="headers (16384; 400)")
+    h.add_argument("--max-header-bytes", type=int, default=None, help="headers (16384; 431)")
     h.add_argument(
         "--limit-concurrency", type=int, default=None,
         help="connections or requests at once (128; 503 beyond)",
@@ -90,8 +90,12 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     lim = parser.add_argument_group("limits (shared with the bus side)")
     lim.add_argument("--max-L", type=int, default=None, dest="max_L", help="largest L (16384)")
-    lim.add_argument("--max-T-w", type=int, default=None, dest="max_T_w", help="(100000)")
-    lim.add_argument("--max-T-c", type=int, default=None, dest="max_T_c", help="(100000)")
+    lim.add_argument(
+        "--max-T-w", type=int, default=None, dest="max_T_w", help="largest T_w (100000)"
+    )
+    lim.add_argument(
+        "--max-T-c", type=int, default=None, dest="max_T_c", help="largest T_c (100000)"
+    )
 
 
 def settings_from_args(args: argparse.Namespace):
@@ -166,7 +170,8 @@ class Service:
         ):
             if getattr(spec, name) is not None and getattr(spec, name) > cap:
                 raise ValueError(
-                    f"--{name.replace('_', '-')} {getattr(spec, name)} exceeds the limit {cap}"
+                    f"--{name.replace('_', '-')} {getattr(spec, name)} exceeds the limit {cap} "
+                    f"(--max-{name.replace('_', '-')})"
                 )
         self.runtime.forecaster()
         self.session = None

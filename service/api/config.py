@@ -62,7 +62,7 @@ class Settings(Limits):
     body_timeout: float = Field(default=10.0, gt=0, description="seconds for a body (408)")
     timeout_keep_alive: int = Field(default=5, ge=1, description="idle keep-alive seconds")
     max_header_bytes: int = Field(
-        default=16_384, ge=1024, description="request line and headers (h11; 400 beyond)"
+        default=16_384, ge=1024, description="request line and headers (431 beyond)"
     )
     limit_concurrency: int = Field(
         default=128, ge=1, description="connections or requests at once (uvicorn; 503 beyond)"
