@@ -650,8 +650,8 @@ def test_record_copies_the_step_and_point_reads_one_channel():
     r = record(70, alarm)
     assert not np.shares_memory(r.vec, batch)  # holding r does not hold the round's batch
     assert point(r, 1) == {"k": 70, "step": 7, "phase": "online", "g_s": 40.0, "tau_s": 12.8,
-                           "alarm": True, "missing": False, "y": 2.0, "y_hat": 4.0,
-                           "estimate": 4.0}  # fmt: skip
+                           "alarm": True, "missing": False, "test": None, "y": 2.0,
+                           "y_hat": 4.0, "estimate": 4.0}  # fmt: skip
     warm = record(0, Step(1, Phase.WARMUP, y_tilde, None, None, None, None, False, y_tilde))
     p = point(warm, 2)
     assert (p["y"], p["y_hat"], p["estimate"], p["g_s"], p["phase"]) == (
