@@ -28,6 +28,9 @@ def step_batch(
     blocks: list[np.ndarray] = []
     slots: list[tuple[int, int, int]] = []  # (pair index, first row, channels)
     checked: list[np.ndarray | None] = []
+    # a stable key per context row, (detector, buffer, channel) with buffer 0 for the
+    # protected buffer and 1 for the raw one: lets a stateful forecaster (ar) update its fit
+    keys: list[tuple[int, int, int]] = []
     rows = 0
     for i, (det, y) in enumerate(pairs):
         try:
@@ -42,12 +45,14 @@ def step_batch(
                 slots.append((i, rows, 2 * det.m))
                 blocks.append(det.context_view())
                 blocks.append(det.raw_context_view())
+                keys.extend((id(det), b, c) for b in (0, 1) for c in range(det.m))
                 rows += 2 * det.m
             else:
                 slots.append((i, rows, det.m))
                 blocks.append(det.context_view())
+                keys.extend((id(det), 0, c) for c in range(det.m))
                 rows += det.m
-    point = _forecast_once(blocks, forecaster)
+    point = _forecast_once(blocks, forecaster, keys)
     for i, a, m in slots:
         if not np.isfinite(point[a : a + m]).all():
             results[i] = DetectorError(f"{forecaster.name} returned a non-finite forecast")
@@ -66,13 +71,18 @@ def step_batch(
     return results  # type: ignore[return-value]
 
 
-def _forecast_once(blocks: list[np.ndarray], forecaster: Forecaster) -> np.ndarray:
+def _forecast_once(
+    blocks: list[np.ndarray], forecaster: Forecaster, keys: list[tuple[int, int, int]]
+) -> np.ndarray:
     """One forecaster call for all ``[m, n]`` context blocks: one 2-D array when every context
-    has the same length (the steady state), else a list of rows."""
+    has the same length (the steady state), else a list of rows. The rows' ``keys`` go to a
+    :class:`Forecaster` (a wrapper without the ``keys`` argument is called without them)."""
     if not blocks:
         return np.empty(0)
     if len({b.shape[1] for b in blocks}) == 1:
         contexts: np.ndarray | list[np.ndarray] = np.concatenate(blocks, axis=0)
     else:
         contexts = [row for b in blocks for row in b]
+    if isinstance(forecaster, Forecaster):
+        return forecaster.forecast(contexts, horizon=1, keys=keys).point[:, 0]
     return forecaster.forecast(contexts, horizon=1).point[:, 0]

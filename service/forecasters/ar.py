@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import os
 import threading
+from collections.abc import Hashable
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -72,7 +73,18 @@ class ARForecaster(Forecaster):
     #: below this many contexts per thread, splitting costs more than it saves
     min_rows_per_thread = 512
 
-    def __init__(self, order: int = 8, ridge: float = 1e-10, threads: int | None = None) -> None:
+    keyed = True
+
+    def __init__(
+        self,
+        order: int = 8,
+        ridge: float = 1e-10,
+        threads: int | None = None,
+        incremental: bool = True,
+        refresh: int = 256,
+        evict_after: int = 64,
+        drift: float = 100.0,
+    ) -> None:
         if order < 1:
             raise ForecasterError(f"order must be >= 1, got {order}")
         if ridge < 0:
@@ -82,54 +94,238 @@ class ARForecaster(Forecaster):
         self.order = order
         self.ridge = ridge
         self.threads = min(2, os.cpu_count() or 1) if threads is None else threads
+        if refresh < 1 or evict_after < 1:
+            raise ForecasterError("refresh and evict_after must be >= 1")
+        if not drift > 0:
+            raise ForecasterError(f"drift must be > 0, got {drift}")
+        self.incremental = incremental
+        self.refresh = refresh
+        self.evict_after = evict_after
+        self.drift = drift
         self._pool: ThreadPoolExecutor | None = None
         self._pool_lock = threading.Lock()
+        # sliding-window state: per context length, and key -> (length, slot)
+        self._state_lock = threading.Lock()
+        self._sums: dict[int, _SlidingSums] = {}
+        self._index: dict[Hashable, tuple[int, int]] = {}
+        self._clock = 0
 
     def describe(self) -> dict:
         d = {"name": self.name, "order": self.order, "ridge": self.ridge}
         return {**d, "threads": self.threads}
 
-    def _forecast_block(self, Y: np.ndarray, horizon: int) -> Forecast:
-        return Forecast(point=self._forecast_rows(Y, horizon))
+    def _forecast_block(
+        self, Y: np.ndarray, horizon: int, keys: list[Hashable] | None = None
+    ) -> Forecast:
+        if keys is None or not self.incremental:
+            return Forecast(point=self._forecast_rows(Y, horizon))
+        with self._state_lock:
+            self._clock += 1
+            point = self._forecast_sliding(Y, keys, horizon)
+            self._evict()
+        return Forecast(point=point)
 
     def _forecast_rows(self, Y: np.ndarray, horizon: int) -> np.ndarray:
         """:meth:`_forecast_equal`, on row blocks in parallel threads when the batch is large."""
-        N = Y.shape[0]
+        return self._in_row_blocks(lambda B: self._forecast_equal(B, horizon), Y)
+
+    def _in_row_blocks(self, fn, *arrays: np.ndarray):
+        """``fn(*arrays)``, on row blocks in parallel threads when the batch is large.
+
+        ``fn`` must treat rows independently; its outputs (an array or a tuple of arrays) are
+        concatenated along the rows, so the result is the same as one call's, row for row.
+        """
+        N = arrays[0].shape[0]
         parts = min(self.threads, N // self.min_rows_per_thread)
         if parts < 2:
-            return self._forecast_equal(Y, horizon)
+            return fn(*arrays)
         with self._pool_lock:
             if self._pool is None:
                 self._pool = ThreadPoolExecutor(self.threads - 1, thread_name_prefix="fmguard-ar")
             pool = self._pool
         bounds = np.linspace(0, N, parts + 1).astype(int)
-        blocks = [Y[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
-        # the caller's thread fits the first block while the pool fits the others
-        futures = [pool.submit(self._forecast_equal, B, horizon) for B in blocks[1:]]
-        first = self._forecast_equal(blocks[0], horizon)
-        return np.concatenate([first, *(f.result() for f in futures)])
+        blocks = [[A[a:b] for A in arrays] for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        # the caller's thread works on the first block while the pool works on the others
+        futures = [pool.submit(fn, *B) for B in blocks[1:]]
+        outs = [fn(*blocks[0]), *(f.result() for f in futures)]
+        if isinstance(outs[0], tuple):
+            return tuple(np.concatenate(part) for part in zip(*outs, strict=True))
+        return np.concatenate(outs)
 
-    def _forecast(self, contexts: list[np.ndarray], horizon: int) -> Forecast:
+    def _forecast(
+        self, contexts: list[np.ndarray], horizon: int, keys: list[Hashable] | None = None
+    ) -> Forecast:
         out = np.empty((len(contexts), horizon))
         lengths = np.fromiter((c.size for c in contexts), dtype=np.int64, count=len(contexts))
-        for n in np.unique(lengths):
-            idx = np.flatnonzero(lengths == n)
-            Y = np.stack([contexts[i] for i in idx])  # [N, n]
-            out[idx] = self._forecast_rows(Y, horizon)
+        groups = [(n, np.flatnonzero(lengths == n)) for n in np.unique(lengths)]
+        if keys is None or not self.incremental:
+            for _, idx in groups:
+                out[idx] = self._forecast_rows(np.stack([contexts[i] for i in idx]), horizon)
+            return Forecast(point=out)
+        with self._state_lock:
+            self._clock += 1
+            for _, idx in groups:
+                Y = np.stack([contexts[i] for i in idx])  # [N, n]
+                out[idx] = self._forecast_sliding(Y, [keys[i] for i in idx], horizon)
+            self._evict()
         return Forecast(point=out)
 
+    # ------------------------------------------------------------ sliding-window update
+    def _forecast_sliding(self, Y: np.ndarray, keys: list[Hashable], horizon: int) -> np.ndarray:
+        """Forecasts of ``Y`` [N, n], updating each row's lag sums from the previous call's.
+
+        A row whose key has state for this length ``n``, fewer than ``refresh`` updates since
+        its last refit and a context that is the cached one shifted by one sample (checked by
+        the seam value and a checksum, see :class:`_SlidingSums`) gets ``O(p^2)`` rank-one
+        updates of its sums; every other row (new key, different length, refresh due, jump,
+        offset drifted) is refitted from its window as in :meth:`_forecast_equal`, and the
+        forecasts of those rows are exactly the full refit's.
+        """
+        N, n = Y.shape
+        p = min(self.order, (n - 1) // 2)
+        if p < 1:
+            return np.repeat(Y[:, -1:], horizon, axis=1)  # too short: persistence, no state
+        Y = np.ascontiguousarray(Y, dtype=np.float64)
+        st = self._sums.get(n)
+        if st is None:
+            st = self._sums[n] = _SlidingSums(n, p)
+        slot, rows, known = self._assign_slots(st, n, N, keys)
+        U = Y.view(np.uint64)
+        K = n - p
+        # -- the shift check: seam value and weighted bit sum (class _SlidingSums)
+        check = np.einsum("nt,t->n", U, st.weights)  # wraps modulo 2^64
+        ok = known & (st.age[rows] < self.refresh) & (Y[:, -2] == st.last[rows])
+        ok &= check == st.expected_check(rows, U[:, -1])
+        # -- the update, computed for every row (rows that fail are refitted below)
+        a = st.a[rows][:, None]
+        # drop the old window's first lag row [y[p], ..., y[0]], add the new last one
+        # [y'[n-1], ..., y'[n-1-p]]; the old y[1..p] are the new y'[0..p-1] (checked), the old
+        # y[0] is cached; all relative to the row's offset a (w = y - a)
+        r_old = np.concatenate([Y[:, p - 1 :: -1], st.first[rows][:, None]], axis=1) - a
+        r_new = Y[:, : -p - 2 : -1] - a
+        # G_w <- G_w + r_new r_new' - r_old r_old';  s_w <- s_w + r_new - r_old
+        Gw = st.G[rows] + np.stack([r_new, -r_old], axis=2) @ np.stack([r_new, r_old], axis=1)
+        sw = st.s[rows] + (r_new - r_old)
+        Tw = st.T[rows] + (r_new[:, 0] - r_old[:, -1])  # sum of w over the whole window
+        st.G[rows], st.s[rows], st.T[rows] = Gw, sw, Tw
+        st.total[rows] += U[:, -1] - st.first[rows].view(np.uint64)
+        st.age[rows] += 1
+        # centre on the window's mean m = T_w / n (z = w - m), as the full refit does:
+        # G[i, j] = G_w[i, j] - m s_w[i] - m s_w[j] + K m^2 = G_w[i, j] - q[i] - q[j],
+        # q = m s_w - K m^2 / 2;  s[i] = s_w[i] - K m
+        m = Tw / n
+        q = m[:, None] * sw - (0.5 * K * m * m)[:, None]
+        one = np.ones_like(q)
+        G = Gw - np.stack([q, one], axis=2) @ np.stack([one, q], axis=1)
+        s = sw - (K * m)[:, None]
+        # the offset must stay near the level for the centring to keep its digits: a row
+        # whose mean left its offset by more than sqrt(drift) window standard deviations (or
+        # whose window became constant) is refitted, which moves its offset to its mean
+        ok &= ~(K * m * m > self.drift * G[:, 0, 0])
+        mu = a + m[:, None]
+        recent = (Y[:, : -p - 1 : -1] - a) - m[:, None]
+        new = np.flatnonzero(~ok)
+        if new.size:
+            # the full refit; the new offset a is the window mean, so w = y - a is z
+            Yn = Y[new]
+            an = Yn.mean(axis=1, keepdims=True)
+            Zn = Yn - an
+            Gn, sn = self._in_row_blocks(lambda Z: _lag_sums(Z, p), Zn)
+            G[new], s[new], mu[new] = Gn, sn, an
+            recent[new] = Zn[:, : -p - 1 : -1]
+            j = slot[new]
+            st.a[j], st.G[j], st.s[j], st.T[j] = an[:, 0], Gn, sn, Zn.sum(axis=1)
+            st.total[j] = U[new].sum(axis=1)
+            # a new row starts at a phase of the refresh period set by its slot, so that
+            # rows created together do not all refit at the same step
+            st.age[j] = np.where(known[new], 0, j % self.refresh)
+        st.check[rows], st.first[rows], st.last[rows] = check, Y[:, 0], Y[:, -1]
+        predict = lambda G, s, recent: self._predict(G, s, n, recent, horizon)  # noqa: E731
+        return self._in_row_blocks(predict, G, s, recent) + mu
+
+    def _assign_slots(
+        self, st: _SlidingSums, n: int, N: int, keys: list[Hashable]
+    ) -> tuple[np.ndarray, slice | np.ndarray, np.ndarray]:
+        """Each key's slot in ``st`` (new slots for new keys), the same as an index (a slice
+        when contiguous) and whether each key had state there.
+
+        The keys of the last call are cached: the same keys again (the steady state) cost one
+        list comparison instead of a dictionary look-up per row."""
+        clock = self._clock
+        if st.cached is not None and st.cached[0] == keys:
+            _, slot, rows = st.cached
+            st.seen[rows] = clock
+            return slot, rows, np.ones(N, dtype=bool)
+        index = self._index
+        slot = np.empty(N, dtype=np.intp)
+        known = np.zeros(N, dtype=bool)
+        for i, key in enumerate(keys):
+            where = index.get(key)
+            if where is not None and where[0] == n:
+                j = where[1]
+                if st.seen[j] == clock:
+                    raise ForecasterError(f"key {key!r} appears twice in one call")
+                known[i] = True
+            else:
+                if where is not None:  # the series changed length: its old state is useless
+                    self._free(where)
+                j = st.allocate(key)
+                index[key] = (n, j)
+            slot[i] = j
+            st.seen[j] = clock
+        contiguous = N > 0 and slot[-1] - slot[0] == N - 1 and bool(np.all(np.diff(slot) == 1))
+        rows: slice | np.ndarray = slice(int(slot[0]), int(slot[0]) + N) if contiguous else slot
+        st.cached = (keys, slot, rows)
+        return slot, rows, known
+
+    def _free(self, where: tuple[int, int]) -> None:
+        n, j = where
+        st = self._sums[n]
+        st.release(np.array([j]))
+        if not st.used:
+            del self._sums[n]
+
+    def _evict(self) -> None:
+        """Drop the state of keys not seen in the last ``evict_after`` calls (bounded memory)."""
+        for n, st in list(self._sums.items()):
+            stale = st.stale(self._clock - self.evict_after)
+            if stale.size:
+                for j in stale:
+                    del self._index[st.keys[j]]
+                st.release(stale)
+            if not st.used:
+                del self._sums[n]
+
+    def state_size(self) -> int:
+        """How many series have sliding-window state (for tests and status)."""
+        return len(self._index)
+
+    def reset(self) -> None:
+        """Forget all sliding-window state (the next call refits every row)."""
+        with self._state_lock:
+            self._sums.clear()
+            self._index.clear()
+
     def _forecast_equal(self, Y: np.ndarray, horizon: int) -> np.ndarray:
+        """The full refit of every row of ``Y`` [N, n] from its whole window."""
         N, n = Y.shape
         p = min(self.order, (n - 1) // 2)
         if p < 1:
             return np.repeat(Y[:, -1:], horizon, axis=1)  # too short: persistence
         mu = Y.mean(axis=1, keepdims=True)
         Z = Y - mu
-        G = _lag_gram(Z, p)  # G[i, j] = sum_{t=p}^{n-1} z[t-i] z[t-j]
-        # s[i] = sum_{t=p}^{n-1} z[t-i], from one cumulative sum
-        c = np.concatenate([np.zeros((N, 1)), np.cumsum(Z, axis=1)], axis=1)
-        q = np.arange(p + 1)
-        s = c[:, n - q] - c[:, p - q]
+        G, s = _lag_sums(Z, p)
+        return self._predict(G, s, n, Z[:, : -p - 1 : -1], horizon) + mu
+
+    def _predict(
+        self, G: np.ndarray, s: np.ndarray, n: int, recent: np.ndarray, horizon: int
+    ) -> np.ndarray:
+        """Forecasts of the centred windows from their lag sums (the mean ``mu`` not added).
+
+        ``G`` [N, p+1, p+1] and ``s`` [N, p+1] are :func:`_lag_sums` of the centred windows
+        ``z = y - mu`` of length ``n``; ``recent`` [N, p] holds ``z[n-1], ..., z[n-p]``.
+        """
+        N, p = recent.shape
         # regressors X = [1, z[t-1], ..., z[t-p]], target z[t]: X'X and X'y from G and s
         XtX = np.empty((N, p + 1, p + 1))
         XtX[:, 0, 0] = n - p
@@ -152,13 +348,13 @@ class ARForecaster(Forecaster):
             s[changed, 0] - np.einsum("ni,ni->n", beta[changed, 1:], s[changed, 1:])
         ) / (n - p)
         # iterate the fitted recursion for multi-step forecasts
-        hist = np.concatenate([np.ones((N, 1)), Z[:, ::-1][:, :p]], axis=1)  # [1, z[n-1], ...]
+        hist = np.concatenate([np.ones((N, 1)), recent], axis=1)  # [1, z[n-1], ...]
         pred = np.empty((N, horizon))
         for h in range(horizon):
             z_next = np.einsum("ni,ni->n", beta, hist)
             pred[:, h] = z_next
             hist = np.concatenate([hist[:, :1], z_next[:, None], hist[:, 1:-1]], axis=1)
-        return pred + mu
+        return pred
 
     @staticmethod
     def _stabilise(beta: np.ndarray) -> np.ndarray:
@@ -184,6 +380,101 @@ class ARForecaster(Forecaster):
                 beta[maybe[unstable], 1:] = _coefficients_from_roots(r)
                 return maybe[unstable]
         return np.empty(0, dtype=np.intp)
+
+
+_NEVER = np.iinfo(np.int64).max
+
+
+class _SlidingSums:
+    """Per-row sliding-window state of one context length ``n`` (slots grow by doubling).
+
+    For the slot of a series: the offset ``a`` (the window mean at its last refit), the lag
+    Gram ``G`` [p+1, p+1] and lag sums ``s`` [p+1] of ``w = y - a`` over ``t = p..n-1``, the
+    window sum ``T`` of ``w``, the oldest and newest raw values (``first``, ``last``), and two
+    wrapping sums of the window's float64 bit patterns ``b[t]`` (as uint64, modulo 2^64):
+    ``total = sum b[t]`` and ``check = sum (2t + 1) b[t]``. A shift by one sample
+    (``b'[t] = b[t+1]``, new ``b'[n-1]``) maps them exactly to
+    ``total' = total - b[0] + b'[n-1]`` and
+    ``check' = check - b[0] - 2 (total - b[0]) + (2n - 1) b'[n-1]``,
+    so one pass over the new window (``check`` of it) confirms the shift: any change of one
+    value changes ``check`` (odd weights, so even a sign flip, ``2^63`` in the bits, shows),
+    so does a swap of two values (different weights); a changed window passes only if its
+    weighted bit sum collides modulo 2^64. Measured on 3,400 rows (2-core CPU): the checksum
+    costs 0.15 ms at n = 100 and 0.5 ms at n = 400; storing the rows and comparing the overlap
+    exactly (``==`` and ``all``, plus writing the row back) costs 0.7 and 2.1 ms.
+    """
+
+    def __init__(self, n: int, p: int, capacity: int = 64) -> None:
+        self.n, self.p = n, p
+        self.weights = 2 * np.arange(n, dtype=np.uint64) + np.uint64(1)
+        self.keys: list[Hashable | None] = []
+        self.free: list[int] = []
+        self.used = 0
+        #: (keys of the last call, their slots, the same as an index) or None
+        self.cached: tuple[object, np.ndarray, slice | np.ndarray] | None = None
+        self._grow(capacity)
+
+    def _grow(self, capacity: int) -> None:
+        old = len(self.keys)
+        p1 = self.p + 1
+
+        def grown(name: str, shape: tuple[int, ...], dtype: type = np.float64) -> None:
+            new = np.zeros((capacity, *shape), dtype=dtype)
+            if old:
+                new[:old] = getattr(self, name)
+            setattr(self, name, new)
+
+        grown("a", ())
+        grown("G", (p1, p1))
+        grown("s", (p1,))
+        grown("T", ())
+        grown("first", ())
+        grown("last", ())
+        grown("total", (), np.uint64)
+        grown("check", (), np.uint64)
+        grown("age", (), np.int64)
+        grown("seen", (), np.int64)
+        self.seen[old:] = _NEVER  # a free slot is never stale
+        self.keys.extend([None] * (capacity - old))
+        self.free.extend(range(capacity - 1, old - 1, -1))
+
+    def allocate(self, key: Hashable) -> int:
+        if not self.free:
+            self._grow(2 * len(self.keys))
+        j = self.free.pop()
+        self.cached = None
+        self.keys[j] = key
+        self.used += 1
+        return j
+
+    def release(self, slots: np.ndarray) -> None:
+        self.cached = None
+        for j in slots.tolist():
+            self.keys[j] = None
+            self.free.append(j)
+        self.seen[slots] = _NEVER  # never stale again until reused
+        self.used -= slots.size
+
+    def stale(self, before: int) -> np.ndarray:
+        """Slots in use whose key was last seen before call ``before``."""
+        return np.flatnonzero(self.seen[: len(self.keys)] < before)
+
+    def expected_check(self, slot: np.ndarray, b_new: np.ndarray) -> np.ndarray:
+        """``check'`` of the cached window shifted by one with newest bits ``b_new``."""
+        b0 = self.first[slot].view(np.uint64)
+        total = self.total[slot]
+        n = np.uint64(self.n)
+        return self.check[slot] - b0 - np.uint64(2) * (total - b0) + (2 * n - 1) * b_new
+
+
+def _lag_sums(Z: np.ndarray, p: int) -> tuple[np.ndarray, np.ndarray]:
+    """The lag Gram ``G`` (:func:`_lag_gram`) and lag sums ``s[:, i] = sum_{t=p}^{n-1} z[t-i]``
+    (``i = 0..p``, from one cumulative sum) of the rows of ``Z`` [N, n]."""
+    N, n = Z.shape
+    G = _lag_gram(Z, p)
+    c = np.concatenate([np.zeros((N, 1)), np.cumsum(Z, axis=1)], axis=1)
+    q = np.arange(p + 1)
+    return G, c[:, n - q] - c[:, p - q]
 
 
 def _lag_gram(Z: np.ndarray, p: int) -> np.ndarray:

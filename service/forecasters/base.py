@@ -12,7 +12,7 @@ call with S*m contexts.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +40,9 @@ class Forecaster(ABC):
     name: str = "base"
     #: the shortest context the backend can forecast from
     min_context: int = 1
+    #: whether the backend uses the rows' ``keys``: then :meth:`_forecast` and
+    #: :meth:`_forecast_block` are called with a third argument, the keys (a list, or None)
+    keyed: bool = False
 
     @abstractmethod
     def _forecast(self, contexts: list[np.ndarray], horizon: int) -> Forecast: ...
@@ -48,12 +51,30 @@ class Forecaster(ABC):
         """Contexts of one length as a validated ``[N, n]`` array (default: split into rows)."""
         return self._forecast(list(Y), horizon)
 
-    def forecast(self, contexts: Sequence[np.ndarray] | np.ndarray, horizon: int = 1) -> Forecast:
-        """Forecast ``horizon`` steps ahead for every context (validated; never written to)."""
+    def forecast(
+        self,
+        contexts: Sequence[np.ndarray] | np.ndarray,
+        horizon: int = 1,
+        keys: Sequence[Hashable] | None = None,
+    ) -> Forecast:
+        """Forecast ``horizon`` steps ahead for every context (validated; never written to).
+
+        ``keys`` (optional, one hashable per context, unique within the call) name the series
+        each row belongs to, so that a stateful backend can reuse work from the previous call
+        for the same series (``ar`` updates its fit when the new context is the old one shifted
+        by one sample). A backend that keeps no state ignores them; forecasts never depend on
+        them, only the cost does.
+        """
         if horizon < 1:
             raise ForecasterError(f"horizon must be >= 1, got {horizon}")
+        if keys is not None:
+            keys = list(keys)
+            if len(keys) != len(contexts):
+                raise ForecasterError(
+                    f"got {len(keys)} keys for {len(contexts)} contexts (one key per context)"
+                )
         if isinstance(contexts, np.ndarray) and contexts.ndim == 2:
-            return self._forecast_array(contexts, horizon)
+            return self._forecast_array(contexts, horizon, keys)
         batch: list[np.ndarray] = []
         for i, c in enumerate(contexts):
             a = np.asarray(c, dtype=np.float64)
@@ -69,14 +90,16 @@ class Forecaster(ABC):
         if not np.isfinite(np.concatenate(batch)).all():  # one pass; name the culprit after
             bad = next(i for i, a in enumerate(batch) if not np.isfinite(a).all())
             raise ForecasterError(f"context {bad} contains NaN or inf")
-        out = self._forecast(batch, horizon)
+        out = self._forecast(batch, horizon, keys) if self.keyed else self._forecast(batch, horizon)
         if out.point.shape != (len(batch), horizon):
             raise RuntimeError(
                 f"{self.name} returned shape {out.point.shape}, expected {(len(batch), horizon)}"
             )
         return out
 
-    def _forecast_array(self, contexts: np.ndarray, horizon: int) -> Forecast:
+    def _forecast_array(
+        self, contexts: np.ndarray, horizon: int, keys: list[Hashable] | None = None
+    ) -> Forecast:
         Y = np.asarray(contexts, dtype=np.float64)
         N, n = Y.shape
         if N == 0:
@@ -88,7 +111,11 @@ class Forecaster(ABC):
         if not np.isfinite(Y).all():
             bad = int(np.flatnonzero(~np.isfinite(Y).all(axis=1))[0])
             raise ForecasterError(f"context {bad} contains NaN or inf")
-        out = self._forecast_block(Y, horizon)
+        out = (
+            self._forecast_block(Y, horizon, keys)
+            if self.keyed
+            else self._forecast_block(Y, horizon)
+        )
         if out.point.shape != (N, horizon):
             raise RuntimeError(
                 f"{self.name} returned shape {out.point.shape}, expected {(N, horizon)}"
