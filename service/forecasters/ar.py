@@ -194,7 +194,7 @@ class ARForecaster(Forecaster):
         K = n - p
         # -- the shift check: seam value and weighted bit sum (class _SlidingSums)
         check = np.einsum("nt,t->n", U, st.weights)  # wraps modulo 2^64
-        ok = known & (st.age[rows] < self.refresh) & (Y[:, -2] == st.last[rows])
+        ok = known & (st.age[rows] + 1 < self.refresh) & (Y[:, -2] == st.last[rows])
         ok &= check == st.expected_check(rows, U[:, -1])
         # -- the update, computed for every row (rows that fail are refitted below)
         a = st.a[rows][:, None]
@@ -209,6 +209,8 @@ class ARForecaster(Forecaster):
         Tw = st.T[rows] + (r_new[:, 0] - r_old[:, -1])  # sum of w over the whole window
         st.G[rows], st.s[rows], st.T[rows] = Gw, sw, Tw
         st.total[rows] += U[:, -1] - st.first[rows].view(np.uint64)
+        moves = st.moves[rows] + (Y[:, -1] != Y[:, -2]) - (Y[:, 0] != st.first[rows])
+        st.moves[rows] = moves
         st.age[rows] += 1
         # centre on the window's mean m = T_w / n (z = w - m), as the full refit does:
         # G[i, j] = G_w[i, j] - m s_w[i] - m s_w[j] + K m^2 = G_w[i, j] - q[i] - q[j],
@@ -222,6 +224,11 @@ class ARForecaster(Forecaster):
         # whose mean left its offset by more than sqrt(drift) window standard deviations (or
         # whose window became constant) is refitted, which moves its offset to its mean
         ok &= ~(K * m * m > self.drift * G[:, 0, 0])
+        # a window that is mostly constant (fewer than 2 (p + 1) changes between neighbours,
+        # e.g. a frozen sensor) has nearly singular normal equations: its forecast is only
+        # determined to their condition number times the round-off, and an updated Gram's
+        # round-off (not the data's) would decide it. Such rows are refitted.
+        ok &= moves >= 2 * (p + 1)
         mu = a + m[:, None]
         recent = (Y[:, : -p - 1 : -1] - a) - m[:, None]
         new = np.flatnonzero(~ok)
@@ -236,6 +243,7 @@ class ARForecaster(Forecaster):
             j = slot[new]
             st.a[j], st.G[j], st.s[j], st.T[j] = an[:, 0], Gn, sn, Zn.sum(axis=1)
             st.total[j] = U[new].sum(axis=1)
+            st.moves[j] = (Yn[:, 1:] != Yn[:, :-1]).sum(axis=1)
             # a new row starts at a phase of the refresh period set by its slot, so that
             # rows created together do not all refit at the same step
             st.age[j] = np.where(known[new], 0, j % self.refresh)
@@ -376,7 +384,8 @@ class ARForecaster(Forecaster):
             if unstable.any():
                 # project only the roots outside onto the unit circle; the others are kept
                 r = roots[unstable]
-                r = np.where(np.abs(r) > 1.0, r / np.abs(r), r)
+                with np.errstate(invalid="ignore", divide="ignore"):  # roots at 0 stay
+                    r = np.where(np.abs(r) > 1.0, r / np.abs(r), r)
                 beta[maybe[unstable], 1:] = _coefficients_from_roots(r)
                 return maybe[unstable]
         return np.empty(0, dtype=np.intp)
@@ -432,6 +441,7 @@ class _SlidingSums:
         grown("last", ())
         grown("total", (), np.uint64)
         grown("check", (), np.uint64)
+        grown("moves", (), np.int64)
         grown("age", (), np.int64)
         grown("seen", (), np.int64)
         self.seen[old:] = _NEVER  # a free slot is never stale

@@ -1,0 +1,233 @@
+"""``ar`` with keys: the sliding-window update forecasts what the full refit forecasts.
+
+Tolerance (the equivalence claim), for every row and every step:
+``|f_incremental - f_full| <= 1e-8 * std(window) + 8 ulp(max |window|)``. The second term is
+the float64 resolution of the level (1e6 plus a signal of spread 1e-3 cannot be forecast to
+better than ~1e-10 by either path). Measured over these series: at most 0.125 of the bound
+(one ulp of a 1e6 level); below 0.015 of it on zero-mean series.
+
+Windows that are mostly constant (a frozen sensor) have nearly singular normal equations, whose
+forecast is only defined to their condition number times the round-off (perturbing each value
+by one ulp moves the full refit by up to ~1e-3 of the window's spread): ``ar`` refits those
+rows instead of updating them, so they are equal too (kind 2 below).
+"""
+
+import numpy as np
+import pytest
+from fmguard.engine import DetectorConfig, StreamDetector, step_batch
+from fmguard.forecasters import Forecast, Forecaster, ForecasterError
+from fmguard.forecasters.ar import ARForecaster
+
+RTOL = 1e-8
+ULPS = 8
+KINDS = 7
+
+
+def varied_series(N, length, seed):
+    """Rows of seven kinds: noisy sinusoids, random walks, constant stretches, 1e6 + small
+    sinusoid, 1e6 + small random walk, a noise-free periodic pattern (rank-deficient lags),
+    a quantised signal (many repeated values)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(length)
+    S = np.empty((N, length))
+    for i in range(N):
+        kind = i % KINDS
+        if kind == 0:
+            w = rng.uniform(0.01, 0.5)
+            S[i] = np.sin(w * t + rng.uniform(0, 6)) + rng.normal(0, 0.05, length)
+        elif kind == 1:
+            S[i] = rng.standard_normal(length).cumsum()
+        elif kind == 2:
+            x = rng.normal(0, 1, length)
+            a, b = sorted(rng.integers(0, length, 2))
+            x[a:b] = rng.normal()  # a constant stretch
+            x[length // 2 : length // 2 + 150] = 3.0
+            S[i] = x
+        elif kind == 3:
+            S[i] = 1e6 + 0.01 * np.sin(0.1 * t) + 1e-3 * rng.standard_normal(length)
+        elif kind == 4:
+            S[i] = 1e6 + 1e-3 * rng.standard_normal(length).cumsum()
+        elif kind == 5:
+            pattern = rng.normal(size=rng.integers(2, 9))
+            S[i] = pattern[t % pattern.size]
+        else:
+            S[i] = np.round(3 * np.sin(0.05 * t) + rng.normal(0, 0.2, length))
+    return S
+
+
+def tolerance(Y):
+    return RTOL * Y.std(axis=1) + ULPS * np.spacing(np.abs(Y).max(axis=1))
+
+
+@pytest.mark.parametrize(("L", "jump_every"), [(50, 0), (100, 0), (50, 97)])
+def test_incremental_forecasts_equal_the_full_refit(L, jump_every):
+    """2,000 steps of 42 rows; with ``jump_every``, a few rows' windows are replaced by other
+    series' at times (buffer restored, stream reset)."""
+    N, T = 6 * KINDS, 2000
+    S = varied_series(N, L + T, seed=L + jump_every)
+    other = varied_series(N, L + T, seed=99)
+    inc, full = ARForecaster(threads=1), ARForecaster(threads=1, incremental=False)
+    keys = [("s", i) for i in range(N)]
+    worst = 0.0
+    for k in range(T):
+        Y = S[:, k : k + L].copy()
+        if jump_every and k % jump_every == 0:
+            Y[k % N] = other[k % N, k : k + L]  # this row jumps; the next step jumps back
+        a = inc.forecast(Y, keys=keys).point[:, 0]
+        b = full.forecast(Y).point[:, 0]
+        worst = max(worst, (np.abs(a - b) / tolerance(Y)).max())
+    assert worst <= 1.0
+
+
+def test_multi_step_forecasts_and_lists_of_rows():
+    N, L, T = 30, 60, 300
+    S = varied_series(N, L + T, seed=5)
+    inc, full = ARForecaster(threads=1), ARForecaster(threads=1, incremental=False)
+    keys = [("s", i) for i in range(N)]
+    for k in range(T):
+        Y = S[:, k : k + L]
+        a = inc.forecast(list(Y), horizon=3, keys=keys).point
+        b = full.forecast(Y, horizon=3).point
+        # the recursion carries the one-step difference on: 10x the one-step bound
+        assert (np.abs(a - b) <= 10 * tolerance(Y)[:, None]).all()
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [
+        lambda y: y.__setitem__(20, y[20] + 1e-12),  # one value, one ulp-ish change
+        lambda y: y.__setitem__(slice(10, 12), y[11:9:-1].copy()),  # two values swapped
+        lambda y: y.__setitem__(30, -y[30]),  # a sign flip (2^63 in the bits)
+        lambda y: y.__setitem__(0, y[0] + 1.0),  # the oldest value
+    ],
+)
+def test_a_window_that_is_not_the_shift_is_refitted_exactly(edit):
+    rng = np.random.default_rng(1)
+    s = rng.standard_normal(200).cumsum()
+    inc, full = ARForecaster(threads=1), ARForecaster(threads=1, incremental=False)
+    for k in range(20):
+        inc.forecast(s[None, k : k + 50], keys=["x"])
+    y = s[20:70].copy()
+    edit(y)
+    # a refit is bit-for-bit the full refit; an update would differ in the last digits
+    assert np.array_equal(inc.forecast(y[None], keys=["x"]).point, full.forecast(y[None]).point)
+    # and the same window shifted again is an update (not bit-identical, but equal)
+    y2 = np.append(y[1:], s[70])
+    np.testing.assert_allclose(
+        inc.forecast(y2[None], keys=["x"]).point, full.forecast(y2[None]).point, rtol=1e-10
+    )
+
+
+def test_refresh_refits_every_row_within_the_period():
+    rng = np.random.default_rng(2)
+    N, L = 12, 40
+    S = rng.standard_normal((N, 200)).cumsum(axis=1)
+    inc = ARForecaster(threads=1, refresh=4)
+    full = ARForecaster(threads=1, incremental=False)
+    keys = list(range(N))
+    exact = np.zeros((60, N), dtype=bool)
+    for k in range(60):
+        Y = S[:, k : k + L]
+        exact[k] = inc.forecast(Y, keys=keys).point[:, 0] == full.forecast(Y).point[:, 0]
+    # each row is refitted (bit-identical) at least once in every 4 consecutive steps
+    window = np.lib.stride_tricks.sliding_window_view(exact, 4, axis=0).any(axis=2)
+    assert window.all()
+    # refresh=1: every step is a refit
+    every = ARForecaster(threads=1, refresh=1)
+    for k in range(5):
+        Y = S[:, k : k + L]
+        assert np.array_equal(every.forecast(Y, keys=keys).point, full.forecast(Y).point)
+
+
+def test_state_of_unseen_keys_is_evicted():
+    rng = np.random.default_rng(3)
+    S = rng.standard_normal((20, 300)).cumsum(axis=1)
+    ar = ARForecaster(threads=1, evict_after=5)
+    ar.forecast(S[:, :50], keys=[("gone", i) for i in range(20)])
+    assert ar.state_size() == 20
+    for k in range(1, 7):
+        ar.forecast(S[:4, k : k + 50], keys=[("kept", i) for i in range(4)])
+    assert ar.state_size() == 4
+    # a length change moves the key's state and frees the old length's slab
+    ar.forecast(S[:4, 10:70], keys=[("kept", i) for i in range(4)])
+    assert ar.state_size() == 4 and set(ar._sums) == {60}
+    ar.reset()
+    assert ar.state_size() == 0
+
+
+def test_keys_are_validated():
+    ar = ARForecaster()
+    Y = np.random.default_rng(4).standard_normal((3, 30))
+    with pytest.raises(ForecasterError, match="keys"):
+        ar.forecast(Y, keys=["a", "b"])
+    with pytest.raises(ForecasterError, match="twice"):
+        ar.forecast(Y, keys=["a", "b", "a"])
+    # forecasters that keep no state accept and ignore keys
+    from fmguard.forecasters import make_forecaster
+
+    p = make_forecaster("persistence")
+    assert np.array_equal(p.forecast(Y, keys=["a", "b", "c"]).point, p.forecast(Y).point)
+
+
+def test_fed_its_own_forecasts_stays_bounded_with_keys():
+    """The stability guarantee holds on the incremental path (the protected buffer in a long
+    alarm run holds only forecasts)."""
+    rng = np.random.default_rng(3)
+    worst = 0.0
+    N = 20
+    k = np.arange(50)
+    ctx = np.stack(
+        [
+            np.cos(0.3 * k + trial) + rng.normal(0, 0.05, 50) + 0.3 * rng.normal(size=50).cumsum()
+            for trial in range(N)
+        ]
+    )
+    scale = np.abs(ctx - ctx.mean(axis=1, keepdims=True)).max(axis=1)
+    ar = ARForecaster(order=8)
+    for _ in range(400):
+        nxt = ar.forecast(ctx, keys=list(range(N))).point[:, 0]
+        ctx = np.concatenate([ctx[:, 1:], nxt[:, None]], axis=1)
+    worst = (np.abs(ctx - ctx.mean(axis=1, keepdims=True)).max(axis=1) / scale).max()
+    assert worst < 3.0
+
+
+class KeyRecorder(Forecaster):
+    name = "recorder"
+    keyed = True
+
+    def __init__(self):
+        self.keys = []
+
+    def _forecast(self, contexts, horizon, keys=None):
+        self.keys.append(keys)
+        return Forecast(point=np.zeros((len(contexts), horizon)))
+
+    def _forecast_block(self, Y, horizon, keys=None):
+        return self._forecast(list(Y), horizon, keys)
+
+
+class DuckForecaster:
+    """A wrapper with the old signature (the runtime's timing proxy has this shape)."""
+
+    name = "duck"
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def forecast(self, contexts, horizon=1):
+        return self.inner.forecast(contexts, horizon)
+
+
+def test_step_batch_passes_one_stable_key_per_row():
+    cfg = DetectorConfig(m=3, L=10, T_c=20, alpha_s=0.01)
+    dets = [StreamDetector(cfg) for _ in range(2)]
+    rec = KeyRecorder()
+    rng = np.random.default_rng(6)
+    for _ in range(15):
+        step_batch([(d, rng.normal(size=3)) for d in dets], rec)
+    last = rec.keys[-1]
+    assert last == [(id(d), 0, c) for d in dets for c in range(3)]
+    assert all(k == last for k in rec.keys[-3:])
+    # a wrapper without the keys argument still works (called without keys)
+    out = step_batch([(d, rng.normal(size=3)) for d in dets], DuckForecaster(ARForecaster()))
+    assert len(out) == 2
