@@ -1,4 +1,4 @@
-"""``fmguard bench forecast|service``: benchmarks that print and save their figures.
+"""``fmguard bench forecast|ar|service``: benchmarks that print and save their figures.
 
 Each benchmark module exposes ``configure_parser(parser)`` and ``run(args) -> int``.
 """
@@ -8,10 +8,11 @@ from __future__ import annotations
 import argparse
 from types import ModuleType
 
-from . import forecast, service
+from . import ar, forecast, service
 
 BENCHMARKS: dict[str, tuple[ModuleType, str]] = {
     "forecast": (forecast, "forecaster seconds per detection step"),
+    "ar": (ar, "ar forecaster: full refit vs sliding-window update, ms per step at each L"),
     "service": (service, "end-to-end service throughput and latency over Zenoh"),
 }
 

@@ -212,25 +212,27 @@ class ARForecaster(Forecaster):
         moves = st.moves[rows] + (Y[:, -1] != Y[:, -2]) - (Y[:, 0] != st.first[rows])
         st.moves[rows] = moves
         st.age[rows] += 1
-        # centre on the window's mean m = T_w / n (z = w - m), as the full refit does:
-        # G[i, j] = G_w[i, j] - m s_w[i] - m s_w[j] + K m^2 = G_w[i, j] - q[i] - q[j],
-        # q = m s_w - K m^2 / 2;  s[i] = s_w[i] - K m
+        # the fit is solved in w = y - a, not centred: with the intercept free and only the
+        # lags penalised, shifting the data by a constant changes the intercept alone, so the
+        # lags and the forecast are the full refit's. What the centring fixes is the ridge
+        # lambda and the flat test, both from the centred lag trace (z = w - m, m = T_w / n):
+        # sum_{i=1..p} G_c[i, i] = sum_i (G_w[i, i] - 2 m s_w[i]) + p K m^2
         m = Tw / n
-        q = m[:, None] * sw - (0.5 * K * m * m)[:, None]
-        one = np.ones_like(q)
-        G = Gw - np.stack([q, one], axis=2) @ np.stack([one, q], axis=1)
-        s = sw - (K * m)[:, None]
-        # the offset must stay near the level for the centring to keep its digits: a row
-        # whose mean left its offset by more than sqrt(drift) window standard deviations (or
-        # whose window became constant) is refitted, which moves its offset to its mean
-        ok &= ~(K * m * m > self.drift * G[:, 0, 0])
+        trace = np.trace(Gw[:, 1:, 1:], axis1=1, axis2=2) - 2 * m * sw[:, 1:].sum(axis=1)
+        trace += p * K * m * m
+        # the offset must stay near the level for the solve in w to keep its digits (the
+        # intercept column and the lags grow collinear as m^2 / var grows): a row whose mean
+        # left its offset by more than sqrt(drift) window standard deviations (or whose window
+        # became constant) is refitted, which moves its offset to its mean
+        var_K = Gw[:, 0, 0] - 2 * m * sw[:, 0] + K * m * m  # sum_t z[t]^2, t = p..n-1
+        ok &= ~(K * m * m > self.drift * var_K)
         # a window that is mostly constant (fewer than 2 (p + 1) changes between neighbours,
         # e.g. a frozen sensor) has nearly singular normal equations: its forecast is only
         # determined to their condition number times the round-off, and an updated Gram's
         # round-off (not the data's) would decide it. Such rows are refitted.
         ok &= moves >= 2 * (p + 1)
-        mu = a + m[:, None]
-        recent = (Y[:, : -p - 1 : -1] - a) - m[:, None]
+        G, s, mu = Gw, sw, a
+        recent = Y[:, : -p - 1 : -1] - a
         new = np.flatnonzero(~ok)
         if new.size:
             # the full refit; the new offset a is the window mean, so w = y - a is z
@@ -240,6 +242,7 @@ class ARForecaster(Forecaster):
             Gn, sn = self._in_row_blocks(lambda Z: _lag_sums(Z, p), Zn)
             G[new], s[new], mu[new] = Gn, sn, an
             recent[new] = Zn[:, : -p - 1 : -1]
+            trace[new] = np.trace(Gn[:, 1:, 1:], axis1=1, axis2=2)
             j = slot[new]
             st.a[j], st.G[j], st.s[j], st.T[j] = an[:, 0], Gn, sn, Zn.sum(axis=1)
             st.total[j] = U[new].sum(axis=1)
@@ -248,8 +251,8 @@ class ARForecaster(Forecaster):
             # rows created together do not all refit at the same step
             st.age[j] = np.where(known[new], 0, j % self.refresh)
         st.check[rows], st.first[rows], st.last[rows] = check, Y[:, 0], Y[:, -1]
-        predict = lambda G, s, recent: self._predict(G, s, n, recent, horizon)  # noqa: E731
-        return self._in_row_blocks(predict, G, s, recent) + mu
+        predict = lambda G, s, recent, tr: self._predict(G, s, n, recent, horizon, tr)  # noqa: E731
+        return self._in_row_blocks(predict, G, s, recent, trace) + mu
 
     def _assign_slots(
         self, st: _SlidingSums, n: int, N: int, keys: list[Hashable]
@@ -326,12 +329,21 @@ class ARForecaster(Forecaster):
         return self._predict(G, s, n, Z[:, : -p - 1 : -1], horizon) + mu
 
     def _predict(
-        self, G: np.ndarray, s: np.ndarray, n: int, recent: np.ndarray, horizon: int
+        self,
+        G: np.ndarray,
+        s: np.ndarray,
+        n: int,
+        recent: np.ndarray,
+        horizon: int,
+        trace: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Forecasts of the centred windows from their lag sums (the mean ``mu`` not added).
+        """Forecasts of the windows from their lag sums (the offset ``mu`` not added).
 
-        ``G`` [N, p+1, p+1] and ``s`` [N, p+1] are :func:`_lag_sums` of the centred windows
+        ``G`` [N, p+1, p+1] and ``s`` [N, p+1] are :func:`_lag_sums` of the windows
         ``z = y - mu`` of length ``n``; ``recent`` [N, p] holds ``z[n-1], ..., z[n-p]``.
+        ``trace`` is the lag trace ``sum_{i=1..p} G[i, i]`` of the windows centred on their
+        mean (default: that of ``G``, i.e. ``mu`` is the mean), which sets the ridge and marks
+        constant windows.
         """
         N, p = recent.shape
         # regressors X = [1, z[t-1], ..., z[t-p]], target z[t]: X'X and X'y from G and s
@@ -341,12 +353,14 @@ class ARForecaster(Forecaster):
         XtX[:, 1:, 1:] = G[:, 1:, 1:]
         Xty = np.concatenate([s[:, :1], G[:, 1:, 0]], axis=1)
         # ridge on the lags only: (X'X + lambda D) beta = X'y
-        lam = self.ridge * np.trace(G[:, 1:, 1:], axis1=1, axis2=2) / p
+        if trace is None:
+            trace = np.trace(G[:, 1:, 1:], axis1=1, axis2=2)
+        lam = self.ridge * trace / p
         lam = np.maximum(lam, np.finfo(float).tiny)
         lags = np.arange(1, p + 1)
         XtX[:, lags, lags] += lam[:, None]
         # a constant window (G = 0) has nothing to fit: its forecast is its mean (beta = 0)
-        flat = ~(np.trace(G[:, 1:, 1:], axis1=1, axis2=2) > 1e-300)
+        flat = ~(trace > 1e-300)
         XtX[flat] = np.eye(p + 1)
         Xty[flat] = 0.0
         beta = np.linalg.solve(XtX, Xty[..., None])[..., 0]  # [N, 1 + p]
