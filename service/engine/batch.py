@@ -7,6 +7,7 @@ channels each is a single batch of ``sum_s m_s`` contexts. Contexts may differ i
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Sequence
 
 import numpy as np
@@ -75,14 +76,31 @@ def _forecast_once(
     blocks: list[np.ndarray], forecaster: Forecaster, keys: list[tuple[int, int, int]]
 ) -> np.ndarray:
     """One forecaster call for all ``[m, n]`` context blocks: one 2-D array when every context
-    has the same length (the steady state), else a list of rows. The rows' ``keys`` go to a
-    :class:`Forecaster` (a wrapper without the ``keys`` argument is called without them)."""
+    has the same length (the steady state), else a list of rows. The rows' ``keys`` go to
+    any forecaster whose ``forecast`` takes ``keys`` (every :class:`Forecaster`); a wrapper
+    with the old signature is called without them."""
     if not blocks:
         return np.empty(0)
     if len({b.shape[1] for b in blocks}) == 1:
         contexts: np.ndarray | list[np.ndarray] = np.concatenate(blocks, axis=0)
     else:
         contexts = [row for b in blocks for row in b]
-    if isinstance(forecaster, Forecaster):
+    if _takes_keys(forecaster):
         return forecaster.forecast(contexts, horizon=1, keys=keys).point[:, 0]
     return forecaster.forecast(contexts, horizon=1).point[:, 0]
+
+
+_TAKES_KEYS: dict[type, bool] = {}
+
+
+def _takes_keys(forecaster: Forecaster) -> bool:
+    """Whether ``forecaster.forecast`` has a ``keys`` parameter (looked up once per class)."""
+    cls = type(forecaster)
+    takes = _TAKES_KEYS.get(cls)
+    if takes is None:
+        try:
+            takes = "keys" in inspect.signature(forecaster.forecast).parameters
+        except (TypeError, ValueError):
+            takes = False
+        _TAKES_KEYS[cls] = takes
+    return takes

@@ -108,6 +108,8 @@ class ARForecaster(Forecaster):
         self._state_lock = threading.Lock()
         self._sums: dict[int, _SlidingSums] = {}
         self._index: dict[Hashable, tuple[int, int]] = {}
+        # keys seen once at a length, without state yet: key -> (length, call)
+        self._pending: dict[Hashable, tuple[int, int]] = {}
         self._clock = 0
 
     def describe(self) -> dict:
@@ -172,6 +174,59 @@ class ARForecaster(Forecaster):
 
     # ------------------------------------------------------------ sliding-window update
     def _forecast_sliding(self, Y: np.ndarray, keys: list[Hashable], horizon: int) -> np.ndarray:
+        """Forecasts of ``Y`` [N, n] with sliding-window state for the keys that earn it.
+
+        A key gets state at length ``n`` the second call in a row it comes with that length;
+        the first time (a new series, or one whose context is still growing: the detector's
+        warm-up) it is refitted without state, so a warm-up step costs what a full refit
+        costs. The steady state (the same keys as the last call) skips this bookkeeping.
+        """
+        N, n = Y.shape
+        if (n - 1) // 2 < 1:
+            return self._forecast_rows(Y, horizon)  # too short for a lag: persistence
+        st = self._sums.get(n)
+        if st is not None and st.cached is not None and st.cached[0] == keys:
+            return self._forecast_stateful(Y, keys, horizon)
+        take = self._admit(n, keys)
+        if take.all():
+            return self._forecast_stateful(Y, keys, horizon)
+        out = np.empty((N, horizon))
+        rest = np.flatnonzero(~take)
+        out[rest] = self._forecast_rows(Y[rest], horizon)
+        if rest.size < N:
+            idx = np.flatnonzero(take)
+            out[idx] = self._forecast_stateful(Y[idx], [keys[i] for i in idx], horizon)
+        return out
+
+    def _admit(self, n: int, keys: list[Hashable]) -> np.ndarray:
+        """Which keys keep (or now get) state at length ``n``; the others are marked pending
+        at ``n`` and their state at another length, if any, is freed."""
+        if len(set(keys)) != len(keys):
+            seen: set[Hashable] = set()
+            twice = next(k for k in keys if k in seen or seen.add(k))
+            raise ForecasterError(f"key {twice!r} appears twice in one call")
+        index, pending, clock = self._index, self._pending, self._clock
+        take = np.zeros(len(keys), dtype=bool)
+        freed: dict[int, list[int]] = {}
+        for i, key in enumerate(keys):
+            where = index.get(key)
+            if where is not None and where[0] == n:
+                take[i] = True
+                continue
+            mark = pending.get(key)
+            if mark is not None and mark[0] == n:
+                take[i] = True  # seen at this length last time: gets a slot now
+                del pending[key]
+                continue
+            pending[key] = (n, clock)
+            if where is not None:  # the series changed length: its old state is useless
+                del index[key]
+                freed.setdefault(where[0], []).append(where[1])
+        for m, slots in freed.items():
+            self._release(m, np.array(slots, dtype=np.intp))
+        return take
+
+    def _forecast_stateful(self, Y: np.ndarray, keys: list[Hashable], horizon: int) -> np.ndarray:
         """Forecasts of ``Y`` [N, n], updating each row's lag sums from the previous call's.
 
         A row whose key has state for this length ``n``, fewer than ``refresh`` updates since
@@ -279,7 +334,7 @@ class ARForecaster(Forecaster):
                 known[i] = True
             else:
                 if where is not None:  # the series changed length: its old state is useless
-                    self._free(where)
+                    self._release(where[0], np.array([where[1]], dtype=np.intp))
                 j = st.allocate(key)
                 index[key] = (n, j)
             slot[i] = j
@@ -289,10 +344,9 @@ class ARForecaster(Forecaster):
         st.cached = (keys, slot, rows)
         return slot, rows, known
 
-    def _free(self, where: tuple[int, int]) -> None:
-        n, j = where
+    def _release(self, n: int, slots: np.ndarray) -> None:
         st = self._sums[n]
-        st.release(np.array([j]))
+        st.release(slots)
         if not st.used:
             del self._sums[n]
 
@@ -306,6 +360,10 @@ class ARForecaster(Forecaster):
                 st.release(stale)
             if not st.used:
                 del self._sums[n]
+        if self._clock % self.evict_after == 0 and self._pending:
+            before = self._clock - self.evict_after
+            for key in [k for k, (_, c) in self._pending.items() if c < before]:
+                del self._pending[key]
 
     def state_size(self) -> int:
         """How many series have sliding-window state (for tests and status)."""
@@ -316,6 +374,7 @@ class ARForecaster(Forecaster):
         with self._state_lock:
             self._sums.clear()
             self._index.clear()
+            self._pending.clear()
 
     def _forecast_equal(self, Y: np.ndarray, horizon: int) -> np.ndarray:
         """The full refit of every row of ``Y`` [N, n] from its whole window."""

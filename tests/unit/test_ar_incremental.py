@@ -139,18 +139,28 @@ def test_refresh_refits_every_row_within_the_period():
         assert np.array_equal(every.forecast(Y, keys=keys).point, full.forecast(Y).point)
 
 
-def test_state_of_unseen_keys_is_evicted():
+def test_state_is_made_on_the_second_call_and_evicted_when_unseen():
     rng = np.random.default_rng(3)
     S = rng.standard_normal((20, 300)).cumsum(axis=1)
     ar = ARForecaster(threads=1, evict_after=5)
-    ar.forecast(S[:, :50], keys=[("gone", i) for i in range(20)])
+    gone = [("gone", i) for i in range(20)]
+    ar.forecast(S[:, :50], keys=gone)
+    assert ar.state_size() == 0  # a key seen once at a length is only pending (warm-up)
+    ar.forecast(S[:, 1:51], keys=gone)
     assert ar.state_size() == 20
-    for k in range(1, 7):
-        ar.forecast(S[:4, k : k + 50], keys=[("kept", i) for i in range(4)])
-    assert ar.state_size() == 4
-    # a length change moves the key's state and frees the old length's slab
-    ar.forecast(S[:4, 10:70], keys=[("kept", i) for i in range(4)])
-    assert ar.state_size() == 4 and set(ar._sums) == {60}
+    kept = [("kept", i) for i in range(4)]
+    for k in range(2, 8):
+        ar.forecast(S[:4, k : k + 50], keys=kept)
+    assert ar.state_size() == 4  # "gone" not seen for 5 calls: evicted
+    # a growing context (warm-up) never gets state; the old length's state is freed at once
+    for n in range(60, 64):
+        ar.forecast(S[:4, 10 : 10 + n], keys=kept)
+        assert ar.state_size() == 0 and not ar._sums
+    ar.forecast(S[:4, 11:74], keys=kept)
+    assert ar.state_size() == 4 and set(ar._sums) == {63}
+    for k in range(12, 30):
+        ar.forecast(S[:4, k : k + 63], keys=kept)
+    assert set(ar._pending) == set()  # pending marks expire too
     ar.reset()
     assert ar.state_size() == 0
 
