@@ -306,8 +306,24 @@ class ARForecaster(Forecaster):
             # rows created together do not all refit at the same step
             st.age[j] = np.where(known[new], 0, j % self.refresh)
         st.check[rows], st.first[rows], st.last[rows] = check, Y[:, 0], Y[:, -1]
-        predict = lambda G, s, recent, tr: self._predict(G, s, n, recent, horizon, tr)  # noqa: E731
-        return self._in_row_blocks(predict, G, s, recent, trace) + mu
+        # the stability hint: the outside root of each row's last flagged fit (updated in place
+        # by the blocks, which are views of these arrays)
+        root, known = st.root[rows], st.known_root[rows]
+        if new.size:
+            known[new] = False  # refitted rows take the full refit's path, bit for bit
+        out = self._in_row_blocks(
+            lambda G, s, recent, tr, root, known: self._predict(
+                G, s, n, recent, horizon, tr, root, known
+            ),
+            G,
+            s,
+            recent,
+            trace,
+            root,
+            known,
+        )
+        st.root[rows], st.known_root[rows] = root, known
+        return out + mu
 
     def _assign_slots(
         self, st: _SlidingSums, n: int, N: int, keys: list[Hashable]
@@ -395,6 +411,8 @@ class ARForecaster(Forecaster):
         recent: np.ndarray,
         horizon: int,
         trace: np.ndarray | None = None,
+        root: np.ndarray | None = None,
+        known: np.ndarray | None = None,
     ) -> np.ndarray:
         """Forecasts of the windows from their lag sums (the offset ``mu`` not added).
 
@@ -402,7 +420,7 @@ class ARForecaster(Forecaster):
         ``z = y - mu`` of length ``n``; ``recent`` [N, p] holds ``z[n-1], ..., z[n-p]``.
         ``trace`` is the lag trace ``sum_{i=1..p} G[i, i]`` of the windows centred on their
         mean (default: that of ``G``, i.e. ``mu`` is the mean), which sets the ridge and marks
-        constant windows.
+        constant windows. ``root``, ``known``: :meth:`_stabilise`'s hint (updated in place).
         """
         N, p = recent.shape
         # regressors X = [1, z[t-1], ..., z[t-p]], target z[t]: X'X and X'y from G and s
@@ -423,7 +441,7 @@ class ARForecaster(Forecaster):
         XtX[flat] = np.eye(p + 1)
         Xty[flat] = 0.0
         beta = np.linalg.solve(XtX, Xty[..., None])[..., 0]  # [N, 1 + p]
-        changed = self._stabilise(beta)
+        changed = self._stabilise(beta, None if root is None else (root, known))
         # new lags need their own intercept: c = mean_t (z[t] - sum_i beta_i z[t-i])
         beta[changed, 0] = (
             s[changed, 0] - np.einsum("ni,ni->n", beta[changed, 1:], s[changed, 1:])
@@ -438,21 +456,44 @@ class ARForecaster(Forecaster):
         return pred
 
     @staticmethod
-    def _stabilise(beta: np.ndarray) -> np.ndarray:
+    def _stabilise(
+        beta: np.ndarray, hint: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> np.ndarray:
         """Keep every fit stable: project roots outside the unit circle onto it (module doc).
 
         The Schur-Cohn step-down recursion (reflection coefficients, ``O(N p^2)``) finds the
-        fits that may be unstable; only those pay for an eigenvalue computation. Returns the
-        rows whose lag coefficients were changed (their intercept must be refitted).
+        fits that may be unstable; only those pay for root finding. Returns the rows whose lag
+        coefficients were changed (their intercept must be refitted).
+
+        ``hint = (root, known)`` (the incremental path: per row, the outside root found the
+        last time the row was flagged) lets a flagged row skip the eigenvalue problem: Newton
+        from that root, deflation, and the Schur-Cohn test of the quotient certify that the
+        root (or its conjugate pair) is the only one outside, in ``O(p^2)``; see
+        :func:`_project_from_hint`. Rows that fail the certificate take the eigenvalue path.
+        ``hint`` is updated in place with the roots found.
         """
         p = beta.shape[1] - 1
         maybe = np.flatnonzero(_maybe_unstable(beta[:, 1:]))
+        changed: list[np.ndarray] = []
+        if maybe.size and hint is not None and p >= 3:
+            root, known = hint
+            warm = maybe[known[maybe]]
+            if warm.size:
+                lags, certified, unstable, r = _project_from_hint(beta[warm, 1:], root[warm])
+                done = warm[certified]
+                root[done] = r[certified]
+                moved = done[unstable[certified]]
+                beta[moved, 1:] = lags[certified & unstable]
+                changed.append(moved)
+                maybe = np.setdiff1d(maybe, done, assume_unique=True)
         if maybe.size:
             companion = np.zeros((maybe.size, p, p))
             companion[:, 0, :] = beta[maybe, 1:]
             companion[:, np.arange(1, p), np.arange(p - 1)] = 1.0
             roots = np.linalg.eigvals(companion)  # [M, p]
             modulus = np.abs(roots)
+            if hint is not None:
+                _remember_outside_root(roots, modulus, maybe, *hint)
             unstable = (modulus > 1.0 + 1e-6).any(axis=1)
             if unstable.any():
                 # project only the roots outside onto the unit circle; the others are kept
@@ -460,8 +501,89 @@ class ARForecaster(Forecaster):
                 with np.errstate(invalid="ignore", divide="ignore"):  # roots at 0 stay
                     r = np.where(np.abs(r) > 1.0, r / np.abs(r), r)
                 beta[maybe[unstable], 1:] = _coefficients_from_roots(r)
-                return maybe[unstable]
-        return np.empty(0, dtype=np.intp)
+                changed.append(maybe[unstable])
+        return np.concatenate(changed) if changed else np.empty(0, dtype=np.intp)
+
+
+def _remember_outside_root(
+    roots: np.ndarray, modulus: np.ndarray, rows: np.ndarray, root: np.ndarray, known: np.ndarray
+) -> None:
+    """Cache, for the next step's :func:`_project_from_hint`, the outside root of each row
+    whose roots on or outside the unit circle are one real root or one conjugate pair (the
+    usual case: a noisy oscillation or drift fitted slightly unstable)."""
+    outside = modulus >= 1.0
+    count = outside.sum(axis=1)
+    top = roots[np.arange(rows.size), np.argmax(modulus, axis=1)]
+    single = (count == 1) & (np.abs(top.imag) == 0.0)
+    pair = (count == 2) & (np.abs(top.imag) > 0.0)
+    good = single | pair
+    root[rows[good]] = np.where(top[good].imag < 0, np.conj(top[good]), top[good])
+    known[rows] = good
+
+
+def _project_from_hint(
+    beta: np.ndarray, r0: np.ndarray, iterations: int = 6
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Root projection without an eigenvalue problem, from a nearby root ``r0`` (rows).
+
+    For ``A(z) = z^p - sum beta_i z^(p-i)``: Newton from ``r0`` finds a root ``r``; ``A`` is
+    divided by ``(z - r)`` (``r`` real) or ``(z - r)(z - conj r)``; if the remainder vanishes
+    and the quotient ``Q`` passes the Schur-Cohn test (all its roots strictly inside the unit
+    circle, an exact criterion), ``r`` is the only root outside, and the projected polynomial
+    is ``Q(z) (z - r/|r|)`` (with the conjugate factor for a pair): the eigenvalue path's
+    result, computed in ``O(p^2)``. Returns the projected lags, which rows are certified,
+    which certified rows are unstable (``|r| > 1 + 1e-6``, as the eigenvalue path decides),
+    and the roots found. Needs ``p >= 3``.
+    """
+    M, p = beta.shape
+    c = np.concatenate([np.ones((M, 1)), -beta], axis=1)  # A's coefficients, highest first
+    r = r0.astype(complex)
+    step = np.zeros(M, dtype=complex)
+    with np.errstate(all="ignore"):
+        for _ in range(iterations):
+            P = np.ones(M, dtype=complex)
+            D = np.zeros(M, dtype=complex)
+            for i in range(1, p + 1):  # Horner for A(r) and A'(r)
+                D = D * r + P
+                P = P * r + c[:, i]
+            step = P / D
+            r = r - step
+        converged = np.isfinite(r) & (np.abs(step) <= 1e-12 * np.maximum(np.abs(r), 1.0))
+        real = np.abs(r.imag) <= 1e-9 * np.abs(r)
+        r = np.where(real, r.real + 0j, r)
+        r = np.where(r.imag < 0, np.conj(r), r)
+        a, m2 = r.real, np.abs(r) ** 2
+        # deflation: A(z) = (z - r) Q(z) for a real root, (z^2 - 2a z + |r|^2) Q(z) for a pair
+        q1 = np.zeros((M, p))  # real root: Q of degree p - 1 (q1[:, :p]), remainder rem1
+        q1[:, 0] = 1.0
+        for i in range(1, p):
+            q1[:, i] = c[:, i] + a * q1[:, i - 1]
+        rem1 = c[:, p] + a * q1[:, p - 1]
+        q2 = np.zeros((M, p - 1))  # pair: Q of degree p - 2, remainder rem2a z + rem2b
+        q2[:, 0] = 1.0
+        q2[:, 1] = c[:, 1] + 2 * a
+        for i in range(2, p - 1):
+            q2[:, i] = c[:, i] + 2 * a * q2[:, i - 1] - m2 * q2[:, i - 2]
+        rem2a = c[:, p - 1] + 2 * a * q2[:, p - 2] - m2 * q2[:, p - 3]
+        rem2b = c[:, p] - m2 * q2[:, p - 2]
+        scale = np.abs(c).sum(axis=1) * np.maximum(np.abs(r), 1.0) ** p
+        ok1 = real & (np.abs(rem1) <= 1e-10 * scale)
+        ok2 = ~real & (np.abs(rem2a) + np.abs(rem2b) <= 1e-10 * scale)
+        stable1 = ~_maybe_unstable(-q1[:, 1:])
+        stable2 = ~_maybe_unstable(-q2[:, 1:])
+        certified = converged & ((ok1 & stable1) | (ok2 & stable2))
+        unstable = np.abs(r) > 1.0 + 1e-6
+        # projected polynomial: Q(z) (z - r/|r|), or Q(z) (z^2 - 2 (a/|r|) z + 1)
+        u = a / np.sqrt(m2)
+        new = np.zeros((M, p + 1))
+        new[:, :p] += q1
+        new[:, 1:] -= u[:, None] * q1
+        pair_poly = np.zeros((M, p + 1))
+        pair_poly[:, : p - 1] += q2
+        pair_poly[:, 1:p] -= 2 * u[:, None] * q2
+        pair_poly[:, 2:] += q2
+        new = np.where(real[:, None], new, pair_poly)
+    return -new[:, 1:], certified, unstable, r
 
 
 _NEVER = np.iinfo(np.int64).max
@@ -515,6 +637,8 @@ class _SlidingSums:
         grown("total", (), np.uint64)
         grown("check", (), np.uint64)
         grown("moves", (), np.int64)
+        grown("root", (), np.complex128)
+        grown("known_root", (), np.bool_)
         grown("age", (), np.int64)
         grown("seen", (), np.int64)
         self.seen[old:] = _NEVER  # a free slot is never stale

@@ -59,7 +59,7 @@ def tolerance(Y):
     return RTOL * Y.std(axis=1) + ULPS * np.spacing(np.abs(Y).max(axis=1))
 
 
-@pytest.mark.parametrize(("L", "jump_every"), [(50, 0), (100, 0), (50, 97)])
+@pytest.mark.parametrize(("L", "jump_every"), [(20, 0), (50, 0), (100, 0), (50, 97)])
 def test_incremental_forecasts_equal_the_full_refit(L, jump_every):
     """2,000 steps of 42 rows; with ``jump_every``, a few rows' windows are replaced by other
     series' at times (buffer restored, stream reset)."""
@@ -241,3 +241,57 @@ def test_step_batch_passes_one_stable_key_per_row():
     # a wrapper without the keys argument still works (called without keys)
     out = step_batch([(d, rng.normal(size=3)) for d in dets], DuckForecaster(ARForecaster()))
     assert len(out) == 2
+
+
+def fits_with_outside_roots(M, p, seed):
+    """AR fits with roots inside the unit circle but one real root or one conjugate pair (and
+    for every fifth row two real roots) outside."""
+    from fmguard.forecasters.ar import _coefficients_from_roots
+
+    rng = np.random.default_rng(seed)
+    roots = np.empty((M, p), dtype=complex)
+    for i in range(M):
+        z = rng.uniform(0.1, 0.95, p // 2) * np.exp(1j * rng.uniform(0, np.pi, p // 2))
+        roots[i] = np.concatenate([z, np.conj(z)])
+        if i % 2 == 0:
+            roots[i, -1] = rng.choice([-1, 1]) * rng.uniform(1.000002, 1.1)
+            roots[i, p // 2 - 1] = rng.uniform(-0.9, 0.9)  # keep the polynomial real
+        else:
+            z = rng.uniform(1.0001, 1.1) * np.exp(1j * rng.uniform(0.1, 3.0))
+            roots[i, 0], roots[i, p // 2] = z, np.conj(z)
+        if i % 5 == 0:
+            roots[i, 1], roots[i, p // 2 + 1] = 1.05, -1.03
+    return np.concatenate([np.zeros((M, 1)), _coefficients_from_roots(roots)], axis=1)
+
+
+def test_projection_from_a_hint_is_the_eigenvalue_projection():
+    """The O(p^2) path (Newton from last step's root, deflation, Schur-Cohn certificate) gives
+    the eigenvalue path's coefficients, falls back where it cannot certify (two roots
+    outside, a poor hint), and leaves no root outside the unit circle."""
+    M, p = 2000, 8
+    beta = fits_with_outside_roots(M, p, seed=7)
+    ref = beta.copy()
+    changed_ref = ARForecaster._stabilise(ref)
+    root, known = np.zeros(M, dtype=complex), np.zeros(M, dtype=bool)
+    ARForecaster._stabilise(beta.copy(), (root, known))  # eigenvalues; remembers the roots
+    assert known[np.arange(M) % 5 != 0].all() and not known[::5].any()
+    rng = np.random.default_rng(8)
+    hint = root * (1 + 1e-3 * rng.standard_normal(M))  # the next step's fit moved a little
+    known[1::7] = True  # some rows get a hint that is wrong (two roots outside, or 0.5)
+    hint[1::7] = 0.5
+    got = beta.copy()
+    changed = ARForecaster._stabilise(got, (hint, known))
+    assert set(changed.tolist()) == set(changed_ref.tolist())
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-9)
+    # roots projected onto the circle, up to the eigenvalue solver's resolution of the double
+    # roots a projection can make (two real roots outside onto -1: ~sqrt(eps))
+    assert spectral_radius(got).max() <= 1.0 + 1e-6
+    assert spectral_radius(ref).max() <= 1.0 + 1e-6
+
+
+def spectral_radius(beta):
+    M, p = beta.shape[0], beta.shape[1] - 1
+    companion = np.zeros((M, p, p))
+    companion[:, 0, :] = beta[:, 1:]
+    companion[:, np.arange(1, p), np.arange(p - 1)] = 1.0
+    return np.abs(np.linalg.eigvals(companion)).max(axis=1)
