@@ -10,13 +10,15 @@ paths of :class:`~fmguard.forecasters.ar.ARForecaster`:
   Gram and sums of each row updated from the previous step's, ``O(p^2)`` per context, with the
   staggered periodic refresh (1/256 of the rows refitted per step) included.
 
-Each step slides every window by one sample of IEEE-14-like signals (those of
-``fmguard bench forecast``); both forecasters see the same windows, alternating per step so
-that machine load hits both alike. After ``--warmup`` untimed steps (the incremental path's
-first one builds its state), ``--steps`` steps are timed; the figures are the median, 90th and
-99th percentile milliseconds per step. The forecasts of the two paths are compared at every
-timed step against the equivalence bound of ``tests/unit/test_ar_incremental.py``
-(``1e-8 std(window) + 8 ulp(level)``); ``max_diff_over_bound`` must stay below 1.
+Each step slides every window by one sample of the outputs of the paper's IEEE 14-bus plant
+(100 seeds x 34 channels; ``--signals synthetic`` for ``fmguard bench forecast``'s signals, in
+which fewer fits need the stability projection); both forecasters see the same windows,
+alternating per step so that machine load hits both alike. After ``--warmup`` untimed steps
+(the incremental path's first two build its state), ``--steps`` steps are timed; the figures
+are the median, 90th and 99th percentile milliseconds per step. The forecasts of the two
+paths are compared at every timed step against the equivalence bound of
+``tests/unit/test_ar_incremental.py`` (``1e-8 std(window) + 8 ulp(level)``):
+``max_diff_over_bound`` must stay below 1.
 """
 
 from __future__ import annotations
@@ -48,12 +50,29 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--warmup", type=int, default=20, help="untimed steps first (20)")
     parser.add_argument("--threads", type=int, default=None, help="ar threads (default: ar's)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--signals",
+        default="ieee14",
+        help="ieee14 (default: the paper's plant, 34 outputs per seed), ieee14-realistic, "
+        "or synthetic (fmguard bench forecast's signals)",
+    )
 
 
-def _series(n_series: int, length: int, seed: int) -> np.ndarray:
-    from .forecast import make_contexts
+def _series(n_series: int, length: int, seed: int, signals: str = "ieee14") -> np.ndarray:
+    """``[n_series, length]``: the outputs of ``n_series / 34`` IEEE 14-bus plants (the
+    paper's, Sec. IV-B; one seed each), or ``fmguard bench forecast``'s synthetic signals."""
+    if signals == "synthetic":
+        from .forecast import make_contexts
 
-    return np.stack(make_contexts(n_series, length, seed))
+        return np.stack(make_contexts(n_series, length, seed))
+    from fmguard.simulators.plants import make_plant
+
+    rows: list[np.ndarray] = []
+    s = seed
+    while len(rows) < n_series:
+        rows.extend(make_plant(signals, seed=s).simulate(length)[1].T)
+        s += 1
+    return np.stack(rows[:n_series])
 
 
 def _stats(seconds: list[float]) -> dict[str, float]:
@@ -74,6 +93,7 @@ def bench(
     warmup: int = 20,
     threads: int | None = None,
     seed: int = 0,
+    signals: str = "ieee14",
     log=print,
 ) -> dict[str, Any]:
     """Run the benchmark and return the results (see the module docstring)."""
@@ -88,7 +108,7 @@ def bench(
     for L in lengths:
         full = ARForecaster(threads=threads, incremental=False)
         inc = ARForecaster(threads=threads)
-        S = _series(contexts, L + warmup + steps, seed + L)
+        S = _series(contexts, L + warmup + steps, seed, signals)
         t_full: list[float] = []
         t_inc: list[float] = []
         worst = 0.0
@@ -132,7 +152,11 @@ def bench(
         "horizon": 1,
         "steps_timed": steps,
         "warmup_steps": warmup,
-        "signals": "IEEE-14-like (fmguard bench forecast's make_contexts), sliding by one",
+        "signals": signals,
+        "signals_note": "outputs of the IEEE 14-bus plant (paper Sec. IV-B), one seed per 34 "
+        "channels, windows sliding by one sample"
+        if signals == "ieee14"
+        else f"{signals} signals, windows sliding by one sample",
         "equivalence_bound": "1e-8 * std(window) + 8 ulp(max |window|)",
         "results": rows,
         "cpu_count": os.cpu_count(),
@@ -152,6 +176,7 @@ def run(args: argparse.Namespace) -> int:
             warmup=args.warmup,
             threads=args.threads,
             seed=args.seed,
+            signals=args.signals,
         )
     except ValueError as exc:
         print(f"fmguard bench ar: {exc}", file=sys.stderr)

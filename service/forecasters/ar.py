@@ -35,10 +35,41 @@ the true oscillation and raised false alarms on the mass-spring system.
 A noise-free sampled sinusoid satisfies ``y[t] = 2 cos(omega) y[t-1] - y[t-2]`` exactly, so the
 mass-spring outputs of the paper are forecast to round-off for any ``p >= 2``.
 
-Cost: about ``N (n - p) p^2`` multiply-adds per batch of ``N`` contexts, plus one ``p x p``
-eigenvalue problem per fit the screen flags. Every context is fitted on its own, so a large
-batch is split into row blocks fitted in parallel threads (numpy's BLAS/LAPACK calls release
-the GIL); the results are the same as one block's, row for row.
+Cost of the full refit: about ``N (n - p) p^2`` multiply-adds per batch of ``N`` contexts,
+plus one ``p x p`` eigenvalue problem per fit the screen flags. Every context is fitted on its
+own, so a large batch is split into row blocks fitted in parallel threads (numpy's BLAS/LAPACK
+calls release the GIL); the results are the same as one block's, row for row.
+
+**Sliding-window update** (``forecast(..., keys=...)``, as :func:`fmguard.engine.step_batch`
+calls it): a detector's context at step ``k + 1`` is its context at ``k`` shifted by one
+sample, so the normal equations change by one lag row in and one out. With ``keys`` naming
+each row's series, ``ar`` keeps per series the lag Gram ``G_w`` and lag sums ``s_w`` of
+``w = y - a`` (``a``: the window mean at the series' last refit, a fixed offset, so that a level
+of 1e6 does not cancel digits) and updates them by the rank-two change
+``G_w += r_new r_new' - r_old r_old'`` (``O(p^2)`` per row instead of ``O(n p^2)``). The update
+is solved in the offset frame: with the intercept free and only the lags penalised, a constant
+shift of the data moves only the intercept, so the lags and the forecast are the full refit's;
+the ridge ``lambda`` and the flat test use the centred lag trace, computed from ``G_w``'s
+diagonal, ``s_w`` and the window mean. A row is refitted from its window instead (bit for bit
+the full refit) when its key is new or its length changed (a key gets state the second call in
+a row at one length, so warm-up steps cost a full refit), every ``refresh`` calls (staggered
+across rows), when the new window is not the cached one shifted by one (seam value and a
+weighted checksum of the float bits, :class:`_SlidingSums`), when its mean drifted more than
+``sqrt(drift)`` window standard deviations from ``a``, and when the window is mostly constant
+(fewer than ``2 (p + 1)`` changes between neighbours: near-singular normal equations, whose
+forecast would be decided by the update's round-off). State of keys unseen for
+``evict_after`` calls is dropped. Equivalence (``tests/unit/test_ar_incremental.py``): over
+2,000 steps of seven kinds of series (noisy sinusoids, random walks, constant stretches,
+1e6 + small signals, noise-free periodic patterns, quantised signals, windows that jump) the
+forecasts equal the full refit's within ``1e-8 std(window) + 8 ulp(level)`` (measured: below
+0.02 of that bound). Flagged fits on this path first try the root found the last time the
+row was flagged: Newton from it, deflation by it (or its conjugate pair), and the Schur-Cohn
+test of the quotient certify it is the only root outside the circle, in ``O(p^2)``, with the
+eigenvalue path's result (:func:`_project_from_hint`); uncertified rows take the eigenvalue
+path. Measured (``fmguard bench ar``, 3,400 contexts of the IEEE 14-bus plant, 2-core CPU,
+one thread): 25 ms (full) vs 11 ms (update) per step at L = 100, 73 vs 17 ms at L = 400; the
+update's cost is the batched 9 x 9 solve, the screen and the bookkeeping, flat in ``L`` but
+for the checksum pass over the window.
 """
 
 from __future__ import annotations
@@ -66,6 +97,15 @@ class ARForecaster(Forecaster):
     threads
         fit batches of at least ``min_rows_per_thread`` contexts per thread in this many
         threads (``None``: ``min(2, cpu count)``; 1: in the caller's thread only).
+    incremental
+        update the fits of keyed rows from the previous call's (module docstring); ``False``:
+        always the full refit. Calls without ``keys`` always refit in full (and keep no state).
+    refresh
+        a keyed row is refitted from its window at least every ``refresh`` calls.
+    evict_after
+        the state of a key not seen for this many calls is dropped.
+    drift
+        a keyed row is refitted when ``mean(w)^2 > drift var(w)`` for ``w = y - a``.
     """
 
     name = "ar"
@@ -114,7 +154,12 @@ class ARForecaster(Forecaster):
 
     def describe(self) -> dict:
         d = {"name": self.name, "order": self.order, "ridge": self.ridge}
-        return {**d, "threads": self.threads}
+        return {
+            **d,
+            "threads": self.threads,
+            "incremental": self.incremental,
+            "refresh": self.refresh,
+        }
 
     def _forecast_block(
         self, Y: np.ndarray, horizon: int, keys: list[Hashable] | None = None

@@ -31,7 +31,7 @@ class Forecast:
 
 
 class Forecaster(ABC):
-    """Zero-shot forecaster: ``forecast(contexts, horizon) -> Forecast``.
+    """Zero-shot forecaster: ``forecast(contexts, horizon, keys=None) -> Forecast``.
 
     Implementations must not mutate ``contexts`` and must return float64 arrays.
     """
