@@ -567,68 +567,83 @@ def _remember_outside_root(
 
 
 def _project_from_hint(
-    beta: np.ndarray, r0: np.ndarray, iterations: int = 6
+    beta: np.ndarray, r0: np.ndarray, iterations: int = 8
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Root projection without an eigenvalue problem, from a nearby root ``r0`` (rows).
 
-    For ``A(z) = z^p - sum beta_i z^(p-i)``: Newton from ``r0`` finds a root ``r``; ``A`` is
-    divided by ``(z - r)`` (``r`` real) or ``(z - r)(z - conj r)``; if the remainder vanishes
-    and the quotient ``Q`` passes the Schur-Cohn test (all its roots strictly inside the unit
-    circle, an exact criterion), ``r`` is the only root outside, and the projected polynomial
-    is ``Q(z) (z - r/|r|)`` (with the conjugate factor for a pair): the eigenvalue path's
-    result, computed in ``O(p^2)``. Returns the projected lags, which rows are certified,
-    which certified rows are unstable (``|r| > 1 + 1e-6``, as the eigenvalue path decides),
-    and the roots found. Needs ``p >= 3``.
+    For ``A(z) = z^p - sum beta_i z^(p-i)``: Newton from ``r0`` finds a root ``r`` (in real
+    arithmetic for a real ``r0``); ``A`` is divided by ``(z - r)`` (``r`` real) or
+    ``(z - r)(z - conj r)``; if the remainder vanishes and the quotient ``Q`` passes the
+    Schur-Cohn test (all its roots strictly inside the unit circle, an exact criterion), ``r``
+    is the only root outside, and the projected polynomial is ``Q(z) (z - r/|r|)`` (with the
+    conjugate factor for a pair): the eigenvalue path's result, computed in ``O(p^2)``. Returns
+    the projected lags, which rows are certified, which certified rows are unstable
+    (``|r| > 1 + 1e-6``, as the eigenvalue path decides), and the roots found. Needs
+    ``p >= 3``.
     """
     M, p = beta.shape
     c = np.concatenate([np.ones((M, 1)), -beta], axis=1)  # A's coefficients, highest first
+    lags = np.zeros((M, p))
+    certified = np.zeros(M, dtype=bool)
     r = r0.astype(complex)
-    step = np.zeros(M, dtype=complex)
+    real = r0.imag == 0
     with np.errstate(all="ignore"):
-        for _ in range(iterations):
-            P = np.ones(M, dtype=complex)
-            D = np.zeros(M, dtype=complex)
-            for i in range(1, p + 1):  # Horner for A(r) and A'(r)
-                D = D * r + P
-                P = P * r + c[:, i]
-            step = P / D
-            r = r - step
-        converged = np.isfinite(r) & (np.abs(step) <= 1e-12 * np.maximum(np.abs(r), 1.0))
-        real = np.abs(r.imag) <= 1e-9 * np.abs(r)
-        r = np.where(real, r.real + 0j, r)
-        r = np.where(r.imag < 0, np.conj(r), r)
-        a, m2 = r.real, np.abs(r) ** 2
-        # deflation: A(z) = (z - r) Q(z) for a real root, (z^2 - 2a z + |r|^2) Q(z) for a pair
-        q1 = np.zeros((M, p))  # real root: Q of degree p - 1 (q1[:, :p]), remainder rem1
-        q1[:, 0] = 1.0
-        for i in range(1, p):
-            q1[:, i] = c[:, i] + a * q1[:, i - 1]
-        rem1 = c[:, p] + a * q1[:, p - 1]
-        q2 = np.zeros((M, p - 1))  # pair: Q of degree p - 2, remainder rem2a z + rem2b
-        q2[:, 0] = 1.0
-        q2[:, 1] = c[:, 1] + 2 * a
-        for i in range(2, p - 1):
-            q2[:, i] = c[:, i] + 2 * a * q2[:, i - 1] - m2 * q2[:, i - 2]
-        rem2a = c[:, p - 1] + 2 * a * q2[:, p - 2] - m2 * q2[:, p - 3]
-        rem2b = c[:, p] - m2 * q2[:, p - 2]
-        scale = np.abs(c).sum(axis=1) * np.maximum(np.abs(r), 1.0) ** p
-        ok1 = real & (np.abs(rem1) <= 1e-10 * scale)
-        ok2 = ~real & (np.abs(rem2a) + np.abs(rem2b) <= 1e-10 * scale)
-        stable1 = ~_maybe_unstable(-q1[:, 1:])
-        stable2 = ~_maybe_unstable(-q2[:, 1:])
-        certified = converged & ((ok1 & stable1) | (ok2 & stable2))
-        unstable = np.abs(r) > 1.0 + 1e-6
-        # projected polynomial: Q(z) (z - r/|r|), or Q(z) (z^2 - 2 (a/|r|) z + 1)
-        u = a / np.sqrt(m2)
-        new = np.zeros((M, p + 1))
-        new[:, :p] += q1
-        new[:, 1:] -= u[:, None] * q1
-        pair_poly = np.zeros((M, p + 1))
-        pair_poly[:, : p - 1] += q2
-        pair_poly[:, 1:p] -= 2 * u[:, None] * q2
-        pair_poly[:, 2:] += q2
-        new = np.where(real[:, None], new, pair_poly)
-    return -new[:, 1:], certified, unstable, r
+        for rows, is_real in ((np.flatnonzero(real), True), (np.flatnonzero(~real), False)):
+            if not rows.size:
+                continue
+            cr = c[rows]
+            x = r0[rows].real.copy() if is_real else r0[rows].astype(complex)
+            for _ in range(iterations):  # Newton, with Horner for A(x) and A'(x)
+                P = np.ones(rows.size, dtype=x.dtype)
+                D = np.zeros(rows.size, dtype=x.dtype)
+                for i in range(1, p + 1):
+                    D = D * x + P
+                    P = P * x + cr[:, i]
+                step = P / D
+                x = x - step
+                done = np.abs(step) <= 1e-13 * np.maximum(np.abs(x), 1.0)
+                if done.all():
+                    break
+            ok = np.isfinite(x) & done
+            if is_real:
+                # A(z) = (z - x) Q(z): q_k = c_k + x q_{k-1}; remainder c_p + x q_{p-1}
+                q = np.zeros((rows.size, p))
+                q[:, 0] = 1.0
+                for i in range(1, p):
+                    q[:, i] = cr[:, i] + x * q[:, i - 1]
+                rem = np.abs(cr[:, p] + x * q[:, p - 1])
+                u = np.sign(x)  # x / |x|
+                # projected: Q(z) (z - u)
+                new = np.zeros((rows.size, p + 1))
+                new[:, :p] += q
+                new[:, 1:] -= u[:, None] * q
+                r[rows] = x
+            else:
+                x = np.where(x.imag < 0, np.conj(x), x)
+                ok &= np.abs(x.imag) > 1e-9 * np.abs(x)  # a pair, not a real root
+                a, m2 = x.real, np.abs(x) ** 2
+                # A(z) = (z^2 - 2a z + |x|^2) Q(z): q_k = c_k + 2a q_{k-1} - |x|^2 q_{k-2}
+                q = np.zeros((rows.size, p - 1))
+                q[:, 0] = 1.0
+                q[:, 1] = cr[:, 1] + 2 * a
+                for i in range(2, p - 1):
+                    q[:, i] = cr[:, i] + 2 * a * q[:, i - 1] - m2 * q[:, i - 2]
+                rem = np.abs(cr[:, p - 1] + 2 * a * q[:, p - 2] - m2 * q[:, p - 3])
+                rem += np.abs(cr[:, p] - m2 * q[:, p - 2])
+                u = a / np.sqrt(m2)  # Re(x / |x|)
+                # projected: Q(z) (z^2 - 2u z + 1)
+                new = np.zeros((rows.size, p + 1))
+                new[:, : p - 1] += q
+                new[:, 1:p] -= 2 * u[:, None] * q
+                new[:, 2:] += q
+                r[rows] = x
+            scale = np.abs(cr).sum(axis=1) * np.maximum(np.abs(x), 1.0) ** p
+            ok &= rem <= 1e-10 * scale
+            ok &= ~_maybe_unstable(-q[:, 1:])
+            certified[rows] = ok
+            lags[rows] = -new[:, 1:]
+    unstable = np.abs(r) > 1.0 + 1e-6
+    return lags, certified, unstable, r
 
 
 _NEVER = np.iinfo(np.int64).max
