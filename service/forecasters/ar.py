@@ -351,22 +351,14 @@ class ARForecaster(Forecaster):
             # rows created together do not all refit at the same step
             st.age[j] = np.where(known[new], 0, j % self.refresh)
         st.check[rows], st.first[rows], st.last[rows] = check, Y[:, 0], Y[:, -1]
-        # the stability hint: the outside root of each row's last flagged fit (updated in place
-        # by the blocks, which are views of these arrays)
+        # the stability hint: the outside root of each row's last flagged fit (updated in
+        # place). One thread: this part is many small numpy calls that hold the GIL between
+        # them; split over 2 threads it was slower, not faster (measured at L = 100: 9.4-11.3
+        # ms per step against 7.5-7.8 in one thread), unlike the full refit's batched Gram
         root, known = st.root[rows], st.known_root[rows]
         if new.size:
             known[new] = False  # refitted rows take the full refit's path, bit for bit
-        out = self._in_row_blocks(
-            lambda G, s, recent, tr, root, known: self._predict(
-                G, s, n, recent, horizon, tr, root, known
-            ),
-            G,
-            s,
-            recent,
-            trace,
-            root,
-            known,
-        )
+        out = self._predict(G, s, n, recent, horizon, trace, root, known)
         st.root[rows], st.known_root[rows] = root, known
         return out + mu
 
