@@ -295,3 +295,30 @@ def spectral_radius(beta):
     companion[:, 0, :] = beta[:, 1:]
     companion[:, np.arange(1, p), np.arange(p - 1)] = 1.0
     return np.abs(np.linalg.eigvals(companion)).max(axis=1)
+
+
+def test_step_batch_with_keys_tracks_the_full_refit_through_alarms():
+    """Detectors stepped by step_batch (keys on, protected and raw buffers, quarantine and
+    resynchronisation after injected spikes) forecast what a keyless full refit forecasts."""
+    rng = np.random.default_rng(11)
+    m, S, n = 3, 4, 700
+    t = np.arange(n)[:, None]
+    ys = [np.sin(0.05 * (s + 1) * t + np.arange(m)) + rng.normal(0, 0.05, (n, m)) for s in range(S)]
+    for y in ys[:2]:
+        y[400:430] += 3.0  # an alarm run: buffers protected, raw buffer forecast too
+    cfg = DetectorConfig(m=m, L=60, T_c=200, alpha_s=0.01)
+    inc_dets = [StreamDetector(cfg) for _ in range(S)]
+    full_dets = [StreamDetector(cfg) for _ in range(S)]
+    inc, full = ARForecaster(), ARForecaster(incremental=False)
+    alarms = raw_rows = 0
+    for k in range(n):
+        a = step_batch([(d, y[k]) for d, y in zip(inc_dets, ys, strict=True)], inc)
+        b = step_batch([(d, y[k]) for d, y in zip(full_dets, ys, strict=True)], full)
+        for sa, sb in zip(a, b, strict=True):
+            assert sa.alarm == sb.alarm and sa.phase == sb.phase
+            if sa.y_hat is not None:
+                np.testing.assert_allclose(sa.y_hat, sb.y_hat, rtol=0, atol=1e-9)
+            alarms += bool(sa.alarm)
+        raw_rows = max(raw_rows, sum(key[1] == 1 for key in [*inc._index, *inc._pending]))
+    assert alarms >= 20
+    assert raw_rows >= 2 * m  # quarantined streams: their raw buffers were forecast, keyed
