@@ -238,9 +238,18 @@ def test_step_batch_passes_one_stable_key_per_row():
     last = rec.keys[-1]
     assert last == [(id(d), 0, c) for d in dets for c in range(3)]
     assert all(k == last for k in rec.keys[-3:])
-    # a wrapper without the keys argument still works (called without keys)
+    # a wrapper without the keys argument still works (called without keys) ...
     out = step_batch([(d, rng.normal(size=3)) for d in dets], DuckForecaster(ARForecaster()))
     assert len(out) == 2
+    # ... and one that forwards them gets them (the runtime's timing proxy, once it does)
+    inner = KeyRecorder()
+    step_batch([(d, rng.normal(size=3)) for d in dets], KeyedDuck(inner))
+    assert inner.keys[-1] == [(id(d), 0, c) for d in dets for c in range(3)]
+
+
+class KeyedDuck(DuckForecaster):
+    def forecast(self, contexts, horizon=1, keys=None):
+        return self.inner.forecast(contexts, horizon, keys=keys)
 
 
 def fits_with_outside_roots(M, p, seed):
