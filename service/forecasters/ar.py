@@ -57,7 +57,8 @@ across rows), when the new window is not the cached one shifted by one (seam val
 weighted checksum of the float bits, :class:`_SlidingSums`), when its mean drifted more than
 ``sqrt(drift)`` window standard deviations from ``a``, and when the window is mostly constant
 (fewer than ``2 (p + 1)`` changes between neighbours: near-singular normal equations, whose
-forecast would be decided by the update's round-off). State of keys unseen for
+forecast would be decided by the update's round-off; so windows of ``n <= 2 p + 2`` values,
+18 for p = 8, are always refitted). State of keys unseen for
 ``evict_after`` calls is dropped. Equivalence (``tests/unit/test_ar_incremental.py``): over
 2,000 steps of seven kinds of series (noisy sinusoids, random walks, constant stretches,
 1e6 + small signals, noise-free periodic patterns, quantised signals, windows that jump) the
