@@ -338,12 +338,13 @@ def bench_service(
     runtime, bus on its own Zenoh session), without HTTP.
     """
     from ..api.config import Settings
-    from ..runtime.streams import default_T_c
     from ..serve import Service
     from ..zenoh_flags import make_config
 
-    T_c = T_c or default_T_c(channels)
-    defaults = {"L": L, "T_c": T_c, "forecaster": forecaster}
+    # the default detector configuration unless the caller overrides its windows
+    defaults: dict[str, Any] = {"L": L, "forecaster": forecaster}
+    if T_c is not None:
+        defaults["T_c"] = T_c
     if T_w is not None:
         defaults["T_w"] = T_w
     load_before = os.getloadavg()

@@ -78,9 +78,11 @@ class _TimedForecaster:
         #: wall time of the most recent calls (seconds), for benchmarks
         self.recent: deque[float] = deque(maxlen=10_000)
 
-    def forecast(self, contexts, horizon: int = 1):
+    def forecast(self, contexts, horizon: int = 1, keys=None):
+        """The inner forecaster's call, timed; the rows' ``keys`` pass through (``ar`` keeps
+        a sliding-window fit per key)."""
         t0 = time.perf_counter()
-        out = self.inner.forecast(contexts, horizon)
+        out = self.inner.forecast(contexts, horizon, keys=keys)
         dt = time.perf_counter() - t0
         self.hist.observe(dt)
         self.recent.append(dt)
