@@ -185,3 +185,25 @@ def test_state_round_trip_continues_identically():
     for v in y[600:]:
         sa, sb = a.step(v, ar), b.step(v, ar)
         assert sa.to_dict() == sb.to_dict()
+
+
+def test_subspace_test_keeps_its_share_on_structured_iid_measurements():
+    """The opt-in subspace test alone, on six channels driven by two latent factors: its
+    per-step rate is its share of alpha_s (0.15 alpha_s; calibration scores cross-fitted)."""
+    rng = np.random.default_rng(9)
+    m, S, T_c, n_online, alpha_s = 6, 20, 400, 1500, 0.04
+    A = rng.normal(size=(m, 2))
+    cfg = DetectorConfig(m=m, L=10, T_c=T_c, alpha_s=alpha_s, tests=("subspace",))
+    dets = [StreamDetector(cfg) for _ in range(S)]
+
+    def draw():
+        return A @ (5 * rng.normal(size=2)) + rng.normal(0, 0.05, m)
+
+    for _ in range(cfg.T_w + T_c):
+        step_batch([(d, draw()) for d in dets], Zero())
+    assert all(d._on.subspace is not None and d._on.subspace.q == m - 2 for d in dets)
+    alarms = [
+        s.alarm for _ in range(n_online) for s in step_batch([(d, draw()) for d in dets], Zero())
+    ]
+    share = 0.15 * alpha_s
+    assert 0.5 * share <= np.mean(alarms) <= 2 * share

@@ -1,0 +1,62 @@
+"""The service says which test fired: in the estimate and alarm messages, the durable alarm
+log, the status document's detection section and Prometheus (a real Runtime and SQLite store,
+no bus: the sink collects what would be published)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from fmguard.payloads import encode_json
+from fmguard.runtime import Runtime, StreamSpec
+from fmguard.store import Store
+from prometheus_client import generate_latest
+
+
+class ListSink:
+    def __init__(self):
+        self.estimates, self.alarms, self.errors = [], [], []
+
+    def estimate(self, stream, payload):
+        self.estimates.append(json.loads(payload))
+
+    def alarm(self, stream, payload):
+        self.alarms.append(json.loads(payload))
+
+    def error(self, stream, payload):
+        self.errors.append(json.loads(payload))
+
+    def forget(self, stream):
+        pass
+
+
+def test_alarms_name_their_tests_everywhere(tmp_path):
+    sink = ListSink()
+    store = Store(tmp_path / "t.db")
+    rt = Runtime(store, sink)
+    rt.configure("g", StreamSpec(channels=3, L=30, T_c=200, alpha_s=0.005))
+    rng = np.random.default_rng(0)
+    k_a, n = 400, 460
+    ys = [np.array([np.sin(0.1 * k), np.cos(0.13 * k), np.sin(0.07 * k)]) for k in range(n)]
+    ys = [y + rng.normal(0, 0.01, 3) for y in ys]
+    for k in range(k_a, n):
+        ys[k] = ys[k_a - 1]  # a frozen sensor vector from k_a on
+    for k, y in enumerate(ys):
+        rt.submit("g", *encode_json(k, y, None)[:2])
+        rt.run_round()
+    assert sink.alarms and min(a["k"] for a in sink.alarms) >= k_a
+    assert all(a["test"] for a in sink.alarms)
+    fired = {t for a in sink.alarms for t in a["test"].split("+")}
+    assert fired & {"lower", "replay"}  # a freeze: the lower tail or the fingerprint
+    assert all(e["test"] is None for e in sink.estimates if not e["alarm"])
+    logged, _ = store.alarms("g")
+    assert (
+        logged and logged[0].k == sink.alarms[0]["k"] and logged[0].test == sink.alarms[0]["test"]
+    )
+    assert all(r.test for r in logged)
+    det = rt.status("g")["detection"]
+    assert det["profile"] == "default" and "lower" in det["tests"]
+    assert sum(det["alarms_by_test"].values()) >= len(sink.alarms)
+    metrics = generate_latest(rt.metrics.registry).decode()
+    assert 'fmguard_alarms_by_test_total{stream="g",test="' in metrics
+    store.close()
