@@ -14,6 +14,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
+from typing import ClassVar, Protocol, cast
 
 import numpy as np
 
@@ -30,6 +31,18 @@ class Forecast:
     quantiles: np.ndarray | None = None
 
 
+class _Keyed(Protocol):
+    """The hooks of a backend with ``keyed = True``: they take the rows' keys as well."""
+
+    def _forecast(
+        self, contexts: list[np.ndarray], horizon: int, keys: list[Hashable] | None
+    ) -> Forecast: ...
+
+    def _forecast_block(
+        self, Y: np.ndarray, horizon: int, keys: list[Hashable] | None
+    ) -> Forecast: ...
+
+
 class Forecaster(ABC):
     """Zero-shot forecaster: ``forecast(contexts, horizon, keys=None) -> Forecast``.
 
@@ -41,8 +54,9 @@ class Forecaster(ABC):
     #: the shortest context the backend can forecast from
     min_context: int = 1
     #: whether the backend uses the rows' ``keys``: then :meth:`_forecast` and
-    #: :meth:`_forecast_block` are called with a third argument, the keys (a list, or None)
-    keyed: bool = False
+    #: :meth:`_forecast_block` are called with a third argument, the keys (a list, or None);
+    #: such a backend implements :class:`_Keyed`'s signatures
+    keyed: ClassVar[bool] = False
 
     @abstractmethod
     def _forecast(self, contexts: list[np.ndarray], horizon: int) -> Forecast: ...
@@ -90,7 +104,10 @@ class Forecaster(ABC):
         if not np.isfinite(np.concatenate(batch)).all():  # one pass; name the culprit after
             bad = next(i for i, a in enumerate(batch) if not np.isfinite(a).all())
             raise ForecasterError(f"context {bad} contains NaN or inf")
-        out = self._forecast(batch, horizon, keys) if self.keyed else self._forecast(batch, horizon)
+        if self.keyed:
+            out = cast(_Keyed, self)._forecast(batch, horizon, keys)
+        else:
+            out = self._forecast(batch, horizon)
         if out.point.shape != (len(batch), horizon):
             raise RuntimeError(
                 f"{self.name} returned shape {out.point.shape}, expected {(len(batch), horizon)}"
@@ -111,11 +128,10 @@ class Forecaster(ABC):
         if not np.isfinite(Y).all():
             bad = int(np.flatnonzero(~np.isfinite(Y).all(axis=1))[0])
             raise ForecasterError(f"context {bad} contains NaN or inf")
-        out = (
-            self._forecast_block(Y, horizon, keys)
-            if self.keyed
-            else self._forecast_block(Y, horizon)
-        )
+        if self.keyed:
+            out = cast(_Keyed, self)._forecast_block(Y, horizon, keys)
+        else:
+            out = self._forecast_block(Y, horizon)
         if out.point.shape != (N, horizon):
             raise RuntimeError(
                 f"{self.name} returned shape {out.point.shape}, expected {(N, horizon)}"
