@@ -249,8 +249,10 @@ class ARForecaster(Forecaster):
         at ``n`` and their state at another length, if any, is freed."""
         if len(set(keys)) != len(keys):
             seen: set[Hashable] = set()
-            twice = next(k for k in keys if k in seen or seen.add(k))
-            raise ForecasterError(f"key {twice!r} appears twice in one call")
+            for key in keys:
+                if key in seen:
+                    raise ForecasterError(f"key {key!r} appears twice in one call")
+                seen.add(key)
         index, pending, clock = self._index, self._pending, self._clock
         take = np.zeros(len(keys), dtype=bool)
         freed: dict[int, list[int]] = {}
@@ -394,7 +396,7 @@ class ARForecaster(Forecaster):
             slot[i] = j
             st.seen[j] = clock
         contiguous = N > 0 and slot[-1] - slot[0] == N - 1 and bool(np.all(np.diff(slot) == 1))
-        rows: slice | np.ndarray = slice(int(slot[0]), int(slot[0]) + N) if contiguous else slot
+        rows = slice(int(slot[0]), int(slot[0]) + N) if contiguous else slot
         st.cached = (keys, slot, rows)
         return slot, rows, known
 
@@ -479,7 +481,8 @@ class ARForecaster(Forecaster):
         XtX[flat] = np.eye(p + 1)
         Xty[flat] = 0.0
         beta = np.linalg.solve(XtX, Xty[..., None])[..., 0]  # [N, 1 + p]
-        changed = self._stabilise(beta, None if root is None else (root, known))
+        # root and known come together (the incremental path) or not at all
+        changed = self._stabilise(beta, None if root is None or known is None else (root, known))
         # new lags need their own intercept: c = mean_t (z[t] - sum_i beta_i z[t-i])
         beta[changed, 0] = (
             s[changed, 0] - np.einsum("ni,ni->n", beta[changed, 1:], s[changed, 1:])
@@ -532,14 +535,14 @@ class ARForecaster(Forecaster):
             modulus = np.abs(roots)
             if hint is not None:
                 _remember_outside_root(roots, modulus, maybe, *hint)
-            unstable = (modulus > 1.0 + 1e-6).any(axis=1)
-            if unstable.any():
+            blown = (modulus > 1.0 + 1e-6).any(axis=1)
+            if blown.any():
                 # project only the roots outside onto the unit circle; the others are kept
-                r = roots[unstable]
+                r = roots[blown]
                 with np.errstate(invalid="ignore", divide="ignore"):  # roots at 0 stay
                     r = np.where(np.abs(r) > 1.0, r / np.abs(r), r)
-                beta[maybe[unstable], 1:] = _coefficients_from_roots(r)
-                changed.append(maybe[unstable])
+                beta[maybe[blown], 1:] = _coefficients_from_roots(r)
+                changed.append(maybe[blown])
         return np.concatenate(changed) if changed else np.empty(0, dtype=np.intp)
 
 
@@ -661,6 +664,21 @@ class _SlidingSums:
     exactly (``==`` and ``all``, plus writing the row back) costs 0.7 and 2.1 ms.
     """
 
+    # per-slot arrays [capacity, ...], (re)allocated by _grow
+    a: np.ndarray  # float64
+    G: np.ndarray  # float64 [capacity, p+1, p+1]
+    s: np.ndarray  # float64 [capacity, p+1]
+    T: np.ndarray  # float64
+    first: np.ndarray  # float64
+    last: np.ndarray  # float64
+    total: np.ndarray  # uint64
+    check: np.ndarray  # uint64
+    moves: np.ndarray  # int64
+    root: np.ndarray  # complex128
+    known_root: np.ndarray  # bool
+    age: np.ndarray  # int64
+    seen: np.ndarray  # int64: the call each slot was last seen (_NEVER when free)
+
     def __init__(self, n: int, p: int, capacity: int = 64) -> None:
         self.n, self.p = n, p
         self.weights = 2 * np.arange(n, dtype=np.uint64) + np.uint64(1)
@@ -676,7 +694,7 @@ class _SlidingSums:
         p1 = self.p + 1
 
         def grown(name: str, shape: tuple[int, ...], dtype: type = np.float64) -> None:
-            new = np.zeros((capacity, *shape), dtype=dtype)
+            new: np.ndarray = np.zeros((capacity, *shape), dtype=dtype)
             if old:
                 new[:old] = getattr(self, name)
             setattr(self, name, new)
@@ -719,7 +737,7 @@ class _SlidingSums:
         """Slots in use whose key was last seen before call ``before``."""
         return np.flatnonzero(self.seen[: len(self.keys)] < before)
 
-    def expected_check(self, slot: np.ndarray, b_new: np.ndarray) -> np.ndarray:
+    def expected_check(self, slot: slice | np.ndarray, b_new: np.ndarray) -> np.ndarray:
         """``check'`` of the cached window shifted by one with newest bits ``b_new``."""
         b0 = self.first[slot].view(np.uint64)
         total = self.total[slot]
