@@ -82,9 +82,10 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
 
 from __future__ import annotations
 
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, replace
 from enum import StrEnum
-from typing import Any, Literal, cast
+from typing import Any, Literal, cast, overload
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -219,7 +220,7 @@ class DetectorConfig(DetectorParams):
 
     @model_validator(mode="after")
     def _check(self) -> DetectorConfig:
-        if self.T_c <= self.m:  # type: ignore[operator]
+        if self.calibration_length <= self.m:
             raise ValueError(
                 f"T_c={self.T_c} must exceed m={self.m}: a covariance estimated from T_c "
                 f"residuals is singular otherwise"
@@ -228,17 +229,41 @@ class DetectorConfig(DetectorParams):
             raise ValueError("profile 'paper' runs Algorithm 1's one test: tests=('step',)")
         return self
 
+    # the resolved values, typed: ``_resolve`` fills every ``None`` default of DetectorParams
+    @property
+    def calibration_length(self) -> int:
+        """``T_c``."""
+        assert self.T_c is not None
+        return self.T_c
+
+    @property
+    def threshold_kind(self) -> ThresholdKind:
+        """``threshold``."""
+        assert self.threshold is not None
+        return self.threshold
+
+    @property
+    def test_names(self) -> tuple[TestName, ...]:
+        """``tests``."""
+        assert self.tests is not None
+        return self.tests
+
+    @property
+    def resync_steps(self) -> int:
+        """``resync_after`` (0: off)."""
+        assert self.resync_after is not None
+        return self.resync_after
+
+    @property
+    def tracking_halflife(self) -> float:
+        """``track_halflife`` (0: off)."""
+        assert self.track_halflife is not None
+        return self.track_halflife
+
     @property
     def tau_s(self) -> float:
         """The parametric threshold (Prop. 1 or the exact F form); for ``empirical`` its floor."""
-        return threshold(
-            self.threshold,
-            self.m,
-            self.alpha(  # type: ignore[arg-type]
-                "step"
-            ),
-            self.T_c,
-        )  # type: ignore[arg-type]
+        return threshold(self.threshold_kind, self.m, self.alpha("step"), self.calibration_length)
 
     def alpha(self, test: str) -> float:
         """The share of ``alpha_s`` test ``test`` runs at (all of it in the paper profile)."""
@@ -384,7 +409,9 @@ class StreamDetector:
     @property
     def phase(self) -> Phase:
         """Phase of the *next* sample: warmup, calibration, or online."""
-        if self.k < self.config.T_w:  # type: ignore[operator]
+        T_w = self.config.T_w  # per step: the field, not a property
+        assert T_w is not None  # resolved by DetectorConfig
+        if self.k < T_w:
             return Phase.WARMUP
         if self.sigma_hat is None:
             return Phase.CALIBRATION
@@ -434,8 +461,12 @@ class StreamDetector:
     def validate(self, y_tilde: np.ndarray) -> np.ndarray:
         """``y_tilde`` as a float64 vector of this stream's shape; :class:`DetectorError` if it
         has the wrong shape or a NaN or inf. :meth:`advance` takes what this returns."""
-        return self._check("y_tilde", y_tilde)  # type: ignore[return-value]
+        return self._check("y_tilde", y_tilde)
 
+    @overload
+    def _check(self, name: str, v: np.ndarray) -> np.ndarray: ...
+    @overload
+    def _check(self, name: str, v: np.ndarray | None) -> np.ndarray | None: ...
     def _check(self, name: str, v: np.ndarray | None) -> np.ndarray | None:
         if v is None:
             return None
@@ -515,26 +546,29 @@ class StreamDetector:
 
     def _g(self, r: np.ndarray) -> tuple[float, np.ndarray]:
         on = self._on
-        ra = r[on.active]  # type: ignore[union-attr]
-        inv = on.tracker.inv if on.tracker is not None else self.sigma_hat_inv  # type: ignore[union-attr]
+        assert on is not None  # online: calibration happened
+        ra = r[on.active]
+        inv = on.tracker.inv if on.tracker is not None else self.sigma_hat_inv
+        assert inv is not None
         u = inv @ ra
         return float(ra @ u), u
 
     def _online(
         self, y_tilde: np.ndarray, y_hat: np.ndarray, r: np.ndarray, y_hat_raw: np.ndarray | None
     ) -> Step:
-        cfg, on = self.config, self._on
-        assert on is not None
+        cfg, on, tau_s = self.config, self._on, self.tau_s
+        assert on is not None and tau_s is not None  # online: calibration happened
         on.steps += 1
         fired: list[str] = []
         events: list[str] = []
         # the per-step test (line 10-11) on the shrunk, tracked sigma_hat
         g_s, u = self._g(r)
-        step_alarm = g_s > self.tau_s
-        if step_alarm and "step" in cfg.tests:
+        step_alarm = g_s > tau_s
+        if step_alarm and "step" in cfg.test_names:
             fired.append("step")
         if on.cusum is not None:
-            up, low = on.cusum.update(on.scores(g_s))  # type: ignore[misc]
+            assert on.scores is not None  # set with the CUSUM
+            up, low = on.cusum.update(on.scores(g_s))
             if up:
                 fired.append("cusum")
             if low:
@@ -542,14 +576,16 @@ class StreamDetector:
         # buffer-independent tests
         independent: list[str] = []
         if on.subspace is not None:
+            assert on.subspace_tau is not None  # set with the subspace
             v = on.subspace.project(y_tilde)
             q = float(v @ v)
-            if q > on.subspace_tau:  # type: ignore[operator]
+            if q > on.subspace_tau:
                 independent.append("subspace")
             if on.subspace_mean is not None and on.subspace_mean.update(v)[0]:
                 independent.append("subspace_mean")
             if on.subspace_cusum is not None:
-                s_up, _ = on.subspace_cusum.update(on.subspace_scores(q))  # type: ignore[misc]
+                assert on.subspace_scores is not None  # set with the subspace CUSUM
+                s_up, _ = on.subspace_cusum.update(on.subspace_scores(q))
                 if s_up:
                     independent.append("subspace_cusum")
         if on.replay is not None:
@@ -569,9 +605,9 @@ class StreamDetector:
         resync = False
         if y_hat_raw is not None and self.consecutive_alarms > 0:
             g_raw, _ = self._g(y_tilde - y_hat_raw)
-            consistent = g_raw <= self.tau_s and not independent
+            consistent = g_raw <= tau_s and not independent
             self._consistent = self._consistent + 1 if consistent else 0
-            if self._consistent >= cfg.resync_after:  # type: ignore[operator]
+            if self._consistent >= cfg.resync_steps:
                 resync = True
                 self._B.copy_from(self._B_raw)
                 if on.cusum is not None:
@@ -703,7 +739,7 @@ class StreamDetector:
             self.tau_s = tau_floor  # too few scores for a tail: the exact F value
             on.off["empirical"] = f"T_c={n} < {MIN_EMPIRICAL}: the exact threshold is used"
         else:
-            self.tau_s = threshold(cfg.threshold, ma, cfg.alpha("step"), n)  # type: ignore[arg-type]
+            self.tau_s = threshold(cfg.threshold_kind, ma, cfg.alpha("step"), n)
         self.sigma_hat = sigma_hat
         self.sigma_hat_inv = np.linalg.inv(sigma_hat)
         on.sigma_cal = sigma_hat
@@ -729,9 +765,11 @@ class StreamDetector:
         if sub_tests:
             sub, q_scores, why = Subspace.fit(Y[:, on.active], d[on.active])
             if sub is None:
+                assert why is not None  # Subspace.fit: (None, None, reason) when off
                 for t in sub_tests:
-                    on.off[t] = why  # type: ignore[assignment]
+                    on.off[t] = why
             else:
+                assert q_scores is not None  # Subspace.fit: (subspace, scores, None)
                 full = Subspace(np.zeros(self.m), d, np.zeros((self.m, sub.q)), sub.var)
                 full.mu[on.active] = sub.mu
                 full.mu[~on.active] = Y[-1, ~on.active]
@@ -847,7 +885,7 @@ class StreamDetector:
         return det
 
 
-def _cusum(n: int, cfg: DetectorConfig, tests: set[str], v: float) -> Cusum:
+def _cusum(n: int, cfg: DetectorConfig, tests: AbstractSet[str], v: float) -> Cusum:
     return Cusum(
         n,
         cfg.cusum_kappa,
@@ -912,7 +950,7 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
         on.cusum = _cusum(n, cfg, tests, float(s.get("cusum_v", 1.0)))
         on.cusum.up, on.cusum.low = (float(v) for v in s["cusum"])
     if "tracker" in s:
-        on.tracker = CovarianceTracker(np.asarray(s["tracker"]["sigma"]), cfg.track_halflife)  # type: ignore[arg-type]
+        on.tracker = CovarianceTracker(np.asarray(s["tracker"]["sigma"]), cfg.tracking_halflife)
         on.tracker.updates = int(s["tracker"]["updates"])
         on.tracker.inv = np.asarray(s["tracker"]["inv"], dtype=np.float64)
     if "subspace" in s:
