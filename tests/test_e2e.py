@@ -59,7 +59,12 @@ def pipeline(zenoh_router, tmp_path_factory):
     try:
         client = Client(url)
         for sid in SIDS:
-            client.configure(sid, channels=3, **MODEL_DEFAULTS["mass-spring"].detector.config())
+            # Algorithm 1 as written (the paper's scenario): these tests are about the bus
+            # processes and the attackers against it; the default profile is evaluated in
+            # tests/unit/test_detection.py and by fmguard evaluate
+            client.configure(
+                sid, channels=3, profile="paper", **MODEL_DEFAULTS["mass-spring"].detector.config()
+            )
             kinds = ["estimates", "alarms", "primary", "injected", "truth", "primary_state"]
             for kind in kinds + ["primary_state_mitigated"] * (sid == "ms-replay"):
                 cols[f"{sid}/{kind}"] = Collector(session, f"fmguard/{sid}/{kind}")
@@ -214,7 +219,7 @@ def test_bus_run_equals_in_process_run(pipeline):
         op, delta_alpha_p=MODEL_DEFAULTS["mass-spring"].delta_alpha_p, w=[1.0, 0.0],
         k_a=STEALTHY[0], T=STEALTHY[1],
     )  # fmt: skip
-    cfg = DetectorConfig(m=3, **MODEL_DEFAULTS["mass-spring"].detector.config())
+    cfg = DetectorConfig(m=3, profile="paper", **MODEL_DEFAULTS["mass-spring"].detector.config())
     det, fc = StreamDetector(cfg), make_forecaster("ar")
     g_s, g_p = [], []
     for k in range(STEPS):
