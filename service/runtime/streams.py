@@ -167,7 +167,7 @@ class StreamState:
 
 
 #: calibration_mismatch above this is reported as a warning (the window was quieter)
-MISMATCH_WARNING = 2.0
+MISMATCH_WARNING = 1.5
 
 
 def _detection(det: StreamDetector) -> Detection:

@@ -207,3 +207,21 @@ def test_subspace_test_keeps_its_share_on_structured_iid_measurements():
     ]
     share = 0.15 * alpha_s
     assert 0.5 * share <= np.mean(alarms) <= 2 * share
+
+
+def test_a_calibration_window_quieter_than_what_follows_is_reported():
+    """The residual spread doubles slowly after calibration: sigma_hat follows it on the
+    non-alarmed samples, and calibration_mismatch (tr(sigma_cal^-1 sigma_now) / m) says the
+    window was quieter (the status shows a warning above 2)."""
+    from fmguard.runtime.streams import MISMATCH_WARNING, _detection
+
+    rng = np.random.default_rng(10)
+    cfg = DetectorConfig(m=3, L=10, T_c=200, alpha_s=0.01)
+    det = StreamDetector(cfg)
+    for _ in range(cfg.T_w + cfg.T_c):
+        det.step(rng.normal(size=3), Zero())
+    assert det.calibration_mismatch == 1.0
+    for k in range(6000):
+        det.step(rng.normal(size=3) * (1 + min(k / 3000, 1.0)), Zero())  # sd 1 -> 2
+    assert det.calibration_mismatch > MISMATCH_WARNING
+    assert "quieter" in _detection(det).warning
