@@ -59,7 +59,15 @@ def tolerance(Y):
     return RTOL * Y.std(axis=1) + ULPS * np.spacing(np.abs(Y).max(axis=1))
 
 
-@pytest.mark.parametrize(("L", "jump_every"), [(20, 0), (50, 0), (100, 0), (50, 97)])
+@pytest.mark.parametrize(
+    ("L", "jump_every"),
+    [
+        pytest.param(20, 0, marks=pytest.mark.slow),
+        (50, 0),
+        pytest.param(100, 0, marks=pytest.mark.slow),
+        pytest.param(50, 97, marks=pytest.mark.slow),
+    ],
+)
 def test_incremental_forecasts_equal_the_full_refit(L, jump_every):
     """2,000 steps of 42 rows; with ``jump_every``, a few rows' windows are replaced by other
     series' at times (buffer restored, stream reset)."""

@@ -51,7 +51,7 @@ def _monte_carlo_far(m, T_c, alpha, calibrations, tests_each, seed):
 
 @pytest.mark.parametrize(
     "m,T_c,alpha,calibrations,tests_each",
-    [(3, 20, 0.005, 20000, 100), (34, 200, 0.001, 4000, 500)],
+    [(3, 20, 0.005, 20000, 100), pytest.param(34, 200, 0.001, 4000, 500, marks=pytest.mark.slow)],
 )
 def test_monte_carlo_far_prop1_misses_and_exact_hits(m, T_c, alpha, calibrations, tests_each):
     far = _monte_carlo_far(m, T_c, alpha, calibrations, tests_each, seed=m * 1000 + T_c)
