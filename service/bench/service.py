@@ -47,6 +47,8 @@ from typing import Any
 
 import numpy as np
 
+from . import sweep
+
 log = logging.getLogger("fmguard.bench.service")
 
 
@@ -85,6 +87,33 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--estimates-encoding", choices=("json", "binary"), default="json",
         help="how the service publishes estimates (json is the service default)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--warm-up", action="store_true",
+        help="send the first T_w + T_c ticks as fast as the service answers, then measure "
+        "--duration s at --rate with every stream online (default windows only)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--drain-s", type=float, default=None,
+        help="seconds the service gets to catch up after the load (30; 5 with --sweep)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--sweep", action="store_true",
+        help="the scale curve: each S of --sweep-streams warmed up, then --duration s at "
+        "--rate; writes OUT_DIR/scale.json and scale.png",
+    )  # fmt: skip
+    parser.add_argument(
+        "--sweep-streams", default=",".join(map(str, sweep.SWEEP_STREAMS)),
+        help="S values of the sweep (10,50,100,200,400)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--quick", action="store_true", help="sweep S in 2,4 for 2 s each (a smoke test)"
+    )
+    parser.add_argument("--out-dir", default="bench-out", help="where the sweep writes")
+    parser.add_argument(
+        "--round-cost-compare", action="store_true",
+        help="in-process rounds at each S with ar incremental=False and the default "
+        "(incremental) alternately: median forecast and rest ms per round of both",
     )  # fmt: skip
 
 
@@ -184,6 +213,103 @@ def round_cost(
     }
 
 
+def round_cost_compare(
+    streams: int, channels: int, L: int, rounds: int = 40, T_c: int | None = None
+) -> dict[str, Any]:
+    """The round split (forecast vs the rest) of ``ar`` before and after the incremental fit.
+
+    Two in-process runtimes (as :func:`round_cost`), one with ``ARForecaster(incremental=
+    False)`` (the full refit every step), one with the default (incremental), get the same
+    samples; once every stream is online, ``rounds`` rounds are timed alternately (which goes
+    first alternates too), so both see the same machine load. Medians in ms per round.
+    """
+    from ..payloads import encode_binary
+    from ..runtime import Runtime
+
+    class _Null:
+        def estimate(self, stream, payload):
+            pass
+
+        alarm = error = estimate
+
+        def forget(self, stream):
+            pass
+
+    variants = {"full_refit": False, "incremental": True}
+    rts = {}
+    for name, inc in variants.items():
+        rts[name] = Runtime(
+            None, _Null(), forecaster="ar", defaults={"L": L, "T_c": T_c},
+            estimates_encoding="binary", forecaster_options={"ar": {"incremental": inc}},
+        )  # fmt: skip
+    rng = np.random.default_rng(0)
+    freqs = rng.uniform(0.01, 0.2, size=(streams, channels))
+
+    def tick(k: int) -> None:
+        y = np.sin(freqs * k) + rng.normal(0, 0.02, (streams, channels))
+        for rt in rts.values():
+            for s in range(streams):
+                p, e, a = encode_binary(k, y[s], time.time())
+                rt.submit(f"s{s}", p, e, a)
+
+    spec = rts["incremental"]._default_spec(channels)
+    k = 0
+    while k < spec.T_w + spec.T_c + 1:
+        tick(k)
+        for rt in rts.values():
+            rt.run_round()
+        k += 1
+    fcs = {name: rt.forecaster("ar") for name, rt in rts.items()}
+    total: dict[str, list[float]] = {name: [] for name in rts}
+    fcast: dict[str, list[float]] = {name: [] for name in rts}
+    names = list(rts)
+    for i in range(rounds):
+        tick(k)
+        k += 1
+        for name in names if i % 2 == 0 else names[::-1]:
+            n0 = len(fcs[name].recent)
+            t0 = time.perf_counter()
+            rts[name].run_round()
+            total[name].append(time.perf_counter() - t0)
+            fcast[name].append(sum(list(fcs[name].recent)[n0:]))
+    out: dict[str, Any] = {
+        "streams": streams, "channels": channels, "L": L, "rounds": rounds,
+        "T_w": spec.T_w, "T_c": spec.T_c,
+    }  # fmt: skip
+    for name in names:
+        r_ms = 1e3 * float(np.median(total[name]))
+        f_ms = 1e3 * float(np.median(fcast[name]))
+        rest = 1e3 * float(np.median(np.subtract(total[name], fcast[name])))
+        out[name] = {
+            "forecaster": fcs[name].describe(),
+            "round_ms": r_ms,
+            "forecast_ms": f_ms,
+            "rest_ms": rest,
+            "max_rate_hz": 1e3 / r_ms,
+            "phases": _phase_counts(rts[name].streams.values()),
+        }
+    out["forecast_speedup"] = out["full_refit"]["forecast_ms"] / out["incremental"]["forecast_ms"]
+    out["round_speedup"] = out["full_refit"]["round_ms"] / out["incremental"]["round_ms"]
+    return out
+
+
+def _compare_summary(rc: dict[str, Any]) -> str:
+    lines = [
+        f"round cost at S={rc['streams']} x m={rc['channels']} (all online, median of "
+        f"{rc['rounds']} alternate rounds, ms per round):"
+    ]
+    for name, label in (("full_refit", "ar incremental=False"), ("incremental", "ar (default)")):
+        r = rc[name]
+        lines.append(
+            f"  {label:22s} round {r['round_ms']:6.1f} = forecast {r['forecast_ms']:6.1f} "
+            f"+ rest {r['rest_ms']:6.1f}; ceiling {r['max_rate_hz']:.0f} Hz"
+        )
+    lines.append(
+        f"  forecast {rc['forecast_speedup']:.2f}x faster, round {rc['round_speedup']:.2f}x"
+    )
+    return "\n".join(lines)
+
+
 # --------------------------------------------------------------------------- load generator
 def loadgen(
     endpoint: str,
@@ -194,10 +320,16 @@ def loadgen(
     encoding: str = "binary",
     closed_loop_ticks: int | None = None,
     prefix: str = "bench",
+    warmup_ticks: int = 0,
+    drain_s: float = 30.0,
 ) -> dict[str, Any]:
     """Publish ``streams`` x ``channels`` at ``rate`` Hz; collect the estimates that come back.
 
-    Runs in its own process (``python -m fmguard.bench.service --loadgen ...``).
+    With ``warmup_ticks``, ticks ``0 .. warmup_ticks - 1`` go first as fast as the service
+    answers (tick k is sent once every estimate of tick k - 2 is back: two ticks in flight),
+    then ``duration * rate`` ticks at ``rate`` Hz (the measured window; ``window_cpu_s`` is
+    this process's CPU over it). Runs in its own process
+    (``python -m fmguard.bench.service --loadgen ...``).
     """
     import zenoh
 
@@ -210,6 +342,7 @@ def loadgen(
     e2e: list[float] = []
     last_k = [-1] * streams
     out_of_order = [0]
+    warming = [warmup_ticks > 0]
     tick_done = threading.Condition()
     lock = threading.Lock()
 
@@ -224,7 +357,7 @@ def loadgen(
             last_k[s] = d["k"]
             if d["t"] is not None:
                 e2e.append(now - d["t"])
-        if closed_loop_ticks is not None:
+        if closed_loop_ticks is not None or warming[0]:
             with tick_done:
                 tick_done.notify_all()
 
@@ -253,11 +386,31 @@ def loadgen(
                 raise RuntimeError("the service's subscriber never matched")
             time.sleep(0.01)
         time.sleep(0.5)  # the first messages right after matching can be lost (field notes)
+        tw0 = time.perf_counter()
+        for k in range(warmup_ticks):
+            if k >= 2:
+                with tick_done:
+                    ok = tick_done.wait_for(
+                        lambda n=(k - 1) * streams: sum(received) >= n, timeout=120
+                    )
+                if not ok:
+                    raise RuntimeError(f"warmup tick {k}: estimates did not come back")
+            y = values(k)
+            for s, pub in enumerate(pubs):
+                payload, e, att = enc(k, y[s], time.time())
+                pub.put(payload, encoding=e, attachment=att)
+            sent += streams
+        if warmup_ticks:
+            with tick_done:
+                tick_done.wait_for(lambda: sum(received) >= sent, timeout=120)
+        warmup_s = time.perf_counter() - tw0
+        warming[0] = False
         n_ticks = closed_loop_ticks if closed_loop_ticks is not None else int(duration * rate)
-        t0 = time.perf_counter()
-        for k in range(n_ticks):
+        ru0 = resource.getrusage(resource.RUSAGE_SELF)
+        t0, window_t0 = time.perf_counter(), time.time()
+        for k in range(warmup_ticks, warmup_ticks + n_ticks):
             if closed_loop_ticks is None:
-                delay = t0 + k / rate - time.perf_counter()
+                delay = t0 + (k - warmup_ticks) / rate - time.perf_counter()
                 if delay > 0:
                     time.sleep(delay)
             y = values(k)
@@ -273,7 +426,8 @@ def loadgen(
                     raise RuntimeError(f"tick {k}: estimates did not come back")
                 tick_times.append(time.perf_counter() - t_tick)
         send_s = time.perf_counter() - t0
-        deadline = time.time() + 30
+        ru1 = resource.getrusage(resource.RUSAGE_SELF)
+        deadline = time.time() + drain_s
         while sum(received) < sent and time.time() < deadline:
             time.sleep(0.05)
         sub.undeclare()
@@ -283,6 +437,9 @@ def loadgen(
         "sent": sent,
         "sent_per_stream": sent // streams,
         "send_s": send_s,
+        "warmup_s": warmup_s,
+        "window_t0": window_t0,
+        "window_cpu_s": ru1.ru_utime + ru1.ru_stime - ru0.ru_utime - ru0.ru_stime,
         "estimates_received": int(sum(received)),
         "estimates_out_of_order": out_of_order[0],
         "p50_e2e_ms": None if not e2e else 1e3 * _pct(e2e, 50),
@@ -293,27 +450,40 @@ def loadgen(
 
 # --------------------------------------------------------------------------- the service side
 class _Recorder:
-    """Runtime listener: sample-to-publish latencies and the time span of processing."""
+    """Runtime listener: sample-to-publish latencies and the time span of processing.
 
-    def __init__(self) -> None:
+    Only samples with ``seq >= measure_from`` count; ``on_first`` is called (in the worker's
+    thread) with the first of them, which opens the measured window."""
+
+    def __init__(self, measure_from: int = 0, on_first=None) -> None:
         self.latency: list[float] = []
         self.latency_online: list[float] = []
         self.first: float | None = None
         self.last: float | None = None
         self.count = 0
+        self.online = 0
+        self.max_age_s = 0.0  # pub_t - recv_t: queueing plus the round
+        self.measure_from = measure_from
+        self.on_first = on_first
 
     def __call__(self, ev) -> None:
-        if ev.step.missing:
+        if ev.step.missing or ev.seq < self.measure_from:
             return
         self.count += 1
         if self.first is None:
             self.first = ev.recv_t
+            if self.on_first is not None:
+                self.on_first()
         self.last = ev.pub_t
+        if ev.recv_t is not None:
+            self.max_age_s = max(self.max_age_s, ev.pub_t - ev.recv_t)
         if ev.t is not None:
             lat = ev.pub_t - ev.t
             self.latency.append(lat)
             if ev.step.phase.value == "online":
                 self.latency_online.append(lat)
+        if ev.step.phase.value == "online":
+            self.online += 1
 
 
 def bench_service(
@@ -331,11 +501,19 @@ def bench_service(
     batch_wait_s: float = 0.0,
     estimates_encoding: str = "json",
     forecaster_options: dict[str, Any] | None = None,
+    warmup_ticks: int = 0,
+    drain_s: float = 30.0,
 ) -> dict[str, Any]:
     """Run the service here and the load generator in a subprocess; return the figures.
 
     The service is :class:`fmguard.serve.Service`, built as ``fmguard serve`` builds it (store,
     runtime, bus on its own Zenoh session), without HTTP.
+
+    ``warmup_ticks``: the first ticks are sent as fast as the service answers them (see
+    :func:`loadgen`) and left out of every figure; the measured window is the ``duration``
+    seconds at ``rate`` that follow (latency, throughput, lag, CPU). After it, the service gets
+    ``drain_s`` to catch up; what is still queued then is ``unprocessed_at_stop`` (backlog of a
+    service slower than the offered load), not ``lost``.
     """
     from ..api.config import Settings
     from ..serve import Service
@@ -362,14 +540,26 @@ def bench_service(
     )  # fmt: skip
     runtime = service.runtime
     fc = runtime.forecaster(forecaster)
-    rec = _Recorder()
+    window: dict[str, Any] = {}
+
+    def open_window() -> None:  # in the worker's thread, at the first measured sample
+        window["rusage"] = resource.getrusage(resource.RUSAGE_SELF)
+        window["wall"] = time.perf_counter()
+        window["worker_cpu"] = _thread_cpu_s("fmguard-worker")
+        window["rss"] = _rss_bytes()
+        for st in list(runtime.streams.values()):
+            st.max_lag_s, st.max_queued = 0.0, 0
+
+    rec = _Recorder(warmup_ticks, open_window if warmup_ticks else None)
     runtime.add_listener(rec)
+    rss_before = _rss_bytes()
     service.start()
     out_file = Path(tmp) / "loadgen.json"
     cmd = [
         sys.executable, "-m", "fmguard.bench.service", "--loadgen", "--endpoint", endpoint,
         "--streams", str(streams), "--rate", str(rate), "--duration", str(duration),
         "--channels", str(channels), "--encoding", encoding, "--out", str(out_file),
+        "--warmup-ticks", str(warmup_ticks), "--drain-s", str(drain_s),
     ]  # fmt: skip
     if closed_loop_ticks is not None:
         cmd += ["--closed-loop-ticks", str(closed_loop_ticks)]
@@ -381,7 +571,7 @@ def bench_service(
         if proc.returncode != 0:
             raise RuntimeError(f"load generator failed:\n{proc.stderr[-4000:]}")
         gen = json.loads(out_file.read_text())
-        runtime.drain(30)
+        runtime.drain(drain_s)
         cpu1, wall = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter() - wall0
         child = resource.getrusage(resource.RUSAGE_CHILDREN)
         cpu = {
@@ -389,6 +579,23 @@ def bench_service(
             "service_cpu_s": cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime,
             "loadgen_cpu_s": child.ru_utime + child.ru_stime,
         }
+        if window:
+            # the window: from the first measured sample to the end of the drain
+            w_wall = time.perf_counter() - window["wall"]
+            ru0 = window["rusage"]
+            w_cpu = cpu1.ru_utime + cpu1.ru_stime - ru0.ru_utime - ru0.ru_stime
+            w_worker = _thread_cpu_s("fmguard-worker") - window["worker_cpu"]
+            cpu.update({
+                "window_wall_s": w_wall,
+                "window_service_cpu_s": w_cpu,
+                "window_service_cpu_share": w_cpu / w_wall,
+                "window_worker_cpu_s": w_worker,
+                "window_worker_cpu_share": w_worker / w_wall,
+                "window_loadgen_cpu_s": gen["window_cpu_s"],
+                "window_loadgen_cpu_share": gen["window_cpu_s"] / max(gen["send_s"], 1e-9),
+            })  # fmt: skip
+        rss_end = _rss_bytes()
+        unprocessed = runtime.intake.pending()
     finally:
         service.stop()
     with runtime.lock:
@@ -397,7 +604,14 @@ def bench_service(
     alarms = sum(s.counters["alarms"] for s in states)
     online_steps = sum(s.counters["online_steps"] for s in states)
     rejected = sum(sum(s.rejected.values()) for s in states)
-    span = (rec.last - rec.first) if rec.count > 1 else float("nan")
+    if warmup_ticks:
+        # from the window's first send to the last publication (drain included); one tick
+        # period added so that a service that keeps up reports the offered rate
+        span = rec.last - gen["window_t0"] + 1 / rate if rec.count else float("nan")
+        processed = rec.count
+    else:
+        span = (rec.last - rec.first) if rec.count > 1 else float("nan")
+        processed = accepted
     hist = fc.hist  # the forecaster's latency histogram child
     f_sum, f_count = _hist_sum_count(hist)
     r_sum, r_count = _hist_sum_count(runtime.metrics.round_latency)
@@ -419,10 +633,11 @@ def bench_service(
         "samples_sent": gen["sent"],
         "samples_processed": accepted,
         "rejected": rejected,
-        "lost": gen["sent"] - accepted,
+        "lost": gen["sent"] - accepted - unprocessed,
+        "unprocessed_at_stop": unprocessed,
         "estimates_received": gen["estimates_received"],
         "estimates_missing": gen["sent"] - gen["estimates_received"],
-        "channel_samples_per_s": accepted * channels / span if span > 0 else None,
+        "channel_samples_per_s": processed * channels / span if span > 0 else None,
         "offered_channel_samples_per_s": streams * rate * channels,
         "p50_latency_ms": 1e3 * _pct(lat, 50) if lat.size else None,
         "p99_latency_ms": 1e3 * _pct(lat, 99) if lat.size else None,
@@ -445,7 +660,18 @@ def bench_service(
         "forecast_share_of_round_time": (f_sum / r_sum) if r_sum else None,
         "phases": _phase_counts(states),
         "send_s": gen["send_s"],
+        "warmup_ticks": warmup_ticks,
+        "warmup_s": gen["warmup_s"],
+        "measured_samples": rec.count,
+        "measured_online_steps": rec.online,
+        "max_age_at_publish_s": rec.max_age_s,
         "cpu": cpu,
+        "memory": {
+            "rss_before_bytes": rss_before,
+            "rss_online_bytes": window.get("rss"),
+            "rss_end_bytes": rss_end,
+            "rss_per_stream_bytes": (rss_end - rss_before) / streams,
+        },
         "machine": {
             "cpus": os.cpu_count(),
             "platform": platform.platform(),
@@ -458,11 +684,28 @@ def bench_service(
         result["forecast_call_s"] = list(fc.recent)
     result["real_time"] = bool(
         result["lost"] == 0
+        and result["unprocessed_at_stop"] == 0
         and result["channel_samples_per_s"] is not None
         and result["channel_samples_per_s"] >= 0.98 * result["offered_channel_samples_per_s"]
         and result["max_lag_s"] < 1.0
     )
     return result
+
+
+def _rss_bytes() -> int:
+    """This process's resident set size (Linux: /proc/self/statm)."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def _thread_cpu_s(name: str) -> float:
+    """CPU seconds (user + system) of this process's thread called ``name`` (Linux)."""
+    for t in threading.enumerate():
+        if t.name == name and t.native_id is not None:
+            with open(f"/proc/self/task/{t.native_id}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return float("nan")
 
 
 def _hist_sum_count(hist) -> tuple[float, float]:
@@ -565,7 +808,26 @@ def _summary(r: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    streams = [int(s) for s in str(args.streams).split(",")]
+    if args.sweep or args.quick:
+        S = list(sweep.QUICK_STREAMS) if args.quick else _ints(args.sweep_streams)
+        duration = 2.0 if args.quick else args.duration
+        drain = 5.0 if args.drain_s is None else args.drain_s
+        result = sweep.sweep(
+            S, args.rate, duration, args.channels, args.L, args.out_dir, drain_s=drain
+        )
+        if args.json:
+            Path(args.json).write_text(json.dumps(result, indent=2))
+        return 0
+    streams = _ints(args.streams)
+    if args.round_cost_compare:
+        rows = [round_cost_compare(S, args.channels, args.L) for S in streams]
+        for rc in rows:
+            print(_compare_summary(rc), flush=True)
+        if args.json:
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.json).write_text(json.dumps(rows[0] if len(rows) == 1 else rows, indent=2))
+            print(f"wrote {args.json}")
+        return 0
     if args.forecaster == "timesfm":
         if not args.random_weights:
             print("bench service: --forecaster timesfm needs --random-weights here (no "
@@ -582,10 +844,16 @@ def run(args: argparse.Namespace) -> int:
             options["threads"] = args.ar_threads
         results = []
         for S in streams:
+            warm = sweep.warmup_ticks(args.channels, args.L) if args.warm_up else 0
+            if args.warm_up and args.T_c is not None:
+                print("bench service: --warm-up uses the default windows (no --T-c)",
+                      file=sys.stderr)  # fmt: skip
+                return 2
             r = bench_service(
                 S, args.rate, args.duration, args.channels, args.forecaster, L=args.L,
                 T_c=args.T_c, encoding=args.encoding, batch_wait_s=wait,
                 estimates_encoding=args.estimates_encoding, forecaster_options=options,
+                warmup_ticks=warm, drain_s=30.0 if args.drain_s is None else args.drain_s,
             )  # fmt: skip
             print(_summary(r), flush=True)
             if args.round_cost:
@@ -611,6 +879,10 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ints(text: str) -> list[int]:
+    return [int(s) for s in str(text).split(",") if s.strip()]
+
+
 def _loadgen_main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="fmguard.bench.service --loadgen")
     p.add_argument("--loadgen", action="store_true")
@@ -621,11 +893,14 @@ def _loadgen_main(argv: list[str]) -> int:
     p.add_argument("--channels", type=int, required=True)
     p.add_argument("--encoding", default="binary")
     p.add_argument("--closed-loop-ticks", type=int, default=None)
+    p.add_argument("--warmup-ticks", type=int, default=0)
+    p.add_argument("--drain-s", type=float, default=30.0)
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
     r = loadgen(
-        a.endpoint, a.streams, a.rate, a.duration, a.channels, a.encoding, a.closed_loop_ticks
-    )
+        a.endpoint, a.streams, a.rate, a.duration, a.channels, a.encoding, a.closed_loop_ticks,
+        warmup_ticks=a.warmup_ticks, drain_s=a.drain_s,
+    )  # fmt: skip
     Path(a.out).write_text(json.dumps(r))
     return 0
 
