@@ -12,6 +12,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 
 ROW_KEYS = {
@@ -22,10 +24,11 @@ ROW_KEYS = {
 }  # fmt: skip
 
 
-def test_bench_sweep_quick(tmp_path):
+@pytest.mark.parametrize("warm_start", ["restore", "replay"])
+def test_bench_sweep_quick(tmp_path, warm_start):
     cmd = [
         sys.executable, "-m", "fmguard.cli", "bench", "service", "--quick",
-        "--out-dir", str(tmp_path),
+        "--warm-start", warm_start, "--out-dir", str(tmp_path),
     ]  # fmt: skip
     env = dict(os.environ, PYTHONPATH=str(REPO), FMGUARD_LOG="WARNING")
     r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
@@ -34,6 +37,8 @@ def test_bench_sweep_quick(tmp_path):
     res = json.loads((tmp_path / "scale.json").read_text())
     assert res["benchmark"] == "service-sweep" and res["forecaster"]["name"] == "ar"
     assert res["warmup_ticks"] == 51 + 680  # the default windows for m = 34
+    assert res["warm_start"] == warm_start
+    assert all(p["first_measured_seq"] == 731 for p in res["points"])
     assert {"highest_streams_p99_under_target", "rss_slope_kib_per_stream", "machine"} <= set(res)
     assert [row["streams"] for row in res["rows"]] == [2, 4]
     for row in res["rows"]:

@@ -111,6 +111,16 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out-dir", default="bench-out", help="where the sweep writes")
     parser.add_argument(
+        "--warm-start", choices=sweep.WARM_STARTS, default="restore",
+        help="sweep: streams online from a seeded store (restore) or by sending warm-up and "
+        "calibration first (replay, slow at large S)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--restore-online", action="store_true",
+        help="start the service from a store holding every stream online (10 template "
+        "shapes; see seed_online_store), then measure --duration s at --rate",
+    )  # fmt: skip
+    parser.add_argument(
         "--round-cost-compare", action="store_true",
         help="in-process rounds at each S with ar incremental=False and the default "
         "(incremental) alternately: median forecast and rest ms per round of both",
@@ -311,6 +321,73 @@ def _compare_summary(rc: dict[str, Any]) -> str:
 
 
 # --------------------------------------------------------------------------- load generator
+def _signal(streams: int, channels: int, templates: int | None = None):
+    """The load's signal: ``values(k, rng)`` -> (streams, channels), a sinusoid per channel
+    plus noise. With ``templates = W``, stream ``s`` has the shape (frequencies, phases,
+    scales) of template ``s % W`` and its own noise."""
+    W = streams if templates is None else templates
+    rng = np.random.default_rng(1)
+    rows = np.arange(streams) % W
+    freqs = rng.uniform(0.01, 0.2, size=(W, channels))[rows]
+    phases = rng.uniform(0, 2 * np.pi, size=(W, channels))[rows]
+    scale = rng.uniform(0.5, 2.0, size=(W, channels))[rows]
+
+    def values(k: int, noise: np.random.Generator) -> np.ndarray:
+        return scale * np.sin(freqs * k + phases) + noise.normal(0, 0.02, (streams, channels))
+
+    return values
+
+
+def seed_online_store(
+    db: str | Path, streams: int, channels: int, L: int, templates: int, prefix: str = "s"
+) -> int:
+    """Write ``streams`` online streams into the service's store, as a restart would find them.
+
+    ``templates`` streams with the shapes of :func:`_signal` are stepped in-process (with the
+    service's own runtime, the default windows and ``ar``) through warm-up and calibration;
+    stream ``s`` gets a copy of template ``s % templates``'s detector state (buffer, ``k``,
+    ``Sigma_hat``, ``tau_s``) and zeroed counters. Returns the last sequence number written
+    (the load continues at the next one). The restored streams' ``ar`` fits start cold (a full
+    refit on each row's first call), as after a real restart.
+    """
+    from ..payloads import encode_binary
+    from ..runtime import Runtime
+    from ..store import Store
+
+    class _Null:
+        def estimate(self, stream, payload):
+            pass
+
+        alarm = error = estimate
+
+        def forget(self, stream):
+            pass
+
+    rt = Runtime(None, _Null(), forecaster="ar", defaults={"L": L})
+    spec = rt._default_spec(channels)
+    n = spec.T_w + spec.T_c
+    values = _signal(templates, channels)
+    noise = np.random.default_rng(2)
+    for k in range(n):
+        y = values(k, noise)
+        for t in range(templates):
+            p, e, a = encode_binary(k, y[t], time.time())
+            rt.submit(f"t{t}", p, e, a)
+        rt.run_round()
+    states = [rt.streams[f"t{t}"] for t in range(templates)]
+    if any(st.det.phase.value != "online" for st in states):
+        raise RuntimeError(f"templates not online after {n} steps: {_phase_counts(states)}")
+    det_states = [st.det.to_state() for st in states]
+    cfg = states[0].spec.model_dump()
+    with Store(db) as store:
+        for s in range(streams):
+            store.put_stream(f"{prefix}{s}", cfg)
+        store.put_snapshots(
+            [(f"{prefix}{s}", n - 1, det_states[s % templates], {}) for s in range(streams)]
+        )
+    return n - 1
+
+
 def loadgen(
     endpoint: str,
     streams: int,
@@ -322,13 +399,16 @@ def loadgen(
     prefix: str = "bench",
     warmup_ticks: int = 0,
     drain_s: float = 30.0,
+    k0: int = 0,
+    templates: int | None = None,
 ) -> dict[str, Any]:
     """Publish ``streams`` x ``channels`` at ``rate`` Hz; collect the estimates that come back.
 
     With ``warmup_ticks``, ticks ``0 .. warmup_ticks - 1`` go first as fast as the service
     answers (tick k is sent once every estimate of tick k - 2 is back: two ticks in flight),
     then ``duration * rate`` ticks at ``rate`` Hz (the measured window; ``window_cpu_s`` is
-    this process's CPU over it). Runs in its own process
+    this process's CPU over it). ``k0``: the first sequence number (after a store seeded by
+    :func:`seed_online_store`); ``templates``: see :func:`_signal`. Runs in its own process
     (``python -m fmguard.bench.service --loadgen ...``).
     """
     import zenoh
@@ -361,13 +441,10 @@ def loadgen(
             with tick_done:
                 tick_done.notify_all()
 
-    rng = np.random.default_rng(1)
-    freqs = rng.uniform(0.01, 0.2, size=(streams, channels))
-    phases = rng.uniform(0, 2 * np.pi, size=(streams, channels))
-    scale = rng.uniform(0.5, 2.0, size=(streams, channels))
+    signal, noise = _signal(streams, channels, templates), np.random.default_rng(1)
 
     def values(k: int) -> np.ndarray:
-        return scale * np.sin(freqs * k + phases) + rng.normal(0, 0.02, (streams, channels))
+        return signal(k, noise)
 
     session = zenoh.open(make_config("client", connect=[endpoint]))
     sent = 0
@@ -387,11 +464,11 @@ def loadgen(
             time.sleep(0.01)
         time.sleep(0.5)  # the first messages right after matching can be lost (field notes)
         tw0 = time.perf_counter()
-        for k in range(warmup_ticks):
-            if k >= 2:
+        for k in range(k0, k0 + warmup_ticks):
+            if k - k0 >= 2:
                 with tick_done:
                     ok = tick_done.wait_for(
-                        lambda n=(k - 1) * streams: sum(received) >= n, timeout=120
+                        lambda n=(k - k0 - 1) * streams: sum(received) >= n, timeout=120
                     )
                 if not ok:
                     raise RuntimeError(f"warmup tick {k}: estimates did not come back")
@@ -408,9 +485,10 @@ def loadgen(
         n_ticks = closed_loop_ticks if closed_loop_ticks is not None else int(duration * rate)
         ru0 = resource.getrusage(resource.RUSAGE_SELF)
         t0, window_t0 = time.perf_counter(), time.time()
-        for k in range(warmup_ticks, warmup_ticks + n_ticks):
+        k1 = k0 + warmup_ticks
+        for k in range(k1, k1 + n_ticks):
             if closed_loop_ticks is None:
-                delay = t0 + (k - warmup_ticks) / rate - time.perf_counter()
+                delay = t0 + (k - k1) / rate - time.perf_counter()
                 if delay > 0:
                     time.sleep(delay)
             y = values(k)
@@ -503,6 +581,7 @@ def bench_service(
     forecaster_options: dict[str, Any] | None = None,
     warmup_ticks: int = 0,
     drain_s: float = 30.0,
+    restore_online: int | None = None,
 ) -> dict[str, Any]:
     """Run the service here and the load generator in a subprocess; return the figures.
 
@@ -514,6 +593,10 @@ def bench_service(
     seconds at ``rate`` that follow (latency, throughput, lag, CPU). After it, the service gets
     ``drain_s`` to catch up; what is still queued then is ``unprocessed_at_stop`` (backlog of a
     service slower than the offered load), not ``lost``.
+
+    ``restore_online = W``: instead of a warm-up, the service starts from a store holding all
+    ``streams`` online (:func:`seed_online_store`, ``W`` template shapes), as after a restart
+    with online streams; the window opens at the first sample.
     """
     from ..api.config import Settings
     from ..serve import Service
@@ -528,6 +611,13 @@ def bench_service(
     load_before = os.getloadavg()
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     tmp = tempfile.mkdtemp(prefix="fmguard-bench-")
+    k0 = 0
+    if restore_online is not None:
+        if T_c is not None or T_w is not None:
+            raise ValueError("restore_online needs the default detector windows")
+        k0 = 1 + seed_online_store(
+            Path(tmp) / "bench.db", streams, channels, L, min(restore_online, streams)
+        )
     settings = Settings(
         db=str(Path(tmp) / "bench.db"), prefix="bench", http=False, forecaster=forecaster,
         queue_size=100_000, batch_wait_ms=1e3 * batch_wait_s,
@@ -550,7 +640,8 @@ def bench_service(
         for st in list(runtime.streams.values()):
             st.max_lag_s, st.max_queued = 0.0, 0
 
-    rec = _Recorder(warmup_ticks, open_window if warmup_ticks else None)
+    measured = warmup_ticks or restore_online is not None
+    rec = _Recorder(k0 + warmup_ticks, open_window if measured else None)
     runtime.add_listener(rec)
     rss_before = _rss_bytes()
     service.start()
@@ -559,8 +650,10 @@ def bench_service(
         sys.executable, "-m", "fmguard.bench.service", "--loadgen", "--endpoint", endpoint,
         "--streams", str(streams), "--rate", str(rate), "--duration", str(duration),
         "--channels", str(channels), "--encoding", encoding, "--out", str(out_file),
-        "--warmup-ticks", str(warmup_ticks), "--drain-s", str(drain_s),
+        "--warmup-ticks", str(warmup_ticks), "--drain-s", str(drain_s), "--k0", str(k0),
     ]  # fmt: skip
+    if restore_online is not None:
+        cmd += ["--templates", str(min(restore_online, streams))]
     if closed_loop_ticks is not None:
         cmd += ["--closed-loop-ticks", str(closed_loop_ticks)]
     repo = Path(__file__).resolve().parents[2]
@@ -604,7 +697,7 @@ def bench_service(
     alarms = sum(s.counters["alarms"] for s in states)
     online_steps = sum(s.counters["online_steps"] for s in states)
     rejected = sum(sum(s.rejected.values()) for s in states)
-    if warmup_ticks:
+    if measured:
         # from the window's first send to the last publication (drain included); one tick
         # period added so that a service that keeps up reports the offered rate
         span = rec.last - gen["window_t0"] + 1 / rate if rec.count else float("nan")
@@ -661,6 +754,8 @@ def bench_service(
         "phases": _phase_counts(states),
         "send_s": gen["send_s"],
         "warmup_ticks": warmup_ticks,
+        "restored_online_from_templates": restore_online,
+        "first_measured_seq": k0 + warmup_ticks,
         "warmup_s": gen["warmup_s"],
         "measured_samples": rec.count,
         "measured_online_steps": rec.online,
@@ -813,8 +908,9 @@ def run(args: argparse.Namespace) -> int:
         duration = 2.0 if args.quick else args.duration
         drain = 5.0 if args.drain_s is None else args.drain_s
         result = sweep.sweep(
-            S, args.rate, duration, args.channels, args.L, args.out_dir, drain_s=drain
-        )
+            S, args.rate, duration, args.channels, args.L, args.out_dir, drain_s=drain,
+            warm_start=args.warm_start,
+        )  # fmt: skip
         if args.json:
             Path(args.json).write_text(json.dumps(result, indent=2))
         return 0
@@ -845,7 +941,7 @@ def run(args: argparse.Namespace) -> int:
         results = []
         for S in streams:
             warm = sweep.warmup_ticks(args.channels, args.L) if args.warm_up else 0
-            if args.warm_up and args.T_c is not None:
+            if (args.warm_up or args.restore_online) and args.T_c is not None:
                 print("bench service: --warm-up uses the default windows (no --T-c)",
                       file=sys.stderr)  # fmt: skip
                 return 2
@@ -854,6 +950,7 @@ def run(args: argparse.Namespace) -> int:
                 T_c=args.T_c, encoding=args.encoding, batch_wait_s=wait,
                 estimates_encoding=args.estimates_encoding, forecaster_options=options,
                 warmup_ticks=warm, drain_s=30.0 if args.drain_s is None else args.drain_s,
+                restore_online=sweep.TEMPLATES if args.restore_online else None,
             )  # fmt: skip
             print(_summary(r), flush=True)
             if args.round_cost:
@@ -895,11 +992,13 @@ def _loadgen_main(argv: list[str]) -> int:
     p.add_argument("--closed-loop-ticks", type=int, default=None)
     p.add_argument("--warmup-ticks", type=int, default=0)
     p.add_argument("--drain-s", type=float, default=30.0)
+    p.add_argument("--k0", type=int, default=0)
+    p.add_argument("--templates", type=int, default=None)
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
     r = loadgen(
         a.endpoint, a.streams, a.rate, a.duration, a.channels, a.encoding, a.closed_loop_ticks,
-        warmup_ticks=a.warmup_ticks, drain_s=a.drain_s,
+        warmup_ticks=a.warmup_ticks, drain_s=a.drain_s, k0=a.k0, templates=a.templates,
     )  # fmt: skip
     Path(a.out).write_text(json.dumps(r))
     return 0

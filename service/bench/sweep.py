@@ -5,8 +5,14 @@ configuration (``L = 50``, ``T_w = L + 1``, ``T_c = max(500, 20 m)``: 731 sample
 34-channel stream is online), one :func:`fmguard.bench.service.bench_service` run in a fresh
 process (so resident memory and CPU are that point's alone):
 
-1. warm-up: ticks ``0 .. T_w + T_c - 1`` are sent as fast as the service answers them (two
-   ticks in flight), so every stream is online when the window opens, whatever the rate;
+1. every stream online before the window opens, by one of two routes (``warm_start``):
+   ``"restore"`` (default): the service starts from a store holding ``S`` online streams, as
+   after a restart (:func:`fmguard.bench.service.seed_online_store`: 10 template streams are
+   stepped in-process through warm-up and calibration, each stream restored from a copy of
+   template ``s % 10``'s detector state; the load gives stream ``s`` that template's signal
+   shape with its own noise); ``"replay"``: ticks ``0 .. T_w + T_c - 1`` are sent as fast as
+   the service answers them (two ticks in flight): the real calibration, but at S = 200 it
+   alone takes about two minutes on two shared cores;
 2. the measured window: ``duration`` seconds at ``R`` Hz (ticks from ``T_w + T_c`` on, all
    online steps); every figure but memory is taken over it;
 3. up to ``drain_s`` for the service to catch up; what is still queued then is reported as
@@ -40,23 +46,33 @@ def warmup_ticks(channels: int, L: int = 50) -> int:
     return cfg.T_w + cfg.T_c
 
 
+TEMPLATES = 10
+WARM_STARTS = ("restore", "replay")
+
+
 def point(
     streams: int, rate: float, duration: float, channels: int = 34, L: int = 50,
-    drain_s: float = 5.0,
+    drain_s: float = 5.0, warm_start: str = "restore",
 ) -> dict[str, Any]:  # fmt: skip
     """One point of the curve, in this process (see the module docstring)."""
     from .service import bench_service
 
+    if warm_start not in WARM_STARTS:
+        raise ValueError(f"warm_start must be one of {WARM_STARTS}, got {warm_start!r}")
+    replay = warm_start == "replay"
     r = bench_service(
-        streams, rate, duration, channels, "ar", L=L, warmup_ticks=warmup_ticks(channels, L),
-        drain_s=drain_s,
+        streams, rate, duration, channels, "ar", L=L,
+        warmup_ticks=warmup_ticks(channels, L) if replay else 0,
+        restore_online=None if replay else TEMPLATES, drain_s=drain_s,
     )  # fmt: skip
+    r["warm_start"] = warm_start
     return r
 
 
 def _point_subprocess(
-    streams: int, rate: float, duration: float, channels: int, L: int, drain_s: float
-) -> dict[str, Any]:
+    streams: int, rate: float, duration: float, channels: int, L: int, drain_s: float,
+    warm_start: str, timeout: float | None = None,
+) -> dict[str, Any]:  # fmt: skip
     repo = Path(__file__).resolve().parents[2]
     env = dict(os.environ, PYTHONPATH=str(repo) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     env.setdefault("FMGUARD_LOG", "WARNING")
@@ -65,9 +81,12 @@ def _point_subprocess(
         cmd = [
             sys.executable, "-m", "fmguard.bench.sweep", "--streams", str(streams),
             "--rate", str(rate), "--duration", str(duration), "--channels", str(channels),
-            "--L", str(L), "--drain-s", str(drain_s), "--out", str(out),
+            "--L", str(L), "--drain-s", str(drain_s), "--warm-start", warm_start,
+            "--out", str(out),
         ]  # fmt: skip
-        proc = subprocess.run(cmd, cwd=repo, env=env, capture_output=True, text=True)
+        proc = subprocess.run(
+            cmd, cwd=repo, env=env, capture_output=True, text=True, timeout=timeout
+        )
         if proc.returncode != 0:
             raise RuntimeError(f"sweep point S={streams} failed:\n{proc.stderr[-4000:]}")
         return json.loads(out.read_text())
@@ -180,12 +199,18 @@ def sweep(
     L: int = 50,
     out_dir: str | Path = "bench-out",
     drain_s: float = 5.0,
+    warm_start: str = "restore",
+    point_timeout: float | None = 150.0,
 ) -> dict[str, Any]:
-    """Run every point (each in its own process); write scale.json and scale.png; print."""
+    """Run every point (each in its own process); write scale.json (after each point, so a
+    cut-off sweep keeps what it measured) and scale.png; print the table."""
     out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
     points = []
     for S in streams:
-        r = _point_subprocess(S, rate, duration, channels, L, drain_s)
+        r = _point_subprocess(
+            S, rate, duration, channels, L, drain_s, warm_start, timeout=point_timeout
+        )
         row = _row(r)
         print(
             f"sweep S={S}: warm-up {row['warmup_s']:.1f} s, window {duration:g} s: "
@@ -196,6 +221,9 @@ def sweep(
             flush=True,
         )
         points.append((row, r))
+        (out_dir / "scale.json").write_text(
+            json.dumps({"partial": True, "points": [p for _, p in points]}, indent=2)
+        )
     rows = [row for row, _ in points]
     best = highest_holding(rows)
     # memory per stream without the fixed part: the slope of the RSS growth over S
@@ -213,6 +241,7 @@ def sweep(
         "channels": channels,
         "L": L,
         "warmup_ticks": warmup_ticks(channels, L),
+        "warm_start": warm_start,
         "window_s": duration,
         "drain_s": drain_s,
         "p99_target_ms": P99_TARGET_MS,
@@ -249,9 +278,10 @@ def _main(argv: list[str]) -> int:
     p.add_argument("--channels", type=int, default=34)
     p.add_argument("--L", type=int, default=50, dest="L")
     p.add_argument("--drain-s", type=float, default=5.0)
+    p.add_argument("--warm-start", choices=WARM_STARTS, default="restore")
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
-    r = point(a.streams, a.rate, a.duration, a.channels, a.L, a.drain_s)
+    r = point(a.streams, a.rate, a.duration, a.channels, a.L, a.drain_s, a.warm_start)
     Path(a.out).write_text(json.dumps(r))
     return 0
 
