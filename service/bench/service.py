@@ -765,7 +765,8 @@ def bench_service(
             "rss_before_bytes": rss_before,
             "rss_online_bytes": window.get("rss"),
             "rss_end_bytes": rss_end,
-            "rss_per_stream_bytes": (rss_end - rss_before) / streams,
+            # at the window's opening: every stream online, before any backlog queues up
+            "rss_per_stream_bytes": (window.get("rss", rss_end) - rss_before) / streams,
         },
         "machine": {
             "cpus": os.cpu_count(),

@@ -18,7 +18,8 @@ process (so resident memory and CPU are that point's alone):
 3. up to ``drain_s`` for the service to catch up; what is still queued then is reported as
    ``unprocessed_at_stop`` (the backlog of a service slower than the offered load).
 
-Memory per stream is ``(RSS after the run - RSS of the started service with no stream) / S``.
+Memory per stream is ``(RSS when the window opens - RSS of the service before start) / S``
+(online streams, no backlog yet), and the slope of that growth over the sweep's S.
 Writes ``scale.json`` and ``scale.png`` (throughput and p99 against S, the offered load as a
 line), prints a markdown table and the highest S whose p99 is under ``p99_target_ms``.
 """
@@ -232,7 +233,7 @@ def sweep(
         import numpy as np
 
         x = [r["streams"] for _, r in points]
-        y = [r["memory"]["rss_end_bytes"] - r["memory"]["rss_before_bytes"] for _, r in points]
+        y = [r["memory"]["rss_per_stream_bytes"] * r["streams"] for _, r in points]
         slope = float(np.polyfit(x, y, 1)[0]) / 1024
     result = {
         "benchmark": "service-sweep",
