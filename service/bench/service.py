@@ -111,6 +111,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out-dir", default="bench-out", help="where the sweep writes")
     parser.add_argument(
+        "--snapshot-interval", type=float, default=None,
+        help="the service's snapshot interval, s (its default 5; large: no snapshots)",
+    )  # fmt: skip
+    parser.add_argument(
         "--warm-start", choices=sweep.WARM_STARTS, default="restore",
         help="sweep: streams online from a seeded store (restore) or by sending warm-up and "
         "calibration first (replay, slow at large S)",
@@ -582,6 +586,7 @@ def bench_service(
     warmup_ticks: int = 0,
     drain_s: float = 30.0,
     restore_online: int | None = None,
+    snapshot_interval: float | None = None,
 ) -> dict[str, Any]:
     """Run the service here and the load generator in a subprocess; return the figures.
 
@@ -596,7 +601,9 @@ def bench_service(
 
     ``restore_online = W``: instead of a warm-up, the service starts from a store holding all
     ``streams`` online (:func:`seed_online_store`, ``W`` template shapes), as after a restart
-    with online streams; the window opens at the first sample.
+    with online streams; the window opens at the first sample. ``snapshot_interval``: the
+    service's setting (None: its default, 5 s); a large value measures the service without
+    its periodic detector snapshots (a diagnostic).
     """
     from ..api.config import Settings
     from ..serve import Service
@@ -622,6 +629,7 @@ def bench_service(
         db=str(Path(tmp) / "bench.db"), prefix="bench", http=False, forecaster=forecaster,
         queue_size=100_000, batch_wait_ms=1e3 * batch_wait_s,
         estimates_encoding=estimates_encoding,
+        **({} if snapshot_interval is None else {"snapshot_interval": snapshot_interval}),
     )  # fmt: skip
     service = Service(
         settings, make_config("peer", listen=[endpoint]), defaults=defaults,
@@ -756,6 +764,7 @@ def bench_service(
         "warmup_ticks": warmup_ticks,
         "restored_online_from_templates": restore_online,
         "first_measured_seq": k0 + warmup_ticks,
+        "snapshot_interval_s": settings.snapshot_interval,
         "warmup_s": gen["warmup_s"],
         "measured_samples": rec.count,
         "measured_online_steps": rec.online,
@@ -952,6 +961,7 @@ def run(args: argparse.Namespace) -> int:
                 estimates_encoding=args.estimates_encoding, forecaster_options=options,
                 warmup_ticks=warm, drain_s=30.0 if args.drain_s is None else args.drain_s,
                 restore_online=sweep.TEMPLATES if args.restore_online else None,
+                snapshot_interval=args.snapshot_interval,
             )  # fmt: skip
             print(_summary(r), flush=True)
             if args.round_cost:
