@@ -18,6 +18,20 @@ saved with ``--json``):
                             more than a plain step: alarm-log commit, a second publication)
 ``forecast_ms_per_round``   mean in-service forecaster call; ``forecast_ms_full_batch`` the same
                             forecaster on one batch of ``S*m`` contexts of length ``L`` (offline)
+``unprocessed_at_stop``     samples still queued when the run stopped (a service slower than
+                            the offered load; ``lost`` excludes them)
+``cpu``                     CPU seconds: service and load generator over the run, and with a
+                            measured window (``--warm-up``, ``--restore-online``, ``--sweep``)
+                            over it, with the worker thread's share of one core
+``memory``                  resident set size: before start, when the window opens, at the
+                            end; ``rss_per_stream_bytes`` = (window opening - before) / S
+
+``--warm-up`` sends the T_w + T_c warm-up and calibration samples as fast as the service answers
+first, ``--restore-online`` starts the service from a store holding every stream online
+(:func:`seed_online_store`); either way every figure but memory is taken over the ``--duration``
+s at ``--rate`` that follow, all online steps. ``--sweep`` runs S = 10..400 that way
+(:mod:`fmguard.bench.sweep`); ``--round-cost-compare`` times in-process rounds of ``ar`` with and
+without the incremental fit, alternately (:func:`round_cost_compare`).
 
 ``--forecaster timesfm --random-weights`` runs TimesFM 2.5 at full size on random weights
 (timings only: never forecasting results) in closed loop: the generator sends the next sample
