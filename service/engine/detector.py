@@ -978,7 +978,10 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
         on.replay = ReplayFingerprint(
             np.asarray(rp["d"]), cfg.replay_history, cfg.replay_window, float(rp["eps"])
         )
-        on.replay._hist = np.asarray(rp["hist"], dtype=np.float64)
+        hist = np.asarray(rp["hist"], dtype=np.float64)
+        if hist.shape[0] == cfg.replay_history:  # a snapshot of the single ring
+            hist = np.concatenate([hist, hist])
+        on.replay._hist = hist
         on.replay._n, on.replay._head = int(rp["n"]), int(rp["head"])
         on.replay._run = np.asarray(rp["run"], dtype=np.int64)
     return on

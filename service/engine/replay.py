@@ -32,10 +32,14 @@ class ReplayFingerprint:
         self.H = H
         self.W = W
         self.eps = eps
-        self._hist = np.zeros((H, d.size))  # ring of z, newest at self._head - 1
+        # ring of z stored twice (rows i and i + H), newest at self._head - 1, so the last n
+        # samples, newest first, are one reversed slice: no gather per step
+        self._hist = np.zeros((2 * H, d.size))
         self._n = 0
         self._head = 0
         self._run = np.zeros(H, dtype=np.int64)  # run[l-1]: matches in a row at lag l
+        self._inv_d = 1.0 / d
+        self._thresh = eps * d.size  # D < eps  <=>  sum of squares < eps m
 
     @staticmethod
     def near_match_rate(Y: np.ndarray, d: np.ndarray, H: int, eps: float) -> float:
@@ -51,19 +55,21 @@ class ReplayFingerprint:
 
     def update(self, y: np.ndarray) -> tuple[bool, int, int]:
         """Fold in sample ``y``; returns ``(fired, longest run, its lag)``."""
-        z = y / self.d
-        n = self._n
+        z = y * self._inv_d
+        n, H, h = self._n, self.H, self._head
         run = self._run
         if n:
-            H = self.H
-            # lags 1..n: ring positions head-1, head-2, ...
-            idx = (self._head - 1 - np.arange(min(n, H))) % H
-            D = np.mean((self._hist[idx] - z) ** 2, axis=1)
-            match = D < self.eps
-            run[: idx.size] = np.where(match, run[: idx.size] + 1, 0)
-        self._hist[self._head] = z
-        self._head = (self._head + 1) % self.H
-        self._n = min(n + 1, self.H)
+            # lags 1..n: rows h+H-1, h+H-2, ..., h+H-n of the doubled ring, one slice
+            past = self._hist[h + H - n : h + H][::-1]
+            diff = past - z
+            match = np.einsum("ij,ij->i", diff, diff) < self._thresh
+            head = run[:n]
+            head += 1
+            head[~match] = 0
+        self._hist[h] = z
+        self._hist[h + H] = z
+        self._head = (h + 1) % H
+        self._n = min(n + 1, H)
         j = int(np.argmax(run))
         return bool(run[j] >= self.W), int(run[j]), j + 1
 
