@@ -3,9 +3,11 @@
 Keys (``prefix`` defaults to ``fmguard``)::
 
     <prefix>/<id>/measurements   in   samples (see fmguard.payloads); --keys narrows/splits it
-    <prefix>/<id>/estimates      out  every step (JSON, or binary with estimates_encoding)
-    <prefix>/<id>/alarms         out  every alarm (JSON, congestion control BLOCK: never dropped)
-    <prefix>/<id>/errors         out  every rejected sample with its reason (JSON, BLOCK)
+    <prefix>/<id>/estimates      out  every step (JSON, or binary with estimates_encoding;
+                                      congestion control DROP, priority DATA_LOW)
+    <prefix>/<id>/alarms         out  every alarm (JSON, BLOCK, priority DATA_HIGH, express)
+    <prefix>/<id>/errors         out  every rejected sample with its reason (JSON, BLOCK);
+                                      a stream's shed samples answered once per round
     <prefix>/<id>/status         queryable: the same document as GET /streams/{id}/status
     <prefix>/<id>/primary        in   the operator's primary detector, for the dashboard
                                       (:meth:`Bus.subscribe_primary`)
@@ -15,6 +17,21 @@ the sample callback only enqueues (``Runtime.submit``); so does the queryable ca
 thread of its own answers (a status reply waits for the runtime lock, which must never stall a
 Zenoh callback), each query inside ``with query:`` so it is released at once; every
 publisher sets its encoding; the session is closed by its owner.
+
+Slow subscribers (field notes, sec. 7: a BLOCK publisher waits for its slowest subscriber, and
+one taking 10 ms a sample pushed other streams' p99 to 4.8 s):
+
+* estimates are DROP by default (``estimates_block=True`` restores BLOCK): a subscriber that
+  cannot keep up loses estimates, the service does not wait for it. They go at priority
+  DATA_LOW, in a queue of their own, so they never wait behind alarms either;
+* alarms and errors are BLOCK, but never put from the worker: :meth:`Bus.alarm` and
+  :meth:`Bus.error` only enqueue to an *outbox* (bounded, ``outbox_size``) that a thread of
+  its own drains. A put slower than ``block_timeout_s`` is counted in :attr:`Bus.slow_puts`; an
+  outbox that is full drops the message, counted in :attr:`Bus.dropped` (alarms are in the
+  durable log before they are enqueued). Zenoh itself bounds a BLOCK put by
+  ``transport/link/tx/queue/congestion_control/block/wait_before_close`` (5 s by default,
+  after which it closes the transport).
+* errors of ids that are not streams are put without declaring a publisher (no per-id state).
 """
 
 from __future__ import annotations
@@ -47,8 +64,10 @@ class Bus:
         *,
         prefix: str = "fmguard",
         keys: str | None = None,
-        estimates_block: bool = True,
+        estimates_block: bool = False,
         estimates_encoding: str = "json",
+        block_timeout_s: float = 1.0,
+        outbox_size: int = 10_000,
     ) -> None:
         import zenoh
 
@@ -74,6 +93,14 @@ class Bus:
         self._primary_subs: list[Any] = []
         self.bad_keys = 0
         self.primary_errors = 0
+        self.block_timeout_s = block_timeout_s
+        #: alarms and errors waiting for their BLOCK put (the worker never waits for one)
+        self._outbox: queue.Queue = queue.Queue(maxsize=outbox_size)
+        self._outbox_thread: threading.Thread | None = None
+        #: BLOCK puts slower than ``block_timeout_s``, and messages dropped by a full outbox
+        self.slow_puts: dict[str, int] = {"alarm": 0, "error": 0}
+        self.dropped: dict[str, int] = {"alarm": 0, "error": 0}
+        self.max_put_s = 0.0
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Bus:
@@ -85,6 +112,10 @@ class Bus:
             target=self._serve_queries, name="fmguard-status", daemon=True
         )
         self._query_thread.start()
+        self._outbox_thread = threading.Thread(
+            target=self._drain_outbox, name="fmguard-outbox", daemon=True
+        )
+        self._outbox_thread.start()
         log.info("subscribed to %s; status queryable on %s/*/status", self.keys, self.prefix)
         return self
 
@@ -105,6 +136,10 @@ class Bus:
     def close(self) -> None:
         """Undeclare everything this bus declared (the session stays open)."""
         self.stop_intake()
+        if self._outbox_thread is not None:  # the last round's alarms and errors go out first
+            self._outbox.put(None)
+            self._outbox_thread.join(10.0)
+            self._outbox_thread = None
         for sub in list(self._primary_subs):
             self._undeclare_primary(sub)
         with self._pub_lock:
@@ -206,16 +241,25 @@ class Bus:
         pub = self._pubs.get((sid, kind))
         if pub is None:
             z = self._z
-            cc = self._cc_estimates if kind == "estimates" else z.CongestionControl.BLOCK
-            enc = self._estimates_encoding if kind == "estimates" else z.Encoding.APPLICATION_JSON
+            if kind == "estimates":
+                opts = dict(
+                    encoding=self._estimates_encoding, congestion_control=self._cc_estimates,
+                    priority=z.Priority.DATA_LOW,
+                )  # fmt: skip
+            elif kind == "alarms":
+                opts = dict(
+                    encoding=z.Encoding.APPLICATION_JSON, priority=z.Priority.DATA_HIGH,
+                    congestion_control=z.CongestionControl.BLOCK, express=True,
+                )  # fmt: skip
+            else:
+                opts = dict(
+                    encoding=z.Encoding.APPLICATION_JSON,
+                    congestion_control=z.CongestionControl.BLOCK,
+                )
             with self._pub_lock:
                 pub = self._pubs.get((sid, kind))
                 if pub is None:
-                    pub = self.session.declare_publisher(
-                        stream_key(self.prefix, sid, kind),
-                        encoding=enc,
-                        congestion_control=cc,
-                    )
+                    pub = self.session.declare_publisher(stream_key(self.prefix, sid, kind), **opts)
                     self._pubs[(sid, kind)] = pub
         return pub
 
@@ -223,10 +267,64 @@ class Bus:
         self._pub(stream, "estimates").put(payload)
 
     def alarm(self, stream: str, payload: bytes) -> None:
-        self._pub(stream, "alarms").put(payload)
+        self._enqueue("alarm", stream, payload)
 
     def error(self, stream: str, payload: bytes) -> None:
-        self._pub(stream, "errors").put(payload)
+        self._enqueue("error", stream, payload)
+
+    def _enqueue(self, what: str, stream: str, payload: bytes) -> None:
+        if self._outbox_thread is None:  # not started (or closed): put at once
+            self._put(what, stream, payload)
+            return
+        try:
+            self._outbox.put_nowait((what, stream, payload))
+        except queue.Full:
+            self.dropped[what] += 1
+            if self.dropped[what] in (1, 10, 100) or self.dropped[what] % 1000 == 0:
+                log.warning("outbox full: %d %s message(s) dropped", self.dropped[what], what)
+
+    def _put(self, what: str, stream: str, payload: bytes) -> None:
+        t0 = time.perf_counter()
+        if what == "alarm":
+            self._pub(stream, "alarms").put(payload)
+        elif stream in self.runtime.streams:
+            self._pub(stream, "errors").put(payload)
+        else:  # an id that is not a stream: no publisher declared for it
+            z = self._z
+            self.session.put(
+                stream_key(self.prefix, stream, "errors"), payload,
+                encoding=z.Encoding.APPLICATION_JSON, congestion_control=z.CongestionControl.DROP,
+            )  # fmt: skip
+        dt = time.perf_counter() - t0
+        self.max_put_s = max(self.max_put_s, dt)
+        if dt > self.block_timeout_s:
+            self.slow_puts[what] += 1
+            log.warning("stream %s: a %s put took %.2f s (slow subscriber?)", stream, what, dt)
+
+    def _drain_outbox(self) -> None:
+        while True:
+            item = self._outbox.get()
+            if item is None:
+                return
+            what, stream, payload = item
+            try:
+                self._put(what, stream, payload)
+            except Exception as exc:  # a closed session, an undeclared publisher
+                level = logging.ERROR if what == "alarm" else logging.WARNING
+                log.log(level, "stream %s: publishing its %s failed: %s", stream, what, exc)
+
+    def publish_status(self) -> dict[str, Any]:
+        """The outbox and the puts it made: queued, dropped, slow (for status and bench)."""
+        return {
+            "estimates": "block"
+            if self._cc_estimates == self._z.CongestionControl.BLOCK
+            else "drop",
+            "outbox_queued": self._outbox.qsize(),
+            "dropped": dict(self.dropped),
+            "slow_puts": dict(self.slow_puts),
+            "max_put_s": self.max_put_s,
+            "block_timeout_s": self.block_timeout_s,
+        }
 
     def forget(self, stream: str) -> None:
         with self._pub_lock:

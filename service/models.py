@@ -28,7 +28,11 @@ from pydantic import BaseModel, ConfigDict
 
 
 class AlarmRecord(BaseModel):
-    """One alarm of the log (``id`` is the store's row id, None before it is stored)."""
+    """One run of consecutive alarms in the log (``id`` is the store's row id, None before it
+    is stored). ``k``, ``step``, ``t``, ``y_tilde``, ``y_hat``, ``tau_s`` are the run's first
+    alarm's; ``last_k`` its last alarm's sequence number, ``count`` how many alarms it holds,
+    ``g_s`` the largest score, ``test`` every test that fired in it, ``last_at`` when the
+    last was logged. A stream locked in alarm writes one row, updated, not one per step."""
 
     model_config = ConfigDict(frozen=True)
 
@@ -43,6 +47,9 @@ class AlarmRecord(BaseModel):
     y_hat: list[float] | None
     at: float
     test: str | None = None  # the tests that fired, joined by "+" (EstimateMessage.test)
+    last_k: int | None = None
+    count: int = 1
+    last_at: float | None = None
 
 
 class EstimateMessage(BaseModel):
@@ -127,6 +134,14 @@ class StreamStatus(BaseModel):
     missing: int
     filled: int
     sequence_restarts: int
+    #: a jump beyond max_jump accepted after forgery_resync consistent samples
+    sequence_resyncs: int = 0
+    #: samples shed by the full queue (the same as ``rejected["queue_full"]``)
+    shed: int = 0
+    #: estimated bytes the stream may hold (fmguard.limits.memory_bytes)
+    memory_bytes: int | None = None
+    #: created by its first sample on the bus (removed after idle_timeout), not by the API
+    auto_created: bool = False
     alarms: int
     online_steps: int
     alarm_rate: float | None

@@ -74,6 +74,8 @@ def _names(bits: int, table: tuple[str, ...]) -> list[str]:
 #: default cap on a measurement payload (a 4096-channel JSON sample is ~100 kB)
 MAX_PAYLOAD_BYTES = 256 * 1024
 MAX_CHANNELS = 4096
+#: largest sequence number: SQLite INTEGER is int64 (fmguard.limits.MAX_SEQ)
+MAX_SEQ = 2**63 - 1
 
 #: rejection reasons, as counted in status and metrics and sent on the errors key
 REASONS = (
@@ -84,7 +86,7 @@ REASONS = (
     "not_an_object",  # JSON but not an object
     "unknown_field",  # a field other than k, t, y
     "missing_field",  # k or y missing
-    "wrong_type",  # k not an int >= 0, y not a list of numbers, t not a number
+    "wrong_type",  # k not an int in [0, 2**63-1], y not a list of numbers, t not a number
     "non_finite",  # NaN or inf in y or t
     "wrong_length",  # y does not have the stream's m channels (or no channel at all)
     "truncated_binary",  # binary payload length not a multiple of 8
@@ -94,6 +96,12 @@ REASONS = (
     "queue_full",  # the stream's bounded queue is full (the service is behind)
     "bad_key",  # the key does not name a stream
     "forecast_failed",  # the forecaster returned a non-finite forecast for a valid sample
+    "suspected_forgery",  # k jumps more than max_jump ahead (fmguard.runtime.sequencing)
+    "restart_refused",  # k = 0 after k > 0 with sequence restarts refused
+    "not_admitted",  # a new stream id the admission policy does not admit (fmguard.limits)
+    "stream_limit",  # a new stream id beyond max_streams
+    "stream_rate",  # a new stream id beyond new_streams_per_s
+    "too_many_channels",  # a new stream whose first sample has more than max_channels
 )
 
 
@@ -124,7 +132,7 @@ class MeasurementJSON(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    k: Annotated[int, Field(ge=0, strict=True)]
+    k: Annotated[int, Field(ge=0, le=MAX_SEQ, strict=True)]
     t: _Finite | None = None
     y: list[_Finite]
 
@@ -159,8 +167,10 @@ def decode(
     *,
     m: int | None = None,
     max_bytes: int = MAX_PAYLOAD_BYTES,
+    max_channels: int = MAX_CHANNELS,
 ) -> Measurement:
-    """Decode and validate one measurement; ``m`` (if known) is the stream's channel count.
+    """Decode and validate one measurement; ``m`` (if known) is the stream's channel count,
+    ``max_channels`` the most a new stream (``m=None``) may have (``too_many_channels``).
 
     Raises :class:`PayloadError` with the reason; never returns a non-finite or mis-sized ``y``.
     """
@@ -211,6 +221,10 @@ def decode(
         )
     if y.size == 0 or y.size > MAX_CHANNELS:
         raise PayloadError("wrong_length", f"y has {y.size} channels (1..{MAX_CHANNELS})", k)
+    if m is None and y.size > max_channels:
+        raise PayloadError(
+            "too_many_channels", f"y has {y.size} channels, a new stream at most {max_channels}", k
+        )
     if m is not None and y.size != m:
         raise PayloadError("wrong_length", f"y has {y.size} channels, the stream has {m}", k)
     return Measurement(k=k, y=y, t=t)

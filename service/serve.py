@@ -10,6 +10,10 @@ Examples::
     fmguard serve                                   # peer on tcp/127.0.0.1:7447, HTTP :8000
     fmguard serve -m client -e tcp/127.0.0.1:7447 --db /var/lib/fmguard.db --token "$T"
     fmguard serve --keys 'fmguard/sub-a$*/measurements'   # one of several instances
+    fmguard serve --admit pattern --admit-pattern 'plant-[0-9]+' --max-streams 64
+
+Limits (:mod:`fmguard.limits`): every ``--max-*`` and the admission, sequence, shedding and
+retention flags, also read from ``FMGUARD_<NAME>`` (``FMGUARD_MAX_STREAMS=64``).
 """
 
 from __future__ import annotations
@@ -41,8 +45,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--queue-size", type=int, default=None, help="bound of each stream's queue")
     g.add_argument("--snapshot-interval", type=float, default=None, help="seconds (5)")
     g.add_argument(
-        "--estimates-drop", action="store_true",
-        help="estimates with congestion control DROP (alarms and errors always BLOCK)",
+        "--estimates-block", action="store_true", default=None,
+        help="estimates with congestion control BLOCK (default DROP: a slow subscriber of "
+        "estimates cannot stall the service; alarms and errors always BLOCK)",
     )  # fmt: skip
     g.add_argument(
         "--batch-wait-ms", type=float, default=None,
@@ -53,6 +58,24 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         "--estimates-encoding", choices=("json", "binary"), default=None,
         help="estimates as JSON (default) or binary (fmguard.payloads.encode_estimate_binary)",
     )  # fmt: skip
+    lim = parser.add_argument_group(
+        "limits (bus and runtime; each also FMGUARD_<NAME>, e.g. FMGUARD_MAX_STREAMS)"
+    )
+    for flag, dest, typ, text in LIMIT_FLAGS:
+        lim.add_argument(flag, dest=dest, type=typ, default=None, help=text)
+    lim.add_argument(
+        "--admit", choices=("any", "configured", "pattern"), default=None,
+        help="which new stream ids from the bus may create a stream (default: any when the "
+        "HTTP API is loopback-only without a token, configured otherwise)",
+    )  # fmt: skip
+    lim.add_argument("--admit-pattern", default=None, metavar="REGEX",
+                     help="with --admit pattern: ids that fully match REGEX")  # fmt: skip
+    lim.add_argument(
+        "--allow-restart", action=argparse.BooleanOptionalAction, default=None,
+        help="accept k=0 after k>0 as a sequence restart (default on)",
+    )  # fmt: skip
+    lim.add_argument("--shed", choices=("drop-newest", "drop-oldest"), default=None,
+                     help="what a full stream queue drops (drop-newest)")  # fmt: skip
     d = parser.add_argument_group("defaults for streams first seen on the bus")
     d.add_argument("--L", type=int, default=None, dest="L", help="context length (50)")
     d.add_argument("--T-w", type=int, default=None, dest="T_w", help="warmup (L+1)")
@@ -65,6 +88,46 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     h.add_argument("--http-port", type=int, default=None, help="port (8000; 0 = any free)")
     h.add_argument("--no-http", action="store_true", help="no HTTP API (bus only)")
     h.add_argument("--token", default=None, help="bearer token (or FMGUARD_TOKEN)")
+
+
+#: ``(flag, Limits field, type, help)`` of the numeric limits (fmguard.limits.Limits)
+LIMIT_FLAGS = (
+    ("--max-streams", "max_streams", int, "streams in all (256)"),
+    ("--max-channels", "max_channels", int, "channels m per stream (256)"),
+    ("--max-L", "max_L", int, "context length L per stream (512)"),
+    ("--max-T-w", "max_T_w", int, "warmup T_w per stream (10000)"),
+    ("--max-T-c", "max_T_c", int, "calibration T_c per stream (20000)"),
+    ("--max-payload-bytes", "max_payload_bytes", int, "bytes per sample (262144)"),
+    ("--new-streams-per-s", "new_streams_per_s", float, "stream creations per second (10)"),
+    ("--new-streams-burst", "new_streams_burst", int, "stream creations at once (20)"),
+    ("--idle-timeout", "idle_timeout", float,
+     "seconds after which an idle auto-created stream is removed (3600; 0 never)"),
+    ("--max-jump", "max_jump", int,
+     "largest forward jump of k, in samples (1000); beyond: suspected_forgery"),
+    ("--forgery-resync", "forgery_resync", int,
+     "consecutive consistent samples that confirm a jump (20)"),
+    ("--max-fill-per-round", "max_fill_per_round", int,
+     "missing steps filled with forecasts per stream per round (32)"),
+    ("--publish-block-timeout", "publish_block_timeout_s", float,
+     "an alarm/error put slower than this is counted as slow (1.0 s)"),
+    ("--alarm-retention-days", "alarm_retention_days", float,
+     "alarm runs kept this many days (30; 0 forever)"),
+    ("--alarm-retention-rows", "alarm_retention_rows", int,
+     "alarm runs kept at most (100000; 0 no cap)"),
+)  # fmt: skip
+
+
+def limits_from_args(args: argparse.Namespace):
+    """:class:`fmguard.limits.Limits` from flags over ``FMGUARD_*`` environment variables."""
+    from .limits import Limits
+
+    overrides: dict[str, Any] = {}
+    names = [dest for _, dest, _, _ in LIMIT_FLAGS]
+    for name in (*names, "admit", "admit_pattern", "allow_restart", "shed", "estimates_block"):
+        v = getattr(args, name, None)
+        if v is not None:
+            overrides[name] = v
+    return Limits(**overrides)
 
 
 def settings_from_args(args: argparse.Namespace):
@@ -81,8 +144,6 @@ def settings_from_args(args: argparse.Namespace):
             overrides[name] = v
     if getattr(args, "no_http", False):
         overrides["http"] = False
-    if getattr(args, "estimates_drop", False):
-        overrides["estimates_block"] = False
     return Settings(**overrides)
 
 
@@ -105,12 +166,22 @@ class Service:
         defaults: dict[str, Any] | None = None,
         forecaster_options: dict[str, dict[str, Any]] | None = None,
         forecasters: dict[str, Any] | None = None,
+        limits=None,
     ) -> None:
         """``forecasters``: already built forecasters by name (e.g. TimesFM on random weights,
-        for the benchmark), used instead of building them from ``forecaster_options``."""
+        for the benchmark), used instead of building them from ``forecaster_options``;
+        ``limits``: :class:`fmguard.limits.Limits` (``None``: from the environment)."""
+        from .api.config import is_loopback
+        from .limits import Limits, admission
         from .runtime import Runtime
         from .store import Store
 
+        self.limits = limits = limits if limits is not None else Limits()
+        #: the admission policy in force (fmguard.limits.admission states the rule)
+        self.admit = admission(
+            limits, http=settings.http, loopback=is_loopback(settings.http_host),
+            token=settings.token,
+        )  # fmt: skip
         self.settings = settings
         self.zenoh_conf = zenoh_conf
         self.store = Store(settings.db)
@@ -124,6 +195,8 @@ class Service:
             snapshot_interval=settings.snapshot_interval,
             estimates_encoding=settings.estimates_encoding,
             batch_wait_s=settings.batch_wait_ms / 1e3,
+            limits=limits,
+            admit=self.admit,
         )
         for name, instance in (forecasters or {}).items():
             self.runtime.register_forecaster(name, instance)
@@ -150,8 +223,9 @@ class Service:
             self.runtime,
             prefix=self.settings.prefix,
             keys=self.settings.keys,
-            estimates_block=self.settings.estimates_block,
+            estimates_block=self.limits.estimates_block,
             estimates_encoding=self.settings.estimates_encoding,
+            block_timeout_s=self.limits.publish_block_timeout_s,
         )
         self.runtime.sink = self.bus
         self.runtime.start()
@@ -242,10 +316,16 @@ def main(
     settings,
     defaults: dict[str, Any] | None = None,
     forecaster_options: dict[str, dict[str, Any]] | None = None,
+    limits=None,
 ) -> int:
     service = Service(
-        settings, zenoh_conf, defaults=defaults, forecaster_options=forecaster_options
-    )
+        settings, zenoh_conf, defaults=defaults, forecaster_options=forecaster_options,
+        limits=limits,
+    )  # fmt: skip
+    log.info(
+        "admission of new bus streams: %s; at most %d streams", service.admit,
+        service.limits.max_streams,
+    )  # fmt: skip
     if settings.http:
         who = "token required for changes" if settings.token else "no token: loopback only"
         log.info("HTTP on http://%s:%d (%s)", settings.http_host, settings.http_port, who)
@@ -260,6 +340,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         settings = settings_from_args(args)
+        limits = limits_from_args(args)
     except (UnsafeBindError, ValidationError) as exc:
         msg = str(exc)
         print(f"fmguard serve: {msg}", file=sys.stderr)
@@ -267,7 +348,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         options = json.loads(args.forecaster_options) if args.forecaster_options else None
         conf = zenoh_config(args)
-        return main(conf, settings, stream_defaults(args), options)
+        return main(conf, settings, stream_defaults(args), options, limits)
     except ValueError as exc:
         print(f"fmguard serve: {exc}", file=sys.stderr)
         return 2

@@ -4,8 +4,11 @@ Tables
 ------
 ``streams``       stream id -> its configuration (JSON) and forecaster name
 ``calibrations``  every finished calibration: ``tau_s`` and ``sigma_hat`` (Algorithm 1, line 7)
-``alarms``        the alarm log; a round's alarms are committed *before* they are published, so
-                  an alarm seen on the bus is always in the log, even across a SIGKILL
+``alarms``        the alarm log, one row per *run* of consecutive alarms (``k`` first,
+                  ``last_k``, ``count``; a stream locked in alarm updates one row instead of
+                  writing one per step); a round's alarms are committed *before* they are
+                  published, so an alarm seen on the bus is always in the log, even across a
+                  SIGKILL. Kept by age and by rows (:meth:`Store.prune_alarms`)
 ``snapshots``     the newest detector state per stream (:meth:`StreamDetector.to_state`), the
                   last sequence number it consumed and its counters, so a restarted service
                   resumes every stream in its phase, with its calibration, and sees the samples
@@ -96,6 +99,10 @@ class Store:
         cols = {row[1] for row in self._db.execute("PRAGMA table_info(alarms)")}
         if "test" not in cols:  # a database written before alarms named their test
             self._db.execute("ALTER TABLE alarms ADD COLUMN test TEXT")
+        for col, decl in (("last_k", "INTEGER"), ("count", "INTEGER NOT NULL DEFAULT 1"),
+                          ("last_at", "REAL")):  # fmt: skip
+            if col not in cols:  # written before alarms were logged as runs
+                self._db.execute(f"ALTER TABLE alarms ADD COLUMN {col} {decl}")
 
     def close(self) -> None:
         with self._lock:
@@ -169,42 +176,101 @@ class Store:
         ]
 
     # ------------------------------------------------------------------ alarms
-    def add_alarms(self, alarms: list[AlarmRecord]) -> None:
-        """Commit a batch of alarms (one transaction); call before publishing them."""
-        if not alarms:
-            return
-        self._write(
-            "INSERT INTO alarms (stream, k, step, t, g_s, tau_s, y_tilde, y_hat, at, test) "
-            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            [
-                (
-                    a.stream,
-                    a.k,
-                    a.step,
-                    a.t,
-                    a.g_s,
-                    a.tau_s,
-                    None if a.y_tilde is None else _dumps(a.y_tilde),
-                    None if a.y_hat is None else _dumps(a.y_hat),
-                    a.at,
-                    a.test,
-                )  # fmt: skip
-                for a in alarms
-            ],
+    def add_alarms(self, alarms: list[AlarmRecord], updates: list[tuple] = ()) -> list[int]:
+        """Commit new alarm runs and the runs that went on (one transaction); call before
+        publishing them. ``updates``: ``(row id, last k, count, max g_s, tests, at)``.
+        Returns the new rows' ids, in order."""
+        if not alarms and not updates:
+            return []
+        ids: list[int] = []
+        with self._lock:
+            self._db.execute("BEGIN")
+            try:
+                for a in alarms:
+                    cur = self._db.execute(
+                        "INSERT INTO alarms (stream, k, step, t, g_s, tau_s, y_tilde, y_hat, at, "
+                        "test, last_k, count, last_at) "
+                        "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                        (
+                            a.stream, a.k, a.step, a.t, a.g_s, a.tau_s,
+                            None if a.y_tilde is None else _dumps(a.y_tilde),
+                            None if a.y_hat is None else _dumps(a.y_hat),
+                            a.at, a.test, a.k if a.last_k is None else a.last_k, a.count,
+                            a.at if a.last_at is None else a.last_at,
+                        ),
+                    )  # fmt: skip
+                    ids.append(int(cur.lastrowid))
+                if updates:
+                    self._db.executemany(
+                        "UPDATE alarms SET last_k = ?, count = ?, g_s = MAX(g_s, ?), test = ?, "
+                        "last_at = ? WHERE id = ?",
+                        [(lk, n, g, test, at, i) for i, lk, n, g, test, at in updates],
+                    )
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+        return ids
+
+    def prune_alarms(self, *, max_age_s: float = 0.0, max_rows: int = 0) -> int:
+        """Delete runs whose last alarm is older than ``max_age_s`` (0: none) and then the
+        oldest beyond ``max_rows`` (0: no cap); returns the rows deleted."""
+        deleted = 0
+        with self._lock:
+            self._db.execute("BEGIN")
+            try:
+                if max_age_s > 0:
+                    cur = self._db.execute(
+                        "DELETE FROM alarms WHERE COALESCE(last_at, at) < ?",
+                        (time.time() - max_age_s,),
+                    )
+                    deleted += cur.rowcount
+                if max_rows > 0:
+                    cur = self._db.execute(
+                        "DELETE FROM alarms WHERE id <= (SELECT id FROM alarms ORDER BY id DESC "
+                        "LIMIT 1 OFFSET ?)",
+                        (max_rows,),
+                    )
+                    deleted += cur.rowcount
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+        return deleted
+
+    def alarm_stats(self, stream: str | None = None) -> dict[str, Any]:
+        """How much of the alarm log is stored: runs (rows) and alarms, in all or of one
+        stream, and the database file's size (bytes, with its WAL)."""
+        where, args = ("WHERE stream = ?", (stream,)) if stream is not None else ("", ())
+        ((runs, alarms),) = self._read(
+            f"SELECT COUNT(*), COALESCE(SUM(count), 0) FROM alarms {where}", args
         )
+        out: dict[str, Any] = {"runs": int(runs), "alarms": int(alarms)}
+        if stream is None:
+            out["db_bytes"] = self.size_bytes()
+        return out
+
+    def size_bytes(self) -> int:
+        """The database file and its WAL, in bytes (0 in memory)."""
+        if self.path == ":memory:":
+            return 0
+        return sum(p.stat().st_size for p in (Path(self.path), Path(self.path + "-wal"))
+                   if p.exists())  # fmt: skip
 
     def alarms(
         self, stream: str, *, since: int | None = None, limit: int = 1000
     ) -> tuple[list[AlarmRecord], int]:
-        """Alarms of ``stream`` with ``k >= since`` (oldest first, at most ``limit``), and the
-        total number matching."""
+        """Alarm runs of ``stream`` whose last alarm has ``k >= since`` (oldest first, at
+        most ``limit``), and the total number matching."""
         lo = -(2**63) if since is None else since
         (total,) = self._read(
-            "SELECT COUNT(*) FROM alarms WHERE stream = ? AND k >= ?", (stream, lo)
+            "SELECT COUNT(*) FROM alarms WHERE stream = ? AND COALESCE(last_k, k) >= ?",
+            (stream, lo),
         )[0]
         rows = self._read(
-            "SELECT id, stream, k, step, t, g_s, tau_s, y_tilde, y_hat, at, test FROM alarms "
-            "WHERE stream = ? AND k >= ? ORDER BY k, id LIMIT ?",
+            "SELECT id, stream, k, step, t, g_s, tau_s, y_tilde, y_hat, at, test, last_k, count, "
+            "last_at FROM alarms WHERE stream = ? AND COALESCE(last_k, k) >= ? "
+            "ORDER BY k, id LIMIT ?",
             (stream, lo, limit),
         )
         out = [
@@ -220,8 +286,11 @@ class Store:
                 y_hat=None if yh is None else json.loads(yh),
                 at=at,
                 test=test,
+                last_k=k if lk is None else lk,
+                count=n,
+                last_at=at if la is None else la,
             )  # fmt: skip
-            for i, s, k, st, t, g, tau, yt, yh, at, test in rows
+            for i, s, k, st, t, g, tau, yt, yh, at, test, lk, n, la in rows
         ]
         return out, int(total)
 

@@ -8,8 +8,10 @@ Fixtures
 ``free_port()``          a function returning a free TCP port on 127.0.0.1
 ``zenoh_router``         endpoint string ``tcp/127.0.0.1:PORT`` of a router session (module scope)
 ``zenoh_session``        a client session connected to the router (closed afterwards)
-``service``              factory: ``service(db=..., token=..., **settings)`` -> running in-thread
-                         :class:`fmguard.serve.Service` (stopped afterwards), HTTP base ``.url``
+``service``              factory: ``service(db=..., token=..., limits={...}, **settings)`` ->
+                         running in-thread :class:`fmguard.serve.Service` (stopped
+                         afterwards), HTTP base ``.url``; ``limits``: :class:`fmguard.limits.Limits`
+                         fields
 ``service_process``      factory: ``service_process(db, *extra_args)`` -> :class:`ServiceProcess`
                          (``fmguard serve`` as a subprocess; killed afterwards)
 ``collector``            factory: ``collector(session, key_expr)`` -> :class:`Collector`
@@ -110,11 +112,18 @@ def service(zenoh_router, tmp_path):
     started: list[Service] = []
 
     def make(
-        *, db: str | Path | None = None, defaults: dict | None = None, **settings: Any
+        *,
+        db: str | Path | None = None,
+        defaults: dict | None = None,
+        limits: dict | None = None,
+        **settings: Any,
     ) -> Service:
+        from fmguard.limits import Limits
+
         settings.setdefault("http_port", _free_port())
         s = Settings(db=str(db or tmp_path / f"svc{len(started)}.db"), **settings)
-        svc = Service(s, make_config("client", connect=[zenoh_router]), defaults=defaults)
+        conf = make_config("client", connect=[zenoh_router])
+        svc = Service(s, conf, defaults=defaults, limits=Limits(**(limits or {})))
         svc.start()
         started.append(svc)
         svc.url = f"http://127.0.0.1:{s.http_port}"

@@ -33,7 +33,10 @@ def test_estimates_alarms_and_status_agree(
     service, zenoh_session, collector, matched_publisher, wait_for
 ):
     # Algorithm 1 as written: each biased sample alarms with g_s > tau_s
-    svc = service(token=TOKEN, defaults={"L": 30, "T_c": 20, "profile": "paper"})
+    # a token makes admission default to "configured": this test lets the bus create streams
+    svc = service(
+        token=TOKEN, defaults={"L": 30, "T_c": 20, "profile": "paper"}, limits={"admit": "any"}
+    )
     est = collector(zenoh_session, "fmguard/plant/estimates")
     alarms = collector(zenoh_session, "fmguard/plant/alarms")
     pub = matched_publisher(zenoh_session, "fmguard/plant/measurements")
@@ -62,7 +65,11 @@ def test_estimates_alarms_and_status_agree(
     (zstatus,) = query_status(zenoh_session, "fmguard/plant/status")
     assert zstatus == status
     log = http.get("/streams/plant/alarms", params={"since": 100}).json()
-    assert log["count"] == 30 and [a["k"] for a in log["data"]] == list(range(100, 130))
+    # the log holds runs of alarms: the attack is one run of 30 (clean alarms before it may be
+    # runs of their own, but end before k=100)
+    assert log["count"] == 1
+    (run,) = log["data"]
+    assert (run["k"], run["last_k"], run["count"]) == (100, 129, 30)
 
 
 def test_errors_key_wildcard_status_and_unknown(

@@ -51,9 +51,10 @@ def test_sync_client_round_trip_typed(service, zenoh_session, matched_publisher,
         assert streams.count == 1 and streams.data[0].id == "c-1"
         assert streams.data[0].alarms == st.alarms
         alarms = c.alarms("c-1")
-        assert isinstance(alarms, AlarmsPublic) and alarms.count == st.alarms
+        # runs of consecutive alarms, which hold every alarm
+        assert isinstance(alarms, AlarmsPublic) and sum(a.count for a in alarms.data) == st.alarms
         assert all(a.k >= 45 and a.g_s > a.tau_s for a in alarms.data)
-        later = c.alarms("c-1", since=alarms.data[-1].k)
+        later = c.alarms("c-1", since=alarms.data[-1].last_k)
         assert later.count == 1
         re = c.recalibrate("c-1")
         assert re.phase == "calibration" and re.calibration.progress == 0

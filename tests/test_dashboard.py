@@ -155,7 +155,10 @@ _prefixes = iter(range(10_000))
 @pytest.fixture
 def dash_service(service):
     """A service with a token, small detector windows and a prefix of its own."""
-    return service(token=TOKEN, defaults=DEFAULTS, prefix=f"dash{next(_prefixes)}-{os.getpid()}")
+    return service(
+        token=TOKEN, defaults=DEFAULTS, prefix=f"dash{next(_prefixes)}-{os.getpid()}",
+        limits={"admit": "any"},  # a token makes admission default to "configured"
+    )  # fmt: skip
 
 
 # --------------------------------------------------------------------------- the browser
@@ -324,7 +327,7 @@ def test_browser_stream_online_plot_updates_and_attack_raises_alarm(
     # every alarm the page marks is in the service's durable alarm log
     shown = page.page.evaluate("window.fmguard.pts.filter(p => p.alarm).map(p => p.k)")
     logged = httpx.get(f"{svc.url}/streams/plant/alarms", params={"since": 0}).json()
-    assert set(shown) <= {a["k"] for a in logged["data"]}
+    assert set(shown) <= {k for a in logged["data"] for k in range(a["k"], a["last_k"] + 1)}
     # the primary detector sees the bias too, and the page shows it
     wait_for(
         lambda: page.page.evaluate(f"window.fmguard.prim.some(p => p.alarm && p.k >= {K_A})"),
@@ -458,7 +461,8 @@ def test_stream_events_are_rate_bounded_and_keep_every_alarm(dash_service, feed,
         logged = httpx.get(
             f"{svc.url}/streams/burst/alarms", params={"since": lo, "limit": 100_000}
         ).json()["data"]
-        return {a["k"] for a in logged if a["k"] <= hi}
+        runs = (range(a["k"], a["last_k"] + 1) for a in logged)  # the log holds alarm runs
+        return {k for r in runs for k in r if k <= hi}
 
     # the durable log is written behind the live view: wait until it holds the viewed span
     logged_k = wait_for(lambda: (got := logged_in_span()) >= viewed and got, 20, what="the log")

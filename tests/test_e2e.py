@@ -197,8 +197,10 @@ def test_client_reads_the_bus_counts_from_status(pipeline):
         )
         assert st.alarms == online_alarms
         log = pipeline["alarm_log"][sid]
-        assert log.count == st.alarms
-        assert [a.k for a in log.data] == [d["k"] for d in alarms_on_bus]
+        # the log holds runs of consecutive alarms: together they hold every alarm on the bus
+        assert sum(a.count for a in log.data) == st.alarms
+        in_runs = [k for a in log.data for k in range(a.k, a.last_k + 1)]
+        assert set(d["k"] for d in alarms_on_bus) <= set(in_runs)
 
 
 def test_bus_run_equals_in_process_run(pipeline):

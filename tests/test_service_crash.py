@@ -83,7 +83,7 @@ def test_sigkill_and_restart_resumes_online(
         assert after["calibration"]["calibrations"] == 1
 
         log = http2.get("/streams/crash/alarms", params={"limit": 100_000}).json()
-        logged = {a["k"] for a in log["data"]}
+        logged = {k for a in log["data"] for k in range(a["k"], a["last_k"] + 1)}  # runs
         assert set(seen) <= logged, f"alarms published but not logged: {set(seen) - logged}"
 
         wait_for(

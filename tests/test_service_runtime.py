@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from fmguard.limits import Limits
 from fmguard.payloads import encode_binary, encode_json
 from fmguard.runtime import Runtime, StreamSpec, UnknownStream
 from fmguard.store import Store
@@ -70,9 +71,11 @@ class OrderLog:
         log = self.events
 
         class LoggingStore(Store):
-            def add_alarms(self, alarms):
-                super().add_alarms(alarms)
-                log.extend(("commit", a.k) for a in alarms)
+            def add_alarms(self, alarms, updates=()):
+                ids = super().add_alarms(alarms, updates)
+                log.extend(("commit", a.k) for a in alarms)  # a run's first alarm: a new row
+                log.extend(("commit", u[1]) for u in updates)  # the run's row updated
+                return ids
 
         class LoggingSink(ListSink):
             def alarm(self, stream, payload):
@@ -97,7 +100,10 @@ def test_bias_after_calibration_raises_alarms_and_logs_them_first(tmp_path):
     # every alarm was committed to the log before it was published
     for k in range(80, 100):
         assert order.events.index(("commit", k)) < order.events.index(("publish", k))
-    assert [r.k for r in store.alarms("p")[0]] == list(range(80, 100))
+    # one row for the run of 20 alarms (not 20 rows)
+    (run,) = store.alarms("p")[0]
+    assert (run.k, run.last_k, run.count) == (80, 99, 20)
+    assert run.g_s == max(a["g_s"] for _, a in sink.alarms)
     store.close()
 
 
@@ -121,7 +127,8 @@ def test_duplicates_out_of_order_and_gaps():
 
 
 def test_long_gap_fills_at_most_L_steps():
-    rt = Runtime(None, ListSink(), defaults={"L": 30, "T_c": 20})
+    limits = Limits(max_jump=10_000)  # a jump of 1000: a gap, not a suspected forgery
+    rt = Runtime(None, ListSink(), defaults={"L": 30, "T_c": 20}, limits=limits)
     feed(rt, "g", range(60))
     feed(rt, "g", [1060])
     run_all(rt)
@@ -136,7 +143,10 @@ def test_full_queue_rejects_and_counts():
     run_all(rt)
     st = rt.status("q")
     assert st["samples"] == 10 and st["rejected"] == {"queue_full": 5}
-    assert sum(e["reason"] == "queue_full" for _, e in sink.errors) == 5
+    # the five shed samples are answered once, in the round that found them
+    (err,) = [e for _, e in sink.errors if e["reason"] == "queue_full"]
+    assert err["detail"].startswith("5 sample(s) shed")
+    assert st["missing"] == 0 and st["gaps"] == 0  # shed, so counted once: not also missing
 
 
 def test_configure_validation_and_unknown_streams():

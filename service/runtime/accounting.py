@@ -28,29 +28,46 @@ class Ledger:
     """What one round produced, in the order it happened."""
 
     records: list[StepRecord] = field(default_factory=list)
+    #: alarm runs that started this round (new rows of the log), with their stream's state
     alarms: list[AlarmRecord] = field(default_factory=list)
+    run_states: list[StreamState] = field(default_factory=list)
+    #: alarm runs that went on: ``(row id, last k, count, max g_s, tests, at)``
+    alarm_updates: list[tuple] = field(default_factory=list)
     rejections: list[Rejection] = field(default_factory=list)
     phase_changes: list[str] = field(default_factory=list)
 
 
 def count_rejection(
-    rejected: Counter[str], metrics: Metrics, rej: Rejection, ledger: Ledger
+    rejected: Counter[str],
+    metrics: Metrics,
+    rej: Rejection,
+    ledger: Ledger,
+    label: str | None = None,
 ) -> None:
-    """Count ``rej`` in ``rejected`` (a stream's, or the runtime's for a stream not yet known)
-    and in the metrics, and queue its answer."""
-    rejected[rej.reason] += 1
-    metrics.rejected.labels(rej.stream, rej.reason).inc()
+    """Count ``rej`` (``rej.count`` samples) in ``rejected`` (a stream's, or the runtime's for
+    a stream not yet known) and in the metrics (under ``label``, default the stream: ids that
+    are not streams share one label, so they add no metric child each), and queue its
+    answer."""
+    rejected[rej.reason] += rej.count
+    metrics.rejected.labels(rej.stream if label is None else label, rej.reason).inc(rej.count)
     ledger.rejections.append(rej)
 
 
 def count_sequence(st: StreamState, d: SeqDecision) -> None:
-    """Restarts and gaps of an accepted sample; ``st.last_seq`` becomes ``d.k``."""
+    """Restarts, resyncs and gaps of an accepted sample; ``st.last_seq`` becomes ``d.k``, the
+    jump run (if any) ends, and the samples shed inside the gap are settled (counted once, as
+    ``queue_full``, never again as ``missing``)."""
     if d.verdict is Verdict.RESTART:
         st.counters["sequence_restarts"] += 1
-    elif d.verdict is Verdict.GAP:
+    elif d.verdict is Verdict.RESYNC:
+        st.counters["sequence_resyncs"] += 1
+        log.warning("stream %s: sequence resynchronised from k=%s to k=%d", st.id, d.last, d.k)
+    elif d.verdict is Verdict.GAP and d.missing:
         st.counters["gaps"] += 1
         st.counters["missing"] += d.missing
         st.metrics.missing.inc(d.missing)
+    st.shed_pending = 0
+    st.jump_run = None
     st.last_seq = d.k
 
 
@@ -89,7 +106,9 @@ def account_step(
             st.metrics.alarms.inc()
             for test in step.tests:
                 st.metrics.alarms_by_test(test).inc()
-            ledger.alarms.append(alarm_record(rec, at=now))
+            account_alarm_run(st, rec, ledger, now=now)
+        else:
+            st.alarm_run = None  # the run (if any) ended
     ledger.records.append(rec)
     after = st.det.phase
     if after is not before:
@@ -100,9 +119,31 @@ def account_step(
         ledger.phase_changes.append(st.id)
 
 
+def account_alarm_run(st: StreamState, rec: StepRecord, ledger: Ledger, *, now: float) -> None:
+    """One row of the alarm log per run of consecutive alarms: the first alarm of a run is a
+    new row (its ``k``, vectors and test); each further one updates it (``last_k``, ``count``,
+    the largest ``g_s``, the union of the tests, ``last_at``). ``st.alarm_run`` holds
+    ``[row id, count, last k, max g_s, tests]``; the row id is set once the store committed
+    the row (the next round at the earliest), and a run without a stored row (no store) is
+    counted in memory only."""
+    step = rec.step
+    run = st.alarm_run
+    if run is None:
+        st.alarm_run = [None, 1, rec.seq, float(step.g_s), list(step.tests)]
+        ledger.alarms.append(alarm_record(rec, at=now))
+        ledger.run_states.append(st)
+        return
+    run[1] += 1
+    run[2] = rec.seq
+    run[3] = max(run[3], float(step.g_s))
+    run[4].extend(t for t in step.tests if t not in run[4])
+    if run[0] is not None:
+        ledger.alarm_updates.append((run[0], run[2], run[1], run[3], "+".join(run[4]), now))
+
+
 def alarm_record(rec: StepRecord, *, at: float) -> AlarmRecord:
-    """The alarm log's row for an alarming step (``k`` the sequence number, ``step`` the
-    detector's)."""
+    """The alarm log's row for the first alarm of a run (``k`` the sequence number, ``step``
+    the detector's; ``last_k``, ``count``, ``last_at`` grow while the run lasts)."""
     step = rec.step
     return AlarmRecord(
         stream=rec.stream,
@@ -115,4 +156,7 @@ def alarm_record(rec: StepRecord, *, at: float) -> AlarmRecord:
         y_hat=step.y_hat.tolist(),
         at=at,
         test=step.test,
+        last_k=rec.seq,
+        count=1,
+        last_at=at,
     )

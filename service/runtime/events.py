@@ -29,12 +29,14 @@ class StepRecord:
 @dataclass(frozen=True, slots=True)
 class Rejection:
     """A sample the round refused: ``reason`` is one of :data:`fmguard.payloads.REASONS`,
-    ``k`` its sequence number when it could be read."""
+    ``k`` its sequence number when it could be read; ``count`` samples refused alike (a
+    stream's samples shed in one round are answered once, as one ``queue_full``)."""
 
     stream: str
     reason: str
     detail: str
     k: int | None = None
+    count: int = 1
 
 
 @dataclass(frozen=True, slots=True)

@@ -127,6 +127,24 @@ class Metrics:
         r.register(self.lag)
         self.streams = Gauge("fmguard_streams", "streams known to the service", registry=r)
 
+    def forget(self, sid: str) -> None:
+        """Remove a deleted stream's labelled children (streams come and go: no leak)."""
+        from ..payloads import REASONS
+
+        for counter in (self.samples, self.alarms, self.missing):
+            try:
+                counter.remove(sid)
+            except KeyError:
+                pass
+        for reason in REASONS:
+            try:
+                self.rejected.remove(sid, reason)
+            except KeyError:
+                pass
+        with self.alarms_by_test._lock:
+            for key in [k for k in self.alarms_by_test._metrics if k[0] == sid]:
+                del self.alarms_by_test._metrics[key]
+
     def for_stream(self, sid: str) -> StreamCounters:
         """The per-stream counters of ``sid``."""
         by_test = _Bound(self.alarms_by_test, sid)

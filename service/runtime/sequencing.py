@@ -4,11 +4,20 @@ A pure function, :func:`sequence`, decides; the round applies the decision. The 
 
 * no sample consumed yet: accept;
 * ``k = 0`` after a ``k > 0``: the publisher restarted its sequence: accept (counted as a
-  restart; the detector carries on with its buffer and calibration);
+  restart; the detector carries on with its buffer and calibration), unless restarts are
+  refused (``allow_restart=False``: rejected as ``restart_refused``);
 * ``k`` equal to the last: ``duplicate``; older: ``out_of_order`` (both rejected);
-* ``k`` more than one ahead: a gap of ``G = k - last - 1`` missing samples, of which the last
-  ``min(G, max_fill)`` are stepped with forecasts before ``k`` (:meth:`StreamDetector.skip`)
-  so the buffer keeps one value per time step.
+* ``k`` more than ``max_jump`` ahead: ``suspected_forgery``, rejected with the stream's last
+  ``k`` unchanged, so one forged sample (``k = 10**15``) cannot mute the genuine publisher.
+  A publisher that really jumped is followed once ``resync`` consecutive samples beyond the
+  jump (each exactly one ahead of the previous, with no accepted sample between them) have
+  arrived: the ``resync``-th is accepted as a ``resync`` (counted; nothing filled), the ones
+  before it stay rejected. The run in progress is the :class:`JumpRun` handed back in the
+  decision (the caller keeps it; any accepted sample ends it);
+* ``k`` more than one ahead (within ``max_jump``): a gap of ``G = k - last - 1`` samples;
+  ``shed`` of them were received but shed by a full queue (counted there as ``queue_full``,
+  so not again as ``missing``); the last ``min(G, max_fill)`` are stepped with forecasts
+  before ``k`` (:meth:`StreamDetector.skip`), so the buffer keeps one value per time step.
 
 >>> sequence(None, 7, max_fill=50).verdict.value
 'accept'
@@ -17,6 +26,11 @@ A pure function, :func:`sequence`, decides; the round applies the decision. The 
 ('gap', 5, 5, 40)
 >>> sequence(45, 45, max_fill=50).reason
 'duplicate'
+>>> d = sequence(45, 10**15, max_fill=50, max_jump=1000, resync=2)
+>>> d.reason, d.run
+('suspected_forgery', JumpRun(k=1000000000000000, count=1))
+>>> sequence(45, 10**15 + 1, max_fill=50, max_jump=1000, resync=2, run=d.run).verdict.value
+'resync'
 """
 
 from __future__ import annotations
@@ -29,23 +43,42 @@ class Verdict(StrEnum):
     ACCEPT = "accept"
     RESTART = "restart"
     GAP = "gap"
+    RESYNC = "resync"
     DUPLICATE = "duplicate"
     OUT_OF_ORDER = "out_of_order"
+    SUSPECTED_FORGERY = "suspected_forgery"
+    RESTART_REFUSED = "restart_refused"
+
+
+_REJECTED = (
+    Verdict.DUPLICATE, Verdict.OUT_OF_ORDER, Verdict.SUSPECTED_FORGERY, Verdict.RESTART_REFUSED,
+)  # fmt: skip
+
+
+@dataclass(frozen=True, slots=True)
+class JumpRun:
+    """Consecutive samples beyond a suspected jump: the last one's ``k`` and how many."""
+
+    k: int
+    count: int
 
 
 @dataclass(frozen=True, slots=True)
 class SeqDecision:
-    """The verdict on sample ``k`` after ``last`` (``missing``/``fill``: only for a gap)."""
+    """The verdict on sample ``k`` after ``last`` (``missing``/``fill``: only for a gap;
+    ``run``: the jump run to keep, None when there is none)."""
 
     verdict: Verdict
     k: int
     last: int | None
     missing: int = 0
     fill: int = 0
+    shed: int = 0
+    run: JumpRun | None = None
 
     @property
     def accepted(self) -> bool:
-        return self.verdict not in (Verdict.DUPLICATE, Verdict.OUT_OF_ORDER)
+        return self.verdict not in _REJECTED
 
     @property
     def first_filled(self) -> int:
@@ -63,20 +96,47 @@ class SeqDecision:
             return f"k={self.k} already processed"
         if self.verdict is Verdict.OUT_OF_ORDER:
             return f"k={self.k} after k={self.last}"
+        if self.verdict is Verdict.SUSPECTED_FORGERY:
+            n = 0 if self.run is None else self.run.count
+            return (
+                f"k={self.k} jumps {self.k - (self.last or 0)} ahead of k={self.last}: ignored "
+                f"({n} consistent sample(s) beyond the jump so far)"
+            )
+        if self.verdict is Verdict.RESTART_REFUSED:
+            return f"k=0 after k={self.last}: sequence restarts are refused"
         return ""
 
 
-def sequence(last: int | None, k: int, *, max_fill: int) -> SeqDecision:
-    """The decision on sample ``k`` of a stream whose last consumed sample was ``last``."""
+def sequence(
+    last: int | None,
+    k: int,
+    *,
+    max_fill: int,
+    max_jump: int | None = None,
+    resync: int = 1,
+    run: JumpRun | None = None,
+    allow_restart: bool = True,
+    shed: int = 0,
+) -> SeqDecision:
+    """The decision on sample ``k`` of a stream whose last consumed sample was ``last``
+    (``run``: the jump run in progress; ``shed``: samples shed since ``last``)."""
     if k == 0 and last:
+        if not allow_restart:
+            return SeqDecision(Verdict.RESTART_REFUSED, k, last, run=run)
         return SeqDecision(Verdict.RESTART, k, last)
     if last is None:
         return SeqDecision(Verdict.ACCEPT, k, last)
     if k == last:
-        return SeqDecision(Verdict.DUPLICATE, k, last)
+        return SeqDecision(Verdict.DUPLICATE, k, last, run=run)
     if k < last:
-        return SeqDecision(Verdict.OUT_OF_ORDER, k, last)
+        return SeqDecision(Verdict.OUT_OF_ORDER, k, last, run=run)
+    if max_jump is not None and k - last > max_jump:
+        count = run.count + 1 if run is not None and k == run.k + 1 else 1
+        if count >= resync:
+            return SeqDecision(Verdict.RESYNC, k, last)
+        return SeqDecision(Verdict.SUSPECTED_FORGERY, k, last, run=JumpRun(k, count))
     G = k - last - 1
     if G > 0:
-        return SeqDecision(Verdict.GAP, k, last, missing=G, fill=min(G, max_fill))
+        s = min(G, shed)
+        return SeqDecision(Verdict.GAP, k, last, missing=G - s, fill=min(G, max_fill), shed=s)
     return SeqDecision(Verdict.ACCEPT, k, last)

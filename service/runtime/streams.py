@@ -13,6 +13,7 @@ from ..forecasters import NAMES as FORECASTERS
 from ..models import Calibration, Detection, Lag, StreamStatus
 from ..payloads import MAX_CHANNELS
 from .metrics import StreamCounters
+from .sequencing import JumpRun
 
 
 class StreamSpec(DetectorParams):
@@ -79,6 +80,18 @@ class StreamState:
         self.dirty = False
         #: this stream's labelled metric children, set by the runtime
         self.metrics: StreamCounters | None = None
+        #: created by its first sample on the bus (removed when idle), not through the API
+        self.auto = False
+        #: monotonic time of the last sample taken from its queue
+        self.last_seen = 0.0
+        #: consecutive samples beyond a suspected forged jump (fmguard.runtime.sequencing)
+        self.jump_run: JumpRun | None = None
+        #: samples shed by the full queue since the last consumed one (not ``missing``)
+        self.shed_pending = 0
+        #: the alarm run in progress: ``[row id, count, last k, max g_s, tests]``
+        self.alarm_run: list[Any] | None = None
+        #: estimated bytes this stream may hold (fmguard.limits.memory_bytes), set by the runtime
+        self.memory_bytes: int | None = None
 
     RATE_WINDOW = 1000
 
@@ -131,6 +144,10 @@ class StreamState:
             missing=c["missing"],
             filled=c["filled"],
             sequence_restarts=c["sequence_restarts"],
+            sequence_resyncs=c["sequence_resyncs"],
+            shed=self.rejected.get("queue_full", 0),
+            memory_bytes=self.memory_bytes,
+            auto_created=self.auto,
             alarms=c["alarms"],
             online_steps=online,
             alarm_rate=(c["online_alarms"] / online) if online else None,

@@ -14,24 +14,34 @@ Data path (one round, :meth:`Runtime.run_round`; each part is a module of its ow
 ``submit`` only appends raw bytes under a short lock (never the runtime lock), so a slow round
 never stalls a Zenoh session. Each round takes the next sample of every stream that has one.
 
-Sequence numbers (``k`` of the payload): a repeated ``k`` is rejected as ``duplicate``, an older
-one as ``out_of_order``, except ``k = 0``, which marks a publisher that restarted its sequence
-(counted as ``sequence_restarts``; the detector carries on with its buffer and calibration).
-A gap of ``G`` missing samples is counted (``gaps``, ``missing``) and handled explicitly: the
-last ``min(G, max_gap_fill)`` missing steps are stepped with :meth:`StreamDetector.skip`, so
-the forecast stands in and the buffer keeps one value per step
+Sequence numbers (``k`` of the payload, :mod:`fmguard.runtime.sequencing`): a repeated ``k``
+is rejected as ``duplicate``, an older one as ``out_of_order``, a jump of more than
+``limits.max_jump`` as ``suspected_forgery`` (until ``limits.forgery_resync`` consistent
+samples confirm it), except ``k = 0``, which marks a publisher that restarted its sequence
+(counted as ``sequence_restarts``; refused with ``allow_restart`` off).
+A gap of ``G`` missing samples is counted (``gaps``, ``missing``; samples the stream's queue
+shed are counted once, as ``queue_full``, not again as missing) and handled explicitly: the
+last ``min(G, max_gap_fill, limits.max_fill_per_round)`` missing steps are stepped with
+:meth:`StreamDetector.skip`, so the forecast stands in and the buffer keeps one value per step
 (``max_gap_fill`` defaults to the stream's ``L``: beyond ``L`` forecasts the buffer would hold
-nothing but forecasts anyway). Each filled step is published as an estimate with
+nothing but forecasts anyway; ``max_fill_per_round`` bounds what one stream's jump costs a
+round, which holds the runtime lock). Each filled step is published as an estimate with
 ``"missing": true``.
 
-A full queue rejects the new sample with reason ``queue_full`` (counted, answered on the errors
-key): nothing is ever dropped silently. Lag (queued samples, age of the sample being processed)
-is in status and metrics.
+Every sample is counted exactly once: accepted (``samples``), or rejected with one reason. A
+full queue sheds by ``limits.shed`` (``drop-newest`` or ``drop-oldest``), counted as
+``queue_full`` and answered once per stream per round on the errors key. Ids refused before
+they have a queue (admission, ``max_streams``, ``new_streams_per_s``) are counted for the
+service as a whole (:meth:`Runtime.service_status`, metric label ``stream="*"``), costing
+nothing per id. Lag (queued samples, age of the sample being processed) is in status and
+metrics. Streams created by the bus (``auto_created``) idle for ``limits.idle_timeout`` are
+removed; configured ones never are.
 """
 
 from __future__ import annotations
 
 import logging
+import re
 import threading
 import time
 from collections import Counter, deque
@@ -39,6 +49,7 @@ from typing import Any
 
 from ..engine import DetectorError, Phase, StreamDetector
 from ..forecasters import Forecaster, make_forecaster
+from ..limits import LimitError, Limits, memory_bytes
 from ..payloads import PayloadError, decode
 from ..store import Store
 from .accounting import (
@@ -118,6 +129,13 @@ class Runtime:
     estimates_encoding
         ``"json"`` (default) or ``"binary"`` (:func:`fmguard.payloads.encode_estimate_binary`);
         alarms are always JSON.
+    limits
+        :class:`fmguard.limits.Limits` (``None``: the defaults); ``max_payload_bytes``, if
+        given, overrides ``limits.max_payload_bytes``.
+    admit
+        admission of streams first seen on the bus: ``any``, ``configured`` or ``pattern``
+        (``None``: ``limits.admit``, else ``any``; the service resolves it with
+        :func:`fmguard.limits.admission`).
     batch_wait_s
         when > 0, a round waits up to this long after its oldest sample arrived for every known
         stream to have a sample, so one forecaster call serves them all (worth it when a call
@@ -136,10 +154,19 @@ class Runtime:
         snapshot_interval: float = 5.0,
         snapshots_per_round: int = 4,
         max_gap_fill: int | None = None,
-        max_payload_bytes: int = 256 * 1024,
+        max_payload_bytes: int | None = None,
         batch_wait_s: float = 0.0,
         estimates_encoding: str = "json",
+        limits: Limits | None = None,
+        admit: str | None = None,
     ) -> None:
+        self.limits = limits = limits if limits is not None else Limits()
+        self.admit = admit or limits.admit or "any"
+        if self.admit not in ("any", "configured", "pattern"):
+            raise ValueError(f"admit must be any, configured or pattern, not {self.admit!r}")
+        if self.admit == "pattern" and not limits.admit_pattern:
+            raise ValueError("admit=pattern needs limits.admit_pattern")
+        self._admit_re = re.compile(limits.admit_pattern) if limits.admit_pattern else None
         self.store = store
         self.default_forecaster = forecaster
         self.forecaster_options = forecaster_options or {}
@@ -147,7 +174,9 @@ class Runtime:
         self.snapshot_interval = snapshot_interval
         self.snapshots_per_round = snapshots_per_round
         self.max_gap_fill = max_gap_fill
-        self.max_payload_bytes = max_payload_bytes
+        self.max_payload_bytes = (
+            limits.max_payload_bytes if max_payload_bytes is None else max_payload_bytes
+        )
         self.batch_wait_s = batch_wait_s
         #: encodes and puts each round's output on the sink (:attr:`sink`)
         self.publisher = Publisher(sink, estimates_encoding)
@@ -158,7 +187,15 @@ class Runtime:
         self.metrics.lag.source = self._lags
         self._forecasters: dict[str, _TimedForecaster] = {}
         #: raw samples per stream, guarded by a lock of its own held only for deque operations
-        self.intake = Intake(queue_size)
+        self.intake = Intake(queue_size, shed=limits.shed, gate=self._gate)
+        #: stream creations left in the token bucket (``new_streams_per_s``), and when filled
+        self._tokens = float(limits.new_streams_burst)
+        self._tokens_t = time.monotonic()
+        #: samples of ids that are not streams, by reason (admission, limits, never valid)
+        self.refused: Counter[str] = Counter()
+        self.idle_removed = 0
+        self._last_idle_sweep = time.monotonic()
+        self._last_prune = 0.0
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -209,7 +246,8 @@ class Runtime:
         attachment: bytes | None = None,
         recv_t: float | None = None,
     ) -> bool:
-        """Queue one raw sample; returns False (and counts ``queue_full``) if the queue is full.
+        """Queue one raw sample; returns False if it was shed by a full queue (counted as
+        ``queue_full``) or refused by the admission gate (counted in :attr:`refused`).
 
         Called from Zenoh callback threads: only deque operations under a short lock.
         """
@@ -229,6 +267,47 @@ class Runtime:
     def pending(self) -> int:
         return self.intake.pending()
 
+    def _gate(self, sid: str, pending_new: int) -> str | None:
+        """Whether an id without a queue may get one (called under the intake lock from a bus
+        thread: reads only, never the runtime lock). Streams that exist always may."""
+        if sid in self.streams:
+            return None
+        if self.admit == "configured":
+            return "not_admitted"
+        if self.admit == "pattern" and not self._admit_re.fullmatch(sid):
+            return "not_admitted"
+        if len(self.streams) + pending_new >= self.limits.max_streams:
+            return "stream_limit"
+        now = time.monotonic()
+        rate, burst = self.limits.new_streams_per_s, self.limits.new_streams_burst
+        self._tokens = min(burst, self._tokens + (now - self._tokens_t) * rate)
+        self._tokens_t = now
+        if self._tokens < 1.0:
+            return "stream_rate"
+        self._tokens -= 1.0
+        return None
+
+    def service_status(self) -> dict[str, Any]:
+        """What the limits cost and refused, for the service as a whole."""
+        with self.lock:
+            refused = self.refused + self.intake.refused
+            mem = sum(s.memory_bytes or 0 for s in self.streams.values())
+            shed = sum(s.rejected.get("queue_full", 0) for s in self.streams.values())
+            out = {
+                "streams": len(self.streams),
+                "auto_created": sum(s.auto for s in self.streams.values()),
+                "admit": self.admit,
+                "refused": dict(sorted(refused.items())),
+                "shed": shed,
+                "idle_removed": self.idle_removed,
+                "memory_bytes": mem,
+                "submitted": self.intake.submitted,
+                "limits": self.limits.model_dump(),
+            }
+        if self.store is not None:
+            out["alarm_log"] = self.store.alarm_stats()
+        return out
+
     # ------------------------------------------------------------------ listeners
     def add_listener(self, fn: Listener) -> None:
         """Call ``fn(event)`` in the worker thread after every published step (keep it fast)."""
@@ -245,8 +324,11 @@ class Runtime:
         snaps = self.store.snapshots()
         with self.lock:
             for sid, cfg in self.store.streams().items():
+                auto = bool(cfg.pop("_auto", False))
                 spec = StreamSpec(**cfg)
-                st = self._new_state(sid, spec)
+                st = self._new_state(sid, spec, check=False)  # restored even if beyond a limit
+                st.auto = auto
+                st.last_seen = time.monotonic()
                 snap = snaps.get(sid)
                 if snap is not None:
                     det = StreamDetector.from_state(snap["state"])
@@ -304,14 +386,34 @@ class Runtime:
         return False
 
     # ------------------------------------------------------------------ streams (API)
-    def _new_state(self, sid: str, spec: StreamSpec) -> StreamState:
+    def check_limits(self, spec: StreamSpec, *, new: bool = True) -> None:
+        """Raise :class:`LimitError` if ``spec`` (a new stream when ``new``) exceeds a limit."""
+        lim = self.limits
+        for what, value, most in (
+            ("channels", spec.channels, lim.max_channels), ("L", spec.L, lim.max_L),
+            ("T_w", spec.T_w, lim.max_T_w), ("T_c", spec.T_c, lim.max_T_c),
+        ):  # fmt: skip
+            if value is not None and value > most:
+                raise LimitError(f"{what}={value} exceeds the limit {most} (--max-{what})")
+        if new and len(self.streams) >= lim.max_streams:
+            raise LimitError(f"{len(self.streams)} streams: the limit is {lim.max_streams}")
+
+    def _new_state(self, sid: str, spec: StreamSpec, *, check: bool = True) -> StreamState:
+        if check:
+            self.check_limits(spec, new=sid not in self.streams)
         name = spec.forecaster or self.default_forecaster
         self.forecaster(name)  # build it now: an unusable forecaster fails the config
         st = StreamState(sid, spec, name)
         st.rejected.update(self._orphan_rejects.pop(sid, {}))  # rejected before it existed
+        cfg = st.det.config
+        st.memory_bytes = memory_bytes(
+            cfg.m, cfg.L, cfg.T_c, history=getattr(cfg, "replay_history", 250) or 0,
+            queue_size=self.intake.queue_size,
+        )  # fmt: skip
         m = self.metrics
         st.metrics = m.for_stream(sid)
         self.streams[sid] = st
+        self.intake.settle(sid)
         return st
 
     def configure(self, sid: str, spec: StreamSpec) -> tuple[StreamState, bool]:
@@ -325,6 +427,7 @@ class Runtime:
             if old is not None and old.spec == spec:
                 return old, False
             st = self._new_state(sid, spec)
+            st.last_seen = time.monotonic()
             if old is not None:
                 st.last_seq = old.last_seq
             if self.store is not None:
@@ -350,6 +453,7 @@ class Runtime:
                 self.store.delete_stream(sid)
             if self.sink is not None:
                 self.sink.forget(sid)
+            self.metrics.forget(sid)
             self.metrics.streams.set(len(self.streams))
 
     def get(self, sid: str) -> StreamState:
@@ -388,29 +492,73 @@ class Runtime:
         """
         if self.batch_wait_s > 0:
             self._wait_for_batch()
-        taken, overflow = self.intake.take()
-        if not taken and not overflow:
+        taken, shed = self.intake.take()
+        if not taken and not shed:
+            self._housekeeping()
             return 0
         t_start = time.perf_counter()
         ledger = Ledger()
         with self.lock:
             self.rounds += 1
             admitted, gaps = self._admit(taken, ledger, now=time.time())
-            for sid in overflow:  # after admission, which may have created the stream
-                detail = f"queue of {self.intake.queue_size} samples is full: the service is behind"
-                self._reject(self.streams.get(sid), Rejection(sid, "queue_full", detail), ledger)
+            for sid, n in shed.items():  # after admission, which may have created the stream
+                detail = (
+                    f"{n} sample(s) shed ({self.intake.shed}): the queue of "
+                    f"{self.intake.queue_size} samples is full, the service is behind"
+                )
+                st = self.streams.get(sid)
+                if st is not None:
+                    st.shed_pending += n
+                self._reject(st, Rejection(sid, "queue_full", detail, count=n), ledger)
+            for item in taken:  # ids that did not become streams keep no queue
+                if item.stream not in self.streams and self.intake.forget_if_empty(item.stream):
+                    self.refused.update(self._orphan_rejects.pop(item.stream, {}))
             self._fill(gaps, ledger)
             self._step(admitted, ledger)
             self.metrics.batch_size.observe(len(ledger.records))
             # the alarm log is committed before any alarm leaves the process
-            if ledger.alarms and self.store is not None:
-                self.store.add_alarms(ledger.alarms)
+            if self.store is not None and (ledger.alarms or ledger.alarm_updates):
+                ids = self.store.add_alarms(ledger.alarms, ledger.alarm_updates)
+                for st, row in zip(ledger.run_states, ids, strict=True):
+                    if st.alarm_run is not None:
+                        st.alarm_run[0] = row
             self._snapshot_urgent.extend(ledger.phase_changes)
         latencies = self.publisher.publish(ledger.records, ledger.rejections, self._listeners)
         observe_many(self.metrics.sample_to_publish, latencies)  # one pass per round
         self.metrics.round_latency.observe(time.perf_counter() - t_start)
         self._snapshot_tick()
-        return len(taken) + len(overflow)
+        self._housekeeping()
+        return len(taken) + sum(shed.values())
+
+    def _housekeeping(self) -> None:
+        """Once a second: remove auto-created streams idle for ``limits.idle_timeout``; once a
+        minute: prune the alarm log by age and rows."""
+        now = time.monotonic()
+        if now - self._last_idle_sweep < 1.0:
+            return
+        self._last_idle_sweep = now
+        timeout = self.limits.idle_timeout
+        if timeout > 0:
+            with self.lock:
+                idle = [
+                    s.id for s in self.streams.values()
+                    if s.auto and now - s.last_seen > timeout and not self.intake.queued(s.id)
+                ]  # fmt: skip
+            for sid in idle:
+                log.info("stream %s: idle for %.0f s, removed (auto-created)", sid, timeout)
+                try:
+                    self.delete(sid)
+                    self.idle_removed += 1
+                except UnknownStream:
+                    pass
+        lim = self.limits
+        if self.store is not None and now - self._last_prune >= 60.0:
+            self._last_prune = now
+            n = self.store.prune_alarms(
+                max_age_s=lim.alarm_retention_days * 86400.0, max_rows=lim.alarm_retention_rows
+            )
+            if n:
+                log.info("alarm log: %d run(s) pruned (retention)", n)
 
     def _admit(
         self, taken: list[Taken], ledger: Ledger, *, now: float
@@ -420,24 +568,41 @@ class Runtime:
         to fill before them."""
         admitted: list[Admitted] = []
         gaps: list[GapFill] = []
+        lim = self.limits
+        mono = time.monotonic()
         for item in taken:
             sid, s = item.stream, item.sample
             st = self.streams.get(sid)
+            if st is not None:
+                st.last_seen = mono
             try:
                 meas = decode(
                     s.payload, s.encoding, s.attachment,
                     m=None if st is None else st.m, max_bytes=self.max_payload_bytes,
+                    max_channels=lim.max_channels,
                 )  # fmt: skip
             except PayloadError as exc:
                 self._reject(st, Rejection(sid, exc.reason, exc.detail, exc.k), ledger)
                 continue
             if st is None:
-                st = self._new_state(sid, self._default_spec(meas.y.size))
+                try:
+                    st = self._new_state(sid, self._default_spec(meas.y.size))
+                except LimitError as exc:
+                    self._reject(None, Rejection(sid, "stream_limit", str(exc), meas.k), ledger)
+                    continue
+                st.auto, st.last_seen = True, mono
                 if self.store is not None:
-                    self.store.put_stream(sid, st.spec.model_dump())
+                    self.store.put_stream(sid, {**st.spec.model_dump(), "_auto": True})
                 self.metrics.streams.set(len(self.streams))
-            d = sequence(st.last_seq, meas.k, max_fill=self.max_gap_fill or st.det.config.L)
+            d = sequence(
+                st.last_seq, meas.k,
+                max_fill=min(self.max_gap_fill or st.det.config.L, lim.max_fill_per_round),
+                max_jump=lim.max_jump, resync=lim.forgery_resync, run=st.jump_run,
+                allow_restart=lim.allow_restart, shed=st.shed_pending,
+            )  # fmt: skip
             if not d.accepted:
+                if d.verdict.value == "suspected_forgery":
+                    st.jump_run = d.run
                 self._reject(st, Rejection(sid, d.verdict.value, d.detail, meas.k), ledger)
                 continue
             count_sequence(st, d)
@@ -474,13 +639,15 @@ class Runtime:
         """Count a rejection in its stream (or, for a stream never seen with a valid sample,
         until it is created) and queue its answer on the errors key."""
         if st is not None:
-            rejected = st.rejected
-        else:
+            count_rejection(st.rejected, self.metrics, rej, ledger)
+        else:  # an id with a queue (admitted) but no stream yet: one label for all such ids
             rejected = self._orphan_rejects.setdefault(rej.stream, Counter())
-        count_rejection(rejected, self.metrics, rej, ledger)
+            count_rejection(rejected, self.metrics, rej, ledger, label="*")
 
     def _default_spec(self, m: int) -> StreamSpec:
-        return StreamSpec(channels=m, **self.defaults)
+        spec = StreamSpec(channels=m, **self.defaults)
+        self.check_limits(spec, new=False)
+        return spec
 
     def _wait_for_batch(self) -> None:
         """Wait up to ``batch_wait_s`` after the oldest queued sample for every known stream to

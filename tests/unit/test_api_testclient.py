@@ -136,7 +136,9 @@ def test_alarm_log_and_published_alarms(client, runtime):
     feed(runtime, "a", range(40))
     feed(runtime, "a", range(40, 45), bias=50.0)
     body = client.get("/streams/a/alarms", params={"since": 40}).json()
-    assert body["count"] == 5 and [a["k"] for a in body["data"]] == [40, 41, 42, 43, 44]
+    # one run of five consecutive alarms: one row, its first k, last k and count
+    assert body["count"] == 1
+    assert [(a["k"], a["last_k"], a["count"]) for a in body["data"]] == [(40, 44, 5)]
     assert [p["k"] for s, p in runtime.sink.alarms if s == "a"] == [40, 41, 42, 43, 44]
 
 

@@ -51,18 +51,18 @@ def test_intake_takes_one_head_per_stream_and_reports_depth():
     assert q.heads() == ([0.0, 10.0], 2)
     taken, overflow = q.take()
     assert [(t.stream, t.sample.recv_t, t.depth) for t in taken] == [("a", 0.0, 2), ("b", 10.0, 0)]
-    assert overflow == [] and q.pending() == 2
+    assert overflow == {} and q.pending() == 2
     assert q.heads() == ([1.0], 2)  # b is known but empty
 
 
-def test_intake_full_queue_refuses_and_remembers_each_refusal():
+def test_intake_full_queue_sheds_and_counts_each_shed_sample():
     q = Intake(queue_size=1)
     assert q.submit("a", sample())
     assert not q.submit("a", sample()) and not q.submit("a", sample())
-    assert q.pending() == 3  # one queued, two refusals to answer
+    assert q.pending() == 3  # one queued, two shed samples to answer
     taken, overflow = q.take()
-    assert len(taken) == 1 and overflow == ["a", "a"]
-    assert q.take() == ([], [])
+    assert len(taken) == 1 and overflow == {"a": 2}
+    assert q.take() == ([], {})
     q.submit("a", sample())
     q.forget("a")
     assert q.pending() == 0
