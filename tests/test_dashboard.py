@@ -459,7 +459,7 @@ def test_stream_events_are_rate_bounded_and_keep_every_alarm(dash_service, feed,
 
     def logged_in_span() -> set[int]:
         logged = httpx.get(
-            f"{svc.url}/streams/burst/alarms", params={"since": lo, "limit": 100_000}
+            f"{svc.url}/streams/burst/alarms", params={"since": lo, "limit": 1000}
         ).json()["data"]
         runs = (range(a["k"], a["last_k"] + 1) for a in logged)  # the log holds alarm runs
         return {k for r in runs for k in r if k <= hi}

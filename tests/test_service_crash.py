@@ -82,7 +82,7 @@ def test_sigkill_and_restart_resumes_online(
         assert after["calibration"]["sigma_hat_logdet"] == before["calibration"]["sigma_hat_logdet"]
         assert after["calibration"]["calibrations"] == 1
 
-        log = http2.get("/streams/crash/alarms", params={"limit": 100_000}).json()
+        log = http2.get("/streams/crash/alarms", params={"limit": 1000}).json()
         logged = {k for a in log["data"] for k in range(a["k"], a["last_k"] + 1)}  # runs
         assert set(seen) <= logged, f"alarms published but not logged: {set(seen) - logged}"
 

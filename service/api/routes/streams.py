@@ -66,7 +66,7 @@ def stream_alarms(
     runtime: RuntimeDep,
     store: StoreDep,
     since: int | None = Query(default=None, description="only alarms with sequence k >= since"),
-    limit: int = Query(default=1000, ge=1, le=100_000),
+    limit: int = Query(default=1000, ge=1, le=1000),
 ) -> AlarmsPublic:
     """The durable alarm log (oldest first); ``count`` is the total matching ``since``."""
     if sid not in runtime.streams:
