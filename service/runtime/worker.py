@@ -494,6 +494,7 @@ class Runtime:
             self._wait_for_batch()
         taken, shed = self.intake.take()
         if not taken and not shed:
+            self._snapshot_tick()  # a stream that went quiet is snapshotted all the same
             self._housekeeping()
             return 0
         t_start = time.perf_counter()
