@@ -1,5 +1,9 @@
 """The Zenoh shell of the service: one subscriber, per-stream publishers, a status queryable.
 
+Intake: the subscriber hands samples to a Zenoh FIFO channel (``intake_channel`` samples,
+held by Zenoh outside the interpreter) that a thread of its own drains in batches into the
+runtime's per-stream queues (``intake_channel=0``: a callback per sample, as before).
+
 Keys (``prefix`` defaults to ``fmguard``)::
 
     <prefix>/<id>/measurements   in   samples (see fmguard.payloads); --keys narrows/splits it
@@ -68,6 +72,7 @@ class Bus:
         estimates_encoding: str = "json",
         block_timeout_s: float = 1.0,
         outbox_size: int = 10_000,
+        intake_channel: int = 65_536,
     ) -> None:
         import zenoh
 
@@ -94,6 +99,9 @@ class Bus:
         self.bad_keys = 0
         self.primary_errors = 0
         self.block_timeout_s = block_timeout_s
+        #: samples Zenoh holds for the intake thread (0: a callback per sample instead)
+        self.intake_channel = intake_channel
+        self._intake_thread: threading.Thread | None = None
         #: alarms and errors waiting for their BLOCK put (the worker never waits for one)
         self._outbox: queue.Queue = queue.Queue(maxsize=outbox_size)
         self._outbox_thread: threading.Thread | None = None
@@ -104,7 +112,15 @@ class Bus:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Bus:
-        self._sub = self.session.declare_subscriber(self.keys, self._on_sample)
+        if self.intake_channel > 0:
+            handler = self._z.handlers.FifoChannel(self.intake_channel)
+            self._sub = self.session.declare_subscriber(self.keys, handler)
+            self._intake_thread = threading.Thread(
+                target=self._pull, args=(self._sub.handler,), name="fmguard-intake", daemon=True
+            )
+            self._intake_thread.start()
+        else:
+            self._sub = self.session.declare_subscriber(self.keys, self._on_sample)
         self._queryable = self.session.declare_queryable(
             stream_key(self.prefix, "*", "status"), self._queries.put
         )
@@ -128,6 +144,9 @@ class Bus:
                 except Exception:  # session already closed
                     pass
         self._sub = self._queryable = None
+        if self._intake_thread is not None:
+            self._intake_thread.join(5.0)
+            self._intake_thread = None
         if self._query_thread is not None:
             self._queries.put(None)
             self._query_thread.join(5.0)
@@ -151,6 +170,26 @@ class Bus:
             self._pubs.clear()
 
     # ------------------------------------------------------------------ intake
+    def _pull(self, channel: Any) -> None:
+        """The intake thread: wait for a sample (GIL released), then take what else is there
+        in one go (up to 4096): one GIL hand-over per batch, not per sample, so a flood on
+        the bus does not starve the worker of the interpreter (a callback per sample did:
+        at 20 k msg/s the worker got the GIL only every few ms)."""
+        while True:
+            try:
+                sample = channel.recv()  # the handler, not the subscriber: undeclare may run
+            except Exception:  # undeclared: the channel is closed
+                return
+            self._on_sample(sample)
+            for _ in range(4095):
+                try:
+                    sample = channel.try_recv()
+                except Exception:
+                    return
+                if sample is None:
+                    break
+                self._on_sample(sample)
+
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh callback: extract bytes and enqueue, nothing else."""
         recv_t = time.time()

@@ -66,7 +66,7 @@ def count_sequence(st: StreamState, d: SeqDecision) -> None:
         st.counters["gaps"] += 1
         st.counters["missing"] += d.missing
         st.metrics.missing.inc(d.missing)
-    st.shed_pending = 0
+    st.shed_pending -= d.shed  # the shed samples inside this gap are settled
     st.jump_run = None
     st.last_seq = d.k
 

@@ -72,6 +72,8 @@ class Intake:
         self.refused: Counter[str] = Counter()
         #: samples handed to :meth:`submit`, in all
         self.submitted = 0
+        #: samples handed to :meth:`submit` per stream with a queue (queued or shed)
+        self._arrived: dict[str, int] = {}
 
     def submit(self, stream: str, sample: QueuedSample) -> bool:
         """Queue ``sample``; False if it was refused by the gate or shed (drop-newest)."""
@@ -86,6 +88,7 @@ class Intake:
                         return False
                     self._new.add(stream)
                 q = self._queues[stream] = deque()
+            self._arrived[stream] = self._arrived.get(stream, 0) + 1
             if len(q) >= self.queue_size:
                 self._shed[stream] = self._shed.get(stream, 0) + 1
                 if self.shed == "drop-newest":
@@ -112,6 +115,11 @@ class Intake:
         with self._lock:
             return sum(len(q) for q in self._queues.values()) + sum(self._shed.values())
 
+    def arrived(self, stream: str) -> int:
+        """Samples of ``stream`` handed to :meth:`submit` since its queue was opened."""
+        with self._lock:
+            return self._arrived.get(stream, 0)
+
     def queued(self, stream: str) -> int:
         with self._lock:
             q = self._queues.get(stream)
@@ -129,6 +137,7 @@ class Intake:
             if q is None or q or stream in self._shed:
                 return False
             del self._queues[stream]
+            self._arrived.pop(stream, None)
             self._new.discard(stream)
             return True
 
@@ -137,4 +146,5 @@ class Intake:
         with self._lock:
             self._queues.pop(stream, None)
             self._shed.pop(stream, None)
+            self._arrived.pop(stream, None)
             self._new.discard(stream)

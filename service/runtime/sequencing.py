@@ -7,8 +7,10 @@ A pure function, :func:`sequence`, decides; the round applies the decision. The 
   restart; the detector carries on with its buffer and calibration), unless restarts are
   refused (``allow_restart=False``: rejected as ``restart_refused``);
 * ``k`` equal to the last: ``duplicate``; older: ``out_of_order`` (both rejected);
-* ``k`` more than ``max_jump`` ahead: ``suspected_forgery``, rejected with the stream's last
-  ``k`` unchanged, so one forged sample (``k = 10**15``) cannot mute the genuine publisher.
+* ``k`` more than ``max_jump`` ahead (not counting the ``shed`` samples the stream's full
+  queue dropped since ``last``: a flood's own jump is no forgery): ``suspected_forgery``,
+  rejected with the stream's last ``k`` unchanged, so one forged sample (``k = 10**15``)
+  cannot mute the genuine publisher.
   A publisher that really jumped is followed once ``resync`` consecutive samples beyond the
   jump (each exactly one ahead of the previous, with no accepted sample between them) have
   arrived: the ``resync``-th is accepted as a ``resync`` (counted; nothing filled), the ones
@@ -16,8 +18,9 @@ A pure function, :func:`sequence`, decides; the round applies the decision. The 
   decision (the caller keeps it; any accepted sample ends it);
 * ``k`` more than one ahead (within ``max_jump``): a gap of ``G = k - last - 1`` samples;
   ``shed`` of them were received but shed by a full queue (counted there as ``queue_full``,
-  so not again as ``missing``); the last ``min(G, max_fill)`` are stepped with forecasts
-  before ``k`` (:meth:`StreamDetector.skip`), so the buffer keeps one value per time step.
+  so not again as ``missing``, nor filled: under overload a forecast per shed sample would
+  double the work); the last ``min(G - shed, max_fill)`` are stepped with forecasts before
+  ``k`` (:meth:`StreamDetector.skip`), so the buffer keeps one value per missing time step.
 
 >>> sequence(None, 7, max_fill=50).verdict.value
 'accept'
@@ -130,7 +133,7 @@ def sequence(
         return SeqDecision(Verdict.DUPLICATE, k, last, run=run)
     if k < last:
         return SeqDecision(Verdict.OUT_OF_ORDER, k, last, run=run)
-    if max_jump is not None and k - last > max_jump:
+    if max_jump is not None and k - last - shed > max_jump:
         count = run.count + 1 if run is not None and k == run.k + 1 else 1
         if count >= resync:
             return SeqDecision(Verdict.RESYNC, k, last)
@@ -138,5 +141,5 @@ def sequence(
     G = k - last - 1
     if G > 0:
         s = min(G, shed)
-        return SeqDecision(Verdict.GAP, k, last, missing=G - s, fill=min(G, max_fill), shed=s)
+        return SeqDecision(Verdict.GAP, k, last, missing=G - s, fill=min(G - s, max_fill), shed=s)
     return SeqDecision(Verdict.ACCEPT, k, last)

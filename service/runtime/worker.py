@@ -501,16 +501,19 @@ class Runtime:
         ledger = Ledger()
         with self.lock:
             self.rounds += 1
+            for sid, n in shed.items():  # shed before the heads taken now were queued
+                st = self.streams.get(sid)
+                if st is not None:
+                    st.shed_pending += n
             admitted, gaps = self._admit(taken, ledger, now=time.time())
             for sid, n in shed.items():  # after admission, which may have created the stream
                 detail = (
                     f"{n} sample(s) shed ({self.intake.shed}): the queue of "
                     f"{self.intake.queue_size} samples is full, the service is behind"
                 )
-                st = self.streams.get(sid)
-                if st is not None:
-                    st.shed_pending += n
-                self._reject(st, Rejection(sid, "queue_full", detail, count=n), ledger)
+                self._reject(
+                    self.streams.get(sid), Rejection(sid, "queue_full", detail, count=n), ledger
+                )
             for item in taken:  # ids that did not become streams keep no queue
                 if item.stream not in self.streams and self.intake.forget_if_empty(item.stream):
                     self.refused.update(self._orphan_rejects.pop(item.stream, {}))

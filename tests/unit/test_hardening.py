@@ -65,7 +65,9 @@ def test_restart_by_policy():
 
 def test_shed_samples_are_not_missing():
     d = sequence(10, 21, max_fill=5, shed=7)  # 10 skipped: 7 shed by the queue, 3 never came
-    assert (d.verdict, d.missing, d.shed, d.fill) == (Verdict.GAP, 3, 7, 5)
+    assert (d.verdict, d.missing, d.shed, d.fill) == (Verdict.GAP, 3, 7, 3)  # shed: not filled
+    # a flood's own jump (shed samples) is no forgery
+    assert sequence(10, 5000, max_fill=5, max_jump=1000, resync=9, shed=4500).verdict is Verdict.GAP
 
 
 def test_every_verdict_reason_is_a_known_reason():
