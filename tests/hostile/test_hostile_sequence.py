@@ -13,7 +13,6 @@ import httpx
 import numpy as np
 from fmguard.payloads import encode_json
 
-
 RNG = np.random.default_rng(5)
 
 
