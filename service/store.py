@@ -250,6 +250,12 @@ class Store:
             out["db_bytes"] = self.size_bytes()
         return out
 
+    def checkpoint(self) -> None:
+        """Move the WAL into the database file and truncate it (the WAL is otherwise recycled
+        at ~1000 pages, ~4 MB, by SQLite's automatic checkpoints)."""
+        with self._lock:
+            self._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+
     def size_bytes(self) -> int:
         """The database file and its WAL, in bytes (0 in memory)."""
         if self.path == ":memory:":
