@@ -1,4 +1,4 @@
-"""``fmguard bench forecast|service``: benchmarks that print and save their figures.
+"""``fmguard bench forecast|service|soak``: benchmarks that print and save their figures.
 
 Each benchmark module exposes ``configure_parser(parser)`` and ``run(args) -> int``.
 """
@@ -8,11 +8,12 @@ from __future__ import annotations
 import argparse
 from types import ModuleType
 
-from . import forecast, service
+from . import forecast, service, soak
 
 BENCHMARKS: dict[str, tuple[ModuleType, str]] = {
     "forecast": (forecast, "forecaster seconds per detection step"),
     "service": (service, "end-to-end service throughput and latency over Zenoh"),
+    "soak": (soak, "minutes of steady load, one stream locked in alarm: loss, RSS, database"),
 }
 
 
