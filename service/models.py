@@ -142,6 +142,8 @@ class StreamStatus(BaseModel):
     memory_bytes: int | None = None
     #: created by its first sample on the bus (removed after idle_timeout), not by the API
     auto_created: bool = False
+    #: the stream's rows of the alarm log: ``{"runs": n, "alarms": n}`` (absent without a store)
+    alarm_log: dict[str, int] | None = None
     alarms: int
     online_steps: int
     alarm_rate: float | None

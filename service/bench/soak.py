@@ -16,8 +16,10 @@ size (file and WAL) and counters are sampled. Reported (and written to ``--out``
 ``db_growth_mb_per_min``    slope of the database size (file + WAL) while ``s0`` is in alarm
 ``alarm_rows``/``alarms``   rows of the alarm log (runs) and the alarms they hold
 ``p50/p99/max_latency_ms``  sample-to-publish (publisher's timestamp to the estimate's
-                            publication), over the whole run (``p99_latency_online_ms``: online
-                            steps only, without the calibrations' ends)
+                            publication), over the whole run; ``*_steady_ms`` from 5 s after
+                            the last calibration ended (the default profile's calibration end
+                            costs the engine ~0.5 s per 34-channel stream, all in one round
+                            when the streams started together)
 ``samples``                 the RSS/DB/counter samples themselves
 
 Examples::
@@ -112,17 +114,27 @@ def loadgen(args: argparse.Namespace) -> dict[str, Any]:
 
 
 class _Latency:
-    """Runtime listener: sample-to-publish latency of every received sample."""
+    """Runtime listener: sample-to-publish latency of every received sample, into arrays
+    allocated up front (``n`` samples: growing lists would add their own slope to the RSS)."""
 
-    def __init__(self) -> None:
-        self.lat: list[float] = []
-        self.online: list[float] = []
+    def __init__(self, n: int) -> None:
+        self._lat = np.zeros(n)
+        self._pub_t = np.zeros(n)
+        self.n = 0
 
     def __call__(self, ev) -> None:
-        if ev.t is not None and not ev.step.missing:
-            self.lat.append(ev.pub_t - ev.t)
-            if ev.step.phase.value == "online":
-                self.online.append(ev.pub_t - ev.t)
+        if ev.t is not None and not ev.step.missing and self.n < self._lat.size:
+            self._lat[self.n] = ev.pub_t - ev.t
+            self._pub_t[self.n] = ev.pub_t
+            self.n += 1
+
+    @property
+    def lat(self) -> np.ndarray:
+        return self._lat[: self.n]
+
+    @property
+    def pub_t(self) -> np.ndarray:
+        return self._pub_t[: self.n]
 
 
 def soak(args: argparse.Namespace) -> dict[str, Any]:
@@ -141,7 +153,7 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
     rt = service.runtime
     # s0 runs the paper's profile: every biased sample alarms (locked in alarm)
     rt.configure("s0", StreamSpec(channels=args.channels, profile="paper"))
-    lat = _Latency()
+    lat = _Latency(int(args.streams * args.rate * args.minutes * 60) + 1000)
     rt.add_listener(lat)
     service.start()
     samples: list[dict[str, Any]] = []
@@ -192,8 +204,15 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
                     rejected[r] = rejected.get(r, 0) + n
             s0 = rt.streams.get("s0")
             s0_alarms = 0 if s0 is None else s0.counters["alarms"]
+            online_at = [(s.calibrated_at or {}).get("t") for s in states]
         service.stop()
-    alarm_stats = _alarm_stats(db)
+    alarm_stats, s0_stats = _alarm_stats(db), _alarm_stats(db, "s0")
+    # steady state: from 5 s after the last stream finished its calibration (the default
+    # profile's calibration end costs ~0.5 s per 34-channel stream in the engine, and streams
+    # started together finish it in the same round)
+    steady_from = max((t for t in online_at if t is not None), default=None)
+    pub_t = np.asarray(lat.pub_t)
+    steady = np.asarray(lat.lat)[pub_t > steady_from + 5.0] if steady_from else np.zeros(0)
     half = [x for x in samples if x["t_s"] >= samples[-1]["t_s"] / 2] if samples else []
     # from 10 s after the attack began (calibration over by then at 50 Hz, m=34)
     attacked = [x for x in samples if x["t_s"] >= args.attack_after + 10]
@@ -222,10 +241,15 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
         "s0_alarms": s0_alarms,
         "alarm_rows": alarm_stats["runs"],
         "alarms_in_log": alarm_stats["alarms"],
+        "s0_alarm_rows": s0_stats["runs"],
+        "s0_alarms_in_log": s0_stats["alarms"],
         "p50_latency_ms": 1e3 * float(np.percentile(a, 50)) if a.size else None,
         "p99_latency_ms": 1e3 * float(np.percentile(a, 99)) if a.size else None,
         "max_latency_ms": 1e3 * float(a.max()) if a.size else None,
-        "p99_latency_online_ms": 1e3 * float(np.percentile(lat.online, 99)) if lat.online else None,
+        "p50_latency_steady_ms": 1e3 * float(np.percentile(steady, 50)) if steady.size else None,
+        "p99_latency_steady_ms": 1e3 * float(np.percentile(steady, 99)) if steady.size else None,
+        "max_latency_steady_ms": 1e3 * float(steady.max()) if steady.size else None,
+        "steady_samples": int(steady.size),
         "memory_bytes_estimated": status["memory_bytes"],
         "publishing": pub,
         "machine": {
@@ -238,11 +262,11 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
     return result
 
 
-def _alarm_stats(db: Path) -> dict[str, int]:
+def _alarm_stats(db: Path, stream: str | None = None) -> dict[str, int]:
     from ..store import Store
 
     with Store(db) as st:
-        return st.alarm_stats()
+        return st.alarm_stats(stream)
 
 
 def _summary(r: dict[str, Any]) -> str:
@@ -254,9 +278,10 @@ def _summary(r: dict[str, Any]) -> str:
         f"{r['rss_mb_end']:.0f} MB (slope {r['rss_slope_mb_per_min']:.2f} MB/min over the second "
         f"half); database {r['db_bytes_end'] / 1e6:.2f} MB, growth "
         f"{r['db_growth_mb_per_min']:.3f} MB/min with s0 locked in alarm ({r['s0_alarms']} "
-        f"alarms in {r['alarm_rows']} row(s)); latency p50/p99/max {r['p50_latency_ms']:.1f}/"
-        f"{r['p99_latency_ms']:.1f}/{r['max_latency_ms']:.1f} ms (online p99 "
-        f"{r['p99_latency_online_ms']:.1f} ms)"
+        f"alarms in {r['s0_alarm_rows']} row(s); {r['alarm_rows']} rows in all); latency "
+        f"p50/p99/max {r['p50_latency_ms']:.1f}/{r['p99_latency_ms']:.1f}/"
+        f"{r['max_latency_ms']:.1f} ms over the run, {r['p50_latency_steady_ms']:.1f}/"
+        f"{r['p99_latency_steady_ms']:.1f}/{r['max_latency_steady_ms']:.1f} ms in steady state"
     )
 
 

@@ -466,7 +466,10 @@ class Runtime:
         """The status document of ``sid`` (:class:`fmguard.models.StreamStatus`) as a dict."""
         with self.lock:
             st = self.get(sid)
-            return st.status(self._forecasters[st.forecaster].describe()).model_dump()
+            doc = st.status(self._forecasters[st.forecaster].describe()).model_dump()
+        if self.store is not None:  # how much of the alarm log is this stream's
+            doc["alarm_log"] = self.store.alarm_stats(sid)
+        return doc
 
     def list_streams(self) -> list[dict[str, Any]]:
         with self.lock:
