@@ -73,7 +73,9 @@ def test_alarm_lock_writes_one_run_and_pages_are_capped(
     log = http.get("/streams/lock/alarms", params={"since": 60}).json()
     assert st["alarms"] >= 3000 and log["count"] == 1
     (run,) = log["data"]
-    assert (run["k"], run["last_k"], run["count"]) == (60, 3059, 3000)
+    # (a noise alarm just before the attack may open the run a step or two early)
+    assert run["k"] <= 60 and run["last_k"] == 3059
+    assert run["count"] == run["last_k"] - run["k"] + 1 >= 3000
     svc.store.checkpoint()  # the WAL (recycled at ~4 MB) into the file
     grown = svc.store.size_bytes() - size0
     print(f"\n3000 alarms in one run: 1 row; database grew {grown / 1e3:.0f} kB")
