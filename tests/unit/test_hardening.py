@@ -195,3 +195,30 @@ def test_alarm_runs_update_one_row_and_retention_prunes(tmp_path):
         assert st.prune_alarms(max_age_s=3600) == 1  # the old run (at=0..2)
         assert st.prune_alarms(max_rows=4) == 6
         assert [r.k for r in st.alarms("a")[0]] == [106, 107, 108, 109]
+
+
+def test_serve_flags_override_the_environment(monkeypatch):
+    from fmguard.cli import build_parser
+    from fmguard.serve import limits_from_args
+
+    monkeypatch.setenv("FMGUARD_MAX_STREAMS", "7")
+    monkeypatch.setenv("FMGUARD_MAX_CHANNELS", "9")
+    args = build_parser().parse_args(
+        ["serve", "--max-streams", "3", "--max-L", "64", "--max-T-w", "70", "--max-T-c", "80",
+         "--admit", "pattern", "--admit-pattern", "p-.*", "--new-streams-per-s", "2",
+         "--idle-timeout", "0", "--max-jump", "50", "--forgery-resync", "4", "--no-allow-restart",
+         "--max-fill-per-round", "8", "--shed", "drop-oldest", "--estimates-block",
+         "--alarm-retention-days", "7", "--alarm-retention-rows", "10"]
+    )  # fmt: skip
+    lim = limits_from_args(args)
+    assert (lim.max_streams, lim.max_channels, lim.max_L, lim.max_T_w, lim.max_T_c) == (
+        3, 9, 64, 70, 80,
+    )  # fmt: skip
+    assert (lim.admit, lim.admit_pattern, lim.new_streams_per_s, lim.idle_timeout) == (
+        "pattern", "p-.*", 2.0, 0.0,
+    )  # fmt: skip
+    assert (lim.max_jump, lim.forgery_resync, lim.allow_restart, lim.max_fill_per_round) == (
+        50, 4, False, 8,
+    )  # fmt: skip
+    assert (lim.shed, lim.estimates_block, lim.alarm_retention_days) == ("drop-oldest", True, 7)
+    assert limits_from_args(build_parser().parse_args(["serve"])).estimates_block is False
