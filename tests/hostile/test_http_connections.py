@@ -155,4 +155,4 @@ def test_default_connection_limits():
     assert (s.header_timeout, s.body_timeout, s.timeout_keep_alive) == (10.0, 10.0, 5)
     assert (s.limit_concurrency, s.max_header_bytes, s.max_sse_clients) == (128, 16384, 32)
     assert (s.max_body_bytes, s.rate_limit_per_s, s.rate_limit_burst) == (65536, 20.0, 40)
-    assert (s.max_L, s.max_T_w, s.max_T_c) == (16384, 100_000, 100_000)
+    assert (s.max_L, s.max_T_w, s.max_T_c) == (512, 10_000, 20_000)  # fmguard.limits

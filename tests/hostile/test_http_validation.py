@@ -55,9 +55,9 @@ def client(runtime):
     [
         ('{"channels": 2, "T_c": 1e30}', "T_c", "valid integer"),
         ('{"channels": 2, "T_w": 1e30}', "T_w", "valid integer"),
-        ('{"channels": 2, "T_c": 1000000000000000000000000000000}', "T_c", "limit 100000"),
-        ('{"channels": 2, "T_w": 100001}', "T_w", "limit 100000"),
-        ('{"channels": 2, "L": 16385}', "L", "16384"),
+        ('{"channels": 2, "T_c": 1000000000000000000000000000000}', "T_c", "limit 20000"),
+        ('{"channels": 2, "T_w": 10001}', "T_w", "limit 10000"),
+        ('{"channels": 2, "L": 513}', "L", "limit 512"),
         ('{"channels": 2, "L": 20.0}', "L", "valid integer"),
         ('{"channels": 2, "alpha_s": NaN}', "alpha_s", "finite number"),
         ('{"channels": 2, "theta": NaN}', "theta", "finite number"),
