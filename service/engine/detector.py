@@ -878,7 +878,8 @@ class StreamDetector:
             det.tau_s = float(state["tau_s"])
             if det.sigma_hat.size:
                 det.sigma_hat_inv = np.linalg.inv(det.sigma_hat)
-            else:
+            else:  # every channel set aside: JSON's [] comes back 1-D
+                det.sigma_hat = np.zeros((0, 0))
                 det.sigma_hat_inv = np.zeros((0, 0))
             if state.get("online") is not None:
                 det._on = _online_from_state(state["online"], det.config)

@@ -1,6 +1,8 @@
 """The default profile's tests and thresholds against their stated false-alarm rates (Monte
 Carlo), no lock-in after injected false alarms, and persistent attacks flagged throughout."""
 
+import json
+
 import numpy as np
 import pytest
 from fmguard.engine import DetectorConfig, StreamDetector, step_batch
@@ -225,3 +227,18 @@ def test_a_calibration_window_quieter_than_what_follows_is_reported():
         det.step(rng.normal(size=3) * (1 + min(k / 3000, 1.0)), Zero())  # sd 1 -> 2
     assert det.calibration_mismatch > MISMATCH_WARNING
     assert "quieter" in _detection(det).warning
+
+
+def test_a_stream_whose_every_channel_is_set_aside_survives_a_snapshot():
+    """A constant stream calibrates (every channel set aside, only ``constant`` can fire) and
+    its state round-trips: the empty sigma_hat comes back 0 x 0, and the restored detector
+    still alarms when the channel moves."""
+    det = StreamDetector(DetectorConfig(m=1, L=20, T_c=100, alpha_s=0.01))
+    ar = make_forecaster("ar")
+    for _ in range(200):
+        det.step(np.array([5.0]), ar)
+    assert det.phase.value == "online" and det.degenerate_channels == [0]
+    back = StreamDetector.from_state(json.loads(json.dumps(det.to_state())))
+    assert back.sigma_hat.shape == (0, 0)
+    assert back.step(np.array([5.0]), ar).alarm is False
+    assert "constant" in back.step(np.array([6.0]), ar).tests
