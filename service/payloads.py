@@ -293,7 +293,9 @@ def _nan(x: float | None) -> float:
 def encode_estimate_binary(stream: str, seq: int, step: Step, t: float | None) -> bytes:
     """The binary form of :func:`encode_estimate` (``stream`` is in the key, not the payload)."""
     y_hat, estimate = step.y_hat, step.estimate
-    m = (y_hat if y_hat is not None else estimate).size
+    either = y_hat if y_hat is not None else estimate
+    assert either is not None  # every step has a forecast or an estimate (warmup: y itself)
+    m = either.size
     head = ESTIMATE_HEADER.pack(
         seq,
         step.k,

@@ -25,7 +25,7 @@ import json
 import sqlite3
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -176,7 +176,7 @@ class Store:
         ]
 
     # ------------------------------------------------------------------ alarms
-    def add_alarms(self, alarms: list[AlarmRecord], updates: list[tuple] = ()) -> list[int]:
+    def add_alarms(self, alarms: list[AlarmRecord], updates: Sequence[tuple] = ()) -> list[int]:
         """Commit new alarm runs and the runs that went on (one transaction); call before
         publishing them. ``updates``: ``(row id, last k, count, max g_s, tests, at)``.
         Returns the new rows' ids, in order."""
@@ -199,7 +199,8 @@ class Store:
                             a.at if a.last_at is None else a.last_at,
                         ),
                     )  # fmt: skip
-                    ids.append(int(cur.lastrowid))
+                    assert cur.lastrowid is not None  # an INSERT always sets it
+                    ids.append(cur.lastrowid)
                 if updates:
                     self._db.executemany(
                         "UPDATE alarms SET last_k = ?, count = ?, g_s = MAX(g_s, ?), test = ?, "

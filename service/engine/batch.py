@@ -12,13 +12,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..forecasters.base import Forecaster
+from ..forecasters.base import Forecasts
 from .detector import DetectorError, Step, StreamDetector
 
 
 def step_batch(
     pairs: Sequence[tuple[StreamDetector, np.ndarray | None]],
-    forecaster: Forecaster,
+    forecaster: Forecasts,
     *,
     validated: bool = False,
 ) -> list[Step | DetectorError]:
@@ -81,7 +81,7 @@ def step_batch(
 
 
 def _forecast_once(
-    blocks: list[np.ndarray], forecaster: Forecaster, keys: list[tuple[int, int, int]]
+    blocks: list[np.ndarray], forecaster: Forecasts, keys: list[tuple[int, int, int]]
 ) -> np.ndarray:
     """One forecaster call for all ``[m, n]`` context blocks: one 2-D array when every context
     has the same length (the steady state), else a list of rows. The rows' ``keys`` go to
@@ -101,7 +101,7 @@ def _forecast_once(
 _TAKES_KEYS: dict[type, bool] = {}
 
 
-def _takes_keys(forecaster: Forecaster) -> bool:
+def _takes_keys(forecaster: Forecasts) -> bool:
     """Whether ``forecaster.forecast`` has a ``keys`` parameter (looked up once per class)."""
     cls = type(forecaster)
     takes = _TAKES_KEYS.get(cls)

@@ -1,6 +1,6 @@
 """Forecasters behind one interface (:class:`Forecaster`)."""
 
-from .base import Forecast, Forecaster, ForecasterError
+from .base import Forecast, Forecaster, ForecasterError, Forecasts
 from .factory import NAMES, make_forecaster
 
-__all__ = ["NAMES", "Forecast", "Forecaster", "ForecasterError", "make_forecaster"]
+__all__ = ["NAMES", "Forecast", "Forecaster", "ForecasterError", "Forecasts", "make_forecaster"]

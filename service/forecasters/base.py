@@ -43,6 +43,20 @@ class _Keyed(Protocol):
     ) -> Forecast: ...
 
 
+class Forecasts(Protocol):
+    """What :func:`fmguard.engine.step_batch` needs of a forecaster: a ``name`` and
+    ``forecast`` (every :class:`Forecaster`, and the runtime's timing proxy around one)."""
+
+    name: str
+
+    def forecast(
+        self,
+        contexts: Sequence[np.ndarray] | np.ndarray,
+        horizon: int = 1,
+        keys: Sequence[Hashable] | None = None,
+    ) -> Forecast: ...
+
+
 class Forecaster(ABC):
     """Zero-shot forecaster: ``forecast(contexts, horizon, keys=None) -> Forecast``.
 

@@ -127,6 +127,7 @@ def account_alarm_run(st: StreamState, rec: StepRecord, ledger: Ledger, *, now: 
     the row (the next round at the earliest), and a run without a stored row (no store) is
     counted in memory only."""
     step = rec.step
+    assert step.g_s is not None  # an online alarm has its statistic
     run = st.alarm_run
     if run is None:
         st.alarm_run = [None, 1, rec.seq, float(step.g_s), list(step.tests)]
@@ -145,6 +146,9 @@ def alarm_record(rec: StepRecord, *, at: float) -> AlarmRecord:
     """The alarm log's row for the first alarm of a run (``k`` the sequence number, ``step``
     the detector's; ``last_k``, ``count``, ``last_at`` grow while the run lasts)."""
     step = rec.step
+    # an online alarm has its statistic, threshold, sample and forecast
+    assert step.g_s is not None and step.tau_s is not None
+    assert step.y_tilde is not None and step.y_hat is not None
     return AlarmRecord(
         stream=rec.stream,
         k=rec.seq,

@@ -62,12 +62,12 @@ def observe_many(hist: Histogram, values: Sequence[float]) -> None:
         for v in values:
             hist.observe(v)
         return
-    v = np.asarray(values, dtype=float)
-    # observe() puts v into the first bucket with v <= bound (the last bound is +Inf)
-    counts = np.bincount(np.searchsorted(bounds, v, side="left"), minlength=len(bounds))
+    arr = np.asarray(values, dtype=float)
+    # observe() puts a value into the first bucket with value <= bound (the last is +Inf)
+    counts = np.bincount(np.searchsorted(bounds, arr, side="left"), minlength=len(bounds))
     for i in np.flatnonzero(counts[: len(bounds)]):
         buckets[i].inc(int(counts[i]))
-    total.inc(float(v.sum()))
+    total.inc(float(arr.sum()))
 
 
 @dataclass(frozen=True, slots=True)

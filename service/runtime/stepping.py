@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import TypeVar
 
 from ..engine import DetectorError, Phase, Step, step_batch
-from ..forecasters import Forecaster
+from ..forecasters import Forecasts
 from ..payloads import Measurement
 from .streams import StreamState
 
@@ -62,7 +62,7 @@ def fill_layers(gaps: Iterable[GapFill]) -> list[list[tuple[StreamState, int]]]:
 
 
 def step_admitted(
-    items: list[Admitted], forecaster: Forecaster
+    items: list[Admitted], forecaster: Forecasts
 ) -> list[tuple[Admitted, Phase, Step | DetectorError]]:
     """One step of each sample (one forecaster call), with the phase it was stepped in."""
     before = [a.state.det.phase for a in items]
@@ -71,7 +71,7 @@ def step_admitted(
 
 
 def step_missing(
-    items: list[tuple[StreamState, int]], forecaster: Forecaster
+    items: list[tuple[StreamState, int]], forecaster: Forecasts
 ) -> list[tuple[StreamState, int, Step | DetectorError]]:
     """One missing sample of each stream stepped with its forecast (one forecaster call)."""
     steps = step_batch([(st.det, None) for st, _ in items], forecaster)

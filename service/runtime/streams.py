@@ -78,8 +78,8 @@ class StreamState:
         self.snapshot_phase: str | None = None
         self.snapshot_at: float | None = None
         self.dirty = False
-        #: this stream's labelled metric children, set by the runtime
-        self.metrics: StreamCounters | None = None
+        #: this stream's labelled metric children, set by the runtime right after creation
+        self.metrics: StreamCounters
         #: created by its first sample on the bus (removed when idle), not through the API
         self.auto = False
         #: monotonic time of the last sample taken from its queue
@@ -156,10 +156,10 @@ class StreamState:
             tau_s=det.tau_s,
             consecutive_alarms=det.consecutive_alarms,
             calibration=Calibration(
-                T_c=det.config.T_c,
+                T_c=det.config.calibration_length,
                 progress=det.calibration_progress,
                 tau_s=det.tau_s,
-                threshold=det.config.threshold,
+                threshold=det.config.threshold_kind,
                 sigma_hat_diag=None if sigma is None else [float(v) for v in sigma.diagonal()],
                 sigma_hat_logdet=None if sigma is None else _finite_or_none(_logdet(sigma)),
                 calibrations=c["calibrations"],

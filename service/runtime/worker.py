@@ -276,7 +276,7 @@ class Runtime:
             return None
         if self.admit == "configured":
             return "not_admitted"
-        if self.admit == "pattern" and not self._admit_re.fullmatch(sid):
+        if self.admit == "pattern" and not (self._admit_re and self._admit_re.fullmatch(sid)):
             return "not_admitted"
         if len(self.streams) + pending_new >= self.limits.max_streams:
             return "stream_limit"
@@ -409,7 +409,7 @@ class Runtime:
         st.rejected.update(self._orphan_rejects.pop(sid, {}))  # rejected before it existed
         cfg = st.det.config
         st.memory_bytes = memory_bytes(
-            cfg.m, cfg.L, cfg.T_c, history=getattr(cfg, "replay_history", 250) or 0,
+            cfg.m, cfg.L, cfg.calibration_length, history=cfg.replay_history,
             queue_size=self.intake.queue_size,
         )  # fmt: skip
         m = self.metrics
@@ -683,6 +683,7 @@ class Runtime:
         now = time.time()
         for st in states:
             if st.det.phase is Phase.ONLINE and st.snapshot_phase != Phase.ONLINE.value:
+                assert st.det.tau_s is not None and st.det.sigma_hat is not None  # online
                 self.store.add_calibration(
                     st.id, step=st.det.k, seq=st.last_seq, tau_s=float(st.det.tau_s),
                     sigma_hat=st.det.sigma_hat.tolist(),

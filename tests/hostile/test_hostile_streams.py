@@ -10,7 +10,7 @@ import httpx
 import numpy as np
 from fmguard.payloads import encode_json
 
-TOKEN = "s3cret"
+TOKEN = "hostile-streams-token-0123"
 
 
 def put_json(session, key: str, k: int, y) -> None:
