@@ -182,6 +182,13 @@ class ServiceProcess:
         return rc
 
 
+@pytest.fixture(scope="session")
+def service_process_class():
+    """:class:`ServiceProcess` itself, for module-scoped fixtures of test folders that have
+    a conftest of their own (``from conftest import`` would find theirs)."""
+    return ServiceProcess
+
+
 @pytest.fixture
 def service_process(zenoh_router):
     made: list[ServiceProcess] = []

@@ -50,10 +50,10 @@ def test_alarms_name_their_tests_everywhere(tmp_path):
     assert fired & {"lower", "replay"}  # a freeze: the lower tail or the fingerprint
     assert all(e["test"] is None for e in sink.estimates if not e["alarm"])
     logged, _ = store.alarms("g")
-    assert (
-        logged and logged[0].k == sink.alarms[0]["k"] and logged[0].test == sink.alarms[0]["test"]
-    )
-    assert all(r.test for r in logged)
+    # the log keeps runs of alarms: the first alarm's k, every test that fired in the run
+    assert logged and logged[0].k == sink.alarms[0]["k"]
+    in_runs = {t for r in logged for t in r.test.split("+")}
+    assert {t for a in sink.alarms for t in a["test"].split("+")} <= in_runs
     det = rt.status("g")["detection"]
     assert det["profile"] == "default" and "lower" in det["tests"]
     assert sum(det["alarms_by_test"].values()) >= len(sink.alarms)

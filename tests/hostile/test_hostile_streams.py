@@ -87,7 +87,7 @@ def test_token_means_only_configured_streams_are_admitted(
     st = wait_refused(svc, wait_for, 5)
     assert st["refused"] == {"not_admitted": 5} and sorted(svc.runtime.streams) == ["ok"]
     # a configuration beyond a limit is refused by the API (422), before any allocation
-    r = http.put("/streams/huge", json={"channels": 4000})
+    r = http.put("/streams/huge", json={"channels": 4000, "T_c": 5000})
     assert r.status_code == 422 and "max-channels" in r.json()["detail"]
 
 

@@ -86,11 +86,9 @@ def chunked(n: int, size: int):
 
 
 @pytest.fixture(scope="module")
-def serve(zenoh_router, tmp_path_factory):
+def serve(zenoh_router, tmp_path_factory, service_process_class):
     """``fmguard serve`` (a subprocess) with a token and the default limits."""
-    from conftest import ServiceProcess  # tests/conftest.py
-
-    p = ServiceProcess(tmp_path_factory.mktemp("body") / "s.db", zenoh_router, token=TOKEN)
+    p = service_process_class(tmp_path_factory.mktemp("body") / "s.db", zenoh_router, token=TOKEN)
     p.wait_ready()
     yield p
     p.kill()
@@ -115,10 +113,8 @@ def test_chunked_body_is_cut_at_the_limit(serve):
     assert r["sent"] < 16 * MB  # answered and closed with most of 50 MB unsent
 
 
-def test_a_slow_body_is_408(zenoh_router, tmp_path):
-    from conftest import ServiceProcess  # tests/conftest.py
-
-    p = ServiceProcess(tmp_path / "s.db", zenoh_router, "--body-timeout", "1", token=TOKEN)
+def test_a_slow_body_is_408(zenoh_router, tmp_path, service_process_class):
+    p = service_process_class(tmp_path / "s.db", zenoh_router, "--body-timeout", "1", token=TOKEN)
     try:
         p.wait_ready()
         r = raw_request(p.port, put_head(100, TOKEN))  # 100 bytes announced, none sent
