@@ -32,7 +32,11 @@ def _excess(x, y):
 
 
 # ---------------------------------------------------------------------------- registry
-@pytest.mark.parametrize("name", PLANT_NAMES)
+@pytest.mark.parametrize(
+    "name",
+    [n if n in ("mass-spring", "metric") else pytest.param(n, marks=pytest.mark.slow)
+     for n in PLANT_NAMES],
+)  # fmt: skip
 def test_registry_interface_and_determinism(name):
     kw = {"burn_in_s": 10.0} if name == "thermal" else {}
     a = make_plant(name, seed=3, **kw)

@@ -37,6 +37,7 @@ def test_alarm_metrics_definitions():
         alarm_metrics(nom, att, (0, 11), (5, 10))
 
 
+@pytest.mark.slow
 def test_reproduce_cli_writes_results_and_figures(tmp_path):
     out = tmp_path / "res"
     rc = main(["reproduce", "lti-stealthy", "--trials", "5", "--out", str(out)])
