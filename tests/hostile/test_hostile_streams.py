@@ -68,6 +68,8 @@ def test_creation_rate_limit(service, zenoh_session, matched_publisher, wait_for
     for i in range(20):
         put_json(zenoh_session, f"fmguard/r{i}/measurements", 0, [1.0])
     st = wait_refused(svc, wait_for, 17)
+    # the three admitted samples may still be in their round when the refusals are counted
+    wait_for(lambda: len(svc.runtime.streams) == 3, 10, what="3 streams")
     assert st["refused"] == {"stream_rate": 17} and len(svc.runtime.streams) == 3
 
 
