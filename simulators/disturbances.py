@@ -28,6 +28,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 from scipy.signal import lfilter
 
 from .base import Plant, SimulatorError
@@ -140,6 +141,36 @@ class BlockStream:
         parts = [self.blocks[b] for b in range(b0, b1 + 1)]
         lo = j - b0 * BLOCK
         return tuple(np.concatenate(cols, axis=0)[lo : lo + n] for cols in zip(*parts, strict=True))
+
+
+class SensorConfig(BaseModel):
+    """The realistic sensor features every block plant shares (its config subclasses this):
+    Student-t noise, quantisation, rare bad-data spikes."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    heavy_tails: bool = Field(True, description="Student-t sensor noise (else Gaussian).")
+    noise_dof: float = Field(5.0, gt=2, description="Student-t degrees of freedom.")
+    quantise: bool = Field(True, description="quantise the outputs.")
+    spikes: bool = Field(True, description="rare bad-data spikes.")
+    spike_prob: float = Field(1e-5, ge=0, le=1, description="spike probability per sample.")
+    spike_size: float = Field(10.0, ge=0, description="spike size in noise sd.")
+
+
+def sensor_block(
+    c: SensorConfig, entropy: int, blk: int, n: int, noise_sd: np.ndarray, noise_stream: int,
+    spike_stream: int,
+) -> np.ndarray:  # fmt: skip
+    """Sensor noise plus spikes [n, m] of block ``blk`` (their own random streams)."""
+    v = sensor_noise(
+        block_rng(entropy, noise_stream, blk), n, noise_sd, c.noise_dof if c.heavy_tails else None
+    )
+    if c.spikes:
+        v += spikes(
+            block_rng(entropy, spike_stream, blk), n, noise_sd.size, c.spike_prob,
+            c.spike_size * noise_sd,
+        )  # fmt: skip
+    return v
 
 
 def block_rng(entropy: int, stream: int, block: int) -> np.random.Generator:

@@ -45,19 +45,19 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import ConfigDict, Field
 
 from .base import SimulatorError, as_matrix
 from .disturbances import (
     BLOCK,
     BlockPlant,
     BlockStream,
+    SensorConfig,
     block_rng,
     ou_block,
     poisson_events,
     quantise,
-    sensor_noise,
-    spikes,
+    sensor_block,
 )
 
 _INIT, _OU, _SETPOINT, _V, _SPIKES = range(5)
@@ -66,7 +66,7 @@ Pair = tuple[float, float]
 Quad = tuple[float, float, float, float]
 
 
-class QuadTankConfig(BaseModel):
+class QuadTankConfig(SensorConfig):
     """Parameters of :class:`QuadTank`: Johansson's (2000) physics at the minimum-phase point
     and our disturbance and sensor defaults (all on, moderate). Unknown fields are refused."""
 
@@ -94,14 +94,8 @@ class QuadTankConfig(BaseModel):
     sigma_h: float = Field(0.05, ge=0, description="level sensor sd [cm].")
     measure_flows: bool = Field(False, description="also output the pump flows q = k v.")
     sigma_q: float = Field(0.1, ge=0, description="flow sensor sd [cm^3/s].")
-    heavy_tails: bool = Field(True, description="Student-t sensor noise (else Gaussian).")
-    noise_dof: float = Field(5.0, gt=2, description="Student-t degrees of freedom.")
-    quantise: bool = Field(True, description="quantise the outputs.")
     quant_h: float = Field(0.02, ge=0, description="level quantisation step [cm].")
     quant_q: float = Field(0.05, ge=0, description="flow quantisation step [cm^3/s].")
-    spikes: bool = Field(True, description="rare bad-data spikes.")
-    spike_prob: float = Field(1e-5, ge=0, le=1, description="spike probability per sample.")
-    spike_size: float = Field(10.0, ge=0, description="spike size in noise sd.")
     burn_in_s: float = Field(300.0, ge=0, description="seconds run before sample 0.")
 
 
@@ -245,20 +239,7 @@ class QuadTank(BlockPlant):
                 offset[i:, loop[i]] = value[i]
             self._offset = offset[-1].copy()
         r = self.h0[:2] + offset
-        v = sensor_noise(
-            block_rng(self.entropy, _V, blk),
-            n,
-            self.noise_sd,
-            c.noise_dof if c.heavy_tails else None,
-        )
-        if c.spikes:
-            v += spikes(
-                block_rng(self.entropy, _SPIKES, blk),
-                n,
-                self.noutputs,
-                c.spike_prob,
-                c.spike_size * self.noise_sd,
-            )
+        v = sensor_block(c, self.entropy, blk, n, self.noise_sd, _V, _SPIKES)
         return dv, r, v
 
     # -------------------------------------------------------------- dynamics

@@ -55,19 +55,20 @@ the operating point only.
 from __future__ import annotations
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import ConfigDict, Field
 
 from .base import SimulatorError
 from .disturbances import (
     BLOCK,
     BlockPlant,
     BlockStream,
+    SensorConfig,
     block_rng,
     ou_block,
     poisson_events,
     quantise,
+    sensor_block,
     sensor_noise,
-    spikes,
 )
 from .ieee14 import IEEE14, N_BUS, N_LINE, N_OUT, N_STATE
 
@@ -75,7 +76,7 @@ from .ieee14 import IEEE14, N_BUS, N_LINE, N_OUT, N_STATE
 _INIT, _OU, _STEPS, _W, _V, _SPIKES = range(6)
 
 
-class RealisticIEEE14Config(BaseModel):
+class RealisticIEEE14Config(SensorConfig):
     """Parameters of :class:`RealisticIEEE14`; the defaults switch every feature on at a
     moderate level (our choices). Unknown fields are refused."""
 
@@ -99,14 +100,8 @@ class RealisticIEEE14Config(BaseModel):
     drift: bool = Field(True, description="slow sinusoidal drift of the dispatch.")
     drift_amplitude: float = Field(0.1, ge=0, lt=1, description="relative drift amplitude.")
     drift_period: float = Field(900.0, gt=0, description="drift period [s] (15 min).")
-    heavy_tails: bool = Field(True, description="Student-t sensor noise (else Gaussian).")
-    noise_dof: float = Field(5.0, gt=2, description="Student-t degrees of freedom.")
-    quantise: bool = Field(True, description="quantise the outputs.")
     quant_omega: float = Field(0.005, ge=0, description="frequency quantisation step.")
     quant_flow: float = Field(0.01, ge=0, description="flow quantisation step [pu] (1 MW).")
-    spikes: bool = Field(True, description="rare bad-data spikes.")
-    spike_prob: float = Field(1e-5, ge=0, le=1, description="spike probability per sample.")
-    spike_size: float = Field(10.0, ge=0, description="spike size in noise sd.")
     burn_in_s: float = Field(60.0, ge=0, description="seconds run before sample 0.")
     noise_fraction: float | None = Field(
         None,
@@ -248,20 +243,7 @@ class RealisticIEEE14(BlockPlant):
             dload += c.step_size * (on - 0.5)
         P[:, self.load_mask] -= dload  # more load = less injection
         w = sensor_noise(block_rng(self.entropy, _W, blk), n, np.full(N_BUS, c.sigma_w), None)
-        v = sensor_noise(
-            block_rng(self.entropy, _V, blk),
-            n,
-            self.noise_sd,
-            c.noise_dof if c.heavy_tails else None,
-        )
-        if c.spikes:
-            v += spikes(
-                block_rng(self.entropy, _SPIKES, blk),
-                n,
-                N_OUT,
-                c.spike_prob,
-                c.spike_size * self.noise_sd,
-            )
+        v = sensor_block(c, self.entropy, blk, n, self.noise_sd, _V, _SPIKES)
         return P, w, v
 
     # -------------------------------------------------------------- dynamics

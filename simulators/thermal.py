@@ -40,19 +40,19 @@ default 30-minute burn-in (90,000 samples) makes construction take 2-3 s; pass a
 from __future__ import annotations
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import ConfigDict, Field
 from scipy.linalg import expm
 
 from .disturbances import (
     BLOCK,
     BlockPlant,
     BlockStream,
+    SensorConfig,
     block_rng,
     ou_block,
     poisson_events,
     quantise,
-    sensor_noise,
-    spikes,
+    sensor_block,
 )
 
 _INIT, _TOUT, _GAIN, _OCC, _SETPOINT, _V, _SPIKES = range(7)
@@ -60,7 +60,7 @@ N_ZONE = 3
 KWH = 3600.0  # kJ per kWh
 
 
-class ThermalConfig(BaseModel):
+class ThermalConfig(SensorConfig):
     """Parameters of :class:`ThermalZones` (all ours, module docstring); unknown fields are
     refused."""
 
@@ -93,14 +93,8 @@ class ThermalConfig(BaseModel):
     sigma_T: float = Field(0.05, ge=0, description="temperature sensor sd [degC].")
     measure_power: bool = Field(True, description="also output the heater powers.")
     sigma_u: float = Field(0.02, ge=0, description="power meter sd [kW].")
-    heavy_tails: bool = Field(True, description="Student-t sensor noise (else Gaussian).")
-    noise_dof: float = Field(5.0, gt=2, description="Student-t degrees of freedom.")
-    quantise: bool = Field(True, description="quantise the outputs.")
     quant_T: float = Field(0.0625, ge=0, description="temperature step [degC] (DS18B20).")
     quant_u: float = Field(0.01, ge=0, description="power step [kW].")
-    spikes: bool = Field(True, description="rare bad-data spikes.")
-    spike_prob: float = Field(1e-5, ge=0, le=1, description="spike probability per sample.")
-    spike_size: float = Field(10.0, ge=0, description="spike size in noise sd.")
     burn_in_s: float = Field(1800.0, ge=0, description="seconds run before sample 0.")
 
 
@@ -252,20 +246,7 @@ class ThermalZones(BlockPlant):
                 offset[i:, zone[i]] = value[i]
             self._offset = offset[-1].copy()
         r = c.setpoint + offset
-        v = sensor_noise(
-            block_rng(self.entropy, _V, blk),
-            n,
-            self.noise_sd,
-            c.noise_dof if c.heavy_tails else None,
-        )
-        if c.spikes:
-            v += spikes(
-                block_rng(self.entropy, _SPIKES, blk),
-                n,
-                self.noutputs,
-                c.spike_prob,
-                c.spike_size * self.noise_sd,
-            )
+        v = sensor_block(c, self.entropy, blk, n, self.noise_sd, _V, _SPIKES)
         return np.column_stack([tout, q]), r, v
 
     def _advance(self, j: int, n: int):
