@@ -56,6 +56,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -171,6 +172,48 @@ def forecast_cost(forecaster, n_contexts: int, L: int, reps: int = 10) -> float:
     return float(np.median(times))
 
 
+class _NullSink:
+    """A sink that publishes nothing (in-process round timings, seeding a store)."""
+
+    def estimate(self, stream, payload):
+        pass
+
+    alarm = error = estimate
+
+    def forget(self, stream):
+        pass
+
+
+def _ticker(streams: int, channels: int, runtimes: list) -> Callable[[int], None]:
+    """``tick(k)``: sample k of S noisy sinusoids of ``channels`` each, binary-encoded and
+    submitted to every runtime (the same samples for all)."""
+    from ..payloads import encode_binary
+
+    rng = np.random.default_rng(0)
+    freqs = rng.uniform(0.01, 0.2, size=(streams, channels))
+
+    def tick(k: int) -> None:
+        y = np.sin(freqs * k) + rng.normal(0, 0.02, (streams, channels))
+        for rt in runtimes:
+            for s in range(streams):
+                p, e, a = encode_binary(k, y[s], time.time())
+                rt.submit(f"s{s}", p, e, a)
+
+    return tick
+
+
+def _bring_online(runtimes: list, tick: Callable[[int], None], channels: int) -> int:
+    """Step every runtime through warmup and calibration; returns the next k."""
+    spec = runtimes[0]._default_spec(channels)
+    k = 0
+    while k < spec.T_w + spec.T_c + 1:
+        tick(k)
+        for rt in runtimes:
+            rt.run_round()
+        k += 1
+    return k
+
+
 def round_cost(
     streams: int,
     channels: int,
@@ -186,38 +229,15 @@ def round_cost(
     Splits a round into the forecaster call and the rest (decode, engine update, encode,
     metrics), so the service's ceiling at rate R is where ``round_ms`` reaches ``1000 / R``.
     """
-    from ..payloads import encode_binary
     from ..runtime import Runtime
 
-    class _Null:
-        def estimate(self, stream, payload):
-            pass
-
-        alarm = error = estimate
-
-        def forget(self, stream):
-            pass
-
     rt = Runtime(
-        None, _Null(), forecaster=forecaster, defaults={"L": L, "T_c": T_c},
+        None, _NullSink(), forecaster=forecaster, defaults={"L": L, "T_c": T_c},
         estimates_encoding=estimates_encoding,
         forecaster_options={forecaster: dict(forecaster_options or {})},
     )  # fmt: skip
-    rng = np.random.default_rng(0)
-    freqs = rng.uniform(0.01, 0.2, size=(streams, channels))
-
-    def tick(k: int) -> None:
-        y = np.sin(freqs * k) + rng.normal(0, 0.02, (streams, channels))
-        for s in range(streams):
-            p, e, a = encode_binary(k, y[s], time.time())
-            rt.submit(f"s{s}", p, e, a)
-
-    spec = rt._default_spec(channels)
-    k = 0
-    while k < spec.T_w + spec.T_c + 1:
-        tick(k)
-        rt.run_round()
-        k += 1
+    tick = _ticker(streams, channels, [rt])
+    k = _bring_online([rt], tick, channels)
     fc = rt.forecaster(forecaster)
     n0 = len(fc.recent)
     total = []
@@ -251,42 +271,18 @@ def round_cost_compare(
     samples; once every stream is online, ``rounds`` rounds are timed alternately (which goes
     first alternates too), so both see the same machine load. Medians in ms per round.
     """
-    from ..payloads import encode_binary
     from ..runtime import Runtime
-
-    class _Null:
-        def estimate(self, stream, payload):
-            pass
-
-        alarm = error = estimate
-
-        def forget(self, stream):
-            pass
 
     variants = {"full_refit": False, "incremental": True}
     rts = {}
     for name, inc in variants.items():
         rts[name] = Runtime(
-            None, _Null(), forecaster="ar", defaults={"L": L, "T_c": T_c},
+            None, _NullSink(), forecaster="ar", defaults={"L": L, "T_c": T_c},
             estimates_encoding="binary", forecaster_options={"ar": {"incremental": inc}},
         )  # fmt: skip
-    rng = np.random.default_rng(0)
-    freqs = rng.uniform(0.01, 0.2, size=(streams, channels))
-
-    def tick(k: int) -> None:
-        y = np.sin(freqs * k) + rng.normal(0, 0.02, (streams, channels))
-        for rt in rts.values():
-            for s in range(streams):
-                p, e, a = encode_binary(k, y[s], time.time())
-                rt.submit(f"s{s}", p, e, a)
-
+    tick = _ticker(streams, channels, list(rts.values()))
+    k = _bring_online(list(rts.values()), tick, channels)
     spec = rts["incremental"]._default_spec(channels)
-    k = 0
-    while k < spec.T_w + spec.T_c + 1:
-        tick(k)
-        for rt in rts.values():
-            rt.run_round()
-        k += 1
     fcs = {name: rt.forecaster("ar") for name, rt in rts.items()}
     total: dict[str, list[float]] = {name: [] for name in rts}
     fcast: dict[str, list[float]] = {name: [] for name in rts}
@@ -372,16 +368,7 @@ def seed_online_store(
     from ..runtime import Runtime
     from ..store import Store
 
-    class _Null:
-        def estimate(self, stream, payload):
-            pass
-
-        alarm = error = estimate
-
-        def forget(self, stream):
-            pass
-
-    rt = Runtime(None, _Null(), forecaster="ar", defaults={"L": L})
+    rt = Runtime(None, _NullSink(), forecaster="ar", defaults={"L": L})
     spec = rt._default_spec(channels)
     n = spec.T_w + spec.T_c
     values = _signal(templates, channels)
