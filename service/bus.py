@@ -48,7 +48,7 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
-from .keys import stream_id, stream_key
+from .keys import check_stream_id, stream_id, stream_key
 from .payloads import JSON_ENCODING
 from .runtime import Runtime, UnknownStream
 
@@ -190,12 +190,24 @@ class Bus:
                     break
                 self._on_sample(sample)
 
+    def _safe_id(self, sample: zenoh.Sample) -> str | None:
+        """The stream id of ``sample``'s key if it is one safe key chunk
+        (:func:`fmguard.keys.check_stream_id`), else None and ``bad_keys`` counted: such a
+        sample is dropped (not answered on its errors key, which would be unsafe too)."""
+        sid = stream_id(str(sample.key_expr))
+        if sid is not None:
+            try:
+                return check_stream_id(sid)
+            except ValueError:
+                pass
+        self.bad_keys += 1
+        return None
+
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh callback: extract bytes and enqueue, nothing else."""
         recv_t = time.time()
-        sid = stream_id(str(sample.key_expr))
+        sid = self._safe_id(sample)
         if sid is None:
-            self.bad_keys += 1
             return
         att = sample.attachment
         self.runtime.submit(
@@ -216,9 +228,8 @@ class Bus:
         """
 
         def on_sample(sample: zenoh.Sample) -> None:
-            sid = stream_id(str(sample.key_expr))
+            sid = self._safe_id(sample)
             if sid is None:
-                self.bad_keys += 1
                 return
             try:
                 callback(sid, sample.payload.to_bytes())
@@ -260,6 +271,10 @@ class Bus:
             ids = list(self.runtime.streams)
         matched = 0
         for sid in ids:
+            try:  # a stream restored from an older database may carry an unsafe id
+                check_stream_id(sid)
+            except ValueError:
+                continue
             key = stream_key(self.prefix, sid, "status")
             if not target.intersects(z.KeyExpr(key)):
                 continue
