@@ -172,18 +172,6 @@ def forecast_cost(forecaster, n_contexts: int, L: int, reps: int = 10) -> float:
     return float(np.median(times))
 
 
-class _NullSink:
-    """A sink that publishes nothing (in-process round timings, seeding a store)."""
-
-    def estimate(self, stream, payload):
-        pass
-
-    alarm = error = estimate
-
-    def forget(self, stream):
-        pass
-
-
 def _ticker(streams: int, channels: int, runtimes: list) -> Callable[[int], None]:
     """``tick(k)``: sample k of S noisy sinusoids of ``channels`` each, binary-encoded and
     submitted to every runtime (the same samples for all)."""
@@ -229,10 +217,10 @@ def round_cost(
     Splits a round into the forecaster call and the rest (decode, engine update, encode,
     metrics), so the service's ceiling at rate R is where ``round_ms`` reaches ``1000 / R``.
     """
-    from ..runtime import Runtime
+    from ..runtime import NullSink, Runtime
 
     rt = Runtime(
-        None, _NullSink(), forecaster=forecaster, defaults={"L": L, "T_c": T_c},
+        None, NullSink(), forecaster=forecaster, defaults={"L": L, "T_c": T_c},
         estimates_encoding=estimates_encoding,
         forecaster_options={forecaster: dict(forecaster_options or {})},
     )  # fmt: skip
@@ -271,13 +259,13 @@ def round_cost_compare(
     samples; once every stream is online, ``rounds`` rounds are timed alternately (which goes
     first alternates too), so both see the same machine load. Medians in ms per round.
     """
-    from ..runtime import Runtime
+    from ..runtime import NullSink, Runtime
 
     variants = {"full_refit": False, "incremental": True}
     rts = {}
     for name, inc in variants.items():
         rts[name] = Runtime(
-            None, _NullSink(), forecaster="ar", defaults={"L": L, "T_c": T_c},
+            None, NullSink(), forecaster="ar", defaults={"L": L, "T_c": T_c},
             estimates_encoding="binary", forecaster_options={"ar": {"incremental": inc}},
         )  # fmt: skip
     tick = _ticker(streams, channels, list(rts.values()))
@@ -365,10 +353,10 @@ def seed_online_store(
     refit on each row's first call), as after a real restart.
     """
     from ..payloads import encode_binary
-    from ..runtime import Runtime
+    from ..runtime import NullSink, Runtime
     from ..store import Store
 
-    rt = Runtime(None, _NullSink(), forecaster="ar", defaults={"L": L})
+    rt = Runtime(None, NullSink(), forecaster="ar", defaults={"L": L})
     spec = rt._default_spec(channels)
     n = spec.T_w + spec.T_c
     values = _signal(templates, channels)

@@ -31,6 +31,18 @@ class Sink(Protocol):
     def forget(self, stream: str) -> None: ...
 
 
+class NullSink:
+    """A :class:`Sink` that publishes nothing (in-process benchmarks and tests)."""
+
+    def estimate(self, stream: str, payload: bytes) -> None:
+        pass
+
+    alarm = error = estimate
+
+    def forget(self, stream: str) -> None:
+        pass
+
+
 class Publisher:
     """Encodes with ``encoding`` (``"json"`` or ``"binary"`` estimates) and puts on ``sink``
     (``None``: listeners only). ``clock`` stamps ``pub_t`` (``time.time``; fixed in tests)."""

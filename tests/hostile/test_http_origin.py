@@ -12,22 +12,12 @@ from fastapi.testclient import TestClient
 from fmguard.api.config import Settings
 from fmguard.api.guard import RateLimiter, same_origin, split_host
 from fmguard.api.main import create_app
-from fmguard.runtime import Runtime
+from fmguard.runtime import NullSink, Runtime
 from fmguard.store import Store
 
 TOKEN = "hostile-origin-token-01"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 EVIL = "http://evil.example"
-
-
-class NullSink:
-    def estimate(self, stream, payload):
-        pass
-
-    alarm = error = estimate
-
-    def forget(self, stream):
-        pass
 
 
 @pytest.fixture

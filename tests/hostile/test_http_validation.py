@@ -16,23 +16,13 @@ from fastapi.testclient import TestClient
 from fmguard.api.config import MIN_TOKEN_LENGTH, Settings
 from fmguard.api.main import create_app
 from fmguard.keys import check_stream_id
-from fmguard.runtime import Runtime
+from fmguard.runtime import NullSink, Runtime
 from fmguard.store import Store
 from pydantic import ValidationError
 
 REPO = Path(__file__).resolve().parents[2]
 TOKEN = "hostile-validation-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}", "Content-Type": "application/json"}
-
-
-class NullSink:
-    def estimate(self, stream, payload):
-        pass
-
-    alarm = error = estimate
-
-    def forget(self, stream):
-        pass
 
 
 @pytest.fixture
