@@ -60,6 +60,7 @@ from pydantic import BaseModel, Field
 
 from .attacks.signal import Bias, Freeze, Missing, Ramp, Replay, Scale, SignalAttack, Smooth
 from .base import SimulatorError
+from .params import IEEE, LTI
 from .plants import PLANT_NAMES, make_plant
 
 log = logging.getLogger(__name__)
@@ -71,14 +72,18 @@ CHUNK = 4096
 #: detection: one-sided binomial tail of the window's alarm count below this
 P_DETECT = 1e-3
 #: the paper's Algorithm 1 parameters (Sec. IV); other plants use the IEEE 14-bus ones
-PAPER_DETECTOR = {
-    "mass-spring": {"L": 50, "T_w": 51, "T_c": 20, "theta": 0.8, "alpha_s": 0.005},
-    "ieee14": {"L": 100, "T_w": 110, "T_c": 200, "theta": 1.0, "alpha_s": 0.001},
-}
+#: the paper's secondary detector for each plant (fmguard.simulators.params, Sec. IV)
+PAPER_DETECTOR = {"mass-spring": LTI.detector.config(), "ieee14": IEEE.detector.config()}
 DETECTORS = ("paper", "default")
-#: Theorem 1 (mass-spring) and Theorem 2 (ieee14) parameters, as reproduce.py
-THEOREM1 = {"alpha_p": 0.005, "delta_alpha_p": 0.004431, "w": (1.0, 0.0), "steps": 20}
-THEOREM2 = {"alpha_p": 0.001, "delta_alpha_p": 0.009238, "w_state": 14, "steps": 51}
+#: Theorem 1 (mass-spring) and Theorem 2 (ieee14) parameters, the paper's (as reproduce.py)
+THEOREM1 = {
+    "alpha_p": LTI.alpha_p, "delta_alpha_p": LTI.delta_alpha_p, "w": LTI.w,
+    "steps": LTI.stealthy.T - LTI.stealthy.k_a,
+}  # fmt: skip
+THEOREM2 = {
+    "alpha_p": IEEE.alpha_p, "delta_alpha_p": IEEE.delta_alpha_p, "w_state": IEEE.w_state,
+    "steps": IEEE.stealthy.T - IEEE.stealthy.k_a,
+}  # fmt: skip
 
 
 class EvaluationError(SimulatorError):

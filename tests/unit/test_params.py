@@ -79,6 +79,13 @@ def test_every_user_reads_the_same_objects():
     assert common.MODEL_DEFAULTS is params.BY_MODEL
     assert common.MODEL_DEFAULTS["mass-spring"] is LTI and common.MODEL_DEFAULTS["ieee14"] is IEEE
     assert demo.IEEE is params.IEEE and demo.DT == IEEE.dt
+    # the evaluation harness: the paper's detector and the Theorem attacks' budgets
+    from fmguard.simulators import evaluate
+
+    assert evaluate.PAPER_DETECTOR["mass-spring"] == LTI.detector.config()
+    assert evaluate.PAPER_DETECTOR["ieee14"] == IEEE.detector.config()
+    assert evaluate.THEOREM1["delta_alpha_p"] == LTI.delta_alpha_p
+    assert evaluate.THEOREM2["delta_alpha_p"] == IEEE.delta_alpha_p
     # the simulators' own defaults agree (ieee14.py keeps its keyword defaults)
     plant = IEEE14()
     assert (plant.dt, plant.sigma_omega, plant.sigma_f, plant.noutputs) == (
