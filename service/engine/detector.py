@@ -131,6 +131,7 @@ FOLDS = 5
 LOWER_KAPPA = 1.0
 #: half-life (steps) of the subspace test's level tracking on non-alarmed samples
 SUBSPACE_HALFLIFE = 250.0
+_SUBSPACE_LAM = 1.0 - 2.0 ** (-1.0 / SUBSPACE_HALFLIFE)
 #: fewest calibration scores for the ``empirical`` threshold (below: the ``exact`` F value)
 MIN_EMPIRICAL = 40
 #: fewest calibration samples to learn the channel subspace
@@ -598,14 +599,14 @@ class StreamDetector:
         if moved:
             independent.append("constant")
         fired += independent
-        if "lower" in fired:
-            independent.append("lower")
+        # what a resync must not overrule: the tests that do not depend on the buffer
+        blocking = independent + (["lower"] if "lower" in fired else [])
 
         # quarantine: does the sample explain itself from the raw buffer? (module doc, 3.)
         resync = False
         if y_hat_raw is not None and self.consecutive_alarms > 0:
             g_raw, _ = self._g(y_tilde - y_hat_raw)
-            consistent = g_raw <= tau_s and not independent
+            consistent = g_raw <= tau_s and not blocking
             self._consistent = self._consistent + 1 if consistent else 0
             if self._consistent >= cfg.resync_steps:
                 resync = True
@@ -615,7 +616,7 @@ class StreamDetector:
                 self.resyncs += 1
                 self._consistent = 0
                 events.append("resync")
-                fired = [t for t in fired if t in independent]
+                fired = [t for t in fired if t in blocking]
                 y_hat, r, g_s = y_hat_raw, y_tilde - y_hat_raw, g_raw
 
         alarm = bool(fired)
@@ -630,7 +631,8 @@ class StreamDetector:
         else:
             self._push(cfg.theta * y_tilde + (1.0 - cfg.theta) * y_hat, y_tilde)  # line 12
             estimate = y_tilde
-            self._track(r, g_s, u, y_tilde, resync)
+            if not resync:  # the resync step's residual is against the raw forecast
+                self._track(r, g_s, u, y_tilde)
         step = Step(self.k, Phase.ONLINE, y_tilde, y_hat, r, g_s, self.tau_s, alarm, estimate,
                     False, tuple(fired), tuple(events))  # fmt: skip
         if moved:
@@ -639,14 +641,14 @@ class StreamDetector:
             step = replace(step, events=(*step.events, "recalibrate"))
         return step
 
-    def _track(self, r: np.ndarray, g_s: float, u: np.ndarray, y: np.ndarray, resync: bool):
+    def _track(self, r: np.ndarray, g_s: float, u: np.ndarray, y: np.ndarray) -> None:
         on = self._on
         assert on is not None
-        if on.tracker is None or resync:
+        if on.tracker is None:
             return
         on.tracker.update(r[on.active], g_s, u)
         if on.subspace is not None:
-            on.subspace.track(y, 1.0 - 2.0 ** (-1.0 / SUBSPACE_HALFLIFE))
+            on.subspace.track(y, _SUBSPACE_LAM)
         if on.steps % 100 == 0 and on.sigma_cal is not None:
             on.mismatch = float(np.trace(np.linalg.solve(on.sigma_cal, on.tracker.sigma)))
             on.mismatch /= on.sigma_cal.shape[0]
