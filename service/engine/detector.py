@@ -92,6 +92,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from .covariance import CovarianceTracker, ledoit_wolf, sample_covariance
 from .replay import ReplayFingerprint
+from .scale import LocalScale
 from .sequential import Cusum, NormalScores, long_run_factor
 from .subspace import Subspace, WindowMean
 from .thresholds import ThresholdKind, empirical_threshold, threshold
@@ -132,6 +133,11 @@ LOWER_KAPPA = 1.0
 #: half-life (steps) of the subspace test's level tracking on non-alarmed samples
 SUBSPACE_HALFLIFE = 250.0
 _SUBSPACE_LAM = 1.0 - 2.0 ** (-1.0 / SUBSPACE_HALFLIFE)
+#: the local scale's shortest default half-life (:mod:`.scale`); the default is
+#: ``max(100, T_c / 5)`` steps: 100 at ``T_c = 500``, 136 at the IEEE-14 grid's 680. Shorter
+#: follows a heteroscedastic feed more closely and hands a slow attacker more (measured with
+#: the paper's short windows, T_c = 20: a 4-step half-life halved the stealthy detections)
+SCALE_HALFLIFE_MIN = 100.0
 #: fewest calibration scores for the ``empirical`` threshold (below: the ``exact`` F value)
 MIN_EMPIRICAL = 40
 #: fewest calibration samples to learn the channel subspace
@@ -157,7 +163,8 @@ class DetectorParams(BaseModel):
     known: ``T_w = L + 1``; ``T_c`` = ``max(20, 3 m)`` (paper) or ``max(500, 20 m)`` (default);
     ``threshold`` = ``exact`` (paper) or ``empirical`` (default); ``tests`` = ``("step",)``
     (paper) or all of :data:`TESTS` (default); ``resync_after`` = off (paper) or 3 (default);
-    ``track_halflife`` = off (paper) or ``10 T_c`` steps (default). The service's stream
+    ``track_halflife`` = off (paper) or ``10 T_c`` steps (default); ``scale_halflife`` = off
+    (paper) or ``max(100, T_c / 5)`` steps (default, :mod:`.scale`). The service's stream
     configuration embeds these fields (``fmguard.runtime.StreamSpec``).
     """
 
@@ -184,6 +191,9 @@ class DetectorParams(BaseModel):
     )
     track_halflife: float | None = Field(
         default=None, ge=0.0, description="half-life of sigma_hat tracking in steps (0: off)"
+    )
+    scale_halflife: float | None = Field(
+        default=None, ge=0.0, description="half-life of the local scale in steps (0: off)"
     )
     tests: tuple[TestName, ...] | None = Field(default=None, description="tests to run")
     cusum_kappa: float = Field(default=0.5, gt=0.0, le=3.0, description="CUSUM reference")
@@ -217,6 +227,9 @@ class DetectorConfig(DetectorParams):
                 d[key] = value
         if d.get("track_halflife") is None:
             d["track_halflife"] = 0.0 if paper else 10.0 * int(d["T_c"])
+        if d.get("scale_halflife") is None:
+            T_c = int(d["T_c"])
+            d["scale_halflife"] = 0.0 if paper else max(SCALE_HALFLIFE_MIN, 0.2 * T_c)
         return d
 
     @model_validator(mode="after")
@@ -359,6 +372,10 @@ class _Online:
         self.subspace_cusum: Cusum | None = None
         self.subspace_mean: WindowMean | None = None
         self.replay: ReplayFingerprint | None = None
+        self.scale: LocalScale | None = None
+        #: the calibration window repeated samples exactly (quantised or counted values):
+        #: an exact repeat online is no evidence of a freeze for the lower test
+        self.repeats = False
         self.off: dict[str, str] = {}  # test -> why it is off
         self.sigma_cal: np.ndarray | None = None
         self.mismatch = 1.0  # tr(sigma_cal^-1 sigma_now) / m, checked every 100 steps
@@ -562,14 +579,22 @@ class StreamDetector:
         on.steps += 1
         fired: list[str] = []
         events: list[str] = []
-        # the per-step test (line 10-11) on the shrunk, tracked sigma_hat
+        # the per-step test (line 10-11) on the shrunk, tracked sigma_hat, against the
+        # threshold times the local scale (upper-tail tests only, module .scale)
         g_s, u = self._g(r)
-        step_alarm = g_s > tau_s
+        s = 1.0 if on.scale is None else on.scale.s
+        step_alarm = g_s > tau_s * s
         if step_alarm and "step" in cfg.test_names:
             fired.append("step")
         if on.cusum is not None:
             assert on.scores is not None  # set with the CUSUM
-            up, low = on.cusum.update(on.scores(g_s))
+            z_up = on.scores(g_s / s)
+            # the lower side against the louder of the calibrated and the tracked sigma_hat
+            # (tracking follows a loud regime; coming back to calibration's noise is no freeze)
+            z = on.scores(g_s * max(1.0, on.mismatch))
+            if on.repeats and self._repeats_last(y_tilde):
+                z = 0.0  # an exact repeat where calibration had them: neutral for `lower`
+            up, low = on.cusum.update(z_up, z)
             if up:
                 fired.append("cusum")
             if low:
@@ -606,7 +631,7 @@ class StreamDetector:
         resync = False
         if y_hat_raw is not None and self.consecutive_alarms > 0:
             g_raw, _ = self._g(y_tilde - y_hat_raw)
-            consistent = g_raw <= tau_s and not blocking
+            consistent = g_raw <= tau_s * s and not blocking
             self._consistent = self._consistent + 1 if consistent else 0
             if self._consistent >= cfg.resync_steps:
                 resync = True
@@ -633,13 +658,22 @@ class StreamDetector:
             estimate = y_tilde
             if not resync:  # the resync step's residual is against the raw forecast
                 self._track(r, g_s, u, y_tilde)
-        step = Step(self.k, Phase.ONLINE, y_tilde, y_hat, r, g_s, self.tau_s, alarm, estimate,
+        if on.scale is not None:
+            on.scale.update(g_s)
+        step = Step(self.k, Phase.ONLINE, y_tilde, y_hat, r, g_s, tau_s * s, alarm, estimate,
                     False, tuple(fired), tuple(events))  # fmt: skip
         if moved:
             # a set-aside channel moved: calibrate again with it (module doc, 4.)
             self.recalibrate()
             step = replace(step, events=(*step.events, "recalibrate"))
         return step
+
+    def _repeats_last(self, y: np.ndarray) -> bool:
+        """``y`` equals the previous measurement exactly, on every channel."""
+        raw = self._B_raw
+        if not raw.n:
+            return False
+        return bool(np.array_equal(y, raw.data[:, (raw.head - 1) % raw.L]))
 
     def _track(self, r: np.ndarray, g_s: float, u: np.ndarray, y: np.ndarray) -> None:
         on = self._on
@@ -746,6 +780,9 @@ class StreamDetector:
         self.sigma_hat_inv = np.linalg.inv(sigma_hat)
         on.sigma_cal = sigma_hat
         on.scores = NormalScores(scores)
+        on.repeats = bool(np.any(np.all(Y[1:] == Y[:-1], axis=1)))
+        if cfg.scale_halflife:
+            on.scale = LocalScale.from_scores(scores, self.tau_s, cfg.scale_halflife)
         tests = set(cfg.tests or ())
         if "cusum" in tests or "lower" in tests:
             # the calibration scores are in time order: their serial correlation sizes v
@@ -912,6 +949,7 @@ def _online_state(on: _Online) -> dict[str, Any]:
         "sigma_cal": _arr(on.sigma_cal),
         "mismatch": on.mismatch,
         "steps": on.steps,
+        "repeats": on.repeats,
     }
     if on.cusum is not None:
         s["cusum"] = [on.cusum.up, on.cusum.low]
@@ -929,6 +967,9 @@ def _online_state(on: _Online) -> dict[str, Any]:
         if on.subspace_scores is not None and on.subspace_cusum is not None:
             s["subspace"]["scores"] = _arr(on.subspace_scores.sorted)
             s["subspace"]["cusum"] = on.subspace_cusum.up
+    if on.scale is not None:
+        sc = on.scale
+        s["scale"] = {"g_bar": sc.g_bar, "tau": sc.tau, "ewma": sc.ewma, "delta": sc.delta}
     if on.replay is not None:
         rp = on.replay
         s["replay"] = {"d": _arr(rp.d), "eps": rp.eps, "hist": _arr(rp._hist), "n": rp._n,
@@ -943,6 +984,7 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
     on.off = dict(s.get("off", {}))
     on.mismatch = float(s.get("mismatch", 1.0))
     on.steps = int(s.get("steps", 0))
+    on.repeats = bool(s.get("repeats", False))
     if s.get("sigma_cal") is not None:
         on.sigma_cal = np.asarray(s["sigma_cal"], dtype=np.float64)
     if s.get("scores") is not None:
@@ -976,6 +1018,10 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
                 on.subspace_scores.n, cfg.cusum_kappa, cfg.alpha("subspace_cusum"), None
             )
             on.subspace_cusum.up = float(sub["cusum"])
+    if "scale" in s and cfg.scale_halflife:
+        sc = s["scale"]
+        on.scale = LocalScale(sc["g_bar"], sc["tau"], cfg.scale_halflife, sc["ewma"],
+                              sc.get("delta", 0.0))  # fmt: skip
     if "replay" in s:
         rp = s["replay"]
         on.replay = ReplayFingerprint(

@@ -136,11 +136,14 @@ class Cusum:
         self.up = 0.0
         self.low = 0.0
 
-    def update(self, z: float) -> tuple[bool, bool]:
-        """Fold in ``z``; returns ``(upper alarm, lower alarm)``."""
+    def update(self, z: float, z_low: float | None = None) -> tuple[bool, bool]:
+        """Fold in ``z`` (and ``z_low`` for the lower side, default ``z``: the detector
+        feeds the upper side the locally scaled score, :mod:`fmguard.engine.scale`);
+        returns ``(upper alarm, lower alarm)``."""
+        zl = (z if z_low is None else z_low) * self._scale
         z *= self._scale
         self.up = max(0.0, self.up + z - self.kappa)
-        self.low = max(0.0, self.low - z - self.kappa_low)
+        self.low = max(0.0, self.low - zl - self.kappa_low)
         return self.up > self.h_up, self.low > self.h_low
 
     def reset(self) -> None:

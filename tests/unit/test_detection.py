@@ -242,3 +242,74 @@ def test_a_stream_whose_every_channel_is_set_aside_survives_a_snapshot():
     assert back.sigma_hat.shape == (0, 0)
     assert back.step(np.array([5.0]), ar).alarm is False
     assert "constant" in back.step(np.array([6.0]), ar).tests
+
+
+def test_a_louder_regime_is_absorbed_by_the_local_scale_and_never_locks_in():
+    """The residual sd doubles for 3,000 steps, then falls back (a volatility regime: busy
+    hours, a price's turbulent week). Against the calibrated sigma_hat alone
+    (``scale_halflife=0``) every loud step risks an alarm; with the local scale
+    (:mod:`fmguard.engine.scale`) the stream alarms at the onset, then within a few half-lives
+    is back near its nominal rate, and no run of alarms is long."""
+    rng = np.random.default_rng(11)
+    m, T_c, alpha_s, n_loud = 3, 500, 0.005, 3000
+    out = {}
+    for halflife in (None, 0.0):  # the default (T_c / 5 = 100 steps), and off
+        cfg = DetectorConfig(m=m, L=10, T_c=T_c, alpha_s=alpha_s, scale_halflife=halflife)
+        det = StreamDetector(cfg)
+        noise = np.random.default_rng(12)
+        for _ in range(cfg.T_w + T_c):
+            det.step(noise.normal(size=m), Zero())
+        loud = [det.step(2.0 * noise.normal(size=m), Zero()) for _ in range(n_loud)]
+        quiet = [det.step(noise.normal(size=m), Zero()) for _ in range(1000)]
+        out[halflife] = (np.array([s.alarm for s in loud]), np.array([s.alarm for s in quiet]))
+    loud, quiet = out[None]
+    assert loud[:50].sum() >= 3  # the onset is seen
+    assert np.mean(loud[1000:]) <= 2 * alpha_s  # 10 half-lives on: nominal again
+    assert longest_run(loud) <= 10 and longest_run(quiet) <= 10
+    assert np.mean(quiet) <= 2 * alpha_s  # the scale never goes below 1: quiet is not hidden
+    loud_off, _ = out[0.0]
+    assert np.mean(loud_off[1000:]) > 10 * alpha_s  # without it the loud regime alarms
+    del rng
+
+
+def test_the_local_scale_keeps_the_step_test_conservative_on_iid_residuals():
+    """``s >= 1``: with the scale the per-step rate on calibration-like residuals is at most
+    the rate without it (Monte Carlo, same residuals), and both stay within their budget."""
+    m, S, n_online, alpha_s = 4, 16, 1500, 0.02
+    rates = {}
+    for halflife in (None, 0.0):
+        cfg = DetectorConfig(m=m, L=10, T_w=11, T_c=300, alpha_s=alpha_s,
+                             scale_halflife=halflife, tests=("step",))  # fmt: skip
+        dets = [StreamDetector(cfg) for _ in range(S)]
+        rng = np.random.default_rng(13)
+        for _ in range(cfg.T_w + cfg.T_c):
+            step_batch([(d, rng.standard_t(6, m)) for d in dets], Zero())
+        alarms = [
+            s.alarm
+            for _ in range(n_online)
+            for s in step_batch([(d, rng.standard_t(6, m)) for d in dets], Zero())
+        ]
+        rates[halflife] = np.mean(alarms)
+    share = 0.6 * alpha_s
+    assert rates[None] <= rates[0.0]
+    assert 0.5 * share <= rates[None] <= 2 * share, rates
+
+
+def test_exact_repeats_alarm_lower_only_where_calibration_never_repeated():
+    """A counted metric (integers: calibration repeats samples) that stalls for 200 steps is
+    no freeze for ``lower``; a continuous channel frozen the same way is flagged at once."""
+    rng = np.random.default_rng(14)
+    n, k_s = 1400, 1000
+    counts = rng.poisson(20, size=(n, 1)).astype(float)
+    cont = 20 + rng.normal(0, 4, size=(n, 1))
+    ar = make_forecaster("ar")
+    lower = {}
+    for name, y in (("counts", counts), ("continuous", cont)):
+        y = y.copy()
+        y[k_s : k_s + 200] = y[k_s - 1]
+        det = StreamDetector(DetectorConfig(m=1, L=30, T_c=500, alpha_s=0.005))
+        steps = [det.step(v, ar) for v in y]
+        assert det._on.repeats is (name == "counts")
+        lower[name] = np.array(["lower" in s.tests for s in steps[k_s : k_s + 200]])
+    assert lower["counts"].sum() == 0
+    assert np.mean(lower["continuous"][30:]) >= 0.9
