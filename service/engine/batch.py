@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..forecasters.base import Forecasts
+from ..forecasters.base import Forecasts, RowBlocks
 from .detector import DetectorError, Step, StreamDetector
 
 
@@ -37,9 +37,11 @@ def step_batch(
     blocks: list[np.ndarray] = []
     slots: list[tuple[int, int, int]] = []  # (pair index, first row, channels)
     checked: list[np.ndarray | None] = []
-    # a stable key per context row, (detector, buffer, channel) with buffer 0 for the
-    # protected buffer and 1 for the raw one: lets a stateful forecaster (ar) update its fit
-    keys: list[tuple[int, int, int]] = []
+    # a stable key per block of context rows, (detector, buffer) with buffer 0 for the
+    # protected buffer and 1 for the raw one, and its row count (the detector's m channels):
+    # lets a stateful forecaster (ar) update its fits, at O(streams) keys per round, not
+    # O(streams x channels); row c of a block is the series (detector, buffer, c)
+    keys: list[tuple[tuple[int, int], int]] = []
     rows = 0
     for i, (det, y) in enumerate(pairs):
         try:
@@ -54,14 +56,15 @@ def step_batch(
                 slots.append((i, rows, 2 * det.m))
                 blocks.append(det.context_view())
                 blocks.append(det.raw_context_view())
-                keys.extend((id(det), b, c) for b in (0, 1) for c in range(det.m))
+                keys.append(((id(det), 0), det.m))
+                keys.append(((id(det), 1), det.m))
                 rows += 2 * det.m
             else:
                 slots.append((i, rows, det.m))
                 blocks.append(det.context_view())
-                keys.extend((id(det), 0, c) for c in range(det.m))
+                keys.append(((id(det), 0), det.m))
                 rows += det.m
-    point = _forecast_once(blocks, forecaster, keys)
+    point = _forecast_once(blocks, forecaster, RowBlocks(keys))
     for i, a, m in slots:
         if not np.isfinite(point[a : a + m]).all():
             results[i] = DetectorError(f"{forecaster.name} returned a non-finite forecast")
@@ -80,13 +83,12 @@ def step_batch(
     return results  # type: ignore[return-value]
 
 
-def _forecast_once(
-    blocks: list[np.ndarray], forecaster: Forecasts, keys: list[tuple[int, int, int]]
-) -> np.ndarray:
+def _forecast_once(blocks: list[np.ndarray], forecaster: Forecasts, keys: RowBlocks) -> np.ndarray:
     """One forecaster call for all ``[m, n]`` context blocks: one 2-D array when every context
-    has the same length (the steady state), else a list of rows. The rows' ``keys`` go to
-    any forecaster whose ``forecast`` takes ``keys`` (every :class:`Forecaster`); a wrapper
-    with the old signature is called without them."""
+    has the same length (the steady state), else a list of rows. The blocks' ``keys`` (one
+    :class:`~fmguard.forecasters.RowBlocks` entry per context block) go to any forecaster
+    whose ``forecast`` takes ``keys`` (every :class:`Forecaster`; those that keep no state
+    ignore them); a wrapper with the old signature is called without them."""
     if not blocks:
         return np.empty(0)
     if len({b.shape[1] for b in blocks}) == 1:

@@ -1,6 +1,14 @@
 """Forecasters behind one interface (:class:`Forecaster`)."""
 
-from .base import Forecast, Forecaster, ForecasterError, Forecasts
+from .base import Forecast, Forecaster, ForecasterError, Forecasts, RowBlocks
 from .factory import NAMES, make_forecaster
 
-__all__ = ["NAMES", "Forecast", "Forecaster", "ForecasterError", "Forecasts", "make_forecaster"]
+__all__ = [
+    "NAMES",
+    "Forecast",
+    "Forecaster",
+    "ForecasterError",
+    "Forecasts",
+    "RowBlocks",
+    "make_forecaster",
+]

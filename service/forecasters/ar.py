@@ -77,13 +77,66 @@ from __future__ import annotations
 
 import os
 import threading
-from collections.abc import Hashable
+from collections.abc import Callable, Hashable
 from concurrent.futures import ThreadPoolExecutor
+from types import ModuleType
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from .base import Forecast, Forecaster, ForecasterError
+from .base import Forecast, Forecaster, ForecasterError, Keys, RowBlocks
+
+#: ``kernel=None`` resolves to this when set (``numpy`` or ``numba``), else to ``numba`` when
+#: numba imports
+ENV_KERNEL = "FMGUARD_AR_KERNEL"
+KERNELS = ("numpy", "numba")
+
+#: a run of rows with one key: ``(key, row count)`` (:class:`~fmguard.forecasters.RowBlocks`)
+Block = tuple[Hashable, int]
+
+_numba_module: ModuleType | None = None
+_numba_error: str | None = None
+_numba_lock = threading.Lock()
+
+
+def numba_kernel() -> ModuleType | None:
+    """The compiled kernel module (:mod:`fmguard.forecasters._ar_numba`), imported and warmed
+    up once per process (its first call loads the machine code from the on-disk cache or
+    compiles it); ``None`` when numba cannot be imported or the kernel fails to compile
+    (:func:`numba_error` says why)."""
+    global _numba_module, _numba_error
+    with _numba_lock:
+        if _numba_module is None and _numba_error is None:
+            try:
+                from . import _ar_numba
+
+                _warm_up(_ar_numba)
+                _numba_module = _ar_numba
+            except Exception as exc:  # ImportError, or numba's compile errors
+                _numba_error = f"{type(exc).__name__}: {exc}"
+    return _numba_module
+
+
+def numba_error() -> str | None:
+    """Why :func:`numba_kernel` is ``None`` (``None`` before it was tried, or when it works)."""
+    return _numba_error
+
+
+def _warm_up(kernel: ModuleType) -> None:
+    """One call of the kernel on a small batch, with the argument types of every later call
+    (so that a forecast never pays the compilation, and the cache holds one signature)."""
+    ar = ARForecaster(threads=1, kernel="numpy")
+    Y = np.random.default_rng(0).standard_normal((2, 24)).cumsum(axis=1)
+    ar._numba_full(kernel, Y, 8, 1)
+
+
+def _blocks_of(keys: Keys | tuple[Block, ...]) -> tuple[Block, ...]:
+    """The blocks of ``keys``: a :class:`RowBlocks`' own, or one block per row of a list."""
+    if isinstance(keys, RowBlocks):
+        return keys.blocks
+    if isinstance(keys, tuple):
+        return keys
+    return tuple((key, 1) for key in keys)
 
 
 class ARForecaster(Forecaster):
@@ -107,6 +160,12 @@ class ARForecaster(Forecaster):
         the state of a key not seen for this many calls is dropped.
     drift
         a keyed row is refitted when ``mean(w)^2 > drift var(w)`` for ``w = y - a``.
+    kernel
+        ``"numba"``: the compiled one-pass kernel (:mod:`fmguard.forecasters._ar_numba`);
+        ``"numpy"``: the batched numpy reference; ``None`` (default): ``$FMGUARD_AR_KERNEL``
+        if set, else ``numba`` when numba imports, else ``numpy`` (:meth:`describe` says which
+        and why). Both compute the same fit with the same stability decisions; their
+        forecasts agree to round-off (``tests/unit/test_ar_kernel.py``).
     """
 
     name = "ar"
@@ -125,6 +184,7 @@ class ARForecaster(Forecaster):
         refresh: int = 256,
         evict_after: int = 64,
         drift: float = 100.0,
+        kernel: str | None = None,
     ) -> None:
         if order < 1:
             raise ForecasterError(f"order must be >= 1, got {order}")
@@ -145,26 +205,54 @@ class ARForecaster(Forecaster):
         self.drift = drift
         self._pool: ThreadPoolExecutor | None = None
         self._pool_lock = threading.Lock()
-        # sliding-window state: per context length, and key -> (length, slot)
+        # sliding-window state: per context length, and block key -> (length, its slots)
         self._state_lock = threading.Lock()
         self._sums: dict[int, _SlidingSums] = {}
-        self._index: dict[Hashable, tuple[int, int]] = {}
-        # keys seen once at a length, without state yet: key -> (length, call)
-        self._pending: dict[Hashable, tuple[int, int]] = {}
+        self._index: dict[Hashable, tuple[int, np.ndarray]] = {}
+        # block keys seen once at a length, without state yet: key -> (length, rows, call)
+        self._pending: dict[Hashable, tuple[int, int, int]] = {}
         self._clock = 0
+        self.kernel, self.kernel_reason = self._resolve_kernel(kernel)
+        self._kernel = numba_kernel() if self.kernel == "numba" else None
+
+    @staticmethod
+    def _resolve_kernel(kernel: str | None) -> tuple[str, str]:
+        """The kernel to use and why (``describe()["kernel_reason"]``)."""
+        if kernel is None:
+            env = os.environ.get(ENV_KERNEL, "").strip()
+            if env:
+                if env not in KERNELS:
+                    raise ForecasterError(f"${ENV_KERNEL}={env!r}: choose numpy or numba")
+                kernel, why = env, f"${ENV_KERNEL}"
+            elif numba_kernel() is not None:
+                return "numba", "default (numba imports)"
+            else:
+                return "numpy", f"numba unavailable ({numba_error()}): numpy reference"
+        else:
+            why = "requested"
+        if kernel not in KERNELS:
+            raise ForecasterError(f"kernel must be numpy or numba, got {kernel!r}")
+        if kernel == "numba" and numba_kernel() is None:
+            raise ForecasterError(
+                f"kernel='numba' ({why}) but numba is unavailable: {numba_error()}"
+            )
+        return kernel, why
 
     def describe(self) -> dict:
         d = {"name": self.name, "order": self.order, "ridge": self.ridge}
-        return {
+        out = {
             **d,
             "threads": self.threads,
             "incremental": self.incremental,
             "refresh": self.refresh,
+            "kernel": self.kernel,
+            "kernel_reason": self.kernel_reason,
         }
+        if self._kernel is not None:
+            out["kernel_cache"] = bool(self._kernel.CACHED)
+        return out
 
-    def _forecast_block(
-        self, Y: np.ndarray, horizon: int, keys: list[Hashable] | None = None
-    ) -> Forecast:
+    def _forecast_block(self, Y: np.ndarray, horizon: int, keys: Keys | None = None) -> Forecast:
         if keys is None or not self.incremental:
             return Forecast(point=self._forecast_rows(Y, horizon))
         with self._state_lock:
@@ -174,7 +262,14 @@ class ARForecaster(Forecaster):
         return Forecast(point=point)
 
     def _forecast_rows(self, Y: np.ndarray, horizon: int) -> np.ndarray:
-        """:meth:`_forecast_equal`, on row blocks in parallel threads when the batch is large."""
+        """The full refit of every row (:meth:`_forecast_equal`; with the numba kernel, its
+        compiled twin), on row blocks in parallel threads when the batch is large."""
+        kernel = self._kernel
+        if kernel is not None:
+            N, n = Y.shape
+            p = min(self.order, (n - 1) // 2)
+            if p >= 1:
+                return self._numba_full(kernel, Y, p, horizon)
         return self._in_row_blocks(lambda B: self._forecast_equal(B, horizon), Y)
 
     def _in_row_blocks(self, fn, *arrays: np.ndarray):
@@ -187,10 +282,7 @@ class ARForecaster(Forecaster):
         parts = min(self.threads, N // self.min_rows_per_thread)
         if parts < 2:
             return fn(*arrays)
-        with self._pool_lock:
-            if self._pool is None:
-                self._pool = ThreadPoolExecutor(self.threads - 1, thread_name_prefix="fmguard-ar")
-            pool = self._pool
+        pool = self._thread_pool()
         bounds = np.linspace(0, N, parts + 1).astype(int)
         blocks = [[A[a:b] for A in arrays] for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
         # the caller's thread works on the first block while the pool works on the others
@@ -200,8 +292,28 @@ class ARForecaster(Forecaster):
             return tuple(np.concatenate(part) for part in zip(*outs, strict=True))
         return np.concatenate(outs)
 
+    def _thread_pool(self) -> ThreadPoolExecutor:
+        with self._pool_lock:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(self.threads - 1, thread_name_prefix="fmguard-ar")
+            return self._pool
+
+    def _in_row_ranges(self, N: int, fn: Callable[[int, int], None]) -> None:
+        """``fn(lo, hi)`` over row ranges covering ``0..N-1``: in parallel threads (the kernel
+        releases the GIL) when the batch is large, as :meth:`_in_row_blocks` splits it."""
+        parts = min(self.threads, N // self.min_rows_per_thread)
+        if parts < 2:
+            fn(0, N)
+            return
+        pool = self._thread_pool()
+        bounds = np.linspace(0, N, parts + 1).astype(int).tolist()
+        futures = [pool.submit(fn, a, b) for a, b in zip(bounds[1:-1], bounds[2:], strict=True)]
+        fn(bounds[0], bounds[1])
+        for f in futures:
+            f.result()
+
     def _forecast(
-        self, contexts: list[np.ndarray], horizon: int, keys: list[Hashable] | None = None
+        self, contexts: list[np.ndarray], horizon: int, keys: Keys | None = None
     ) -> Forecast:
         out = np.empty((len(contexts), horizon))
         lengths = np.fromiter((c.size for c in contexts), dtype=np.int64, count=len(contexts))
@@ -210,71 +322,92 @@ class ARForecaster(Forecaster):
             for _, idx in groups:
                 out[idx] = self._forecast_rows(np.stack([contexts[i] for i in idx]), horizon)
             return Forecast(point=out)
+        blocks = [b for b in _blocks_of(keys) if b[1] > 0]
+        counts = np.fromiter((c for _, c in blocks), dtype=np.int64, count=len(blocks))
+        starts = np.cumsum(counts) - counts
+        block_n = lengths[starts]
+        if not np.array_equal(np.repeat(block_n, counts), lengths):
+            raise ForecasterError("the rows of one key block must have one context length")
+        block_n_list = block_n.tolist()
         with self._state_lock:
             self._clock += 1
-            for _, idx in groups:
+            for n, idx in groups:
                 Y = np.stack([contexts[i] for i in idx])  # [N, n]
-                out[idx] = self._forecast_sliding(Y, [keys[i] for i in idx], horizon)
+                group = tuple(b for b, m in zip(blocks, block_n_list, strict=True) if m == n)
+                out[idx] = self._forecast_sliding(Y, group, horizon)
             self._evict()
         return Forecast(point=out)
 
     # ------------------------------------------------------------ sliding-window update
-    def _forecast_sliding(self, Y: np.ndarray, keys: list[Hashable], horizon: int) -> np.ndarray:
-        """Forecasts of ``Y`` [N, n] with sliding-window state for the keys that earn it.
+    def _forecast_sliding(
+        self, Y: np.ndarray, keys: Keys | tuple[Block, ...], horizon: int
+    ) -> np.ndarray:
+        """Forecasts of ``Y`` [N, n] with sliding-window state for the key blocks that earn it.
 
-        A key gets state at length ``n`` the second call in a row it comes with that length;
-        the first time (a new series, or one whose context is still growing: the detector's
-        warm-up) it is refitted without state, so a warm-up step costs what a full refit
-        costs. The steady state (the same keys as the last call) skips this bookkeeping.
+        ``keys``: one key per row (a list), a :class:`RowBlocks`, or a tuple of blocks
+        ``(key, rows)`` covering the rows in order. A block gets state at length ``n`` (a run
+        of slots, one per row) the second call in a row it comes with that length and row
+        count; the first time (a new series, or one whose context is still growing: the
+        detector's warm-up) it is refitted without state, so a warm-up step costs what a full
+        refit costs. The steady state (the same keys as the last call: one comparison of
+        ``O(blocks)`` for a :class:`RowBlocks`) skips this bookkeeping.
         """
         N, n = Y.shape
         if (n - 1) // 2 < 1:
             return self._forecast_rows(Y, horizon)  # too short for a lag: persistence
         st = self._sums.get(n)
         if st is not None and st.cached is not None and st.cached[0] == keys:
-            return self._forecast_stateful(Y, keys, horizon)
-        take = self._admit(n, keys)
-        if take.all():
-            return self._forecast_stateful(Y, keys, horizon)
+            return self._forecast_stateful(Y, (), keys, horizon)
+        blocks = _blocks_of(keys)
+        take_blocks = self._admit(n, blocks)
+        if all(take_blocks):
+            return self._forecast_stateful(Y, blocks, keys, horizon)
+        counts = np.fromiter((c for _, c in blocks), dtype=np.int64, count=len(blocks))
+        take = np.repeat(np.array(take_blocks, dtype=bool), counts)
         out = np.empty((N, horizon))
         rest = np.flatnonzero(~take)
         out[rest] = self._forecast_rows(Y[rest], horizon)
         if rest.size < N:
             idx = np.flatnonzero(take)
-            out[idx] = self._forecast_stateful(Y[idx], [keys[i] for i in idx], horizon)
+            kept = tuple(b for b, ok in zip(blocks, take_blocks, strict=True) if ok)
+            out[idx] = self._forecast_stateful(Y[idx], kept, kept, horizon)
         return out
 
-    def _admit(self, n: int, keys: list[Hashable]) -> np.ndarray:
-        """Which keys keep (or now get) state at length ``n``; the others are marked pending
-        at ``n`` and their state at another length, if any, is freed."""
-        if len(set(keys)) != len(keys):
+    def _admit(self, n: int, blocks: tuple[Block, ...]) -> list[bool]:
+        """Which blocks keep (or now get) state at length ``n``; the others are marked pending
+        at ``n`` and their state at another length (or row count), if any, is freed."""
+        if len({key for key, _ in blocks}) != len(blocks):
             seen: set[Hashable] = set()
-            for key in keys:
+            for key, _ in blocks:
                 if key in seen:
                     raise ForecasterError(f"key {key!r} appears twice in one call")
                 seen.add(key)
         index, pending, clock = self._index, self._pending, self._clock
-        take = np.zeros(len(keys), dtype=bool)
-        freed: dict[int, list[int]] = {}
-        for i, key in enumerate(keys):
+        take: list[bool] = []
+        for key, rows in blocks:
             where = index.get(key)
-            if where is not None and where[0] == n:
-                take[i] = True
+            if where is not None and where[0] == n and where[1].size == rows:
+                take.append(True)
                 continue
             mark = pending.get(key)
-            if mark is not None and mark[0] == n:
-                take[i] = True  # seen at this length last time: gets a slot now
+            if mark is not None and mark[0] == n and mark[1] == rows:
+                take.append(True)  # seen at this length last time: gets slots now
                 del pending[key]
                 continue
-            pending[key] = (n, clock)
+            take.append(False)
+            pending[key] = (n, rows, clock)
             if where is not None:  # the series changed length: its old state is useless
                 del index[key]
-                freed.setdefault(where[0], []).append(where[1])
-        for m, slots in freed.items():
-            self._release(m, np.array(slots, dtype=np.intp))
+                self._release(where[0], where[1])
         return take
 
-    def _forecast_stateful(self, Y: np.ndarray, keys: list[Hashable], horizon: int) -> np.ndarray:
+    def _forecast_stateful(
+        self,
+        Y: np.ndarray,
+        blocks: tuple[Block, ...],
+        keys: Keys | tuple[Block, ...],
+        horizon: int,
+    ) -> np.ndarray:
         """Forecasts of ``Y`` [N, n], updating each row's lag sums from the previous call's.
 
         A row whose key has state for this length ``n``, fewer than ``refresh`` updates since
@@ -282,7 +415,9 @@ class ARForecaster(Forecaster):
         the seam value and a checksum, see :class:`_SlidingSums`) gets ``O(p^2)`` rank-one
         updates of its sums; every other row (new key, different length, refresh due, jump,
         offset drifted) is refitted from its window as in :meth:`_forecast_equal`, and the
-        forecasts of those rows are exactly the full refit's.
+        forecasts of those rows are the full refit's (bit for bit, with the same kernel).
+        ``blocks`` are the rows' key blocks (may be empty when ``keys``, the call's keys, are
+        the cached ones of the last call).
         """
         N, n = Y.shape
         p = min(self.order, (n - 1) // 2)
@@ -292,7 +427,9 @@ class ARForecaster(Forecaster):
         st = self._sums.get(n)
         if st is None:
             st = self._sums[n] = _SlidingSums(n, p)
-        slot, rows, known = self._assign_slots(st, n, N, keys)
+        slot, rows, known = self._assign_slots(st, n, N, blocks, keys)
+        if self._kernel is not None:
+            return self._numba_sliding(self._kernel, Y, st, slot, known, p, horizon)
         U = Y.view(np.uint64)
         K = n - p
         # -- the shift check: seam value and weighted bit sum (class _SlidingSums)
@@ -365,36 +502,123 @@ class ARForecaster(Forecaster):
         st.root[rows], st.known_root[rows] = root, known
         return out + mu
 
+    # ------------------------------------------------------------ the compiled kernel
+    def _numba_sliding(
+        self,
+        kernel: ModuleType,
+        Y: np.ndarray,
+        st: _SlidingSums,
+        slot: np.ndarray,
+        known: np.ndarray,
+        p: int,
+        horizon: int,
+    ) -> np.ndarray:
+        """:meth:`_forecast_stateful`'s numpy body, as one pass of the compiled kernel
+        (:func:`fmguard.forecasters._ar_numba.ar_rows`) over the rows, in threads for large
+        batches; the rows it leaves (``rest``) are finished by :meth:`_predict`."""
+        N, n = Y.shape
+        U = Y.view(np.uint64)
+        point = np.empty((N, horizon))
+        trace = np.empty(N)
+        rest = np.zeros(N, dtype=bool)
+        refresh, drift, ridge = int(self.refresh), float(self.drift), float(self.ridge)
+
+        def rows(lo: int, hi: int) -> None:
+            kernel.ar_rows(
+                lo, hi, Y, U, slot, known, st.weights, st.a, st.G, st.s, st.T, st.first,
+                st.last, st.total, st.check, st.moves, st.root, st.known_root, st.age, p,
+                refresh, drift, ridge, True, point, trace, rest,
+            )  # fmt: skip
+
+        self._in_row_ranges(N, rows)
+        left = np.flatnonzero(rest)
+        if left.size:
+            j = slot[left]
+            mu = st.a[j][:, None]
+            recent = Y[left][:, : -p - 1 : -1] - mu
+            root, known_root = st.root[j], st.known_root[j]
+            z = self._predict(st.G[j], st.s[j], n, recent, horizon, trace[left], root, known_root)
+            point[left] = z + mu
+            st.root[j], st.known_root[j] = root, known_root
+        return point
+
+    def _numba_full(self, kernel: ModuleType, Y: np.ndarray, p: int, horizon: int) -> np.ndarray:
+        """The full refit of every row of ``Y`` [N, n] by the compiled kernel (stateless: its
+        state arrays are scratch); the rows it leaves are finished by :meth:`_predict`, as
+        :meth:`_forecast_equal` would."""
+        Y = np.ascontiguousarray(Y, dtype=np.float64)
+        N, n = Y.shape
+        p1 = p + 1
+        point = np.empty((N, horizon))
+        trace = np.empty(N)
+        rest = np.zeros(N, dtype=bool)
+        a, G, s = np.empty(N), np.empty((N, p1, p1)), np.empty((N, p1))
+        f = [np.empty(N) for _ in range(3)]
+        u = [np.zeros(N, dtype=np.uint64) for _ in range(2)]
+        i64 = [np.zeros(N, dtype=np.int64) for _ in range(2)]
+        root, known = np.zeros(N, dtype=np.complex128), np.zeros(N, dtype=bool)
+        slot = np.arange(N, dtype=np.intp)
+        weights = np.ones(n, dtype=np.uint64)  # unused: no shift check without state
+        refresh, drift, ridge = int(self.refresh), float(self.drift), float(self.ridge)
+        U = Y.view(np.uint64)
+
+        def rows(lo: int, hi: int) -> None:
+            kernel.ar_rows(
+                lo, hi, Y, U, slot, known, weights, a, G, s, f[0], f[1], f[2], u[0], u[1],
+                i64[0], root, known, i64[1], p, refresh, drift, ridge, False, point, trace, rest,
+            )  # fmt: skip
+
+        self._in_row_ranges(N, rows)
+        left = np.flatnonzero(rest)
+        if left.size:
+            mu = a[left][:, None]
+            recent = Y[left][:, : -p - 1 : -1] - mu
+            point[left] = self._predict(G[left], s[left], n, recent, horizon, trace[left]) + mu
+        return point
+
     def _assign_slots(
-        self, st: _SlidingSums, n: int, N: int, keys: list[Hashable]
+        self,
+        st: _SlidingSums,
+        n: int,
+        N: int,
+        blocks: tuple[Block, ...],
+        keys: Keys | tuple[Block, ...],
     ) -> tuple[np.ndarray, slice | np.ndarray, np.ndarray]:
-        """Each key's slot in ``st`` (new slots for new keys), the same as an index (a slice
-        when contiguous) and whether each key had state there.
+        """Each row's slot in ``st`` (a run of new slots for each new block), the same as an
+        index (a slice when contiguous) and whether each row had state there.
 
         The keys of the last call are cached: the same keys again (the steady state) cost one
-        list comparison instead of a dictionary look-up per row."""
+        comparison (``O(blocks)`` for a :class:`RowBlocks`) instead of a dictionary look-up per
+        block."""
         clock = self._clock
         if st.cached is not None and st.cached[0] == keys:
             _, slot, rows = st.cached
             st.seen[rows] = clock
             return slot, rows, np.ones(N, dtype=bool)
         index = self._index
-        slot = np.empty(N, dtype=np.intp)
-        known = np.zeros(N, dtype=bool)
-        for i, key in enumerate(keys):
+        parts: list[np.ndarray] = []
+        had: list[bool] = []
+        for key, count in blocks:
             where = index.get(key)
-            if where is not None and where[0] == n:
-                j = where[1]
-                if st.seen[j] == clock:
+            if where is not None and where[0] == n and where[1].size == count:
+                js = where[1]
+                if count and st.seen[js[0]] == clock:
                     raise ForecasterError(f"key {key!r} appears twice in one call")
-                known[i] = True
+                had.append(True)
             else:
                 if where is not None:  # the series changed length: its old state is useless
-                    self._release(where[0], np.array([where[1]], dtype=np.intp))
-                j = st.allocate(key)
-                index[key] = (n, j)
-            slot[i] = j
-            st.seen[j] = clock
+                    if where[0] == n:
+                        st.release(where[1])
+                    else:
+                        self._release(where[0], where[1])
+                js = st.allocate(key, count)
+                index[key] = (n, js)
+                had.append(False)
+            parts.append(js)
+            st.seen[js] = clock
+        slot = np.concatenate(parts) if parts else np.empty(0, dtype=np.intp)
+        counts = np.fromiter((c for _, c in blocks), dtype=np.int64, count=len(blocks))
+        known = np.repeat(np.array(had, dtype=bool), counts)
         contiguous = N > 0 and slot[-1] - slot[0] == N - 1 and bool(np.all(np.diff(slot) == 1))
         rows = slice(int(slot[0]), int(slot[0]) + N) if contiguous else slot
         st.cached = (keys, slot, rows)
@@ -407,23 +631,24 @@ class ARForecaster(Forecaster):
             del self._sums[n]
 
     def _evict(self) -> None:
-        """Drop the state of keys not seen in the last ``evict_after`` calls (bounded memory)."""
+        """Drop the state of keys not seen in the last ``evict_after`` calls (bounded memory):
+        a stream that is removed, or a buffer no longer forecast, frees its slots this way."""
         for n, st in list(self._sums.items()):
             stale = st.stale(self._clock - self.evict_after)
             if stale.size:
-                for j in stale:
-                    del self._index[st.keys[j]]
-                st.release(stale)
+                for key in dict.fromkeys(st.keys[j] for j in stale.tolist()):
+                    _, js = self._index.pop(key)
+                    st.release(js)
             if not st.used:
                 del self._sums[n]
         if self._clock % self.evict_after == 0 and self._pending:
             before = self._clock - self.evict_after
-            for key in [k for k, (_, c) in self._pending.items() if c < before]:
+            for key in [k for k, (_, _, c) in self._pending.items() if c < before]:
                 del self._pending[key]
 
     def state_size(self) -> int:
-        """How many series have sliding-window state (for tests and status)."""
-        return len(self._index)
+        """How many rows (series) have sliding-window state (for tests and status)."""
+        return sum(st.used for st in self._sums.values())
 
     def reset(self) -> None:
         """Forget all sliding-window state (the next call refits every row)."""
@@ -682,6 +907,7 @@ class _SlidingSums:
     def __init__(self, n: int, p: int, capacity: int = 64) -> None:
         self.n, self.p = n, p
         self.weights = 2 * np.arange(n, dtype=np.uint64) + np.uint64(1)
+        #: the key of the block each slot belongs to (None: free)
         self.keys: list[Hashable | None] = []
         self.free: list[int] = []
         self.used = 0
@@ -716,20 +942,24 @@ class _SlidingSums:
         self.keys.extend([None] * (capacity - old))
         self.free.extend(range(capacity - 1, old - 1, -1))
 
-    def allocate(self, key: Hashable) -> int:
-        if not self.free:
-            self._grow(2 * len(self.keys))
-        j = self.free.pop()
+    def allocate(self, key: Hashable, count: int = 1) -> np.ndarray:
+        """``count`` free slots for the rows of the block ``key`` (the lowest free first, so
+        that blocks allocated together get one contiguous run: an index slice)."""
+        if len(self.free) < count:
+            self._grow(max(2 * len(self.keys), len(self.keys) + count))
+        js = self.free[len(self.free) - count :][::-1]
+        del self.free[len(self.free) - count :]
         self.cached = None
-        self.keys[j] = key
-        self.used += 1
-        return j
+        for j in js:
+            self.keys[j] = key
+        self.used += count
+        return np.array(js, dtype=np.intp)
 
     def release(self, slots: np.ndarray) -> None:
         self.cached = None
         for j in slots.tolist():
             self.keys[j] = None
-            self.free.append(j)
+        self.free.extend(slots[::-1].tolist())  # popped lowest first when reused
         self.seen[slots] = _NEVER  # never stale again until reused
         self.used -= slots.size
 

@@ -11,10 +11,12 @@ call with S*m contexts.
 
 from __future__ import annotations
 
+import bisect
 from abc import ABC, abstractmethod
-from collections.abc import Hashable, Sequence
+from collections.abc import Hashable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import ClassVar, Protocol, cast
+from itertools import accumulate
+from typing import ClassVar, Protocol, cast, overload
 
 import numpy as np
 
@@ -31,16 +33,81 @@ class Forecast:
     quantiles: np.ndarray | None = None
 
 
+class RowBlocks(Sequence[Hashable]):
+    """The rows' keys of one call as runs of rows: ``blocks = ((key, count), ...)``.
+
+    Block ``b`` names the next ``count_b`` rows (in order): one detector buffer's ``m``
+    channels, say, so that :func:`fmguard.engine.step_batch` builds ``O(streams)`` keys per
+    round instead of ``O(streams x channels)``, and a stateful backend (``ar``) maps each
+    block to its own run of state slots. Block keys must be unique within a call; the rows of
+    one block must have one context length. As a sequence it is the per-row keys,
+    ``(*key, c)`` for a tuple ``key`` and ``(key, c)`` otherwise (``c = 0..count-1``), so
+    code that wants one key per row still gets one; building them is ``O(rows)``, which
+    :class:`Forecaster` backends avoid by reading :attr:`blocks`. Two ``RowBlocks`` are
+    equal when their blocks are (a cheap ``O(blocks)`` comparison, the steady-state test).
+    """
+
+    __slots__ = ("blocks", "_ends")
+
+    def __init__(self, blocks: Sequence[tuple[Hashable, int]]) -> None:
+        self.blocks: tuple[tuple[Hashable, int], ...] = tuple(blocks)
+        if any(count < 0 for _, count in self.blocks):
+            raise ForecasterError("a block's row count must be >= 0")
+        self._ends = list(accumulate(count for _, count in self.blocks))
+
+    def __len__(self) -> int:
+        return self._ends[-1] if self._ends else 0
+
+    @staticmethod
+    def row_key(key: Hashable, c: int) -> Hashable:
+        return (*key, c) if isinstance(key, tuple) else (key, c)
+
+    @overload
+    def __getitem__(self, i: int) -> Hashable: ...
+
+    @overload
+    def __getitem__(self, i: slice) -> list[Hashable]: ...
+
+    def __getitem__(self, i: int | slice) -> Hashable | list[Hashable]:
+        if isinstance(i, slice):
+            return [self[k] for k in range(*i.indices(len(self)))]
+        if i < 0:
+            i += len(self)
+        if not 0 <= i < len(self):
+            raise IndexError("row index out of range")
+        b = bisect.bisect_right(self._ends, i)
+        key, count = self.blocks[b]
+        return self.row_key(key, i - (self._ends[b] - count))
+
+    def __iter__(self) -> Iterator[Hashable]:
+        for key, count in self.blocks:
+            for c in range(count):
+                yield self.row_key(key, c)
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, RowBlocks):
+            return self.blocks == other.blocks
+        return NotImplemented
+
+    def __hash__(self) -> int:
+        return hash(self.blocks)
+
+    def __repr__(self) -> str:
+        return f"RowBlocks({list(self.blocks)!r})"
+
+
+#: the ``keys`` a keyed backend's hooks get: one key per row, or runs of rows
+Keys = list[Hashable] | RowBlocks
+
+
 class _Keyed(Protocol):
     """The hooks of a backend with ``keyed = True``: they take the rows' keys as well."""
 
     def _forecast(
-        self, contexts: list[np.ndarray], horizon: int, keys: list[Hashable] | None
+        self, contexts: list[np.ndarray], horizon: int, keys: Keys | None
     ) -> Forecast: ...
 
-    def _forecast_block(
-        self, Y: np.ndarray, horizon: int, keys: list[Hashable] | None
-    ) -> Forecast: ...
+    def _forecast_block(self, Y: np.ndarray, horizon: int, keys: Keys | None) -> Forecast: ...
 
 
 class Forecasts(Protocol):
@@ -68,7 +135,8 @@ class Forecaster(ABC):
     #: the shortest context the backend can forecast from
     min_context: int = 1
     #: whether the backend uses the rows' ``keys``: then :meth:`_forecast` and
-    #: :meth:`_forecast_block` are called with a third argument, the keys (a list, or None);
+    #: :meth:`_forecast_block` are called with a third argument, the keys (a list of one key
+    #: per row, a :class:`RowBlocks`, or None);
     #: such a backend implements :class:`_Keyed`'s signatures
     keyed: ClassVar[bool] = False
 
@@ -87,22 +155,24 @@ class Forecaster(ABC):
     ) -> Forecast:
         """Forecast ``horizon`` steps ahead for every context (validated; never written to).
 
-        ``keys`` (optional, one hashable per context, unique within the call) name the series
-        each row belongs to, so that a stateful backend can reuse work from the previous call
-        for the same series (``ar`` updates its fit when the new context is the old one shifted
-        by one sample). A backend that keeps no state ignores them; forecasts never depend on
-        them, only the cost does.
+        ``keys`` (optional, one hashable per context, unique within the call, or a
+        :class:`RowBlocks` naming runs of rows) name the series each row belongs to, so that a
+        stateful backend can reuse work from the previous call for the same series (``ar``
+        updates its fit when the new context is the old one shifted by one sample). A backend
+        that keeps no state ignores them (``keyed = False``: its hooks never see them);
+        forecasts never depend on them, only the cost does.
         """
         if horizon < 1:
             raise ForecasterError(f"horizon must be >= 1, got {horizon}")
+        row_keys: Keys | None = None
         if keys is not None:
-            keys = list(keys)
-            if len(keys) != len(contexts):
+            row_keys = keys if isinstance(keys, RowBlocks) else list(keys)
+            if len(row_keys) != len(contexts):
                 raise ForecasterError(
-                    f"got {len(keys)} keys for {len(contexts)} contexts (one key per context)"
+                    f"got {len(row_keys)} keys for {len(contexts)} contexts (one key per context)"
                 )
         if isinstance(contexts, np.ndarray) and contexts.ndim == 2:
-            return self._forecast_array(contexts, horizon, keys)
+            return self._forecast_array(contexts, horizon, row_keys)
         batch: list[np.ndarray] = []
         for i, c in enumerate(contexts):
             a = np.asarray(c, dtype=np.float64)
@@ -119,7 +189,7 @@ class Forecaster(ABC):
             bad = next(i for i, a in enumerate(batch) if not np.isfinite(a).all())
             raise ForecasterError(f"context {bad} contains NaN or inf")
         if self.keyed:
-            out = cast(_Keyed, self)._forecast(batch, horizon, keys)
+            out = cast(_Keyed, self)._forecast(batch, horizon, row_keys)
         else:
             out = self._forecast(batch, horizon)
         if out.point.shape != (len(batch), horizon):
@@ -129,7 +199,7 @@ class Forecaster(ABC):
         return out
 
     def _forecast_array(
-        self, contexts: np.ndarray, horizon: int, keys: list[Hashable] | None = None
+        self, contexts: np.ndarray, horizon: int, keys: Keys | None = None
     ) -> Forecast:
         Y = np.asarray(contexts, dtype=np.float64)
         N, n = Y.shape

@@ -3,7 +3,14 @@
 import numpy as np
 import pytest
 from fmguard.forecasters import ForecasterError
-from fmguard.forecasters.ar import ARForecaster, _lag_gram
+from fmguard.forecasters.ar import ENV_KERNEL, ARForecaster, _lag_gram
+
+
+@pytest.fixture(autouse=True, params=["numba", "numpy"])
+def kernel(request, monkeypatch):
+    """Every test here runs with both kernels (the compiled one and the numpy reference)."""
+    monkeypatch.setenv(ENV_KERNEL, request.param)
+    return request.param
 
 
 def noisy_sinusoids(N, n, seed=0):

@@ -1,5 +1,7 @@
 """``ar`` with keys: the sliding-window update forecasts what the full refit forecasts.
 
+Every test runs with both kernels (``kernel="numba"`` and the numpy reference).
+
 Tolerance (the equivalence claim), for every row and every step:
 ``|f_incremental - f_full| <= 1e-8 * std(window) + 8 ulp(max |window|)``. The second term is
 the float64 resolution of the level (1e6 plus a signal of spread 1e-3 cannot be forecast to
@@ -15,12 +17,19 @@ rows instead of updating them, so they are equal too (kind 2 below).
 import numpy as np
 import pytest
 from fmguard.engine import DetectorConfig, StreamDetector, step_batch
-from fmguard.forecasters import Forecast, Forecaster, ForecasterError
-from fmguard.forecasters.ar import ARForecaster
+from fmguard.forecasters import Forecast, Forecaster, ForecasterError, RowBlocks
+from fmguard.forecasters.ar import ENV_KERNEL, ARForecaster
 
 RTOL = 1e-8
 ULPS = 8
 KINDS = 7
+
+
+@pytest.fixture(autouse=True, params=["numba", "numpy"])
+def kernel(request, monkeypatch):
+    """Every test here runs with both kernels (the compiled one and the numpy reference)."""
+    monkeypatch.setenv(ENV_KERNEL, request.param)
+    return request.param
 
 
 def varied_series(N, length, seed):
@@ -244,7 +253,9 @@ def test_step_batch_passes_one_stable_key_per_row():
     for _ in range(15):
         step_batch([(d, rng.normal(size=3)) for d in dets], rec)
     last = rec.keys[-1]
-    assert last == [(id(d), 0, c) for d in dets for c in range(3)]
+    # one key block per detector buffer (O(streams) per round), read as one key per row
+    assert isinstance(last, RowBlocks) and last.blocks == tuple(((id(d), 0), 3) for d in dets)
+    assert list(last) == [(id(d), 0, c) for d in dets for c in range(3)]
     assert all(k == last for k in rec.keys[-3:])
     # a wrapper without the keys argument still works (called without keys) ...
     out = step_batch([(d, rng.normal(size=3)) for d in dets], DuckForecaster(ARForecaster()))
@@ -252,7 +263,7 @@ def test_step_batch_passes_one_stable_key_per_row():
     # ... and one that forwards them gets them (the runtime's timing proxy, once it does)
     inner = KeyRecorder()
     step_batch([(d, rng.normal(size=3)) for d in dets], KeyedDuck(inner))
-    assert inner.keys[-1] == [(id(d), 0, c) for d in dets for c in range(3)]
+    assert list(inner.keys[-1]) == [(id(d), 0, c) for d in dets for c in range(3)]
 
 
 class KeyedDuck(DuckForecaster):
@@ -336,6 +347,8 @@ def test_step_batch_with_keys_tracks_the_full_refit_through_alarms():
             if sa.y_hat is not None:
                 np.testing.assert_allclose(sa.y_hat, sb.y_hat, rtol=0, atol=1e-9)
             alarms += bool(sa.alarm)
-        raw_rows = max(raw_rows, sum(key[1] == 1 for key in [*inc._index, *inc._pending]))
+        rows = [v[1].size for k, v in inc._index.items() if k[1] == 1]
+        rows += [v[1] for k, v in inc._pending.items() if k[1] == 1]
+        raw_rows = max(raw_rows, sum(rows))
     assert alarms >= 20
     assert raw_rows >= 2 * m  # quarantined streams: their raw buffers were forecast, keyed
