@@ -12,7 +12,7 @@ from . import ar, forecast, service, soak
 
 BENCHMARKS: dict[str, tuple[ModuleType, str]] = {
     "forecast": (forecast, "forecaster seconds per detection step"),
-    "ar": (ar, "ar forecaster: full refit vs sliding-window update, ms per step at each L"),
+    "ar": (ar, "ar forecaster: full refit vs sliding-window update, numpy vs numba, ms/step"),
     "service": (service, "end-to-end service throughput and latency over Zenoh"),
     "soak": (soak, "minutes of steady load, one stream locked in alarm: loss, RSS, database"),
 }
