@@ -71,6 +71,34 @@ path. Measured (``fmguard bench ar``, 3,400 contexts of the IEEE 14-bus plant, 2
 one thread): 25 ms (full) vs 11 ms (update) per step at L = 100, 73 vs 17 ms at L = 400; the
 update's cost is the batched 9 x 9 solve, the screen and the bookkeeping, flat in ``L`` but
 for the checksum pass over the window.
+
+**Keys** are one per row (a list) or a :class:`~fmguard.forecasters.RowBlocks`, runs of rows
+with one key each: :func:`fmguard.engine.step_batch` passes one block ``(id(det), buffer)`` of
+``m`` rows per detector buffer, so a round builds and compares ``O(streams)`` keys, not
+``O(streams x channels)`` (measured at 100 streams x 34: 0.04 ms against 1.3 ms for the
+per-row tuples). A block owns a run of state slots (one per row, the lowest free first, so
+blocks created together are one contiguous run); the same blocks as the last call (the steady
+state) cost one ``O(blocks)`` comparison. A block not seen for ``evict_after`` calls (a removed
+stream) frees its slots for new ones; a block seen at another length or row count is
+refitted and gets new slots.
+
+**Kernels.** ``kernel="numba"`` (the default when numba imports) runs all of the above per
+row in one compiled pass, :func:`fmguard.forecasters._ar_numba.ar_rows`: the shift check, the
+update or refit of the sums, the ridge normal equations solved by Cholesky
+(``X'X + lambda D = R'R``: symmetric positive definite), the Schur-Cohn screen, the certified
+projection from the remembered root and, for flagged fits it cannot certify, the eigenvalue
+path (LAPACK dgeev, as ``np.linalg.eigvals``), the intercept refit and the forecast: the same
+decisions as the numpy code, which is kept as the reference (``kernel="numpy"``, and the
+fallback when numba does not import). The kernel releases the GIL; large batches run in
+``threads`` row blocks. The two kernels' forecasts agree within the equivalence bound above
+(measured: 3e-4 of it on the bench's rows), except on windows that are mostly constant, whose
+forecast is defined only to ~1e-3 of their spread (``tests/unit/test_ar_kernel.py``); within
+one kernel, a refitted row is the full refit bit for bit. Measured (``fmguard bench ar``, 3,400
+contexts of the IEEE 14-bus plant, L = 50, 2-core CPU shared with other work, 2 threads):
+2.5 ms per step (numba) against 10.3 ms (numpy update) and 13.3 ms (numpy full refit). The
+kernel is compiled on first use (7 s) and cached on disk (``__pycache__`` next to its module,
+``$NUMBA_CACHE_DIR`` or the user's cache directory: 0.8 s for the next process, numba's import
+included); with no writable cache directory it is compiled in each process.
 """
 
 from __future__ import annotations
