@@ -44,7 +44,7 @@ of line 7, the ``exact`` (or Prop. 1) threshold, the one per-step test, the prot
 ``profile="default"`` is what holds on feeds the detector was not built on (measured by
 ``fmguard evaluate``). Measured on what the paper profile does there (field notes 6): the
 first false alarm locks the stream in (99.96 % alarms on independent IEEE-14 trajectories),
-and the Gaussian threshold fires at 10-86x its rate. The default profile changes four things:
+and the Gaussian threshold fires at 10-86x its rate. The default profile changes five things:
 
 1. *Calibration that holds* (:mod:`.covariance`, :mod:`.thresholds`): ``T_c = max(500, 20 m)``;
    ``sigma_hat`` shrunk (Ledoit-Wolf); the threshold from the calibration scores themselves,
@@ -78,6 +78,16 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    (constant, or noiseless) is set aside (``degenerate``, reported) instead of restarting
    calibration forever on a singular ``sigma_hat``; if it then moves, the ``constant`` test
    fires once and calibration restarts with it included (event ``recalibrate``).
+5. *Feeds whose noise level moves* (:mod:`.scale`): the upper-tail tests (``step``,
+   ``cusum``) compare ``g_s`` with ``tau_s`` times a local scale ``s >= 1`` (an exponentially
+   weighted mean of the clipped, normalised ``g_s`` with a dead band, half-life
+   ``scale_halflife``), so a loud regime is one short burst of alarms instead of one long
+   run; ``s >= 1`` keeps the calibrated guarantee (the test is only more conservative). The
+   lower side keeps the calibrated reference (against the louder of the calibrated and the
+   tracked ``sigma_hat``), and where the calibration window repeated samples exactly
+   (counted or coarsely quantised values) an exact repeat is no evidence for ``lower``: a
+   stalled exporter of such a feed is not an alarm (the stated cost: neither is an exact
+   freeze of it).
 """
 
 from __future__ import annotations
@@ -591,7 +601,8 @@ class StreamDetector:
             z_up = on.scores(g_s / s)
             # the lower side against the louder of the calibrated and the tracked sigma_hat
             # (tracking follows a loud regime; coming back to calibration's noise is no freeze)
-            z = on.scores(g_s * max(1.0, on.mismatch))
+            c = max(1.0, on.mismatch)
+            z = z_up if s == c == 1.0 else on.scores(g_s * c)
             if on.repeats and self._repeats_last(y_tilde):
                 z = 0.0  # an exact repeat where calibration had them: neutral for `lower`
             up, low = on.cusum.update(z_up, z)
