@@ -58,11 +58,15 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from . import sweep
+
+if TYPE_CHECKING:
+    from ..limits import Limits
+    from ..runtime import Runtime
 
 log = logging.getLogger("fmguard.bench.service")
 
@@ -190,6 +194,49 @@ def _ticker(streams: int, channels: int, runtimes: list) -> Callable[[int], None
     return tick
 
 
+def bench_limits(streams: int) -> Limits:
+    """The service's :class:`fmguard.limits.Limits` with room for a bench's ``streams``.
+
+    The defaults admit ``new_streams_burst`` (20) stream creations at once and
+    ``new_streams_per_s`` (10) after that (hostile-input admission), and ``max_streams`` (256)
+    in all: a bench that creates its ``S`` streams in one tick would get only the first ones
+    created, and the rest later, in calibration while the others are online. Here the burst
+    and the rate are at least ``S`` and ``max_streams`` at least ``S``; every other limit is
+    the service's (defaults, or ``FMGUARD_*``).
+    """
+    from ..limits import Limits
+
+    base = Limits()
+    return base.model_copy(
+        update={
+            "max_streams": max(base.max_streams, streams),
+            "new_streams_per_s": max(base.new_streams_per_s, float(streams)),
+            "new_streams_burst": max(base.new_streams_burst, streams),
+        }
+    )
+
+
+def _bench_runtime(streams: int, **kwargs: Any) -> Runtime:
+    """An in-process :class:`fmguard.runtime.Runtime` (no store, :class:`NullSink`) whose
+    limits admit ``streams`` streams at once (:func:`bench_limits`)."""
+    from ..runtime import NullSink, Runtime
+
+    return Runtime(None, NullSink(), limits=bench_limits(streams), **kwargs)
+
+
+def _require_online(runtimes: list, streams: int, what: str) -> None:
+    """Raise unless each runtime holds ``streams`` streams, all online (a round cost timed on
+    streams still in warmup or calibration is not the online cost)."""
+    for rt in runtimes:
+        phases = _phase_counts(rt.streams.values())
+        if len(rt.streams) != streams or phases.get("online", 0) != streams:
+            raise RuntimeError(
+                f"{what}: {streams} streams expected online before timing, the runtime holds "
+                f"{len(rt.streams)}: phases {phases}, refused {dict(rt.refused)}, "
+                f"intake refused {dict(rt.intake.refused)}"
+            )
+
+
 def _bring_online(runtimes: list, tick: Callable[[int], None], channels: int) -> int:
     """Step every runtime through warmup and calibration; returns the next k."""
     spec = runtimes[0]._default_spec(channels)
@@ -217,15 +264,14 @@ def round_cost(
     Splits a round into the forecaster call and the rest (decode, engine update, encode,
     metrics), so the service's ceiling at rate R is where ``round_ms`` reaches ``1000 / R``.
     """
-    from ..runtime import NullSink, Runtime
-
-    rt = Runtime(
-        None, NullSink(), forecaster=forecaster, defaults={"L": L, "T_c": T_c},
+    rt = _bench_runtime(
+        streams, forecaster=forecaster, defaults={"L": L, "T_c": T_c},
         estimates_encoding=estimates_encoding,
         forecaster_options={forecaster: dict(forecaster_options or {})},
     )  # fmt: skip
     tick = _ticker(streams, channels, [rt])
     k = _bring_online([rt], tick, channels)
+    _require_online([rt], streams, "round_cost")
     fc = rt.forecaster(forecaster)
     n0 = len(fc.recent)
     total = []
@@ -259,17 +305,16 @@ def round_cost_compare(
     samples; once every stream is online, ``rounds`` rounds are timed alternately (which goes
     first alternates too), so both see the same machine load. Medians in ms per round.
     """
-    from ..runtime import NullSink, Runtime
-
     variants = {"full_refit": False, "incremental": True}
     rts = {}
     for name, inc in variants.items():
-        rts[name] = Runtime(
-            None, NullSink(), forecaster="ar", defaults={"L": L, "T_c": T_c},
+        rts[name] = _bench_runtime(
+            streams, forecaster="ar", defaults={"L": L, "T_c": T_c},
             estimates_encoding="binary", forecaster_options={"ar": {"incremental": inc}},
         )  # fmt: skip
     tick = _ticker(streams, channels, list(rts.values()))
     k = _bring_online(list(rts.values()), tick, channels)
+    _require_online(list(rts.values()), streams, "round_cost_compare")
     spec = rts["incremental"]._default_spec(channels)
     fcs = {name: rt.forecaster("ar") for name, rt in rts.items()}
     total: dict[str, list[float]] = {name: [] for name in rts}
@@ -353,10 +398,9 @@ def seed_online_store(
     refit on each row's first call), as after a real restart.
     """
     from ..payloads import encode_binary
-    from ..runtime import NullSink, Runtime
     from ..store import Store
 
-    rt = Runtime(None, NullSink(), forecaster="ar", defaults={"L": L})
+    rt = _bench_runtime(templates, forecaster="ar", defaults={"L": L})
     spec = rt._default_spec(channels)
     n = spec.T_w + spec.T_c
     values = _signal(templates, channels)
@@ -622,6 +666,7 @@ def bench_service(
     )  # fmt: skip
     service = Service(
         settings, make_config("peer", listen=[endpoint]), defaults=defaults,
+        limits=bench_limits(streams),
         forecaster_options={forecaster: dict(forecaster_options or {})},
         forecasters=None if forecaster_instance is None else {forecaster: forecaster_instance},
     )  # fmt: skip

@@ -139,17 +139,18 @@ class _Latency:
 
 def soak(args: argparse.Namespace) -> dict[str, Any]:
     from ..api.config import Settings
-    from ..limits import Limits
     from ..runtime import StreamSpec
     from ..serve import Service
     from ..zenoh_flags import make_config
-    from .service import _free_port
+    from .service import _free_port, bench_limits
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     tmp = tempfile.mkdtemp(prefix="fmguard-soak-")
     db = Path(tmp) / "soak.db"
     settings = Settings(db=str(db), prefix="soak", http=False)
-    service = Service(settings, make_config("peer", listen=[endpoint]), limits=Limits())
+    service = Service(
+        settings, make_config("peer", listen=[endpoint]), limits=bench_limits(args.streams)
+    )
     rt = service.runtime
     # s0 runs the paper's profile: every biased sample alarms (locked in alarm)
     rt.configure("s0", StreamSpec(channels=args.channels, profile="paper"))
