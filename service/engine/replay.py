@@ -22,10 +22,85 @@ off and says so, instead of firing on genuine repeats.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
+
+#: channels whose squared differences screen the lags before the full sum (:func:`_replay_step`)
+LEADS = 4
+#: a lag is screened out when its lead channels' sum reaches ``thresh (1 + _MARGIN)``: the
+#: full sum then reaches ``thresh`` whatever the rounding (``(m + LEADS) u << _MARGIN``)
+_MARGIN = 1e-12
+
+
+@njit(cache=True)
+def _replay_step(
+    hist: np.ndarray,
+    leads: np.ndarray,
+    lead_ring: np.ndarray,
+    run: np.ndarray,
+    z: np.ndarray,
+    y: np.ndarray,
+    inv_d: np.ndarray,
+    n: int,
+    head: int,
+    thresh: float,
+) -> int:
+    """One :meth:`ReplayFingerprint.update`, compiled; returns the lag index of the longest run.
+
+    ``z = y / d`` (``y * inv_d``). For each lag ``l = 1..n`` (row ``head + H - l`` of the
+    doubled ring ``hist`` ``[2H, m]``), ``D m = sum_i (hist[row, i] - z_i)^2`` summed in
+    channel order; the run at ``l`` grows where ``D m < thresh`` (``eps m``) and restarts
+    elsewhere. Screening, exact: the squared differences are nonnegative, so the sum over a
+    few channels (``leads``, kept contiguous over the lags in ``lead_ring`` ``[LEADS, 2H]``)
+    bounds the full sum from below; a lag whose lead sum reaches ``thresh (1 + _MARGIN)``
+    cannot match and its full sum is not formed (genuine data: almost every lag, so a step
+    reads ``LEADS x H`` values instead of ``m x H``). Then ``z`` is written at rows ``head``
+    and ``head + H`` (and into ``lead_ring``).
+    """
+    m = y.shape[0]
+    H = run.shape[0]
+    nl = leads.shape[0]
+    for i in range(m):
+        z[i] = y[i] * inv_d[i]
+    cut = thresh * (1.0 + _MARGIN)
+    for lag in range(1, n + 1):
+        row = head + H - lag
+        lower = 0.0
+        for t in range(nl):
+            dv = lead_ring[t, row] - z[leads[t]]
+            lower += dv * dv
+        if lower >= cut:
+            run[lag - 1] = 0
+            continue
+        s = 0.0
+        for i in range(m):
+            dv = hist[row, i] - z[i]
+            s += dv * dv
+        if s < thresh:
+            run[lag - 1] += 1
+        else:
+            run[lag - 1] = 0
+    for i in range(m):
+        hist[head, i] = z[i]
+        hist[head + H, i] = z[i]
+    for t in range(nl):
+        lead_ring[t, head] = z[leads[t]]
+        lead_ring[t, head + H] = z[leads[t]]
+    best = 0
+    for j in range(1, H):  # np.argmax: the first of the largest
+        if run[j] > run[best]:
+            best = j
+    return best
 
 
 class ReplayFingerprint:
-    """Near-match runs per lag over the last ``H`` samples (module docstring)."""
+    """Near-match runs per lag over the last ``H`` samples (module docstring).
+
+    :meth:`update` runs a compiled kernel (:func:`_replay_step`: a few us for ``H = 250``,
+    ``m = 34``, reading ~8 kB of the stream's ring instead of its 68 kB); :meth:`update_reference`
+    is the same step in numpy, the specification the kernel is tested against (the same runs;
+    the kernel sums each lag's squares in channel order, numpy's ``einsum`` in its own, so a
+    sum within a few ulps of ``eps m`` could fall on either side).
+    """
 
     def __init__(self, d: np.ndarray, H: int, W: int, eps: float) -> None:
         self.d = d
@@ -38,8 +113,29 @@ class ReplayFingerprint:
         self._n = 0
         self._head = 0
         self._run = np.zeros(H, dtype=np.int64)  # run[l-1]: matches in a row at lag l
-        self._inv_d = 1.0 / d
+        self._inv_d = np.ascontiguousarray(1.0 / d, dtype=np.float64)
         self._thresh = eps * d.size  # D < eps  <=>  sum of squares < eps m
+        self._z = np.zeros(d.size)  # the kernel's z = y / d (scratch)
+
+    @property
+    def _hist(self) -> np.ndarray:
+        """The doubled ring of ``z``, ``[2H, m]`` (rows ``i`` and ``i + H`` equal)."""
+        return self._ring
+
+    @_hist.setter
+    def _hist(self, hist: np.ndarray) -> None:
+        # set at construction and by a snapshot's restore: the lead channels follow it
+        self._ring = np.ascontiguousarray(hist, dtype=np.float64)
+        self._choose_leads()
+
+    def _choose_leads(self) -> None:
+        """The screening channels: the ``LEADS`` whose ``z`` varied most over the ring (a
+        constant channel screens nothing). Only the speed depends on the choice."""
+        ring = self._ring[: self.H]
+        k = min(LEADS, ring.shape[1])
+        spread = np.var(ring, axis=0) if ring.shape[0] else np.zeros(ring.shape[1])
+        self._leads = np.sort(np.argsort(-spread, kind="stable")[:k]).astype(np.int64)
+        self._lead_ring = np.ascontiguousarray(self._ring[:, self._leads].T)
 
     @staticmethod
     def near_match_rate(Y: np.ndarray, d: np.ndarray, H: int, eps: float) -> float:
@@ -55,19 +151,37 @@ class ReplayFingerprint:
 
     def update(self, y: np.ndarray) -> tuple[bool, int, int]:
         """Fold in sample ``y``; returns ``(fired, longest run, its lag)``."""
+        y = np.ascontiguousarray(y, dtype=np.float64)
+        n, h = self._n, self._head
+        j = _replay_step(
+            self._ring, self._leads, self._lead_ring, self._run, self._z, y, self._inv_d, n, h,
+            self._thresh,
+        )  # fmt: skip
+        self._head = (h + 1) % self.H
+        self._n = min(n + 1, self.H)
+        if self._head == 0:  # once per H steps: screen with the channels that move now
+            self._choose_leads()
+        r = int(self._run[j])
+        return r >= self.W, r, j + 1
+
+    def update_reference(self, y: np.ndarray) -> tuple[bool, int, int]:
+        """:meth:`update` in numpy: ``D[k, l] m = sum_i (z_i[k - l] - z_i[k])^2`` for the
+        lags ``1..n`` held, a run grows where it is below ``eps m`` and restarts elsewhere."""
         z = y * self._inv_d
         n, H, h = self._n, self.H, self._head
         run = self._run
         if n:
             # lags 1..n: rows h+H-1, h+H-2, ..., h+H-n of the doubled ring, one slice
-            past = self._hist[h + H - n : h + H][::-1]
+            past = self._ring[h + H - n : h + H][::-1]
             diff = past - z
             match = np.einsum("ij,ij->i", diff, diff) < self._thresh
             head = run[:n]
             head += 1
             head[~match] = 0
-        self._hist[h] = z
-        self._hist[h + H] = z
+        self._ring[h] = z
+        self._ring[h + H] = z
+        self._lead_ring[:, h] = z[self._leads]
+        self._lead_ring[:, h + H] = z[self._leads]
         self._head = (h + 1) % H
         self._n = min(n + 1, H)
         j = int(np.argmax(run))

@@ -30,6 +30,8 @@ spread the threshold assumes.
 
 from __future__ import annotations
 
+from array import array
+from bisect import bisect_left, bisect_right
 from functools import lru_cache
 
 import numpy as np
@@ -39,6 +41,12 @@ from scipy import optimize, special
 class NormalScores:
     """``x -> Phi^-1((j + 1/2)/(n + 1))``, ``j`` the mid-rank of ``x`` among calibration scores.
 
+    A mid-rank is ``(lo + hi) / 2`` with ``lo``/``hi`` the left/right insertion points of ``x``
+    in the sorted scores, so a score takes one of ``2n + 1`` values: they are tabulated once
+    (``ndtri`` of each, the values :meth:`many` computes), and a scalar call is two bisections
+    of a packed array and one lookup (~0.6 us, against ~4 us for two ``searchsorted`` and a
+    scalar ``ndtri``), the same value bit for bit.
+
     >>> ns = NormalScores(np.arange(99.0))
     >>> round(ns(49.0), 6), ns(-1.0) < -2.5, ns(1e9) > 2.5
     (0.0, True, True)
@@ -47,14 +55,25 @@ class NormalScores:
     def __init__(self, scores: np.ndarray) -> None:
         self.sorted = np.sort(np.asarray(scores, dtype=np.float64).ravel())
         self.n = self.sorted.size
+        # packed float64 (8 bytes a value, not a list's ~32): bisect and index them directly
+        self._list = array("d", self.sorted.tobytes())
+        #: ``_table[lo + hi]``: the normal score of mid-rank ``(lo + hi) / 2``
+        twice = np.arange(2 * self.n + 1, dtype=np.float64)
+        self._table = array("d", special.ndtri((0.5 * twice + 0.5) / (self.n + 1)).tobytes())
+
+    def _bounds(self, x: float) -> tuple[int, int]:
+        """``searchsorted`` left and right of ``x`` (NaN sorts last, as numpy puts it)."""
+        if x != x:
+            return self.n, self.n
+        return bisect_left(self._list, x), bisect_right(self._list, x)
 
     def rank(self, x: float) -> float:
-        lo = np.searchsorted(self.sorted, x, side="left")
-        hi = np.searchsorted(self.sorted, x, side="right")
+        lo, hi = self._bounds(x)
         return 0.5 * float(lo + hi)
 
     def __call__(self, x: float) -> float:
-        return float(special.ndtri((self.rank(x) + 0.5) / (self.n + 1)))
+        lo, hi = self._bounds(x)
+        return self._table[lo + hi]
 
     def many(self, x: np.ndarray) -> np.ndarray:
         """:meth:`__call__` on an array (vectorised)."""
