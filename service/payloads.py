@@ -31,6 +31,7 @@ from __future__ import annotations
 import json
 import math
 import struct
+import sys
 from dataclasses import dataclass
 from typing import Annotated, Any
 
@@ -38,7 +39,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from pydantic_core import to_json
 
-from .engine import Step
+from .engine import Phase, Step
 
 JSON_ENCODING = "application/json"
 BINARY_ENCODING = "application/octet-stream"
@@ -56,6 +57,8 @@ ATTACHMENT = struct.Struct("<qd")
 #: the same fields)
 ESTIMATE_HEADER = struct.Struct("<qqdddBBBHB2x")
 PHASES = ("warmup", "calibration", "online")
+#: the header's phase byte of each :class:`fmguard.engine.Phase`
+_PHASE_INDEX = {Phase(p): i for i, p in enumerate(PHASES)}
 TEST_BITS = (
     "step", "cusum", "lower", "subspace", "subspace_mean", "subspace_cusum", "replay",
     "constant",
@@ -65,6 +68,37 @@ EVENT_BITS = ("resync", "recalibrate")
 
 def _bits(names: tuple[str, ...], table: tuple[str, ...]) -> int:
     return sum(1 << table.index(n) for n in names)
+
+
+#: ``names -> bits`` of the test and event tuples seen so far (a handful of combinations)
+_TEST_MASKS: dict[tuple[str, ...], int] = {(): 0}
+_EVENT_MASKS: dict[tuple[str, ...], int] = {(): 0}
+#: whether a float64 array's own bytes are the little-endian wire form
+_LITTLE = sys.byteorder == "little"
+#: ``m`` NaNs as little-endian float64 bytes, per ``m`` (an absent vector of an estimate)
+_NAN_BYTES: dict[int, bytes] = {}
+
+
+def _mask(names: tuple[str, ...], table: tuple[str, ...], cache: dict) -> int:
+    """:func:`_bits`, memoised per tuple of names."""
+    bits = cache.get(names)
+    if bits is None:
+        bits = cache[names] = _bits(names, table)
+    return bits
+
+
+def _le_bytes(a: np.ndarray) -> bytes:
+    """``a`` as little-endian float64 bytes (no intermediate array when it already is one)."""
+    if _LITTLE and a.dtype == np.float64 and a.flags.c_contiguous:
+        return a.tobytes()
+    return np.ascontiguousarray(a, "<f8").tobytes()
+
+
+def _nan_bytes(m: int) -> bytes:
+    b = _NAN_BYTES.get(m)
+    if b is None:
+        b = _NAN_BYTES[m] = np.full(m, np.nan, "<f8").tobytes()
+    return b
 
 
 def _names(bits: int, table: tuple[str, ...]) -> list[str]:
@@ -179,22 +213,8 @@ def decode(
         raise PayloadError("empty", "empty payload")
     if n > max_bytes:
         raise PayloadError("oversized", f"{n} bytes > limit {max_bytes}")
-    enc = base_encoding(encoding)
-    if enc in JSON_ENCODINGS or enc in DEFAULT_ENCODINGS:
-        try:
-            msg = MeasurementJSON.model_validate_json(payload)
-        except ValidationError as exc:
-            reason, detail = _reason_of(exc)
-            if reason == "invalid_json" and enc in DEFAULT_ENCODINGS:
-                raise PayloadError(
-                    "unsupported_encoding",
-                    f"encoding {encoding!r} (a Zenoh default) is read as JSON, and this payload "
-                    f"is not JSON ({detail}); publish binary samples with {BINARY_ENCODING}",
-                ) from None
-            raise PayloadError(reason, detail) from None
-        y = np.asarray(msg.y, dtype=np.float64)
-        k, t = msg.k, msg.t
-    elif enc == BINARY_ENCODING:
+    enc = BINARY_ENCODING if encoding == BINARY_ENCODING else base_encoding(encoding)
+    if enc == BINARY_ENCODING:  # first: the fast path
         if n % 8:
             raise PayloadError("truncated_binary", f"{n} bytes is not a whole number of float64")
         if attachment is None or len(attachment) != ATTACHMENT.size:
@@ -210,9 +230,26 @@ def decode(
             t = None
         elif math.isinf(t):
             raise PayloadError("non_finite", "t is infinite", k)
-        y = np.frombuffer(payload, dtype="<f8").astype(np.float64)
+        # a read-only view of the payload (no copy) in native float64
+        y = np.frombuffer(payload, dtype=np.float64 if _LITTLE else "<f8")
+        if not _LITTLE:
+            y = y.astype(np.float64)
         if not np.isfinite(y).all():
             raise PayloadError("non_finite", "y contains NaN or inf", k)
+    elif enc in JSON_ENCODINGS or enc in DEFAULT_ENCODINGS:
+        try:
+            msg = MeasurementJSON.model_validate_json(payload)
+        except ValidationError as exc:
+            reason, detail = _reason_of(exc)
+            if reason == "invalid_json" and enc in DEFAULT_ENCODINGS:
+                raise PayloadError(
+                    "unsupported_encoding",
+                    f"encoding {encoding!r} (a Zenoh default) is read as JSON, and this payload "
+                    f"is not JSON ({detail}); publish binary samples with {BINARY_ENCODING}",
+                ) from None
+            raise PayloadError(reason, detail) from None
+        y = np.asarray(msg.y, dtype=np.float64)
+        k, t = msg.k, msg.t
     else:
         raise PayloadError(
             "unsupported_encoding",
@@ -227,7 +264,7 @@ def decode(
         )
     if m is not None and y.size != m:
         raise PayloadError("wrong_length", f"y has {y.size} channels, the stream has {m}", k)
-    return Measurement(k=k, y=y, t=t)
+    return Measurement(k, y, t)
 
 
 # --------------------------------------------------------------------------- encoders
@@ -291,27 +328,29 @@ def _nan(x: float | None) -> float:
 
 
 def encode_estimate_binary(stream: str, seq: int, step: Step, t: float | None) -> bytes:
-    """The binary form of :func:`encode_estimate` (``stream`` is in the key, not the payload)."""
+    """The binary form of :func:`encode_estimate` (``stream`` is in the key, not the payload):
+    :data:`ESTIMATE_HEADER`, then ``y_hat`` and ``estimate`` as little-endian float64 (``m``
+    NaNs for an absent one)."""
     y_hat, estimate = step.y_hat, step.estimate
     either = y_hat if y_hat is not None else estimate
     assert either is not None  # every step has a forecast or an estimate (warmup: y itself)
-    m = either.size
+    g_s, tau_s = step.g_s, step.tau_s
     head = ESTIMATE_HEADER.pack(
         seq,
         step.k,
-        _nan(t),
-        _nan(step.g_s),
-        _nan(step.tau_s),
-        PHASES.index(step.phase.value),
+        math.nan if t is None else t,
+        math.nan if g_s is None else g_s,
+        math.nan if tau_s is None else tau_s,
+        _PHASE_INDEX[step.phase],
         step.alarm,
         step.missing,
-        _bits(step.tests, TEST_BITS),
-        _bits(step.events, EVENT_BITS),
+        _mask(step.tests, TEST_BITS, _TEST_MASKS),
+        _mask(step.events, EVENT_BITS, _EVENT_MASKS),
     )
-    nan = np.full(m, np.nan)
-    y_hat = nan if y_hat is None else y_hat
-    estimate = nan if estimate is None else estimate
-    return head + np.ascontiguousarray(y_hat, "<f8").tobytes() + estimate.astype("<f8").tobytes()
+    m = either.size
+    a = _nan_bytes(m) if y_hat is None else _le_bytes(y_hat)
+    b = _nan_bytes(m) if estimate is None else _le_bytes(estimate)
+    return b"".join((head, a, b))
 
 
 def decode_estimate(payload: bytes, encoding: str = JSON_ENCODING) -> dict[str, Any]:

@@ -2,7 +2,8 @@
 
 ``ReplayFingerprint.update`` (numba kernel, lag screening) vs ``update_reference`` (einsum),
 ``CovarianceTracker.update`` (one compiled pass) vs ``update_reference`` (np.outer, bit for
-bit), ``NormalScores.__call__`` (bisection and a table) vs searchsorted + ndtri.
+bit), ``NormalScores.__call__`` (bisection and a table) vs searchsorted + ndtri, and the
+binary codec (no-copy decode, cached estimate header parts) vs the forms they replaced.
 """
 
 from __future__ import annotations
@@ -12,8 +13,20 @@ import math
 import numpy as np
 import pytest
 from fmguard.engine.covariance import CovarianceTracker
+from fmguard.engine.detector import Phase, Step
 from fmguard.engine.replay import ReplayFingerprint
 from fmguard.engine.sequential import NormalScores
+from fmguard.payloads import (
+    ESTIMATE_HEADER,
+    EVENT_BITS,
+    PHASES,
+    TEST_BITS,
+    PayloadError,
+    decode,
+    decode_estimate,
+    encode_binary,
+    encode_estimate_binary,
+)
 from scipy import special
 
 
@@ -110,3 +123,80 @@ def test_normal_scores_table_equals_searchsorted_ndtri() -> None:
         assert ns.rank(float(x)) == 0.5 * float(lo + hi)
     finite = np.asarray(xs[:-1])
     assert np.array_equal(ns.many(finite), [ns(float(x)) for x in finite])
+
+
+def test_binary_decode_is_a_view_and_checks_finiteness() -> None:
+    y = np.random.default_rng(5).normal(size=34)
+    p, e, a = encode_binary(7, y, 1.5)
+    meas = decode(p, e, a, m=34)
+    assert meas.k == 7 and meas.t == 1.5 and np.array_equal(meas.y, y)
+    assert meas.y.dtype == np.float64 and not meas.y.flags.writeable  # no copy
+    # finite values whose sum overflows are finite
+    big = decode(*encode_binary(1, [1e308, 1e308, -1e308]))
+    assert np.array_equal(big.y, [1e308, 1e308, -1e308])
+    for bad in ([1.0, math.nan], [math.inf, 1.0], [math.inf, -math.inf]):
+        with pytest.raises(PayloadError) as exc:
+            decode(*encode_binary(1, bad))
+        assert exc.value.reason == "non_finite"
+
+
+def _reference_estimate_binary(seq: int, step: Step, t: float | None) -> bytes:
+    """The encoder as it was (np.full, PHASES.index, a sum per call)."""
+
+    def nan(x: float | None) -> float:
+        return math.nan if x is None else x
+
+    def bits(names: tuple[str, ...], table: tuple[str, ...]) -> int:
+        return sum(1 << table.index(n) for n in names)
+
+    either = step.y_hat if step.y_hat is not None else step.estimate
+    assert either is not None
+    head = ESTIMATE_HEADER.pack(
+        seq, step.k, nan(t), nan(step.g_s), nan(step.tau_s), PHASES.index(step.phase.value),
+        step.alarm, step.missing, bits(step.tests, TEST_BITS), bits(step.events, EVENT_BITS),
+    )  # fmt: skip
+    full = np.full(either.size, np.nan)
+    y_hat = full if step.y_hat is None else step.y_hat
+    est = full if step.estimate is None else step.estimate
+    return head + np.ascontiguousarray(y_hat, "<f8").tobytes() + est.astype("<f8").tobytes()
+
+
+def test_binary_estimate_equals_the_reference_encoder() -> None:
+    rng = np.random.default_rng(6)
+    y, h = rng.normal(size=34), rng.normal(size=34)
+    steps = [
+        Step(1, Phase.WARMUP, y, None, None, None, None, False, y),
+        Step(60, Phase.CALIBRATION, y, h, y - h, None, None, False, y),
+        Step(
+            900,
+            Phase.ONLINE,
+            y,
+            h,
+            y - h,
+            3.0,
+            2.0,
+            True,
+            h,
+            tests=("step", "replay"),
+            events=("resync",),
+        ),
+        Step(901, Phase.ONLINE, None, h, None, None, 2.0, False, h, True),
+        Step(
+            902,
+            Phase.ONLINE,
+            y,
+            h[::2].repeat(2),
+            y - h,
+            1.0,
+            2.0,
+            False,
+            y,
+            tests=("constant",),
+            events=("recalibrate", "resync"),
+        ),
+    ]
+    for step in steps:
+        for t in (None, 12.5):
+            got = encode_estimate_binary("s", 42, step, t)
+            assert got == _reference_estimate_binary(42, step, t)
+            assert decode_estimate(got, "application/octet-stream")["k"] == 42
