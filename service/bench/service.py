@@ -148,6 +148,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         help="in-process rounds at each S with ar incremental=False and the default "
         "(incremental) alternately: median forecast and rest ms per round of both",
     )  # fmt: skip
+    parser.add_argument(
+        "--profile", action="store_true",
+        help="with --round-cost-compare: after the timed rounds, as many more rounds of the "
+        "default variant under cProfile; prints the 30 functions of most own time",
+    )  # fmt: skip
 
 
 def _free_port() -> int:
@@ -296,14 +301,22 @@ def round_cost(
 
 
 def round_cost_compare(
-    streams: int, channels: int, L: int, rounds: int = 40, T_c: int | None = None
+    streams: int,
+    channels: int,
+    L: int,
+    rounds: int = 40,
+    T_c: int | None = None,
+    profile: bool = False,
 ) -> dict[str, Any]:
     """The round split (forecast vs the rest) of ``ar`` before and after the incremental fit.
 
     Two in-process runtimes (as :func:`round_cost`), one with ``ARForecaster(incremental=
     False)`` (the full refit every step), one with the default (incremental), get the same
     samples; once every stream is online, ``rounds`` rounds are timed alternately (which goes
-    first alternates too), so both see the same machine load. Medians in ms per round.
+    first alternates too), so both see the same machine load. Medians in ms per round;
+    ``rest_us_per_stream`` is the median rest (round minus forecaster call) per stream.
+    ``profile``: then ``rounds`` more rounds of the incremental runtime under cProfile (after
+    the timing, which it would inflate); ``out["profile"]`` the top 30 by own time.
     """
     variants = {"full_refit": False, "incremental": True}
     rts = {}
@@ -342,12 +355,33 @@ def round_cost_compare(
             "round_ms": r_ms,
             "forecast_ms": f_ms,
             "rest_ms": rest,
+            "rest_us_per_stream": 1e3 * rest / streams,
             "max_rate_hz": 1e3 / r_ms,
             "phases": _phase_counts(rts[name].streams.values()),
         }
+    if profile:
+        out["profile"] = _profile_rounds(rts["incremental"], tick, k, rounds)
     out["forecast_speedup"] = out["full_refit"]["forecast_ms"] / out["incremental"]["forecast_ms"]
     out["round_speedup"] = out["full_refit"]["round_ms"] / out["incremental"]["round_ms"]
     return out
+
+
+def _profile_rounds(rt: Runtime, tick: Callable[[int], None], k: int, rounds: int) -> str:
+    """``rounds`` rounds of ``rt`` (samples ``k``, ``k + 1``, ...) under cProfile: the 30
+    functions of most own time, as :mod:`pstats` prints them."""
+    import cProfile
+    import io
+    import pstats
+
+    prof = cProfile.Profile()
+    for i in range(rounds):
+        tick(k + i)
+        prof.enable()
+        rt.run_round()
+        prof.disable()
+    buf = io.StringIO()
+    pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(30)
+    return buf.getvalue()
 
 
 def _compare_summary(rc: dict[str, Any]) -> str:
@@ -359,7 +393,8 @@ def _compare_summary(rc: dict[str, Any]) -> str:
         r = rc[name]
         lines.append(
             f"  {label:22s} round {r['round_ms']:6.1f} = forecast {r['forecast_ms']:6.1f} "
-            f"+ rest {r['rest_ms']:6.1f}; ceiling {r['max_rate_hz']:.0f} Hz"
+            f"+ rest {r['rest_ms']:6.1f} ({r['rest_us_per_stream']:.0f} us/stream); "
+            f"ceiling {r['max_rate_hz']:.0f} Hz"
         )
     lines.append(
         f"  forecast {rc['forecast_speedup']:.2f}x faster, round {rc['round_speedup']:.2f}x"
@@ -960,9 +995,11 @@ def run(args: argparse.Namespace) -> int:
         return 0
     streams = _ints(args.streams)
     if args.round_cost_compare:
-        rows = [round_cost_compare(S, args.channels, args.L) for S in streams]
+        rows = [round_cost_compare(S, args.channels, args.L, profile=args.profile) for S in streams]
         for rc in rows:
             print(_compare_summary(rc), flush=True)
+            if "profile" in rc:
+                print(rc["profile"], flush=True)
         if args.json:
             Path(args.json).parent.mkdir(parents=True, exist_ok=True)
             Path(args.json).write_text(json.dumps(rows[0] if len(rows) == 1 else rows, indent=2))

@@ -8,11 +8,13 @@ import pytest
 from fmguard.bench.service import (
     _bench_runtime,
     _bring_online,
+    _compare_summary,
     _phase_counts,
     _require_online,
     _ticker,
     bench_limits,
     round_cost,
+    round_cost_compare,
 )
 from fmguard.limits import Limits
 from fmguard.runtime import NullSink, Runtime
@@ -50,3 +52,12 @@ def test_round_cost_times_online_streams() -> None:
     rc = round_cost(S, 4, 20, forecaster="persistence", rounds=3)
     assert rc["phases"] == {"online": S}
     assert rc["round_ms"] > 0 and rc["rest_us_per_stream"] > 0
+
+
+def test_round_cost_compare_reports_rest_per_stream_and_a_profile() -> None:
+    rc = round_cost_compare(S, 4, 20, rounds=3, T_c=20, profile=True)
+    for name in ("full_refit", "incremental"):
+        assert rc[name]["phases"] == {"online": S}
+        assert rc[name]["rest_us_per_stream"] == pytest.approx(1e3 * rc[name]["rest_ms"] / S)
+    assert "run_round" in rc["profile"]
+    assert "us/stream" in _compare_summary(rc)
