@@ -22,9 +22,10 @@ T = TypeVar("T")
 K = TypeVar("K", bound=Hashable)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Admitted:
-    """A decoded sample that passed the sequence checks, waiting for its step."""
+    """A decoded sample that passed the sequence checks, waiting for its step (not frozen:
+    one is built per sample per round, and a frozen dataclass costs ~3x to construct)."""
 
     state: StreamState
     meas: Measurement

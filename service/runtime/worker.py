@@ -603,8 +603,18 @@ class Runtime:
                 if self.store is not None:
                     self.store.put_stream(sid, {**st.spec.model_dump(), "_auto": True})
                 self.metrics.streams.set(len(self.streams))
+            last = st.last_seq
+            if last is not None and meas.k == last + 1 and st.shed_pending >= 0:
+                # the steady state: the next sample in sequence. sequence() says ACCEPT here
+                # (no restart, duplicate, jump or gap) and count_sequence() then only ends a
+                # jump run and moves last_seq: the same, without the decision object
+                st.jump_run = None
+                st.last_seq = meas.k
+                count_lag(st, item.depth, now - s.recv_t)
+                admitted.append(Admitted(st, meas, s.recv_t))
+                continue
             d = sequence(
-                st.last_seq, meas.k,
+                last, meas.k,
                 max_fill=min(self.max_gap_fill or st.det.config.L, lim.max_fill_per_round),
                 max_jump=lim.max_jump, resync=lim.forgery_resync, run=st.jump_run,
                 allow_restart=lim.allow_restart, shed=st.shed_pending,
