@@ -58,11 +58,15 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from . import sweep
+
+if TYPE_CHECKING:
+    from ..limits import Limits
+    from ..runtime import Runtime
 
 log = logging.getLogger("fmguard.bench.service")
 
@@ -144,6 +148,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         help="in-process rounds at each S with ar incremental=False and the default "
         "(incremental) alternately: median forecast and rest ms per round of both",
     )  # fmt: skip
+    parser.add_argument(
+        "--profile", action="store_true",
+        help="with --round-cost-compare: after the timed rounds, as many more rounds of the "
+        "default variant under cProfile; prints the 30 functions of most own time",
+    )  # fmt: skip
 
 
 def _free_port() -> int:
@@ -190,6 +199,49 @@ def _ticker(streams: int, channels: int, runtimes: list) -> Callable[[int], None
     return tick
 
 
+def bench_limits(streams: int) -> Limits:
+    """The service's :class:`fmguard.limits.Limits` with room for a bench's ``streams``.
+
+    The defaults admit ``new_streams_burst`` (20) stream creations at once and
+    ``new_streams_per_s`` (10) after that (hostile-input admission), and ``max_streams`` (256)
+    in all: a bench that creates its ``S`` streams in one tick would get only the first ones
+    created, and the rest later, in calibration while the others are online. Here the burst
+    and the rate are at least ``S`` and ``max_streams`` at least ``S``; every other limit is
+    the service's (defaults, or ``FMGUARD_*``).
+    """
+    from ..limits import Limits
+
+    base = Limits()
+    return base.model_copy(
+        update={
+            "max_streams": max(base.max_streams, streams),
+            "new_streams_per_s": max(base.new_streams_per_s, float(streams)),
+            "new_streams_burst": max(base.new_streams_burst, streams),
+        }
+    )
+
+
+def _bench_runtime(streams: int, **kwargs: Any) -> Runtime:
+    """An in-process :class:`fmguard.runtime.Runtime` (no store, :class:`NullSink`) whose
+    limits admit ``streams`` streams at once (:func:`bench_limits`)."""
+    from ..runtime import NullSink, Runtime
+
+    return Runtime(None, NullSink(), limits=bench_limits(streams), **kwargs)
+
+
+def _require_online(runtimes: list, streams: int, what: str) -> None:
+    """Raise unless each runtime holds ``streams`` streams, all online (a round cost timed on
+    streams still in warmup or calibration is not the online cost)."""
+    for rt in runtimes:
+        phases = _phase_counts(rt.streams.values())
+        if len(rt.streams) != streams or phases.get("online", 0) != streams:
+            raise RuntimeError(
+                f"{what}: {streams} streams expected online before timing, the runtime holds "
+                f"{len(rt.streams)}: phases {phases}, refused {dict(rt.refused)}, "
+                f"intake refused {dict(rt.intake.refused)}"
+            )
+
+
 def _bring_online(runtimes: list, tick: Callable[[int], None], channels: int) -> int:
     """Step every runtime through warmup and calibration; returns the next k."""
     spec = runtimes[0]._default_spec(channels)
@@ -217,15 +269,14 @@ def round_cost(
     Splits a round into the forecaster call and the rest (decode, engine update, encode,
     metrics), so the service's ceiling at rate R is where ``round_ms`` reaches ``1000 / R``.
     """
-    from ..runtime import NullSink, Runtime
-
-    rt = Runtime(
-        None, NullSink(), forecaster=forecaster, defaults={"L": L, "T_c": T_c},
+    rt = _bench_runtime(
+        streams, forecaster=forecaster, defaults={"L": L, "T_c": T_c},
         estimates_encoding=estimates_encoding,
         forecaster_options={forecaster: dict(forecaster_options or {})},
     )  # fmt: skip
     tick = _ticker(streams, channels, [rt])
     k = _bring_online([rt], tick, channels)
+    _require_online([rt], streams, "round_cost")
     fc = rt.forecaster(forecaster)
     n0 = len(fc.recent)
     total = []
@@ -250,26 +301,33 @@ def round_cost(
 
 
 def round_cost_compare(
-    streams: int, channels: int, L: int, rounds: int = 40, T_c: int | None = None
+    streams: int,
+    channels: int,
+    L: int,
+    rounds: int = 40,
+    T_c: int | None = None,
+    profile: bool = False,
 ) -> dict[str, Any]:
     """The round split (forecast vs the rest) of ``ar`` before and after the incremental fit.
 
     Two in-process runtimes (as :func:`round_cost`), one with ``ARForecaster(incremental=
     False)`` (the full refit every step), one with the default (incremental), get the same
     samples; once every stream is online, ``rounds`` rounds are timed alternately (which goes
-    first alternates too), so both see the same machine load. Medians in ms per round.
+    first alternates too), so both see the same machine load. Medians in ms per round;
+    ``rest_us_per_stream`` is the median rest (round minus forecaster call) per stream.
+    ``profile``: then ``rounds`` more rounds of the incremental runtime under cProfile (after
+    the timing, which it would inflate); ``out["profile"]`` the top 30 by own time.
     """
-    from ..runtime import NullSink, Runtime
-
     variants = {"full_refit": False, "incremental": True}
     rts = {}
     for name, inc in variants.items():
-        rts[name] = Runtime(
-            None, NullSink(), forecaster="ar", defaults={"L": L, "T_c": T_c},
+        rts[name] = _bench_runtime(
+            streams, forecaster="ar", defaults={"L": L, "T_c": T_c},
             estimates_encoding="binary", forecaster_options={"ar": {"incremental": inc}},
         )  # fmt: skip
     tick = _ticker(streams, channels, list(rts.values()))
     k = _bring_online(list(rts.values()), tick, channels)
+    _require_online(list(rts.values()), streams, "round_cost_compare")
     spec = rts["incremental"]._default_spec(channels)
     fcs = {name: rt.forecaster("ar") for name, rt in rts.items()}
     total: dict[str, list[float]] = {name: [] for name in rts}
@@ -297,12 +355,33 @@ def round_cost_compare(
             "round_ms": r_ms,
             "forecast_ms": f_ms,
             "rest_ms": rest,
+            "rest_us_per_stream": 1e3 * rest / streams,
             "max_rate_hz": 1e3 / r_ms,
             "phases": _phase_counts(rts[name].streams.values()),
         }
+    if profile:
+        out["profile"] = _profile_rounds(rts["incremental"], tick, k, rounds)
     out["forecast_speedup"] = out["full_refit"]["forecast_ms"] / out["incremental"]["forecast_ms"]
     out["round_speedup"] = out["full_refit"]["round_ms"] / out["incremental"]["round_ms"]
     return out
+
+
+def _profile_rounds(rt: Runtime, tick: Callable[[int], None], k: int, rounds: int) -> str:
+    """``rounds`` rounds of ``rt`` (samples ``k``, ``k + 1``, ...) under cProfile: the 30
+    functions of most own time, as :mod:`pstats` prints them."""
+    import cProfile
+    import io
+    import pstats
+
+    prof = cProfile.Profile()
+    for i in range(rounds):
+        tick(k + i)
+        prof.enable()
+        rt.run_round()
+        prof.disable()
+    buf = io.StringIO()
+    pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(30)
+    return buf.getvalue()
 
 
 def _compare_summary(rc: dict[str, Any]) -> str:
@@ -314,7 +393,8 @@ def _compare_summary(rc: dict[str, Any]) -> str:
         r = rc[name]
         lines.append(
             f"  {label:22s} round {r['round_ms']:6.1f} = forecast {r['forecast_ms']:6.1f} "
-            f"+ rest {r['rest_ms']:6.1f}; ceiling {r['max_rate_hz']:.0f} Hz"
+            f"+ rest {r['rest_ms']:6.1f} ({r['rest_us_per_stream']:.0f} us/stream); "
+            f"ceiling {r['max_rate_hz']:.0f} Hz"
         )
     lines.append(
         f"  forecast {rc['forecast_speedup']:.2f}x faster, round {rc['round_speedup']:.2f}x"
@@ -353,10 +433,9 @@ def seed_online_store(
     refit on each row's first call), as after a real restart.
     """
     from ..payloads import encode_binary
-    from ..runtime import NullSink, Runtime
     from ..store import Store
 
-    rt = Runtime(None, NullSink(), forecaster="ar", defaults={"L": L})
+    rt = _bench_runtime(templates, forecaster="ar", defaults={"L": L})
     spec = rt._default_spec(channels)
     n = spec.T_w + spec.T_c
     values = _signal(templates, channels)
@@ -622,6 +701,7 @@ def bench_service(
     )  # fmt: skip
     service = Service(
         settings, make_config("peer", listen=[endpoint]), defaults=defaults,
+        limits=bench_limits(streams),
         forecaster_options={forecaster: dict(forecaster_options or {})},
         forecasters=None if forecaster_instance is None else {forecaster: forecaster_instance},
     )  # fmt: skip
@@ -915,9 +995,11 @@ def run(args: argparse.Namespace) -> int:
         return 0
     streams = _ints(args.streams)
     if args.round_cost_compare:
-        rows = [round_cost_compare(S, args.channels, args.L) for S in streams]
+        rows = [round_cost_compare(S, args.channels, args.L, profile=args.profile) for S in streams]
         for rc in rows:
             print(_compare_summary(rc), flush=True)
+            if "profile" in rc:
+                print(rc["profile"], flush=True)
         if args.json:
             Path(args.json).parent.mkdir(parents=True, exist_ok=True)
             Path(args.json).write_text(json.dumps(rows[0] if len(rows) == 1 else rows, indent=2))
