@@ -65,9 +65,10 @@ def step_batch(
                 keys.append(((id(det), 0), det.m))
                 rows += det.m
     point = _forecast_once(blocks, forecaster, RowBlocks(keys))
-    for i, a, m in slots:
-        if not np.isfinite(point[a : a + m]).all():
-            results[i] = DetectorError(f"{forecaster.name} returned a non-finite forecast")
+    if not np.isfinite(point).all():  # the per-slot check only when something is off
+        for i, a, m in slots:
+            if not np.isfinite(point[a : a + m]).all():
+                results[i] = DetectorError(f"{forecaster.name} returned a non-finite forecast")
     y_hats = {i: point[a : a + m] for i, a, m in slots}
     for i, (det, _) in enumerate(pairs):
         if results[i] is not None:

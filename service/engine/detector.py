@@ -372,6 +372,7 @@ class _Online:
 
     def __init__(self) -> None:
         self.active: np.ndarray = np.zeros(0, dtype=bool)  # channels in sigma_hat
+        self.all_active = False  # active.all(), kept: the per-step path skips the indexing
         self.degenerate_tol: np.ndarray = np.zeros(0)  # |r_i| allowed on set-aside channels
         self.scores: NormalScores | None = None
         self.cusum: Cusum | None = None
@@ -575,7 +576,7 @@ class StreamDetector:
     def _g(self, r: np.ndarray) -> tuple[float, np.ndarray]:
         on = self._on
         assert on is not None  # online: calibration happened
-        ra = r[on.active]
+        ra = r if on.all_active else r[on.active]
         inv = on.tracker.inv if on.tracker is not None else self.sigma_hat_inv
         assert inv is not None
         u = inv @ ra
@@ -629,7 +630,7 @@ class StreamDetector:
             hit, _, _ = on.replay.update(y_tilde)
             if hit:
                 independent.append("replay")
-        moved = not on.active.all() and bool(
+        moved = not on.all_active and bool(
             np.any(np.abs(r[~on.active]) > on.degenerate_tol)
         )  # fmt: skip
         if moved:
@@ -691,7 +692,7 @@ class StreamDetector:
         assert on is not None
         if on.tracker is None:
             return
-        on.tracker.update(r[on.active], g_s, u)
+        on.tracker.update(r if on.all_active else r[on.active], g_s, u)
         if on.subspace is not None:
             on.subspace.track(y, _SUBSPACE_LAM)
         if on.steps % 100 == 0 and on.sigma_cal is not None:
@@ -759,6 +760,7 @@ class StreamDetector:
         rms_r = np.sqrt(np.mean(R * R, axis=0))
         scale = 1.0 + np.max(np.abs(Y), axis=0)
         on.active = rms_r > 1e-9 * scale
+        on.all_active = bool(on.active.all())
         on.degenerate_tol = 1e-6 * scale[~on.active]
         self.calibration_error = None
         if not on.active.any():
@@ -991,6 +993,7 @@ def _online_state(on: _Online) -> dict[str, Any]:
 def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
     on = _Online()
     on.active = np.asarray(s["active"], dtype=bool)
+    on.all_active = bool(on.active.all())
     on.degenerate_tol = np.asarray(s["degenerate_tol"], dtype=np.float64)
     on.off = dict(s.get("off", {}))
     on.mismatch = float(s.get("mismatch", 1.0))
