@@ -85,9 +85,9 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    run; ``s >= 1`` keeps the calibrated guarantee (the test is only more conservative). The
    lower side keeps the calibrated reference (against the louder of the calibrated and the
    tracked ``sigma_hat``), and where the calibration window repeated samples exactly
-   (counted or coarsely quantised values) an exact repeat is no evidence for ``lower``: a
-   stalled exporter of such a feed is not an alarm (the stated cost: neither is an exact
-   freeze of it).
+   (counted or coarsely quantised values) a run of exact repeats up to twice the longest one
+   of calibration is no evidence for ``lower`` (the stated cost: a freeze of such a feed is
+   flagged only once it outlasts that).
 """
 
 from __future__ import annotations
@@ -384,9 +384,11 @@ class _Online:
         self.subspace_mean: WindowMean | None = None
         self.replay: ReplayFingerprint | None = None
         self.scale: LocalScale | None = None
-        #: the calibration window repeated samples exactly (quantised or counted values):
-        #: an exact repeat online is no evidence of a freeze for the lower test
-        self.repeats = False
+        #: the longest run of exact repeats of the sample vector in calibration (quantised or
+        #: counted values); online, a run of repeats up to twice as long is no evidence of
+        #: a freeze for the lower test
+        self.repeats = 0
+        self.repeat_run = 0  # the current run of exact repeats
         self.off: dict[str, str] = {}  # test -> why it is off
         self.sigma_cal: np.ndarray | None = None
         self.mismatch = 1.0  # tr(sigma_cal^-1 sigma_now) / m, checked every 100 steps
@@ -604,8 +606,10 @@ class StreamDetector:
             # (tracking follows a loud regime; coming back to calibration's noise is no freeze)
             c = max(1.0, on.mismatch)
             z = z_up if s == c == 1.0 else on.scores(g_s * c)
-            if on.repeats and self._repeats_last(y_tilde):
-                z = 0.0  # an exact repeat where calibration had them: neutral for `lower`
+            if on.repeats:
+                on.repeat_run = on.repeat_run + 1 if self._repeats_last(y_tilde) else 0
+                if 0 < on.repeat_run <= 2 * on.repeats:
+                    z = 0.0  # a repeat no longer than calibration's: neutral for `lower`
             up, low = on.cusum.update(z_up, z)
             if up:
                 fired.append("cusum")
@@ -793,7 +797,7 @@ class StreamDetector:
         self.sigma_hat_inv = np.linalg.inv(sigma_hat)
         on.sigma_cal = sigma_hat
         on.scores = NormalScores(scores)
-        on.repeats = bool(np.any(np.all(Y[1:] == Y[:-1], axis=1)))
+        on.repeats = _longest_run(np.all(Y[1:] == Y[:-1], axis=1))
         if cfg.scale_halflife:
             on.scale = LocalScale.from_scores(scores, self.tau_s, cfg.scale_halflife)
         tests = set(cfg.tests or ())
@@ -938,6 +942,15 @@ class StreamDetector:
         return det
 
 
+def _longest_run(flags: np.ndarray) -> int:
+    """The longest run of True in ``flags``."""
+    best = run = 0
+    for f in flags.tolist():
+        run = run + 1 if f else 0
+        best = max(best, run)
+    return best
+
+
 def _cusum(n: int, cfg: DetectorConfig, tests: AbstractSet[str], v: float) -> Cusum:
     return Cusum(
         n,
@@ -963,6 +976,7 @@ def _online_state(on: _Online) -> dict[str, Any]:
         "mismatch": on.mismatch,
         "steps": on.steps,
         "repeats": on.repeats,
+        "repeat_run": on.repeat_run,
     }
     if on.cusum is not None:
         s["cusum"] = [on.cusum.up, on.cusum.low]
@@ -982,7 +996,7 @@ def _online_state(on: _Online) -> dict[str, Any]:
             s["subspace"]["cusum"] = on.subspace_cusum.up
     if on.scale is not None:
         sc = on.scale
-        s["scale"] = {"g_bar": sc.g_bar, "tau": sc.tau, "ewma": sc.ewma, "delta": sc.delta}
+        s["scale"] = {"g_bar": sc.g_bar, "tau": sc.tau, "ewma": sc.ewma}
     if on.replay is not None:
         rp = on.replay
         s["replay"] = {"d": _arr(rp.d), "eps": rp.eps, "hist": _arr(rp._hist), "n": rp._n,
@@ -998,7 +1012,8 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
     on.off = dict(s.get("off", {}))
     on.mismatch = float(s.get("mismatch", 1.0))
     on.steps = int(s.get("steps", 0))
-    on.repeats = bool(s.get("repeats", False))
+    on.repeats = int(s.get("repeats", 0))
+    on.repeat_run = int(s.get("repeat_run", 0))
     if s.get("sigma_cal") is not None:
         on.sigma_cal = np.asarray(s["sigma_cal"], dtype=np.float64)
     if s.get("scores") is not None:
@@ -1034,8 +1049,7 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
             on.subspace_cusum.up = float(sub["cusum"])
     if "scale" in s and cfg.scale_halflife:
         sc = s["scale"]
-        on.scale = LocalScale(sc["g_bar"], sc["tau"], cfg.scale_halflife, sc["ewma"],
-                              sc.get("delta", 0.0))  # fmt: skip
+        on.scale = LocalScale(sc["g_bar"], sc["tau"], cfg.scale_halflife, sc["ewma"])
     if "replay" in s:
         rp = s["replay"]
         on.replay = ReplayFingerprint(

@@ -9,22 +9,15 @@ steps) on non-alarmed residuals only, so it cannot catch up with a regime that a
 
 The upper-tail tests (``step``, ``cusum``) therefore divide ``g_s`` by a local scale
 
-    e[k] = min(g_s[k], tau_s s[k]) / g_bar,      w[k] = max(1, w[k-1] + lam (e[k-1] - w[k-1])),
-
-    s[k] = max(1, w[k] - delta),
+    e[k] = min(g_s[k], tau_s s[k]) / g_bar,      s[k] = max(1, s[k-1] + lam (e[k-1] - s[k-1])),
 
 ``g_bar`` the mean of the clipped cross-fitted calibration scores (so ``E e = 1`` on data
 like the calibration window) and ``lam = 1 - 2^(-1/h)``, ``h`` the half-life in steps: an
 exponentially weighted mean of ``e`` held at 1 or above at every step, so a quiet stretch
-does not leave it low and slow to follow the next loud one. ``delta`` is a dead band of
-:data:`DEADBAND` standard deviations of ``w`` on calibration-like data
-(``sd(e) sqrt(lam / (2 - lam))``, from the calibration scores): on data like the window,
-``s = 1`` and the tests are exactly the calibrated ones; only a real change of the noise
-level moves the threshold (measured: without the dead band, ``w``'s own fluctuation raised
-the threshold enough to halve the detection of the paper's stealthy attacks). ``s`` uses
+does not leave it low and slow to follow the next loud one. ``s`` uses
 only past steps (the current sample cannot hide itself), every step counts (alarmed ones
 too: a loud regime is absorbed instead of locking the stream in), and each contribution is
-clipped at the step's threshold ``tau_s s`` (one spike moves ``w`` by at most
+clipped at the step's threshold ``tau_s s`` (one spike moves ``s`` by at most
 ``lam tau_s s / g_bar``; a loud regime raises the clip with the scale, so ``s`` converges to
 the regime's level instead of stopping short of it).
 
@@ -37,16 +30,17 @@ away.
 Leakage, stated: an attacker who raises the residual energy by a factor ``c`` is flagged at
 the onset and absorbed after about ``h log2(c)`` steps if nothing else fires (a bias or
 replay stays visible to the buffer-independent tests; a noise-injection attack that grows
-more slowly than ``h`` is not seen by ``step``/``cusum``). ``scale_halflife=0`` turns the
-normalisation off.
+more slowly than ``h`` is not seen by ``step``/``cusum``). Measured with ``ar`` on the
+paper's IEEE-14 Theorem 2 attack (``fmguard reproduce``, 10 trials, the paper's short
+windows): detected in 6 of 10 trials with the scale, 9 of 10 without it, since the attack's
+own elevated ``g_s`` raises ``s`` during its 51 steps; a dead band that held ``s`` at 1
+through nominal fluctuations kept 9 of 10 but let the thermal plant's setpoint changes run
+at 3x its nominal rate (1.5x without). ``scale_halflife=0`` turns the normalisation off.
 """
 
 from __future__ import annotations
 
 import numpy as np
-
-#: the dead band, in standard deviations of the EWMA on calibration-like data
-DEADBAND = 3.0
 
 
 class LocalScale:
@@ -57,29 +51,23 @@ class LocalScale:
     (1.0, None, 3.0)
     """
 
-    def __init__(
-        self, g_bar: float, tau: float, halflife: float, ewma: float = 1.0, delta: float = 0.0
-    ) -> None:
+    def __init__(self, g_bar: float, tau: float, halflife: float, ewma: float = 1.0) -> None:
         self.g_bar = float(g_bar)
         self.tau = float(tau)
         self.halflife = float(halflife)
         self.lam = 1.0 - 2.0 ** (-1.0 / halflife)
         self.ewma = float(ewma)
-        self.delta = float(delta)
 
     @classmethod
     def from_scores(cls, scores: np.ndarray, tau: float, halflife: float) -> LocalScale:
         """``g_bar`` = mean of the calibration scores clipped at ``tau``."""
-        e = np.minimum(np.asarray(scores, dtype=np.float64), tau)
-        g_bar = max(float(np.mean(e)), 1e-300)
-        lam = 1.0 - 2.0 ** (-1.0 / halflife)
-        delta = DEADBAND * float(np.std(e / g_bar)) * float(np.sqrt(lam / (2.0 - lam)))
-        return cls(g_bar, tau, halflife, delta=delta)
+        g_bar = float(np.mean(np.minimum(np.asarray(scores, dtype=np.float64), tau)))
+        return cls(max(g_bar, 1e-300), tau, halflife)
 
     @property
     def s(self) -> float:
         """The scale for the current step (from past steps only), at least 1."""
-        return max(1.0, self.ewma - self.delta)
+        return self.ewma
 
     def update(self, g: float) -> None:
         """Fold in this step's ``g_s`` (clipped at ``tau s``) for the next step's scale."""

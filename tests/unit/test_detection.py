@@ -295,9 +295,11 @@ def test_the_local_scale_keeps_the_step_test_conservative_on_iid_residuals():
     assert 0.5 * share <= rates[None] <= 2 * share, rates
 
 
-def test_exact_repeats_alarm_lower_only_where_calibration_never_repeated():
-    """A counted metric (integers: calibration repeats samples) that stalls for 200 steps is
-    no freeze for ``lower``; a continuous channel frozen the same way is flagged at once."""
+def test_exact_repeats_alarm_lower_only_beyond_what_calibration_repeated():
+    """A counted metric (integers: calibration repeats samples, in runs of a few) is no
+    freeze for ``lower`` while its repeats are as short as calibration's; once a stall
+    outlasts twice the longest of them, it is flagged; a continuous channel frozen the same
+    way is flagged at once."""
     rng = np.random.default_rng(14)
     n, k_s = 1400, 1000
     counts = rng.poisson(20, size=(n, 1)).astype(float)
@@ -309,7 +311,12 @@ def test_exact_repeats_alarm_lower_only_where_calibration_never_repeated():
         y[k_s : k_s + 200] = y[k_s - 1]
         det = StreamDetector(DetectorConfig(m=1, L=30, T_c=500, alpha_s=0.005))
         steps = [det.step(v, ar) for v in y]
-        assert det._on.repeats is (name == "counts")
+        assert (det._on.repeats > 0) is (name == "counts")
+        nominal = [s.alarm for s in steps[det.config.T_w + det.config.T_c : k_s]]
+        assert np.mean(nominal) <= 0.02
         lower[name] = np.array(["lower" in s.tests for s in steps[k_s : k_s + 200]])
-    assert lower["counts"].sum() == 0
+        if name == "counts":
+            R = det._on.repeats
+            assert lower[name][: 2 * R].sum() == 0  # as long as calibration's: no alarm
+    assert np.mean(lower["counts"][100:]) >= 0.9  # a stall far longer: a freeze
     assert np.mean(lower["continuous"][30:]) >= 0.9
