@@ -92,6 +92,7 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
 
 from __future__ import annotations
 
+import base64
 from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, replace
 from enum import StrEnum
@@ -894,11 +895,11 @@ class StreamDetector:
         state: dict[str, Any] = {
             "config": self.config.model_dump(mode="json"),
             "k": self.k,
-            "buffer": self.context().tolist(),
-            "raw_buffer": self.raw_context_view().tolist(),
-            "calibration_residuals": [r.tolist() for r in self._r],
-            "calibration_measurements": [y.tolist() for y in self._y],
-            "sigma_hat": None if self.sigma_hat is None else self.sigma_hat.tolist(),
+            "buffer": _arr(self.context_view()),
+            "raw_buffer": _arr(self.raw_context_view()),
+            "calibration_residuals": _arr(np.asarray(self._r).reshape(-1, self.m)),
+            "calibration_measurements": _arr(np.asarray(self._y).reshape(-1, self.m)),
+            "sigma_hat": _arr(self.sigma_hat),
             "tau_s": self.tau_s,
             "consecutive_alarms": self.consecutive_alarms,
             "consistent": self._consistent,
@@ -914,23 +915,21 @@ class StreamDetector:
     def from_state(cls, state: dict[str, Any]) -> StreamDetector:
         det = cls(DetectorConfig(**state["config"]))
         det.k = int(state["k"])
-        buf = np.asarray(state["buffer"], dtype=np.float64).reshape(det.m, -1)
-        raw = np.asarray(state.get("raw_buffer", buf), dtype=np.float64).reshape(det.m, -1)
+        buf = _load(state["buffer"]).reshape(det.m, -1)
+        raw = _load(state.get("raw_buffer", state["buffer"])).reshape(det.m, -1)
         n = buf.shape[1]
         if n > det.config.L or raw.shape[1] != n:
             raise DetectorError(f"state buffer holds {n} values, more than L={det.config.L}")
         for j in range(n):
             det._push(buf[:, j], raw[:, j])
-        det._r = [np.asarray(r, dtype=np.float64) for r in state.get("calibration_residuals", [])]
-        det._y = [
-            np.asarray(y, dtype=np.float64) for y in state.get("calibration_measurements", [])
-        ]
+        det._r = list(_load(state.get("calibration_residuals", [])).reshape(-1, det.m))
+        det._y = list(_load(state.get("calibration_measurements", [])).reshape(-1, det.m))
         det.consecutive_alarms = int(state.get("consecutive_alarms", 0))
         det._consistent = int(state.get("consistent", 0))
         det.resyncs = int(state.get("resyncs", 0))
         det.alarms_by_test = {str(k): int(v) for k, v in state.get("alarms_by_test", {}).items()}
         if state.get("sigma_hat") is not None:
-            det.sigma_hat = np.asarray(state["sigma_hat"], dtype=np.float64)
+            det.sigma_hat = _load(state["sigma_hat"])
             det.tau_s = float(state["tau_s"])
             if det.sigma_hat.size:
                 det.sigma_hat_inv = np.linalg.inv(det.sigma_hat)
@@ -962,14 +961,32 @@ def _cusum(n: int, cfg: DetectorConfig, tests: AbstractSet[str], v: float) -> Cu
     )
 
 
-def _arr(a: np.ndarray | None) -> list | None:
-    return None if a is None else np.asarray(a).tolist()
+def _arr(a: np.ndarray | None) -> dict[str, Any] | None:
+    """An array in a snapshot: its bytes in base64 with dtype and shape (``_load`` reads it
+    back, and the nested lists of older snapshots too). Lists of floats cost ~7 ms and
+    ~530 kB per IEEE-14 stream (the replay ring alone 17,000 floats); the bytes 0.1 ms and a
+    third of the size, and round-trip bit for bit."""
+    if a is None:
+        return None
+    a = np.ascontiguousarray(a)
+    kind = "i8" if a.dtype.kind in "iub" else "f8"
+    data = a.astype("<" + kind, copy=False).tobytes()
+    return {kind: base64.b64encode(data).decode("ascii"), "shape": list(a.shape)}
+
+
+def _load(x: Any, dtype: type = np.float64) -> np.ndarray:
+    """What :func:`_arr` wrote (or a nested list) as an array of ``dtype``."""
+    if isinstance(x, dict):
+        kind = "i8" if "i8" in x else "f8"
+        a = np.frombuffer(base64.b64decode(x[kind]), dtype="<" + kind).reshape(x["shape"])
+        return a.astype(dtype)  # a writable copy
+    return np.asarray(x, dtype=dtype)
 
 
 def _online_state(on: _Online) -> dict[str, Any]:
     s: dict[str, Any] = {
         "active": on.active.tolist(),
-        "degenerate_tol": on.degenerate_tol.tolist(),
+        "degenerate_tol": _arr(on.degenerate_tol),
         "scores": _arr(on.scores.sorted) if on.scores is not None else None,
         "off": on.off,
         "sigma_cal": _arr(on.sigma_cal),
@@ -982,7 +999,7 @@ def _online_state(on: _Online) -> dict[str, Any]:
         s["cusum"] = [on.cusum.up, on.cusum.low]
         s["cusum_v"] = on.cusum.v
     if on.tracker is not None:
-        s["tracker"] = {"sigma": on.tracker.sigma.tolist(), "inv": on.tracker.inv.tolist(),
+        s["tracker"] = {"sigma": _arr(on.tracker.sigma), "inv": _arr(on.tracker.inv),
                         "updates": on.tracker.updates}  # fmt: skip
     if on.subspace is not None:
         sub = on.subspace
@@ -999,7 +1016,7 @@ def _online_state(on: _Online) -> dict[str, Any]:
         s["scale"] = {"g_bar": sc.g_bar, "tau": sc.tau, "ewma": sc.ewma}
     if on.replay is not None:
         rp = on.replay
-        s["replay"] = {"d": _arr(rp.d), "eps": rp.eps, "hist": _arr(rp._hist), "n": rp._n,
+        s["replay"] = {"d": _arr(rp.d), "eps": rp.eps, "hist": _arr(rp._hist[: rp.H]), "n": rp._n,
                        "head": rp._head, "run": _arr(rp._run)}  # fmt: skip
     return s
 
@@ -1008,41 +1025,41 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
     on = _Online()
     on.active = np.asarray(s["active"], dtype=bool)
     on.all_active = bool(on.active.all())
-    on.degenerate_tol = np.asarray(s["degenerate_tol"], dtype=np.float64)
+    on.degenerate_tol = _load(s["degenerate_tol"])
     on.off = dict(s.get("off", {}))
     on.mismatch = float(s.get("mismatch", 1.0))
     on.steps = int(s.get("steps", 0))
     on.repeats = int(s.get("repeats", 0))
     on.repeat_run = int(s.get("repeat_run", 0))
     if s.get("sigma_cal") is not None:
-        on.sigma_cal = np.asarray(s["sigma_cal"], dtype=np.float64)
+        on.sigma_cal = _load(s["sigma_cal"])
     if s.get("scores") is not None:
-        on.scores = NormalScores(np.asarray(s["scores"]))
+        on.scores = NormalScores(_load(s["scores"]))
     tests = set(cfg.tests or ())
     if "cusum" in s and on.scores is not None:
         n = on.scores.n
         on.cusum = _cusum(n, cfg, tests, float(s.get("cusum_v", 1.0)))
         on.cusum.up, on.cusum.low = (float(v) for v in s["cusum"])
     if "tracker" in s:
-        on.tracker = CovarianceTracker(np.asarray(s["tracker"]["sigma"]), cfg.tracking_halflife)
+        on.tracker = CovarianceTracker(_load(s["tracker"]["sigma"]), cfg.tracking_halflife)
         on.tracker.updates = int(s["tracker"]["updates"])
-        on.tracker.inv = np.asarray(s["tracker"]["inv"], dtype=np.float64)
+        on.tracker.inv = _load(s["tracker"]["inv"])
     if "subspace" in s:
         sub = s["subspace"]
         on.subspace = Subspace(
-            np.asarray(sub["mu"]), np.asarray(sub["d"]), np.asarray(sub["P"]), float(sub["var"])
+            _load(sub["mu"]), _load(sub["d"]), _load(sub["P"]), float(sub["var"])
         )
         on.subspace_tau = float(sub["tau"])
         if "window" in sub:
             w = sub["window"]
             wm = WindowMean(on.subspace.q, SUBSPACE_WINDOW, on.subspace.var,
                             cfg.alpha("subspace_mean"))  # fmt: skip
-            wm._ring = np.asarray(w["ring"], dtype=np.float64)
+            wm._ring = _load(w["ring"])
             wm._head, wm._n = int(w["head"]), int(w["n"])
             wm._sum = wm._ring.sum(axis=0)
             on.subspace_mean = wm
         if "scores" in sub:
-            on.subspace_scores = NormalScores(np.asarray(sub["scores"]))
+            on.subspace_scores = NormalScores(_load(sub["scores"]))
             on.subspace_cusum = Cusum(
                 on.subspace_scores.n, cfg.cusum_kappa, cfg.alpha("subspace_cusum"), None
             )
@@ -1053,12 +1070,12 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
     if "replay" in s:
         rp = s["replay"]
         on.replay = ReplayFingerprint(
-            np.asarray(rp["d"]), cfg.replay_history, cfg.replay_window, float(rp["eps"])
+            _load(rp["d"]), cfg.replay_history, cfg.replay_window, float(rp["eps"])
         )
-        hist = np.asarray(rp["hist"], dtype=np.float64)
+        hist = _load(rp["hist"])
         if hist.shape[0] == cfg.replay_history:  # a snapshot of the single ring
             hist = np.concatenate([hist, hist])
         on.replay._hist = hist
         on.replay._n, on.replay._head = int(rp["n"]), int(rp["head"])
-        on.replay._run = np.asarray(rp["run"], dtype=np.int64)
+        on.replay._run = _load(rp["run"], np.int64)
     return on

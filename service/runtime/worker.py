@@ -40,6 +40,7 @@ removed; configured ones never are.
 
 from __future__ import annotations
 
+import gc
 import logging
 import re
 import threading
@@ -103,6 +104,10 @@ class _TimedForecaster:
 
     def describe(self) -> dict:
         return self.inner.describe()
+
+
+#: shortest interval between two ``gc.freeze()`` calls of the worker (seconds)
+GC_FREEZE_INTERVAL_S = 10.0
 
 
 class Runtime:
@@ -198,6 +203,8 @@ class Runtime:
         self.idle_removed = 0
         self._last_idle_sweep = time.monotonic()
         self._last_prune = 0.0
+        self._last_gc_freeze = time.monotonic()
+        self._gc_pending = False  # streams changed phase since the last gc.freeze()
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -353,6 +360,7 @@ class Runtime:
         if self._thread is not None:
             return
         self._stop.clear()
+        gc.freeze()  # what start-up built (imports, restored streams) is never scanned again
         self._thread = threading.Thread(target=self._loop, name="fmguard-worker", daemon=True)
         self._thread.start()
 
@@ -532,12 +540,27 @@ class Runtime:
                     if st.alarm_run is not None:
                         st.alarm_run[0] = row
             self._snapshot_urgent.extend(ledger.phase_changes)
+            self._gc_pending |= bool(ledger.phase_changes)
         latencies = self.publisher.publish(ledger.records, ledger.rejections, self._listeners)
         observe_many(self.metrics.sample_to_publish, latencies)  # one pass per round
         self.metrics.round_latency.observe(time.perf_counter() - t_start)
         self._snapshot_tick()
         self._housekeeping()
         return len(taken) + sum(shed.values())
+
+    def _freeze_gc(self, now: float) -> None:
+        """Move every live object to the collector's permanent generation (``gc.freeze``).
+
+        A stream's learned state (calibration, tests, buffers) is long-lived; left in the
+        collected generations, every full collection scans it with the rest of the process
+        (measured at S=100 x 34: three gen-2 collections of 64-101 ms in 20 s, the p99 of
+        sample-to-publish). Frozen after start-up and, at most every
+        ``GC_FREEZE_INTERVAL_S``, after streams changed phase; what a deleted stream leaves
+        in the frozen set is freed by reference counting (the engine builds no cycles)."""
+        gc.collect()
+        gc.freeze()
+        self._last_gc_freeze = now
+        self._gc_pending = False
 
     def _housekeeping(self) -> None:
         """Once a second: remove auto-created streams idle for ``limits.idle_timeout``; once a
@@ -546,6 +569,8 @@ class Runtime:
         if now - self._last_idle_sweep < 1.0:
             return
         self._last_idle_sweep = now
+        if self._gc_pending and now - self._last_gc_freeze >= GC_FREEZE_INTERVAL_S:
+            self._freeze_gc(now)
         timeout = self.limits.idle_timeout
         if timeout > 0:
             with self.lock:
