@@ -96,6 +96,20 @@ class Store:
         self._db.execute("PRAGMA synchronous=NORMAL")
         self._db.execute("PRAGMA busy_timeout=5000")
         self._db.executescript(SCHEMA)
+        # snapshots (the bulk of the writes: ~190 kB per IEEE-14 stream every few seconds) go
+        # through a second connection of their own, which also runs the WAL checkpoints
+        # (the main connection's automatic checkpoint is off): a checkpoint's fsync then
+        # never stalls the worker's alarm-log commit. A :memory: store has one database per
+        # connection, so it keeps the one.
+        self._snap_lock, self._snap_db = self._lock, self._db
+        if self.path != ":memory:":
+            self._db.execute("PRAGMA wal_autocheckpoint=0")
+            self._snap_lock = threading.Lock()
+            self._snap_db = sqlite3.connect(
+                self.path, check_same_thread=False, isolation_level=None
+            )
+            self._snap_db.execute("PRAGMA synchronous=NORMAL")
+            self._snap_db.execute("PRAGMA busy_timeout=5000")
         cols = {row[1] for row in self._db.execute("PRAGMA table_info(alarms)")}
         if "test" not in cols:  # a database written before alarms named their test
             self._db.execute("ALTER TABLE alarms ADD COLUMN test TEXT")
@@ -105,6 +119,14 @@ class Store:
                 self._db.execute(f"ALTER TABLE alarms ADD COLUMN {col} {decl}")
 
     def close(self) -> None:
+        """Close both connections (checkpointing the WAL first); closing twice is a no-op."""
+        if self._snap_db is not self._db:
+            with self._snap_lock:
+                try:
+                    self._snap_db.execute("PRAGMA wal_checkpoint(PASSIVE)")
+                except sqlite3.ProgrammingError:  # closed already
+                    pass
+                self._snap_db.close()
         with self._lock:
             self._db.close()
 
@@ -307,12 +329,21 @@ class Store:
         if not snaps:
             return
         now = time.time()
-        self._write(
+        rows = [(s, q, _dumps(st), _dumps(c), now) for s, q, st, c in snaps]
+        sql = (
             "INSERT INTO snapshots (stream, seq, state, counters, at) VALUES (?, ?, ?, ?, ?) "
             "ON CONFLICT (stream) DO UPDATE SET seq = excluded.seq, state = excluded.state, "
-            "counters = excluded.counters, at = excluded.at",
-            [(s, q, _dumps(st), _dumps(c), now) for s, q, st, c in snaps],
+            "counters = excluded.counters, at = excluded.at"
         )
+        with self._snap_lock:
+            db = self._snap_db
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                db.executemany(sql, rows)
+                db.execute("COMMIT")
+            except BaseException:
+                db.execute("ROLLBACK")
+                raise
 
     def snapshots(self) -> dict[str, dict[str, Any]]:
         rows = self._read("SELECT stream, seq, state, counters, at FROM snapshots")

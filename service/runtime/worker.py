@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import queue
 import re
 import threading
 import time
@@ -204,6 +205,8 @@ class Runtime:
         self._last_idle_sweep = time.monotonic()
         self._last_prune = 0.0
         self._last_gc_freeze = time.monotonic()
+        self._writer: threading.Thread | None = None
+        self._snap_rows: queue.Queue[list | None] = queue.Queue()
         self._gc_pending = False  # streams changed phase since the last gc.freeze()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -361,8 +364,34 @@ class Runtime:
             return
         self._stop.clear()
         gc.freeze()  # what start-up built (imports, restored streams) is never scanned again
+        if self.store is not None and self._writer is None:
+            self._writer = threading.Thread(
+                target=self._write_snapshots, name="fmguard-snapshots", daemon=True
+            )
+            self._writer.start()
         self._thread = threading.Thread(target=self._loop, name="fmguard-worker", daemon=True)
         self._thread.start()
+
+    def _write_snapshots(self) -> None:
+        """The snapshot writer: the periodic snapshots' SQLite writes, off the worker (a
+        commit and its WAL checkpoint took up to ~100 ms at S=100, the p99 of
+        sample-to-publish when the worker did them). ``None`` stops it."""
+        while True:
+            rows = self._snap_rows.get()
+            try:
+                if rows is None:
+                    return
+                assert self.store is not None  # the writer runs only with a store
+                self.store.put_snapshots(rows)
+            except Exception:  # a failed write must not stop the next ones
+                log.exception("snapshot write failed")
+            finally:
+                self._snap_rows.task_done()
+
+    def flush_snapshots(self) -> None:
+        """Wait until the snapshot writer has written everything handed to it."""
+        if self._writer is not None:
+            self._snap_rows.join()
 
     def stop(self, timeout: float = 10.0) -> None:
         """Stop the worker after its current round and snapshot every changed stream."""
@@ -373,6 +402,10 @@ class Runtime:
             self._thread = None
         with self.lock:
             self._snapshot([s for s in self.streams.values() if s.dirty])
+        if self._writer is not None:
+            self._snap_rows.put(None)
+            self._writer.join(timeout)
+            self._writer = None
 
     def _loop(self) -> None:
         while not self._stop.is_set():
@@ -460,6 +493,7 @@ class Runtime:
             del self.streams[sid]
             self.intake.forget(sid)
             if self.store is not None:
+                self.flush_snapshots()  # a queued snapshot must not bring the stream back
                 self.store.delete_stream(sid)
             if self.sink is not None:
                 self.sink.forget(sid)
@@ -708,13 +742,20 @@ class Runtime:
             time.sleep(0.0005)
 
     # ------------------------------------------------------------------ snapshots
-    def _snapshot(self, states: list[StreamState]) -> None:
+    def _snapshot(self, states: list[StreamState], *, background: bool = False) -> None:
+        """Snapshot ``states`` now (their state is taken in this thread); with ``background``
+        the write goes to the snapshot writer (:meth:`_write_snapshots`), else it is done
+        before returning."""
         if self.store is None or not states:
             return
         rows = []
         for st in states:
             rows.append((st.id, st.last_seq, st.det.to_state(), st.counters_state()))
-        self.store.put_snapshots(rows)
+        if background and self._writer is not None:
+            self._snap_rows.put(rows)
+        else:
+            self.flush_snapshots()  # in order: what the writer holds goes first
+            self.store.put_snapshots(rows)
         now = time.time()
         for st in states:
             if st.det.phase is Phase.ONLINE and st.snapshot_phase != Phase.ONLINE.value:
@@ -750,4 +791,4 @@ class Runtime:
                     if st is not None and sid not in seen:
                         seen.add(sid)
                         todo.append(st)
-            self._snapshot(todo)
+            self._snapshot(todo, background=True)
