@@ -308,22 +308,28 @@ def round_cost_compare(
     T_c: int | None = None,
     profile: bool = False,
 ) -> dict[str, Any]:
-    """The round split (forecast vs the rest) of ``ar`` before and after the incremental fit.
+    """The round split (forecast vs the rest) of ``ar``: the full refit, the incremental fit
+    in numpy, and the default (incremental, compiled kernel when numba imports).
 
-    Two in-process runtimes (as :func:`round_cost`), one with ``ARForecaster(incremental=
-    False)`` (the full refit every step), one with the default (incremental), get the same
-    samples; once every stream is online, ``rounds`` rounds are timed alternately (which goes
-    first alternates too), so both see the same machine load. Medians in ms per round;
+    Three in-process runtimes (as :func:`round_cost`) get the same samples: ``full_refit``
+    (``ARForecaster(incremental=False, kernel="numpy")``, the refit every step),
+    ``incremental_numpy`` (``kernel="numpy"``: the incremental fit before the compiled
+    kernel) and ``incremental`` (the default); once every stream is online, ``rounds`` rounds
+    are timed in rotating order, so all see the same machine load. Medians in ms per round;
     ``rest_us_per_stream`` is the median rest (round minus forecaster call) per stream.
     ``profile``: then ``rounds`` more rounds of the incremental runtime under cProfile (after
     the timing, which it would inflate); ``out["profile"]`` the top 30 by own time.
     """
-    variants = {"full_refit": False, "incremental": True}
+    variants: dict[str, dict[str, Any]] = {
+        "full_refit": {"incremental": False, "kernel": "numpy"},
+        "incremental_numpy": {"incremental": True, "kernel": "numpy"},
+        "incremental": {"incremental": True},
+    }
     rts = {}
-    for name, inc in variants.items():
+    for name, opts in variants.items():
         rts[name] = _bench_runtime(
             streams, forecaster="ar", defaults={"L": L, "T_c": T_c},
-            estimates_encoding="binary", forecaster_options={"ar": {"incremental": inc}},
+            estimates_encoding="binary", forecaster_options={"ar": opts},
         )  # fmt: skip
     tick = _ticker(streams, channels, list(rts.values()))
     k = _bring_online(list(rts.values()), tick, channels)
@@ -336,7 +342,7 @@ def round_cost_compare(
     for i in range(rounds):
         tick(k)
         k += 1
-        for name in names if i % 2 == 0 else names[::-1]:
+        for name in names[i % len(names) :] + names[: i % len(names)]:  # rotating order
             n0 = len(fcs[name].recent)
             t0 = time.perf_counter()
             rts[name].run_round()
@@ -363,6 +369,9 @@ def round_cost_compare(
         out["profile"] = _profile_rounds(rts["incremental"], tick, k, rounds)
     out["forecast_speedup"] = out["full_refit"]["forecast_ms"] / out["incremental"]["forecast_ms"]
     out["round_speedup"] = out["full_refit"]["round_ms"] / out["incremental"]["round_ms"]
+    inc, num = out["incremental"], out["incremental_numpy"]
+    out["forecast_speedup_vs_numpy"] = num["forecast_ms"] / inc["forecast_ms"]
+    out["round_speedup_vs_numpy"] = num["round_ms"] / inc["round_ms"]
     return out
 
 
@@ -389,7 +398,11 @@ def _compare_summary(rc: dict[str, Any]) -> str:
         f"round cost at S={rc['streams']} x m={rc['channels']} (all online, median of "
         f"{rc['rounds']} alternate rounds, ms per round):"
     ]
-    for name, label in (("full_refit", "ar incremental=False"), ("incremental", "ar (default)")):
+    for name, label in (
+        ("full_refit", "ar incremental=False"),
+        ("incremental_numpy", "ar kernel=numpy"),
+        ("incremental", "ar (default)"),
+    ):
         r = rc[name]
         lines.append(
             f"  {label:22s} round {r['round_ms']:6.1f} = forecast {r['forecast_ms']:6.1f} "
@@ -397,7 +410,9 @@ def _compare_summary(rc: dict[str, Any]) -> str:
             f"ceiling {r['max_rate_hz']:.0f} Hz"
         )
     lines.append(
-        f"  forecast {rc['forecast_speedup']:.2f}x faster, round {rc['round_speedup']:.2f}x"
+        f"  default vs full refit: forecast {rc['forecast_speedup']:.2f}x faster, round "
+        f"{rc['round_speedup']:.2f}x; vs kernel=numpy: forecast "
+        f"{rc['forecast_speedup_vs_numpy']:.2f}x, round {rc['round_speedup_vs_numpy']:.2f}x"
     )
     return "\n".join(lines)
 

@@ -56,8 +56,9 @@ def test_round_cost_times_online_streams() -> None:
 
 def test_round_cost_compare_reports_rest_per_stream_and_a_profile() -> None:
     rc = round_cost_compare(S, 4, 20, rounds=3, T_c=20, profile=True)
-    for name in ("full_refit", "incremental"):
+    for name in ("full_refit", "incremental_numpy", "incremental"):
         assert rc[name]["phases"] == {"online": S}
         assert rc[name]["rest_us_per_stream"] == pytest.approx(1e3 * rc[name]["rest_ms"] / S)
     assert "run_round" in rc["profile"]
-    assert "us/stream" in _compare_summary(rc)
+    assert "us/stream" in _compare_summary(rc) and "kernel=numpy" in _compare_summary(rc)
+    assert rc["incremental_numpy"]["forecaster"]["kernel"] == "numpy"
