@@ -82,7 +82,9 @@ class Detection(BaseModel):
     the tests configured, those calibration turned off (with the reason), alarms counted by
     the test that fired, re-synchronisations of the protected buffer, channels set aside as
     constant, and ``calibration_mismatch`` = tr(sigma_cal^-1 sigma_now)/m (about 1 while the
-    plant looks like its calibration window; a warning when it is far above)."""
+    plant looks like its calibration window; a warning when it is far above), and
+    ``local_scale``, the factor the upper-tail tests' threshold carries now (1 on data like
+    the calibration window; above 1 in a louder regime, ``fmguard.engine.scale``)."""
 
     profile: str
     tests: list[str]
@@ -91,6 +93,7 @@ class Detection(BaseModel):
     resyncs: int
     degenerate_channels: list[int]
     calibration_mismatch: float
+    local_scale: float = 1.0
     warning: str | None = None
 
 

@@ -866,6 +866,12 @@ class StreamDetector:
         return {} if self._on is None else dict(self._on.off)
 
     @property
+    def local_scale(self) -> float:
+        """``s`` of :mod:`.scale`: the factor on the upper-tail tests' threshold (1: off)."""
+        on = self._on
+        return 1.0 if on is None or on.scale is None else on.scale.s
+
+    @property
     def calibration_mismatch(self) -> float:
         """``tr(sigma_cal^-1 sigma_now) / m``: ~1 while the plant looks like its calibration
         window; well above 1 when the window was quieter than what followed (reported)."""

@@ -203,6 +203,7 @@ def _detection(det: StreamDetector) -> Detection:
         resyncs=det.resyncs,
         degenerate_channels=det.degenerate_channels,
         calibration_mismatch=mismatch,
+        local_scale=det.local_scale,
         warning=warning,
     )
 

@@ -250,9 +250,8 @@ def test_a_louder_regime_is_absorbed_by_the_local_scale_and_never_locks_in():
     (``scale_halflife=0``) every loud step risks an alarm; with the local scale
     (:mod:`fmguard.engine.scale`) the stream alarms at the onset, then within a few half-lives
     is back near its nominal rate, and no run of alarms is long."""
-    rng = np.random.default_rng(11)
     m, T_c, alpha_s, n_loud = 3, 500, 0.005, 3000
-    out = {}
+    out, scales = {}, {}
     for halflife in (None, 0.0):  # the default (T_c / 5 = 100 steps), and off
         cfg = DetectorConfig(m=m, L=10, T_c=T_c, alpha_s=alpha_s, scale_halflife=halflife)
         det = StreamDetector(cfg)
@@ -260,16 +259,20 @@ def test_a_louder_regime_is_absorbed_by_the_local_scale_and_never_locks_in():
         for _ in range(cfg.T_w + T_c):
             det.step(noise.normal(size=m), Zero())
         loud = [det.step(2.0 * noise.normal(size=m), Zero()) for _ in range(n_loud)]
+        s_loud = det.local_scale
         quiet = [det.step(noise.normal(size=m), Zero()) for _ in range(1000)]
+        scales[halflife] = (s_loud, det.local_scale)
         out[halflife] = (np.array([s.alarm for s in loud]), np.array([s.alarm for s in quiet]))
     loud, quiet = out[None]
     assert loud[:50].sum() >= 3  # the onset is seen
+    # the loud regime: 4x the variance, about half followed by the tracker, half by the scale
+    assert scales[None][0] > 1.5 and scales[None][1] < 1.3  # then back to ~1
+    assert scales[0.0] == (1.0, 1.0)
     assert np.mean(loud[1000:]) <= 2 * alpha_s  # 10 half-lives on: nominal again
     assert longest_run(loud) <= 10 and longest_run(quiet) <= 10
     assert np.mean(quiet) <= 2 * alpha_s  # the scale never goes below 1: quiet is not hidden
     loud_off, _ = out[0.0]
     assert np.mean(loud_off[1000:]) > 10 * alpha_s  # without it the loud regime alarms
-    del rng
 
 
 def test_the_local_scale_keeps_the_step_test_conservative_on_iid_residuals():
