@@ -1,0 +1,124 @@
+"""Univariate field-like series through the default detector: nominal alarm rate and runs.
+
+Not a plant: twelve kinds of series with the shapes public metric feeds have (daily cycles,
+flat and noisy stretches, Poisson counts, GARCH-like prices, level shifts, noiseless cycles,
+quantised drift, spikes, random walks, trends, clipped CPU bursts, business-hours patterns),
+4,000 samples each, m = 1, the engine's defaults (calibration ends at sample 551, inside the
+first 15 %), forecaster ``ar``. Every sample is nominal, so every alarm is a false alarm.
+
+    .venv/bin/python experiments/univariate.py                     # defaults, 2 seeds
+    .venv/bin/python experiments/univariate.py --params '{"scale_halflife": 0}'
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import Counter
+
+import numpy as np
+from fmguard.engine import DetectorConfig, StreamDetector, step_batch
+from fmguard.forecasters.ar import ARForecaster
+
+
+def _ar1(N: int, rng: np.random.Generator, a: float, sd: float) -> np.ndarray:
+    e = np.zeros(N)
+    for k in range(1, N):
+        e[k] = a * e[k - 1] + rng.normal(0, sd)
+    return e
+
+
+def series(kind: str, N: int, rng: np.random.Generator) -> np.ndarray:
+    """One series of ``kind`` (:data:`KINDS`)."""
+    t = np.arange(N)
+    day = 288  # 5-minute samples
+    if kind == "seasonal":
+        return 20 + 10 * np.sin(2 * np.pi * t / day) + _ar1(N, rng, 0.7, 1.0)
+    if kind == "flat":  # stretches held exactly, then noisy ones, the level moving between
+        y, k, lvl = np.zeros(N), 0, 5.0
+        while k < N:
+            n = int(rng.integers(50, 600))
+            noisy = rng.random() >= 0.5
+            y[k : k + n] = lvl + (rng.normal(0, 1, min(n, N - k)) if noisy else 0.0)
+            lvl, k = lvl + rng.normal(0, 2), k + n
+        return y
+    if kind == "counts":
+        return rng.poisson(5 + 4 * np.sin(2 * np.pi * t / day)).astype(float)
+    if kind == "garch":  # a price with volatility clusters (GARCH(1, 1), Student-t shocks)
+        r, s2 = np.zeros(N), 1e-4
+        for k in range(1, N):
+            s2 = 1e-6 + 0.1 * r[k - 1] ** 2 + 0.88 * s2
+            r[k] = rng.standard_t(5) * np.sqrt(s2 * 3 / 5)
+        return 100 * np.exp(np.cumsum(r))
+    if kind == "shifts":
+        jumps = np.where(rng.random(N) < 0.002, rng.normal(0, 8, N), 0.0)
+        return rng.normal(0, 1, N) + np.cumsum(jumps)
+    if kind == "noiseless":
+        return 50 + 20 * np.sin(2 * np.pi * t / day)
+    if kind == "quantised":
+        x = 20 + np.cumsum(rng.normal(0, 0.01, N)) + 2 * np.sin(2 * np.pi * t / 1000)
+        return np.round(x + rng.normal(0, 0.05, N), 1)
+    if kind == "spiky":
+        y = 10 + rng.normal(0, 1, N)
+        hit = rng.random(N) < 0.003
+        y[hit] += rng.normal(0, 15, int(hit.sum()))
+        return y
+    if kind == "randomwalk":
+        return 1.3 + np.cumsum(rng.normal(0, 1e-3, N))
+    if kind == "trend":
+        return 0.01 * t + rng.normal(0, 1, N)
+    if kind == "cpu":  # a floor with bursts, clipped and rounded
+        bursts = np.convolve((rng.random(N) < 0.01).astype(float), np.ones(30), mode="same")
+        return np.clip(np.round(2 + 0.5 * rng.normal(size=N) + 20 * bursts, 1), 0, 100)
+    if kind == "sawtooth":  # business hours on weekdays
+        weekday = (t // day) % 7 < 5
+        busy = 8 * np.maximum(0, np.sin(2 * np.pi * t / day)) * weekday
+        return 10 + busy + rng.normal(0, 0.5, N)
+    raise ValueError(f"unknown kind {kind!r}")
+
+
+KINDS = ("seasonal", "flat", "counts", "garch", "shifts", "noiseless", "quantised", "spiky",
+         "randomwalk", "trend", "cpu", "sawtooth")  # fmt: skip
+
+
+def run(kind: str, seed: int, N: int = 4000, params: dict | None = None) -> dict:
+    """The online alarm rate, longest run and alarms by test of one series."""
+    y = series(kind, N, np.random.default_rng(seed))
+    det, ar = StreamDetector(DetectorConfig(m=1, **(params or {}))), ARForecaster()
+    alarms, tests = [], Counter()
+    for v in y:
+        step = step_batch([(det, np.array([v]))], ar)[0]
+        if isinstance(step, Exception):
+            raise step
+        if step.phase.value == "online":
+            alarms.append(step.alarm)
+            tests.update(step.tests)
+    best = run_ = 0
+    for a in alarms:
+        run_ = run_ + 1 if a else 0
+        best = max(best, run_)
+    return {"kind": kind, "seed": seed, "online": len(alarms), "alarms": int(sum(alarms)),
+            "longest": best, "tests": dict(tests)}  # fmt: skip
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--params", default="{}", help="DetectorConfig fields as JSON")
+    p.add_argument("--seeds", type=int, default=2)
+    p.add_argument("--kinds", default=",".join(KINDS))
+    args = p.parse_args()
+    params = json.loads(args.params)
+    alpha_s = params.get("alpha_s", DetectorConfig(m=1).alpha_s)
+    print(f"forecaster ar; detector {params or 'defaults'}; alpha_s {alpha_s}")
+    n = a = worst = 0
+    for kind in args.kinds.split(","):
+        for seed in range(args.seeds):
+            r = run(kind, seed, params=params)
+            n, a, worst = n + r["online"], a + r["alarms"], max(worst, r["longest"])
+            rate = 100 * r["alarms"] / r["online"]
+            print(f"{kind:11s} seed {seed}: {rate:5.2f} % longest {r['longest']:4d} {r['tests']}")
+    print(f"pooled {100 * a / n:.2f} % ({a / n / alpha_s:.1f}x alpha_s), longest run {worst}")
+
+
+if __name__ == "__main__":
+    main()
