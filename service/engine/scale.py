@@ -4,8 +4,9 @@ Real feeds change their noise level (volatility clusters of prices, busy and qui
 a server, a grid whose load noise grows). Against a fixed ``sigma_hat`` every loud period is
 one long alarm (measured with ``experiments/univariate.py``, twelve kinds of field-like
 series at ``alpha_s = 0.005``: 3.1 % of online steps pooled and a run of 411 without the
-scale, 0.70 % and a longest run of 11 with it; a GARCH-like price alone went 10.5 % -> 2.2 %). The covariance tracker follows the level
-over ``track_halflife`` (thousands of steps) on non-alarmed residuals only, so it cannot catch up with a regime that alarms.
+scale, 0.70 % and a longest run of 11 with it; a GARCH-like price alone went 10.5 % to
+2.2 %). The covariance tracker follows the level over ``track_halflife`` (thousands of
+steps) on non-alarmed residuals only, so it cannot catch up with a regime that alarms.
 
 The upper-tail tests (``step``, ``cusum``) therefore divide ``g_s`` by a local scale
 
