@@ -137,17 +137,23 @@ class Store:
         self.close()
 
     # ------------------------------------------------------------------ helpers
-    def _write(self, sql: str, rows: Iterable[tuple] | tuple = ()) -> None:
-        with self._lock:
-            self._db.execute("BEGIN")
+    def _write(
+        self, sql: str, rows: Iterable[tuple] | tuple = (), *, snapshots: bool = False
+    ) -> None:
+        """One transaction: ``sql`` with ``rows`` (one tuple: ``execute``; else
+        ``executemany``), on the main connection, or with ``snapshots`` on the snapshot
+        connection (``BEGIN IMMEDIATE``: it takes the write lock at once)."""
+        lock, db = (self._snap_lock, self._snap_db) if snapshots else (self._lock, self._db)
+        with lock:
+            db.execute("BEGIN IMMEDIATE" if snapshots else "BEGIN")
             try:
                 if isinstance(rows, tuple):
-                    self._db.execute(sql, rows)
+                    db.execute(sql, rows)
                 else:
-                    self._db.executemany(sql, rows)
-                self._db.execute("COMMIT")
+                    db.executemany(sql, rows)
+                db.execute("COMMIT")
             except BaseException:
-                self._db.execute("ROLLBACK")
+                db.execute("ROLLBACK")
                 raise
 
     def _read(self, sql: str, args: tuple = ()) -> list[tuple]:
@@ -329,21 +335,13 @@ class Store:
         if not snaps:
             return
         now = time.time()
-        rows = [(s, q, _dumps(st), _dumps(c), now) for s, q, st, c in snaps]
-        sql = (
+        self._write(
             "INSERT INTO snapshots (stream, seq, state, counters, at) VALUES (?, ?, ?, ?, ?) "
             "ON CONFLICT (stream) DO UPDATE SET seq = excluded.seq, state = excluded.state, "
-            "counters = excluded.counters, at = excluded.at"
+            "counters = excluded.counters, at = excluded.at",
+            [(s, q, _dumps(st), _dumps(c), now) for s, q, st, c in snaps],
+            snapshots=True,
         )
-        with self._snap_lock:
-            db = self._snap_db
-            db.execute("BEGIN IMMEDIATE")
-            try:
-                db.executemany(sql, rows)
-                db.execute("COMMIT")
-            except BaseException:
-                db.execute("ROLLBACK")
-                raise
 
     def snapshots(self) -> dict[str, dict[str, Any]]:
         rows = self._read("SELECT stream, seq, state, counters, at FROM snapshots")

@@ -145,8 +145,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument(
         "--round-cost-compare", action="store_true",
-        help="in-process rounds at each S with ar incremental=False and the default "
-        "(incremental) alternately: median forecast and rest ms per round of both",
+        help="in-process rounds at each S with ar's full refit, its incremental fit in "
+        "numpy and the default (compiled) in rotating order: median forecast and rest ms "
+        "per round of each",
     )  # fmt: skip
     parser.add_argument(
         "--profile", action="store_true",

@@ -80,7 +80,7 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    fires once and calibration restarts with it included (event ``recalibrate``).
 5. *Feeds whose noise level moves* (:mod:`.scale`): the upper-tail tests (``step``,
    ``cusum``) compare ``g_s`` with ``tau_s`` times a local scale ``s >= 1`` (an exponentially
-   weighted mean of the clipped, normalised ``g_s`` with a dead band, half-life
+   weighted mean of the clipped, normalised ``g_s`` over past steps, half-life
    ``scale_halflife``), so a loud regime is one short burst of alarms instead of one long
    run; ``s >= 1`` keeps the calibrated guarantee (the test is only more conservative). The
    lower side keeps the calibrated reference (against the louder of the calibrated and the
@@ -356,6 +356,10 @@ class _Ring:
         L, h, n = self.L, self.head, self.n
         return self.data[:, h + L - n : h + L]
 
+    def newest(self) -> np.ndarray:
+        """The last value pushed (a view; the ring must not be empty)."""
+        return self.data[:, (self.head - 1) % self.L]
+
     def push(self, value: np.ndarray) -> None:
         L, h = self.L, self.head
         self.data[:, h] = value
@@ -484,7 +488,7 @@ class StreamDetector:
         """The newest buffer value ``B[k]`` (None while empty)."""
         if not self._B.n:
             return None
-        return self._B.view()[:, -1].copy()
+        return self._B.newest().copy()
 
     def _push(self, value: np.ndarray, raw: np.ndarray | None = None) -> None:
         self._B.push(value)
@@ -687,10 +691,7 @@ class StreamDetector:
 
     def _repeats_last(self, y: np.ndarray) -> bool:
         """``y`` equals the previous measurement exactly, on every channel."""
-        raw = self._B_raw
-        if not raw.n:
-            return False
-        return bool(np.array_equal(y, raw.data[:, (raw.head - 1) % raw.L]))
+        return bool(self._B_raw.n) and bool(np.array_equal(y, self._B_raw.newest()))
 
     def _track(self, r: np.ndarray, g_s: float, u: np.ndarray, y: np.ndarray) -> None:
         on = self._on
