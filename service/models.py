@@ -84,7 +84,10 @@ class Detection(BaseModel):
     constant, and ``calibration_mismatch`` = tr(sigma_cal^-1 sigma_now)/m (about 1 while the
     plant looks like its calibration window; a warning when it is far above), and
     ``local_scale``, the factor the upper-tail tests' threshold carries now (1 on data like
-    the calibration window; above 1 in a louder regime, ``fmguard.engine.scale``)."""
+    the calibration window; above 1 in a louder regime, ``fmguard.engine.scale``), and
+    ``threshold_factor``, the online correction ``c`` on the step threshold (1 until the
+    test's isolated alarms run above its rate; at ``adapt_max`` the rate is no longer held,
+    ``fmguard.engine.adaptive``)."""
 
     profile: str
     tests: list[str]
@@ -94,6 +97,7 @@ class Detection(BaseModel):
     degenerate_channels: list[int]
     calibration_mismatch: float
     local_scale: float = 1.0
+    threshold_factor: float = 1.0
     warning: str | None = None
 
 

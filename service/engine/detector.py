@@ -88,6 +88,11 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    (counted or coarsely quantised values) a run of exact repeats up to twice the longest one
    of calibration is no evidence for ``lower`` (the stated cost: a freeze of such a feed is
    flagged only once it outlasts that).
+6. *A step threshold that holds for hours* (:mod:`.adaptive`): ``step`` compares ``g_s``
+   with ``tau_s s c``, ``c >= 1`` corrected online from the test's own isolated alarms
+   (adaptive conformal inference, ``adapt_rate``), so its long-run rate is held at its share
+   of ``alpha_s`` on any sequence (the bound is in the module) while a sustained attack, a
+   run longer than ``adapt_run``, never raises it.
 """
 
 from __future__ import annotations
@@ -101,6 +106,7 @@ from typing import Any, Literal, cast, overload
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from .adaptive import AdaptiveThreshold
 from .covariance import CovarianceTracker, ledoit_wolf, sample_covariance
 from .replay import ReplayFingerprint
 from .scale import LocalScale
@@ -149,6 +155,9 @@ _SUBSPACE_LAM = 1.0 - 2.0 ** (-1.0 / SUBSPACE_HALFLIFE)
 #: follows a heteroscedastic feed more closely and hands a slow attacker more (measured with
 #: the paper's short windows, T_c = 20: a 4-step half-life halved the stealthy detections)
 SCALE_HALFLIFE_MIN = 100.0
+#: the step threshold's online correction rate ``eta`` (:mod:`.adaptive`): 5 % per counted
+#: alarm; the rate bound over N steps is ``alpha + (log c_max + eta run) / (eta N)``
+ADAPT_RATE = 0.05
 #: fewest calibration scores for the ``empirical`` threshold (below: the ``exact`` F value)
 MIN_EMPIRICAL = 40
 #: fewest calibration samples to learn the channel subspace
@@ -175,7 +184,8 @@ class DetectorParams(BaseModel):
     ``threshold`` = ``exact`` (paper) or ``empirical`` (default); ``tests`` = ``("step",)``
     (paper) or all of :data:`TESTS` (default); ``resync_after`` = off (paper) or 3 (default);
     ``track_halflife`` = off (paper) or ``10 T_c`` steps (default); ``scale_halflife`` = off
-    (paper) or ``max(100, T_c / 5)`` steps (default, :mod:`.scale`). The service's stream
+    (paper) or ``max(100, T_c / 5)`` steps (default, :mod:`.scale`); ``adapt_rate`` = off
+    (paper) or :data:`ADAPT_RATE` (default, :mod:`.adaptive`). The service's stream
     configuration embeds these fields (``fmguard.runtime.StreamSpec``).
     """
 
@@ -205,6 +215,16 @@ class DetectorParams(BaseModel):
     )
     scale_halflife: float | None = Field(
         default=None, ge=0.0, description="half-life of the local scale in steps (0: off)"
+    )
+    adapt_rate: float | None = Field(
+        default=None, ge=0.0, le=1.0,
+        description="step threshold's online correction rate eta (module .adaptive; 0: off)",
+    )  # fmt: skip
+    adapt_max: float = Field(
+        default=2.0, ge=1.0, le=100.0, description="largest factor on the step threshold"
+    )
+    adapt_run: int = Field(
+        default=5, ge=1, le=1000, description="longest alarm run the correction counts"
     )
     tests: tuple[TestName, ...] | None = Field(default=None, description="tests to run")
     cusum_kappa: float = Field(default=0.5, gt=0.0, le=3.0, description="CUSUM reference")
@@ -241,6 +261,8 @@ class DetectorConfig(DetectorParams):
         if d.get("scale_halflife") is None:
             T_c = int(d["T_c"])
             d["scale_halflife"] = 0.0 if paper else max(SCALE_HALFLIFE_MIN, 0.2 * T_c)
+        if d.get("adapt_rate") is None:
+            d["adapt_rate"] = 0.0 if paper else ADAPT_RATE
         return d
 
     @model_validator(mode="after")
@@ -389,6 +411,7 @@ class _Online:
         self.subspace_mean: WindowMean | None = None
         self.replay: ReplayFingerprint | None = None
         self.scale: LocalScale | None = None
+        self.adaptive: AdaptiveThreshold | None = None
         #: the longest run of exact repeats of the sample vector in calibration (quantised or
         #: counted values); online, a run of repeats up to twice as long is no evidence of
         #: a freeze for the lower test
@@ -601,7 +624,10 @@ class StreamDetector:
         # threshold times the local scale (upper-tail tests only, module .scale)
         g_s, u = self._g(r)
         s = 1.0 if on.scale is None else on.scale.s
-        step_alarm = g_s > tau_s * s
+        c_s = s if on.adaptive is None else s * on.adaptive.c  # module .adaptive
+        step_alarm = g_s > tau_s * c_s
+        if on.adaptive is not None:
+            on.adaptive.update(step_alarm)
         if step_alarm and "step" in cfg.test_names:
             fired.append("step")
         if on.cusum is not None:
@@ -652,7 +678,7 @@ class StreamDetector:
         resync = False
         if y_hat_raw is not None and self.consecutive_alarms > 0:
             g_raw, _ = self._g(y_tilde - y_hat_raw)
-            consistent = g_raw <= tau_s * s and not blocking
+            consistent = g_raw <= tau_s * c_s and not blocking
             self._consistent = self._consistent + 1 if consistent else 0
             if self._consistent >= cfg.resync_steps:
                 resync = True
@@ -681,7 +707,7 @@ class StreamDetector:
                 self._track(r, g_s, u, y_tilde)
         if on.scale is not None:
             on.scale.update(g_s)
-        step = Step(self.k, Phase.ONLINE, y_tilde, y_hat, r, g_s, tau_s * s, alarm, estimate,
+        step = Step(self.k, Phase.ONLINE, y_tilde, y_hat, r, g_s, tau_s * c_s, alarm, estimate,
                     False, tuple(fired), tuple(events))  # fmt: skip
         if moved:
             # a set-aside channel moved: calibrate again with it (module doc, 4.)
@@ -802,6 +828,8 @@ class StreamDetector:
         on.repeats = _longest_run(np.all(Y[1:] == Y[:-1], axis=1))
         if cfg.scale_halflife:
             on.scale = LocalScale.from_scores(scores, self.tau_s, cfg.scale_halflife)
+        if cfg.adapt_rate and "step" in set(cfg.tests or ()):
+            on.adaptive = _adaptive(cfg)
         tests = set(cfg.tests or ())
         if "cusum" in tests or "lower" in tests:
             # the calibration scores are in time order: their serial correlation sizes v
@@ -871,6 +899,12 @@ class StreamDetector:
         """``s`` of :mod:`.scale`: the factor on the upper-tail tests' threshold (1: off)."""
         on = self._on
         return 1.0 if on is None or on.scale is None else on.scale.s
+
+    @property
+    def threshold_factor(self) -> float:
+        """``c`` of :mod:`.adaptive`: the online correction on the step threshold (1: none)."""
+        on = self._on
+        return 1.0 if on is None or on.adaptive is None else on.adaptive.c
 
     @property
     def calibration_mismatch(self) -> float:
@@ -1021,6 +1055,8 @@ def _online_state(on: _Online) -> dict[str, Any]:
     if on.scale is not None:
         sc = on.scale
         s["scale"] = {"g_bar": sc.g_bar, "tau": sc.tau, "ewma": sc.ewma}
+    if on.adaptive is not None:
+        s["adaptive"] = on.adaptive.state()
     if on.replay is not None:
         rp = on.replay
         s["replay"] = {"d": _arr(rp.d), "eps": rp.eps, "hist": _arr(rp._hist[: rp.H]), "n": rp._n,
@@ -1074,6 +1110,10 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
     if "scale" in s and cfg.scale_halflife:
         sc = s["scale"]
         on.scale = LocalScale(sc["g_bar"], sc["tau"], cfg.scale_halflife, sc["ewma"])
+    if cfg.adapt_rate and "step" in tests:
+        a = s.get("adaptive", {})  # a snapshot from before the correction: c starts at 1
+        on.adaptive = _adaptive(cfg, float(a.get("x", 0.0)), int(a.get("pending", 0)),
+                                int(a.get("streak", 0)))  # fmt: skip
     if "replay" in s:
         rp = s["replay"]
         on.replay = ReplayFingerprint(
@@ -1086,3 +1126,9 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
         on.replay._n, on.replay._head = int(rp["n"]), int(rp["head"])
         on.replay._run = _load(rp["run"], np.int64)
     return on
+
+
+def _adaptive(cfg: DetectorConfig, x: float = 0.0, pending: int = 0, streak: int = 0
+              ) -> AdaptiveThreshold:  # fmt: skip
+    return AdaptiveThreshold(cfg.alpha("step"), cast(float, cfg.adapt_rate), cfg.adapt_max,
+                             cfg.adapt_run, x, pending, streak)  # fmt: skip

@@ -204,6 +204,7 @@ def _detection(det: StreamDetector) -> Detection:
         degenerate_channels=det.degenerate_channels,
         calibration_mismatch=mismatch,
         local_scale=det.local_scale,
+        threshold_factor=det.threshold_factor,
         warning=warning,
     )
 

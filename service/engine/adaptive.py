@@ -1,0 +1,97 @@
+"""An online correction of the per-step threshold: adaptive conformal inference on ``step``.
+
+The ``step`` threshold ``tau_s`` is a tail quantile of the calibration scores (:mod:`.thresholds`:
+the conformal order statistic or a GPD fit). It keeps its rate while the online scores are
+exchangeable with the calibration ones; a real feed is not: over an hour of the realistic
+grid the dispatch drifts and the load steps come in, and the calibrated ``0.6 alpha_s`` ran
+at 2.5-3.1x on the grid and the tank (``fmguard evaluate --minutes 60``, forecaster ``ar``).
+No window taken in the first seconds of a feed can hold a 1e-3 tail for the hours that follow.
+
+So the test's threshold carries a factor ``c = exp(x)`` updated from the test's own errors, the
+adaptive conformal inference of Gibbs and Candes (NeurIPS 2021) in log space:
+
+    x[k+1] = clip(x[k] + eta (err[k] - alpha), 0, log c_max),   err[k] = 1[g_s > tau_s s c],
+
+with ``alpha`` the step test's share of ``alpha_s`` and ``s`` the local scale (:mod:`.scale`).
+Two changes to the plain rule, both for an attacker:
+
+* ``x >= 0`` (``c >= 1``): the threshold never drops below the calibrated one, so on data
+  like the calibration window the test is as before (at most its rate), and a quiet stretch
+  does not lower the bar for the next attack.
+* Exceedances are counted only in runs of at most ``run`` (5) steps, once the run has ended;
+  the steps of a longer run (a persistent attack, or a nominal excursion the other tests
+  treat) are left out of the sequence. A sustained attack therefore never raises ``c``.
+
+Guarantee, stated (Gibbs-Candes Prop. 4.1, one-sided): over any ``N`` counted steps during
+which ``x`` never reaches ``log c_max``, the ``step`` test's alarm rate is at most
+``alpha + (log c_max + eta run) / (eta N)`` (``x`` only grows by the clip at 0, so the
+running sum of ``err - alpha`` is at most ``log c_max / eta`` plus a pending run): with the
+defaults (``eta = 0.05``, ``c_max = 2``) and ``alpha = 0.6e-3``, an hour at 50 Hz (180,000
+steps) adds at most 1.1e-4. No distributional assumption: it holds for any sequence. If
+``x`` sits at ``log c_max`` the feed is louder than twice the calibrated tail and the rate is
+not held (``threshold_factor`` in status says so). ``c`` moves about the level the feed needs
+(5 % up per counted alarm, down between them): measured on Student-t(12) scores whose
+``1 - alpha`` quantile is 1.30 ``tau``, it peaked at 1.58-1.70 over 200,000 steps and held
+1.005-1.02 ``alpha`` (``tests/unit/test_adaptive.py``), so ``c_max = 2`` holds feeds whose tail
+is up to about 1.5 times the calibrated one.
+
+Leakage, stated: an attacker who makes ``n`` isolated alarms (runs of at most ``run``) raises
+the step threshold by the factor ``min(c_max, exp(eta n (1 - alpha)))`` (5 % per alarm), each
+one an alarm the operator sees; it decays back by ``eta alpha`` per step (an e-fold in
+``1 / (eta alpha)`` = 33,000 steps at the defaults). ``cusum``, ``lower``, ``replay`` and the
+quarantine's consistency check do not carry ``c`` except where they compare with the step
+threshold (the resync check). ``adapt_rate = 0`` turns it off (as in ``profile: paper``).
+"""
+
+from __future__ import annotations
+
+import math
+
+
+class AdaptiveThreshold:
+    """``c`` of the module docstring; :meth:`update` once per online step.
+
+    >>> a = AdaptiveThreshold(alpha=0.1, eta=0.5, c_max=4.0, run=2)
+    >>> a.update(True), a.c                    # an exceedance waits for its run to end
+    (None, 1.0)
+    >>> a.update(False), round(a.c, 4)        # run of 1 <= 2: counted, exp(0.5 * 0.9 - 0.05)
+    (None, 1.4918)
+    """
+
+    def __init__(
+        self, alpha: float, eta: float, c_max: float, run: int, x: float = 0.0,
+        pending: int = 0, streak: int = 0,
+    ) -> None:  # fmt: skip
+        if not 0.0 < alpha < 1.0:
+            raise ValueError(f"alpha must be in (0, 1), not {alpha}")
+        if eta <= 0.0 or c_max < 1.0 or run < 1:
+            raise ValueError(f"need eta > 0, c_max >= 1, run >= 1 (got {eta}, {c_max}, {run})")
+        self.alpha = float(alpha)
+        self.eta = float(eta)
+        self.x_max = math.log(c_max)
+        self.run = int(run)
+        self.x = float(x)  # log c
+        self.pending = int(pending)  # exceedances of the current run, not yet counted
+        self.streak = int(streak)  # length of the current run of exceedances
+        self._c = math.exp(self.x)
+
+    @property
+    def c(self) -> float:
+        """The factor on the step threshold for the current step (past steps only), >= 1."""
+        return self._c
+
+    def update(self, exceeded: bool) -> None:
+        """Fold in this step's outcome of ``g_s > tau_s s c``."""
+        if exceeded:
+            self.streak += 1
+            self.pending = self.pending + 1 if self.streak <= self.run else 0
+            return
+        x = self.x - self.eta * self.alpha
+        if 0 < self.streak <= self.run:
+            x += self.eta * (1.0 - self.alpha) * self.pending  # the short run, counted now
+        self.streak = self.pending = 0
+        self.x = min(self.x_max, max(0.0, x))
+        self._c = math.exp(self.x)
+
+    def state(self) -> dict[str, float | int]:
+        return {"x": self.x, "pending": self.pending, "streak": self.streak}

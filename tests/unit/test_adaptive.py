@@ -1,0 +1,132 @@
+"""The step threshold's online correction (:mod:`fmguard.engine.adaptive`): its rate bound on
+sequences calibration did not see, conservative on calibration-like ones, never raised by a
+sustained attack, and the stated leakage for isolated alarms."""
+
+import math
+
+import numpy as np
+import pytest
+from fmguard.engine import DetectorConfig, StreamDetector, step_batch
+from fmguard.engine.adaptive import AdaptiveThreshold
+from fmguard.forecasters import Forecast, Forecaster
+from scipy import stats
+
+
+class Zero(Forecaster):
+    """Forecasts 0: the residuals are exactly the samples."""
+
+    name = "zero"
+
+    def _forecast(self, contexts, horizon):
+        return Forecast(point=np.zeros((len(contexts), horizon)))
+
+
+def run(g: np.ndarray, tau: float, a: AdaptiveThreshold | None) -> tuple[np.ndarray, float]:
+    """The step test over scores ``g`` against ``tau c``: its alarms, and the largest c."""
+    out = np.empty(len(g), dtype=bool)
+    c_top = 1.0
+    for i, gi in enumerate(g):
+        c = 1.0 if a is None else a.c
+        c_top = max(c_top, c)
+        out[i] = hit = gi > tau * c
+        if a is not None:
+            a.update(bool(hit))
+    return out, c_top
+
+
+@pytest.mark.parametrize("kind", ["heavier", "drifting"])
+def test_the_rate_bound_holds_on_sequences_calibration_did_not_see(kind):
+    """tau is the chi2(8) quantile at alpha; the scores are not chi2(8): heavier-tailed
+    (Student-t(12) components of unit variance: 4.1x alpha, the 1 - alpha quantile 1.30 tau),
+    or a noise level drifting up 40 % over the run (5.5x, 1.23 tau). Uncorrected the test runs
+    far above alpha; corrected, within the module's bound and not below alpha / 2."""
+    alpha, eta, c_max, r = 2e-3, 0.05, 2.0, 5
+    N, m = 200_000, 8
+    rng = np.random.default_rng(21)
+    if kind == "heavier":
+        g = np.sum((rng.standard_t(12, (N, m)) / math.sqrt(12 / 10)) ** 2, axis=1)
+    else:
+        g = rng.chisquare(m, N) * np.linspace(1.0, 1.4, N)
+    tau = stats.chi2.ppf(1 - alpha, m)
+    raw = run(g, tau, None)[0].mean()
+    a = AdaptiveThreshold(alpha, eta, c_max, r)
+    alarms, c_top = run(g, tau, a)
+    held = alarms.mean()
+    assert raw > 3 * alpha, raw  # the calibrated threshold alone does not hold
+    assert c_top < c_max  # the bound's condition: the factor never reached its cap
+    assert 0.5 * alpha <= held <= alpha + (math.log(c_max) + eta * r) / (eta * N), (raw, held)
+
+
+def test_it_stays_near_one_and_conservative_on_calibration_like_scores():
+    alpha, N, m = 5e-3, 100_000, 4
+    rng = np.random.default_rng(22)
+    g = rng.chisquare(m, N)
+    tau = stats.chi2.ppf(1 - alpha, m)
+    cs = []
+    a = AdaptiveThreshold(alpha, 0.05, 2.0, 5)
+    alarms = 0
+    for gi in g:
+        hit = gi > tau * a.c
+        alarms += hit
+        a.update(bool(hit))
+        cs.append(a.c)
+    assert 0.5 * alpha <= alarms / N <= alpha  # c >= 1: never above the calibrated rate
+    assert np.mean(cs) < 1.15 and min(cs) == 1.0
+
+
+def test_a_sustained_attack_never_raises_the_step_threshold():
+    a = AdaptiveThreshold(1e-3, 0.05, 2.0, 5, x=0.3)
+    for _ in range(5000):  # a persistent attack: every step alarms
+        a.update(True)
+    a.update(False)
+    assert a.x == pytest.approx(0.3 - 0.05 * 1e-3)  # only the one quiet step moved it, down
+    for _ in range(5):  # a short run (<= run) is counted, once it has ended
+        a.update(True)
+    a.update(False)
+    assert a.x == pytest.approx(0.3 - 2 * 0.05e-3 + 5 * 0.05 * (1 - 1e-3))
+
+
+def test_isolated_alarms_raise_it_by_at_most_the_stated_leakage():
+    alpha, eta, c_max = 1e-3, 0.05, 2.0
+    a = AdaptiveThreshold(alpha, eta, c_max, 5)
+    for n in range(1, 40):
+        a.update(True)
+        a.update(False)
+        assert a.c <= min(c_max, math.exp(eta * n * (1 - alpha))) + 1e-12
+    assert a.c == pytest.approx(c_max)  # an attacker can push it to its cap, no further
+
+
+def test_the_detector_holds_its_step_rate_when_online_tails_are_heavier_than_calibration():
+    """Calibration sees Gaussian residuals; online they are Student-t(3) of the same
+    variance (a feed whose bad-data and load steps come later). The step test runs above its
+    share with the calibrated threshold alone (``adapt_rate=0``) and within [0.5, 2] x its
+    share with the default correction; a snapshot carries the correction over."""
+    m, S, n_online, alpha_s = 3, 8, 6000, 0.02
+    rates, factors = {}, {}
+    for rate in (None, 0.0):
+        cfg = DetectorConfig(m=m, L=10, T_w=11, T_c=300, alpha_s=alpha_s, adapt_rate=rate,
+                             tests=("step",))  # fmt: skip
+        dets = [StreamDetector(cfg) for _ in range(S)]
+        rng = np.random.default_rng(23)
+        for _ in range(cfg.T_w + cfg.T_c):
+            step_batch([(d, rng.normal(size=m)) for d in dets], Zero())
+        alarms = [
+            s.alarm
+            for _ in range(n_online)
+            for s in step_batch([(d, rng.standard_t(3, m) / math.sqrt(3)) for d in dets], Zero())
+        ]
+        rates[rate] = np.mean(alarms)
+        factors[rate] = [d.threshold_factor for d in dets]
+    share = 0.6 * alpha_s
+    assert rates[0.0] > 2 * share and factors[0.0] == [1.0] * S, rates
+    assert 0.5 * share <= rates[None] <= 2 * share, rates
+    assert all(1.0 < c < 2.0 for c in factors[None]), factors
+    cfg = DetectorConfig(m=m, L=10, T_w=11, T_c=300, alpha_s=alpha_s, tests=("step",))
+    det = StreamDetector(cfg)
+    rng = np.random.default_rng(24)
+    for _ in range(cfg.T_w + cfg.T_c + 2000):
+        det.step(rng.standard_t(3, m), Zero())
+    back = StreamDetector.from_state(det.to_state())
+    assert back.threshold_factor == det.threshold_factor > 1.0
+    y = rng.standard_t(3, m)
+    assert back.step(y, Zero()).tau_s == det.step(y, Zero()).tau_s
