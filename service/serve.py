@@ -55,6 +55,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         "timesfm, whose per-call cost makes one call for all streams matter)",
     )  # fmt: skip
     g.add_argument(
+        "--no-prefetch", dest="prefetch", action="store_false", default=None,
+        help="forecast each stream's next step when its sample arrives, not ahead of it "
+        "(default: ahead, right after the step is published; fmguard.engine.batch.prefetch)",
+    )  # fmt: skip
+    g.add_argument(
         "--estimates-encoding", choices=("json", "binary"), default=None,
         help="estimates as JSON (default) or binary (fmguard.payloads.encode_estimate_binary)",
     )  # fmt: skip
@@ -160,7 +165,7 @@ def settings_from_args(args: argparse.Namespace):
     overrides: dict[str, Any] = {}
     for name in (
         "http_host", "http_port", "token", "db", "prefix", "keys", "forecaster", "queue_size",
-        "snapshot_interval", "estimates_encoding", "batch_wait_ms", "max_body_bytes",
+        "snapshot_interval", "estimates_encoding", "batch_wait_ms", "prefetch", "max_body_bytes",
         "header_timeout", "body_timeout", "timeout_keep_alive", "max_header_bytes",
         "limit_concurrency", "max_sse_clients", "rate_limit_per_s", "rate_limit_burst",
         "allowed_hosts", "cors_origins", "max_L", "max_T_w", "max_T_c",
@@ -221,6 +226,7 @@ class Service:
             snapshot_interval=settings.snapshot_interval,
             estimates_encoding=settings.estimates_encoding,
             batch_wait_s=settings.batch_wait_ms / 1e3,
+            prefetch=settings.prefetch,
             limits=limits,
             admit=self.admit,
         )

@@ -48,16 +48,19 @@ def run_all(rt: Runtime) -> int:
     return rounds
 
 
-def test_one_forecaster_call_per_round_for_all_streams():
+@pytest.mark.parametrize("prefetch", [True, False])
+def test_one_forecaster_call_per_round_for_all_streams(prefetch):
     sink = ListSink()
-    rt = Runtime(None, sink, defaults={"L": 30, "T_c": 20})
+    rt = Runtime(None, sink, defaults={"L": 30, "T_c": 20}, prefetch=prefetch)
     for s in range(5):
         feed(rt, f"s{s}", range(60), s=s)
     rounds = run_all(rt)
     assert rounds == 60  # every round took one sample of each of the 5 streams
     fc = rt.forecaster("ar")
-    # warmup rounds (T_w = 31) need no forecast; every later round is ONE call for 5 streams
-    assert fc.calls == 60 - 31
+    # warmup rounds (T_w = 31) need no forecast; every later round is ONE call for 5 streams;
+    # made ahead (prefetch), the calls run one round early, so the last round's is for a
+    # sample still to come
+    assert fc.calls == 60 - 31 + prefetch
     assert fc.last_batch == 5 * 3
     assert len(sink.estimates) == 300
     assert all(rt.status(f"s{s}")["phase"] == "online" for s in range(5))

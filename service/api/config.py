@@ -52,6 +52,7 @@ class Settings(Limits):
     snapshot_interval: float = Field(default=5.0, gt=0)
     estimates_block: bool = True
     batch_wait_ms: float = Field(default=0.0, ge=0.0, le=10_000.0)
+    prefetch: bool = True
     estimates_encoding: Literal["json", "binary"] = "json"
 
     # HTTP limits (README, "Limits and hardening")

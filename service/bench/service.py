@@ -130,6 +130,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out-dir", default="bench-out", help="where the sweep writes")
     parser.add_argument(
+        "--no-prefetch", dest="prefetch", action="store_false",
+        help="the service forecasts each step when its sample arrives (default: ahead, "
+        "right after the previous step is published; timesfm's closed loop: always when)",
+    )  # fmt: skip
+    parser.add_argument(
         "--snapshot-interval", type=float, default=None,
         help="the service's snapshot interval, s (its default 5; large: no snapshots)",
     )  # fmt: skip
@@ -671,6 +676,7 @@ def bench_service(
     drain_s: float = 30.0,
     restore_online: int | None = None,
     snapshot_interval: float | None = None,
+    prefetch: bool = True,
 ) -> dict[str, Any]:
     """Run the service here and the load generator in a subprocess; return the figures.
 
@@ -687,7 +693,8 @@ def bench_service(
     ``streams`` online (:func:`seed_online_store`, ``W`` template shapes), as after a restart
     with online streams; the window opens at the first sample. ``snapshot_interval``: the
     service's setting (None: its default, 5 s); a large value measures the service without
-    its periodic detector snapshots (a diagnostic).
+    its periodic detector snapshots (a diagnostic). ``prefetch``: the service's setting
+    (forecast each stream's next step right after publishing the last one).
     """
     from ..api.config import Settings
     from ..serve import Service
@@ -711,7 +718,7 @@ def bench_service(
         )
     settings = Settings(
         db=str(Path(tmp) / "bench.db"), prefix="bench", http=False, forecaster=forecaster,
-        queue_size=100_000, batch_wait_ms=1e3 * batch_wait_s,
+        queue_size=100_000, batch_wait_ms=1e3 * batch_wait_s, prefetch=prefetch,
         estimates_encoding=estimates_encoding,
         **({} if snapshot_interval is None else {"snapshot_interval": snapshot_interval}),
     )  # fmt: skip
@@ -850,6 +857,7 @@ def bench_service(
         "restored_online_from_templates": restore_online,
         "first_measured_seq": k0 + warmup_ticks,
         "snapshot_interval_s": settings.snapshot_interval,
+        "prefetch": prefetch,
         "warmup_s": gen["warmup_s"],
         "measured_samples": rec.count,
         "measured_online_steps": rec.online,
@@ -928,6 +936,9 @@ def bench_timesfm(
 ) -> dict[str, Any]:
     """Closed-loop service ticks vs the bare batched forward pass, full-size random weights.
 
+    The service runs without forecasting ahead (``prefetch=False``), so each tick holds its
+    own forward pass: the overhead is measured on the path that contains it.
+
     Timed ticks are calibration-phase steps (forecast, residual, buffer write); an online step
     adds one m x m quadratic form, negligible next to the forward pass.
     """
@@ -944,7 +955,7 @@ def bench_timesfm(
         r = bench_service(
             S, rate=1.0, duration=0, channels=channels, forecaster="timesfm",
             forecaster_instance=fc, L=L, T_c=T_c, T_w=T_w, closed_loop_ticks=T_w + ticks,
-            batch_wait_s=batch_wait_s,
+            batch_wait_s=batch_wait_s, prefetch=False,
         )  # fmt: skip
         tick = np.asarray(r["tick_s"][T_w + 1 :])  # forecasting ticks, first one excluded
         # the forward pass of each of those ticks, timed inside the service: pairing each tick
@@ -1048,7 +1059,7 @@ def run(args: argparse.Namespace) -> int:
                 estimates_encoding=args.estimates_encoding, forecaster_options=options,
                 warmup_ticks=warm, drain_s=30.0 if args.drain_s is None else args.drain_s,
                 restore_online=sweep.TEMPLATES if args.restore_online else None,
-                snapshot_interval=args.snapshot_interval,
+                snapshot_interval=args.snapshot_interval, prefetch=args.prefetch,
             )  # fmt: skip
             print(_summary(r), flush=True)
             if args.round_cost:

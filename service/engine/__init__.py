@@ -1,6 +1,6 @@
 """The pure detection engine: Algorithm 1 and its thresholds (numpy only, no I/O)."""
 
-from .batch import step_batch
+from .batch import prefetch, step_batch
 from .detector import (
     BUDGET,
     TESTS,
@@ -25,6 +25,7 @@ __all__ = [
     "ThresholdError",
     "chi2_threshold",
     "exact_threshold",
+    "prefetch",
     "step_batch",
     "threshold",
 ]

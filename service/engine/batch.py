@@ -3,6 +3,13 @@
 TimesFM is univariate (paper, Sec. II-C), so a step over streams ``s = 1..S`` with ``m_s``
 channels each is a single batch of ``sum_s m_s`` contexts. Contexts may differ in length
 (streams at different points of their warmup, or with different ``L``).
+
+**Forecasting ahead** (:func:`prefetch`): the forecast of step ``k + 1`` depends only on the
+buffers after step ``k``, so a service can make it as soon as step ``k`` is published, in the
+time before the next sample arrives, instead of after it: the forecaster call leaves the
+sample-to-publish path. :func:`step_batch` uses a detector's ``ahead`` forecast when it was
+made by the same forecaster from the buffers as they still are (any push drops it), and
+forecasts the rest as before; the results are the same either way (``tests/unit/test_prefetch.py``).
 """
 
 from __future__ import annotations
@@ -34,6 +41,7 @@ def step_batch(
     :func:`fmguard.payloads.decode` with the stream's ``m``): the check is not repeated.
     """
     results: list[Step | DetectorError | None] = [None] * len(pairs)
+    ready: dict[int, np.ndarray] = {}  # pair index -> forecast made ahead (prefetch)
     blocks: list[np.ndarray] = []
     slots: list[tuple[int, int, int]] = []  # (pair index, first row, channels)
     checked: list[np.ndarray | None] = []
@@ -51,6 +59,12 @@ def step_batch(
             results[i] = exc
             continue
         if det.needs_forecast:
+            ahead = det.ahead
+            if ahead is not None and ahead[0] is forecaster:
+                want = 2 * det.m if det.needs_raw_forecast and y is not None else det.m
+                if ahead[1].size >= want:
+                    ready[i] = ahead[1][:want]
+                    continue
             if det.needs_raw_forecast and y is not None:
                 # quarantined: the raw buffer's forecast rides in the same call
                 slots.append((i, rows, 2 * det.m))
@@ -70,6 +84,7 @@ def step_batch(
             if not np.isfinite(point[a : a + m]).all():
                 results[i] = DetectorError(f"{forecaster.name} returned a non-finite forecast")
     y_hats = {i: point[a : a + m] for i, a, m in slots}
+    y_hats.update(ready)
     for i, (det, _) in enumerate(pairs):
         if results[i] is not None:
             continue
@@ -82,6 +97,41 @@ def step_batch(
         else:
             results[i] = det.advance(y, y_hat)
     return results  # type: ignore[return-value]
+
+
+def prefetch(detectors: Sequence[StreamDetector], forecaster: Forecasts) -> int:
+    """Forecast the next step of every detector that will need one, now (module docstring):
+    one forecaster call, the raw buffer's forecast too where a detector is quarantined.
+    Each finite forecast is kept on its detector (``ahead``) for :func:`step_batch`; a
+    non-finite one is dropped (the step forecasts again and reports it). Returns how many
+    detectors got one."""
+    blocks: list[np.ndarray] = []
+    keys: list[tuple[tuple[int, int], int]] = []
+    slots: list[tuple[StreamDetector, int, int]] = []
+    rows = 0
+    for det in detectors:
+        if not det.needs_forecast:
+            continue
+        m = det.m
+        blocks.append(det.context_view())
+        keys.append(((id(det), 0), m))
+        if det.needs_raw_forecast:
+            blocks.append(det.raw_context_view())
+            keys.append(((id(det), 1), m))
+            m *= 2
+        slots.append((det, rows, m))
+        rows += m
+    if not slots:
+        return 0
+    point = _forecast_once(blocks, forecaster, RowBlocks(keys))
+    finite = bool(np.isfinite(point).all())
+    done = 0
+    for det, a, m in slots:
+        y_hat = point[a : a + m]
+        if finite or np.isfinite(y_hat).all():
+            det.ahead = (forecaster, y_hat)
+            done += 1
+    return done
 
 
 def _forecast_once(blocks: list[np.ndarray], forecaster: Forecasts, keys: RowBlocks) -> np.ndarray:

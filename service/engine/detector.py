@@ -463,6 +463,10 @@ class StreamDetector:
         self._on: _Online | None = None
         self.resyncs = 0
         self.alarms_by_test: dict[str, int] = {}
+        #: a forecast of the next step made ahead of its sample (:func:`.batch.prefetch`):
+        #: ``(forecaster, point)``, ``point`` from the buffer(s) as they are now; any change of
+        #: the buffers drops it
+        self.ahead: tuple[object, np.ndarray] | None = None
 
     # ------------------------------------------------------------------ phases
     @property
@@ -514,6 +518,7 @@ class StreamDetector:
         return self._B.newest().copy()
 
     def _push(self, value: np.ndarray, raw: np.ndarray | None = None) -> None:
+        self.ahead = None
         self._B.push(value)
         self._B_raw.push(value if raw is None else raw)
 
@@ -922,6 +927,7 @@ class StreamDetector:
         self._on = None
         self._r.clear()
         self._y.clear()
+        self.ahead = None
         if not self.paper:  # calibrate on measurements, not on quarantine forecasts
             self._B.copy_from(self._B_raw)
 

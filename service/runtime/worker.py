@@ -49,7 +49,7 @@ import time
 from collections import Counter, deque
 from typing import Any
 
-from ..engine import DetectorError, Phase, StreamDetector
+from ..engine import DetectorError, Phase, StreamDetector, prefetch
 from ..forecasters import Forecaster, make_forecaster
 from ..limits import LimitError, Limits, memory_bytes
 from ..payloads import PayloadError, decode
@@ -148,6 +148,10 @@ class Runtime:
         when > 0, a round waits up to this long after its oldest sample arrived for every known
         stream to have a sample, so one forecaster call serves them all (worth it when a call
         is expensive, e.g. TimesFM; a silent stream then delays every round by this much).
+    prefetch
+        forecast the next step of every stream stepped in a round right after the round is
+        published (:func:`fmguard.engine.prefetch`), so the next sample's round does not wait
+        for its forecaster call (the same forecasts, made earlier; default on).
     """
 
     def __init__(
@@ -164,6 +168,7 @@ class Runtime:
         max_gap_fill: int | None = None,
         max_payload_bytes: int | None = None,
         batch_wait_s: float = 0.0,
+        prefetch: bool = True,
         estimates_encoding: str = "json",
         limits: Limits | None = None,
         admit: str | None = None,
@@ -186,6 +191,7 @@ class Runtime:
             limits.max_payload_bytes if max_payload_bytes is None else max_payload_bytes
         )
         self.batch_wait_s = batch_wait_s
+        self.prefetch = prefetch
         #: encodes and puts each round's output on the sink (:attr:`sink`)
         self.publisher = Publisher(sink, estimates_encoding)
         self.metrics = Metrics()
@@ -578,6 +584,8 @@ class Runtime:
         latencies = self.publisher.publish(ledger.records, ledger.rejections, self._listeners)
         observe_many(self.metrics.sample_to_publish, latencies)  # one pass per round
         self.metrics.round_latency.observe(time.perf_counter() - t_start)
+        if self.prefetch:
+            self._prefetch(admitted, gaps)
         self._snapshot_tick()
         self._housekeeping()
         return len(taken) + sum(shed.values())
@@ -712,6 +720,20 @@ class Runtime:
                     continue
                 rec = StepRecord(st.id, meas.k, meas.t, a.recv_t, step)
                 account_step(st, rec, before, ledger, now=now)
+
+    def _prefetch(self, admitted: list[Admitted], gaps: list[GapFill]) -> None:
+        """The next step's forecast of every stream stepped this round, now (one forecaster
+        call per forecaster; ``prefetch`` of the constructor). A failure costs nothing but
+        the head start: the step forecasts again."""
+        states = {a.state.id: a.state for a in admitted}
+        states.update((g.state.id, g.state) for g in gaps)
+        with self.lock:
+            live = [st for sid, st in states.items() if self.streams.get(sid) is st]
+            for name, group in group_by(live, lambda st: st.forecaster).items():
+                try:
+                    prefetch([st.det for st in group], self.forecaster(name))
+                except Exception:  # the step will forecast (and report) it again
+                    log.exception("forecasting ahead with %s failed", name)
 
     def _reject(self, st: StreamState | None, rej: Rejection, ledger: Ledger) -> None:
         """Count a rejection in its stream (or, for a stream never seen with a valid sample,
