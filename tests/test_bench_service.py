@@ -56,3 +56,26 @@ def test_bench_service_timesfm_small_random_weights(tmp_path):
         assert row["lost"] == 0 and row["forecast_calls"] == 3  # one forward per timed tick
         # the forward pass happens inside the tick, so the tick can never be shorter
         assert row["overhead_vs_forward"] >= 0 and row["overhead_ms_median"] >= 0
+
+
+def test_bench_service_sharded_over_two_processes(tmp_path):
+    """``--shards 2``: two service processes split the streams by key expression; every sample
+    of every stream is answered once, by its shard, and the figures are merged."""
+    out = tmp_path / "bench.json"
+    cmd = [
+        sys.executable, "-m", "fmguard.cli", "bench", "service", "--restore-online",
+        "--streams", "4", "--rate", "20", "--duration", "3", "--shards", "2",
+        "--estimates-encoding", "binary", "--drain-s", "3", "--json", str(out),
+    ]  # fmt: skip
+    env = dict(os.environ, PYTHONPATH=str(REPO), FMGUARD_LOG="WARNING")
+    r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert res["shards"] == 2 and res["streams"] == 4
+    assert [s["streams"] for s in res["per_shard"]] == [2, 2]
+    assert res["samples_sent"] == 4 * 60 and res["samples_processed"] == 4 * 60
+    assert res["lost"] == 0 and res["estimates_missing"] == 0
+    assert res["online_steps"] == 4 * 60  # restored online: every step is online
+    assert res["offered_channel_samples_per_s"] == 4 * 20 * 34
+    assert res["p50_latency_ms"] <= res["p99_latency_ms"]
+    assert all(s["lost"] == 0 for s in res["per_shard"])

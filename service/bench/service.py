@@ -130,6 +130,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out-dir", default="bench-out", help="where the sweep writes")
     parser.add_argument(
+        "--shards", type=int, default=1,
+        help="with --restore-online: the streams over this many service processes, split "
+        "by key expression (fmguard.bench.shards; 1: one service in this process)",
+    )  # fmt: skip
+    parser.add_argument(
         "--no-prefetch", dest="prefetch", action="store_false",
         help="the service forecasts each step when its sample arrives (default: ahead, "
         "right after the previous step is published; timesfm's closed loop: always when)",
@@ -442,8 +447,9 @@ def _signal(streams: int, channels: int, templates: int | None = None):
 
 
 def seed_online_store(
-    db: str | Path, streams: int, channels: int, L: int, templates: int, prefix: str = "s"
-) -> int:
+    db: str | Path, streams: int, channels: int, L: int, templates: int, prefix: str = "s",
+    ids: list[tuple[str, int]] | None = None,
+) -> int:  # fmt: skip
     """Write ``streams`` online streams into the service's store, as a restart would find them.
 
     ``templates`` streams with the shapes of :func:`_signal` are stepped in-process (with the
@@ -451,7 +457,9 @@ def seed_online_store(
     stream ``s`` gets a copy of template ``s % templates``'s detector state (buffer, ``k``,
     ``Sigma_hat``, ``tau_s``) and zeroed counters. Returns the last sequence number written
     (the load continues at the next one). The restored streams' ``ar`` fits start cold (a full
-    refit on each row's first call), as after a real restart.
+    refit on each row's first call), as after a real restart. ``ids``: ``(stream id, s)`` of
+    the streams to write (default ``(prefix + str(s), s)`` for every ``s``; a shard's share,
+    :mod:`fmguard.bench.shards`).
     """
     from ..payloads import encode_binary
     from ..store import Store
@@ -472,12 +480,12 @@ def seed_online_store(
         raise RuntimeError(f"templates not online after {n} steps: {_phase_counts(states)}")
     det_states = [st.det.to_state() for st in states]
     cfg = states[0].spec.model_dump()
+    if ids is None:
+        ids = [(f"{prefix}{s}", s) for s in range(streams)]
     with Store(db) as store:
-        for s in range(streams):
-            store.put_stream(f"{prefix}{s}", cfg)
-        store.put_snapshots(
-            [(f"{prefix}{s}", n - 1, det_states[s % templates], {}) for s in range(streams)]
-        )
+        for sid, _ in ids:
+            store.put_stream(sid, cfg)
+        store.put_snapshots([(sid, n - 1, det_states[s % templates], {}) for sid, s in ids])
     return n - 1
 
 
@@ -494,6 +502,7 @@ def loadgen(
     drain_s: float = 30.0,
     k0: int = 0,
     templates: int | None = None,
+    shards: int = 1,
 ) -> dict[str, Any]:
     """Publish ``streams`` x ``channels`` at ``rate`` Hz; collect the estimates that come back.
 
@@ -501,7 +510,9 @@ def loadgen(
     answers (tick k is sent once every estimate of tick k - 2 is back: two ticks in flight),
     then ``duration * rate`` ticks at ``rate`` Hz (the measured window; ``window_cpu_s`` is
     this process's CPU over it). ``k0``: the first sequence number (after a store seeded by
-    :func:`seed_online_store`); ``templates``: see :func:`_signal`. Runs in its own process
+    :func:`seed_online_store`); ``templates``: see :func:`_signal`. ``endpoint``: one, or
+    several separated by commas (one per service shard, each stream named for its shard:
+    :func:`fmguard.bench.shards.stream_name`). Runs in its own process
     (``python -m fmguard.bench.service --loadgen ...``).
     """
     import zenoh
@@ -539,14 +550,19 @@ def loadgen(
     def values(k: int) -> np.ndarray:
         return signal(k, noise)
 
-    session = zenoh.open(make_config("client", connect=[endpoint]))
+    from .shards import stream_name
+
+    endpoints = endpoint.split(",")
+    mode = "client" if len(endpoints) == 1 else "peer"  # a client has one router or peer
+    session = zenoh.open(make_config(mode, connect=endpoints, listen=[]))
     sent = 0
     tick_times: list[float] = []
     try:
         sub = session.declare_subscriber(f"{prefix}/*/estimates", on_estimate)
         pubs = [
             session.declare_publisher(
-                f"{prefix}/s{s}/measurements", congestion_control=zenoh.CongestionControl.BLOCK
+                f"{prefix}/{stream_name(s, streams, shards)}/measurements",
+                congestion_control=zenoh.CongestionControl.BLOCK,
             )
             for s in range(streams)
         ]
@@ -612,6 +628,7 @@ def loadgen(
         "window_t0": window_t0,
         "window_cpu_s": ru1.ru_utime + ru1.ru_stime - ru0.ru_utime - ru0.ru_stime,
         "estimates_received": int(sum(received)),
+        "received_per_stream": list(received),
         "estimates_out_of_order": out_of_order[0],
         "p50_e2e_ms": None if not e2e else 1e3 * _pct(e2e, 50),
         "p99_e2e_ms": None if not e2e else 1e3 * _pct(e2e, 99),
@@ -677,6 +694,7 @@ def bench_service(
     restore_online: int | None = None,
     snapshot_interval: float | None = None,
     prefetch: bool = True,
+    shard: Any = None,
 ) -> dict[str, Any]:
     """Run the service here and the load generator in a subprocess; return the figures.
 
@@ -694,7 +712,10 @@ def bench_service(
     with online streams; the window opens at the first sample. ``snapshot_interval``: the
     service's setting (None: its default, 5 s); a large value measures the service without
     its periodic detector snapshots (a diagnostic). ``prefetch``: the service's setting
-    (forecast each stream's next step right after publishing the last one).
+    (forecast each stream's next step right after publishing the last one). ``shard``: a
+    :class:`fmguard.bench.shards.Shard`: this service takes one share of the ``streams``
+    (its key expression), and the load generator is the one the shards' parent runs
+    (:func:`fmguard.bench.shards.bench_sharded`).
     """
     from ..api.config import Settings
     from ..serve import Service
@@ -714,12 +735,14 @@ def bench_service(
         if T_c is not None or T_w is not None:
             raise ValueError("restore_online needs the default detector windows")
         k0 = 1 + seed_online_store(
-            Path(tmp) / "bench.db", streams, channels, L, min(restore_online, streams)
-        )
+            Path(tmp) / "bench.db", streams, channels, L, min(restore_online, streams),
+            ids=None if shard is None else shard.ids(streams),
+        )  # fmt: skip
     settings = Settings(
         db=str(Path(tmp) / "bench.db"), prefix="bench", http=False, forecaster=forecaster,
         queue_size=100_000, batch_wait_ms=1e3 * batch_wait_s, prefetch=prefetch,
         estimates_encoding=estimates_encoding,
+        keys=None if shard is None else shard.keys("bench"),
         **({} if snapshot_interval is None else {"snapshot_interval": snapshot_interval}),
     )  # fmt: skip
     service = Service(
@@ -760,10 +783,13 @@ def bench_service(
     env = dict(os.environ, PYTHONPATH=str(repo) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     cpu0, wall0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
     try:
-        proc = subprocess.run(cmd, cwd=repo, env=env, capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise RuntimeError(f"load generator failed:\n{proc.stderr[-4000:]}")
-        gen = json.loads(out_file.read_text())
+        if shard is None:
+            proc = subprocess.run(cmd, cwd=repo, env=env, capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise RuntimeError(f"load generator failed:\n{proc.stderr[-4000:]}")
+            gen = json.loads(out_file.read_text())
+        else:  # the parent runs the load generator for every shard
+            gen = shard.serve_until_loaded(endpoint, k0)
         runtime.drain(drain_s)
         cpu1, wall = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter() - wall0
         child = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -808,14 +834,15 @@ def bench_service(
     hist = fc.hist  # the forecaster's latency histogram child
     f_sum, f_count = _hist_sum_count(hist)
     r_sum, r_count = _hist_sum_count(runtime.metrics.round_latency)
-    offline = forecast_cost(
-        fc.inner, streams * channels, L, reps=3 if forecaster == "timesfm" else 10
-    )
+    here = streams if shard is None else len(shard.ids(streams))  # this service's streams
+    offline = forecast_cost(fc.inner, here * channels, L, reps=3 if forecaster == "timesfm" else 10)
     lat = np.asarray(rec.latency)
+    if shard is not None:
+        shard.save_latency(lat)
     result: dict[str, Any] = {
         "benchmark": "service",
         "forecaster": fc.describe(),
-        "streams": streams,
+        "streams": here,
         "rate_hz": rate,
         "channels": channels,
         "duration_s": duration,
@@ -831,7 +858,7 @@ def bench_service(
         "estimates_received": gen["estimates_received"],
         "estimates_missing": gen["sent"] - gen["estimates_received"],
         "channel_samples_per_s": processed * channels / span if span > 0 else None,
-        "offered_channel_samples_per_s": streams * rate * channels,
+        "offered_channel_samples_per_s": here * rate * channels,
         "p50_latency_ms": 1e3 * _pct(lat, 50) if lat.size else None,
         "p99_latency_ms": 1e3 * _pct(lat, 99) if lat.size else None,
         "max_latency_ms": 1e3 * float(lat.max()) if lat.size else None,
@@ -868,7 +895,7 @@ def bench_service(
             "rss_online_bytes": window.get("rss"),
             "rss_end_bytes": rss_end,
             # at the window's opening: every stream online, before any backlog queues up
-            "rss_per_stream_bytes": (window.get("rss", rss_end) - rss_before) / streams,
+            "rss_per_stream_bytes": (window.get("rss", rss_end) - rss_before) / here,
         },
         "machine": {
             "cpus": os.cpu_count(),
@@ -880,14 +907,20 @@ def bench_service(
     if closed_loop_ticks is not None:
         result["tick_s"] = gen["tick_s"]
         result["forecast_call_s"] = list(fc.recent)
-    result["real_time"] = bool(
-        result["lost"] == 0
-        and result["unprocessed_at_stop"] == 0
-        and result["channel_samples_per_s"] is not None
-        and result["channel_samples_per_s"] >= 0.98 * result["offered_channel_samples_per_s"]
-        and result["max_lag_s"] < 1.0
-    )
+    result["real_time"] = real_time(result)
     return result
+
+
+def real_time(r: dict[str, Any]) -> bool:
+    """The bench's verdict: nothing lost or left queued, at least 98 % of the offered
+    throughput, and no sample older than a second when processed."""
+    return bool(
+        r["lost"] == 0
+        and r["unprocessed_at_stop"] == 0
+        and r["channel_samples_per_s"] is not None
+        and r["channel_samples_per_s"] >= 0.98 * r["offered_channel_samples_per_s"]
+        and r["max_lag_s"] < 1.0
+    )
 
 
 def _rss_bytes() -> int:
@@ -994,8 +1027,10 @@ def _summary(r: dict[str, Any]) -> str:
     def f(x, fmt="{:.2f}"):
         return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else fmt.format(x)
 
+    shards = f" over {r['shards']} processes" if r.get("shards", 1) > 1 else ""
     return (
-        f"service bench [{r['forecaster']['name']}] S={r['streams']} x m={r['channels']} at "
+        f"service bench [{r['forecaster']['name']}] S={r['streams']}{shards} "
+        f"x m={r['channels']} at "
         f"{r['rate_hz']:g} Hz for {r['duration_s']:g} s ({r['estimates_encoding']} estimates): "
         f"{f(r['channel_samples_per_s'], '{:,.0f}')} channel-samples/s "
         f"(offered {r['offered_channel_samples_per_s']:,.0f}), "
@@ -1053,6 +1088,23 @@ def run(args: argparse.Namespace) -> int:
                 print("bench service: --warm-up uses the default windows (no --T-c)",
                       file=sys.stderr)  # fmt: skip
                 return 2
+            if args.shards > 1:
+                if not args.restore_online or args.forecaster != "ar":
+                    print("bench service: --shards needs --restore-online and ar",
+                          file=sys.stderr)  # fmt: skip
+                    return 2
+                from .shards import bench_sharded
+
+                r = bench_sharded(
+                    S, args.rate, args.duration, args.channels, args.shards, L=args.L,
+                    estimates_encoding=args.estimates_encoding,
+                    drain_s=5.0 if args.drain_s is None else args.drain_s,
+                    prefetch=args.prefetch, snapshot_interval=args.snapshot_interval,
+                    templates=sweep.TEMPLATES,
+                )  # fmt: skip
+                print(_summary(r), flush=True)
+                results.append(r)
+                continue
             r = bench_service(
                 S, args.rate, args.duration, args.channels, args.forecaster, L=args.L,
                 T_c=args.T_c, encoding=args.encoding, batch_wait_s=wait,
@@ -1103,15 +1155,21 @@ def _loadgen_main(argv: list[str]) -> int:
     p.add_argument("--drain-s", type=float, default=30.0)
     p.add_argument("--k0", type=int, default=0)
     p.add_argument("--templates", type=int, default=None)
+    p.add_argument("--shards", type=int, default=1)
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
     r = loadgen(
         a.endpoint, a.streams, a.rate, a.duration, a.channels, a.encoding, a.closed_loop_ticks,
         warmup_ticks=a.warmup_ticks, drain_s=a.drain_s, k0=a.k0, templates=a.templates,
+        shards=a.shards,
     )  # fmt: skip
     Path(a.out).write_text(json.dumps(r))
     return 0
 
 
 if __name__ == "__main__":
+    if "--shard-serve" in sys.argv[1:]:
+        from .shards import shard_main
+
+        sys.exit(shard_main(sys.argv[1:]))
     sys.exit(_loadgen_main(sys.argv[1:]))
