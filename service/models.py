@@ -87,7 +87,7 @@ class Detection(BaseModel):
     the calibration window; above 1 in a louder regime, ``fmguard.engine.scale``), and
     ``threshold_factor``, the online correction ``c`` on the step threshold (1 until the
     test's isolated alarms run above its rate; at ``adapt_max`` the rate is no longer held,
-    ``fmguard.engine.adaptive``)."""
+    ``fmguard.engine.adaptive``), ``cusum_factor`` the same on the upper CUSUM's threshold."""
 
     profile: str
     tests: list[str]
@@ -98,6 +98,7 @@ class Detection(BaseModel):
     calibration_mismatch: float
     local_scale: float = 1.0
     threshold_factor: float = 1.0
+    cusum_factor: float = 1.0
     warning: str | None = None
 
 

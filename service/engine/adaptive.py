@@ -1,4 +1,5 @@
-"""An online correction of the per-step threshold: adaptive conformal inference on ``step``.
+"""An online correction of the upper-tail thresholds: adaptive conformal inference on
+``step`` and on the upper ``cusum``.
 
 The ``step`` threshold ``tau_s`` is a tail quantile of the calibration scores (:mod:`.thresholds`:
 the conformal order statistic or a GPD fit). It keeps its rate while the online scores are
@@ -41,6 +42,13 @@ one an alarm the operator sees; it decays back by ``eta alpha`` per step (an e-f
 ``1 / (eta alpha)`` = 33,000 steps at the defaults). ``cusum``, ``lower``, ``replay`` and the
 quarantine's consistency check do not carry ``c`` except where they compare with the step
 threshold (the resync check). ``adapt_rate = 0`` turns it off (as in ``profile: paper``).
+
+The upper CUSUM (:mod:`.sequential`) gets a correction of its own on its threshold ``h``
+(alarm when ``S > h c``), from its own alarms at its share of ``alpha_s``, with the same bound
+and the same rule for runs: its stationary rate comes from the calibration scores' law, which
+an hour of a plant with setpoint changes does not keep (the thermal plant's CUSUM ran at 7x its
+share over an hour before it). A CUSUM alarm run longer than ``run`` (a sustained shift or a
+ramp, what the CUSUM is for) never raises its ``c``.
 """
 
 from __future__ import annotations

@@ -411,7 +411,8 @@ class _Online:
         self.subspace_mean: WindowMean | None = None
         self.replay: ReplayFingerprint | None = None
         self.scale: LocalScale | None = None
-        self.adaptive: AdaptiveThreshold | None = None
+        self.adaptive: AdaptiveThreshold | None = None  # on step's threshold
+        self.adaptive_cusum: AdaptiveThreshold | None = None  # on the upper CUSUM's
         #: the longest run of exact repeats of the sample vector in calibration (quantised or
         #: counted values); online, a run of repeats up to twice as long is no evidence of
         #: a freeze for the lower test
@@ -646,7 +647,10 @@ class StreamDetector:
                 on.repeat_run = on.repeat_run + 1 if self._repeats_last(y_tilde) else 0
                 if 0 < on.repeat_run <= 2 * on.repeats:
                     z = 0.0  # a repeat no longer than calibration's: neutral for `lower`
-            up, low = on.cusum.update(z_up, z)
+            c_up = 1.0 if on.adaptive_cusum is None else on.adaptive_cusum.c
+            up, low = on.cusum.update(z_up, z, c_up)
+            if on.adaptive_cusum is not None:
+                on.adaptive_cusum.update(up)
             if up:
                 fired.append("cusum")
             if low:
@@ -834,11 +838,13 @@ class StreamDetector:
         if cfg.scale_halflife:
             on.scale = LocalScale.from_scores(scores, self.tau_s, cfg.scale_halflife)
         if cfg.adapt_rate and "step" in set(cfg.tests or ()):
-            on.adaptive = _adaptive(cfg)
+            on.adaptive = _adaptive(cfg, "step")
         tests = set(cfg.tests or ())
         if "cusum" in tests or "lower" in tests:
             # the calibration scores are in time order: their serial correlation sizes v
             on.cusum = _cusum(n, cfg, tests, long_run_factor(on.scores.many(scores)))
+        if cfg.adapt_rate and "cusum" in tests:
+            on.adaptive_cusum = _adaptive(cfg, "cusum")
         if cfg.track_halflife:
             on.tracker = CovarianceTracker(sigma_hat, cfg.track_halflife)
         d = np.ones(self.m)
@@ -910,6 +916,12 @@ class StreamDetector:
         """``c`` of :mod:`.adaptive`: the online correction on the step threshold (1: none)."""
         on = self._on
         return 1.0 if on is None or on.adaptive is None else on.adaptive.c
+
+    @property
+    def cusum_factor(self) -> float:
+        """The same correction on the upper CUSUM's threshold ``h`` (1: none)."""
+        on = self._on
+        return 1.0 if on is None or on.adaptive_cusum is None else on.adaptive_cusum.c
 
     @property
     def calibration_mismatch(self) -> float:
@@ -1063,6 +1075,8 @@ def _online_state(on: _Online) -> dict[str, Any]:
         s["scale"] = {"g_bar": sc.g_bar, "tau": sc.tau, "ewma": sc.ewma}
     if on.adaptive is not None:
         s["adaptive"] = on.adaptive.state()
+    if on.adaptive_cusum is not None:
+        s["adaptive_cusum"] = on.adaptive_cusum.state()
     if on.replay is not None:
         rp = on.replay
         s["replay"] = {"d": _arr(rp.d), "eps": rp.eps, "hist": _arr(rp._hist[: rp.H]), "n": rp._n,
@@ -1116,10 +1130,11 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
     if "scale" in s and cfg.scale_halflife:
         sc = s["scale"]
         on.scale = LocalScale(sc["g_bar"], sc["tau"], cfg.scale_halflife, sc["ewma"])
+    # a snapshot from before the correction: c starts at 1
     if cfg.adapt_rate and "step" in tests:
-        a = s.get("adaptive", {})  # a snapshot from before the correction: c starts at 1
-        on.adaptive = _adaptive(cfg, float(a.get("x", 0.0)), int(a.get("pending", 0)),
-                                int(a.get("streak", 0)))  # fmt: skip
+        on.adaptive = _adaptive(cfg, "step", s.get("adaptive"))
+    if cfg.adapt_rate and "cusum" in tests and on.cusum is not None:
+        on.adaptive_cusum = _adaptive(cfg, "cusum", s.get("adaptive_cusum"))
     if "replay" in s:
         rp = s["replay"]
         on.replay = ReplayFingerprint(
@@ -1134,7 +1149,11 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
     return on
 
 
-def _adaptive(cfg: DetectorConfig, x: float = 0.0, pending: int = 0, streak: int = 0
+def _adaptive(cfg: DetectorConfig, test: str, state: dict[str, Any] | None = None
               ) -> AdaptiveThreshold:  # fmt: skip
-    return AdaptiveThreshold(cfg.alpha("step"), cast(float, cfg.adapt_rate), cfg.adapt_max,
-                             cfg.adapt_run, x, pending, streak)  # fmt: skip
+    """The online correction of ``test``'s threshold (:mod:`.adaptive`), from a snapshot's
+    ``state`` when there is one."""
+    a = state or {}
+    return AdaptiveThreshold(cfg.alpha(test), cast(float, cfg.adapt_rate), cfg.adapt_max,
+                             cfg.adapt_run, float(a.get("x", 0.0)), int(a.get("pending", 0)),
+                             int(a.get("streak", 0)))  # fmt: skip

@@ -205,6 +205,7 @@ def _detection(det: StreamDetector) -> Detection:
         calibration_mismatch=mismatch,
         local_scale=det.local_scale,
         threshold_factor=det.threshold_factor,
+        cusum_factor=det.cusum_factor,
         warning=warning,
     )
 

@@ -130,3 +130,49 @@ def test_the_detector_holds_its_step_rate_when_online_tails_are_heavier_than_cal
     assert back.threshold_factor == det.threshold_factor > 1.0
     y = rng.standard_t(3, m)
     assert back.step(y, Zero()).tau_s == det.step(y, Zero()).tau_s
+
+
+def test_the_upper_cusum_keeps_its_rate_bound_when_the_scores_wander():
+    """The CUSUM's threshold comes from the calibration scores' law; online scores whose mean
+    wanders slowly (setpoint changes, a drifting operating point: an AR(1) level of sd 0.18
+    and a 200-step memory) run it at 3.3x its rate. With the correction on ``h`` its rate over
+    the counted steps (runs of at most ``run``) is within the module's bound (0.68x), and
+    over all steps 1.75x; the long runs, sustained shifts the CUSUM is for, still alarm."""
+    from fmguard.engine.sequential import Cusum, NormalScores
+
+    alpha, eta, c_max, r, N, n = 2e-3, 0.05, 2.0, 5, 200_000, 680
+    rng = np.random.default_rng(25)
+    ns = NormalScores(rng.normal(size=n))
+    phi = 1 - 1 / 200
+    e = rng.normal(size=N) * math.sqrt(1 - phi**2) * 0.18
+    level = np.empty(N)
+    mu = 0.0
+    for k in range(N):
+        mu = phi * mu + e[k]
+        level[k] = mu
+    z = ns.many(rng.normal(size=N) + level)
+    rates = {}
+    for corrected in (False, True):
+        cu = Cusum(n, 0.5, alpha, None)
+        a = AdaptiveThreshold(alpha, eta, c_max, r) if corrected else None
+        alarms = np.empty(N, dtype=bool)
+        counted = np.ones(N, dtype=bool)
+        c_top = 1.0
+        for k in range(N):
+            c = 1.0 if a is None else a.c
+            c_top = max(c_top, c)
+            alarms[k] = up = cu.update(float(z[k]), None, c)[0]
+            if a is not None:
+                a.update(up)
+        # the counted steps: every step outside the alarm runs longer than r
+        edges = np.flatnonzero(np.diff(np.r_[0, alarms.astype(int), 0]))
+        for s0, s1 in zip(edges[::2], edges[1::2], strict=True):
+            if s1 - s0 > r:
+                counted[s0:s1] = False
+        rates[corrected] = (alarms.mean(), alarms[counted].mean(), c_top, counted.sum())
+    raw, _, _, _ = rates[False]
+    held_all, held, c_top, N_counted = rates[True]
+    assert raw > 3 * alpha, rates
+    assert c_top < c_max
+    assert held <= alpha + (math.log(c_max) + eta * r) / (eta * N_counted), rates
+    assert held_all < 0.6 * raw  # and fewer alarms in all (long runs included)
