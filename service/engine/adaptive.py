@@ -27,18 +27,22 @@ Guarantee, stated (Gibbs-Candes Prop. 4.1, one-sided): over any ``N`` counted st
 which ``x`` never reaches ``log c_max``, the ``step`` test's alarm rate is at most
 ``alpha + (log c_max + eta run) / (eta N)`` (``x`` only grows by the clip at 0, so the
 running sum of ``err - alpha`` is at most ``log c_max / eta`` plus a pending run): with the
-defaults (``eta = 0.05``, ``c_max = 2``) and ``alpha = 0.6e-3``, an hour at 50 Hz (180,000
-steps) adds at most 1.1e-4. No distributional assumption: it holds for any sequence. If
-``x`` sits at ``log c_max`` the feed is louder than twice the calibrated tail and the rate is
-not held (``threshold_factor`` in status says so). ``c`` moves about the level the feed needs
-(5 % up per counted alarm, down between them): measured on Student-t(12) scores whose
+defaults (``eta = 0.05``, ``c_max = 4``) and ``alpha = 0.6e-3``, an hour at 50 Hz (180,000
+steps) adds at most 1.8e-4. No distributional assumption: it holds for any sequence. If
+``x`` sits at ``log c_max`` the feed's tail is beyond ``c_max`` times the calibrated one and
+the rate is not held (``threshold_factor`` in status says so). ``c`` moves about the level
+the feed needs (5 % up per counted alarm, down between them): measured on Student-t(12) scores whose
 ``1 - alpha`` quantile is 1.30 ``tau``, it peaked at 1.58-1.70 over 200,000 steps and held
-1.005-1.02 ``alpha`` (``tests/unit/test_adaptive.py``), so ``c_max = 2`` holds feeds whose tail
-is up to about 1.5 times the calibrated one.
+1.005-1.02 ``alpha`` (``tests/unit/test_adaptive.py``), so ``c_max`` holds feeds whose tail is
+up to about 0.75 ``c_max`` times the calibrated one. ``c_max = 4``, not 2: of eleven hours of
+the physical plants at ``alpha_s = 0.001``, one of the thermal plant (calibrated in the quiet
+first seconds of a plant with setpoint changes) needed ``c`` of 3-3.7 and ran at 2.1x with
+``c_max = 2`` (at its cap 2.6 % of the hour), 1.1x with 4.
 
 Leakage, stated: an attacker who makes ``n`` isolated alarms (runs of at most ``run``) raises
-the step threshold by the factor ``min(c_max, exp(eta n (1 - alpha)))`` (5 % per alarm), each
-one an alarm the operator sees; it decays back by ``eta alpha`` per step (an e-fold in
+the step threshold by the factor ``min(c_max, exp(eta n (1 - alpha)))`` (5 % per alarm: 28
+alarms to reach 4, a residual twice as large in amplitude then passes ``step``), each one an
+alarm the operator sees; it decays back by ``eta alpha`` per step (an e-fold in
 ``1 / (eta alpha)`` = 33,000 steps at the defaults). ``cusum``, ``lower``, ``replay`` and the
 quarantine's consistency check do not carry ``c`` except where they compare with the step
 threshold (the resync check). ``adapt_rate = 0`` turns it off (as in ``profile: paper``).

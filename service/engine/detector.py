@@ -221,7 +221,7 @@ class DetectorParams(BaseModel):
         description="step threshold's online correction rate eta (module .adaptive; 0: off)",
     )  # fmt: skip
     adapt_max: float = Field(
-        default=2.0, ge=1.0, le=100.0, description="largest factor on the step threshold"
+        default=4.0, ge=1.0, le=100.0, description="largest factor on the step threshold"
     )
     adapt_run: int = Field(
         default=5, ge=1, le=1000, description="longest alarm run the correction counts"

@@ -120,7 +120,7 @@ def test_the_detector_holds_its_step_rate_when_online_tails_are_heavier_than_cal
     share = 0.6 * alpha_s
     assert rates[0.0] > 2 * share and factors[0.0] == [1.0] * S, rates
     assert 0.5 * share <= rates[None] <= 2 * share, rates
-    assert all(1.0 < c < 2.0 for c in factors[None]), factors
+    assert all(1.0 < c < 4.0 for c in factors[None]), factors  # below adapt_max: the bound holds
     cfg = DetectorConfig(m=m, L=10, T_w=11, T_c=300, alpha_s=alpha_s, tests=("step",))
     det = StreamDetector(cfg)
     rng = np.random.default_rng(24)
