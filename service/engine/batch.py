@@ -123,7 +123,8 @@ def prefetch(detectors: Sequence[StreamDetector], forecaster: Forecasts) -> int:
         rows += m
     if not slots:
         return 0
-    point = _forecast_once(blocks, forecaster, RowBlocks(keys))
+    # a copy: the forecasts wait for rounds to come, past any buffer a forecaster may reuse
+    point = np.array(_forecast_once(blocks, forecaster, RowBlocks(keys)), copy=True)
     finite = bool(np.isfinite(point).all())
     done = 0
     for det, a, m in slots:

@@ -109,3 +109,25 @@ def test_the_runtime_publishes_the_same_estimates_with_and_without_prefetch():
         assert all((st.det.ahead is not None) == ahead for st in rt.streams.values())
     assert len(outs[True]) >= S * (n - 200)
     assert outs[True] == outs[False]
+
+
+def test_forecasts_made_ahead_wait_through_rounds_of_other_streams():
+    """Rounds of a service take the streams whose samples have arrived: here two groups in
+    turn, each forecast ahead after its own round, so each group's forecasts wait through the
+    other group's round (and its forecaster call) before they are used."""
+    S, m, n = 4, 3, 700
+    y = samples(S, m, n, seed=3)
+    cfg = DetectorConfig(m=m, L=20, T_c=200)
+    out = {}
+    for ahead in (False, True):
+        dets = [StreamDetector(cfg) for _ in range(S)]
+        fc = Counting()
+        got = []
+        for t in range(n):
+            for group in ((0, 1), (2, 3)):
+                steps = step_batch([(dets[s], y[t, s]) for s in group], fc)
+                got += [(st.alarm, st.g_s, st.estimate.tobytes()) for st in steps]
+                if ahead:
+                    prefetch([dets[s] for s in group], fc)
+        out[ahead] = got
+    assert out[True] == out[False]
