@@ -88,11 +88,11 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    (counted or coarsely quantised values) a run of exact repeats up to twice the longest one
    of calibration is no evidence for ``lower`` (the stated cost: a freeze of such a feed is
    flagged only once it outlasts that).
-6. *A step threshold that holds for hours* (:mod:`.adaptive`): ``step`` compares ``g_s``
-   with ``tau_s s c``, ``c >= 1`` corrected online from the test's own isolated alarms
-   (adaptive conformal inference, ``adapt_rate``), so its long-run rate is held at its share
-   of ``alpha_s`` on any sequence (the bound is in the module) while a sustained attack, a
-   run longer than ``adapt_run``, never raises it.
+6. *Thresholds that hold for hours* (:mod:`.adaptive`): ``step`` compares ``g_s`` with
+   ``tau_s s c`` and the upper CUSUM its sum with ``h c'``, ``c, c' >= 1`` corrected online
+   from each test's own isolated alarms (adaptive conformal inference, ``adapt_rate``), so
+   each long-run rate is held at its share of ``alpha_s`` on any sequence (the bound is in the
+   module) while a sustained attack, a run longer than ``adapt_run``, never raises them.
 """
 
 from __future__ import annotations
@@ -155,8 +155,9 @@ _SUBSPACE_LAM = 1.0 - 2.0 ** (-1.0 / SUBSPACE_HALFLIFE)
 #: follows a heteroscedastic feed more closely and hands a slow attacker more (measured with
 #: the paper's short windows, T_c = 20: a 4-step half-life halved the stealthy detections)
 SCALE_HALFLIFE_MIN = 100.0
-#: the step threshold's online correction rate ``eta`` (:mod:`.adaptive`): 5 % per counted
-#: alarm; the rate bound over N steps is ``alpha + (log c_max + eta run) / (eta N)``
+#: the online correction rate ``eta`` of the step and upper CUSUM thresholds
+#: (:mod:`.adaptive`): 5 % per counted alarm; the rate bound over N steps is
+#: ``alpha + (log c_max + eta run) / (eta N)``
 ADAPT_RATE = 0.05
 #: fewest calibration scores for the ``empirical`` threshold (below: the ``exact`` F value)
 MIN_EMPIRICAL = 40
@@ -218,10 +219,10 @@ class DetectorParams(BaseModel):
     )
     adapt_rate: float | None = Field(
         default=None, ge=0.0, le=1.0,
-        description="step threshold's online correction rate eta (module .adaptive; 0: off)",
+        description="online correction rate eta of the step and CUSUM thresholds (0: off)",
     )  # fmt: skip
     adapt_max: float = Field(
-        default=4.0, ge=1.0, le=100.0, description="largest factor on the step threshold"
+        default=4.0, ge=1.0, le=100.0, description="largest correction of either threshold"
     )
     adapt_run: int = Field(
         default=5, ge=1, le=1000, description="longest alarm run the correction counts"
