@@ -87,7 +87,9 @@ class Detection(BaseModel):
     the calibration window; above 1 in a louder regime, ``fmguard.engine.scale``), and
     ``threshold_factor``, the online correction ``c`` on the step threshold (1 until the
     test's isolated alarms run above its rate; at ``adapt_max`` the rate is no longer held,
-    ``fmguard.engine.adaptive``), ``cusum_factor`` the same on the upper CUSUM's threshold."""
+    ``fmguard.engine.adaptive``), ``cusum_factor`` the same on the upper CUSUM's threshold;
+    ``warning`` says when the calibration window was quieter than what followed or a correction
+    sits at its cap."""
 
     profile: str
     tests: list[str]

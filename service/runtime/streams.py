@@ -185,16 +185,30 @@ class StreamState:
 
 #: calibration_mismatch above this is reported as a warning (the window was quieter)
 MISMATCH_WARNING = 1.5
+#: a threshold correction this close to ``adapt_max`` is reported: its rate is not held there
+AT_CAP = 0.99
 
 
 def _detection(det: StreamDetector) -> Detection:
     mismatch = det.calibration_mismatch
-    warning = None
+    warnings = []
     if mismatch > MISMATCH_WARNING:
-        warning = (
+        warnings.append(
             f"the residual covariance is {mismatch:.2g}x its calibrated size: the calibration "
             "window was quieter than what followed (recalibrate, or keep tracking on)"
         )
+    cap = det.config.adapt_max
+    capped = [
+        name for name, c in (("step", det.threshold_factor), ("cusum", det.cusum_factor))
+        if det.config.adapt_rate and cap > 1.0 and c >= AT_CAP * cap
+    ]  # fmt: skip
+    if capped:
+        warnings.append(
+            f"the {' and '.join(capped)} threshold correction is at its cap ({cap:g}x): the "
+            "feed's tail is beyond what calibration saw and its false-alarm rate is no longer "
+            "held (recalibrate on a representative window, or raise adapt_max)"
+        )
+    warning = "; ".join(warnings) or None
     return Detection(
         profile=det.config.profile,
         tests=list(det.config.tests or ()),

@@ -176,3 +176,29 @@ def test_the_upper_cusum_keeps_its_rate_bound_when_the_scores_wander():
     assert c_top < c_max
     assert held <= alpha + (math.log(c_max) + eta * r) / (eta * N_counted), rates
     assert held_all < 0.6 * raw  # and fewer alarms in all (long runs included)
+
+
+def test_a_correction_at_its_cap_is_reported_in_the_status():
+    """Online tails far heavier than calibration's (Student-t(2) after Gaussian) push the step
+    correction to ``adapt_max``, where its rate is no longer held: the status says so; on
+    calibration-like data it does not."""
+    from fmguard.runtime.streams import _detection
+
+    m = 3
+    warnings = {}
+    for name, draw in (
+        ("heavy", lambda r: r.standard_t(2, m)),
+        ("like", lambda r: r.normal(size=m)),
+    ):
+        cfg = DetectorConfig(m=m, L=10, T_w=11, T_c=300, alpha_s=0.02, adapt_max=1.5,
+                             tests=("step",))  # fmt: skip
+        det = StreamDetector(cfg)
+        rng = np.random.default_rng(26)
+        for _ in range(cfg.T_w + cfg.T_c):
+            det.step(rng.normal(size=m), Zero())
+        for _ in range(4000):
+            det.step(draw(rng), Zero())
+        warnings[name] = (det.threshold_factor, _detection(det).warning)
+    c, warning = warnings["heavy"]
+    assert c >= 0.99 * 1.5 and "step threshold correction is at its cap (1.5x)" in warning
+    assert warnings["like"][1] is None and warnings["like"][0] < 1.5
