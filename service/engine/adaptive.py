@@ -14,14 +14,17 @@ adaptive conformal inference of Gibbs and Candes (NeurIPS 2021) in log space:
     x[k+1] = clip(x[k] + eta (err[k] - alpha), 0, log c_max),   err[k] = 1[g_s > tau_s s c],
 
 with ``alpha`` the step test's share of ``alpha_s`` and ``s`` the local scale (:mod:`.scale`).
-Two changes to the plain rule, both for an attacker:
+Two changes to the plain rule:
 
 * ``x >= 0`` (``c >= 1``): the threshold never drops below the calibrated one, so on data
-  like the calibration window the test is as before (at most its rate), and a quiet stretch
-  does not lower the bar for the next attack.
+  like the calibration window the test is as before (at most its rate: the calibrated
+  threshold is a floor), and a quiet stretch does not leave a low threshold behind that
+  the return of ordinary noise would trip in a burst of false alarms. The cost: a threshold
+  calibrated on a loud start stays conservative (fewer alarms than ``alpha``, and less power).
 * Exceedances are counted only in runs of at most ``run`` (5) steps, once the run has ended;
   the steps of a longer run (a persistent attack, or a nominal excursion the other tests
-  treat) are left out of the sequence. A sustained attack therefore never raises ``c``.
+  treat) are left out of the sequence. A sustained attack therefore never raises ``c`` (this
+  one is for the attacker).
 
 Guarantee, stated (Gibbs-Candes Prop. 4.1, one-sided): over any ``N`` counted steps during
 which ``x`` never reaches ``log c_max``, the ``step`` test's alarm rate is at most
