@@ -22,6 +22,9 @@ import numpy as np
 from ..forecasters.base import Forecasts, RowBlocks
 from .detector import DetectorError, Step, StreamDetector
 
+#: a context block's key and row count: ``((id(detector), buffer), m)`` (see :func:`step_batch`)
+BlockKey = tuple[tuple[int, int], int]
+
 
 def step_batch(
     pairs: Sequence[tuple[StreamDetector, np.ndarray | None]],
@@ -49,7 +52,7 @@ def step_batch(
     # protected buffer and 1 for the raw one, and its row count (the detector's m channels):
     # lets a stateful forecaster (ar) update its fits, at O(streams) keys per round, not
     # O(streams x channels); row c of a block is the series (detector, buffer, c)
-    keys: list[tuple[tuple[int, int], int]] = []
+    keys: list[BlockKey] = []
     rows = 0
     for i, (det, y) in enumerate(pairs):
         try:
@@ -59,25 +62,17 @@ def step_batch(
             results[i] = exc
             continue
         if det.needs_forecast:
+            # quarantined: the raw buffer's forecast rides in the same call (not for a skip)
+            raw = det.needs_raw_forecast and y is not None
             ahead = det.ahead
             if ahead is not None and ahead[0] is forecaster:
-                want = 2 * det.m if det.needs_raw_forecast and y is not None else det.m
+                want = 2 * det.m if raw else det.m
                 if ahead[1].size >= want:
                     ready[i] = ahead[1][:want]
                     continue
-            if det.needs_raw_forecast and y is not None:
-                # quarantined: the raw buffer's forecast rides in the same call
-                slots.append((i, rows, 2 * det.m))
-                blocks.append(det.context_view())
-                blocks.append(det.raw_context_view())
-                keys.append(((id(det), 0), det.m))
-                keys.append(((id(det), 1), det.m))
-                rows += 2 * det.m
-            else:
-                slots.append((i, rows, det.m))
-                blocks.append(det.context_view())
-                keys.append(((id(det), 0), det.m))
-                rows += det.m
+            m = _add_contexts(det, raw, blocks, keys)
+            slots.append((i, rows, m))
+            rows += m
     point = _forecast_once(blocks, forecaster, RowBlocks(keys))
     if not np.isfinite(point).all():  # the per-slot check only when something is off
         for i, a, m in slots:
@@ -106,19 +101,13 @@ def prefetch(detectors: Sequence[StreamDetector], forecaster: Forecasts) -> int:
     non-finite one is dropped (the step forecasts again and reports it). Returns how many
     detectors got one."""
     blocks: list[np.ndarray] = []
-    keys: list[tuple[tuple[int, int], int]] = []
+    keys: list[BlockKey] = []
     slots: list[tuple[StreamDetector, int, int]] = []
     rows = 0
     for det in detectors:
         if not det.needs_forecast:
             continue
-        m = det.m
-        blocks.append(det.context_view())
-        keys.append(((id(det), 0), m))
-        if det.needs_raw_forecast:
-            blocks.append(det.raw_context_view())
-            keys.append(((id(det), 1), m))
-            m *= 2
+        m = _add_contexts(det, det.needs_raw_forecast, blocks, keys)
         slots.append((det, rows, m))
         rows += m
     if not slots:
@@ -133,6 +122,20 @@ def prefetch(detectors: Sequence[StreamDetector], forecaster: Forecasts) -> int:
             det.ahead = (forecaster, y_hat)
             done += 1
     return done
+
+
+def _add_contexts(
+    det: StreamDetector, raw: bool, blocks: list[np.ndarray], keys: list[BlockKey]
+) -> int:
+    """Append ``det``'s protected-buffer context block (and, with ``raw``, its raw buffer's)
+    and their keys; returns the rows added (``m``, or ``2 m``)."""
+    blocks.append(det.context_view())
+    keys.append(((id(det), 0), det.m))
+    if not raw:
+        return det.m
+    blocks.append(det.raw_context_view())
+    keys.append(((id(det), 1), det.m))
+    return 2 * det.m
 
 
 def _forecast_once(blocks: list[np.ndarray], forecaster: Forecasts, keys: RowBlocks) -> np.ndarray:
