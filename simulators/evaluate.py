@@ -368,17 +368,6 @@ def binom_tail(x: int, n: int, p: float) -> float:
     return 1.0 if x <= 0 else float(binom.sf(x - 1, n, p))
 
 
-def longest_run(alarms: np.ndarray) -> int:
-    """Longest run of consecutive True values of a 1-D boolean array."""
-    a = np.asarray(alarms, dtype=bool)
-    if not a.any():
-        return 0
-    # run lengths from the positions where the padded array changes value
-    d = np.diff(np.r_[0, a.astype(np.int8), 0])
-    starts, stops = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
-    return int((stops - starts).max())
-
-
 def detection(
     alarms: np.ndarray, tested: np.ndarray, p_0: float, p_detect: float = P_DETECT
 ) -> tuple[bool, int | None, float]:
@@ -701,6 +690,7 @@ def _evaluate_plant(
     alpha_s: float | None = None,
 ) -> tuple[PlantRun, list[ResultRow]]:
     from fmguard.engine import DetectorConfig
+    from fmguard.engine.detector import longest_run
 
     t0 = time.perf_counter()
     probe = _plant(plant_name, seed * 1000)

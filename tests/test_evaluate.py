@@ -108,10 +108,12 @@ def test_missing_samples_go_to_step_batch_as_none(monkeypatch):
 
 # ---------------------------------------------------------------------- metrics
 def test_longest_run_and_run_ending():
+    from fmguard.engine.detector import longest_run  # the engine's, which evaluate uses
+
     a = np.array([0, 1, 1, 0, 1, 1, 1, 0, 1], dtype=bool)
-    assert ev.longest_run(a) == 3
-    assert ev.longest_run(np.zeros(5, dtype=bool)) == 0
-    assert ev.longest_run(np.ones(4, dtype=bool)) == 4
+    assert longest_run(a) == 3
+    assert longest_run(np.zeros(5, dtype=bool)) == 0
+    assert longest_run(np.ones(4, dtype=bool)) == 4
     t = np.ones(9, dtype=bool)
     assert ev._run_ending(a, t) == 1
     assert ev._run_ending(a[:7], t[:7]) == 3

@@ -835,7 +835,7 @@ class StreamDetector:
         self.sigma_hat_inv = np.linalg.inv(sigma_hat)
         on.sigma_cal = sigma_hat
         on.scores = NormalScores(scores)
-        on.repeats = _longest_run(np.all(Y[1:] == Y[:-1], axis=1))
+        on.repeats = longest_run(np.all(Y[1:] == Y[:-1], axis=1))
         if cfg.scale_halflife:
             on.scale = LocalScale.from_scores(scores, self.tau_s, cfg.scale_halflife)
         if cfg.adapt_rate and "step" in set(cfg.tests or ()):
@@ -1001,13 +1001,18 @@ class StreamDetector:
         return det
 
 
-def _longest_run(flags: np.ndarray) -> int:
-    """The longest run of True in ``flags``."""
-    best = run = 0
-    for f in flags.tolist():
-        run = run + 1 if f else 0
-        best = max(best, run)
-    return best
+def longest_run(flags: np.ndarray) -> int:
+    """The longest run of consecutive True values of a 1-D boolean array.
+
+    >>> longest_run(np.array([1, 1, 0, 1, 1, 1, 0], dtype=bool)), longest_run(np.zeros(3, bool))
+    (3, 0)
+    """
+    a = np.asarray(flags, dtype=bool)
+    if not a.any():
+        return 0
+    # run lengths from the positions where the padded array changes value
+    d = np.diff(np.r_[0, a.astype(np.int8), 0])
+    return int((np.flatnonzero(d == -1) - np.flatnonzero(d == 1)).max())
 
 
 def _cusum(n: int, cfg: DetectorConfig, tests: AbstractSet[str], v: float) -> Cusum:
