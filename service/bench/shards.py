@@ -200,7 +200,7 @@ def merge(
         "forecast_ms_full_batch": float(np.mean([r["forecast_ms_full_batch"] for r in rows])),
         "cpu": {
             "wall_s": wall_s,
-            "service_cpu_s": total_cpu(rows, "service_cpu_s"),
+            "service_cpu_s": float(sum(r["cpu"]["service_cpu_s"] for r in rows)),
             "loadgen_cpu_s": loadgen_cpu_s,
             "window_service_cpu_share_per_shard": [
                 r["cpu"].get("window_service_cpu_share") for r in rows
@@ -235,10 +235,6 @@ def merge(
     )
     result["real_time"] = real_time(result)
     return result
-
-
-def total_cpu(rows: list[dict[str, Any]], key: str) -> float:
-    return float(sum(r["cpu"][key] for r in rows))
 
 
 def _wait_ready(work: Path, procs: list, timeout: float = 600.0) -> list[dict[str, Any]]:
