@@ -67,6 +67,7 @@ from . import sweep
 if TYPE_CHECKING:
     from ..limits import Limits
     from ..runtime import Runtime
+    from .shards import Shard
 
 log = logging.getLogger("fmguard.bench.service")
 
@@ -694,7 +695,7 @@ def bench_service(
     restore_online: int | None = None,
     snapshot_interval: float | None = None,
     prefetch: bool = True,
-    shard: Any = None,
+    shard: Shard | None = None,
 ) -> dict[str, Any]:
     """Run the service here and the load generator in a subprocess; return the figures.
 
