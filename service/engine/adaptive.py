@@ -74,9 +74,8 @@ class AdaptiveThreshold:
     """
 
     def __init__(
-        self, alpha: float, eta: float, c_max: float, run: int, x: float = 0.0,
-        pending: int = 0, streak: int = 0,
-    ) -> None:  # fmt: skip
+        self, alpha: float, eta: float, c_max: float, run: int, x: float = 0.0, streak: int = 0
+    ) -> None:
         if not 0.0 < alpha < 1.0:
             raise ValueError(f"alpha must be in (0, 1), not {alpha}")
         if eta <= 0.0 or c_max < 1.0 or run < 1:
@@ -86,8 +85,8 @@ class AdaptiveThreshold:
         self.x_max = math.log(c_max)
         self.run = int(run)
         self.x = float(x)  # log c
-        self.pending = int(pending)  # exceedances of the current run, not yet counted
-        self.streak = int(streak)  # length of the current run of exceedances
+        #: the current run of exceedances, counted when it ends if no longer than ``run``
+        self.streak = int(streak)
         self._c = math.exp(self.x)
 
     @property
@@ -99,14 +98,13 @@ class AdaptiveThreshold:
         """Fold in this step's outcome of ``g_s > tau_s s c``."""
         if exceeded:
             self.streak += 1
-            self.pending = self.pending + 1 if self.streak <= self.run else 0
             return
         x = self.x - self.eta * self.alpha
-        if 0 < self.streak <= self.run:
-            x += self.eta * (1.0 - self.alpha) * self.pending  # the short run, counted now
-        self.streak = self.pending = 0
+        if self.streak <= self.run:
+            x += self.eta * (1.0 - self.alpha) * self.streak  # the short run, counted now
+        self.streak = 0
         self.x = min(self.x_max, max(0.0, x))
         self._c = math.exp(self.x)
 
     def state(self) -> dict[str, float | int]:
-        return {"x": self.x, "pending": self.pending, "streak": self.streak}
+        return {"x": self.x, "streak": self.streak}

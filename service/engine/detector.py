@@ -1161,5 +1161,5 @@ def _adaptive(cfg: DetectorConfig, test: str, state: dict[str, Any] | None = Non
     ``state`` when there is one."""
     a = state or {}
     return AdaptiveThreshold(cfg.alpha(test), cast(float, cfg.adapt_rate), cfg.adapt_max,
-                             cfg.adapt_run, float(a.get("x", 0.0)), int(a.get("pending", 0)),
+                             cfg.adapt_run, float(a.get("x", 0.0)),
                              int(a.get("streak", 0)))  # fmt: skip
