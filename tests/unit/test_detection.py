@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 from fmguard.engine import DetectorConfig, StreamDetector, step_batch
+from fmguard.engine.detector import longest_run
 from fmguard.engine.sequential import NormalScores, cusum_threshold
 from fmguard.engine.thresholds import conformal_threshold, gpd_threshold
 from fmguard.forecasters import Forecast, Forecaster, make_forecaster
@@ -18,14 +19,6 @@ class Zero(Forecaster):
 
     def _forecast(self, contexts, horizon):
         return Forecast(point=np.zeros((len(contexts), horizon)))
-
-
-def longest_run(a) -> int:
-    best = cur = 0
-    for v in a:
-        cur = cur + 1 if v else 0
-        best = max(best, cur)
-    return best
 
 
 def test_conformal_threshold_keeps_alpha_whatever_the_distribution():
