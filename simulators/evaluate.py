@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, Field
 
+from ..engine import TESTS
 from .attacks.signal import Bias, Freeze, Missing, Ramp, Replay, Scale, SignalAttack, Smooth
 from .base import SimulatorError
 from .params import IEEE, LTI
@@ -74,7 +75,7 @@ P_DETECT = 1e-3
 #: the paper's Algorithm 1 parameters (Sec. IV); other plants use the IEEE 14-bus ones
 #: the paper's secondary detector for each plant (fmguard.simulators.params, Sec. IV)
 PAPER_DETECTOR = {"mass-spring": LTI.detector.config(), "ieee14": IEEE.detector.config()}
-DETECTORS = ("paper", "default")
+DETECTORS = ("paper", "default", "parity")
 #: Theorem 1 (mass-spring) and Theorem 2 (ieee14) parameters, the paper's (as reproduce.py)
 THEOREM1 = {
     "alpha_p": LTI.alpha_p, "delta_alpha_p": LTI.delta_alpha_p, "w": LTI.w,
@@ -120,12 +121,17 @@ def detector_kwargs(detector: str, plant: str) -> dict[str, Any]:
     ``paper``: Algorithm 1 as written (``profile="paper"``), with the paper's parameters for the
     plant (mass-spring; IEEE 14-bus for every other plant).
     ``default``: the engine's defaults, with only ``alpha_s`` set to the paper's for the plant.
+    ``parity``: the default with the opt-in cross-channel parity test
+    (:mod:`fmguard.engine.parity`; it learns for ``parity_learn`` = 15,000 samples, then
+    validates for half that, so at 50 Hz it tests from minute 7.7: run ``--minutes 20`` or more).
     """
     base = PAPER_DETECTOR["mass-spring" if plant == "mass-spring" else "ieee14"]
     if detector == "paper":
         return {**base, "profile": "paper"}
     if detector == "default":
         return {"alpha_s": base["alpha_s"]}
+    if detector == "parity":
+        return {"alpha_s": base["alpha_s"], "tests": (*TESTS, "parity")}
     raise EvaluationError(f"unknown detector {detector!r}; choose one of {', '.join(DETECTORS)}")
 
 

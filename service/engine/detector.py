@@ -108,6 +108,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from .adaptive import AdaptiveThreshold
 from .covariance import CovarianceTracker, ledoit_wolf, sample_covariance
+from .parity import Parity
 from .replay import ReplayFingerprint
 from .scale import LocalScale
 from .sequential import Cusum, NormalScores, long_run_factor
@@ -119,7 +120,7 @@ sigma_hat_from_residuals = sample_covariance
 
 Profile = Literal["default", "paper"]
 TestName = Literal[
-    "step", "cusum", "lower", "subspace", "subspace_mean", "subspace_cusum", "replay"
+    "step", "cusum", "lower", "subspace", "subspace_mean", "subspace_cusum", "replay", "parity"
 ]
 #: the tests of the default profile; ``constant`` (a degenerate channel moved) is always on
 TESTS: tuple[str, ...] = ("step", "cusum", "lower", "replay")
@@ -130,7 +131,11 @@ TESTS: tuple[str, ...] = ("step", "cusum", "lower", "replay")
 #: plant into a direction its calibration window never visited (a thermal setpoint change:
 #: one trial of two in alarm for 2,587 steps; on the realistic IEEE-14 grid ``subspace_mean``
 #: and ``subspace_cusum`` followed slow load-driven motion: 91 % and 21 % nominal alarms).
-#: They suit plants whose calibration spans their operating range.
+#: They suit plants whose calibration spans their operating range. ``parity`` (:mod:`.parity`,
+#: opt-in, its share on top as well) learns the constraints between channels online over
+#: minutes instead: on the realistic grids it holds its share and flags a bias or a ramp on
+#: 99.6-100 % of its steps; on plants without algebraic coupling (thermal, tank) it alarms
+#: on the first excitation the learning window did not see.
 BUDGET: dict[str, float] = {
     "step": 0.6,
     "cusum": 0.2,
@@ -139,6 +144,7 @@ BUDGET: dict[str, float] = {
     "subspace": 0.15,
     "subspace_mean": 0.1,
     "subspace_cusum": 0.1,
+    "parity": 0.15,
 }
 #: samples averaged by the windowed subspace test (0.5 s at 50 Hz)
 SUBSPACE_WINDOW = 25
@@ -231,6 +237,20 @@ class DetectorParams(BaseModel):
     cusum_kappa: float = Field(default=0.5, gt=0.0, le=3.0, description="CUSUM reference")
     replay_history: int = Field(default=250, ge=2, le=5000, description="replay lags H")
     replay_window: int = Field(default=4, ge=2, le=1000, description="replay run W")
+    parity_learn: int = Field(
+        default=15000, ge=100, le=1_000_000,
+        description="non-alarmed samples the parity test learns its constraints from",
+    )  # fmt: skip
+    parity_window: int = Field(
+        default=50, ge=2, le=10000, description="samples per block in parity learning"
+    )
+    parity_ratio: float = Field(
+        default=1.5, gt=1.0, le=10.0,
+        description="largest block-to-noise variance ratio of a parity constraint",
+    )  # fmt: skip
+    parity_halflife: float = Field(
+        default=3000.0, ge=0.0, description="half-life of the parity mean's tracking (0: off)"
+    )
 
 
 class DetectorConfig(DetectorParams):
@@ -411,6 +431,7 @@ class _Online:
         self.subspace_cusum: Cusum | None = None
         self.subspace_mean: WindowMean | None = None
         self.replay: ReplayFingerprint | None = None
+        self.parity: Parity | None = None  # on the active channels
         self.scale: LocalScale | None = None
         self.adaptive: AdaptiveThreshold | None = None  # on step's threshold
         self.adaptive_cusum: AdaptiveThreshold | None = None  # on the upper CUSUM's
@@ -680,6 +701,10 @@ class StreamDetector:
         )  # fmt: skip
         if moved:
             independent.append("constant")
+        if on.parity is not None:
+            y_a = y_tilde if on.all_active else y_tilde[on.active]
+            if on.parity.update(y_a, bool(fired or independent)):
+                independent.append("parity")
         fired += independent
         # what a resync must not overrule: the tests that do not depend on the buffer
         blocking = independent + (["lower"] if "lower" in fired else [])
@@ -882,6 +907,8 @@ class StreamDetector:
                     on.subspace_scores = NormalScores(q_scores)
                     on.subspace_cusum = Cusum(n, cfg.cusum_kappa, cfg.alpha("subspace_cusum"),
                                               None)  # fmt: skip
+        if "parity" in tests:
+            on.parity = _parity(cfg, int(on.active.sum()))
         if "replay" in tests:
             eps = 1e-2
             p0 = ReplayFingerprint.near_match_rate(Y, d, cfg.replay_history, eps)
@@ -903,8 +930,15 @@ class StreamDetector:
 
     @property
     def tests_off(self) -> dict[str, str]:
-        """Tests of the configuration that calibration turned off, with the reason."""
-        return {} if self._on is None else dict(self._on.off)
+        """Tests of the configuration that calibration turned off, with the reason (and
+        ``parity`` while it learns: its progress)."""
+        if self._on is None:
+            return {}
+        off = dict(self._on.off)
+        parity = self._on.parity
+        if parity is not None and parity.phase != "testing":
+            off["parity"] = parity.progress
+        return off
 
     @property
     def local_scale(self) -> float:
@@ -1083,6 +1117,8 @@ def _online_state(on: _Online) -> dict[str, Any]:
         s["adaptive"] = on.adaptive.state()
     if on.adaptive_cusum is not None:
         s["adaptive_cusum"] = on.adaptive_cusum.state()
+    if on.parity is not None:
+        s["parity"] = on.parity.state(_arr)
     if on.replay is not None:
         rp = on.replay
         s["replay"] = {"d": _arr(rp.d), "eps": rp.eps, "hist": _arr(rp._hist[: rp.H]), "n": rp._n,
@@ -1141,6 +1177,9 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
         on.adaptive = _adaptive(cfg, "step", s.get("adaptive"))
     if cfg.adapt_rate and "cusum" in tests and on.cusum is not None:
         on.adaptive_cusum = _adaptive(cfg, "cusum", s.get("adaptive_cusum"))
+    if "parity" in s and "parity" in tests:
+        on.parity = _parity(cfg, int(on.active.sum()))
+        on.parity.load(s["parity"], _load)
     if "replay" in s:
         rp = s["replay"]
         on.replay = ReplayFingerprint(
@@ -1153,6 +1192,14 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
         on.replay._n, on.replay._head = int(rp["n"]), int(rp["head"])
         on.replay._run = _load(rp["run"], np.int64)
     return on
+
+
+def _parity(cfg: DetectorConfig, m: int) -> Parity:
+    """The parity test (:mod:`.parity`) on ``m`` active channels, from the configuration."""
+    return Parity(m, cfg.alpha("parity"), cfg.cusum_kappa, learn=cfg.parity_learn,
+                  window=cfg.parity_window, ratio=cfg.parity_ratio,
+                  halflife=cfg.parity_halflife, adapt_rate=cast(float, cfg.adapt_rate),
+                  adapt_max=cfg.adapt_max, adapt_run=cfg.adapt_run)  # fmt: skip
 
 
 def _adaptive(cfg: DetectorConfig, test: str, state: dict[str, Any] | None = None

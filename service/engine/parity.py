@@ -1,0 +1,343 @@
+"""Cross-channel parity: constraints between channels, learned online over minutes.
+
+TimesFM and ``ar`` forecast each channel alone (the paper names this as TimesFM's limit),
+and a per-channel forecaster absorbs a bias on a few channels within a few steps: the
+onset is one large residual, then the forecast follows the new level. What a bias breaks
+that a level change of the plant does not is a *constraint between channels*. On a power
+grid the 20 line flows are functions of 13 angle differences, ``F_l = B_l sin(p_i - p_j)``,
+so Kirchhoff's voltage law ties them around each of the ``20 - 13 = 7`` loops of the IEEE
+14-bus network, whatever the loads do. This module learns such constraints from the
+measurements alone and tests the measurement against them (the parity space of
+model-based fault detection, Chow and Willsky 1984, without the model).
+
+**Learning** (``learn`` non-alarmed samples after calibration, :class:`ParityLearner`). A
+direction ``v`` is a constraint when the measurement moves along it no more than sensor
+noise explains, *at the time scale of the test*: the variance of ``W``-sample block means
+along ``v``, times ``W``, against half the variance of one-step differences (the white
+noise level) along ``v``. The directions are the generalised eigenvectors of
+
+    C_W v = w D v,    C_W = W cov(block means),    D = cov(y[k] - y[k-1]) / 2,
+
+with ``w < ratio`` (1.5): a white direction has ``w = 1``; one the plant drives has
+``w >> 1``. Measured why both choices matter (``ar``-free, plant outputs only, one hour of
+the realistic grid): over a 680-sample calibration window 30 of 34 directions look white
+and then drift by 1-2.6 noise sd within minutes (the reason the calibration-window
+:mod:`.subspace` tests are not in the default set); learned over ``learn`` = 15,000 samples
+(5 minutes at 50 Hz) at ``W`` = 50, the realistic grid keeps 15-16 directions whose block
+means stay within 0.1 noise sd over the next hour, ``ieee14-pmu`` exactly the 7 loops
+(``w`` 0.6-1.1, the next 1.6 and 4.2). Shorter windows are not enough: learned from 6,000
+samples, the same statistic ran at 5-98x its rate. Sufficient statistics only (three
+``m x m`` sums), so learning costs no sample storage.
+
+**Test.** ``Q = ||P' (y - mu)||^2`` on the ``q`` directions (``P' D P = I``), ``mu`` their
+mean, tracked on samples no test alarmed on (half-life ``halflife``, default 3,000 steps).
+``Q`` is memoryless, so the buffer policy cannot absorb what it sees, but a single ``Q`` is
+dominated by the bad-data spikes of a real feed; so the test is an upper CUSUM on the normal
+scores of ``Q`` (:mod:`.sequential`) against the ``validate`` = ``learn / 2`` scores that
+follow learning (out-of-sample: the directions are fixed before they are scored), with the
+long-run variance correction for their serial correlation and the online correction of
+:mod:`.adaptive` on its threshold. ``mu`` is frozen while any test alarms, so a bias stays
+visible for as long as it lasts; the CUSUM's sum is held at twice its threshold, so once a
+violation ends the test is back within about ``2 h c / kappa`` steps (``h`` = 8.2 at 1.5e-4:
+33 steps at ``c = 1``).
+
+Guarantee, stated: at most the test's share of ``alpha_s`` per step for scores exchangeable
+with the validation scores (the CUSUM's exact law), and on any sequence the rate bound of
+:mod:`.adaptive` while its correction is below its cap.
+
+Leakage and cost, stated (measured on one hour per plant, ``alpha_s`` 0.001 and 0.005):
+
+* An attacker slower than the tracking of ``mu`` (a bias grown over many half-lives, i.e.
+  minutes) is absorbed; a bias or a ramp of the evaluation's sizes is flagged on 99.6-100 %
+  of its steps, from 4-14 steps after its onset (ramp of 0.5 noise sd/s: 5-7 s).
+* A direction that is quiet only because the learning window did not excite it is no
+  constraint: on the thermal and tank plants (setpoint changes, no algebraic coupling) the
+  first excitation puts the test in alarm for as long as it lasts (one thermal hour: 91 %
+  of its steps; the tank 1.2 %). The test is therefore **opt-in**
+  (``tests=(..., "parity")``): for plants with algebraic constraints between channels
+  (grids and other networks with conservation laws), not for every feed.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+
+from .adaptive import AdaptiveThreshold
+from .sequential import Cusum, NormalScores, long_run_factor
+
+#: samples averaged per block in learning (1 s at 50 Hz)
+WINDOW = 50
+#: non-alarmed samples learned from (5 minutes at 50 Hz)
+LEARN = 15000
+#: largest block-to-noise variance ratio of a constraint direction
+RATIO = 1.5
+#: half-life (steps) of the tracking of the directions' mean
+HALFLIFE = 3000.0
+#: a constraint is quiet *while the plant moves*: some direction must move at least this much
+MOVING = 4.0
+#: fewest blocks per channel for a usable block covariance
+MIN_BLOCKS_PER_CHANNEL = 4
+
+
+class ParityLearner:
+    """Sufficient statistics of the measurements for the constraint directions (module doc).
+
+    ``add`` a sample no test alarmed on; ``gap`` where one did (it breaks the differences and
+    the current block, so an alarmed sample never enters either).
+
+    >>> rng = np.random.default_rng(0)
+    >>> walk = np.cumsum(rng.normal(size=(4000, 2)), axis=0)       # two moving channels
+    >>> y = np.c_[walk, walk.sum(axis=1)] + 0.1 * rng.normal(size=(4000, 3))  # y3 = y1 + y2
+    >>> learner = ParityLearner(3, window=50)
+    >>> for row in y:
+    ...     learner.add(row)
+    >>> P, w, mu, w_max = learner.directions(1.5)
+    >>> P.shape, bool(w[0] < 1.5)
+    ((3, 1), True)
+    >>> np.round(P[:, 0] / P[2, 0], 2)                              # the constraint y1 + y2 - y3
+    array([-1., -1.,  1.])
+    """
+
+    def __init__(self, m: int, window: int = WINDOW) -> None:
+        self.m = int(m)
+        self.W = int(window)
+        self.n = 0
+        self.nd = 0
+        self.sd = np.zeros(m)  # sum of first differences
+        self.sdd = np.zeros((m, m))  # sum of their outer products
+        self.nb = 0
+        self.sb = np.zeros(m)  # sum of block means
+        self.sbb = np.zeros((m, m))
+        self.block = np.zeros(m)
+        self.block_n = 0
+        self.last: np.ndarray | None = None
+
+    def add(self, y: np.ndarray) -> None:
+        if self.last is not None:
+            d = y - self.last
+            self.sd += d
+            self.sdd += np.outer(d, d)
+            self.nd += 1
+        self.last = y.copy()
+        self.n += 1
+        self.block += y
+        self.block_n += 1
+        if self.block_n == self.W:
+            b = self.block / self.W
+            self.sb += b
+            self.sbb += np.outer(b, b)
+            self.nb += 1
+            self.block[:] = 0.0
+            self.block_n = 0
+
+    def gap(self) -> None:
+        self.last = None
+        self.block[:] = 0.0
+        self.block_n = 0
+
+    def directions(self, ratio: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """``(P [m, q], w [q], mu [q], w_max)``: the constraint directions scaled so that
+        ``P' D P = I``, their ratios ``w``, the mean of ``P' y``, and the largest ratio of
+        any direction (how far the plant moved beyond noise); ``q`` may be 0."""
+        m = self.m
+        if self.nd < 2 or self.nb < 2:
+            return np.zeros((m, 0)), np.zeros(0), np.zeros(0), 0.0
+        mean_d = self.sd / self.nd
+        D = (self.sdd / self.nd - np.outer(mean_d, mean_d)) / 2.0
+        mean_b = self.sb / self.nb
+        C = self.W * (self.sbb - self.nb * np.outer(mean_b, mean_b)) / (self.nb - 1)
+        # a channel that never moves (or moves in lockstep with another) makes D singular:
+        # a small ridge keeps the pencil definite and such a direction's ratio finite
+        D = D + (1e-9 * np.trace(D) / m + 1e-300) * np.eye(m)
+        w, V = scipy.linalg.eigh(C, D)
+        keep = w < ratio
+        P = V[:, keep]
+        return P, w[keep], mean_b @ P, float(w[-1])
+
+
+class Parity:
+    """The parity test of the module docstring, for one stream; :meth:`update` per step.
+
+    Phases: ``learning`` (``learn`` non-alarmed samples), ``validating`` (``validate``
+    samples scored, out of sample), ``testing``; or ``off`` with :attr:`why`.
+    """
+
+    def __init__(
+        self,
+        m: int,
+        alpha: float,
+        kappa: float = 0.5,
+        *,
+        learn: int = LEARN,
+        window: int = WINDOW,
+        ratio: float = RATIO,
+        halflife: float = HALFLIFE,
+        adapt_rate: float = 0.0,
+        adapt_max: float = 4.0,
+        adapt_run: int = 5,
+    ) -> None:
+        self.m = int(m)
+        self.alpha = float(alpha)
+        self.kappa = float(kappa)
+        self.learn = int(learn)
+        self.validate = max(self.learn // 2, 1)
+        self.window = int(window)
+        self.ratio = float(ratio)
+        self.lam = 1.0 - 2.0 ** (-1.0 / halflife) if halflife > 0 else 0.0
+        self.adapt = (float(adapt_rate), float(adapt_max), int(adapt_run))
+        self.phase = "learning"
+        self.why: str | None = None
+        self.learner: ParityLearner | None = ParityLearner(m, window)
+        self.P = np.zeros((m, 0))
+        self.w = np.zeros(0)
+        self.mu = np.zeros(0)
+        self._val: list[float] = []
+        self.scores: NormalScores | None = None
+        self.cusum: Cusum | None = None
+        self.adaptive: AdaptiveThreshold | None = None
+
+    @property
+    def q(self) -> int:
+        return int(self.P.shape[1])
+
+    @property
+    def progress(self) -> str:
+        """What the test is doing, for status: learning/validating progress, q, or why off."""
+        if self.phase == "learning":
+            assert self.learner is not None  # set while learning
+            return f"learning {self.learner.n} of {self.learn} samples"
+        if self.phase == "validating":
+            return f"validating {len(self._val)} of {self.validate} samples (q={self.q})"
+        if self.phase == "off":
+            return f"off: {self.why}"
+        return f"testing q={self.q}"
+
+    @property
+    def c(self) -> float:
+        return 1.0 if self.adaptive is None else self.adaptive.c
+
+    def update(self, y: np.ndarray, alarmed: bool) -> bool:
+        """Fold in measurement ``y``; ``alarmed``: another test alarmed on it. Returns the
+        parity alarm (only while testing)."""
+        if self.phase == "learning":
+            assert self.learner is not None  # set while learning
+            if alarmed:
+                self.learner.gap()
+            else:
+                self.learner.add(y)
+            if self.learner.n >= self.learn:
+                self._learned()
+            return False
+        if self.phase == "off":
+            return False
+        e = y @ self.P - self.mu
+        Q = float(e @ e)
+        if self.phase == "validating":
+            self._val.append(Q)
+            if not alarmed:
+                self.mu += self.lam * e
+            if len(self._val) >= self.validate:
+                self._validated()
+            return False
+        assert self.scores is not None and self.cusum is not None  # set while testing
+        up, _ = self.cusum.update(self.scores(Q), None, self.c)
+        # held at twice its threshold: the sum of a long attack would otherwise take as
+        # many steps to drain as the attack lasted (about 3 / kappa per attacked step)
+        self.cusum.up = min(self.cusum.up, 2.0 * self.cusum.h_up * self.c)
+        if self.adaptive is not None:
+            self.adaptive.update(up)
+        if not (up or alarmed):
+            self.mu += self.lam * e
+        return up
+
+    def _learned(self) -> None:
+        assert self.learner is not None  # set while learning
+        learner, self.learner = self.learner, None
+        need = MIN_BLOCKS_PER_CHANNEL * self.m
+        if learner.nb < need:
+            self._off(f"{learner.nb} blocks of {self.window} samples < {need} (4 m): too few")
+            return
+        P, w, mu, w_max = learner.directions(self.ratio)
+        if P.shape[1] == 0:
+            self._off(f"no direction within {self.ratio}x of the noise level: no constraint")
+            return
+        if w_max < MOVING:
+            # nothing moved beyond noise: the channels are noise about fixed levels, so a
+            # quiet direction says nothing about the plant, and its first level change would
+            # read as a violated constraint
+            self._off(f"no direction moved beyond {MOVING:g}x the noise level: no structure")
+            return
+        self.P, self.w, self.mu = P, w, mu
+        self.phase = "validating"
+
+    def _validated(self) -> None:
+        val = np.asarray(self._val)
+        self._val = []
+        self.scores = NormalScores(val)
+        v = long_run_factor(self.scores.many(val))
+        self.cusum = Cusum(val.size, self.kappa, self.alpha, None, v=v)
+        eta, c_max, run = self.adapt
+        if eta > 0:
+            self.adaptive = AdaptiveThreshold(self.alpha, eta, c_max, run)
+        self.phase = "testing"
+
+    def _off(self, why: str) -> None:
+        self.phase = "off"
+        self.why = why
+
+    # ------------------------------------------------------------------ persistence
+    def state(self, arr) -> dict[str, Any]:
+        """JSON-able state; ``arr`` encodes an array (the detector's snapshot encoder)."""
+        s: dict[str, Any] = {"phase": self.phase, "why": self.why}
+        if self.learner is not None:
+            ln = self.learner
+            s["learner"] = {
+                "n": ln.n, "nd": ln.nd, "nb": ln.nb, "block_n": ln.block_n,
+                "sd": arr(ln.sd), "sdd": arr(ln.sdd), "sb": arr(ln.sb), "sbb": arr(ln.sbb),
+                "block": arr(ln.block), "last": arr(ln.last),
+            }  # fmt: skip
+        if self.phase in ("validating", "testing"):
+            s["P"], s["w"], s["mu"] = arr(self.P), arr(self.w), arr(self.mu)
+        if self.phase == "validating":
+            s["val"] = arr(np.asarray(self._val))
+        if self.phase == "testing":
+            assert self.scores is not None and self.cusum is not None  # set while testing
+            s["scores"] = arr(self.scores.sorted)
+            s["v"] = self.cusum.v
+            s["up"] = self.cusum.up
+            if self.adaptive is not None:
+                s["adaptive"] = self.adaptive.state()
+        return s
+
+    def load(self, s: dict[str, Any], load) -> None:
+        """Restore :meth:`state` (``load`` decodes an array)."""
+        self.phase = str(s["phase"])
+        self.why = s.get("why")
+        if "learner" in s:
+            d = s["learner"]
+            ln = ParityLearner(self.m, self.window)
+            ln.n, ln.nd, ln.nb, ln.block_n = (int(d[k]) for k in ("n", "nd", "nb", "block_n"))
+            ln.sd, ln.sdd, ln.sb, ln.sbb = (load(d[k]) for k in ("sd", "sdd", "sb", "sbb"))
+            ln.block = load(d["block"])
+            ln.last = None if d["last"] is None else load(d["last"])
+            self.learner = ln
+        else:
+            self.learner = None
+        if "P" in s:
+            self.P = load(s["P"]).reshape(self.m, -1)
+            self.w, self.mu = load(s["w"]), load(s["mu"])
+        if "val" in s:
+            self._val = [float(x) for x in load(s["val"])]
+        if self.phase == "testing":
+            self.scores = NormalScores(load(s["scores"]))
+            self.cusum = Cusum(self.scores.n, self.kappa, self.alpha, None, v=float(s["v"]))
+            self.cusum.up = float(s["up"])
+            eta, c_max, run = self.adapt
+            if eta > 0:
+                a = s.get("adaptive") or {}
+                self.adaptive = AdaptiveThreshold(self.alpha, eta, c_max, run,
+                                                  float(a.get("x", 0.0)),
+                                                  int(a.get("streak", 0)))  # fmt: skip

@@ -1,0 +1,125 @@
+"""The cross-channel parity test (fmguard.engine.parity): the constraints it learns, its
+false-alarm rate against its stated share (Monte Carlo), a bias on coupled flows of the
+realistic grid flagged for as long as it lasts, and its wiring in the detector."""
+
+import json
+
+import numpy as np
+import pytest
+from fmguard.engine import BUDGET, TESTS, DetectorConfig, StreamDetector
+from fmguard.engine.detector import longest_run
+from fmguard.engine.parity import Parity, ParityLearner
+from fmguard.forecasters import make_forecaster
+from fmguard.simulators.plants import make_plant
+
+
+def constrained(n, rng, m=6, k=3, noise=0.3):
+    """``m`` channels driven by ``k`` random walks, white noise: ``m - k`` constraints."""
+    A = rng.normal(size=(k, m))
+    return np.cumsum(rng.normal(size=(n, k)), axis=0) @ A + noise * rng.normal(size=(n, m))
+
+
+def coupled_flows(plant) -> list[int]:
+    names = list(plant.channel_names)
+    return [
+        next(i for i, n in enumerate(names) if n.endswith(line)) for line in ("1-2", "1-5", "2-5")
+    ]
+
+
+@pytest.fixture(scope="module")
+def pmu():
+    """40,000 steps (13 minutes) of the PMU-grade realistic grid, and the plant."""
+    plant = make_plant("ieee14-pmu", seed=0)
+    _, Y = plant.simulate(40_000)
+    return plant, Y
+
+
+def test_learner_finds_the_seven_loops_of_the_ieee14_grid(pmu):
+    """20 lines, 14 buses: 20 - 13 = 7 independent loops (Kirchhoff's voltage law), and 7
+    directions whose block means move no more than sensor noise explains."""
+    _, Y = pmu
+    learner = ParityLearner(34, window=50)
+    for y in Y[680:15_680]:
+        learner.add(y)
+    P, w, _, w_max = learner.directions(1.5)
+    assert P.shape == (34, 7)
+    assert np.all(w < 1.5) and w_max > 100
+    # the constraints are among the flows: the 14 frequencies carry little of them
+    weight_freq = np.linalg.norm(P[:14], axis=0) / np.linalg.norm(P, axis=0)
+    assert np.all(weight_freq < 0.5)
+
+
+def test_parity_rate_is_its_share_on_constrained_white_noise():
+    """Monte Carlo: 40 streams of 6 channels driven by 3 random walks, the correction off,
+    so the calibrated CUSUM law alone sets the rate: within [0.5, 2] x alpha."""
+    rng = np.random.default_rng(3)
+    alpha, n_test = 0.01, 4000
+    rates = []
+    for _ in range(40):
+        p = Parity(6, alpha, learn=3000, window=25)
+        Y = constrained(3000 + 1500 + n_test, rng)
+        flags = [p.update(y, False) for y in Y]
+        assert p.phase == "testing" and 1 <= p.q <= 3  # never a moving direction
+        rates.append(np.mean(flags[-n_test:]))
+    assert 0.5 * alpha <= np.mean(rates) <= 2 * alpha
+
+
+def test_parity_off_where_there_is_no_structure():
+    rng = np.random.default_rng(4)
+    walk = Parity(1, 0.01, learn=2000, window=25)
+    for y in np.cumsum(rng.normal(size=(2100, 1)), axis=0):
+        walk.update(y, False)
+    assert walk.phase == "off" and "no constraint" in walk.why
+    white = Parity(4, 0.01, learn=2000, window=25)
+    for y in rng.normal(size=(2100, 4)):
+        white.update(y, False)
+    assert white.phase == "off" and "moved beyond" in white.why
+
+
+def test_bias_on_three_coupled_flows_is_flagged_for_its_duration(pmu):
+    """The attack the per-channel forecaster absorbs (+5 noise sd on lines 1-2, 1-5, 2-5,
+    evaluate's ``bias``): flagged on >= 90 % of its 5,000 steps within 20 steps of its onset,
+    and after it ends the test comes back to nominal (no lock-in)."""
+    plant, Y = pmu
+    Y = Y.copy()
+    ka, ke = 30_000, 35_000
+    Y[ka:ke, coupled_flows(plant)] += 5 * plant.noise_sd[coupled_flows(plant)]
+    p = Parity(34, 0.15 * 0.001, learn=15_000, window=50, adapt_rate=0.05)
+    flags = np.array([p.update(y, False) for y in Y[680:]])
+    on = np.r_[np.zeros(680, bool), flags]
+    nominal = on[23_180:ka]  # testing from 680 + 15,000 + 7,500
+    attack = on[ka:ke]
+    assert p.phase == "testing"
+    assert nominal.mean() < 0.01 and longest_run(nominal) <= 50
+    assert attack.mean() >= 0.9 and int(np.argmax(attack)) <= 20
+    assert on[ke + 500 :].mean() < 0.01  # back to nominal once the bias is gone
+
+
+def test_detector_runs_parity_reports_it_and_snapshots_it():
+    """The detector with ``tests=(..., "parity")``: learning progress in ``tests_off``, then a
+    bias on one constrained channel named ``parity`` in the step's tests, a snapshot taken
+    while it tests continues identically, and the opt-in share is stated."""
+    assert "parity" not in TESTS and BUDGET["parity"] == 0.15
+    rng = np.random.default_rng(5)
+    n = 4200
+    Y = constrained(n, rng, m=4, k=2, noise=0.3)
+    cfg = DetectorConfig(m=4, L=20, T_c=200, alpha_s=0.02, tests=(*TESTS, "parity"),
+                         parity_learn=1500, parity_window=25)  # fmt: skip
+    ar = make_forecaster("ar")
+    det = StreamDetector(cfg)
+    for y in Y[:600]:
+        det.step(y, ar)
+    assert det.tests_off["parity"].startswith("learning")
+    for y in Y[600:3200]:
+        det.step(y, ar)
+    assert "parity" not in det.tests_off  # testing
+    back = StreamDetector.from_state(json.loads(json.dumps(det.to_state())))
+    Y[3400:, 0] += 3.0  # 10 noise sd on one channel: it leaves the constraints
+    out_a = []
+    for y in Y[3200:]:
+        sa, sb = det.step(y, ar), back.step(y, ar)
+        assert sa.to_dict() == sb.to_dict()
+        out_a.append(sa)
+    fired = np.array(["parity" in s.tests for s in out_a])
+    assert fired[200:].mean() >= 0.9  # the bias, for as long as it lasts
+    assert det.alarms_by_test.get("parity", 0) >= 0.9 * 800
