@@ -60,3 +60,34 @@ def test_alarms_name_their_tests_everywhere(tmp_path):
     metrics = generate_latest(rt.metrics.registry).decode()
     assert 'fmguard_alarms_by_test_total{stream="g",test="' in metrics
     store.close()
+
+
+def test_parity_is_published_by_name_with_its_drop_event(tmp_path):
+    """The opt-in parity test through the runtime: its learning progress in status, a bias on
+    one constrained channel published as ``parity``, and the run guard's ``parity_drop``
+    event in the estimates once the violation outlasts ``parity_max_run``."""
+    sink = ListSink()
+    store = Store(tmp_path / "p.db")
+    rt = Runtime(store, sink)
+    spec = StreamSpec(channels=4, L=20, T_c=200, alpha_s=0.02, parity_learn=1500,
+                      parity_window=25, parity_max_run=150,
+                      tests=["step", "cusum", "lower", "replay", "parity"])  # fmt: skip
+    rt.configure("p", spec)
+    rng = np.random.default_rng(5)
+    n, k_a = 3400, 2800
+    A = rng.normal(size=(2, 4))
+    Y = np.cumsum(rng.normal(size=(n, 2)), axis=0) @ A + 0.3 * rng.normal(size=(n, 4))
+    Y[k_a:, 0] += 3.0  # 10 noise sd on one channel: off its constraints with the others
+    learning = None
+    for k, y in enumerate(Y):
+        rt.submit("p", *encode_json(k, y, None)[:2])
+        rt.run_round()
+        if k == 600:
+            learning = rt.status("p")["detection"]["tests_off"].get("parity")
+    assert learning is not None and learning.startswith("learning")
+    fired = [a for a in sink.alarms if "parity" in a["test"].split("+")]
+    assert fired and min(a["k"] for a in fired) >= k_a
+    assert any("parity_drop" in (e.get("events") or []) for e in sink.estimates)
+    det = rt.status("p")["detection"]
+    assert det["alarms_by_test"]["parity"] >= 100
+    store.close()

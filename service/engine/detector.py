@@ -251,6 +251,10 @@ class DetectorParams(BaseModel):
     parity_halflife: float = Field(
         default=3000.0, ge=0.0, description="half-life of the parity mean's tracking (0: off)"
     )
+    parity_max_run: int = Field(
+        default=3000, ge=0, le=10_000_000,
+        description="a parity alarm run this long drops the directions it violated (0: never)",
+    )  # fmt: skip
 
 
 class DetectorConfig(DetectorParams):
@@ -703,8 +707,11 @@ class StreamDetector:
             independent.append("constant")
         if on.parity is not None:
             y_a = y_tilde if on.all_active else y_tilde[on.active]
-            if on.parity.update(y_a, bool(fired or independent)):
+            parity_alarm, dropped = on.parity.update(y_a, bool(fired or independent))
+            if parity_alarm:
                 independent.append("parity")
+            if dropped:
+                events.append("parity_drop")
         fired += independent
         # what a resync must not overrule: the tests that do not depend on the buffer
         blocking = independent + (["lower"] if "lower" in fired else [])
@@ -1199,7 +1206,8 @@ def _parity(cfg: DetectorConfig, m: int) -> Parity:
     return Parity(m, cfg.alpha("parity"), cfg.cusum_kappa, learn=cfg.parity_learn,
                   window=cfg.parity_window, ratio=cfg.parity_ratio,
                   halflife=cfg.parity_halflife, adapt_rate=cast(float, cfg.adapt_rate),
-                  adapt_max=cfg.adapt_max, adapt_run=cfg.adapt_run)  # fmt: skip
+                  adapt_max=cfg.adapt_max, adapt_run=cfg.adapt_run,
+                  max_run=cfg.parity_max_run)  # fmt: skip
 
 
 def _adaptive(cfg: DetectorConfig, test: str, state: dict[str, Any] | None = None

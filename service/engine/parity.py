@@ -52,10 +52,18 @@ Leakage and cost, stated (measured on one hour per plant, ``alpha_s`` 0.001 and 
   of its steps, from 4-14 steps after its onset (ramp of 0.5 noise sd/s: 5-7 s).
 * A direction that is quiet only because the learning window did not excite it is no
   constraint: on the thermal and tank plants (setpoint changes, no algebraic coupling) the
-  first excitation puts the test in alarm for as long as it lasts (one thermal hour: 91 %
-  of its steps; the tank 1.2 %). The test is therefore **opt-in**
-  (``tests=(..., "parity")``): for plants with algebraic constraints between channels
-  (grids and other networks with conservation laws), not for every feed.
+  first excitation puts the test in alarm for as long as it lasts, and because its alarms
+  protect the buffer, the forecast-based tests follow (without the guard below, one hour:
+  70 % of the thermal plant's steps in alarm, 45 % of the tank's). The test is therefore
+  **opt-in** (``tests=(..., "parity")``): for plants with algebraic constraints between
+  channels (grids and other networks with conservation laws), not for every feed.
+* The run guard, for a misapplied test (``max_run``, 3,000 steps: a minute at 50 Hz): an alarm
+  run that long is taken as a change of the plant, not an attack. The directions it violated
+  (by more than one noise sd on average over the run, else the most violated one) are
+  dropped, the rest validated again, and the event ``parity_drop`` raised; with none left
+  the test is off, and says why. Leakage, stated: a bias that lasts longer than ``max_run``
+  is flagged for ``max_run`` steps, then its directions are dropped (the event says so).
+  ``max_run = 0`` keeps a constraint for good: a grid whose loops are physics.
 """
 
 from __future__ import annotations
@@ -78,6 +86,8 @@ RATIO = 1.5
 HALFLIFE = 3000.0
 #: a constraint is quiet *while the plant moves*: some direction must move at least this much
 MOVING = 4.0
+#: the run guard: an alarm run this long drops the directions it violated (0: never)
+MAX_RUN = 3000
 #: fewest blocks per channel for a usable block covariance
 MIN_BLOCKS_PER_CHANNEL = 4
 
@@ -178,6 +188,7 @@ class Parity:
         adapt_rate: float = 0.0,
         adapt_max: float = 4.0,
         adapt_run: int = 5,
+        max_run: int = MAX_RUN,
     ) -> None:
         self.m = int(m)
         self.alpha = float(alpha)
@@ -188,6 +199,10 @@ class Parity:
         self.ratio = float(ratio)
         self.lam = 1.0 - 2.0 ** (-1.0 / halflife) if halflife > 0 else 0.0
         self.adapt = (float(adapt_rate), float(adapt_max), int(adapt_run))
+        self.max_run = int(max_run)
+        self.run = 0  # the current alarm run while testing
+        self.run_sum = np.zeros(0)  # sum of the parity residuals over it
+        self.dropped = 0  # directions dropped by the run guard
         self.phase = "learning"
         self.why: str | None = None
         self.learner: ParityLearner | None = ParityLearner(m, window)
@@ -195,6 +210,7 @@ class Parity:
         self.w = np.zeros(0)
         self.mu = np.zeros(0)
         self._val: list[float] = []
+        self._dropping = False
         self.scores: NormalScores | None = None
         self.cusum: Cusum | None = None
         self.adaptive: AdaptiveThreshold | None = None
@@ -213,15 +229,20 @@ class Parity:
             return f"validating {len(self._val)} of {self.validate} samples (q={self.q})"
         if self.phase == "off":
             return f"off: {self.why}"
-        return f"testing q={self.q}"
+        return f"testing q={self.q}" + (f" ({self.dropped} dropped)" if self.dropped else "")
 
     @property
     def c(self) -> float:
         return 1.0 if self.adaptive is None else self.adaptive.c
 
-    def update(self, y: np.ndarray, alarmed: bool) -> bool:
-        """Fold in measurement ``y``; ``alarmed``: another test alarmed on it. Returns the
-        parity alarm (only while testing)."""
+    def update(self, y: np.ndarray, alarmed: bool) -> tuple[bool, bool]:
+        """Fold in measurement ``y``; ``alarmed``: another test alarmed on it. Returns
+        ``(alarm, dropped)``: the parity alarm (only while testing), and whether this step's
+        alarm run reached ``max_run`` and dropped the directions it violated."""
+        return self._update(y, alarmed), self._drop_now()
+
+    def _update(self, y: np.ndarray, alarmed: bool) -> bool:
+        self._dropping = False
         if self.phase == "learning":
             assert self.learner is not None  # set while learning
             if alarmed:
@@ -249,9 +270,41 @@ class Parity:
         self.cusum.up = min(self.cusum.up, 2.0 * self.cusum.h_up * self.c)
         if self.adaptive is not None:
             self.adaptive.update(up)
-        if not (up or alarmed):
-            self.mu += self.lam * e
+        if up:
+            self.run += 1
+            self.run_sum += e
+            self._dropping = 0 < self.max_run <= self.run
+        else:
+            self.run = 0
+            self.run_sum[:] = 0.0
+            if not alarmed:
+                self.mu += self.lam * e
         return up
+
+    def _drop_now(self) -> bool:
+        """The run guard (module docstring): drop the directions the run violated, by more
+        than one noise sd on average over it (else the most violated one), and validate the
+        rest again; off when none is left."""
+        if not self._dropping:
+            return False
+        self._dropping = False
+        mean = np.abs(self.run_sum) / max(self.run, 1)
+        moved = mean > 1.0
+        if not moved.any():
+            moved[int(np.argmax(mean))] = True
+        keep = ~moved
+        self.dropped += int(moved.sum())
+        self.P, self.w, self.mu = self.P[:, keep], self.w[keep], self.mu[keep]
+        self.run = 0
+        self.run_sum = np.zeros(self.q)
+        self.scores = self.cusum = self.adaptive = None
+        self._val = []
+        if self.q == 0:
+            self._off(f"every direction was violated for {self.max_run} steps in a row: "
+                      "no constraint of this plant is left")  # fmt: skip
+        else:
+            self.phase = "validating"
+        return True
 
     def _learned(self) -> None:
         assert self.learner is not None  # set while learning
@@ -271,6 +324,7 @@ class Parity:
             self._off(f"no direction moved beyond {MOVING:g}x the noise level: no structure")
             return
         self.P, self.w, self.mu = P, w, mu
+        self.run_sum = np.zeros(self.q)
         self.phase = "validating"
 
     def _validated(self) -> None:
@@ -291,7 +345,8 @@ class Parity:
     # ------------------------------------------------------------------ persistence
     def state(self, arr) -> dict[str, Any]:
         """JSON-able state; ``arr`` encodes an array (the detector's snapshot encoder)."""
-        s: dict[str, Any] = {"phase": self.phase, "why": self.why}
+        s: dict[str, Any] = {"phase": self.phase, "why": self.why, "dropped": self.dropped,
+                             "run": self.run}  # fmt: skip
         if self.learner is not None:
             ln = self.learner
             s["learner"] = {
@@ -301,6 +356,7 @@ class Parity:
             }  # fmt: skip
         if self.phase in ("validating", "testing"):
             s["P"], s["w"], s["mu"] = arr(self.P), arr(self.w), arr(self.mu)
+            s["run_sum"] = arr(self.run_sum)
         if self.phase == "validating":
             s["val"] = arr(np.asarray(self._val))
         if self.phase == "testing":
@@ -316,6 +372,8 @@ class Parity:
         """Restore :meth:`state` (``load`` decodes an array)."""
         self.phase = str(s["phase"])
         self.why = s.get("why")
+        self.dropped = int(s.get("dropped", 0))
+        self.run = int(s.get("run", 0))
         if "learner" in s:
             d = s["learner"]
             ln = ParityLearner(self.m, self.window)
@@ -329,6 +387,7 @@ class Parity:
         if "P" in s:
             self.P = load(s["P"]).reshape(self.m, -1)
             self.w, self.mu = load(s["w"]), load(s["mu"])
+            self.run_sum = load(s["run_sum"]) if "run_sum" in s else np.zeros(self.q)
         if "val" in s:
             self._val = [float(x) for x in load(s["val"])]
         if self.phase == "testing":

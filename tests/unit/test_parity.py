@@ -58,7 +58,7 @@ def test_parity_rate_is_its_share_on_constrained_white_noise():
     for _ in range(40):
         p = Parity(6, alpha, learn=3000, window=25)
         Y = constrained(3000 + 1500 + n_test, rng)
-        flags = [p.update(y, False) for y in Y]
+        flags = [p.update(y, False)[0] for y in Y]
         assert p.phase == "testing" and 1 <= p.q <= 3  # never a moving direction
         rates.append(np.mean(flags[-n_test:]))
     assert 0.5 * alpha <= np.mean(rates) <= 2 * alpha
@@ -84,8 +84,8 @@ def test_bias_on_three_coupled_flows_is_flagged_for_its_duration(pmu):
     Y = Y.copy()
     ka, ke = 30_000, 35_000
     Y[ka:ke, coupled_flows(plant)] += 5 * plant.noise_sd[coupled_flows(plant)]
-    p = Parity(34, 0.15 * 0.001, learn=15_000, window=50, adapt_rate=0.05)
-    flags = np.array([p.update(y, False) for y in Y[680:]])
+    p = Parity(34, 0.15 * 0.001, learn=15_000, window=50, adapt_rate=0.05, max_run=0)
+    flags = np.array([p.update(y, False)[0] for y in Y[680:]])
     on = np.r_[np.zeros(680, bool), flags]
     nominal = on[23_180:ka]  # testing from 680 + 15,000 + 7,500
     attack = on[ka:ke]
@@ -123,3 +123,23 @@ def test_detector_runs_parity_reports_it_and_snapshots_it():
     fired = np.array(["parity" in s.tests for s in out_a])
     assert fired[200:].mean() >= 0.9  # the bias, for as long as it lasts
     assert det.alarms_by_test.get("parity", 0) >= 0.9 * 800
+
+
+def test_run_guard_drops_directions_a_plant_was_only_not_moving_in():
+    """A misapplied test: a latent direction the learning window never excited starts to
+    move. Each violated direction is flagged for at most ``max_run`` steps, dropped with a
+    ``parity_drop``, and with none left the test is off and says why."""
+    rng = np.random.default_rng(6)
+    m, n_learn = 5, 3000
+    A = rng.normal(size=(4, m))
+    latent = np.cumsum(rng.normal(size=(12_000, 4)), axis=0)
+    latent[:6000, 2:] = 0.0  # two directions quiet through learning and validation
+    Y = latent @ A + 0.3 * rng.normal(size=(12_000, m))
+    p = Parity(m, 0.01, learn=n_learn, window=25, max_run=200)
+    out = [p.update(y, False) for y in Y]
+    alarms = np.array([a for a, _ in out])
+    drops = [k for k, (_, d) in enumerate(out) if d]
+    assert drops and p.phase == "off" and "no constraint of this plant" in p.why
+    assert p.dropped >= 1
+    assert alarms[6000:].sum() <= 200 * (len(drops) + 1)  # bounded by the guard
+    assert longest_run(alarms) <= 200
