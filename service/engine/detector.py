@@ -252,7 +252,7 @@ class DetectorParams(BaseModel):
         default=3000.0, ge=0.0, description="half-life of the parity mean's tracking (0: off)"
     )
     parity_max_run: int = Field(
-        default=3000, ge=0, le=10_000_000,
+        default=0, ge=0, le=10_000_000,
         description="a parity alarm run this long drops the directions it violated (0: never)",
     )  # fmt: skip
 

@@ -57,13 +57,17 @@ Leakage and cost, stated (measured on one hour per plant, ``alpha_s`` 0.001 and 
   70 % of the thermal plant's steps in alarm, 45 % of the tank's). The test is therefore
   **opt-in** (``tests=(..., "parity")``): for plants with algebraic constraints between
   channels (grids and other networks with conservation laws), not for every feed.
-* The run guard, for a misapplied test (``max_run``, 3,000 steps: a minute at 50 Hz): an alarm
-  run that long is taken as a change of the plant, not an attack. The directions it violated
-  (by more than one noise sd on average over the run, else the most violated one) are
-  dropped, the rest validated again, and the event ``parity_drop`` raised; with none left
-  the test is off, and says why. Leakage, stated: a bias that lasts longer than ``max_run``
-  is flagged for ``max_run`` steps, then its directions are dropped (the event says so).
-  ``max_run = 0`` keeps a constraint for good: a grid whose loops are physics.
+* The run guard, for a plant whose constraints are uncertain (``max_run``; 0, the default,
+  keeps a constraint for good: a grid's loops are physics): an alarm run of ``max_run``
+  steps is taken as a change of the plant, not an attack. The directions it violated (by
+  more than one noise sd on average over the run, else the most violated one) are dropped,
+  the rest validated again, and the event ``parity_drop`` raised; with none left the test is
+  off, and says why. Leakage, stated: a bias that lasts longer than ``max_run`` is flagged
+  for ``max_run`` steps, then its directions are dropped (the event says so). Measured with
+  ``max_run = 3000`` (a minute at 50 Hz) over the same hours: the tank 17.9x and the thermal
+  plant 35.8x ``alpha_s`` (runs of 3,000), the grids unchanged at 1.1x, their bias flagged for
+  3,000 steps and then dropped (3.5 % of the 30-minute attack). It bounds a misapplied
+  test's damage; it does not make one harmless.
 """
 
 from __future__ import annotations
@@ -86,8 +90,9 @@ RATIO = 1.5
 HALFLIFE = 3000.0
 #: a constraint is quiet *while the plant moves*: some direction must move at least this much
 MOVING = 4.0
-#: the run guard: an alarm run this long drops the directions it violated (0: never)
-MAX_RUN = 3000
+#: the run guard: an alarm run this long drops the directions it violated (0: never, the
+#: default: a grid's loops are physics, and a bias must stay visible for as long as it lasts)
+MAX_RUN = 0
 #: fewest blocks per channel for a usable block covariance
 MIN_BLOCKS_PER_CHANNEL = 4
 

@@ -84,7 +84,7 @@ def test_bias_on_three_coupled_flows_is_flagged_for_its_duration(pmu):
     Y = Y.copy()
     ka, ke = 30_000, 35_000
     Y[ka:ke, coupled_flows(plant)] += 5 * plant.noise_sd[coupled_flows(plant)]
-    p = Parity(34, 0.15 * 0.001, learn=15_000, window=50, adapt_rate=0.05, max_run=0)
+    p = Parity(34, 0.15 * 0.001, learn=15_000, window=50, adapt_rate=0.05)
     flags = np.array([p.update(y, False)[0] for y in Y[680:]])
     on = np.r_[np.zeros(680, bool), flags]
     nominal = on[23_180:ka]  # testing from 680 + 15,000 + 7,500
