@@ -110,6 +110,19 @@ def test_healthz(client, runtime):
     assert r.json()["status"] == "ok" and r.json()["streams"] == 0
 
 
+def test_a_parity_stream_is_configured_and_reports_its_learning(client, runtime):
+    body = {"channels": 2, "L": 20, "T_c": 40, "tests": ["step", "cusum", "parity"],
+            "parity_learn": 500}  # fmt: skip
+    r = client.put("/streams/g", json=body, headers=AUTH)
+    assert r.status_code == 201
+    cfg = r.json()["config"]
+    assert cfg["tests"] == ["step", "cusum", "parity"] and cfg["parity_learn"] == 500
+    feed(runtime, "g", range(80))
+    st = client.get("/streams/g/status").json()
+    assert st["phase"] == "online"
+    assert st["detection"]["tests_off"]["parity"].startswith("learning")
+
+
 def test_configure_status_recalibrate_delete(client, runtime):
     r = client.put("/streams/c", json=CONFIG, headers=AUTH)
     assert r.status_code == 201
@@ -160,7 +173,9 @@ def test_mutations_need_the_token(client, runtime, method, path, body):
 @pytest.mark.parametrize(
     ("body", "field"),
     [({}, "channels"), ({"channels": 0}, "channels"), ({"channels": 3, "T_c": 2}, "T_c"),
-     ({"channels": 3, "forecaster": "oracle"}, "forecaster"), ({"channels": 3, "x": 1}, "x")],
+     ({"channels": 3, "forecaster": "oracle"}, "forecaster"), ({"channels": 3, "x": 1}, "x"),
+     ({"channels": 3, "tests": ["parity", "oracle"]}, "tests"),
+     ({"channels": 3, "parity_ratio": 0.5}, "parity_ratio")],
 )  # fmt: skip
 def test_invalid_config_is_422(client, runtime, body, field):
     r = client.put("/streams/v", json=body, headers=AUTH)
