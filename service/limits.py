@@ -55,6 +55,9 @@ class Limits(BaseSettings):
     max_L: int = Field(default=512, ge=2, description="context length L per stream")
     max_T_w: int = Field(default=10_000, ge=1, description="warmup length T_w per stream")
     max_T_c: int = Field(default=20_000, ge=1, description="calibration length T_c per stream")
+    max_parity_learn: int = Field(
+        default=100_000, ge=100, description="parity learning length per stream"
+    )
     max_payload_bytes: int = Field(default=256 * 1024, ge=16, description="bytes per sample")
     admit: Literal["any", "configured", "pattern"] | None = None
     admit_pattern: str | None = None
@@ -104,18 +107,24 @@ def admission(limits: Limits, *, http: bool, loopback: bool, token: str | None) 
     return "any"
 
 
-def memory_bytes(m: int, L: int, T_c: int, *, history: int = 250, queue_size: int = 1024) -> int:
+def memory_bytes(
+    m: int, L: int, T_c: int, *, history: int = 250, queue_size: int = 1024, parity_learn: int = 0
+) -> int:
     """Estimated bytes one stream may hold: two rings of ``m x 2L`` float64 (the protected
     buffer and the raw one), the calibration residuals and measurements (``2 T_c`` vectors of
     ``m``, ~112 bytes of object each), the online covariances (~6 ``m x m``), the replay
     history (``history x m``), a full queue of JSON samples (~24 bytes a channel) and ~16 kB
-    of objects and metric children.
+    of objects and metric children; with the parity test on (``parity_learn`` > 0) its three
+    ``m x m`` learning sums and ``parity_learn / 2`` validation scores.
 
     >>> memory_bytes(34, 50, 680) // 1000
     1756
+    >>> memory_bytes(34, 50, 680, parity_learn=15000) // 1000
+    1844
     """
     rings = 2 * m * 2 * L * 8
     calibration = 2 * T_c * (8 * m + 112)
     online = 6 * m * m * 8 + history * m * 8
     queue = queue_size * (24 * m + 200)
-    return rings + calibration + online + queue + 16_384
+    parity = 3 * m * m * 8 + (parity_learn // 2) * 8 if parity_learn else 0
+    return rings + calibration + online + queue + parity + 16_384

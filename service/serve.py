@@ -125,6 +125,7 @@ LIMIT_FLAGS = (
     ("--max-L", "max_L", int, "context length L per stream (512)"),
     ("--max-T-w", "max_T_w", int, "warmup T_w per stream (10000)"),
     ("--max-T-c", "max_T_c", int, "calibration T_c per stream (20000)"),
+    ("--max-parity-learn", "max_parity_learn", int, "parity learning samples per stream (100000)"),
     ("--max-payload-bytes", "max_payload_bytes", int, "bytes per sample (262144)"),
     ("--new-streams-per-s", "new_streams_per_s", float, "stream creations per second (10)"),
     ("--new-streams-burst", "new_streams_burst", int, "stream creations at once (20)"),
@@ -168,7 +169,7 @@ def settings_from_args(args: argparse.Namespace):
         "snapshot_interval", "estimates_encoding", "batch_wait_ms", "prefetch", "max_body_bytes",
         "header_timeout", "body_timeout", "timeout_keep_alive", "max_header_bytes",
         "limit_concurrency", "max_sse_clients", "rate_limit_per_s", "rate_limit_burst",
-        "allowed_hosts", "cors_origins", "max_L", "max_T_w", "max_T_c",
+        "allowed_hosts", "cors_origins", "max_L", "max_T_w", "max_T_c", "max_parity_learn",
     ):  # fmt: skip
         v = getattr(args, name, None)
         if v is not None:

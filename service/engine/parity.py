@@ -72,6 +72,7 @@ Leakage and cost, stated (measured on one hour per plant, ``alpha_s`` 0.001 and 
 
 from __future__ import annotations
 
+from array import array
 from typing import Any
 
 import numpy as np
@@ -214,7 +215,7 @@ class Parity:
         self.P = np.zeros((m, 0))
         self.w = np.zeros(0)
         self.mu = np.zeros(0)
-        self._val: list[float] = []
+        self._val = array("d")  # validation scores, packed
         self._dropping = False
         self.scores: NormalScores | None = None
         self.cusum: Cusum | None = None
@@ -303,7 +304,7 @@ class Parity:
         self.run = 0
         self.run_sum = np.zeros(self.q)
         self.scores = self.cusum = self.adaptive = None
-        self._val = []
+        self._val = array("d")
         if self.q == 0:
             self._off(f"every direction was violated for {self.max_run} steps in a row: "
                       "no constraint of this plant is left")  # fmt: skip
@@ -334,7 +335,7 @@ class Parity:
 
     def _validated(self) -> None:
         val = np.asarray(self._val)
-        self._val = []
+        self._val = array("d")
         self.scores = NormalScores(val)
         v = long_run_factor(self.scores.many(val))
         self.cusum = Cusum(val.size, self.kappa, self.alpha, None, v=v)
@@ -394,7 +395,7 @@ class Parity:
             self.w, self.mu = load(s["w"]), load(s["mu"])
             self.run_sum = load(s["run_sum"]) if "run_sum" in s else np.zeros(self.q)
         if "val" in s:
-            self._val = [float(x) for x in load(s["val"])]
+            self._val = array("d", load(s["val"]).tobytes())
         if self.phase == "testing":
             self.scores = NormalScores(load(s["scores"]))
             self.cusum = Cusum(self.scores.n, self.kappa, self.alpha, None, v=float(s["v"]))

@@ -441,9 +441,11 @@ class Runtime:
         for what, value, most in (
             ("channels", spec.channels, lim.max_channels), ("L", spec.L, lim.max_L),
             ("T_w", spec.T_w, lim.max_T_w), ("T_c", spec.T_c, lim.max_T_c),
+            ("parity_learn", spec.parity_learn, lim.max_parity_learn),
         ):  # fmt: skip
             if value is not None and value > most:
-                raise LimitError(f"{what}={value} exceeds the limit {most} (--max-{what})")
+                flag = "--max-" + what.replace("_", "-")
+                raise LimitError(f"{what}={value} exceeds the limit {most} ({flag})")
         if new and len(self.streams) >= lim.max_streams:
             raise LimitError(f"{len(self.streams)} streams: the limit is {lim.max_streams}")
 
@@ -458,6 +460,7 @@ class Runtime:
         st.memory_bytes = memory_bytes(
             cfg.m, cfg.L, cfg.calibration_length, history=cfg.replay_history,
             queue_size=self.intake.queue_size,
+            parity_learn=cfg.parity_learn if "parity" in cfg.test_names else 0,
         )  # fmt: skip
         m = self.metrics
         st.metrics = m.for_stream(sid)

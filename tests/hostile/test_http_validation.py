@@ -83,6 +83,11 @@ def test_window_limits_are_settings(runtime):
         assert c.put(
             "/streams/w", json={"channels": 2, "L": 30, "T_c": 50}, headers=AUTH
         ).is_success
+    settings = Settings(token=TOKEN, db=":memory:", max_parity_learn=1000)
+    with TestClient(create_app(runtime, settings), base_url="http://127.0.0.1") as c:
+        body = {"channels": 2, "tests": ["step", "parity"], "parity_learn": 1001}
+        r = c.put("/streams/p", json=body, headers=AUTH)
+        assert r.status_code == 422 and "--max-parity-learn" in r.text
 
 
 @pytest.mark.parametrize("since", [str(2**63), str(-(2**63) - 1), "1" + "0" * 30])

@@ -23,6 +23,7 @@ def _over_limits(config: StreamConfig, limits: Limits) -> str | None:
         ("L", limits.max_L, "--max-L"),
         ("T_w", limits.max_T_w, "--max-T-w"),
         ("T_c", limits.max_T_c, "--max-T-c"),
+        ("parity_learn", limits.max_parity_learn, "--max-parity-learn"),
     ):
         value = getattr(config, name)
         if value is not None and value > cap:
