@@ -41,6 +41,11 @@ visible for as long as it lasts; the CUSUM's sum is held at twice its threshold,
 violation ends the test is back within about ``2 h c / kappa`` steps (``h`` = 8.2 at 1.5e-4:
 33 steps at ``c = 1``).
 
+The learned state (the sums while learning; the directions, scores and CUSUM after) is in the
+detector's snapshots, so a restart keeps it; a recalibration (``POST .../recalibrate``, or a
+set-aside channel that moves) starts the learning over, on the new calibration's active
+channels.
+
 Guarantee, stated: at most the test's share of ``alpha_s`` per step for scores exchangeable
 with the validation scores (the CUSUM's exact law), and on any sequence the rate bound of
 :mod:`.adaptive` while its correction is below its cap.
