@@ -89,7 +89,9 @@ class Detection(BaseModel):
     test's isolated alarms run above its rate; at ``adapt_max`` the rate is no longer held,
     ``fmguard.engine.adaptive``), ``cusum_factor`` the same on the upper CUSUM's threshold;
     ``warning`` says when the calibration window was quieter than what followed or a correction
-    sits at its cap."""
+    sits at its cap; ``parity``, where the opt-in parity test is configured, what it is doing
+    (``learning 1234 of 15000 samples``, ``validating ...``, ``testing q=7``, ``off: why``;
+    ``fmguard.engine.parity``)."""
 
     profile: str
     tests: list[str]
@@ -102,6 +104,7 @@ class Detection(BaseModel):
     threshold_factor: float = 1.0
     cusum_factor: float = 1.0
     warning: str | None = None
+    parity: str | None = None
 
 
 class Calibration(BaseModel):

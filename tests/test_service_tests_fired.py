@@ -90,4 +90,5 @@ def test_parity_is_published_by_name_with_its_drop_event(tmp_path):
     assert any("parity_drop" in (e.get("events") or []) for e in sink.estimates)
     det = rt.status("p")["detection"]
     assert det["alarms_by_test"]["parity"] >= 100
+    assert det["parity"].startswith("off: every direction")  # the run guard dropped them all
     store.close()

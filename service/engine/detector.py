@@ -948,6 +948,13 @@ class StreamDetector:
         return off
 
     @property
+    def parity_status(self) -> str | None:
+        """What the parity test is doing (:attr:`fmguard.engine.parity.Parity.progress`);
+        None where it is not configured or calibration has not happened yet."""
+        on = self._on
+        return None if on is None or on.parity is None else on.parity.progress
+
+    @property
     def local_scale(self) -> float:
         """``s`` of :mod:`.scale`: the factor on the upper-tail tests' threshold (1: off)."""
         on = self._on

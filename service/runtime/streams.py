@@ -221,6 +221,7 @@ def _detection(det: StreamDetector) -> Detection:
         threshold_factor=det.threshold_factor,
         cusum_factor=det.cusum_factor,
         warning=warning,
+        parity=det.parity_status,
     )
 
 

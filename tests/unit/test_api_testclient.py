@@ -121,6 +121,7 @@ def test_a_parity_stream_is_configured_and_reports_its_learning(client, runtime)
     st = client.get("/streams/g/status").json()
     assert st["phase"] == "online"
     assert st["detection"]["tests_off"]["parity"].startswith("learning")
+    assert st["detection"]["parity"] == st["detection"]["tests_off"]["parity"]
 
 
 def test_configure_status_recalibrate_delete(client, runtime):

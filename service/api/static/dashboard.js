@@ -357,6 +357,7 @@
       ["alarms by test", byTest || "—", true],
       ["resyncs", d.resyncs],
       ...(off ? [["tests off", off, true]] : []),
+      ...(d.parity ? [["parity", d.parity, true]] : []),
       ...(d.degenerate_channels.length ? [["constant channels", d.degenerate_channels.join(", ")]] : []),
       ...(d.warning ? [["warning", d.warning, true]] : []),
     ];
