@@ -134,7 +134,7 @@ TESTS: tuple[str, ...] = ("step", "cusum", "lower", "replay")
 #: They suit plants whose calibration spans their operating range. ``parity`` (:mod:`.parity`,
 #: opt-in, its share on top as well) learns the constraints between channels online over
 #: minutes instead: on the realistic grids it holds its share and flags a bias or a ramp on
-#: 99.6-100 % of its steps; on plants without algebraic coupling (thermal, tank) it alarms
+#: 99.7-100 % of its steps; on plants without algebraic coupling (thermal, tank) it alarms
 #: on the first excitation the learning window did not see.
 BUDGET: dict[str, float] = {
     "step": 0.6,

@@ -19,14 +19,18 @@ noise level) along ``v``. The directions are the generalised eigenvectors of
     C_W v = w D v,    C_W = W cov(block means),    D = cov(y[k] - y[k-1]) / 2,
 
 with ``w < ratio`` (1.5): a white direction has ``w = 1``; one the plant drives has
-``w >> 1``. Measured why both choices matter (``ar``-free, plant outputs only, one hour of
-the realistic grid): over a 680-sample calibration window 30 of 34 directions look white
-and then drift by 1-2.6 noise sd within minutes (the reason the calibration-window
-:mod:`.subspace` tests are not in the default set); learned over ``learn`` = 15,000 samples
-(5 minutes at 50 Hz) at ``W`` = 50, the realistic grid keeps 15-16 directions whose block
-means stay within 0.1 noise sd over the next hour, ``ieee14-pmu`` exactly the 7 loops
-(``w`` 0.6-1.1, the next 1.6 and 4.2). Shorter windows are not enough: learned from 6,000
-samples, the same statistic ran at 5-98x its rate. Sufficient statistics only (three
+``w >> 1``. Why over minutes and at the test's time scale (measured on the plant outputs
+alone, no forecaster): over a 680-sample calibration window 30 of 34 directions of the
+realistic grid look white and then drift by 1-2.6 noise sd within minutes (the reason the
+calibration-window :mod:`.subspace` tests are not in the default set), and the one-step
+ratio (``cov(y)`` against ``D``) keeps slowly moving directions that a window average then
+shows (on ``ieee14-realistic``: 23 directions, a 50-sample windowed chi-square on them had
+mean 74 where 23 is due, and exceeded its 1e-4 quantile on 60 % of the hour); learned over ``learn`` = 15,000
+samples (5 minutes at 50 Hz) at ``W`` = 50, ``ieee14-pmu`` keeps exactly its 7 loops (``w``
+0.7-1.1, the next 1.6 and 4.2) and ``ieee14-realistic`` (the paper's sensor noise) 15-16
+directions, and the test below holds its share over the following hour. Shorter is not
+enough: a windowed statistic on directions learned from 6,000 samples ran at 5-98x its rate
+in the same hours. Sufficient statistics only (three
 ``m x m`` sums), so learning costs no sample storage.
 
 **Test.** ``Q = ||P' (y - mu)||^2`` on the ``q`` directions (``P' D P = I``), ``mu`` their
@@ -53,8 +57,10 @@ with the validation scores (the CUSUM's exact law), and on any sequence the rate
 Leakage and cost, stated (measured on one hour per plant, ``alpha_s`` 0.001 and 0.005):
 
 * An attacker slower than the tracking of ``mu`` (a bias grown over many half-lives, i.e.
-  minutes) is absorbed; a bias or a ramp of the evaluation's sizes is flagged on 99.6-100 %
-  of its steps, from 4-14 steps after its onset (ramp of 0.5 noise sd/s: 5-7 s).
+  minutes) is absorbed; a bias or a ramp of the evaluation's sizes (``fmguard evaluate``,
+  forecaster ``ar``, the grids) is flagged on 99.7-100 % of its steps, 4-17 steps after its
+  onset (the ramp, 0.5 noise sd/s: 287-318 steps, about 6 s). Over the hours its own alarms
+  ran at 0.4-1.7x its share.
 * A direction that is quiet only because the learning window did not excite it is no
   constraint: on the thermal and tank plants (setpoint changes, no algebraic coupling) the
   first excitation puts the test in alarm for as long as it lasts, and because its alarms
