@@ -18,20 +18,19 @@ noise level) along ``v``. The directions are the generalised eigenvectors of
 
     C_W v = w D v,    C_W = W cov(block means),    D = cov(y[k] - y[k-1]) / 2,
 
-with ``w < ratio`` (1.5): a white direction has ``w = 1``; one the plant drives has
-``w >> 1``. Why over minutes and at the test's time scale (measured on the plant outputs
-alone, no forecaster): over a 680-sample calibration window 30 of 34 directions of the
-realistic grid look white and then drift by 1-2.6 noise sd within minutes (the reason the
-calibration-window :mod:`.subspace` tests are not in the default set), and the one-step
-ratio (``cov(y)`` against ``D``) keeps slowly moving directions that a window average then
-shows (on ``ieee14-realistic``: 23 directions, a 50-sample windowed chi-square on them had
-mean 74 where 23 is due, and exceeded its 1e-4 quantile on 60 % of the hour); learned
-over ``learn`` = 15,000 samples (5 minutes at 50 Hz) at ``W`` = 50, ``ieee14-pmu`` keeps exactly its 7 loops (``w``
+with ``w < ratio`` (1.5): a white direction has ``w = 1``; one the plant drives has ``w >> 1``.
+Why over minutes and at the test's time scale (measured on the plant outputs alone, no
+forecaster): over a 680-sample calibration window 30 of 34 directions of the realistic grid
+look white and then drift by 1-2.6 noise sd within minutes (the reason the calibration-window
+:mod:`.subspace` tests are not in the default set), and the one-step ratio (``cov(y)`` against
+``D``) keeps slowly moving directions that a window average then shows (on
+``ieee14-realistic``: 23 directions, a 50-sample windowed chi-square on them had mean 74 where
+23 is due, and exceeded its 1e-4 quantile on 60 % of the hour); learned over ``learn`` = 15,000
+samples (5 minutes at 50 Hz) at ``W`` = 50, ``ieee14-pmu`` keeps exactly its 7 loops (``w``
 0.7-1.1, the next 1.6 and 4.2) and ``ieee14-realistic`` (the paper's sensor noise) 15-16
-directions, and the test below holds its share over the following hour. Shorter is not
-enough: a windowed statistic on directions learned from 6,000 samples ran at 5-98x its rate
-in the same hours. Sufficient statistics only (three
-``m x m`` sums), so learning costs no sample storage.
+directions, and the test below holds its share over the following hour. Shorter is not enough:
+a windowed statistic on directions learned from 6,000 samples ran at 5-98x its rate in the same
+hours. Sufficient statistics only (three ``m x m`` sums), so learning costs no sample storage.
 
 **Test.** ``Q = ||P' (y - mu)||^2`` on the ``q`` directions (``P' D P = I``), ``mu`` their
 mean, tracked on samples no test alarmed on (half-life ``halflife``, default 3,000 steps).
