@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, Field
 
-from ..engine import TESTS
+from ..engine import TESTS, DetectorConfig
 from .attacks.signal import Bias, Freeze, Missing, Ramp, Replay, Scale, SignalAttack, Smooth
 from .base import SimulatorError
 from .params import IEEE, LTI
@@ -548,6 +548,8 @@ class PlantRun(BaseModel):
     k_a: int
     channels: list[str]
     wall_s: float
+    #: what the reader of the table must know about this timeline (a test that never ran)
+    notes: list[str] = []
 
 
 class EvaluationResult(BaseModel):
@@ -695,7 +697,6 @@ def _evaluate_plant(
     label: str,
     alpha_s: float | None = None,
 ) -> tuple[PlantRun, list[ResultRow]]:
-    from fmguard.engine import DetectorConfig
     from fmguard.engine.detector import longest_run
 
     t0 = time.perf_counter()
@@ -728,6 +729,9 @@ def _evaluate_plant(
     N_req = max(1, round(minutes * 60.0 / dt))
     N = max(N_req, 2 * (T_on + margin))
     k_a = max(T_on + margin, round(ATTACK_AT * N))
+    notes = _late_tests(cfgs, k_a, dt)
+    for n in notes:
+        log.warning("%s: %s", plant_name, n)
     seeds = [seed * 1000 + b for b in range(trials)]
     free_seeds = [seed * 1000 + 500 + b for b in range(trials)]
     plants, Y = _simulate(plant_name, seeds, N)
@@ -859,8 +863,27 @@ def _evaluate_plant(
         k_a=k_a,
         channels=list(probe.channel_names),
         wall_s=round(time.perf_counter() - t0, 3),
+        notes=notes,
     )
     return run, rows
+
+
+def _late_tests(cfgs: dict[str, DetectorConfig], k_a: int, dt: float) -> list[str]:
+    """Configurations whose ``parity`` test starts testing only after the attack start: it
+    learns ``parity_learn`` and validates ``parity_learn / 2`` samples after calibration (at
+    the earliest), so a run that short shows the configuration without it."""
+    notes = []
+    for name, c in cfgs.items():
+        if "parity" not in c.test_names:
+            continue
+        start = c.T_w + c.T_c + c.parity_learn + c.parity_learn // 2
+        if k_a < start:
+            notes.append(
+                f"detector {name!r}: its parity test starts testing at step {start} at the "
+                f"earliest ({start * dt / 60:.1f} min), after the attack start k_a = {k_a}; "
+                f"run at least {2 * start * dt / 60 + 0.5:.0f} minutes to measure it"
+            )
+    return notes
 
 
 def run_evaluation(

@@ -82,6 +82,7 @@ def evaluation_markdown(result: EvaluationResult) -> str:
             f"dt = {run.dt:g} s, {run.steps} steps = {run.steps * run.dt:g} s{note}; attack from "
             f"k_a = {run.k_a} (0-based); {len(run.channels)} channels; wall time "
             f"{run.wall_s:.1f} s.",
+            *[f"\n**Note**: {n}." for n in run.notes],
             "",
             "| attack | detector | nominal rate pre-attack | nominal rate attack-free "
             "| longest nominal run | p_0 | detection rate | confounded | delay median "

@@ -368,3 +368,18 @@ def test_every_plant_of_the_registry_is_evaluated():
     bias, thm = r.rows
     assert (bias.plant, bias.status, thm.status) == ("quadtank", "ok", "n/a")
     assert bias.detector_config["T_c"] == 200  # every plant but the mass-spring: ieee14 values
+
+
+def test_a_run_too_short_for_parity_says_so(tmp_path):
+    """``--detector parity`` on a run that ends before its parity test starts: the plant's
+    note says when it would start and how long to run, in evaluate.json and evaluate.md."""
+    from fmguard.cli import main
+
+    out = tmp_path / "p"
+    argv = ["evaluate", "--plant", "quadtank", "--attack", "bias", "--detector", "parity",
+            "--minutes", "1", "--trials", "1", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    doc = json.loads((out / "evaluate.json").read_text())
+    (note,) = doc["plants"][0]["notes"]
+    assert "parity test starts testing at step" in note and "run at least" in note
+    assert "parity test starts testing" in (out / "evaluate.md").read_text()
