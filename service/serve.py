@@ -84,10 +84,18 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     d = parser.add_argument_group("defaults for streams first seen on the bus")
     d.add_argument("--L", type=int, default=None, dest="L", help="context length (50)")
     d.add_argument("--T-w", type=int, default=None, dest="T_w", help="warmup (L+1)")
-    d.add_argument("--T-c", type=int, default=None, dest="T_c", help="calibration (max(20,3m))")
+    d.add_argument("--T-c", type=int, default=None, dest="T_c",
+                   help="calibration (max(500, 20m); profile paper: max(20, 3m))")  # fmt: skip
     d.add_argument("--alpha-s", type=float, default=None, dest="alpha_s", help="FAR (0.005)")
     d.add_argument("--theta", type=float, default=None, help="buffer blend (0.8)")
     d.add_argument("--threshold", choices=("exact", "chi2"), default=None)
+    d.add_argument("--profile", choices=("default", "paper"), default=None,
+                   help="detector profile (default)")  # fmt: skip
+    d.add_argument(
+        "--tests", type=_test_list, default=None,
+        help="tests, comma-separated (default: step,cusum,lower,replay; a grid feed: "
+        "step,cusum,lower,replay,parity)",
+    )  # fmt: skip
     h = parser.add_argument_group("http")
     h.add_argument("--http-host", default=None, help="bind address (127.0.0.1)")
     h.add_argument("--http-port", type=int, default=None, help="port (8000; 0 = any free)")
@@ -179,10 +187,26 @@ def settings_from_args(args: argparse.Namespace):
     return Settings(**overrides)
 
 
+def _test_list(text: str) -> tuple[str, ...]:
+    """``--tests step,cusum,parity`` -> a tuple of test names (checked by the stream model)."""
+    from typing import get_args
+
+    from .engine.detector import TestName
+
+    names = tuple(t.strip() for t in text.split(",") if t.strip())
+    unknown = [t for t in names if t not in get_args(TestName)]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(
+            f"unknown test(s) {', '.join(unknown) or '(none given)'}; choose from "
+            f"{', '.join(get_args(TestName))}"
+        )
+    return names
+
+
 def stream_defaults(args: argparse.Namespace) -> dict[str, Any]:
     return {
         k: getattr(args, k)
-        for k in ("L", "T_w", "T_c", "alpha_s", "theta", "threshold")
+        for k in ("L", "T_w", "T_c", "alpha_s", "theta", "threshold", "profile", "tests")
         if getattr(args, k, None) is not None
     }
 

@@ -222,3 +222,24 @@ def test_serve_flags_override_the_environment(monkeypatch):
     )  # fmt: skip
     assert (lim.shed, lim.estimates_block, lim.alarm_retention_days) == ("drop-oldest", True, 7)
     assert limits_from_args(build_parser().parse_args(["serve"])).estimates_block is False
+
+
+def test_serve_stream_defaults_take_profile_and_tests():
+    """``--tests`` and ``--profile`` set the defaults of streams first seen on the bus (a grid
+    feed with the parity test, without a PUT per stream); an unknown test is refused by
+    the parser, with the names it accepts."""
+    from fmguard.cli import build_parser
+    from fmguard.runtime import StreamSpec
+    from fmguard.serve import stream_defaults
+
+    args = build_parser().parse_args(
+        ["serve", "--tests", "step,cusum,lower,replay,parity", "--alpha-s", "0.001"]
+    )
+    defaults = stream_defaults(args)
+    assert defaults == {"alpha_s": 0.001, "tests": ("step", "cusum", "lower", "replay", "parity")}
+    assert StreamSpec(channels=34, **defaults).tests == defaults["tests"]
+    assert stream_defaults(build_parser().parse_args(["serve", "--profile", "paper"])) == {
+        "profile": "paper"
+    }
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["serve", "--tests", "step,oracle"])
