@@ -59,7 +59,9 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    the channel subspace of calibration (``subspace`` per step, ``subspace_mean`` windowed,
    ``subspace_cusum``: a bias on a few coupled channels, for as long as it lasts; not in the
    default set, see :data:`BUDGET` for what they cost on plants whose calibration window
-   does not span their operating range). ``alpha_s`` is the budget of the default tests
+   does not span their operating range), and the cross-channel ``parity`` test
+   (:mod:`.parity`, opt-in: constraints between channels learned online over minutes, for
+   grids and other plants with algebraic coupling). ``alpha_s`` is the budget of the default tests
    together: each gets a share (:data:`BUDGET`), so by the union bound the stream's nominal
    alarm rate is at most ``alpha_s`` under the tests' assumptions (exchangeable, independent
    calibration-like scores). Each alarm names the tests that fired.
@@ -782,6 +784,8 @@ class StreamDetector:
         """
         y_hat = self._check("y_hat", y_hat)
         phase = self.phase
+        if self._on is not None and self._on.parity is not None:
+            self._on.parity.gap()
         stand_in = y_hat if y_hat is not None else self.last_buffered
         if stand_in is not None:  # else nothing to stand in: warmup lasts one sample longer
             self.k += 1

@@ -251,6 +251,11 @@ class Parity:
     def c(self) -> float:
         return 1.0 if self.adaptive is None else self.adaptive.c
 
+    def gap(self) -> None:
+        """A missing sample: while learning, no difference or block spans it."""
+        if self.learner is not None:
+            self.learner.gap()
+
     def update(self, y: np.ndarray, alarmed: bool) -> tuple[bool, bool]:
         """Fold in measurement ``y``; ``alarmed``: another test alarmed on it. Returns
         ``(alarm, dropped)``: the parity alarm (only while testing), and whether this step's

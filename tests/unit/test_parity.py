@@ -143,3 +143,14 @@ def test_run_guard_drops_directions_a_plant_was_only_not_moving_in():
     assert p.dropped >= 1
     assert alarms[6000:].sum() <= 200 * (len(drops) + 1)  # bounded by the guard
     assert longest_run(alarms) <= 200
+
+
+def test_a_missing_sample_breaks_the_learning_differences():
+    """A gap (missing sample) while learning: no first difference spans it, and no block."""
+    p = Parity(2, 0.01, learn=1000, window=10)
+    p.update(np.array([0.0, 0.0]), False)
+    p.update(np.array([1.0, 1.0]), False)
+    p.gap()
+    p.update(np.array([50.0, 50.0]), False)  # a jump across the gap: not a difference
+    assert p.learner.nd == 1 and np.allclose(p.learner.sdd, np.ones((2, 2)))
+    assert p.learner.block_n == 1
