@@ -334,7 +334,11 @@ class Parity:
         if learner.nb < need:
             self._off(f"{learner.nb} blocks of {self.window} samples < {need} (4 m): too few")
             return
-        P, w, mu, w_max = learner.directions(self.ratio)
+        try:
+            P, w, mu, w_max = learner.directions(self.ratio)
+        except (np.linalg.LinAlgError, ValueError) as exc:  # a degenerate pencil: no test
+            self._off(f"the learned covariances are degenerate ({exc})")
+            return
         if P.shape[1] == 0:
             self._off(f"no direction within {self.ratio}x of the noise level: no constraint")
             return

@@ -154,3 +154,16 @@ def test_a_missing_sample_breaks_the_learning_differences():
     p.update(np.array([50.0, 50.0]), False)  # a jump across the gap: not a difference
     assert p.learner.nd == 1 and np.allclose(p.learner.sdd, np.ones((2, 2)))
     assert p.learner.block_n == 1
+
+
+def test_a_channel_constant_through_learning_does_not_break_it():
+    """One channel never moves while the test learns (D singular along it): learning ends
+    with a finite test, and a later move of that channel is a violation."""
+    rng = np.random.default_rng(7)
+    Y = constrained(6000, rng, m=4, k=2)
+    Y[:, 3] = 1.0
+    Y[5000:, 3] = 2.0
+    p = Parity(4, 0.01, learn=3000, window=25)
+    flags = [p.update(y, False)[0] for y in Y]
+    assert p.phase == "testing" and np.all(np.isfinite(p.P))
+    assert np.mean(flags[5000:]) > 0.9
