@@ -15,6 +15,9 @@ Names:
 - ``"thermal"``: :class:`~fmguard.simulators.thermal.ThermalZones` (3-zone RC building).
 - ``"metric"``: :class:`~fmguard.simulators.metrics_feed.MetricFeed` (a univariate field
   metric: slow cycle, level shifts, flat stretches, heavy tails, integer counts; no physics).
+- ``"water"``: :class:`~fmguard.simulators.water.WaterNetwork` (a water distribution
+  network: Hazen-Williams pipes in loops, a pump switched by a storage tank's level, metered
+  demands; mass balance ties flows and demands at every junction).
 
 For the first two (whose classes predate this registry) ``noise_sd`` and ``channel_names``
 are set on the instance here: sqrt(diag(Sigma_v)), and ``y1..ym`` / ``omega_i``, ``F_i-j``.
@@ -34,6 +37,7 @@ from .metrics_feed import MetricFeed
 from .quadtank import QuadTank
 from .realistic import RealisticIEEE14, channel_names_ieee14
 from .thermal import ThermalZones
+from .water import WaterNetwork
 
 
 def _mass_spring(seed: int | None, **overrides) -> MassSpring:
@@ -59,6 +63,7 @@ _FACTORIES: dict[str, Callable[..., Plant]] = {
     "quadtank": lambda seed, **kw: QuadTank(seed=seed, **kw),
     "thermal": lambda seed, **kw: ThermalZones(seed=seed, **kw),
     "metric": lambda seed, **kw: MetricFeed(seed=seed, **kw),
+    "water": lambda seed, **kw: WaterNetwork(seed=seed, **kw),
 }
 
 #: the names :func:`make_plant` accepts

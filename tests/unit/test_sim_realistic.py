@@ -344,3 +344,21 @@ def test_metric_feed_has_its_field_features():
     assert runs.max() >= MetricFeed().config.flat_len - 1  # at least one flat stretch
     level = a[0][:, 0]
     assert np.count_nonzero(np.diff(level)) >= 3  # level shifts
+
+
+def test_water_network_balances_its_flows_and_switches_its_pump():
+    """Mass balance at every junction (inflow - outflow = metered demand, to sensor noise),
+    the pump cycling on the tank level, and the tank within its band (module docstring)."""
+    from fmguard.simulators.water import N_J, PIPES, WaterNetwork
+
+    plant = WaterNetwork(seed=2, spikes=False, quantise=False, heavy_tails=False)
+    X, Y = plant.simulate(45_000)  # 15 minutes
+    Q, d = Y[:, : len(PIPES)], Y[:, len(PIPES) : len(PIPES) + N_J]
+    imbalance = Q @ plant._A.T - d  # [N, 6]
+    # each junction sums 3-4 meters of sd 0.05: the imbalance is that noise, nothing more
+    sd = np.sqrt(np.abs(plant._A).sum(axis=1) + 1) * plant.config.sigma_q
+    assert np.all(np.abs(imbalance.mean(axis=0)) < 0.01)
+    assert np.all(np.abs(imbalance.std(axis=0) / sd - 1) < 0.05)
+    assert np.sum(np.abs(np.diff(X[:, 1]))) >= 1  # the pump switched
+    c = plant.config
+    assert c.level_on - 0.05 < X[:, 0].min() and X[:, 0].max() < c.level_off + 0.05
