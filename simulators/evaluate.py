@@ -527,6 +527,8 @@ class EvaluationConfig(BaseModel):
     seed: int
     forecaster: str
     forecaster_info: dict[str, Any] = {}
+    #: DetectorParams fields set on every configuration (``--detector-params``)
+    detector_params: dict[str, Any] = {}
     attack_at: float = ATTACK_AT
     p_detect: float = P_DETECT
     detection_rule: str = (
@@ -696,6 +698,7 @@ def _evaluate_plant(
     forecaster,
     label: str,
     alpha_s: float | None = None,
+    detector_params: dict[str, Any] | None = None,
 ) -> tuple[PlantRun, list[ResultRow]]:
     from fmguard.engine.detector import longest_run
 
@@ -714,6 +717,7 @@ def _evaluate_plant(
         kw = detector_kwargs(det, plant_name)
         if alpha_s is not None:
             kw["alpha_s"] = alpha_s
+        kw.update(detector_params or {})
         try:
             cfgs[det] = DetectorConfig(m=m, **kw)
         except ValueError as exc:
@@ -895,9 +899,13 @@ def run_evaluation(
     seed: int = 0,
     forecaster="ar",
     alpha_s: float | None = None,
+    detector_params: dict[str, Any] | None = None,
 ) -> EvaluationResult:
     """Evaluate every plant x attack x detector configuration (module docstring).
 
+    ``detector_params``: :class:`fmguard.engine.DetectorParams` fields set on every
+    configuration (after ``alpha_s``), e.g. ``{"parity_learn": 90000}``; an invalid value is
+    reported per configuration, as any invalid configuration.
     ``plants``, ``attacks`` and ``detectors``: names, comma-separated strings or ``"all"``;
     ``forecaster``: a :class:`fmguard.forecasters.base.Forecaster` or a name for
     :func:`fmguard.forecasters.make_forecaster`.
@@ -925,11 +933,14 @@ def run_evaluation(
             seed=seed,
             forecaster=label,
             forecaster_info=forecaster.describe(),
+            detector_params=dict(detector_params or {}),
         ),
         forecaster=label,
     )
     for p in P:
-        run, rows = _evaluate_plant(p, A, D, minutes, trials, seed, forecaster, label, alpha_s)
+        run, rows = _evaluate_plant(
+            p, A, D, minutes, trials, seed, forecaster, label, alpha_s, detector_params
+        )
         result.plants.append(run)
         result.rows.extend(rows)
     result.wall_s = round(time.perf_counter() - t, 3)

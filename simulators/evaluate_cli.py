@@ -68,6 +68,8 @@ def evaluation_markdown(result: EvaluationResult) -> str:
         "non-alarmed samples). The detector never sees attack times.",
         "",
     ]
+    if c.detector_params:
+        lines += [f"Set on every configuration: `{json.dumps(c.detector_params)}`.", ""]
     for run in result.plants:
         rows = [r for r in result.rows if r.plant == run.plant]
         note = (
@@ -172,11 +174,28 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         help="nominal false-alarm rate of every detector (default: the paper's per plant)",
     )
     parser.add_argument(
+        "--detector-params",
+        type=_json_object,
+        default=None,
+        metavar="JSON",
+        help="detector parameters set on every configuration, e.g. '{\"parity_learn\": 90000}'",
+    )
+    parser.add_argument(
         "--forecaster",
         default="ar",
         choices=("ar", "timesfm", "persistence", "auto"),
         help="secondary detector's forecaster (default: ar, embedded)",
     )
+
+
+def _json_object(text: str) -> dict:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON: {exc}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError("must be a JSON object of detector parameters")
+    return value
 
 
 def run(args: argparse.Namespace) -> int:
@@ -197,6 +216,7 @@ def run(args: argparse.Namespace) -> int:
             args.seed,
             forecaster,
             alpha_s=args.alpha_s,
+            detector_params=args.detector_params,
         )
     except EvaluationError as exc:
         log.error("%s", exc)

@@ -383,3 +383,23 @@ def test_a_run_too_short_for_parity_says_so(tmp_path):
     (note,) = doc["plants"][0]["notes"]
     assert "parity test starts testing at step" in note and "run at least" in note
     assert "parity test starts testing" in (out / "evaluate.md").read_text()
+
+
+def test_detector_params_reach_every_configuration(tmp_path):
+    """``--detector-params`` sets detector fields on every configuration, is recorded in the
+    config and the report, and a bad value is a per-configuration error, not a crash."""
+    from fmguard.cli import main
+
+    out = tmp_path / "dp"
+    argv = ["evaluate", "--plant", "mass-spring", "--attack", "bias", "--detector", "default",
+            "--minutes", "1", "--trials", "1", "--out", str(out),
+            "--detector-params", '{"cusum_kappa": 1.0}']  # fmt: skip
+    assert main(argv) == 0
+    doc = json.loads((out / "evaluate.json").read_text())
+    assert doc["config"]["detector_params"] == {"cusum_kappa": 1.0}
+    assert doc["rows"][0]["detector_config"]["cusum_kappa"] == 1.0
+    assert '"cusum_kappa": 1.0' in (out / "evaluate.md").read_text()
+    bad = argv[:-1] + ['{"cusum_kappa": -1}']
+    assert main(bad) == 0
+    doc = json.loads((out / "evaluate.json").read_text())
+    assert doc["rows"][0]["status"] == "error" and "greater than 0" in doc["rows"][0]["reason"]
