@@ -63,7 +63,7 @@ TEST_BITS = (
     "step", "cusum", "lower", "subspace", "subspace_mean", "subspace_cusum", "replay",
     "constant", "parity",
 )  # fmt: skip
-EVENT_BITS = ("resync", "recalibrate", "parity_drop")
+EVENT_BITS = ("resync", "recalibrate", "parity_relearn")
 
 
 def _bits(names: tuple[str, ...], table: tuple[str, ...]) -> int:

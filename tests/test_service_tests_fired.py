@@ -64,7 +64,7 @@ def test_alarms_name_their_tests_everywhere(tmp_path):
 
 def test_parity_is_published_by_name_with_its_drop_event(tmp_path):
     """The opt-in parity test through the runtime: its learning progress in status, a bias on
-    one constrained channel published as ``parity``, and the run guard's ``parity_drop``
+    one constrained channel published as ``parity``, and the run guard's ``parity_relearn``
     event in the estimates once the violation outlasts ``parity_max_run``."""
     sink = ListSink()
     store = Store(tmp_path / "p.db")
@@ -87,8 +87,8 @@ def test_parity_is_published_by_name_with_its_drop_event(tmp_path):
     assert learning is not None and learning.startswith("learning")
     fired = [a for a in sink.alarms if "parity" in a["test"].split("+")]
     assert fired and min(a["k"] for a in fired) >= k_a
-    assert any("parity_drop" in (e.get("events") or []) for e in sink.estimates)
+    assert any("parity_relearn" in (e.get("events") or []) for e in sink.estimates)
     det = rt.status("p")["detection"]
     assert det["alarms_by_test"]["parity"] >= 100
-    assert det["parity"].startswith("off: every direction")  # the run guard dropped them all
+    assert "(relearn 1)" in det["parity"]  # learning again, on top of its sums
     store.close()

@@ -255,7 +255,7 @@ class DetectorParams(BaseModel):
     )
     parity_max_run: int = Field(
         default=0, ge=0, le=10_000_000,
-        description="a parity alarm run this long drops the directions it violated (0: never)",
+        description="a parity alarm run this long sends the test back to learning (0: never)",
     )  # fmt: skip
 
 
@@ -709,11 +709,11 @@ class StreamDetector:
             independent.append("constant")
         if on.parity is not None:
             y_a = y_tilde if on.all_active else y_tilde[on.active]
-            parity_alarm, dropped = on.parity.update(y_a, bool(fired or independent))
+            parity_alarm, relearn = on.parity.update(y_a, bool(fired or independent))
             if parity_alarm:
                 independent.append("parity")
-            if dropped:
-                events.append("parity_drop")
+            if relearn:
+                events.append("parity_relearn")
         fired += independent
         # what a resync must not overrule: the tests that do not depend on the buffer
         blocking = independent + (["lower"] if "lower" in fired else [])

@@ -69,15 +69,13 @@ Leakage and cost, stated (measured on one hour per plant, ``alpha_s`` 0.001 and 
   channels (grids and other networks with conservation laws), not for every feed.
 * The run guard, for a plant whose constraints are uncertain (``max_run``; 0, the default,
   keeps a constraint for good: a grid's loops are physics): an alarm run of ``max_run``
-  steps is taken as a change of the plant, not an attack. The directions it violated (by
-  more than one noise sd on average over the run, else the most violated one) are dropped,
-  the rest validated again, and the event ``parity_drop`` raised; with none left the test is
-  off, and says why. Leakage, stated: a bias that lasts longer than ``max_run`` is flagged
-  for ``max_run`` steps, then its directions are dropped (the event says so). Measured with
-  ``max_run = 3000`` (a minute at 50 Hz) over the same hours: the tank 17.9x and the thermal
-  plant 35.8x ``alpha_s`` (runs of 3,000), the grids unchanged at 1.1x, their bias flagged for
-  3,000 steps and then dropped (3.5 % of the 30-minute attack). It bounds a misapplied
-  test's damage; it does not make one harmless.
+  steps is taken as a change of the plant, not an attack. The test goes back to learning for
+  ``learn`` more samples *on top of the sums learned so far* (event ``parity_relearn``), so
+  the directions are chosen again from data that span both regimes: a direction the change
+  moved has block means that differ across it and leaves the set, a true constraint stays;
+  with none left the test is off and says why. Leakage, stated: a bias that lasts longer than
+  ``max_run`` is flagged for ``max_run`` steps and is then learned as part of the plant (the
+  event says so).
 """
 
 from __future__ import annotations
@@ -101,7 +99,7 @@ RATIO = 1.5
 HALFLIFE = 3000.0
 #: a constraint is quiet *while the plant moves*: some direction must move at least this much
 MOVING = 4.0
-#: the run guard: an alarm run this long drops the directions it violated (0: never, the
+#: the run guard: an alarm run this long sends the test back to learning (0: never, the
 #: default: a grid's loops are physics, and a bias must stay visible for as long as it lasts)
 MAX_RUN = 0
 #: fewest blocks per channel for a usable block covariance
@@ -217,16 +215,17 @@ class Parity:
         self.adapt = (float(adapt_rate), float(adapt_max), int(adapt_run))
         self.max_run = int(max_run)
         self.run = 0  # the current alarm run while testing
-        self.run_sum = np.zeros(0)  # sum of the parity residuals over it
-        self.dropped = 0  # directions dropped by the run guard
+        self.relearns = 0  # times the run guard sent the test back to learning
         self.phase = "learning"
         self.why: str | None = None
-        self.learner: ParityLearner | None = ParityLearner(m, window)
+        #: the learning sums, kept after learning: a relearn adds to them (run guard)
+        self.learner = ParityLearner(m, window)
+        self.learn_until = self.learn  # learner.n at which learning ends
         self.P = np.zeros((m, 0))
         self.w = np.zeros(0)
         self.mu = np.zeros(0)
         self._val = array("d")  # validation scores, packed
-        self._dropping = False
+        self._relearning = False
         self.scores: NormalScores | None = None
         self.cusum: Cusum | None = None
         self.adaptive: AdaptiveThreshold | None = None
@@ -239,13 +238,14 @@ class Parity:
     def progress(self) -> str:
         """What the test is doing, for status: learning/validating progress, q, or why off."""
         if self.phase == "learning":
-            assert self.learner is not None  # set while learning
-            return f"learning {self.learner.n} of {self.learn} samples"
+            done = self.learner.n - (self.learn_until - self.learn)
+            again = f" (relearn {self.relearns})" if self.relearns else ""
+            return f"learning {done} of {self.learn} samples{again}"
         if self.phase == "validating":
             return f"validating {len(self._val)} of {self.validate} samples (q={self.q})"
         if self.phase == "off":
             return f"off: {self.why}"
-        return f"testing q={self.q}" + (f" ({self.dropped} dropped)" if self.dropped else "")
+        return f"testing q={self.q}" + (f" (relearn {self.relearns})" if self.relearns else "")
 
     @property
     def c(self) -> float:
@@ -253,24 +253,23 @@ class Parity:
 
     def gap(self) -> None:
         """A missing sample: while learning, no difference or block spans it."""
-        if self.learner is not None:
+        if self.phase == "learning":
             self.learner.gap()
 
     def update(self, y: np.ndarray, alarmed: bool) -> tuple[bool, bool]:
         """Fold in measurement ``y``; ``alarmed``: another test alarmed on it. Returns
-        ``(alarm, dropped)``: the parity alarm (only while testing), and whether this step's
-        alarm run reached ``max_run`` and dropped the directions it violated."""
-        return self._update(y, alarmed), self._drop_now()
+        ``(alarm, relearn)``: the parity alarm (only while testing), and whether this step's
+        alarm run reached ``max_run`` and sent the test back to learning (run guard)."""
+        return self._update(y, alarmed), self._relearn_now()
 
     def _update(self, y: np.ndarray, alarmed: bool) -> bool:
-        self._dropping = False
+        self._relearning = False
         if self.phase == "learning":
-            assert self.learner is not None  # set while learning
             if alarmed:
                 self.learner.gap()
             else:
                 self.learner.add(y)
-            if self.learner.n >= self.learn:
+            if self.learner.n >= self.learn_until:
                 self._learned()
             return False
         if self.phase == "off":
@@ -293,43 +292,32 @@ class Parity:
             self.adaptive.update(up)
         if up:
             self.run += 1
-            self.run_sum += e
-            self._dropping = 0 < self.max_run <= self.run
+            self._relearning = 0 < self.max_run <= self.run
         else:
             self.run = 0
-            self.run_sum[:] = 0.0
             if not alarmed:
                 self.mu += self.lam * e
         return up
 
-    def _drop_now(self) -> bool:
-        """The run guard (module docstring): drop the directions the run violated, by more
-        than one noise sd on average over it (else the most violated one), and validate the
-        rest again; off when none is left."""
-        if not self._dropping:
+    def _relearn_now(self) -> bool:
+        """The run guard (module docstring): back to learning for ``learn`` more samples, on
+        top of the sums learned so far, so that the directions are chosen again from data
+        that include what the run saw."""
+        if not self._relearning:
             return False
-        self._dropping = False
-        mean = np.abs(self.run_sum) / max(self.run, 1)
-        moved = mean > 1.0
-        if not moved.any():
-            moved[int(np.argmax(mean))] = True
-        keep = ~moved
-        self.dropped += int(moved.sum())
-        self.P, self.w, self.mu = self.P[:, keep], self.w[keep], self.mu[keep]
+        self._relearning = False
+        self.relearns += 1
         self.run = 0
-        self.run_sum = np.zeros(self.q)
         self.scores = self.cusum = self.adaptive = None
         self._val = array("d")
-        if self.q == 0:
-            self._off(f"every direction was violated for {self.max_run} steps in a row: "
-                      "no constraint of this plant is left")  # fmt: skip
-        else:
-            self.phase = "validating"
+        self.P, self.w, self.mu = np.zeros((self.m, 0)), np.zeros(0), np.zeros(0)
+        self.learner.gap()
+        self.learn_until = self.learner.n + self.learn
+        self.phase = "learning"
         return True
 
     def _learned(self) -> None:
-        assert self.learner is not None  # set while learning
-        learner, self.learner = self.learner, None
+        learner = self.learner
         need = MIN_BLOCKS_PER_CHANNEL * self.m
         if learner.nb < need:
             self._off(f"{learner.nb} blocks of {self.window} samples < {need} (4 m): too few")
@@ -349,7 +337,6 @@ class Parity:
             self._off(f"no direction moved beyond {MOVING:g}x the noise level: no structure")
             return
         self.P, self.w, self.mu = P, w, mu
-        self.run_sum = np.zeros(self.q)
         self.phase = "validating"
 
     def _validated(self) -> None:
@@ -370,18 +357,16 @@ class Parity:
     # ------------------------------------------------------------------ persistence
     def state(self, arr) -> dict[str, Any]:
         """JSON-able state; ``arr`` encodes an array (the detector's snapshot encoder)."""
-        s: dict[str, Any] = {"phase": self.phase, "why": self.why, "dropped": self.dropped,
-                             "run": self.run}  # fmt: skip
-        if self.learner is not None:
-            ln = self.learner
-            s["learner"] = {
-                "n": ln.n, "nd": ln.nd, "nb": ln.nb, "block_n": ln.block_n,
-                "sd": arr(ln.sd), "sdd": arr(ln.sdd), "sb": arr(ln.sb), "sbb": arr(ln.sbb),
-                "block": arr(ln.block), "last": arr(ln.last),
-            }  # fmt: skip
+        s: dict[str, Any] = {"phase": self.phase, "why": self.why, "relearns": self.relearns,
+                             "run": self.run, "learn_until": self.learn_until}  # fmt: skip
+        ln = self.learner  # kept after learning: a relearn adds to its sums
+        s["learner"] = {
+            "n": ln.n, "nd": ln.nd, "nb": ln.nb, "block_n": ln.block_n,
+            "sd": arr(ln.sd), "sdd": arr(ln.sdd), "sb": arr(ln.sb), "sbb": arr(ln.sbb),
+            "block": arr(ln.block), "last": arr(ln.last),
+        }  # fmt: skip
         if self.phase in ("validating", "testing"):
             s["P"], s["w"], s["mu"] = arr(self.P), arr(self.w), arr(self.mu)
-            s["run_sum"] = arr(self.run_sum)
         if self.phase == "validating":
             s["val"] = arr(np.asarray(self._val))
         if self.phase == "testing":
@@ -397,8 +382,9 @@ class Parity:
         """Restore :meth:`state` (``load`` decodes an array)."""
         self.phase = str(s["phase"])
         self.why = s.get("why")
-        self.dropped = int(s.get("dropped", 0))
+        self.relearns = int(s.get("relearns", 0))
         self.run = int(s.get("run", 0))
+        self.learn_until = int(s.get("learn_until", self.learn))
         if "learner" in s:
             d = s["learner"]
             ln = ParityLearner(self.m, self.window)
@@ -407,12 +393,9 @@ class Parity:
             ln.block = load(d["block"])
             ln.last = None if d["last"] is None else load(d["last"])
             self.learner = ln
-        else:
-            self.learner = None
         if "P" in s:
             self.P = load(s["P"]).reshape(self.m, -1)
             self.w, self.mu = load(s["w"]), load(s["mu"])
-            self.run_sum = load(s["run_sum"]) if "run_sum" in s else np.zeros(self.q)
         if "val" in s:
             self._val = array("d", load(s["val"]).tobytes())
         if self.phase == "testing":

@@ -125,24 +125,30 @@ def test_detector_runs_parity_reports_it_and_snapshots_it():
     assert det.alarms_by_test.get("parity", 0) >= 0.9 * 800
 
 
-def test_run_guard_drops_directions_a_plant_was_only_not_moving_in():
-    """A misapplied test: a latent direction the learning window never excited starts to
-    move. Each violated direction is flagged for at most ``max_run`` steps, dropped with a
-    ``parity_drop``, and with none left the test is off and says why."""
+def test_run_guard_relearns_and_keeps_only_the_true_constraint():
+    """A misapplied test: two latent directions the learning window never excited start to
+    move. The run is flagged for at most ``max_run`` steps, the test relearns on top of its
+    sums (``parity_relearn``), and what it keeps is the one true constraint of the plant
+    (5 channels, 4 latent factors): it tests again, quietly, and still sees a bias on it."""
     rng = np.random.default_rng(6)
-    m, n_learn = 5, 3000
+    m, n = 5, 20_000
     A = rng.normal(size=(4, m))
-    latent = np.cumsum(rng.normal(size=(12_000, 4)), axis=0)
+    latent = np.cumsum(rng.normal(size=(n, 4)), axis=0)
     latent[:6000, 2:] = 0.0  # two directions quiet through learning and validation
-    Y = latent @ A + 0.3 * rng.normal(size=(12_000, m))
-    p = Parity(m, 0.01, learn=n_learn, window=25, max_run=200)
-    out = [p.update(y, False) for y in Y]
+    Y = latent @ A + 0.3 * rng.normal(size=(n, m))
+    null = np.linalg.svd(A)[2][-1]  # the true constraint: null' y = noise only
+    Y[18_000:] += 3.0 * null  # a bias along it, 10 noise sd
+    p = Parity(m, 0.01, learn=3000, window=25, max_run=200)
+    out = [p.update(y, False) for y in Y[:18_000]]
+    assert p.phase == "testing" and p.q == 1  # before the bias
+    direction = p.P[:, 0] / np.linalg.norm(p.P[:, 0])
+    assert abs(direction @ null) > 0.95  # the true constraint
+    out += [p.update(y, False) for y in Y[18_000:]]
     alarms = np.array([a for a, _ in out])
-    drops = [k for k, (_, d) in enumerate(out) if d]
-    assert drops and p.phase == "off" and "no constraint of this plant" in p.why
-    assert p.dropped >= 1
-    assert alarms[6000:].sum() <= 200 * (len(drops) + 1)  # bounded by the guard
-    assert longest_run(alarms) <= 200
+    relearns = [k for k, (_, r) in enumerate(out) if r]
+    assert relearns and all(k >= 6000 for k in relearns)
+    assert longest_run(alarms[:18_000]) <= 200  # the guard bounds every nominal run
+    assert alarms[16_000:18_000].mean() < 0.05 and alarms[18_050:18_200].mean() > 0.9
 
 
 def test_a_missing_sample_breaks_the_learning_differences():
