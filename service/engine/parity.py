@@ -75,7 +75,12 @@ Leakage and cost, stated (measured on one hour per plant, ``alpha_s`` 0.001 and 
   moved has block means that differ across it and leaves the set, a true constraint stays;
   with none left the test is off and says why. Leakage, stated: a bias that lasts longer than
   ``max_run`` is flagged for ``max_run`` steps and is then learned as part of the plant (the
-  event says so).
+  event says so). Measured over an hour (``fmguard evaluate --detector parity``): at
+  ``max_run = 3000`` the tank, thermal and water plants ran at 17.9x, 35.6x and 20.8x
+  ``alpha_s`` (one or two runs of 3,000, quiet after), at 250 at 2.6x, 5.0x and 6.2x; the
+  water network (mass balance at its junctions, and a pump whose switches break the
+  directions that held only in one pump state) ran at 49.7 % over 20 minutes without the
+  guard. It bounds a misapplied test; it does not make one harmless.
 """
 
 from __future__ import annotations
