@@ -56,6 +56,12 @@ and the same rule for runs: its stationary rate comes from the calibration score
 an hour of a plant with setpoint changes does not keep (the thermal plant's CUSUM ran at 7x its
 share over an hour before it). A CUSUM alarm run longer than ``run`` (a sustained shift or a
 ramp, what the CUSUM is for) never raises its ``c``.
+
+The lower CUSUM (``lower``: frozen sensors, vanished noise) gets one too, on its threshold,
+from its own alarms at its share: on the water plant (built after the detector) its online
+normal scores sat below the calibration ones with Student-t sensors and it ran at 6.4x its
+share over an hour; with the correction 1.3x (``fmguard evaluate``, forecaster ``ar``). A
+freeze or a noise removal is a sustained run and never raises it; ``lower_factor`` in status.
 """
 
 from __future__ import annotations

@@ -441,6 +441,7 @@ class _Online:
         self.scale: LocalScale | None = None
         self.adaptive: AdaptiveThreshold | None = None  # on step's threshold
         self.adaptive_cusum: AdaptiveThreshold | None = None  # on the upper CUSUM's
+        self.adaptive_lower: AdaptiveThreshold | None = None  # on the lower CUSUM's
         #: the longest run of exact repeats of the sample vector in calibration (quantised or
         #: counted values); online, a run of repeats up to twice as long is no evidence of
         #: a freeze for the lower test
@@ -676,9 +677,12 @@ class StreamDetector:
                 if 0 < on.repeat_run <= 2 * on.repeats:
                     z = 0.0  # a repeat no longer than calibration's: neutral for `lower`
             c_up = 1.0 if on.adaptive_cusum is None else on.adaptive_cusum.c
-            up, low = on.cusum.update(z_up, z, c_up)
+            c_low = 1.0 if on.adaptive_lower is None else on.adaptive_lower.c
+            up, low = on.cusum.update(z_up, z, c_up, c_low)
             if on.adaptive_cusum is not None:
                 on.adaptive_cusum.update(up)
+            if on.adaptive_lower is not None:
+                on.adaptive_lower.update(low)
             if up:
                 fired.append("cusum")
             if low:
@@ -882,6 +886,8 @@ class StreamDetector:
             on.cusum = _cusum(n, cfg, tests, long_run_factor(on.scores.many(scores)))
         if cfg.adapt_rate and "cusum" in tests:
             on.adaptive_cusum = _adaptive(cfg, "cusum")
+        if cfg.adapt_rate and "lower" in tests:
+            on.adaptive_lower = _adaptive(cfg, "lower")
         if cfg.track_halflife:
             on.tracker = CovarianceTracker(sigma_hat, cfg.track_halflife)
         d = np.ones(self.m)
@@ -975,6 +981,12 @@ class StreamDetector:
         """The same correction on the upper CUSUM's threshold ``h`` (1: none)."""
         on = self._on
         return 1.0 if on is None or on.adaptive_cusum is None else on.adaptive_cusum.c
+
+    @property
+    def lower_factor(self) -> float:
+        """The same correction on the lower CUSUM's threshold (1: none)."""
+        on = self._on
+        return 1.0 if on is None or on.adaptive_lower is None else on.adaptive_lower.c
 
     @property
     def calibration_mismatch(self) -> float:
@@ -1135,6 +1147,8 @@ def _online_state(on: _Online) -> dict[str, Any]:
         s["adaptive"] = on.adaptive.state()
     if on.adaptive_cusum is not None:
         s["adaptive_cusum"] = on.adaptive_cusum.state()
+    if on.adaptive_lower is not None:
+        s["adaptive_lower"] = on.adaptive_lower.state()
     if on.parity is not None:
         s["parity"] = on.parity.state(_arr)
     if on.replay is not None:
@@ -1195,6 +1209,8 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
         on.adaptive = _adaptive(cfg, "step", s.get("adaptive"))
     if cfg.adapt_rate and "cusum" in tests and on.cusum is not None:
         on.adaptive_cusum = _adaptive(cfg, "cusum", s.get("adaptive_cusum"))
+    if cfg.adapt_rate and "lower" in tests and on.cusum is not None:
+        on.adaptive_lower = _adaptive(cfg, "lower", s.get("adaptive_lower"))
     if "parity" in s and "parity" in tests:
         on.parity = _parity(cfg, int(on.active.sum()))
         on.parity.load(s["parity"], _load)

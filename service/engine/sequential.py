@@ -156,17 +156,19 @@ class Cusum:
         self.low = 0.0
 
     def update(
-        self, z: float, z_low: float | None = None, up_factor: float = 1.0
-    ) -> tuple[bool, bool]:
+        self, z: float, z_low: float | None = None, up_factor: float = 1.0,
+        low_factor: float = 1.0,
+    ) -> tuple[bool, bool]:  # fmt: skip
         """Fold in ``z`` (and ``z_low`` for the lower side, default ``z``: the detector
         feeds the upper side the locally scaled score, :mod:`fmguard.engine.scale`);
-        returns ``(upper alarm, lower alarm)``, the upper side against ``h_up up_factor``
-        (the online correction of :mod:`fmguard.engine.adaptive`, 1 without it)."""
+        returns ``(upper alarm, lower alarm)``, each side against its threshold times its
+        factor (``h_up up_factor``, ``h_low low_factor``: the online corrections of
+        :mod:`fmguard.engine.adaptive`, 1 without them)."""
         zl = (z if z_low is None else z_low) * self._scale
         z *= self._scale
         self.up = max(0.0, self.up + z - self.kappa)
         self.low = max(0.0, self.low - zl - self.kappa_low)
-        return self.up > self.h_up * up_factor, self.low > self.h_low
+        return self.up > self.h_up * up_factor, self.low > self.h_low * low_factor
 
     def reset(self) -> None:
         self.up = 0.0

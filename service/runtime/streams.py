@@ -199,7 +199,8 @@ def _detection(det: StreamDetector) -> Detection:
         )
     cap = det.config.adapt_max
     capped = [
-        name for name, c in (("step", det.threshold_factor), ("cusum", det.cusum_factor))
+        name for name, c in (("step", det.threshold_factor), ("cusum", det.cusum_factor),
+                             ("lower", det.lower_factor))  # fmt: skip
         if det.config.adapt_rate and cap > 1.0 and c >= AT_CAP * cap
     ]  # fmt: skip
     if capped:
@@ -220,6 +221,7 @@ def _detection(det: StreamDetector) -> Detection:
         local_scale=det.local_scale,
         threshold_factor=det.threshold_factor,
         cusum_factor=det.cusum_factor,
+        lower_factor=det.lower_factor,
         warning=warning,
         parity=det.parity_status,
     )

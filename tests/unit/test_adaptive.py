@@ -202,3 +202,42 @@ def test_a_correction_at_its_cap_is_reported_in_the_status():
     c, warning = warnings["heavy"]
     assert c >= 0.99 * 1.5 and "step threshold correction is at its cap (1.5x)" in warning
     assert warnings["like"][1] is None and warnings["like"][0] < 1.5
+
+
+def test_the_lower_cusum_holds_its_rate_when_online_scores_sit_low():
+    """Calibration sees Gaussian residuals; online they are 15 % quieter (online normal
+    scores below the calibration ones, as on the water plant). The lower CUSUM runs at about
+    2x its share with its calibrated threshold alone (``adapt_rate=0``) and near its share
+    with its own correction, which a snapshot carries over; a frozen sensor (a sustained
+    run, which the correction never counts) is still flagged throughout."""
+    m, S, n_online, alpha_s = 3, 8, 6000, 0.02
+    rates, factors = {}, {}
+    for rate in (None, 0.0):
+        cfg = DetectorConfig(m=m, L=10, T_w=11, T_c=300, alpha_s=alpha_s, adapt_rate=rate,
+                             tests=("lower",))  # fmt: skip
+        dets = [StreamDetector(cfg) for _ in range(S)]
+        rng = np.random.default_rng(27)
+        for _ in range(cfg.T_w + cfg.T_c):
+            step_batch([(d, rng.normal(size=m)) for d in dets], Zero())
+        alarms = [
+            s.alarm
+            for _ in range(n_online)
+            for s in step_batch([(d, 0.85 * rng.normal(size=m)) for d in dets], Zero())
+        ]
+        rates[rate] = np.mean(alarms)
+        factors[rate] = [d.lower_factor for d in dets]
+    share = 0.15 * alpha_s
+    assert rates[0.0] > 1.6 * share and factors[0.0] == [1.0] * S, rates
+    assert rates[None] <= 1.3 * share and rates[None] < 0.7 * rates[0.0], rates
+    assert max(factors[None]) > 1.0 and all(c < 4.0 for c in factors[None]), factors
+    cfg = DetectorConfig(m=m, L=10, T_w=11, T_c=300, alpha_s=alpha_s, tests=("lower",))
+    det = StreamDetector(cfg)
+    rng = np.random.default_rng(28)
+    for _ in range(cfg.T_w + cfg.T_c):
+        det.step(rng.normal(size=m), Zero())
+    for _ in range(3000):
+        det.step(0.85 * rng.normal(size=m), Zero())
+    back = StreamDetector.from_state(det.to_state())
+    assert back.lower_factor == det.lower_factor > 1.0
+    frozen = [det.step(np.zeros(m), Zero()).alarm for _ in range(500)]  # vanished noise
+    assert np.mean(frozen[20:]) > 0.95
