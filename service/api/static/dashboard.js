@@ -356,6 +356,7 @@
       ["profile / tests", `${d.profile}: ${d.tests.join(", ")}`, true],
       ["alarms by test", byTest || "—", true],
       ["resyncs", d.resyncs],
+      ["corrections", `step ${fmt(d.threshold_factor, 3)}, cusum ${fmt(d.cusum_factor, 3)}, lower ${fmt(d.lower_factor, 3)}`],
       ...(off ? [["tests off", off, true]] : []),
       ...(d.parity ? [["parity", d.parity, true]] : []),
       ...(d.degenerate_channels.length ? [["constant channels", d.degenerate_channels.join(", ")]] : []),
