@@ -1,5 +1,5 @@
-"""An online correction of the upper-tail thresholds: adaptive conformal inference on
-``step`` and on the upper ``cusum``.
+"""An online correction of the thresholds: adaptive conformal inference on ``step`` and on
+the upper (``cusum``) and lower (``lower``) CUSUMs.
 
 The ``step`` threshold ``tau_s`` is a tail quantile of the calibration scores (:mod:`.thresholds`:
 the conformal order statistic or a GPD fit). It keeps its rate while the online scores are
@@ -46,9 +46,10 @@ Leakage, stated: an attacker who makes ``n`` isolated alarms (runs of at most ``
 the step threshold by the factor ``min(c_max, exp(eta n (1 - alpha)))`` (5 % per alarm: 28
 alarms to reach 4, a residual twice as large in amplitude then passes ``step``), each one an
 alarm the operator sees; it decays back by ``eta alpha`` per step (an e-fold in
-``1 / (eta alpha)`` = 33,000 steps at the defaults). ``cusum``, ``lower``, ``replay`` and the
-quarantine's consistency check do not carry ``c`` except where they compare with the step
-threshold (the resync check). ``adapt_rate = 0`` turns it off (as in ``profile: paper``).
+``1 / (eta alpha)`` = 33,000 steps at the defaults). The CUSUMs carry their own factors
+(below), not this one; ``replay`` and the quarantine's consistency check do not carry ``c``
+except where they compare with the step threshold (the resync check). ``adapt_rate = 0``
+turns it off (as in ``profile: paper``).
 
 The upper CUSUM (:mod:`.sequential`) gets a correction of its own on its threshold ``h``
 (alarm when ``S > h c``), from its own alarms at its share of ``alpha_s``, with the same bound

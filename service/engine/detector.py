@@ -91,10 +91,11 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    of calibration is no evidence for ``lower`` (the stated cost: a freeze of such a feed is
    flagged only once it outlasts that).
 6. *Thresholds that hold for hours* (:mod:`.adaptive`): ``step`` compares ``g_s`` with
-   ``tau_s s c`` and the upper CUSUM its sum with ``h c'``, ``c, c' >= 1`` corrected online
-   from each test's own isolated alarms (adaptive conformal inference, ``adapt_rate``), so
-   each long-run rate is held at its share of ``alpha_s`` on any sequence (the bound is in the
-   module) while a sustained attack, a run longer than ``adapt_run``, never raises them.
+   ``tau_s s c`` and each CUSUM its sum with its threshold times its own factor, every factor
+   ``>= 1`` corrected online from that test's own isolated alarms (adaptive conformal
+   inference, ``adapt_rate``), so each long-run rate is held at its share of ``alpha_s`` on
+   any sequence (the bound is in the module) while a sustained attack, a run longer than
+   ``adapt_run``, never raises them.
 """
 
 from __future__ import annotations
@@ -163,7 +164,7 @@ _SUBSPACE_LAM = 1.0 - 2.0 ** (-1.0 / SUBSPACE_HALFLIFE)
 #: follows a heteroscedastic feed more closely and hands a slow attacker more (measured with
 #: the paper's short windows, T_c = 20: a 4-step half-life halved the stealthy detections)
 SCALE_HALFLIFE_MIN = 100.0
-#: the online correction rate ``eta`` of the step and upper CUSUM thresholds
+#: the online correction rate ``eta`` of the step and both CUSUM thresholds
 #: (:mod:`.adaptive`): 5 % per counted alarm; the rate bound over N steps is
 #: ``alpha + (log c_max + eta run) / (eta N)``
 ADAPT_RATE = 0.05
@@ -230,7 +231,7 @@ class DetectorParams(BaseModel):
         description="online correction rate eta of the step and CUSUM thresholds (0: off)",
     )  # fmt: skip
     adapt_max: float = Field(
-        default=4.0, ge=1.0, le=100.0, description="largest correction of either threshold"
+        default=4.0, ge=1.0, le=100.0, description="largest correction of any threshold"
     )
     adapt_run: int = Field(
         default=5, ge=1, le=1000, description="longest alarm run the correction counts"
@@ -659,7 +660,7 @@ class StreamDetector:
         # threshold times the local scale (upper-tail tests only, module .scale)
         g_s, u = self._g(r)
         s = 1.0 if on.scale is None else on.scale.s
-        c_s = s if on.adaptive is None else s * on.adaptive.c  # module .adaptive
+        c_s = s * _factor(on.adaptive)  # module .adaptive
         step_alarm = g_s > tau_s * c_s
         if on.adaptive is not None:
             on.adaptive.update(step_alarm)
@@ -676,9 +677,9 @@ class StreamDetector:
                 on.repeat_run = on.repeat_run + 1 if self._repeats_last(y_tilde) else 0
                 if 0 < on.repeat_run <= 2 * on.repeats:
                     z = 0.0  # a repeat no longer than calibration's: neutral for `lower`
-            c_up = 1.0 if on.adaptive_cusum is None else on.adaptive_cusum.c
-            c_low = 1.0 if on.adaptive_lower is None else on.adaptive_lower.c
-            up, low = on.cusum.update(z_up, z, c_up, c_low)
+            up, low = on.cusum.update(
+                z_up, z, _factor(on.adaptive_cusum), _factor(on.adaptive_lower)
+            )
             if on.adaptive_cusum is not None:
                 on.adaptive_cusum.update(up)
             if on.adaptive_lower is not None:
@@ -878,16 +879,11 @@ class StreamDetector:
         on.repeats = longest_run(np.all(Y[1:] == Y[:-1], axis=1))
         if cfg.scale_halflife:
             on.scale = LocalScale.from_scores(scores, self.tau_s, cfg.scale_halflife)
-        if cfg.adapt_rate and "step" in set(cfg.tests or ()):
-            on.adaptive = _adaptive(cfg, "step")
         tests = set(cfg.tests or ())
         if "cusum" in tests or "lower" in tests:
             # the calibration scores are in time order: their serial correlation sizes v
             on.cusum = _cusum(n, cfg, tests, long_run_factor(on.scores.many(scores)))
-        if cfg.adapt_rate and "cusum" in tests:
-            on.adaptive_cusum = _adaptive(cfg, "cusum")
-        if cfg.adapt_rate and "lower" in tests:
-            on.adaptive_lower = _adaptive(cfg, "lower")
+        _attach_corrections(on, cfg, tests, {})
         if cfg.track_halflife:
             on.tracker = CovarianceTracker(sigma_hat, cfg.track_halflife)
         d = np.ones(self.m)
@@ -973,20 +969,17 @@ class StreamDetector:
     @property
     def threshold_factor(self) -> float:
         """``c`` of :mod:`.adaptive`: the online correction on the step threshold (1: none)."""
-        on = self._on
-        return 1.0 if on is None or on.adaptive is None else on.adaptive.c
+        return 1.0 if self._on is None else _factor(self._on.adaptive)
 
     @property
     def cusum_factor(self) -> float:
         """The same correction on the upper CUSUM's threshold ``h`` (1: none)."""
-        on = self._on
-        return 1.0 if on is None or on.adaptive_cusum is None else on.adaptive_cusum.c
+        return 1.0 if self._on is None else _factor(self._on.adaptive_cusum)
 
     @property
     def lower_factor(self) -> float:
         """The same correction on the lower CUSUM's threshold (1: none)."""
-        on = self._on
-        return 1.0 if on is None or on.adaptive_lower is None else on.adaptive_lower.c
+        return 1.0 if self._on is None else _factor(self._on.adaptive_lower)
 
     @property
     def calibration_mismatch(self) -> float:
@@ -1143,12 +1136,10 @@ def _online_state(on: _Online) -> dict[str, Any]:
     if on.scale is not None:
         sc = on.scale
         s["scale"] = {"g_bar": sc.g_bar, "tau": sc.tau, "ewma": sc.ewma}
-    if on.adaptive is not None:
-        s["adaptive"] = on.adaptive.state()
-    if on.adaptive_cusum is not None:
-        s["adaptive_cusum"] = on.adaptive_cusum.state()
-    if on.adaptive_lower is not None:
-        s["adaptive_lower"] = on.adaptive_lower.state()
+    for attr, _ in _CORRECTIONS:
+        correction = getattr(on, attr)
+        if correction is not None:
+            s[attr] = correction.state()
     if on.parity is not None:
         s["parity"] = on.parity.state(_arr)
     if on.replay is not None:
@@ -1204,13 +1195,7 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
     if "scale" in s and cfg.scale_halflife:
         sc = s["scale"]
         on.scale = LocalScale(sc["g_bar"], sc["tau"], cfg.scale_halflife, sc["ewma"])
-    # a snapshot from before the correction: c starts at 1
-    if cfg.adapt_rate and "step" in tests:
-        on.adaptive = _adaptive(cfg, "step", s.get("adaptive"))
-    if cfg.adapt_rate and "cusum" in tests and on.cusum is not None:
-        on.adaptive_cusum = _adaptive(cfg, "cusum", s.get("adaptive_cusum"))
-    if cfg.adapt_rate and "lower" in tests and on.cusum is not None:
-        on.adaptive_lower = _adaptive(cfg, "lower", s.get("adaptive_lower"))
+    _attach_corrections(on, cfg, tests, s)  # a snapshot from before one: its c starts at 1
     if "parity" in s and "parity" in tests:
         on.parity = _parity(cfg, int(on.active.sum()))
         on.parity.load(s["parity"], _load)
@@ -1235,6 +1220,28 @@ def _parity(cfg: DetectorConfig, m: int) -> Parity:
                   halflife=cfg.parity_halflife, adapt_rate=cast(float, cfg.adapt_rate),
                   adapt_max=cfg.adapt_max, adapt_run=cfg.adapt_run,
                   max_run=cfg.parity_max_run)  # fmt: skip
+
+
+#: the online threshold corrections (:mod:`.adaptive`): ``_Online`` attribute (also the
+#: snapshot key) and the test whose threshold it corrects
+_CORRECTIONS = (("adaptive", "step"), ("adaptive_cusum", "cusum"), ("adaptive_lower", "lower"))
+
+
+def _attach_corrections(
+    on: _Online, cfg: DetectorConfig, tests: AbstractSet[str], state: dict[str, Any]
+) -> None:
+    """Give ``on`` the online correction of each configured ``step``, ``cusum`` and ``lower``
+    threshold, from a snapshot's ``state`` where it has one (the CUSUM's need the CUSUM)."""
+    if not cfg.adapt_rate:
+        return
+    for attr, test in _CORRECTIONS:
+        if test in tests and (test == "step" or on.cusum is not None):
+            setattr(on, attr, _adaptive(cfg, test, state.get(attr)))
+
+
+def _factor(correction: AdaptiveThreshold | None) -> float:
+    """A correction's factor ``c`` (1 where there is none)."""
+    return 1.0 if correction is None else correction.c
 
 
 def _adaptive(cfg: DetectorConfig, test: str, state: dict[str, Any] | None = None
