@@ -115,3 +115,8 @@ class AdaptiveThreshold:
 
     def state(self) -> dict[str, float | int]:
         return {"x": self.x, "streak": self.streak}
+
+
+def factor(correction: AdaptiveThreshold | None) -> float:
+    """A correction's factor ``c`` (1 where there is none)."""
+    return 1.0 if correction is None else correction.c

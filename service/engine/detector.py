@@ -109,7 +109,7 @@ from typing import Any, Literal, cast, overload
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .adaptive import AdaptiveThreshold
+from .adaptive import AdaptiveThreshold, factor
 from .covariance import CovarianceTracker, ledoit_wolf, sample_covariance
 from .parity import Parity
 from .replay import ReplayFingerprint
@@ -660,7 +660,7 @@ class StreamDetector:
         # threshold times the local scale (upper-tail tests only, module .scale)
         g_s, u = self._g(r)
         s = 1.0 if on.scale is None else on.scale.s
-        c_s = s * _factor(on.adaptive)  # module .adaptive
+        c_s = s * factor(on.adaptive)  # module .adaptive
         step_alarm = g_s > tau_s * c_s
         if on.adaptive is not None:
             on.adaptive.update(step_alarm)
@@ -677,9 +677,7 @@ class StreamDetector:
                 on.repeat_run = on.repeat_run + 1 if self._repeats_last(y_tilde) else 0
                 if 0 < on.repeat_run <= 2 * on.repeats:
                     z = 0.0  # a repeat no longer than calibration's: neutral for `lower`
-            up, low = on.cusum.update(
-                z_up, z, _factor(on.adaptive_cusum), _factor(on.adaptive_lower)
-            )
+            up, low = on.cusum.update(z_up, z, factor(on.adaptive_cusum), factor(on.adaptive_lower))
             if on.adaptive_cusum is not None:
                 on.adaptive_cusum.update(up)
             if on.adaptive_lower is not None:
@@ -969,17 +967,17 @@ class StreamDetector:
     @property
     def threshold_factor(self) -> float:
         """``c`` of :mod:`.adaptive`: the online correction on the step threshold (1: none)."""
-        return 1.0 if self._on is None else _factor(self._on.adaptive)
+        return 1.0 if self._on is None else factor(self._on.adaptive)
 
     @property
     def cusum_factor(self) -> float:
         """The same correction on the upper CUSUM's threshold ``h`` (1: none)."""
-        return 1.0 if self._on is None else _factor(self._on.adaptive_cusum)
+        return 1.0 if self._on is None else factor(self._on.adaptive_cusum)
 
     @property
     def lower_factor(self) -> float:
         """The same correction on the lower CUSUM's threshold (1: none)."""
-        return 1.0 if self._on is None else _factor(self._on.adaptive_lower)
+        return 1.0 if self._on is None else factor(self._on.adaptive_lower)
 
     @property
     def calibration_mismatch(self) -> float:
@@ -1237,11 +1235,6 @@ def _attach_corrections(
     for attr, test in _CORRECTIONS:
         if test in tests and (test == "step" or on.cusum is not None):
             setattr(on, attr, _adaptive(cfg, test, state.get(attr)))
-
-
-def _factor(correction: AdaptiveThreshold | None) -> float:
-    """A correction's factor ``c`` (1 where there is none)."""
-    return 1.0 if correction is None else correction.c
 
 
 def _adaptive(cfg: DetectorConfig, test: str, state: dict[str, Any] | None = None

@@ -91,7 +91,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from .adaptive import AdaptiveThreshold
+from .adaptive import AdaptiveThreshold, factor
 from .sequential import Cusum, NormalScores, long_run_factor
 
 #: samples averaged per block in learning (1 s at 50 Hz)
@@ -230,7 +230,6 @@ class Parity:
         self.w = np.zeros(0)
         self.mu = np.zeros(0)
         self._val = array("d")  # validation scores, packed
-        self._relearning = False
         self.scores: NormalScores | None = None
         self.cusum: Cusum | None = None
         self.adaptive: AdaptiveThreshold | None = None
@@ -254,7 +253,7 @@ class Parity:
 
     @property
     def c(self) -> float:
-        return 1.0 if self.adaptive is None else self.adaptive.c
+        return factor(self.adaptive)
 
     def gap(self) -> None:
         """A missing sample: while learning, no difference or block spans it."""
@@ -265,10 +264,6 @@ class Parity:
         """Fold in measurement ``y``; ``alarmed``: another test alarmed on it. Returns
         ``(alarm, relearn)``: the parity alarm (only while testing), and whether this step's
         alarm run reached ``max_run`` and sent the test back to learning (run guard)."""
-        return self._update(y, alarmed), self._relearn_now()
-
-    def _update(self, y: np.ndarray, alarmed: bool) -> bool:
-        self._relearning = False
         if self.phase == "learning":
             if alarmed:
                 self.learner.gap()
@@ -276,9 +271,9 @@ class Parity:
                 self.learner.add(y)
             if self.learner.n >= self.learn_until:
                 self._learned()
-            return False
+            return False, False
         if self.phase == "off":
-            return False
+            return False, False
         e = y @ self.P - self.mu
         Q = float(e @ e)
         if self.phase == "validating":
@@ -287,7 +282,7 @@ class Parity:
                 self.mu += self.lam * e
             if len(self._val) >= self.validate:
                 self._validated()
-            return False
+            return False, False
         assert self.scores is not None and self.cusum is not None  # set while testing
         up, _ = self.cusum.update(self.scores(Q), None, self.c)
         # held at twice its threshold: the sum of a long attack would otherwise take as
@@ -297,20 +292,19 @@ class Parity:
             self.adaptive.update(up)
         if up:
             self.run += 1
-            self._relearning = 0 < self.max_run <= self.run
+            if 0 < self.max_run <= self.run:
+                self._relearn()
+                return True, True
         else:
             self.run = 0
             if not alarmed:
                 self.mu += self.lam * e
-        return up
+        return up, False
 
-    def _relearn_now(self) -> bool:
+    def _relearn(self) -> None:
         """The run guard (module docstring): back to learning for ``learn`` more samples, on
         top of the sums learned so far, so that the directions are chosen again from data
         that include what the run saw."""
-        if not self._relearning:
-            return False
-        self._relearning = False
         self.relearns += 1
         self.run = 0
         self.scores = self.cusum = self.adaptive = None
@@ -319,7 +313,6 @@ class Parity:
         self.learner.gap()
         self.learn_until = self.learner.n + self.learn
         self.phase = "learning"
-        return True
 
     def _learned(self) -> None:
         learner = self.learner
@@ -347,12 +340,22 @@ class Parity:
     def _validated(self) -> None:
         val = np.asarray(self._val)
         self._val = array("d")
-        self.scores = NormalScores(val)
-        v = long_run_factor(self.scores.many(val))
-        self.cusum = Cusum(val.size, self.kappa, self.alpha, None, v=v)
+        scores = NormalScores(val)
+        self._start_testing(scores, long_run_factor(scores.many(val)))
+
+    def _start_testing(
+        self, scores: NormalScores, v: float, adaptive: dict[str, Any] | None = None
+    ) -> None:
+        """Test against the validation ``scores`` (their long-run factor ``v``), with the
+        threshold correction from a snapshot's ``adaptive`` state where there is one."""
+        self.scores = scores
+        self.cusum = Cusum(scores.n, self.kappa, self.alpha, None, v=v)
         eta, c_max, run = self.adapt
         if eta > 0:
-            self.adaptive = AdaptiveThreshold(self.alpha, eta, c_max, run)
+            a = adaptive or {}
+            self.adaptive = AdaptiveThreshold(self.alpha, eta, c_max, run,
+                                              float(a.get("x", 0.0)),
+                                              int(a.get("streak", 0)))  # fmt: skip
         self.phase = "testing"
 
     def _off(self, why: str) -> None:
@@ -404,12 +407,6 @@ class Parity:
         if "val" in s:
             self._val = array("d", load(s["val"]).tobytes())
         if self.phase == "testing":
-            self.scores = NormalScores(load(s["scores"]))
-            self.cusum = Cusum(self.scores.n, self.kappa, self.alpha, None, v=float(s["v"]))
+            self._start_testing(NormalScores(load(s["scores"])), float(s["v"]), s.get("adaptive"))
+            assert self.cusum is not None  # set by _start_testing
             self.cusum.up = float(s["up"])
-            eta, c_max, run = self.adapt
-            if eta > 0:
-                a = s.get("adaptive") or {}
-                self.adaptive = AdaptiveThreshold(self.alpha, eta, c_max, run,
-                                                  float(a.get("x", 0.0)),
-                                                  int(a.get("streak", 0)))  # fmt: skip
