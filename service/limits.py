@@ -29,7 +29,7 @@ it; ``k = 0`` restarts a sequence only with ``allow_restart``.
 from __future__ import annotations
 
 import re
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -105,6 +105,23 @@ def admission(limits: Limits, *, http: bool, loopback: bool, token: str | None) 
     if token or (http and not loopback):
         return "configured"
     return "any"
+
+
+def window_excess(spec: Any, limits: Limits) -> str | None:
+    """Why a stream configuration (defaults resolved: a ``StreamSpec``) exceeds a per-stream
+    window limit, naming the flag, or None; ``parity_learn`` counts only where the parity test
+    is configured (its memory is only held then). The one check of the HTTP API and the
+    runtime."""
+    parity = "parity" in (getattr(spec, "tests", None) or ())
+    for name, cap in (
+        ("L", limits.max_L), ("T_w", limits.max_T_w), ("T_c", limits.max_T_c),
+        ("parity_learn", limits.max_parity_learn if parity else None),
+    ):  # fmt: skip
+        value = getattr(spec, name, None)
+        if cap is not None and value is not None and value > cap:
+            flag = "--max-" + name.replace("_", "-")
+            return f"{name}={value} exceeds this service's limit {cap} ({flag})"
+    return None
 
 
 def memory_bytes(

@@ -51,7 +51,7 @@ from typing import Any
 
 from ..engine import DetectorError, Phase, StreamDetector, prefetch
 from ..forecasters import Forecaster, make_forecaster
-from ..limits import LimitError, Limits, memory_bytes
+from ..limits import LimitError, Limits, memory_bytes, window_excess
 from ..payloads import PayloadError, decode
 from ..store import Store
 from .accounting import (
@@ -438,14 +438,13 @@ class Runtime:
     def check_limits(self, spec: StreamSpec, *, new: bool = True) -> None:
         """Raise :class:`LimitError` if ``spec`` (a new stream when ``new``) exceeds a limit."""
         lim = self.limits
-        for what, value, most in (
-            ("channels", spec.channels, lim.max_channels), ("L", spec.L, lim.max_L),
-            ("T_w", spec.T_w, lim.max_T_w), ("T_c", spec.T_c, lim.max_T_c),
-            ("parity_learn", spec.parity_learn, lim.max_parity_learn),
-        ):  # fmt: skip
-            if value is not None and value > most:
-                flag = "--max-" + what.replace("_", "-")
-                raise LimitError(f"{what}={value} exceeds the limit {most} ({flag})")
+        if spec.channels > lim.max_channels:
+            raise LimitError(
+                f"channels={spec.channels} exceeds this service's limit {lim.max_channels} "
+                "(--max-channels)"
+            )
+        if (why := window_excess(spec, lim)) is not None:
+            raise LimitError(why)
         if new and len(self.streams) >= lim.max_streams:
             raise LimitError(f"{len(self.streams)} streams: the limit is {lim.max_streams}")
 

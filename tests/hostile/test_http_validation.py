@@ -88,6 +88,9 @@ def test_window_limits_are_settings(runtime):
         body = {"channels": 2, "tests": ["step", "parity"], "parity_learn": 1001}
         r = c.put("/streams/p", json=body, headers=AUTH)
         assert r.status_code == 422 and "--max-parity-learn" in r.text
+        # without the parity test its learning length holds nothing: not limited
+        body = {"channels": 2, "tests": ["step"], "parity_learn": 1001}
+        assert c.put("/streams/q", json=body, headers=AUTH).is_success
 
 
 @pytest.mark.parametrize("since", [str(2**63), str(-(2**63) - 1), "1" + "0" * 30])

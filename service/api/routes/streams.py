@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException, Query, Response, status
 
-from ...limits import INT64_MAX, INT64_MIN, Limits
+from ...limits import INT64_MAX, INT64_MIN, window_excess
 from ...runtime import UnknownStream
 from ..deps import RuntimeDep, SettingsDep, StoreDep, StreamIdDep, TokenDep
 from ..schemas import AlarmPublic, AlarmsPublic, StreamConfig, StreamsPublic, StreamStatus
@@ -15,20 +15,6 @@ router = APIRouter(prefix="/streams", tags=["streams"], dependencies=[StreamIdDe
 
 def _unprocessable(detail: str) -> HTTPException:
     return HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, detail=detail)
-
-
-def _over_limits(config: StreamConfig, limits: Limits) -> str | None:
-    """Why ``config`` (defaults filled in) exceeds the service's window limits, or None."""
-    for name, cap, flag in (
-        ("L", limits.max_L, "--max-L"),
-        ("T_w", limits.max_T_w, "--max-T-w"),
-        ("T_c", limits.max_T_c, "--max-T-c"),
-        ("parity_learn", limits.max_parity_learn, "--max-parity-learn"),
-    ):
-        value = getattr(config, name)
-        if value is not None and value > cap:
-            return f"{name}={value} exceeds this service's limit {cap} ({flag})"
-    return None
 
 
 def _not_found(sid: str) -> HTTPException:
@@ -54,7 +40,7 @@ def configure_stream(
     sid: str, config: StreamConfig, runtime: RuntimeDep, settings: SettingsDep, response: Response
 ) -> dict:
     """Create or reconfigure a stream (201 when created; a changed config restarts warmup)."""
-    if (why := _over_limits(config, settings)) is not None:
+    if (why := window_excess(config, settings)) is not None:
         raise _unprocessable(why)
     try:
         _, created = runtime.configure(sid, StreamConfig.model_validate(config.model_dump()))
