@@ -58,6 +58,8 @@ _OU, _SWITCH, _V, _SPIKES = range(4)
 #: pipes as (from node, to node); node 0 = reservoir, 1..6 = junctions, 7 = tank
 PIPES = ((0, 1), (1, 2), (1, 3), (2, 4), (3, 4), (3, 5), (4, 6), (5, 6), (2, 5), (6, 7))
 N_J = 6
+_FROM = np.array([p[0] for p in PIPES])
+_TO = np.array([p[1] for p in PIPES])
 #: Hazen-Williams exponent
 HW = 1.852
 #: samples per hydraulic solve (the tank head held over them)
@@ -145,7 +147,7 @@ class WaterNetwork(BlockPlant):
         self._base = np.array(c.base_demand)
         self._H = np.full(N_J, c.tank_elevation + c.level_on)  # Newton's warm start
         self._ou_last = None
-        self._level_extra = np.zeros(N_J)  # large consumers switched on (L/s)
+        self._extra_demand = np.zeros(N_J)  # large consumers switched on (L/s)
         self._streams = BlockStream(self._draw)
         self.x = np.array([0.5 * (c.level_on + c.level_off), 1.0])
         self._burn_in(int(round(c.burn_in_s / c.dt)))
@@ -161,7 +163,7 @@ class WaterNetwork(BlockPlant):
             rel = ou_block(block_rng(self.entropy, _OU, blk), n, np.full(N_J, c.demand_sd),
                            c.demand_tau, c.dt, self._ou_last)  # fmt: skip
             self._ou_last = rel[-1]
-        extra = np.tile(self._level_extra, (n, 1))
+        extra = np.tile(self._extra_demand, (n, 1))
         if c.switch_rate > 0:
             rng = block_rng(self.entropy, _SWITCH, blk)
             events = np.flatnonzero(poisson_events(rng, n, c.switch_rate, c.dt))
@@ -170,7 +172,7 @@ class WaterNetwork(BlockPlant):
                 j = where[i]
                 on = extra[i, j] == 0.0
                 extra[i:, j] = c.switch_size * self._base[j] if on else 0.0
-            self._level_extra = extra[-1].copy()
+            self._extra_demand = extra[-1].copy()
         d = np.maximum(self._base * pattern[:, None] * (1.0 + rel) + extra, 0.0)
         v = sensor_block(c, self.entropy, blk, n, self.noise_sd, _V, _SPIKES)
         return d, v
@@ -183,19 +185,16 @@ class WaterNetwork(BlockPlant):
         n = d.shape[0]
         H = np.tile(self._H, (n, 1))
         fixed = np.array([c.reservoir_head + (c.pump_head if pump else 0.0), tank_head])
-        a = np.array([p[0] for p in PIPES])
-        b = np.array([p[1] for p in PIPES])
 
-        def heads(Hj: np.ndarray, nodes: np.ndarray) -> np.ndarray:
-            out = np.empty((Hj.shape[0], nodes.size))
-            for k, node in enumerate(nodes):
-                out[:, k] = fixed[0] if node == 0 else fixed[1] if node == 7 else Hj[:, node - 1]
-            return out
+        def drops(Hj: np.ndarray) -> np.ndarray:
+            """Head differences [n, 10] along the pipes: nodes 0 (reservoir), 1..6, 7 (tank)."""
+            nodes = np.concatenate([np.full((n, 1), fixed[0]), Hj, np.full((n, 1), fixed[1])], 1)
+            return nodes[:, _FROM] - nodes[:, _TO]
 
         open_ = np.ones(len(PIPES))
         open_[0] = 1.0 if pump else 0.0  # the check valve closes the main with the pump off
         for _ in range(30):
-            Q, dQ = _flow(heads(H, a) - heads(H, b), r)
+            Q, dQ = _flow(drops(H), r)
             Q, dQ = Q * open_, dQ * open_
             F = Q @ A.T - d  # junction imbalance [n, 6]
             J = -np.einsum("jp,np,ip->nji", A, dQ, A)  # d F / d H
@@ -204,7 +203,7 @@ class WaterNetwork(BlockPlant):
             if float(np.max(np.abs(F))) < 1e-9:
                 break
         self._H = H[-1].copy()
-        Q, _ = _flow(heads(H, a) - heads(H, b), r)
+        Q, _ = _flow(drops(H), r)
         return Q * open_, H
 
     def _advance(self, j: int, n: int) -> tuple[np.ndarray, np.ndarray]:
