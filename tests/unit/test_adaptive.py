@@ -96,27 +96,37 @@ def test_isolated_alarms_raise_it_by_at_most_the_stated_leakage():
     assert a.c == pytest.approx(c_max)  # an attacker can push it to its cap, no further
 
 
-def test_the_detector_holds_its_step_rate_when_online_tails_are_heavier_than_calibration():
-    """Calibration sees Gaussian residuals; online they are Student-t(3) of the same
-    variance (a feed whose bad-data and load steps come later). The step test runs above its
-    share with the calibrated threshold alone (``adapt_rate=0``) and within [0.5, 2] x its
-    share with the default correction; a snapshot carries the correction over."""
-    m, S, n_online, alpha_s = 3, 8, 6000, 0.02
+def gaussian_then(test, online, factor, seed, m=3, S=8, n_online=6000, alpha_s=0.02):
+    """``S`` streams running ``test`` alone, calibrated on Gaussian residuals and then fed
+    ``online(rng)``, with the default correction (key None) and without it (0.0): the alarm
+    rate and each stream's final ``factor`` (a detector property) per setting."""
     rates, factors = {}, {}
     for rate in (None, 0.0):
         cfg = DetectorConfig(m=m, L=10, T_w=11, T_c=300, alpha_s=alpha_s, adapt_rate=rate,
-                             tests=("step",))  # fmt: skip
+                             tests=(test,))  # fmt: skip
         dets = [StreamDetector(cfg) for _ in range(S)]
-        rng = np.random.default_rng(23)
+        rng = np.random.default_rng(seed)
         for _ in range(cfg.T_w + cfg.T_c):
             step_batch([(d, rng.normal(size=m)) for d in dets], Zero())
         alarms = [
             s.alarm
             for _ in range(n_online)
-            for s in step_batch([(d, rng.standard_t(3, m) / math.sqrt(3)) for d in dets], Zero())
+            for s in step_batch([(d, online(rng)) for d in dets], Zero())
         ]
         rates[rate] = np.mean(alarms)
-        factors[rate] = [d.threshold_factor for d in dets]
+        factors[rate] = [getattr(d, factor) for d in dets]
+    return rates, factors
+
+
+def test_the_detector_holds_its_step_rate_when_online_tails_are_heavier_than_calibration():
+    """Calibration sees Gaussian residuals; online they are Student-t(3) of the same
+    variance (a feed whose bad-data and load steps come later). The step test runs above its
+    share with the calibrated threshold alone (``adapt_rate=0``) and within [0.5, 2] x its
+    share with the default correction; a snapshot carries the correction over."""
+    m, S, alpha_s = 3, 8, 0.02
+    rates, factors = gaussian_then(
+        "step", lambda rng: rng.standard_t(3, m) / math.sqrt(3), "threshold_factor", seed=23
+    )
     share = 0.6 * alpha_s
     assert rates[0.0] > 2 * share and factors[0.0] == [1.0] * S, rates
     assert 0.5 * share <= rates[None] <= 2 * share, rates
@@ -210,22 +220,10 @@ def test_the_lower_cusum_holds_its_rate_when_online_scores_sit_low():
     2x its share with its calibrated threshold alone (``adapt_rate=0``) and near its share
     with its own correction, which a snapshot carries over; a frozen sensor (a sustained
     run, which the correction never counts) is still flagged throughout."""
-    m, S, n_online, alpha_s = 3, 8, 6000, 0.02
-    rates, factors = {}, {}
-    for rate in (None, 0.0):
-        cfg = DetectorConfig(m=m, L=10, T_w=11, T_c=300, alpha_s=alpha_s, adapt_rate=rate,
-                             tests=("lower",))  # fmt: skip
-        dets = [StreamDetector(cfg) for _ in range(S)]
-        rng = np.random.default_rng(27)
-        for _ in range(cfg.T_w + cfg.T_c):
-            step_batch([(d, rng.normal(size=m)) for d in dets], Zero())
-        alarms = [
-            s.alarm
-            for _ in range(n_online)
-            for s in step_batch([(d, 0.85 * rng.normal(size=m)) for d in dets], Zero())
-        ]
-        rates[rate] = np.mean(alarms)
-        factors[rate] = [d.lower_factor for d in dets]
+    m, S, alpha_s = 3, 8, 0.02
+    rates, factors = gaussian_then(
+        "lower", lambda rng: 0.85 * rng.normal(size=m), "lower_factor", seed=27
+    )
     share = 0.15 * alpha_s
     assert rates[0.0] > 1.6 * share and factors[0.0] == [1.0] * S, rates
     assert rates[None] <= 1.3 * share and rates[None] < 0.7 * rates[0.0], rates
