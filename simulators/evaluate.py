@@ -59,6 +59,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from ..engine import TESTS, DetectorConfig
+from ..engine.detector import longest_run
 from .attacks.signal import Bias, Freeze, Missing, Ramp, Replay, Scale, SignalAttack, Smooth
 from .base import SimulatorError
 from .params import IEEE, LTI
@@ -700,8 +701,6 @@ def _evaluate_plant(
     alpha_s: float | None = None,
     detector_params: dict[str, Any] | None = None,
 ) -> tuple[PlantRun, list[ResultRow]]:
-    from fmguard.engine.detector import longest_run
-
     t0 = time.perf_counter()
     probe = _plant(plant_name, seed * 1000)
     dt, noise_sd = float(probe.dt), np.asarray(probe.noise_sd, dtype=np.float64)
