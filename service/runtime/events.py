@@ -1,6 +1,11 @@
 """What one round produces for each stream: a :class:`StepRecord` per step (published, then
 handed to in-process listeners as an :class:`EstimateEvent`) or a :class:`Rejection` per
-refused sample (answered on the errors key)."""
+refused sample (answered on the errors key).
+
+The per-sample records (:class:`StepRecord`, :class:`EstimateEvent`) are values that nothing
+changes once made, but not ``frozen``: one of each is built per sample per round, and a
+frozen dataclass costs several times as much to construct (see :class:`fmguard.engine.Step`).
+"""
 
 from __future__ import annotations
 
@@ -9,7 +14,7 @@ from dataclasses import dataclass
 from ..engine import Step
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class StepRecord:
     """One step of one stream with the sample's identity.
 
@@ -39,7 +44,7 @@ class Rejection:
     count: int = 1
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class EstimateEvent:
     """One published step: its :class:`StepRecord`, the ``payload`` sent on ``/estimates`` and
     ``pub_t``, when it was published."""

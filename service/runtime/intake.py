@@ -44,9 +44,10 @@ class QueuedSample:
     recv_t: float
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Taken:
-    """The head of one stream's queue, with ``depth`` samples still queued behind it."""
+    """The head of one stream's queue, with ``depth`` samples still queued behind it (a
+    value, not frozen: one per sample per round, see :class:`fmguard.engine.Step`)."""
 
     stream: str
     sample: QueuedSample

@@ -66,10 +66,11 @@ class JumpRun:
     count: int
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class SeqDecision:
     """The verdict on sample ``k`` after ``last`` (``missing``/``fill``: only for a gap;
-    ``run``: the jump run to keep, None when there is none)."""
+    ``run``: the jump run to keep, None when there is none). A value, not frozen: one per
+    sample per round (see :class:`fmguard.engine.Step`)."""
 
     verdict: Verdict
     k: int
