@@ -62,6 +62,30 @@ def ledoit_wolf(R: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 @njit(cache=True)
+def residual_statistic(
+    y: np.ndarray, y_hat: np.ndarray, inv: np.ndarray, r: np.ndarray, u: np.ndarray
+) -> float:
+    """Algorithm 1, lines 9-10 in one compiled pass: ``r = y - y_hat``, ``u = sigma^-1 r``
+    (into ``r`` and ``u``) and returns ``g_s = r' u``.
+
+    The same quantities as numpy's ``inv @ r`` and ``r @ u``, summed in index order where
+    BLAS sums in its own (so ``g_s`` may differ from them in the last bits); one call instead
+    of three at about 1.5 us each (``m = 34``).
+    """
+    m = y.shape[0]
+    for i in range(m):
+        r[i] = y[i] - y_hat[i]
+    g = 0.0
+    for i in range(m):
+        s = 0.0
+        for j in range(m):
+            s += inv[i, j] * r[j]
+        u[i] = s
+        g += r[i] * s
+    return g
+
+
+@njit(cache=True)
 def _track_step(
     sigma: np.ndarray, inv: np.ndarray, r: np.ndarray, u: np.ndarray, lam: float, a: float
 ) -> None:

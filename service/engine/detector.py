@@ -110,7 +110,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from .adaptive import AdaptiveThreshold, factor
-from .covariance import CovarianceTracker, ledoit_wolf, sample_covariance
+from .buffer import Ring, push_blend, push_pair
+from .covariance import CovarianceTracker, ledoit_wolf, residual_statistic, sample_covariance
 from .parity import Parity
 from .replay import ReplayFingerprint
 from .scale import LocalScale
@@ -347,12 +348,17 @@ class DetectorConfig(DetectorParams):
         return self.alpha_s * BUDGET[test]
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Step:
     """What one call of Algorithm 1's loop produced for sample ``k`` (1-based, as the paper).
 
     ``tests`` names the tests that fired (empty when there is no alarm); ``events`` what the
     detector did beside testing (``resync``, ``recalibrate``).
+
+    A value: nothing changes a step once made (:func:`dataclasses.replace` makes a new one).
+    Not ``frozen``: one is built per sample, and a frozen dataclass of these 12 fields cost
+    4.7 us to construct here against 0.7 us (``object.__setattr__`` per field); the same holds
+    for the runtime's per-sample records (:class:`fmguard.runtime.events.StepRecord`, ...).
     """
 
     k: int
@@ -391,35 +397,6 @@ class Step:
             "tests": list(self.tests),
             "events": list(self.events),
         }
-
-
-class _Ring:
-    """The last ``L`` buffer values, stored twice so a context is one slice."""
-
-    def __init__(self, m: int, L: int) -> None:
-        self.L = L
-        self.data = np.zeros((m, 2 * L))
-        self.head = 0  # next write position in [0, L)
-        self.n = 0  # filled slots (<= L)
-
-    def view(self) -> np.ndarray:
-        L, h, n = self.L, self.head, self.n
-        return self.data[:, h + L - n : h + L]
-
-    def newest(self) -> np.ndarray:
-        """The last value pushed (a view; the ring must not be empty)."""
-        return self.data[:, (self.head - 1) % self.L]
-
-    def push(self, value: np.ndarray) -> None:
-        L, h = self.L, self.head
-        self.data[:, h] = value
-        self.data[:, h + L] = value
-        self.head = (h + 1) % L
-        self.n = min(self.n + 1, L)
-
-    def copy_from(self, other: _Ring) -> None:
-        self.data[:] = other.data
-        self.head, self.n = other.head, other.n
 
 
 class _Online:
@@ -481,8 +458,8 @@ class StreamDetector:
     def __init__(self, config: DetectorConfig) -> None:
         self.config = config
         self.k = 0
-        self._B = _Ring(config.m, config.L)  # the protected buffer of Algorithm 1
-        self._B_raw = _Ring(config.m, config.L)  # the measurements (quarantine, resync)
+        self._B = Ring(config.m, config.L)  # the protected buffer of Algorithm 1
+        self._B_raw = Ring(config.m, config.L)  # the measurements (quarantine, resync)
         self._r: list[np.ndarray] = []  # calibration residuals r[k]
         self._y: list[np.ndarray] = []  # calibration measurements (subspace, replay)
         self.sigma_hat: np.ndarray | None = None
@@ -549,9 +526,14 @@ class StreamDetector:
         return self._B.newest().copy()
 
     def _push(self, value: np.ndarray, raw: np.ndarray | None = None) -> None:
+        """``value`` onto ``B`` and ``raw`` (default ``value``) onto the raw ring."""
         self.ahead = None
-        self._B.push(value)
-        self._B_raw.push(value if raw is None else raw)
+        push_pair(self._B, self._B_raw, value, value if raw is None else raw)
+
+    def _push_blend(self, y_tilde: np.ndarray, y_hat: np.ndarray) -> None:
+        """Line 12: ``B <- theta y~[k] + (1 - theta) y_hat[k]``; the raw ring gets ``y~[k]``."""
+        self.ahead = None
+        push_blend(self._B, self._B_raw, y_tilde, y_hat, self.config.theta)
 
     def validate(self, y_tilde: np.ndarray) -> np.ndarray:
         """``y_tilde`` as a float64 vector of this stream's shape; :class:`DetectorError` if it
@@ -597,9 +579,9 @@ class StreamDetector:
             return Step(self.k, phase, y_tilde, None, None, None, None, False, y_tilde)
 
         y_hat = cast(np.ndarray, y_hat)  # past warmup: not None (checked above)
-        # lines 5 / 9-10: r[k] = y~[k] - y_hat[k]
-        r = y_tilde - y_hat
         if phase is Phase.CALIBRATION:
+            # line 5: r[k] = y~[k] - y_hat[k]
+            r = y_tilde - y_hat
             # line 5: collect r[k]; update B (calibration window assumed clean)
             self._r.append(r)
             self._y.append(y_tilde)
@@ -611,8 +593,8 @@ class StreamDetector:
                         events)  # fmt: skip
 
         if self.paper:
-            return self._online_paper(y_tilde, y_hat, r)
-        return self._online(y_tilde, y_hat, r, y_hat_raw)
+            return self._online_paper(y_tilde, y_hat, y_tilde - y_hat)  # line 9
+        return self._online(y_tilde, y_hat, y_hat_raw)
 
     def _online_paper(self, y_tilde: np.ndarray, y_hat: np.ndarray, r: np.ndarray) -> Step:
         cfg = self.config
@@ -627,11 +609,11 @@ class StreamDetector:
             estimate = y_hat
         elif alarm:
             # readmission after readmit_after alarms in a row (module doc); still an alarm
-            self._push(cfg.theta * y_tilde + (1.0 - cfg.theta) * y_hat, y_tilde)
+            self._push_blend(y_tilde, y_hat)
             estimate = y_hat
         else:
             # line 12: B <- theta y~[k] + (1 - theta) y_hat[k]
-            self._push(cfg.theta * y_tilde + (1.0 - cfg.theta) * y_hat, y_tilde)
+            self._push_blend(y_tilde, y_hat)
             estimate = y_tilde
         tests = ("step",) if alarm else ()
         if alarm:
@@ -639,18 +621,25 @@ class StreamDetector:
         return Step(self.k, Phase.ONLINE, y_tilde, y_hat, r, g_s, self.tau_s, alarm, estimate,
                     False, tests)  # fmt: skip
 
-    def _g(self, r: np.ndarray) -> tuple[float, np.ndarray]:
+    def _statistic(
+        self, y_tilde: np.ndarray, y_hat: np.ndarray
+    ) -> tuple[float, np.ndarray, np.ndarray]:
+        """Lines 9-10 on the shrunk, tracked ``sigma_hat``: ``(g_s, u, r)`` with
+        ``r = y~ - y_hat``, ``u = sigma_hat^-1 r_a`` and ``g_s = r_a' u`` on the active
+        channels ``a`` (one compiled pass when every channel is active)."""
         on = self._on
         assert on is not None  # online: calibration happened
-        ra = r if on.all_active else r[on.active]
         inv = on.tracker.inv if on.tracker is not None else self.sigma_hat_inv
         assert inv is not None
+        if on.all_active:
+            r, u = np.empty(self.config.m), np.empty(self.config.m)
+            return residual_statistic(y_tilde, y_hat, inv, r, u), u, r
+        r = y_tilde - y_hat
+        ra = r[on.active]
         u = inv @ ra
-        return float(ra @ u), u
+        return float(ra @ u), u, r
 
-    def _online(
-        self, y_tilde: np.ndarray, y_hat: np.ndarray, r: np.ndarray, y_hat_raw: np.ndarray | None
-    ) -> Step:
+    def _online(self, y_tilde: np.ndarray, y_hat: np.ndarray, y_hat_raw: np.ndarray | None) -> Step:
         cfg, on, tau_s = self.config, self._on, self.tau_s
         assert on is not None and tau_s is not None  # online: calibration happened
         on.steps += 1
@@ -658,7 +647,7 @@ class StreamDetector:
         events: list[str] = []
         # the per-step test (line 10-11) on the shrunk, tracked sigma_hat, against the
         # threshold times the local scale (upper-tail tests only, module .scale)
-        g_s, u = self._g(r)
+        g_s, u, r = self._statistic(y_tilde, y_hat)
         s = 1.0 if on.scale is None else on.scale.s
         c_s = s * factor(on.adaptive)  # module .adaptive
         step_alarm = g_s > tau_s * c_s
@@ -724,7 +713,7 @@ class StreamDetector:
         # quarantine: does the sample explain itself from the raw buffer? (module doc, 3.)
         resync = False
         if y_hat_raw is not None and self.consecutive_alarms > 0:
-            g_raw, _ = self._g(y_tilde - y_hat_raw)
+            g_raw, _, r_raw = self._statistic(y_tilde, y_hat_raw)
             consistent = g_raw <= tau_s * c_s and not blocking
             self._consistent = self._consistent + 1 if consistent else 0
             if self._consistent >= cfg.resync_steps:
@@ -736,7 +725,7 @@ class StreamDetector:
                 self._consistent = 0
                 events.append("resync")
                 fired = [t for t in fired if t in blocking]
-                y_hat, r, g_s = y_hat_raw, y_tilde - y_hat_raw, g_raw
+                y_hat, r, g_s = y_hat_raw, r_raw, g_raw
 
         alarm = bool(fired)
         self.consecutive_alarms = self.consecutive_alarms + 1 if alarm else 0
@@ -748,7 +737,7 @@ class StreamDetector:
             self._push(y_hat, y_tilde)  # protected buffer: the forecast stands in
             estimate = y_hat
         else:
-            self._push(cfg.theta * y_tilde + (1.0 - cfg.theta) * y_hat, y_tilde)  # line 12
+            self._push_blend(y_tilde, y_hat)  # line 12
             estimate = y_tilde
             if not resync:  # the resync step's residual is against the raw forecast
                 self._track(r, g_s, u, y_tilde)
