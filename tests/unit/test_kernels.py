@@ -2,8 +2,9 @@
 
 ``ReplayFingerprint.update`` (numba kernel, lag screening) vs ``update_reference`` (einsum),
 ``CovarianceTracker.update`` (one compiled pass) vs ``update_reference`` (np.outer, bit for
-bit), ``NormalScores.__call__`` (bisection and a table) vs searchsorted + ndtri, and the
-binary codec (no-copy decode, cached estimate header parts) vs the forms they replaced.
+bit), ``NormalScores.__call__`` (bisection and a table) vs searchsorted + ndtri, the
+online step's residual statistic and paired buffer pushes vs numpy, and the binary codec
+(no-copy decode, cached estimate header parts) vs the forms they replaced.
 """
 
 from __future__ import annotations
@@ -12,7 +13,8 @@ import math
 
 import numpy as np
 import pytest
-from fmguard.engine.covariance import CovarianceTracker
+from fmguard.engine.buffer import Ring, push_blend, push_pair
+from fmguard.engine.covariance import CovarianceTracker, residual_statistic
 from fmguard.engine.detector import Phase, Step
 from fmguard.engine.replay import ReplayFingerprint
 from fmguard.engine.sequential import NormalScores
@@ -73,6 +75,47 @@ def test_replay_restored_ring_screens_the_same() -> None:
             x._n, x._head, x._run = a._n, a._head, a._run.copy()
         for y in Y[400:]:
             assert b.update(y) == c.update_reference(y)
+
+
+def test_residual_statistic_equals_numpy() -> None:
+    """r exactly, u = sigma^-1 r and g_s = r'u to the round-off of a different summation
+    order, on readonly and strided inputs as the runtime hands them (decoded bytes, views)."""
+    rng = np.random.default_rng(5)
+    m = 34
+    A = rng.normal(size=(300, m))
+    inv = np.linalg.inv(A.T @ A / 300)
+    for scale in (1e-3, 1.0, 1e3):
+        y = rng.normal(size=m) * scale
+        y.setflags(write=False)
+        y_hat = (rng.normal(size=2 * m) * scale)[::2]  # a strided view
+        r, u = np.empty(m), np.empty(m)
+        g = residual_statistic(y, y_hat, inv, r, u)
+        assert np.array_equal(r, y - y_hat)
+        np.testing.assert_allclose(u, inv @ (y - y_hat), rtol=1e-12, atol=1e-12 * np.abs(u).max())
+        assert g == pytest.approx(float((y - y_hat) @ inv @ (y - y_hat)), rel=1e-12)
+
+
+def test_paired_pushes_equal_numpy_and_keep_the_last_L() -> None:
+    """push_blend writes line 12's blend with numpy's bits and the raw value beside it;
+    past L pushes each ring's view is its last L values, oldest first."""
+    rng = np.random.default_rng(6)
+    m, L, theta = 5, 7, 0.8
+    B, R = Ring(m, L), Ring(m, L)
+    blends, raws = [], []
+    for k in range(3 * L + 2):
+        y, y_hat = rng.normal(size=m), rng.normal(size=m)
+        if k % 3:
+            push_blend(B, R, y, y_hat, theta)
+            blends.append(theta * y + (1.0 - theta) * y_hat)
+        else:  # an alarm: the forecast stands in
+            push_pair(B, R, y_hat, y)
+            blends.append(y_hat)
+        raws.append(y)
+        n = min(k + 1, L)
+        assert B.head == R.head and B.n == R.n == n
+        assert np.array_equal(B.view(), np.array(blends[-n:]).T)
+        assert np.array_equal(R.view(), np.array(raws[-n:]).T)
+        assert np.array_equal(B.newest(), blends[-1])
 
 
 @pytest.mark.parametrize("refresh", [7, 1000])
