@@ -106,6 +106,8 @@ class AdaptiveThreshold:
         if exceeded:
             self.streak += 1
             return
+        if self.x == 0.0 and self.streak == 0:
+            return  # at its floor with nothing to count: x stays 0, c stays 1 (most steps)
         x = self.x - self.eta * self.alpha
         if self.streak <= self.run:
             x += self.eta * (1.0 - self.alpha) * self.streak  # the short run, counted now
