@@ -18,6 +18,9 @@ Names:
 - ``"water"``: :class:`~fmguard.simulators.water.WaterNetwork` (a water distribution
   network: Hazen-Williams pipes in loops, a pump switched by a storage tank's level, metered
   demands; mass balance ties flows and demands at every junction).
+- ``"cstr"``: :class:`~fmguard.simulators.cstr.CSTR` (an exothermic jacketed reactor, Seborg's
+  kinetics: PI temperature and level loops on sticky valves, a 2 s sample-and-hold analyser,
+  feed and coolant disturbances).
 
 For the first two (whose classes predate this registry) ``noise_sd`` and ``channel_names``
 are set on the instance here: sqrt(diag(Sigma_v)), and ``y1..ym`` / ``omega_i``, ``F_i-j``.
@@ -31,6 +34,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .base import Plant, SimulatorError
+from .cstr import CSTR
 from .ieee14 import IEEE14
 from .lti import MassSpring
 from .metrics_feed import MetricFeed
@@ -64,6 +68,7 @@ _FACTORIES: dict[str, Callable[..., Plant]] = {
     "thermal": lambda seed, **kw: ThermalZones(seed=seed, **kw),
     "metric": lambda seed, **kw: MetricFeed(seed=seed, **kw),
     "water": lambda seed, **kw: WaterNetwork(seed=seed, **kw),
+    "cstr": lambda seed, **kw: CSTR(seed=seed, **kw),
 }
 
 #: the names :func:`make_plant` accepts

@@ -362,3 +362,125 @@ def test_water_network_balances_its_flows_and_switches_its_pump():
     assert np.sum(np.abs(np.diff(X[:, 1]))) >= 1  # the pump switched
     c = plant.config
     assert c.level_on - 0.05 < X[:, 0].min() and X[:, 0].max() < c.level_off + 0.05
+
+
+# ---------------------------------------------------------------------------- CSTR
+#: every disturbance, the stiction and the sensor extras off, the noise negligible
+QUIET_CSTR = dict(
+    stiction=False, feed_T_ou=False, feed_C_ou=False, feed_steps=False, coolant_drift=False,
+    heavy_tails=False, spikes=False, quantise=False, sigma_T=1e-9, sigma_level=1e-9,
+    burn_in_s=0.0,
+)  # fmt: skip
+
+
+def _cstr_stocks_and_flows(plant, X):
+    """Volume, moles of A and enthalpy (reactor + jacket) at the start and end of a run, and
+    their net inflows integrated over it (trapezoid over each sample, with that sample's held
+    valves and disturbances): the balances of the module docstring written in conservation
+    form, apart from the plant's code."""
+    c = plant.config
+    qf, Caf, Tf, Tcin = plant.w_trace.T
+    xc, xo = plant.valve_trace.T
+
+    def inflow(Z):
+        Ca, T, Tj, h = Z.T
+        qo = c.cv_out * xo / 100 * np.sqrt(h)
+        reacted = c.k0 * np.exp(-c.E_R / T) * Ca * c.area * h  # mol/s
+        coolant = c.rho_cp_j * c.qc_max * xc / 100 * (Tcin - Tj)  # W, the jacket's net inflow
+        return np.c_[qf - qo, qf * Caf - qo * Ca - reacted,
+                     c.rho_cp * (qf * Tf - qo * T) - c.dH * reacted + coolant]  # fmt: skip
+
+    def stock(Z):
+        Ca, T, Tj, h = Z.T
+        V = c.area * h
+        return np.c_[V, V * Ca, c.rho_cp * V * T + c.rho_cp_j * c.V_j * Tj]
+
+    terms = 0.5 * c.dt * (inflow(X) + inflow(np.vstack([X[1:], plant.x])))
+    change = stock(plant.x[None])[0] - stock(X[:1])[0]
+    return change, terms.sum(axis=0), np.abs(terms).sum(axis=0)
+
+
+def test_cstr_conserves_mass_and_energy_and_its_pi_holds_the_setpoint():
+    """Seborg's operating point solves the steady balances (written out here); the plant rests
+    there when nothing disturbs it and returns there from 2 K off; under every disturbance
+    (feed steps every minute) volume, moles of A and energy are conserved to the integrator's
+    accuracy, and the PI loop on the sticky coolant valve holds T within a few tenths of a K."""
+    from fmguard.simulators.cstr import CSTR, CSTRConfig, steady_state
+
+    c = CSTRConfig()
+    x0, xc, xo = steady_state(c)
+    Ca, T, Tj, h = x0
+    V, k = c.area * h, c.k0 * np.exp(-c.E_R / T)
+    assert abs(60 * k - 1.0) < 1e-3 and abs(Ca - 0.5) < 1e-3  # k = 1/min, C_A = 0.5 mol/L
+    heat = -c.dH * k * V * Ca + c.rho_cp * c.q_f * (c.T_f - T)  # W to remove
+    np.testing.assert_allclose(c.q_f * (c.C_Af - Ca), k * V * Ca, rtol=1e-12)
+    np.testing.assert_allclose(c.UA * (T - Tj), heat, rtol=1e-12)  # through the wall
+    np.testing.assert_allclose(c.rho_cp_j * c.qc_max * xc / 100 * (Tj - c.T_cin), heat, rtol=1e-12)
+    np.testing.assert_allclose(c.cv_out * xo / 100 * np.sqrt(h), c.q_f, rtol=1e-12)
+
+    plant = CSTR(seed=0, **QUIET_CSTR)
+    x, _ = plant.simulate(3000)  # 1 minute at rest
+    np.testing.assert_allclose(x, np.tile(x0, (3000, 1)), rtol=0, atol=1e-8)
+    plant = CSTR(seed=0, **QUIET_CSTR)
+    plant.x = x0 + np.array([0.0, 2.0, 0.0, 0.0])
+    x, _ = plant.simulate(15_000)  # 5 minutes: the PI brings T back
+    assert np.abs(x[-3000:, 1] - c.T_sp).max() < 0.05
+    assert x[:, 1].min() > c.T_sp - 1.0  # undershoot under half the offset
+
+    plant = CSTR(seed=3, burn_in_s=60.0, feed_step_rate=1 / 60)
+    x, y = plant.simulate(15_000)
+    change, net, scale = _cstr_stocks_and_flows(plant, x)
+    assert np.all(np.abs(change - net) < 1e-6 * scale)  # measured: ~1e-8
+    assert np.count_nonzero(np.diff(plant.w_trace[:, 0])) >= 2  # the feed did step
+    assert np.abs(x[:, 1] - c.T_sp).max() < 2.5 and abs(y[:, 0].mean() - c.T_sp) < 0.5
+    assert np.abs(x[:, 3] - c.level_sp).max() < 0.1
+    assert np.all((plant.valve_trace > 0) & (plant.valve_trace < 100))
+
+
+def test_cstr_analyser_holds_for_100_samples_and_valves_move_in_steps():
+    """The analyser reads every 2 s of the internal clock and repeats the reading exactly in
+    between; each valve report changes only when its stem moves, and the stems stick, slipping
+    by at least f_s - f_d."""
+    from fmguard.simulators.cstr import CSTR
+
+    plant = CSTR(seed=5, burn_in_s=1.0, feed_step_rate=1 / 30)  # clock starts at sample 50
+    x, y = plant.simulate(6000)
+    ca = y[:, plant.channel_names.index("CA")]
+    frames = ca[50:5950].reshape(-1, 100)
+    assert np.all(frames == frames[:, :1]) and np.all(ca[:50] == ca[0])
+    changes = np.flatnonzero(np.diff(ca)) + 1
+    assert np.all(changes % 100 == 50) and len(changes) >= 55  # 60 readings, fresh values
+    assert np.abs(ca - x[:, 0]).max() < 0.05  # it follows C_A (lag and noise apart)
+    c = plant.config
+    for col, name, band in ((0, "xc", c.cool_fs - c.cool_fd), (1, "xo", c.out_fs - c.out_fd)):
+        stem, report = plant.valve_trace[:, col], y[:, plant.channel_names.index(name)]
+        moved = np.flatnonzero(np.diff(stem)) + 1
+        assert 1 <= len(moved) < 0.01 * len(stem)  # piecewise constant, a few jumps
+        assert set(np.flatnonzero(np.diff(report)) + 1) <= set(moved)
+        assert np.all(np.abs(np.diff(stem))[moved - 1] >= band - 1e-9)
+        assert np.abs(report - stem).max() < 5 * c.sigma_valve + c.quant_valve
+
+
+def test_cstr_is_deterministic_given_its_seed():
+    """Same seed, same run (and step by step across a 4096-sample block, the same samples);
+    another seed, another run; the flow meters' noise has its own streams, so switching the
+    heavy tails and spikes off leaves the process and the other channels unchanged."""
+    from fmguard.simulators.cstr import CSTR
+    from fmguard.simulators.plants import make_plant
+
+    xa, ya = make_plant("cstr", seed=3, burn_in_s=2.0).simulate(4500)
+    xb, yb = CSTR(seed=3, burn_in_s=2.0).simulate(4500)
+    np.testing.assert_array_equal(xa, xb)
+    np.testing.assert_array_equal(ya, yb)
+    _, yc = CSTR(seed=4, burn_in_s=2.0).simulate(4500)
+    assert np.all(np.any(ya != yc, axis=0))
+    p = CSTR(seed=3, burn_in_s=2.0)
+    parts = [p.step()[None], p.simulate(4000)[1], p.simulate(499)[1]]
+    np.testing.assert_array_equal(ya, np.vstack(parts))
+    q = CSTR(seed=3, burn_in_s=2.0, heavy_tails=False, spikes=False)
+    xq, yq = q.simulate(4500)
+    np.testing.assert_array_equal(xa, xq)
+    flows = [q.channel_names.index("Fc"), q.channel_names.index("Ff")]
+    others = [i for i in range(q.noutputs) if i not in flows]
+    np.testing.assert_array_equal(ya[:, others], yq[:, others])
+    assert np.all(np.any(ya[:, flows] != yq[:, flows], axis=0))
