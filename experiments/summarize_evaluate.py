@@ -18,7 +18,8 @@ def _cell(row: dict) -> str:
     if row.get("status") != "ok":
         return "n/a"
     rate = row["detection_rate"]
-    during = f"({100 * row['attack_alarm_rate']:.0f} %)"
+    a = row["attack_alarm_rate"]
+    during = "(never online)" if a is None else f"({100 * a:.0f} %)"
     if not rate:
         return f"0 {during}"
     return f"{rate:g} / {row['delay_median_steps']:g} {during}"
@@ -37,10 +38,14 @@ def summarize(doc: dict) -> str:
                 continue
             r0 = ok[0]
             nominal = r0["nominal_alarm_rate_attack_free"]
-            x = nominal / r0["alpha_s"]
+            # None: the attack-free run never went online (e.g. paper's calibration restarting
+            # on a singular sigma_hat), so it has no rate
+            rate = "never online" if nominal is None else (
+                f"{100 * nominal:.2f} % ({nominal / r0['alpha_s']:.1f}x)"
+            )  # fmt: skip
             cells = [_cell(mine[a]) if a in mine else "-" for a in attacks]
             out.append(
-                f"| {plant} | {det} | {100 * nominal:.2f} % ({x:.1f}x) | "
+                f"| {plant} | {det} | {rate} | "
                 f"{r0['longest_nominal_run']} | " + " | ".join(cells) + " |"
             )
     return "\n".join(out)
