@@ -22,10 +22,19 @@ Serial correlation: one-step residuals of a real plant are not quite white, and 
 scores, so positively correlated scores cross ``h`` far more often than independent ones
 (measured by ``fmguard evaluate`` before this correction: 3-25x the CUSUM's share of
 ``alpha_s`` on the realistic plants). The scores are therefore divided by the square root of
-their long-run variance factor ``v = (1 + rho) / (1 - rho)``, ``rho`` the lag-1
-autocorrelation of the calibration window's normal scores in time order (the AR(1)
-approximation of the sum's variance; ``rho`` clipped to [0, 0.9]), so the sums have the
-spread the threshold assumes.
+their long-run variance factor ``v = 1 + 2 sum_j (1 - j / (b + 1)) rho_j``, the Bartlett-kernel
+(Newey & West 1987) estimate from the autocorrelations ``rho_j``, ``j = 1..b``, of the
+calibration window's normal scores in time order, bandwidth ``b = round(n^(1/3))`` (the rate
+of Andrews 1991 for this kernel), clipped to [1, 19], so the sums have the spread the
+threshold assumes.
+
+Why not the lag-1 AR(1) form ``(1 + rho_1) / (1 - rho_1)`` used before: the scores of every
+realistic plant here carry a small positive autocorrelation over many lags (the residual
+energy moves slowly: valve cycles, load noise, pump regimes), which the AR(1) form misses.
+Measured on 3,334 calibration scores (forecaster ``ar``, seed 1): AR(1) 1.06-1.30 against the
+Bartlett estimate 1.27-2.31 and batch means of 25 1.22-2.65 (quadtank, cstr, water,
+ieee14-realistic, thermal); the CUSUM then ran at 3.5-5x its share on the stirred-tank
+reactor with its online correction (:mod:`.adaptive`) at 2.7-3.9, near its cap.
 """
 
 from __future__ import annotations
@@ -82,16 +91,33 @@ class NormalScores:
         return special.ndtri((0.5 * (lo + hi) + 0.5) / (self.n + 1))
 
 
+#: the largest long-run variance factor (the AR(1) form's value at rho = 0.9)
+LONG_RUN_MAX = 19.0
+
+
 def long_run_factor(z: np.ndarray) -> float:
-    """``v = (1 + rho) / (1 - rho)``, ``rho`` the lag-1 autocorrelation of ``z`` in [0, 0.9]."""
+    """``v = 1 + 2 sum_{j=1..b} (1 - j/(b+1)) rho_j`` (Bartlett kernel, ``b = round(n^(1/3))``;
+    module docstring), clipped to ``[1, LONG_RUN_MAX]``; 1 for fewer than 10 values.
+
+    >>> rng = np.random.default_rng(0)
+    >>> e = rng.normal(size=20001)
+    >>> v_iid, v_ma1 = long_run_factor(e[1:]), long_run_factor(e[1:] + e[:-1])  # 1 and 2
+    >>> bool(1.0 <= v_iid < 1.1), bool(1.9 < v_ma1 < 2.2)
+    (True, True)
+    """
     z = np.asarray(z, dtype=np.float64)
-    if z.size < 10:
+    n = z.size
+    if n < 10:
         return 1.0
     zc = z - z.mean()
     den = float(zc @ zc)
-    rho = 0.0 if den <= 0 else float(zc[1:] @ zc[:-1]) / den
-    rho = min(max(rho, 0.0), 0.9)
-    return (1.0 + rho) / (1.0 - rho)
+    if den <= 0:
+        return 1.0
+    b = max(1, round(n ** (1.0 / 3.0)))
+    v = 1.0
+    for j in range(1, b + 1):
+        v += 2.0 * (1.0 - j / (b + 1.0)) * float(zc[j:] @ zc[:-j]) / den
+    return min(max(v, 1.0), LONG_RUN_MAX)
 
 
 def _score_table(n: int) -> np.ndarray:
