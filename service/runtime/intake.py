@@ -34,9 +34,11 @@ Gate = Callable[[str, int], "str | None"]
 SHED_POLICIES = ("drop-newest", "drop-oldest")
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class QueuedSample:
-    """One raw sample as the bus delivered it (decoded by the round, not here)."""
+    """One raw sample as the bus delivered it (decoded by the round, not here). A value, not
+    frozen: one is built per sample in a Zenoh callback thread, under the GIL the worker
+    needs (see :class:`fmguard.engine.Step`)."""
 
     payload: bytes
     encoding: str
