@@ -34,7 +34,14 @@ energy moves slowly: valve cycles, load noise, pump regimes), which the AR(1) fo
 Measured on 3,334 calibration scores (forecaster ``ar``, seed 1): AR(1) 1.06-1.30 against the
 Bartlett estimate 1.27-2.31 and batch means of 25 1.22-2.65 (quadtank, cstr, water,
 ieee14-realistic, thermal); the CUSUM then ran at 3.5-5x its share on the stirred-tank
-reactor with its online correction (:mod:`.adaptive`) at 2.7-3.9, near its cap.
+reactor with its online correction (:mod:`.adaptive`) at 2.7-3.9, near its cap. On scores of
+a stationary linear process correlated over 8 lags the Bartlett factor of 5,000 calibration
+scores keeps the CUSUM at 0.21-0.55x its rate where the AR(1) form gave 4.3-10.7x (seeds
+1-5; ``test_cusum_keeps_its_rate_on_scores_correlated_over_many_lags``); from fewer scores
+the estimate is noisy (2,000: 0.25-4.9x). It is a variance
+correction, not a model of the scores' tail: where the residual energy clusters (a scale that
+wanders, volatility clustering: simulated, 4-9x its rate with it, 15-32x with the AR(1) form),
+the online correction of the threshold does the rest.
 """
 
 from __future__ import annotations

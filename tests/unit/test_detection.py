@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from fmguard.engine import DetectorConfig, StreamDetector, step_batch
 from fmguard.engine.detector import longest_run
-from fmguard.engine.sequential import NormalScores, cusum_threshold
+from fmguard.engine.sequential import NormalScores, cusum_threshold, long_run_factor
 from fmguard.engine.thresholds import conformal_threshold, gpd_threshold
 from fmguard.forecasters import Forecast, Forecaster, make_forecaster
 
@@ -62,6 +62,43 @@ def test_cusum_threshold_gives_its_per_step_rate_on_exchangeable_scores(alpha):
             hits += int(np.sum(S > h))
     rate = hits / ((steps - 200) * chains)
     assert 0.5 * alpha <= rate <= 2 * alpha
+
+
+def test_cusum_keeps_its_rate_on_scores_correlated_over_many_lags():
+    """Scores with a small autocorrelation at each of 8 lags (a moving average of weights
+    1, 0.25, ..., 0.25; true long-run factor 6): the Bartlett factor of 5,000 calibration
+    scores keeps the upper CUSUM at or below its rate, the lag-1 AR(1) factor it replaced let
+    it run at several times its rate. Measured over seeds 1-5: Bartlett 0.21-0.55x (v =
+    4.8-5.3, conservative), AR(1) 4.3-10.7x (v = 2.5-2.8); from 2,000 scores the Bartlett
+    estimate is noisier (0.25-4.9x), so the bound is checked on the longer window."""
+    rng = np.random.default_rng(1)
+    w = np.array([1.0] + [0.25] * 8)
+
+    def scores(n: int, chains: int) -> np.ndarray:
+        e = rng.normal(size=(n + w.size - 1, chains))
+        x = sum(w[j] * e[w.size - 1 - j : w.size - 1 - j + n] for j in range(w.size))
+        return x / np.sqrt(np.sum(w * w))
+
+    n, kappa, alpha = 5000, 0.5, 0.002
+    cal = scores(n, 1)[:, 0]
+    ns = NormalScores(cal)
+    zc = ns.many(cal)
+    c = zc - zc.mean()
+    rho = float(c[1:] @ c[:-1]) / float(c @ c)
+    v_bartlett, v_ar1 = long_run_factor(zc), (1 + rho) / (1 - rho)
+    h = cusum_threshold(n, kappa, alpha)
+    chains, steps, burn = 300, 6000, 300
+    z = ns.many(scores(steps, chains))
+    rates = {}
+    for name, v in (("bartlett", v_bartlett), ("ar1", v_ar1)):
+        S, hits = np.zeros(chains), 0
+        for t in range(steps):
+            S = np.maximum(0.0, S + z[t] / np.sqrt(v) - kappa)
+            if t >= burn:
+                hits += int(np.sum(S > h))
+        rates[name] = hits / ((steps - burn) * chains)
+    assert rates["bartlett"] <= 2 * alpha, rates
+    assert rates["ar1"] > 3 * alpha, rates  # what the AR(1) form gave
 
 
 @pytest.mark.slow
