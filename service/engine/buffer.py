@@ -77,6 +77,7 @@ class Ring:
 def push_pair(B: Ring, R: Ring, b: np.ndarray, r: np.ndarray) -> None:
     """Push ``b`` onto ``B`` and ``r`` onto ``R`` (rings of one shape, pushed in step: the
     same head), in one compiled call; ``b`` and ``r`` are float64 vectors of ``m``."""
+    assert B.head == R.head and B.L == R.L  # pushed in step since they were made
     _write_pair(B.data, R.data, B.head, B.L, b, r)
     B._advance()
     R._advance()
@@ -84,6 +85,7 @@ def push_pair(B: Ring, R: Ring, b: np.ndarray, r: np.ndarray) -> None:
 
 def push_blend(B: Ring, R: Ring, y: np.ndarray, y_hat: np.ndarray, theta: float) -> None:
     """Algorithm 1, line 12 on both rings: ``B <- theta y + (1 - theta) y_hat``, ``R <- y``."""
+    assert B.head == R.head and B.L == R.L  # pushed in step since they were made
     _write_blend(B.data, R.data, B.head, B.L, y, y_hat, theta)
     B._advance()
     R._advance()

@@ -580,9 +580,8 @@ class StreamDetector:
 
         y_hat = cast(np.ndarray, y_hat)  # past warmup: not None (checked above)
         if phase is Phase.CALIBRATION:
-            # line 5: r[k] = y~[k] - y_hat[k]
+            # line 5: collect r[k] = y~[k] - y_hat[k]; update B (calibration window assumed clean)
             r = y_tilde - y_hat
-            # line 5: collect r[k]; update B (calibration window assumed clean)
             self._r.append(r)
             self._y.append(y_tilde)
             self._push(y_tilde)
