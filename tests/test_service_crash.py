@@ -17,7 +17,11 @@ from fmguard.payloads import encode_binary
 
 
 class Feeder(threading.Thread):
-    """Publishes a 3-channel stream at ~rate Hz; every 7th online sample carries a bias."""
+    """Publishes a 3-channel stream at ~rate Hz; once attacked, about one sample in 7, at
+    random, carries a bias of 100 noise sd. (At random, not every 7th: a periodic pattern is
+    forecastable once the quarantine re-admits it, its stated leakage, and the test needs
+    alarms, not a detection claim: with every 7th sample the stream raised 8-10 alarms in
+    2,400 steps, depending on the detector's tuning.)"""
 
     def __init__(self, pub, rate: float = 200.0) -> None:
         super().__init__(daemon=True)
@@ -26,6 +30,7 @@ class Feeder(threading.Thread):
         self.attack = threading.Event()
         self.halt = threading.Event()
         self.rng = np.random.default_rng(11)
+        self.hits = np.random.default_rng(5)  # which samples carry the bias
 
     def run(self) -> None:
         t_next = time.perf_counter()
@@ -33,7 +38,7 @@ class Feeder(threading.Thread):
             k = self.k
             y = np.array([np.sin(0.1 * k), np.cos(0.13 * k), np.sin(0.07 * k)])
             y += self.rng.normal(0, 0.01, 3)
-            if self.attack.is_set() and k % 7 == 0:
+            if self.attack.is_set() and self.hits.random() < 1 / 7:
                 y += 1.0
             p, e, a = encode_binary(k, y, time.time())
             self.pub.put(p, encoding=e, attachment=a)
