@@ -59,12 +59,6 @@ class Ring:
         """The last value pushed (a view; the ring must not be empty)."""
         return self.data[:, (self.head - 1) % self.L]
 
-    def push(self, value: np.ndarray) -> None:
-        L, h = self.L, self.head
-        self.data[:, h] = value
-        self.data[:, h + L] = value
-        self._advance()
-
     def _advance(self) -> None:
         self.head = (self.head + 1) % self.L
         self.n = min(self.n + 1, self.L)
