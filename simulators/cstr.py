@@ -442,8 +442,8 @@ class CSTR(BlockPlant):
         self._lag = float(after[-1])
         update = (j + np.arange(n)) % self._period == 0
         reading = lag + v[:, _AN]
-        if c.quantise and c.quant_CA > 0:
-            reading = c.quant_CA * np.round(reading / c.quant_CA)
+        if c.quantise:
+            reading = quantise(reading, self._quant[_AN])
         Y[:, _AN] = _held(reading, update, self._held_an)
         self._held_an = float(Y[-1, _AN])
         if c.quantise:
