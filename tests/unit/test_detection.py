@@ -44,6 +44,17 @@ def test_gpd_threshold_holds_a_small_alpha_from_a_short_window(dist):
     assert 0.5 * alpha <= np.mean(fars) <= 2 * alpha
 
 
+def _upper_cusum_rate(z: np.ndarray, kappa: float, h: float, burn: int) -> float:
+    """The share of steps after ``burn`` at which ``S+ > h``, for scores ``z`` [steps, chains]
+    (one upper CUSUM per chain)."""
+    S, hits = np.zeros(z.shape[1]), 0
+    for t in range(z.shape[0]):
+        S = np.maximum(0.0, S + z[t] - kappa)
+        if t >= burn:
+            hits += int(np.sum(S > h))
+    return hits / ((z.shape[0] - burn) * z.shape[1])
+
+
 @pytest.mark.parametrize("alpha", [1e-2, 1e-3])
 def test_cusum_threshold_gives_its_per_step_rate_on_exchangeable_scores(alpha):
     n, kappa = 300, 0.5
@@ -53,14 +64,7 @@ def test_cusum_threshold_gives_its_per_step_rate_on_exchangeable_scores(alpha):
     ns = NormalScores(cal)
     chains, steps = 400, 6000
     x = rng.normal(size=(steps, chains))  # fresh scores, exchangeable with cal
-    z = ns.many(x)
-    S = np.zeros(chains)
-    hits = 0
-    for t in range(steps):
-        S = np.maximum(0.0, S + z[t] - kappa)
-        if t >= 200:
-            hits += int(np.sum(S > h))
-    rate = hits / ((steps - 200) * chains)
+    rate = _upper_cusum_rate(ns.many(x), kappa, h, burn=200)
     assert 0.5 * alpha <= rate <= 2 * alpha
 
 
@@ -89,14 +93,10 @@ def test_cusum_keeps_its_rate_on_scores_correlated_over_many_lags():
     h = cusum_threshold(n, kappa, alpha)
     chains, steps, burn = 300, 6000, 300
     z = ns.many(scores(steps, chains))
-    rates = {}
-    for name, v in (("bartlett", v_bartlett), ("ar1", v_ar1)):
-        S, hits = np.zeros(chains), 0
-        for t in range(steps):
-            S = np.maximum(0.0, S + z[t] / np.sqrt(v) - kappa)
-            if t >= burn:
-                hits += int(np.sum(S > h))
-        rates[name] = hits / ((steps - burn) * chains)
+    rates = {
+        name: _upper_cusum_rate(z / np.sqrt(v), kappa, h, burn)
+        for name, v in (("bartlett", v_bartlett), ("ar1", v_ar1))
+    }
     assert rates["bartlett"] <= 2 * alpha, rates
     assert rates["ar1"] > 3 * alpha, rates  # what the AR(1) form gave
 
