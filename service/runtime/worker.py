@@ -69,6 +69,7 @@ from .publishing import Listener, Publisher, Sink
 from .sequencing import sequence
 from .stepping import Admitted, GapFill, fill_layers, group_by, step_admitted, step_missing
 from .streams import StreamSpec, StreamState
+from .warmup import warm_up
 
 __all__ = ["Runtime", "Sink", "UnknownStream"]
 
@@ -369,6 +370,9 @@ class Runtime:
         if self._thread is not None:
             return
         self._stop.clear()
+        # the engine's compiled kernels loaded or compiled now, not in the first online round
+        # (a fresh install compiles them in about a second: fmguard.runtime.warmup)
+        warm_up()
         gc.freeze()  # what start-up built (imports, restored streams) is never scanned again
         if self.store is not None and self._writer is None:
             self._writer = threading.Thread(
