@@ -112,6 +112,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from .adaptive import AdaptiveThreshold, factor
 from .buffer import Ring, push_blend, push_pair
 from .covariance import CovarianceTracker, ledoit_wolf, residual_statistic, sample_covariance
+from .online_tests import online_tests
 from .parity import Parity
 from .replay import ReplayFingerprint
 from .scale import LocalScale
@@ -429,6 +430,9 @@ class _Online:
         self.sigma_cal: np.ndarray | None = None
         self.mismatch = 1.0  # tr(sigma_cal^-1 sigma_now) / m, checked every 100 steps
         self.steps = 0
+        #: whether the step's tests run compiled (:func:`_compiled_tests_apply`; None: not
+        #: decided yet, on the first online step)
+        self.compiled: bool | None = None
 
 
 class StreamDetector:
@@ -638,12 +642,13 @@ class StreamDetector:
         u = inv @ ra
         return float(ra @ u), u, r
 
-    def _online(self, y_tilde: np.ndarray, y_hat: np.ndarray, y_hat_raw: np.ndarray | None) -> Step:
-        cfg, on, tau_s = self.config, self._on, self.tau_s
-        assert on is not None and tau_s is not None  # online: calibration happened
-        on.steps += 1
-        fired: list[str] = []
-        events: list[str] = []
+    def _tests(
+        self, y_tilde: np.ndarray, y_hat: np.ndarray, tau_s: float, fired: list[str]
+    ) -> tuple[float, np.ndarray, np.ndarray, float]:
+        """The step, CUSUM and lower tests of an online step (appended to ``fired``);
+        returns ``(g_s, u, r, c_s)``, ``c_s`` the step threshold's factor."""
+        cfg, on = self.config, self._on
+        assert on is not None  # online: calibration happened
         # the per-step test (line 10-11) on the shrunk, tracked sigma_hat, against the
         # threshold times the local scale (upper-tail tests only, module .scale)
         g_s, u, r = self._statistic(y_tilde, y_hat)
@@ -674,6 +679,56 @@ class StreamDetector:
                 fired.append("cusum")
             if low:
                 fired.append("lower")
+        return g_s, u, r, c_s
+
+    def _tests_compiled(
+        self, y_tilde: np.ndarray, y_hat: np.ndarray, tau_s: float
+    ) -> tuple[float, np.ndarray, np.ndarray, float, bool, bool, bool]:
+        """:meth:`_tests` and the local scale's update in one compiled pass
+        (:func:`fmguard.engine.online_tests.online_tests`), where :func:`_compiled_tests_apply`
+        holds; returns ``(g_s, u, r, c_s, step, cusum, lower)``."""
+        on = self._on
+        assert on is not None
+        a, b, lo = on.adaptive, on.adaptive_cusum, on.adaptive_lower
+        cu, sc, ns = on.cusum, on.scale, on.scores
+        assert a is not None and b is not None and lo is not None
+        assert cu is not None and sc is not None and ns is not None
+        inv = on.tracker.inv if on.tracker is not None else self.sigma_hat_inv
+        assert inv is not None
+        m = self.config.m
+        r, u = np.empty(m), np.empty(m)
+        (g_s, c_s, step, up, low, a.x, a.streak, a._c, b.x, b.streak, b._c, lo.x,
+         lo.streak, lo._c, cu.up, cu.low, sc.ewma) = online_tests(
+            y_tilde, y_hat, inv, r, u, tau_s, on.mismatch,
+            a.alpha, a.eta, a.x_max, a.run, a.x, a.streak, a._c,
+            b.alpha, b.eta, b.x_max, b.run, b.x, b.streak, b._c,
+            lo.alpha, lo.eta, lo.x_max, lo.run, lo.x, lo.streak, lo._c,
+            ns.sorted, ns.table, cu.kappa, cu._scale, cu.kappa_low, cu.h_up, cu.h_low, cu.up,
+            cu.low, sc.g_bar, sc.tau, sc.lam, sc.ewma,
+        )  # fmt: skip
+        return g_s, u, r, c_s, step, up, low
+
+    def _online(self, y_tilde: np.ndarray, y_hat: np.ndarray, y_hat_raw: np.ndarray | None) -> Step:
+        cfg, on, tau_s = self.config, self._on, self.tau_s
+        assert on is not None and tau_s is not None  # online: calibration happened
+        on.steps += 1
+        fired: list[str] = []
+        events: list[str] = []
+        scaled = False  # the local scale has folded in this step's g_s
+        if on.compiled is None:
+            on.compiled = _compiled_tests_apply(on, cfg)
+        if on.compiled and y_hat_raw is None:
+            # the common case in one compiled pass (module .online_tests): the same values
+            g_s, u, r, c_s, step_alarm, up, low = self._tests_compiled(y_tilde, y_hat, tau_s)
+            scaled = True
+            if step_alarm:
+                fired.append("step")
+            if up:
+                fired.append("cusum")
+            if low:
+                fired.append("lower")
+        else:
+            g_s, u, r, c_s = self._tests(y_tilde, y_hat, tau_s, fired)
         # buffer-independent tests
         independent: list[str] = []
         if on.subspace is not None:
@@ -740,7 +795,7 @@ class StreamDetector:
             estimate = y_tilde
             if not resync:  # the resync step's residual is against the raw forecast
                 self._track(r, g_s, u, y_tilde)
-        if on.scale is not None:
+        if on.scale is not None and not scaled:
             on.scale.update(g_s)
         step = Step(self.k, Phase.ONLINE, y_tilde, y_hat, r, g_s, tau_s * c_s, alarm, estimate,
                     False, tuple(fired), tuple(events))  # fmt: skip
@@ -1197,6 +1252,26 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
         on.replay._n, on.replay._head = int(rp["n"]), int(rp["head"])
         on.replay._run = _load(rp["run"], np.int64)
     return on
+
+
+def _compiled_tests_apply(on: _Online, cfg: DetectorConfig) -> bool:
+    """Whether :func:`fmguard.engine.online_tests.online_tests` computes exactly what the
+    Python tests would (its module docstring): every channel active, the step, CUSUM and
+    lower tests with their three corrections, the local scale, no exact repeats in
+    calibration, and no subspace or parity test (they stay in Python)."""
+    return (
+        on.all_active
+        and not on.repeats
+        and "step" in cfg.test_names
+        and on.cusum is not None
+        and on.scores is not None
+        and on.scale is not None
+        and on.adaptive is not None
+        and on.adaptive_cusum is not None
+        and on.adaptive_lower is not None
+        and on.subspace is None
+        and on.parity is None
+    )
 
 
 def _parity(cfg: DetectorConfig, m: int) -> Parity:

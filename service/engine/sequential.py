@@ -75,7 +75,8 @@ class NormalScores:
         self._list = array("d", self.sorted.tobytes())
         #: ``_table[lo + hi]``: the normal score of mid-rank ``(lo + hi) / 2``
         twice = np.arange(2 * self.n + 1, dtype=np.float64)
-        self._table = array("d", special.ndtri((0.5 * twice + 0.5) / (self.n + 1)).tobytes())
+        self.table = special.ndtri((0.5 * twice + 0.5) / (self.n + 1))
+        self._table = array("d", self.table.tobytes())  # the same values, for scalar lookups
 
     def _bounds(self, x: float) -> tuple[int, int]:
         """``searchsorted`` left and right of ``x`` (NaN sorts last, as numpy puts it)."""
