@@ -18,17 +18,19 @@ import json, logging
 import numba
 import numpy as np
 logging.disable(logging.INFO)
-from fmguard.engine import buffer, covariance, replay
+from fmguard.engine import buffer, covariance, online_tests, replay
 from fmguard.runtime.warmup import warm_up
 from fmguard.bench.service import _bench_runtime
 from fmguard.payloads import encode_binary, encode_json
 
 def signatures():
     out = {}
-    for mod in (buffer, covariance, replay):
+    for mod in (buffer, covariance, online_tests, replay):
         for name in dir(mod):
             f = getattr(mod, name)
-            if isinstance(f, numba.core.registry.CPUDispatcher):
+            # helpers inlined into the kernels are never called from Python
+            inlined = getattr(f, "targetoptions", {}).get("inline") == "always"
+            if isinstance(f, numba.core.registry.CPUDispatcher) and not inlined:
                 out[f"{mod.__name__}.{name}"] = sorted(str(s) for s in f.signatures)
     return out
 

@@ -1,8 +1,8 @@
 """Warm-up: the engine's compiled kernels loaded (or compiled) before the first sample.
 
 The detectors' online step runs numba kernels (:func:`fmguard.engine.covariance.residual_statistic`,
-the buffer writes of :mod:`fmguard.engine.buffer`, the tracker's and the replay fingerprint's
-updates). numba compiles a kernel on its first call for each argument type (a read-only
+:func:`fmguard.engine.online_tests.online_tests`, the buffer writes of
+:mod:`fmguard.engine.buffer`, the tracker's and the replay fingerprint's updates). numba compiles a kernel on its first call for each argument type (a read-only
 view of a binary payload is another type than a JSON sample's writable array) and keeps the
 machine code in its on-disk cache. In a fresh install the first online round would pay that
 compilation: about 1.2 s here for the engine's kernels, every stream of that round late by as
@@ -34,9 +34,8 @@ log = logging.getLogger(__name__)
 _lock = threading.Lock()
 _seconds: float | None = None
 
-#: the throwaway detector: small and calibrated quickly; ``step`` and ``replay`` are the tests
-#: with compiled kernels (the CUSUMs' are numpy, and their Monte Carlo threshold would cost
-#: 0.4 s here)
+#: the throwaway detector: small, calibrated quickly, the default tests (the CUSUMs'
+#: Monte Carlo thresholds for its 80 calibration scores cost about 0.4 s here)
 _M, _L, _T_C, _ONLINE = 3, 16, 80, 60
 
 
@@ -55,7 +54,7 @@ def warm_up() -> float:
 
 
 def _exercise() -> None:
-    cfg = DetectorConfig(m=_M, L=_L, T_c=_T_C, tests=("step", "replay"))
+    cfg = DetectorConfig(m=_M, L=_L, T_c=_T_C)
     det = StreamDetector(cfg)
     forecaster = ARForecaster(threads=1)
     rng = np.random.default_rng(0)
