@@ -1,11 +1,13 @@
 """Warm-up: the engine's compiled kernels loaded (or compiled) before the first sample.
 
-The detectors' online step runs numba kernels (:func:`fmguard.engine.covariance.residual_statistic`,
+The detectors' online step runs numba kernels
+(:func:`fmguard.engine.covariance.residual_statistic`,
 :func:`fmguard.engine.online_tests.online_tests`, the buffer writes of
-:mod:`fmguard.engine.buffer`, the tracker's and the replay fingerprint's updates). numba compiles a kernel on its first call for each argument type (a read-only
-view of a binary payload is another type than a JSON sample's writable array) and keeps the
-machine code in its on-disk cache. In a fresh install the first online round would pay that
-compilation: about 1.2 s here for the engine's kernels, every stream of that round late by as
+:mod:`fmguard.engine.buffer`, the tracker's and the replay fingerprint's updates). numba
+compiles a kernel on its first call for each argument type (a read-only view of a binary
+payload is another type than a JSON sample's writable array) and keeps the machine code in
+its on-disk cache. In a fresh install the first online round would pay that compilation:
+4.6 s on a slow day here for the engine's kernels, every stream of that round late by as
 much. :func:`warm_up` pays it at start instead: one throwaway detector, fed samples decoded
 from both payload encodings exactly as the runtime decodes them, is stepped through warmup,
 calibration, online steps, a burst of alarms (quarantine and resynchronisation), a missing
