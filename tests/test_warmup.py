@@ -31,7 +31,9 @@ def signatures():
             # helpers inlined into the kernels are never called from Python
             inlined = getattr(f, "targetoptions", {}).get("inline") == "always"
             if isinstance(f, numba.core.registry.CPUDispatcher) and not inlined:
-                out[f"{mod.__name__}.{name}"] = sorted(str(s) for s in f.signatures)
+                # a kernel imported into another module is listed once, where it is defined
+                key = f"{f.py_func.__module__}.{f.py_func.__qualname__}"
+                out[key] = sorted(str(s) for s in f.signatures)
     return out
 
 before = signatures()

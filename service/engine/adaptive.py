@@ -69,6 +69,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 
 class AdaptiveThreshold:
     """``c`` of the module docstring; :meth:`update` once per online step.
@@ -91,29 +93,38 @@ class AdaptiveThreshold:
         self.eta = float(eta)
         self.x_max = math.log(c_max)
         self.run = int(run)
-        self.x = float(x)  # log c
-        #: the current run of exceedances, counted when it ends if no longer than ``run``
-        self.streak = int(streak)
-        self._c = math.exp(self.x)
+        #: the state ``[x, streak, c]`` in one float64 array, which the compiled online step
+        #: updates in place (:mod:`.online_tests`): ``x = log c``; ``streak`` the current run
+        #: of exceedances, counted when it ends if no longer than ``run``
+        self.values = np.array([float(x), float(int(streak)), math.exp(float(x))])
+
+    @property
+    def x(self) -> float:
+        return float(self.values[0])
+
+    @property
+    def streak(self) -> int:
+        return int(self.values[1])
 
     @property
     def c(self) -> float:
         """The factor on the step threshold for the current step (past steps only), >= 1."""
-        return self._c
+        return float(self.values[2])
 
     def update(self, exceeded: bool) -> None:
         """Fold in this step's outcome of ``g_s > tau_s s c``."""
+        v = self.values
         if exceeded:
-            self.streak += 1
+            v[1] += 1.0
             return
-        if self.x == 0.0 and self.streak == 0:
+        x, streak = float(v[0]), float(v[1])
+        if x == 0.0 and streak == 0.0:
             return  # at its floor with nothing to count: x stays 0, c stays 1 (most steps)
-        x = self.x - self.eta * self.alpha
-        if self.streak <= self.run:
-            x += self.eta * (1.0 - self.alpha) * self.streak  # the short run, counted now
-        self.streak = 0
-        self.x = min(self.x_max, max(0.0, x))
-        self._c = math.exp(self.x)
+        x = x - self.eta * self.alpha
+        if streak <= self.run:
+            x += self.eta * (1.0 - self.alpha) * streak  # the short run, counted now
+        x = min(self.x_max, max(0.0, x))
+        v[0], v[1], v[2] = x, 0.0, math.exp(x)
 
     def state(self) -> dict[str, float | int]:
         return {"x": self.x, "streak": self.streak}

@@ -112,7 +112,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from .adaptive import AdaptiveThreshold, factor
 from .buffer import Ring, push_blend, push_pair
 from .covariance import CovarianceTracker, ledoit_wolf, residual_statistic, sample_covariance
-from .online_tests import online_tests
+from .online_tests import CUSUM, LOWER, REPLAY, STEP, online_step, pack_params
 from .parity import Parity
 from .replay import ReplayFingerprint
 from .scale import LocalScale
@@ -433,6 +433,9 @@ class _Online:
         #: whether the step's tests run compiled (:func:`_compiled_tests_apply`; None: not
         #: decided yet, on the first online step)
         self.compiled: bool | None = None
+        self.params: np.ndarray | None = None  # online_step's parameters, when compiled
+        self.kargs: tuple | None = None  # its arguments that change only with the arrays
+        self.u = np.zeros(0)  # its scratch u = sigma^-1 r (m values once online)
 
 
 class StreamDetector:
@@ -571,6 +574,11 @@ class StreamDetector:
     ) -> Step:
         """:meth:`update` on arrays already validated (by :meth:`validate`, and finite
         forecasts of shape ``(m,)``): the batched path validates each sample once."""
+        on = self._on
+        if on is not None and on.kargs is not None and y_hat_raw is None and y_hat is not None:
+            # online on the compiled path since an earlier step (the common case)
+            self.k += 1
+            return self._online_compiled(y_tilde, y_hat)
         phase = self.phase
         if phase is not Phase.WARMUP and y_hat is None:
             raise DetectorError(f"a forecast is needed in the {phase.value} phase")
@@ -681,54 +689,111 @@ class StreamDetector:
                 fired.append("lower")
         return g_s, u, r, c_s
 
-    def _tests_compiled(
-        self, y_tilde: np.ndarray, y_hat: np.ndarray, tau_s: float
-    ) -> tuple[float, np.ndarray, np.ndarray, float, bool, bool, bool]:
-        """:meth:`_tests` and the local scale's update in one compiled pass
-        (:func:`fmguard.engine.online_tests.online_tests`), where :func:`_compiled_tests_apply`
-        holds; returns ``(g_s, u, r, c_s, step, cusum, lower)``."""
+    def _online_compiled(self, y_tilde: np.ndarray, y_hat: np.ndarray) -> Step:
+        """:meth:`_online` of a stream that is not quarantined, where
+        :func:`_compiled_tests_apply` holds: the tests, the local scale, the replay
+        fingerprint, line 12 and the tracker in one compiled pass
+        (:func:`fmguard.engine.online_tests.online_step`), the bookkeeping here. Kept
+        short: at S = 100 streams it runs 5,000 times a second."""
         on = self._on
         assert on is not None
+        tr, rp, B = on.tracker, on.replay, self._B
+        kargs = on.kargs
+        if (
+            kargs is None
+            or (tr is not None and kargs[0] is not tr.inv)  # the tracker's refresh
+            or (rp is not None and kargs[13] is not rp._lead_ring)  # new replay leads
+        ):
+            kargs = on.kargs = self._kernel_args()
+        on.steps += 1
+        track = tr is not None and (tr.updates + 1) % tr.refresh != 0  # else: refresh, below
+        r = np.empty(self.config.m)
+        flags, g_s, c_s = online_step(
+            y_tilde, y_hat, r, on.u, on.mismatch, 0 if rp is None else rp._n,
+            0 if rp is None else rp._head, B.head, track, *kargs,
+        )  # fmt: skip
+        if rp is not None:  # ReplayFingerprint.update's bookkeeping
+            rp._head = (rp._head + 1) % rp.H
+            rp._n = min(rp._n + 1, rp.H)
+            if rp._head == 0:
+                rp._choose_leads()
+        fired = _FIRED[flags & _TESTS_MASK]
+        tau_s = cast(float, self.tau_s)
+        if fired:
+            self.consecutive_alarms += 1
+            for t in fired:
+                self.alarms_by_test[t] = self.alarms_by_test.get(t, 0) + 1
+            self._push(y_hat, y_tilde)  # protected buffer: the forecast stands in
+            return Step(self.k, Phase.ONLINE, y_tilde, y_hat, r, g_s, tau_s * c_s, True,
+                        y_hat, False, fired, ())  # fmt: skip
+        # the kernel wrote line 12 into both rings and stepped the tracker
+        self.consecutive_alarms = 0
+        self._consistent = 0
+        self.ahead = None
+        B._advance()
+        self._B_raw._advance()
+        if tr is not None:
+            if track:
+                tr.updates += 1
+            else:
+                tr.update(r, g_s, on.u)  # the refresh step (its inverse from sigma)
+            if on.steps % 100 == 0:
+                self._check_mismatch()
+        return Step(self.k, Phase.ONLINE, y_tilde, y_hat, r, g_s, tau_s * c_s, False,
+                    y_tilde, False, (), ())  # fmt: skip
+
+    def _kernel_args(self) -> tuple:
+        """The arguments of :func:`fmguard.engine.online_tests.online_step` that change
+        only with the detector's arrays (the tracker's refresh replaces its inverse, the
+        replay fingerprint its lead channels every ``H`` steps: :meth:`_online_compiled`
+        checks both)."""
+        on = self._on
+        assert on is not None and on.params is not None and self.tau_s is not None
         a, b, lo = on.adaptive, on.adaptive_cusum, on.adaptive_lower
         cu, sc, ns = on.cusum, on.scale, on.scores
         assert a is not None and b is not None and lo is not None
         assert cu is not None and sc is not None and ns is not None
-        inv = on.tracker.inv if on.tracker is not None else self.sigma_hat_inv
+        tr, rp = on.tracker, on.replay
+        if tr is not None:
+            if not (tr.sigma.flags.c_contiguous and tr.inv.flags.c_contiguous):
+                tr.sigma = np.ascontiguousarray(tr.sigma)  # e.g. restored from a snapshot
+                tr.inv = np.ascontiguousarray(tr.inv)
+            inv: np.ndarray | None = tr.inv
+            sigma, lam = tr.sigma, tr.lam
+        else:
+            inv, sigma, lam = self.sigma_hat_inv, _NO_MATRIX, 0.0
         assert inv is not None
-        m = self.config.m
-        r, u = np.empty(m), np.empty(m)
-        (g_s, c_s, step, up, low, a.x, a.streak, a._c, b.x, b.streak, b._c, lo.x,
-         lo.streak, lo._c, cu.up, cu.low, sc.ewma) = online_tests(
-            y_tilde, y_hat, inv, r, u, tau_s, on.mismatch,
-            a.alpha, a.eta, a.x_max, a.run, a.x, a.streak, a._c,
-            b.alpha, b.eta, b.x_max, b.run, b.x, b.streak, b._c,
-            lo.alpha, lo.eta, lo.x_max, lo.run, lo.x, lo.streak, lo._c,
-            ns.sorted, ns.table, cu.kappa, cu._scale, cu.kappa_low, cu.h_up, cu.h_low, cu.up,
-            cu.low, sc.g_bar, sc.tau, sc.lam, sc.ewma,
-        )  # fmt: skip
-        return g_s, u, r, c_s, step, up, low
+        if rp is not None:
+            replay = (True, rp._ring, rp._leads, rp._lead_ring, rp._run, rp._z, rp._inv_d,
+                      rp._thresh)  # fmt: skip
+        else:
+            replay = (False, _NO_MATRIX, _NO_INDEX, _NO_MATRIX, _NO_INDEX, _NO_VECTOR,
+                      _NO_VECTOR, 0.0)  # fmt: skip
+        B, R = self._B, self._B_raw
+        assert B.head == R.head and B.L == R.L  # pushed in step since they were made
+        return (inv, float(self.tau_s), on.params, a.values, b.values, lo.values, cu.values,
+                sc.values, ns.sorted, ns.table, *replay, B.data, R.data, B.L, sigma,
+                lam)  # fmt: skip
 
     def _online(self, y_tilde: np.ndarray, y_hat: np.ndarray, y_hat_raw: np.ndarray | None) -> Step:
         cfg, on, tau_s = self.config, self._on, self.tau_s
         assert on is not None and tau_s is not None  # online: calibration happened
+        if on.compiled is None:
+            on.compiled = _compiled_tests_apply(on, cfg)
+            if on.compiled:
+                assert on.cusum is not None and on.scale is not None
+                on.u = np.zeros(cfg.m)
+                on.params = pack_params(
+                    (on.adaptive, on.adaptive_cusum, on.adaptive_lower), on.cusum, on.scale,
+                    0 if on.replay is None else on.replay.W, cfg.theta,
+                )  # fmt: skip
+        if on.compiled and y_hat_raw is None:
+            # the common case in one compiled pass (module .online_tests): the same values
+            return self._online_compiled(y_tilde, y_hat)
         on.steps += 1
         fired: list[str] = []
         events: list[str] = []
-        scaled = False  # the local scale has folded in this step's g_s
-        if on.compiled is None:
-            on.compiled = _compiled_tests_apply(on, cfg)
-        if on.compiled and y_hat_raw is None:
-            # the common case in one compiled pass (module .online_tests): the same values
-            g_s, u, r, c_s, step_alarm, up, low = self._tests_compiled(y_tilde, y_hat, tau_s)
-            scaled = True
-            if step_alarm:
-                fired.append("step")
-            if up:
-                fired.append("cusum")
-            if low:
-                fired.append("lower")
-        else:
-            g_s, u, r, c_s = self._tests(y_tilde, y_hat, tau_s, fired)
+        g_s, u, r, c_s = self._tests(y_tilde, y_hat, tau_s, fired)
         # buffer-independent tests
         independent: list[str] = []
         if on.subspace is not None:
@@ -795,7 +860,7 @@ class StreamDetector:
             estimate = y_tilde
             if not resync:  # the resync step's residual is against the raw forecast
                 self._track(r, g_s, u, y_tilde)
-        if on.scale is not None and not scaled:
+        if on.scale is not None:
             on.scale.update(g_s)
         step = Step(self.k, Phase.ONLINE, y_tilde, y_hat, r, g_s, tau_s * c_s, alarm, estimate,
                     False, tuple(fired), tuple(events))  # fmt: skip
@@ -817,6 +882,13 @@ class StreamDetector:
         on.tracker.update(r if on.all_active else r[on.active], g_s, u)
         if on.subspace is not None:
             on.subspace.track(y, _SUBSPACE_LAM)
+        self._check_mismatch()
+
+    def _check_mismatch(self) -> None:
+        """Every 100 online steps: ``mismatch = tr(sigma_cal^-1 sigma_now) / m`` (status'
+        ``calibration_mismatch``, and the lower CUSUM's reference)."""
+        on = self._on
+        assert on is not None and on.tracker is not None
         if on.steps % 100 == 0 and on.sigma_cal is not None:
             on.mismatch = float(np.trace(np.linalg.solve(on.sigma_cal, on.tracker.sigma)))
             on.mismatch /= on.sigma_cal.shape[0]
@@ -1252,6 +1324,18 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
         on.replay._n, on.replay._head = int(rp["n"]), int(rp["head"])
         on.replay._run = _load(rp["run"], np.int64)
     return on
+
+
+#: the tests behind :func:`fmguard.engine.online_tests.online_step`'s flags, in the order
+#: the Python path lists them
+_FLAG_TESTS = ((STEP, "step"), (CUSUM, "cusum"), (LOWER, "lower"), (REPLAY, "replay"))
+_TESTS_MASK = STEP | CUSUM | LOWER | REPLAY
+#: the tests that fired, for each value of ``flags & _TESTS_MASK``
+_FIRED = tuple(tuple(name for bit, name in _FLAG_TESTS if f & bit) for f in range(_TESTS_MASK + 1))
+#: empty stand-ins for the arrays of a part that is off (no replay fingerprint, no tracker)
+_NO_MATRIX = np.zeros((0, 0))
+_NO_VECTOR = np.zeros(0)
+_NO_INDEX = np.zeros(0, dtype=np.int64)
 
 
 def _compiled_tests_apply(on: _Online, cfg: DetectorConfig) -> bool:

@@ -1,23 +1,28 @@
-"""The default profile's upper- and lower-tail tests of one online step, in one compiled pass.
+"""The default profile's online step for a stream that is not quarantined, in one compiled pass.
 
 Per online step the default profile computes Algorithm 1's statistic (lines 9-10), tests it
 against the locally scaled, corrected threshold (line 11 with :mod:`.scale` and
-:mod:`.adaptive`), updates the step threshold's correction, turns ``g_s`` into normal scores
+:mod:`.adaptive`), updates that correction, turns ``g_s`` into normal scores
 (:class:`fmguard.engine.sequential.NormalScores`), steps both CUSUMs
-(:class:`fmguard.engine.sequential.Cusum`), updates their corrections and folds ``g_s`` into
-the local scale. In Python that is about twenty small calls and attribute updates per stream
-and step; :func:`online_tests` does all of it in one call, on the objects' scalars passed in
-and their new values returned (the objects keep their state: the caller writes the values
-back, so snapshots, status and the Python path see one state).
+(:class:`fmguard.engine.sequential.Cusum`) and their corrections, folds ``g_s`` into the local
+scale, runs the replay fingerprint (:mod:`.replay`), and, when no test fired, writes line 12's
+blend into both buffers (:mod:`.buffer`) and folds the residual into the tracked
+``sigma_hat`` (:class:`fmguard.engine.covariance.CovarianceTracker`). In Python that is some
+forty small calls and attribute updates per stream and step; :func:`online_step` does them in
+one call. The objects keep their state in small float64 arrays (``values`` of the corrections, the
+CUSUM and the local scale; the rings, the fingerprint's and the tracker's arrays), which the
+kernel updates in place, so snapshots, status and the Python path see one state; the
+detector does the integer bookkeeping (ring heads, the tracker's count) after the call.
 
 It is the same arithmetic, in the same order, as the Python path of
 :meth:`fmguard.engine.StreamDetector._online` (``tests/unit/test_online_tests.py`` steps a
 detector both ways over nominal data, alarms, quarantines and resyncs and compares every
-step); ``g_s`` is :func:`fmguard.engine.covariance.residual_statistic`'s, summed in index
-order. It runs where the default profile's common case holds (every channel active, the
-step, CUSUM and lower tests with their corrections, the local scale, no exact repeats in
-calibration, no subspace or parity test) and the stream is not quarantined (the local scale
-then folds in this step's final ``g_s``); every other step takes the Python path.
+step and the state after it); ``g_s`` is :func:`fmguard.engine.covariance.residual_statistic`'s,
+summed in index order. It runs where the default profile's common case holds (every channel
+active, the step, CUSUM and lower tests with their corrections, the local scale, no exact
+repeats in calibration, no subspace or parity test) and the stream is not quarantined; every
+other step takes the Python path. Alarmed steps (the forecast stands in the buffer) and the
+tracker's periodic refresh are finished in Python.
 """
 
 from __future__ import annotations
@@ -27,22 +32,39 @@ import math
 import numpy as np
 from numba import njit
 
+from .buffer import _write_blend
+from .covariance import _track_step
+from .replay import _replay_step
+
+#: ``flags`` bits of :func:`online_step`: the tests that fired, and whether the buffers and
+#: the tracker were written (no test fired)
+STEP, CUSUM, LOWER, REPLAY, WRITTEN = 1, 2, 4, 8, 16
+
+#: ``params`` of :func:`online_step`, by index: the three corrections' ``(alpha, eta,
+#: log c_max, run)`` (step, upper CUSUM, lower CUSUM), the CUSUM's ``(kappa, 1/sqrt(v),
+#: kappa_low, h_up, h_low)``, the local scale's ``(g_bar, tau, lam)``, the replay window ``W``
+#: and line 12's ``theta``
+N_PARAMS = 22
+
 
 @njit(cache=True, inline="always")
-def _adapt(
-    exceeded: bool, alpha: float, eta: float, x_max: float, run: int, x: float, streak: int,
-    c: float,
-) -> tuple[float, int, float]:  # fmt: skip
-    """:meth:`fmguard.engine.adaptive.AdaptiveThreshold.update`: the new ``(x, streak, c)``."""
+def _adapt(exceeded: bool, p: np.ndarray, i: int, v: np.ndarray) -> None:
+    """:meth:`fmguard.engine.adaptive.AdaptiveThreshold.update` on ``v = [x, streak, c]``
+    with the parameters ``p[i : i + 4] = (alpha, eta, log c_max, run)``."""
     if exceeded:
-        return x, streak + 1, c
-    if x == 0.0 and streak == 0:
-        return x, streak, c
-    nx = x - eta * alpha
-    if streak <= run:
-        nx += eta * (1.0 - alpha) * streak
-    nx = min(x_max, max(0.0, nx))
-    return nx, 0, math.exp(nx)
+        v[1] += 1.0
+        return
+    x, streak = v[0], v[1]
+    if x == 0.0 and streak == 0.0:
+        return
+    alpha, eta = p[i], p[i + 1]
+    x = x - eta * alpha
+    if streak <= p[i + 3]:
+        x += eta * (1.0 - alpha) * streak
+    x = min(p[i + 2], max(0.0, x))
+    v[0] = x
+    v[1] = 0.0
+    v[2] = math.exp(x)
 
 
 @njit(cache=True, inline="always")
@@ -69,32 +91,25 @@ def _score(sorted_: np.ndarray, table: np.ndarray, x: float) -> float:
 
 
 @njit(cache=True)
-def online_tests(
-    y: np.ndarray, y_hat: np.ndarray, inv: np.ndarray, r: np.ndarray, u: np.ndarray,
-    tau_s: float, mismatch: float,
-    a_alpha: float, a_eta: float, a_xmax: float, a_run: int, a_x: float, a_streak: int,
-    a_c: float,
-    b_alpha: float, b_eta: float, b_xmax: float, b_run: int, b_x: float, b_streak: int,
-    b_c: float,
-    l_alpha: float, l_eta: float, l_xmax: float, l_run: int, l_x: float, l_streak: int,
-    l_c: float,
+def online_step(
+    y: np.ndarray, y_hat: np.ndarray, r: np.ndarray, u: np.ndarray, mismatch: float,
+    rp_n: int, rp_head: int, head: int, track: bool,
+    inv: np.ndarray, tau_s: float, p: np.ndarray,
+    a_v: np.ndarray, b_v: np.ndarray, l_v: np.ndarray, cu_v: np.ndarray, sc_v: np.ndarray,
     sorted_: np.ndarray, table: np.ndarray,
-    kappa: float, z_scale: float, kappa_low: float, h_up: float, h_low: float, up: float,
-    low: float,
-    g_bar: float, s_tau: float, s_lam: float, ewma: float,
-):  # fmt: skip
-    """One online step's tests (module docstring); ``r``, ``u`` are written.
-
-    Arguments: the sample and forecast, ``sigma_hat^-1`` (tracked), ``tau_s``, the tracked
-    covariance's mismatch; the three corrections' ``(alpha, eta, log c_max, run, x, streak,
-    c)`` (``a_`` step, ``b_`` upper CUSUM, ``l_`` lower CUSUM); the normal scores' sorted
-    calibration scores and table; the CUSUM's ``(kappa, 1/sqrt(v), kappa_low, h_up, h_low,
-    up, low)``; the local scale's ``(g_bar, tau, lam, ewma)``.
-
-    Returns ``(g_s, c_s, step, cusum, lower, a_x, a_streak, a_c, b_x, b_streak, b_c,
-    l_x, l_streak, l_c, up, low, ewma)``: the statistic, the step threshold's factor
-    ``c_s = s c`` (the threshold is ``tau_s c_s``), which tests fired, and every new state
-    value.
+    replay: bool, hist: np.ndarray, leads: np.ndarray, lead_ring: np.ndarray,
+    run: np.ndarray, z: np.ndarray, inv_d: np.ndarray, rp_thresh: float,
+    B: np.ndarray, R: np.ndarray, L: int, sigma: np.ndarray, lam: float,
+) -> tuple[int, float, float]:  # fmt: skip
+    """One online step (module docstring); returns ``(flags, g_s, c_s)``, ``flags`` the
+    bits :data:`STEP` ... :data:`WRITTEN`, ``c_s = s c`` the step threshold's factor (the
+    threshold is ``tau_s c_s``). The first nine arguments change every step; the others
+    only with the detector's arrays (``StreamDetector._kernel_args``). ``r``, ``u`` are
+    written; ``a_v``, ``b_v``, ``l_v`` (the corrections' ``[x, streak, c]``), ``cu_v``
+    (``[up, low]``), ``sc_v`` (``[ewma]``), the replay arrays (``replay``: the fingerprint
+    runs, at ``rp_n`` held samples and ring position ``rp_head``), ``B``, ``R`` (at ``head``,
+    when no test fired) and, with ``track`` and no test fired, ``sigma`` and ``inv`` are
+    updated in place.
     """
     # lines 9-10: r = y~ - y_hat, u = sigma^-1 r, g_s = r' u
     m = y.shape[0]
@@ -108,25 +123,56 @@ def online_tests(
         u[i] = acc
         g += r[i] * acc
     # line 11 against tau_s s c (local scale, online correction)
-    s = ewma
-    c_s = s * a_c
+    s = sc_v[0]
+    c_s = s * a_v[2]
     step = g > tau_s * c_s
-    a_x, a_streak, a_c = _adapt(step, a_alpha, a_eta, a_xmax, a_run, a_x, a_streak, a_c)
+    _adapt(step, p, 0, a_v)
     # the CUSUMs on normal scores: the upper side on the locally scaled score, the lower
     # side against the louder of the calibrated and the tracked sigma_hat
     z_up = _score(sorted_, table, g / s)
     cm = max(1.0, mismatch)
-    z = z_up if (s == 1.0 and cm == 1.0) else _score(sorted_, table, g * cm)
-    zl = z * z_scale
+    zs = z_up if (s == 1.0 and cm == 1.0) else _score(sorted_, table, g * cm)
+    z_scale = p[13]
+    zl = zs * z_scale
     zu = z_up * z_scale
-    up = max(0.0, up + zu - kappa)
-    low = max(0.0, low - zl - kappa_low)
-    cusum = up > h_up * b_c
-    lower = low > h_low * l_c
-    b_x, b_streak, b_c = _adapt(cusum, b_alpha, b_eta, b_xmax, b_run, b_x, b_streak, b_c)
-    l_x, l_streak, l_c = _adapt(lower, l_alpha, l_eta, l_xmax, l_run, l_x, l_streak, l_c)
+    up = max(0.0, cu_v[0] + zu - p[12])
+    low = max(0.0, cu_v[1] - zl - p[14])
+    cu_v[0] = up
+    cu_v[1] = low
+    cusum = up > p[15] * b_v[2]
+    lower = low > p[16] * l_v[2]
+    _adapt(cusum, p, 4, b_v)
+    _adapt(lower, p, 8, l_v)
+    # the replay fingerprint (independent of the buffer)
+    hit = False
+    if replay:
+        j = _replay_step(hist, leads, lead_ring, run, z, y, inv_d, rp_n, rp_head, rp_thresh)
+        hit = run[j] >= p[20]
+    flags = (STEP if step else 0) | (CUSUM if cusum else 0) | (LOWER if lower else 0)
+    flags |= REPLAY if hit else 0
+    if flags == 0:
+        # line 12 on both rings, and sigma_hat follows the non-alarmed residual
+        _write_blend(B, R, head, L, y, y_hat, p[21])
+        if track:
+            c = lam / (1.0 - lam)
+            _track_step(sigma, inv, r, u, lam, c / (1.0 + c * g))
+        flags |= WRITTEN
     # the local scale folds in this step's g_s (clipped at tau s) for the next step
-    e = min(g, s_tau * s) / g_bar
-    ewma = max(1.0, ewma + s_lam * (e - ewma))
-    return (g, c_s, step, cusum, lower, a_x, a_streak, a_c, b_x, b_streak, b_c,
-            l_x, l_streak, l_c, up, low, ewma)  # fmt: skip
+    e = min(g, p[18] * s) / p[17]
+    sc_v[0] = max(1.0, s + p[19] * (e - s))
+    return flags, g, c_s
+
+
+def pack_params(
+    corrections: tuple, cusum, scale, replay_window: int, theta: float
+) -> np.ndarray:  # fmt: skip
+    """The ``params`` array of :func:`online_step` from the detector's objects (once per
+    calibration: none of these change online)."""
+    p = np.empty(N_PARAMS)
+    for k, a in enumerate(corrections):
+        p[4 * k : 4 * k + 4] = (a.alpha, a.eta, a.x_max, a.run)
+    p[12:17] = (cusum.kappa, cusum._scale, cusum.kappa_low, cusum.h_up, cusum.h_low)
+    p[17:20] = (scale.g_bar, scale.tau, scale.lam)
+    p[20] = replay_window
+    p[21] = theta
+    return p

@@ -57,7 +57,13 @@ class LocalScale:
         self.tau = float(tau)
         self.halflife = float(halflife)
         self.lam = 1.0 - 2.0 ** (-1.0 / halflife)
-        self.ewma = float(ewma)
+        #: ``[ewma]``, a float64 array the compiled online step updates in place
+        #: (:mod:`.online_tests`)
+        self.values = np.array([float(ewma)])
+
+    @property
+    def ewma(self) -> float:
+        return float(self.values[0])
 
     @classmethod
     def from_scores(cls, scores: np.ndarray, tau: float, halflife: float) -> LocalScale:
@@ -68,9 +74,10 @@ class LocalScale:
     @property
     def s(self) -> float:
         """The scale for the current step (from past steps only), at least 1."""
-        return self.ewma
+        return float(self.values[0])
 
     def update(self, g: float) -> None:
         """Fold in this step's ``g_s`` (clipped at ``tau s``) for the next step's scale."""
-        e = min(g, self.tau * self.s) / self.g_bar
-        self.ewma = max(1.0, self.ewma + self.lam * (e - self.ewma))
+        ewma = float(self.values[0])
+        e = min(g, self.tau * ewma) / self.g_bar
+        self.values[0] = max(1.0, ewma + self.lam * (e - ewma))

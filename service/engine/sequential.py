@@ -186,8 +186,25 @@ class Cusum:
         inf = float("inf")
         self.h_up = inf if alpha_up is None else cusum_threshold(n, kappa, alpha_up)
         self.h_low = inf if alpha_low is None else cusum_threshold(n, self.kappa_low, alpha_low)
-        self.up = 0.0
-        self.low = 0.0
+        #: the statistics ``[up, low]`` in one float64 array, which the compiled online step
+        #: updates in place (:mod:`.online_tests`)
+        self.values = np.zeros(2)
+
+    @property
+    def up(self) -> float:
+        return float(self.values[0])
+
+    @up.setter
+    def up(self, value: float) -> None:
+        self.values[0] = value
+
+    @property
+    def low(self) -> float:
+        return float(self.values[1])
+
+    @low.setter
+    def low(self, value: float) -> None:
+        self.values[1] = value
 
     def update(
         self, z: float, z_low: float | None = None, up_factor: float = 1.0,
@@ -200,10 +217,11 @@ class Cusum:
         :mod:`fmguard.engine.adaptive`, 1 without them)."""
         zl = (z if z_low is None else z_low) * self._scale
         z *= self._scale
-        self.up = max(0.0, self.up + z - self.kappa)
-        self.low = max(0.0, self.low - zl - self.kappa_low)
-        return self.up > self.h_up * up_factor, self.low > self.h_low * low_factor
+        v = self.values
+        up = max(0.0, float(v[0]) + z - self.kappa)
+        low = max(0.0, float(v[1]) - zl - self.kappa_low)
+        v[0], v[1] = up, low
+        return up > self.h_up * up_factor, low > self.h_low * low_factor
 
     def reset(self) -> None:
-        self.up = 0.0
-        self.low = 0.0
+        self.values[:] = 0.0

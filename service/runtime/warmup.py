@@ -28,6 +28,7 @@ import numpy as np
 
 from ..engine import DetectorConfig, StreamDetector, prefetch, step_batch
 from ..engine.covariance import CovarianceTracker
+from ..engine.online_tests import N_PARAMS, online_step
 from ..forecasters.ar import ARForecaster
 from ..payloads import decode, encode_binary, encode_json
 
@@ -36,8 +37,9 @@ log = logging.getLogger(__name__)
 _lock = threading.Lock()
 _seconds: float | None = None
 
-#: the throwaway detector: small, calibrated quickly, the default tests (the CUSUMs'
-#: Monte Carlo thresholds for its 80 calibration scores cost about 0.4 s here)
+#: the throwaway detector: small, calibrated quickly; ``step`` and ``replay`` only (with the
+#: CUSUMs, their Monte Carlo thresholds would cost 0.4 s here: the compiled online step
+#: they enable is called directly, :func:`_online_step`)
 _M, _L, _T_C, _ONLINE = 3, 16, 80, 60
 
 
@@ -56,7 +58,7 @@ def warm_up() -> float:
 
 
 def _exercise() -> None:
-    cfg = DetectorConfig(m=_M, L=_L, T_c=_T_C)
+    cfg = DetectorConfig(m=_M, L=_L, T_c=_T_C, tests=("step", "replay"))
     det = StreamDetector(cfg)
     forecaster = ARForecaster(threads=1)
     rng = np.random.default_rng(0)
@@ -73,5 +75,24 @@ def _exercise() -> None:
         step_batch([(det, sample)], forecaster, validated=True)
         if k % 3 == 0:
             prefetch([det], forecaster)
-    # the tracker's refresh step (every ``refresh`` updates, 1000 by default)
+        if k >= n_calibrate:
+            _online_step(meas.y)
+    # the tracker's Python update (a quarantined stream's steps) and its refresh step
+    CovarianceTracker(np.eye(_M), halflife=10.0).update(np.ones(_M), float(_M))
     CovarianceTracker(np.eye(_M), halflife=10.0, refresh=1).update(np.ones(_M), float(_M))
+
+
+def _online_step(y: np.ndarray) -> None:
+    """:func:`fmguard.engine.online_tests.online_step` on arrays of the types a stream's
+    detector passes (``y`` as decoded: read-only from a binary payload, writable from JSON)."""
+    m, H = y.size, 8
+    vec = np.zeros(m)
+    mat = np.eye(m)
+    online_step(
+        y, vec.copy(), np.empty(m), np.empty(m), 1.0, 0, 0, 0, True,
+        mat.copy(), 10.0, np.ones(N_PARAMS), np.zeros(3), np.zeros(3), np.zeros(3),
+        np.zeros(2), np.ones(1), np.arange(4.0), np.zeros(9),
+        True, np.zeros((2 * H, m)), np.zeros(1, dtype=np.int64), np.zeros((1, 2 * H)),
+        np.zeros(H, dtype=np.int64), np.zeros(m), np.ones(m), 1e-3,
+        np.zeros((m, 2 * _L)), np.zeros((m, 2 * _L)), _L, mat.copy(), 0.01,
+    )  # fmt: skip

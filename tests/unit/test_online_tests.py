@@ -30,7 +30,22 @@ def _state(det: StreamDetector) -> tuple[float, ...]:
     assert on is not None
     a, b, lo = on.adaptive, on.adaptive_cusum, on.adaptive_lower
     return (on.cusum.up, on.cusum.low, a.x, a.streak, b.x, b.streak, lo.x, lo.streak,
-            on.scale.ewma)  # fmt: skip
+            on.scale.ewma, on.mismatch, det.consecutive_alarms)  # fmt: skip
+
+
+def _assert_same_arrays(fast: StreamDetector, slow: StreamDetector, k: int) -> None:
+    """The buffers, the tracker and the replay fingerprint hold the same values."""
+    f, s = fast._on, slow._on
+    assert f is not None and s is not None
+    for x, y in ((fast._B, slow._B), (fast._B_raw, slow._B_raw)):
+        assert (x.head, x.n) == (y.head, y.n), k
+        np.testing.assert_array_equal(x.data, y.data, err_msg=str(k))
+    assert f.tracker.updates == s.tracker.updates, k
+    np.testing.assert_array_equal(f.tracker.sigma, s.tracker.sigma, err_msg=str(k))
+    np.testing.assert_array_equal(f.tracker.inv, s.tracker.inv, err_msg=str(k))
+    assert (f.replay._head, f.replay._n) == (s.replay._head, s.replay._n), k
+    np.testing.assert_array_equal(f.replay._run, s.replay._run, err_msg=str(k))
+    np.testing.assert_array_equal(f.replay._ring, s.replay._ring, err_msg=str(k))
 
 
 def test_compiled_tests_equal_the_python_path() -> None:
@@ -56,12 +71,16 @@ def test_compiled_tests_equal_the_python_path() -> None:
         np.testing.assert_array_equal(a.estimate, b.estimate)
         assert a.tau_s == b.tau_s or abs(a.tau_s / b.tau_s - 1) < 1e-14, k  # exp's last bit
         np.testing.assert_allclose(_state(fast), _state(slow), rtol=1e-13, atol=0, err_msg=k)
+        if k % 50 == 0 or a.alarm:
+            _assert_same_arrays(fast, slow, k)
         fired += a.alarm
         seen.update(a.tests)
     assert compiled_steps > 2000
     assert {"step", "cusum", "lower"} <= seen, seen
     assert fast.resyncs == slow.resyncs > 0
     assert fired > 50
+    assert fast._on.tracker.updates > fast._on.tracker.refresh  # a refresh step ran
+    _assert_same_arrays(fast, slow, len(y))
     assert max(fast._on.adaptive.x, fast._on.adaptive_cusum.x) > 0  # corrections moved
 
 
