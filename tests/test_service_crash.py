@@ -51,7 +51,10 @@ def test_sigkill_and_restart_resumes_online(
     tmp_path, service_process, zenoh_session, collector, matched_publisher, wait_for
 ):
     db = tmp_path / "crash.db"
-    args = ("--L", "20", "--T-c", "20", "--snapshot-interval", "0.5")
+    # --max-jump: the downtime must read as a gap however long the restart takes here (at
+    # 200 Hz the default 1000 is 5 s; beyond it the jump is a counted resync, which this
+    # durability test is not about)
+    args = ("--L", "20", "--T-c", "20", "--snapshot-interval", "0.5", "--max-jump", "100000")
     svc = service_process(db, *args).wait_ready()
     alarms = collector(zenoh_session, "fmguard/crash/alarms")
     pub = matched_publisher(zenoh_session, "fmguard/crash/measurements")
