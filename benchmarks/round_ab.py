@@ -124,6 +124,12 @@ def main(argv: list[str] | None = None) -> int:
     head = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], check=True, capture_output=True, text=True
     ).stdout.strip()
+    dirty = subprocess.run(
+        ["git", "status", "--porcelain", "--untracked-files=no"], check=True,
+        capture_output=True, text=True,
+    ).stdout.strip()  # fmt: skip
+    if dirty:
+        head += "+edits"  # this checkout is HEAD with uncommitted changes
     runs: dict[str, list[dict[str, float]]] = {"baseline": [], "this": []}
     with tempfile.TemporaryDirectory() as tmp:
         pkg = export(rev, Path(tmp))
