@@ -71,6 +71,8 @@ import math
 
 import numpy as np
 
+from .slots import Slot
+
 
 class AdaptiveThreshold:
     """``c`` of the module docstring; :meth:`update` once per online step.
@@ -98,18 +100,11 @@ class AdaptiveThreshold:
         #: of exceedances, counted when it ends if no longer than ``run``
         self.values = np.array([float(x), float(int(streak)), math.exp(float(x))])
 
-    @property
-    def x(self) -> float:
-        return float(self.values[0])
-
-    @property
-    def streak(self) -> int:
-        return int(self.values[1])
-
-    @property
-    def c(self) -> float:
-        """The factor on the step threshold for the current step (past steps only), >= 1."""
-        return float(self.values[2])
+    x = Slot(0, readonly=True)
+    streak = Slot(1, int, readonly=True)
+    c = Slot(
+        2, doc="The step threshold's factor for this step (past steps only), >= 1.", readonly=True
+    )
 
     def update(self, exceeded: bool) -> None:
         """Fold in this step's outcome of ``g_s > tau_s s c``."""

@@ -33,7 +33,7 @@ import numpy as np
 from numba import njit
 
 from .buffer import _write_blend
-from .covariance import _track_step
+from .covariance import _track_step, residual_statistic
 from .replay import _replay_step
 
 #: ``flags`` bits of :func:`online_step`: the tests that fired, and whether the buffers and
@@ -112,16 +112,7 @@ def online_step(
     updated in place.
     """
     # lines 9-10: r = y~ - y_hat, u = sigma^-1 r, g_s = r' u
-    m = y.shape[0]
-    for i in range(m):
-        r[i] = y[i] - y_hat[i]
-    g = 0.0
-    for i in range(m):
-        acc = 0.0
-        for j in range(m):
-            acc += inv[i, j] * r[j]
-        u[i] = acc
-        g += r[i] * acc
+    g = residual_statistic(y, y_hat, inv, r, u)
     # line 11 against tau_s s c (local scale, online correction)
     s = sc_v[0]
     c_s = s * a_v[2]

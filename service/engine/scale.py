@@ -43,6 +43,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .slots import Slot
+
 
 class LocalScale:
     """``s`` of the module docstring; :meth:`update` after each online step.
@@ -61,20 +63,14 @@ class LocalScale:
         #: (:mod:`.online_tests`)
         self.values = np.array([float(ewma)])
 
-    @property
-    def ewma(self) -> float:
-        return float(self.values[0])
+    ewma = Slot(0)
+    s = Slot(0, doc="The scale for the current step (from past steps only), at least 1.")
 
     @classmethod
     def from_scores(cls, scores: np.ndarray, tau: float, halflife: float) -> LocalScale:
         """``g_bar`` = mean of the calibration scores clipped at ``tau``."""
         g_bar = float(np.mean(np.minimum(np.asarray(scores, dtype=np.float64), tau)))
         return cls(max(g_bar, 1e-300), tau, halflife)
-
-    @property
-    def s(self) -> float:
-        """The scale for the current step (from past steps only), at least 1."""
-        return float(self.values[0])
 
     def update(self, g: float) -> None:
         """Fold in this step's ``g_s`` (clipped at ``tau s``) for the next step's scale."""

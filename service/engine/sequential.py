@@ -53,6 +53,8 @@ from functools import lru_cache
 import numpy as np
 from scipy import optimize, special
 
+from .slots import Slot
+
 
 class NormalScores:
     """``x -> Phi^-1((j + 1/2)/(n + 1))``, ``j`` the mid-rank of ``x`` among calibration scores.
@@ -190,21 +192,8 @@ class Cusum:
         #: updates in place (:mod:`.online_tests`)
         self.values = np.zeros(2)
 
-    @property
-    def up(self) -> float:
-        return float(self.values[0])
-
-    @up.setter
-    def up(self, value: float) -> None:
-        self.values[0] = value
-
-    @property
-    def low(self) -> float:
-        return float(self.values[1])
-
-    @low.setter
-    def low(self, value: float) -> None:
-        self.values[1] = value
+    up = Slot(0)
+    low = Slot(1)
 
     def update(
         self, z: float, z_low: float | None = None, up_factor: float = 1.0,
