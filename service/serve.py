@@ -26,7 +26,7 @@ import sys
 import threading
 from typing import Any
 
-from .zenoh_flags import add_zenoh_args, zenoh_config
+from .zenoh_flags import add_zenoh_args, service_transport, zenoh_config
 
 log = logging.getLogger("fmguard.serve")
 
@@ -284,6 +284,9 @@ class Service:
         n = self.runtime.restore()
         if n:
             log.info("resumed %d stream(s) from %s", n, self.settings.db)
+        tuned = service_transport(self.zenoh_conf)
+        if tuned:
+            log.info("zenoh transport: %s", ", ".join(f"{k}={v}" for k, v in tuned.items()))
         self.session = zenoh.open(self.zenoh_conf)
         self.bus = Bus(
             self.session,

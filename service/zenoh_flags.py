@@ -131,6 +131,34 @@ def make_config(
     return conf
 
 
+#: the service's transport settings (json5 values by key), where its configuration leaves
+#: Zenoh's defaults (:func:`service_transport`). ``data_low`` is the queue of the estimates
+#: (priority DATA_LOW, congestion control DROP): Zenoh's 2 batches of 64 KB hold 216 binary
+#: 34-channel estimates, less than one round of a loaded service (a round publishes one per
+#: stream, up to several hundred), and a DROP put into a full queue waits up to
+#: ``congestion_control/drop/wait_before_drop`` (1 ms) on the worker before it drops. 16
+#: batches (1 MB, allocated lazily) hold a round of 1,000 such streams. Measured
+#: (``fmguard bench service --restore-online --streams 1000 --rate 5 --duration 30``, JSON
+#: estimates, alternated): estimates the subscriber never got 10,049 and 6,459 with 2, 347 and
+#: 1 with 16; p99 502 and 319 ms against 231 and 244 ms; max lag 0.47 and 0.29 s against 0.21
+#: and 0.22 s.
+SERVICE_TRANSPORT = {"transport/link/tx/queue/size/data_low": "16"}
+
+
+def service_transport(conf: zenoh.Config) -> dict[str, str]:
+    """Insert :data:`SERVICE_TRANSPORT` into ``conf`` where it holds Zenoh's default value;
+    a value a config file or ``--cfg`` set to anything else stands. Returns what was set."""
+    import zenoh
+
+    zenoh_default = zenoh.Config()
+    applied = {}
+    for key, value in SERVICE_TRANSPORT.items():
+        if json.loads(conf.get_json(key)) == json.loads(zenoh_default.get_json(key)):
+            conf.insert_json5(key, value)
+            applied[key] = value
+    return applied
+
+
 def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
     """The :class:`zenoh.Config` described by the flags of :func:`add_zenoh_args`."""
     return make_config(

@@ -89,3 +89,21 @@ def test_two_sessions_talk_over_loopback(free_port, wait_for):
             wait_for(lambda: pub.matching_status, 10)
             wait_for(lambda: pub.put(b"hi") or got, 10)
     assert got[0] == b"hi"
+
+
+def test_the_service_sizes_its_estimates_queue_unless_told_otherwise(tmp_path):
+    from fmguard.zenoh_flags import SERVICE_TRANSPORT, service_transport
+
+    key = "transport/link/tx/queue/size/data_low"
+    conf = make_config()
+    assert get(conf, key) == 2  # Zenoh's own default
+    assert service_transport(conf) == SERVICE_TRANSPORT
+    assert get(conf, key) == 16
+    # a value the operator chose stands, from --cfg or from a config file
+    conf = make_config(cfg=[f"{key}:8"])
+    assert service_transport(conf) == {}
+    assert get(conf, key) == 8
+    f = tmp_path / "z.json5"
+    f.write_text('{mode: "peer", transport: {link: {tx: {queue: {size: {data_low: 4}}}}}}')
+    conf = make_config(config_file=str(f))
+    assert service_transport(conf) == {} and get(conf, key) == 4

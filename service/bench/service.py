@@ -913,10 +913,13 @@ def bench_service(
 
 
 def real_time(r: dict[str, Any]) -> bool:
-    """The bench's verdict: nothing lost or left queued, at least 98 % of the offered
-    throughput, and no sample older than a second when processed."""
+    """The bench's verdict: nothing lost or left queued, every estimate delivered to the load
+    generator (estimates are DROP by design, :mod:`fmguard.bus`: a missing one is the
+    service's queue overflowing, or its subscriber falling behind), at least 98 % of the
+    offered throughput, and no sample older than a second when processed."""
     return bool(
         r["lost"] == 0
+        and r.get("estimates_missing", 0) == 0
         and r["unprocessed_at_stop"] == 0
         and r["channel_samples_per_s"] is not None
         and r["channel_samples_per_s"] >= 0.98 * r["offered_channel_samples_per_s"]
@@ -1037,7 +1040,8 @@ def _summary(r: dict[str, Any]) -> str:
         f"(offered {r['offered_channel_samples_per_s']:,.0f}), "
         f"latency p50 {f(r['p50_latency_ms'])} ms p99 {f(r['p99_latency_ms'])} ms "
         f"(e2e p99 {f(r['p99_e2e_ms'])} ms), max lag {f(r['max_lag_s'], '{:.3f}')} s, "
-        f"lost {r['lost']}, forecast {f(r['forecast_ms_per_round'])} ms/round "
+        f"lost {r['lost']}, estimates missing {r.get('estimates_missing', 'n/a')}, "
+        f"forecast {f(r['forecast_ms_per_round'])} ms/round "
         f"(full batch {f(r['forecast_ms_full_batch'])} ms), "
         f"{r['mean_batch_streams'] and round(r['mean_batch_streams'], 1)} streams/round, "
         f"real time: {r['real_time']}"

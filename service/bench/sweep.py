@@ -106,6 +106,7 @@ def _row(r: dict[str, Any]) -> dict[str, Any]:
         "p99_latency_ms": r["p99_latency_ms"],
         "max_lag_s": r["max_lag_s"],
         "lost": r["lost"],
+        "estimates_missing": r.get("estimates_missing"),
         "unprocessed_at_stop": r["unprocessed_at_stop"],
         "service_cpu_s": cpu.get("window_service_cpu_s"),
         "worker_cpu_share": cpu.get("window_worker_cpu_share"),
@@ -128,8 +129,9 @@ def table(rows: list[dict[str, Any]]) -> str:
         return "n/a" if x is None else fmt.format(x)
 
     head = (
-        "| S | offered ch-samples/s | throughput ch-samples/s | p50 / p99 ms | max lag s | lost "
-        "| unprocessed at stop | service CPU s (worker share) | loadgen CPU s | RSS/stream KiB "
+        "| S | offered ch-samples/s | throughput ch-samples/s | p50 / p99 ms | max lag s "
+        "| lost / estimates missing | unprocessed at stop | service CPU s (worker share) "
+        "| loadgen CPU s | RSS/stream KiB "
         "| forecast / round ms | real time |\n"
         "|---|---|---|---|---|---|---|---|---|---|---|---|"
     )
@@ -139,7 +141,8 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"| {r['streams']} | {r['offered_channel_samples_per_s']:,.0f} "
             f"| {f(r['channel_samples_per_s'], '{:,.0f}')} "
             f"| {f(r['p50_latency_ms'], '{:.1f}')} / {f(r['p99_latency_ms'], '{:.1f}')} "
-            f"| {r['max_lag_s']:.2f} | {r['lost']} | {r['unprocessed_at_stop']:,} "
+            f"| {r['max_lag_s']:.2f} | {r['lost']} / {f(r.get('estimates_missing'), '{:,}')} "
+            f"| {r['unprocessed_at_stop']:,} "
             f"| {f(r['service_cpu_s'], '{:.1f}')} ({f(r['worker_cpu_share'], '{:.0%}')}) "
             f"| {f(r['loadgen_cpu_s'], '{:.1f}')} | {r['rss_per_stream_kib']:.0f} "
             f"| {f(r['forecast_ms_per_round'], '{:.1f}')} / {f(r['round_ms_mean'], '{:.1f}')} "
