@@ -195,6 +195,33 @@ def test_restore_resumes_phase_and_calibration(tmp_path):
         assert len(store.calibrations("r")) == 1  # no recalibration
 
 
+def test_streams_get_their_own_stagger_and_keep_it_across_a_restore(tmp_path):
+    """Streams that come online together do their detectors' periodic work in different
+    rounds (StreamDetector.stagger, from the stream id), before and after a restart."""
+    from fmguard.runtime.streams import stagger
+
+    db = tmp_path / "s.db"
+    ids = [f"grid{i}" for i in range(6)]
+    assert len({stagger(i) % 100 for i in ids}) == 6  # spread, not all on one step
+    with Store(db) as store:
+        rt = Runtime(store, ListSink(), defaults={"L": 30, "T_c": 20})
+        for s, sid in enumerate(ids):
+            feed(rt, sid, range(70), s=s)
+        run_all(rt)
+        before = {sid: rt.streams[sid].det for sid in ids}
+        assert all(d.stagger == stagger(sid) for sid, d in before.items())
+        assert all(d._on.tracker.offset == stagger(sid) for sid, d in before.items())
+        rt.stop()
+    with Store(db) as store:
+        rt2 = Runtime(store, ListSink(), defaults={"L": 30, "T_c": 20})
+        assert rt2.restore() == len(ids)
+        for sid in ids:
+            det = rt2.streams[sid].det
+            assert det.phase.value == "online" and det.stagger == stagger(sid)
+            assert det._on.tracker.offset == stagger(sid) % det._on.tracker.refresh
+            assert det._on.replay.lead_at == stagger(sid) % det._on.replay.H
+
+
 def test_sequence_restart_at_zero_is_counted_not_rejected():
     rt = Runtime(None, ListSink(), defaults={"L": 30, "T_c": 20})
     feed(rt, "z", range(60))

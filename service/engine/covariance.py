@@ -134,12 +134,22 @@ class CovarianceTracker:
     bit for bit: the same operations in the same order).
     """
 
-    def __init__(self, sigma: np.ndarray, halflife: float, refresh: int = 1000) -> None:
+    def __init__(
+        self, sigma: np.ndarray, halflife: float, refresh: int = 1000, offset: int = 0
+    ) -> None:
+        """``offset``: the refresh falls on the updates ``n`` with ``(n + offset) % refresh
+        == 0`` (streams that started together refresh at different steps:
+        :attr:`fmguard.engine.StreamDetector.stagger`)."""
         self.sigma = np.array(sigma, dtype=np.float64)
         self.inv = np.linalg.inv(self.sigma)
         self.lam = 1.0 - 2.0 ** (-1.0 / halflife)
         self.refresh = refresh
+        self.offset = offset
         self.updates = 0
+
+    def refresh_due(self) -> bool:
+        """Whether the next :meth:`update` is a refresh (its inverse from ``sigma``)."""
+        return (self.updates + 1 + self.offset) % self.refresh == 0
 
     def update(self, r: np.ndarray, g: float, u: np.ndarray | None = None) -> None:
         """Fold in residual ``r`` whose statistic ``g = r' sigma^-1 r`` the caller computed
@@ -147,7 +157,7 @@ class CovarianceTracker:
         lam = self.lam
         r = np.ascontiguousarray(r, dtype=np.float64)
         self.updates += 1
-        if self.updates % self.refresh == 0:
+        if (self.updates + self.offset) % self.refresh == 0:
             _scale_add_outer(self.sigma, r, lam)
             self.inv = np.linalg.inv(self.sigma)
             return
@@ -166,7 +176,7 @@ class CovarianceTracker:
         self.sigma *= 1.0 - lam
         self.sigma += lam * np.outer(r, r)
         self.updates += 1
-        if self.updates % self.refresh == 0:
+        if (self.updates + self.offset) % self.refresh == 0:
             self.inv = np.linalg.inv(self.sigma)
             return
         if u is None:

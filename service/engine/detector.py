@@ -478,6 +478,7 @@ class StreamDetector:
         self._on: _Online | None = None
         self.resyncs = 0
         self.alarms_by_test: dict[str, int] = {}
+        self._stagger = 0
         #: a forecast of the next step made ahead of its sample (:func:`.batch.prefetch`):
         #: ``(forecaster, point)``, ``point`` from the buffer(s) as they are now; any change of
         #: the buffers drops it
@@ -706,7 +707,7 @@ class StreamDetector:
         ):
             kargs = on.kargs = self._kernel_args()
         on.steps += 1
-        track = tr is not None and (tr.updates + 1) % tr.refresh != 0  # else: refresh, below
+        track = tr is not None and not tr.refresh_due()  # else: the refresh, below
         r = np.empty(self.config.m)
         flags, g_s, c_s = online_step(
             y_tilde, y_hat, r, on.u, on.mismatch, 0 if rp is None else rp._n,
@@ -715,7 +716,7 @@ class StreamDetector:
         if rp is not None:  # ReplayFingerprint.update's bookkeeping
             rp._head = (rp._head + 1) % rp.H
             rp._n = min(rp._n + 1, rp.H)
-            if rp._head == 0:
+            if rp._head == rp.lead_at:
                 rp._choose_leads()
         fired = _FIRED[flags & _TESTS_MASK]
         tau_s = cast(float, self.tau_s)
@@ -737,7 +738,7 @@ class StreamDetector:
                 tr.updates += 1
             else:
                 tr.update(r, g_s, on.u)  # the refresh step (its inverse from sigma)
-            if on.steps % 100 == 0:
+            if (on.steps + self._stagger) % 100 == 0:
                 self._check_mismatch()
         return Step(self.k, Phase.ONLINE, y_tilde, y_hat, r, g_s, tau_s * c_s, False,
                     y_tilde, False, (), ())  # fmt: skip
@@ -885,11 +886,12 @@ class StreamDetector:
         self._check_mismatch()
 
     def _check_mismatch(self) -> None:
-        """Every 100 online steps: ``mismatch = tr(sigma_cal^-1 sigma_now) / m`` (status'
-        ``calibration_mismatch``, and the lower CUSUM's reference)."""
+        """Every 100 online steps (at the steps :attr:`stagger` puts them on):
+        ``mismatch = tr(sigma_cal^-1 sigma_now) / m`` (status' ``calibration_mismatch``, and
+        the lower CUSUM's reference)."""
         on = self._on
         assert on is not None and on.tracker is not None
-        if on.steps % 100 == 0 and on.sigma_cal is not None:
+        if (on.steps + self._stagger) % 100 == 0 and on.sigma_cal is not None:
             on.mismatch = float(np.trace(np.linalg.solve(on.sigma_cal, on.tracker.sigma)))
             on.mismatch /= on.sigma_cal.shape[0]
 
@@ -1046,6 +1048,32 @@ class StreamDetector:
                     on.replay.update(y)
                 on.replay.reset()
         self._on = on
+        self.stagger = self._stagger
+
+    @property
+    def stagger(self) -> int:
+        """The phase of this stream's periodic work (default 0): the mismatch check every
+        100 online steps, the tracker's refresh every ``refresh`` updates and the replay
+        fingerprint's choice of lead channels every ``replay_history`` steps fall on the
+        steps ``n`` with ``(n + stagger) % period == 0`` (the ring position ``stagger % H``
+        for the leads). Streams that came online together would otherwise do all of it in
+        the same round: at S = 100 the round where the three coincide took 12-15 ms of
+        steps against 3.5 (:mod:`fmguard.runtime.streams` sets it from the stream id). It
+        moves when the mismatch (the lower CUSUM's reference) is recomputed and when the
+        inverse is refreshed (round-off only), never what a test computes from them; it
+        is not part of a snapshot (the runtime sets it again after a restore)."""
+        return self._stagger
+
+    @stagger.setter
+    def stagger(self, value: int) -> None:
+        self._stagger = int(value)
+        on = self._on
+        if on is None:
+            return
+        if on.tracker is not None:
+            on.tracker.offset = self._stagger % on.tracker.refresh
+        if on.replay is not None:
+            on.replay.lead_at = self._stagger % on.replay.H
 
     @property
     def degenerate_channels(self) -> list[int]:

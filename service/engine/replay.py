@@ -116,6 +116,9 @@ class ReplayFingerprint:
         self._inv_d = np.ascontiguousarray(1.0 / d, dtype=np.float64)
         self._thresh = eps * d.size  # D < eps  <=>  sum of squares < eps m
         self._z = np.zeros(d.size)  # the kernel's z = y / d (scratch)
+        #: the ring position at which the lead channels are chosen again (once per H steps;
+        #: :attr:`fmguard.engine.StreamDetector.stagger` spreads it over streams)
+        self.lead_at = 0
 
     @property
     def _hist(self) -> np.ndarray:
@@ -159,7 +162,7 @@ class ReplayFingerprint:
         )  # fmt: skip
         self._head = (h + 1) % self.H
         self._n = min(n + 1, self.H)
-        if self._head == 0:  # once per H steps: screen with the channels that move now
+        if self._head == self.lead_at:  # once per H steps: screen with what moves now
             self._choose_leads()
         r = int(self._run[j])
         return r >= self.W, r, j + 1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import zlib
 from collections import Counter
 from typing import Any
 
@@ -56,6 +57,14 @@ class StreamSpec(DetectorParams):
         )
 
 
+def stagger(sid: str) -> int:
+    """The phase of a stream's periodic detector work (:attr:`StreamDetector.stagger`), from
+    its id: the same after a restart, and spread over streams (CRC-32 mod 1000, a multiple
+    of each period: 100 steps, the tracker's 1,000 updates, and the default replay history
+    of 250)."""
+    return zlib.crc32(sid.encode()) % 1000
+
+
 class StreamState:
     """Everything the service keeps about one stream (mutated by the worker under the lock)."""
 
@@ -64,6 +73,7 @@ class StreamState:
         self.spec = spec
         self.forecaster = forecaster
         self.det = StreamDetector(spec.detector_config())
+        self.det.stagger = stagger(sid)
         self.last_seq: int | None = None
         self.counters: Counter[str] = Counter()
         self.rejected: Counter[str] = Counter()

@@ -352,6 +352,7 @@ class Runtime:
                 if snap is not None:
                     det = StreamDetector.from_state(snap["state"])
                     if det.config == st.det.config:
+                        det.stagger = st.det.stagger
                         st.det = det
                         st.last_seq = snap["seq"]
                         st.restore_counters(snap["counters"])

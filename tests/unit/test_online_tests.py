@@ -10,6 +10,7 @@ its correction) and a freeze (the lower CUSUM and its correction).
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from fmguard.engine import DetectorConfig, Phase, StreamDetector
 from fmguard.forecasters import make_forecaster
 
@@ -48,11 +49,13 @@ def _assert_same_arrays(fast: StreamDetector, slow: StreamDetector, k: int) -> N
     np.testing.assert_array_equal(f.replay._ring, s.replay._ring, err_msg=str(k))
 
 
-def test_compiled_tests_equal_the_python_path() -> None:
+@pytest.mark.parametrize("stagger", [0, 731])
+def test_compiled_tests_equal_the_python_path(stagger: int) -> None:
     m = 5
     y = _feed(3400, m, seed=3)
     cfg = DetectorConfig(m=m, L=40, T_c=400, alpha_s=0.005)
     fast, slow = StreamDetector(cfg), StreamDetector(cfg)
+    fast.stagger = slow.stagger = stagger  # the periodic work at other steps, both ways
     ar = make_forecaster("ar")
     compiled_steps = fired = 0
     seen: set[str] = set()
@@ -93,3 +96,44 @@ def test_configurations_outside_the_common_case_stay_in_python() -> None:
     steps = [det.step(v, ar) for v in y]
     assert det._on is not None and det._on.compiled is False
     assert steps[-1].phase is Phase.ONLINE and steps[-1].g_s is not None
+
+
+def test_stagger_moves_the_periodic_work_of_a_stream() -> None:
+    """The mismatch check, the tracker's refresh and the replay leads' choice fall on the
+    steps ``(n + stagger) % period == 0``, so streams that came online together do them in
+    different rounds; what the tests decide on nominal data does not depend on it."""
+    m = 4
+    rng = np.random.default_rng(5)
+    t = np.arange(3200)[:, None]
+    y = np.sin(0.05 * t * (1 + np.arange(m))) + 0.1 * rng.standard_normal((3200, m))
+    cfg = DetectorConfig(m=m, L=40, T_c=400, alpha_s=0.005)
+    ar = make_forecaster("ar")
+    seen = {}
+    for stagger in (0, 37, 731):
+        det = StreamDetector(cfg)
+        det.stagger = stagger
+        mismatch_at, refresh_at, leads_at, alarms = [], [], [], 0
+        last = None
+        for v in y:
+            on = det._on
+            before = None if on is None else (on.mismatch, on.tracker.inv, on.replay._lead_ring)
+            alarms += det.step(v, ar).alarm
+            on = det._on
+            if before is None or on is None or det.consecutive_alarms:
+                continue
+            if on.mismatch != before[0]:
+                mismatch_at.append(on.steps)
+            if on.tracker.inv is not before[1]:
+                refresh_at.append(on.tracker.updates)
+            if on.replay._lead_ring is not before[2]:
+                leads_at.append(on.replay._head)
+            last = on
+        assert last is not None and mismatch_at and refresh_at and leads_at
+        assert all((n + stagger) % 100 == 0 for n in mismatch_at), mismatch_at
+        assert all((n + stagger) % last.tracker.refresh == 0 for n in refresh_at), refresh_at
+        assert set(leads_at) == {stagger % last.replay.H}, leads_at
+        seen[stagger] = (mismatch_at[0], refresh_at[0], alarms)
+    assert len({v[0] for v in seen.values()}) == 3 and len({v[1] for v in seen.values()}) == 3
+    # nominal data: the same number of alarms within a few (the mismatch feeds `lower`)
+    counts = [v[2] for v in seen.values()]
+    assert max(counts) - min(counts) <= 3, counts
