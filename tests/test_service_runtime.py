@@ -222,6 +222,42 @@ def test_streams_get_their_own_stagger_and_keep_it_across_a_restore(tmp_path):
             assert det._on.replay.lead_at == stagger(sid) % det._on.replay.H
 
 
+def test_periodic_snapshots_are_paced_over_the_interval(tmp_path):
+    """Every stream that changed is snapshotted once per interval, at an even pace: not the
+    whole fleet in the first rounds after the sweep (a burst every interval)."""
+    import time
+
+    n, interval = 20, 1.0
+    with Store(tmp_path / "p.db") as store:
+        rt = Runtime(store, ListSink(), defaults={"L": 30, "T_c": 20}, snapshot_interval=interval)
+        written: list[tuple[float, int]] = []
+        snapshot = rt._snapshot
+
+        def counting(states, *, background=False):
+            written.append((time.monotonic(), len(states)))
+            snapshot(states, background=background)
+
+        rt._snapshot = counting
+        for s in range(n):
+            feed(rt, f"p{s}", range(60), s=s)
+        run_all(rt)  # online; phase changes snapshotted at once (not paced)
+        rt._last_sweep = time.monotonic() - interval  # the next round sweeps
+        written.clear()
+        t0, k = time.monotonic(), 60
+        while time.monotonic() - t0 < interval * 0.95:
+            for s in range(n):
+                feed(rt, f"p{s}", [k], s=s)
+            k += 1
+            rt.run_round()
+            time.sleep(0.01)
+        done = [(t, c) for t, c in written if c]  # (stop() snapshots them all once more)
+        rt.stop()
+    assert sum(c for _, c in done) == n  # each stream once in the interval
+    assert max(c for _, c in done) <= 2, done  # about 0.3 a round at this pace, not a burst
+    span = done[-1][0] - done[0][0]
+    assert 0.5 * interval < span <= 0.9 * interval, span  # spread over 80 % of it
+
+
 def test_sequence_restart_at_zero_is_counted_not_rejected():
     rt = Runtime(None, ListSink(), defaults={"L": 30, "T_c": 20})
     feed(rt, "z", range(60))

@@ -132,7 +132,10 @@ class Runtime:
     snapshot_interval
         seconds between detector snapshots of a stream that changed.
     snapshots_per_round
-        at most this many snapshots are written per round (spreads the cost).
+        at most this many snapshots are written per round (spreads the cost). The periodic
+        ones are also paced over 80 % of ``snapshot_interval`` (all the streams that
+        changed, taken in one sweep, at an even rate), so a service whose streams came up
+        together does not write them in one burst of rounds every interval.
     max_gap_fill
         most missing steps filled with forecasts per gap (``None``: the stream's ``L``).
     estimates_encoding
@@ -222,6 +225,10 @@ class Runtime:
         self._snapshot_due: deque[str] = deque()
         self._snapshot_urgent: deque[str] = deque()
         self._last_sweep = time.monotonic()
+        #: the periodic snapshots' pace: due snapshots per second and the allowance so far
+        self._snapshot_rate = 0.0
+        self._snapshot_allowance = 0.0
+        self._last_snapshot_tick = self._last_sweep
         self.rounds = 0
         #: rejections of streams never seen with a valid sample (no state to count them in)
         self._orphan_rejects: dict[str, Counter[str]] = {}
@@ -804,17 +811,28 @@ class Runtime:
             self._snapshot_urgent.clear()
             return
         now = time.monotonic()
+        elapsed, self._last_snapshot_tick = now - self._last_snapshot_tick, now
         if not self._snapshot_due and now - self._last_sweep >= self.snapshot_interval:
             self._last_sweep = now
             with self.lock:
                 self._snapshot_due.extend(s.id for s in self.streams.values() if s.dirty)
+            # paced over 80 % of the interval, so the next sweep finds the queue empty
+            self._snapshot_rate = len(self._snapshot_due) / (0.8 * self.snapshot_interval)
+            self._snapshot_allowance = 1.0
         if not self._snapshot_urgent and not self._snapshot_due:
             return
+        self._snapshot_allowance = min(
+            self._snapshot_allowance + elapsed * self._snapshot_rate, self.snapshots_per_round
+        )
         with self.lock:
             todo: list[StreamState] = []
             seen: set[str] = set()
             for q in (self._snapshot_urgent, self._snapshot_due):
+                paced = q is self._snapshot_due
                 while q and len(todo) < self.snapshots_per_round:
+                    if paced and self._snapshot_allowance < 1.0:
+                        break
+                    self._snapshot_allowance -= paced
                     sid = q.popleft()
                     st = self.streams.get(sid)
                     if st is not None and sid not in seen:
