@@ -92,6 +92,36 @@ def _replay_step(
     return best
 
 
+@njit(cache=True)
+def _near_matches(Z: np.ndarray, H: int, thresh: float) -> tuple[int, int]:
+    """``(hits, pairs)`` over the pairs ``(k, k - l)``, ``1 <= l <= min(H, n - 1)``, of the rows
+    of ``Z`` ``[n, m]``: a hit where ``sum_i (Z[k, i] - Z[k - l, i])^2 < thresh`` (``eps m``).
+
+    The calibration's near-match rate ``p0`` (module docstring), done once per stream when it
+    goes online. The numpy form (one ``[n - l, m]`` difference per lag) took about 19 ms of a
+    34-channel stream's 30 ms calibration at ``n = 680``, ``H = 250``, and ran in the worker's
+    round, stalling every other stream; here the sum stops at the channel where it reaches
+    ``thresh`` (the squares are nonnegative, so the outcome is the same), which on genuine
+    data is within the first channels. The sum runs in channel order, numpy's mean in its
+    own: a pair within a few ulps of ``eps`` could count on either side.
+    """
+    n, m = Z.shape
+    hits = 0
+    pairs = 0
+    for lag in range(1, min(H, n - 1) + 1):
+        for k in range(lag, n):
+            s = 0.0
+            for i in range(m):
+                dv = Z[k, i] - Z[k - lag, i]
+                s += dv * dv
+                if s >= thresh:
+                    break
+            if s < thresh:
+                hits += 1
+        pairs += n - lag
+    return hits, pairs
+
+
 class ReplayFingerprint:
     """Near-match runs per lag over the last ``H`` samples (module docstring).
 
@@ -142,7 +172,15 @@ class ReplayFingerprint:
 
     @staticmethod
     def near_match_rate(Y: np.ndarray, d: np.ndarray, H: int, eps: float) -> float:
-        """Fraction of calibration pairs ``(k, k - l)``, ``1 <= l <= H``, that near-match."""
+        """Fraction of calibration pairs ``(k, k - l)``, ``1 <= l <= H``, that near-match
+        (``D[k, l] < eps``), compiled (:func:`_near_matches`)."""
+        Z = np.ascontiguousarray(np.asarray(Y, dtype=np.float64) / d)
+        hits, pairs = _near_matches(Z, H, eps * Z.shape[1])
+        return hits / max(pairs, 1)
+
+    @staticmethod
+    def near_match_rate_reference(Y: np.ndarray, d: np.ndarray, H: int, eps: float) -> float:
+        """:meth:`near_match_rate` in numpy, one lag at a time (its specification)."""
         Z = np.asarray(Y, dtype=np.float64) / d
         n = Z.shape[0]
         hits = pairs = 0

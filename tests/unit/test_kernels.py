@@ -1,6 +1,7 @@
 """The compiled and table-driven per-step paths against their numpy references.
 
-``ReplayFingerprint.update`` (numba kernel, lag screening) vs ``update_reference`` (einsum),
+``ReplayFingerprint.update`` (numba kernel, lag screening) vs ``update_reference`` (einsum)
+and its calibration near-match rate vs numpy lag by lag,
 ``CovarianceTracker.update`` (one compiled pass) vs ``update_reference`` (np.outer, bit for
 bit), ``NormalScores.__call__`` (bisection and a table) vs searchsorted + ndtri, the
 online step's residual statistic and paired buffer pushes vs numpy, and the binary codec
@@ -75,6 +76,24 @@ def test_replay_restored_ring_screens_the_same() -> None:
             x._n, x._head, x._run = a._n, a._head, a._run.copy()
         for y in Y[400:]:
             assert b.update(y) == c.update_reference(y)
+
+
+@pytest.mark.parametrize("m", [1, 8, 34])
+def test_near_match_rate_equals_reference(m: int) -> None:
+    """The calibration's near-match rate p0, compiled, against numpy lag by lag: the same
+    on genuine samples (0), on a replayed stretch (> 0) and on a quantised feed (many)."""
+    Y = _signal(720, max(m, 4), 2)[:, :m]
+    d = np.full(m, 0.02)
+    H, eps = 250, 1e-2
+    fast = ReplayFingerprint.near_match_rate
+    slow = ReplayFingerprint.near_match_rate_reference
+    assert fast(Y, d, H, eps) == slow(Y, d, H, eps)
+    assert fast(Y, d, H, eps) > 0  # the replay at lag 120
+    Q = np.round(Y * 2) / 2  # quantised: pairs repeat in every channel
+    assert fast(Q, d, H, eps) == slow(Q, d, H, eps) > 5e-4
+    clean = np.random.default_rng(3).normal(0, 0.02, (680, m))
+    assert fast(clean, d, H, eps) == slow(clean, d, H, eps)
+    assert fast(Y[:1], d, H, eps) == slow(Y[:1], d, H, eps) == 0.0
 
 
 def test_residual_statistic_equals_numpy() -> None:
