@@ -60,6 +60,12 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         "(default: ahead, right after the step is published; fmguard.engine.batch.prefetch)",
     )  # fmt: skip
     g.add_argument(
+        "--calibration-budget-ms", type=float, default=None,
+        help="worker time per round for calibration fits (5; 0: each fit in its stream's "
+        "step): streams that complete their windows together are fitted over several rounds "
+        "and idle time instead of stalling every other stream",
+    )  # fmt: skip
+    g.add_argument(
         "--estimates-encoding", choices=("json", "binary"), default=None,
         help="estimates as JSON (default) or binary (fmguard.payloads.encode_estimate_binary)",
     )  # fmt: skip
@@ -174,7 +180,8 @@ def settings_from_args(args: argparse.Namespace):
     overrides: dict[str, Any] = {}
     for name in (
         "http_host", "http_port", "token", "db", "prefix", "keys", "forecaster", "queue_size",
-        "snapshot_interval", "estimates_encoding", "batch_wait_ms", "prefetch", "max_body_bytes",
+        "snapshot_interval", "estimates_encoding", "batch_wait_ms", "prefetch",
+        "calibration_budget_ms", "max_body_bytes",
         "header_timeout", "body_timeout", "timeout_keep_alive", "max_header_bytes",
         "limit_concurrency", "max_sse_clients", "rate_limit_per_s", "rate_limit_burst",
         "allowed_hosts", "cors_origins", "max_L", "max_T_w", "max_T_c", "max_parity_learn",
@@ -252,6 +259,7 @@ class Service:
             estimates_encoding=settings.estimates_encoding,
             batch_wait_s=settings.batch_wait_ms / 1e3,
             prefetch=settings.prefetch,
+            calibration_budget_ms=settings.calibration_budget_ms,
             limits=limits,
             admit=self.admit,
         )

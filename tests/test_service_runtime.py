@@ -325,3 +325,41 @@ def test_lag_gauges_follow_the_streams_at_scrape_time():
     assert lag == {("fmguard_lag_samples", (("stream", "a"),)): 0}
     hist = _samples(rt.metrics.registry, "fmguard_sample_to_publish_seconds_count")
     assert hist[("fmguard_sample_to_publish_seconds_count", ())] == 8
+
+
+def test_calibration_fits_are_spread_over_rounds_and_idle_time_with_the_same_thresholds():
+    """Streams whose windows complete in the same round are fitted after the round's steps
+    while the budget lasts (at least one a round; here a budget that admits one), oldest
+    first, then in the worker's idle time; each stream's thresholds are those of fits in
+    the step (budget 0), its first tested sample a few samples later; counted in status."""
+    n = 7
+    runs = {}
+    for budget_ms in (0.0, 1e-6):
+        rt = Runtime(None, ListSink(), defaults={"L": 30, "T_c": 20},
+                     calibration_budget_ms=budget_ms)  # fmt: skip
+        for s in range(n):
+            feed(rt, f"s{s}", range(54), s=s)  # windows complete at the 51st sample
+        online_at: dict[str, int] = {}
+        r = 0
+        while rt.run_round():
+            for s in range(n):
+                if f"s{s}" not in online_at and rt.streams[f"s{s}"].det.phase.value == "online":
+                    online_at[f"s{s}"] = r
+            r += 1
+        runs[budget_ms] = (rt, online_at, r)
+    free, spread = runs[0.0], runs[1e-6]
+    assert set(free[1].values()) == {50} and free[2] == 54  # all in one round, as before
+    # one fit a round: after rounds 50-53 (samples), three in the idle rounds that follow
+    assert [spread[1][f"s{s}"] for s in range(n)] == [50, 51, 52, 53, 54, 55, 56]
+    assert spread[2] == 57  # the idle rounds fitted one each, then run_round said 0
+    status = spread[0].service_status()
+    assert status["calibrations_waiting"] == 0 and status["calibrations_deferred"] == n - 1
+    assert free[0].service_status()["calibrations_deferred"] == 0
+    for sid in free[1]:
+        a, b = free[0].streams[sid], spread[0].streams[sid]
+        assert a.det.tau_s == b.det.tau_s and np.array_equal(a.det.sigma_hat, b.det.sigma_hat)
+        assert b.det.calibration_progress == 0 and not b.det.hold_calibration
+        assert b.counters["calibrations"] == 1
+        assert b.calibrated_at["seq"] == min(spread[1][sid], 53)  # idle: the last sample
+    with pytest.raises(ValueError, match="calibration_budget_ms"):
+        Runtime(None, ListSink(), calibration_budget_ms=-1.0)

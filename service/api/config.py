@@ -53,6 +53,10 @@ class Settings(Limits):
     estimates_block: bool = True
     batch_wait_ms: float = Field(default=0.0, ge=0.0, le=10_000.0)
     prefetch: bool = True
+    calibration_budget_ms: float = Field(
+        default=5.0, ge=0.0, le=10_000.0,
+        description="worker time per round for calibration fits (0: each in its step)",
+    )  # fmt: skip
     estimates_encoding: Literal["json", "binary"] = "json"
 
     # HTTP limits (README, "Limits and hardening")

@@ -74,3 +74,5 @@ class Health(BaseModel):
     rounds: int
     uptime_s: float
     pending: int
+    #: streams whose calibration fit waits for the worker's budget (``calibration_budget_ms``)
+    calibrations_waiting: int = 0

@@ -235,9 +235,12 @@ def bench_limits(streams: int) -> Limits:
 
 def _bench_runtime(streams: int, **kwargs: Any) -> Runtime:
     """An in-process :class:`fmguard.runtime.Runtime` (no store, :class:`NullSink`) whose
-    limits admit ``streams`` streams at once (:func:`bench_limits`)."""
+    limits admit ``streams`` streams at once (:func:`bench_limits`), with no calibration
+    budget (unless ``calibration_budget_ms`` is given): it only sets up online streams for
+    timing, all in the round where their windows complete (:func:`_bring_online`)."""
     from ..runtime import NullSink, Runtime
 
+    kwargs.setdefault("calibration_budget_ms", 0.0)
     return Runtime(None, NullSink(), limits=bench_limits(streams), **kwargs)
 
 
@@ -745,6 +748,9 @@ def bench_service(
         estimates_encoding=estimates_encoding,
         keys=None if shard is None else shard.keys("bench"),
         **({} if snapshot_interval is None else {"snapshot_interval": snapshot_interval}),
+        # a warm-up over the bus is the bench's setup: its fits run in their steps, so the
+        # measured window opens with every stream online (the budget defers them by load)
+        **({"calibration_budget_ms": 0.0} if warmup_ticks else {}),
     )  # fmt: skip
     service = Service(
         settings, make_config("peer", listen=[endpoint]), defaults=defaults,

@@ -479,6 +479,10 @@ class StreamDetector:
         self.resyncs = 0
         self.alarms_by_test: dict[str, int] = {}
         self._stagger = 0
+        #: set by the caller (the runtime's calibration budget, :attr:`calibration_due`): the
+        #: window is complete but its fit waits; the samples that arrive meanwhile are line 5
+        #: samples (buffered, not tested) and the fit, when it runs, uses the first ``T_c``
+        self.hold_calibration = False
         #: a forecast of the next step made ahead of its sample (:func:`.batch.prefetch`):
         #: ``(forecaster, point)``, ``point`` from the buffer(s) as they are now; any change of
         #: the buffers drops it
@@ -599,7 +603,7 @@ class StreamDetector:
             self._y.append(y_tilde)
             self._push(y_tilde)
             events: tuple[str, ...] = ()
-            if len(self._r) == cfg.T_c:
+            if len(self._r) >= cfg.calibration_length and not self.hold_calibration:
                 self._finish_calibration()
             return Step(self.k, phase, y_tilde, y_hat, r, None, None, False, y_tilde, False, (),
                         events)  # fmt: skip
@@ -925,14 +929,19 @@ class StreamDetector:
 
     # ------------------------------------------------------------------ calibration
     def _finish_calibration(self) -> None:
-        R = np.asarray(self._r)
-        Y = np.asarray(self._y)
+        """Lines 6-7 on the first ``T_c`` residuals of the window (more were collected
+        where the fit was held, :attr:`hold_calibration`: the thresholds do not depend on
+        when the fit ran); the measurements since, the newest included, seed what follows
+        the stream in time (the replay fingerprint's ring, a set-aside channel's level)."""
+        T_c = self.config.calibration_length
+        Y_all = np.asarray(self._y)
+        R = np.asarray(self._r[:T_c])
         self._r.clear()
         self._y.clear()
         if self.paper:
             self._calibrate_paper(R)
         else:
-            self._calibrate(R, Y)
+            self._calibrate(R, Y_all[:T_c], Y_all)
 
     def _calibrate_paper(self, R: np.ndarray) -> None:
         # line 7: sigma_hat = 1/(T_c - 1) sum r r'
@@ -951,8 +960,9 @@ class StreamDetector:
         # line 7: tau_s via Proposition 1 (or its exact finite-sample form)
         self.tau_s = self.config.tau_s
 
-    def _calibrate(self, R: np.ndarray, Y: np.ndarray) -> None:
+    def _calibrate(self, R: np.ndarray, Y: np.ndarray, Y_recent: np.ndarray | None = None) -> None:
         cfg = self.config
+        Y_recent = Y if Y_recent is None else Y_recent
         on = _Online()
         n = R.shape[0]
         rms_r = np.sqrt(np.mean(R * R, axis=0))
@@ -1023,7 +1033,7 @@ class StreamDetector:
                 assert q_scores is not None  # Subspace.fit: (subspace, scores, None)
                 full = Subspace(np.zeros(self.m), d, np.zeros((self.m, sub.q)), sub.var)
                 full.mu[on.active] = sub.mu
-                full.mu[~on.active] = Y[-1, ~on.active]
+                full.mu[~on.active] = Y_recent[-1, ~on.active]
                 full.P[on.active] = sub.P
                 on.subspace = full
                 on.subspace_tau = empirical_threshold(q_scores, cfg.alpha("subspace"))
@@ -1044,7 +1054,7 @@ class StreamDetector:
                 on.off["replay"] = f"samples repeat in calibration (near-match rate {p0:.2g})"
             else:
                 on.replay = ReplayFingerprint(d, cfg.replay_history, cfg.replay_window, eps)
-                for y in Y[-cfg.replay_history :]:
+                for y in Y_recent[-cfg.replay_history :]:
                     on.replay.update(y)
                 on.replay.reset()
         self._on = on
@@ -1146,6 +1156,28 @@ class StreamDetector:
     def calibration_progress(self) -> int:
         """Residuals collected so far in the current calibration window."""
         return len(self._r)
+
+    def fit_calibration(self) -> bool:
+        """Lines 6-7 now, on a window that is complete but whose fit was held
+        (:attr:`hold_calibration`, which the caller releases); returns whether it ran (not
+        when the window is not complete: a failed step, a recalibration since)."""
+        if self.sigma_hat is not None or len(self._r) < self.config.calibration_length:
+            return False
+        self._finish_calibration()
+        return True
+
+    @property
+    def calibration_due(self) -> bool:
+        """Whether the next sample's step fits the calibration (lines 6-7: the window is
+        complete with it, or was already and the fit is held): the one step of a stream
+        that costs milliseconds, which a caller stepping many streams may spread
+        (:attr:`hold_calibration`)."""
+        cfg = self.config  # per round for every stream: online ones answer at the first test
+        T_w = cfg.T_w
+        assert T_w is not None  # resolved by DetectorConfig
+        return (
+            self.sigma_hat is None and self.k >= T_w and len(self._r) >= cfg.calibration_length - 1
+        )
 
     # ------------------------------------------------------------------ persistence
     def to_state(self) -> dict[str, Any]:

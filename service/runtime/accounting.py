@@ -113,10 +113,16 @@ def account_step(
     after = st.det.phase
     if after is not before:
         if after is Phase.ONLINE:
-            c["calibrations"] += 1
-            st.calibrated_at = {"step": st.det.k, "seq": rec.seq, "t": now}
-            log.info("stream %s online at k=%d: tau_s=%.4g", st.id, st.det.k, st.det.tau_s)
+            account_online(st, rec.seq, now=now)
         ledger.phase_changes.append(st.id)
+
+
+def account_online(st: StreamState, seq: int | None, *, now: float) -> None:
+    """The stream's calibration fit ran (in its step, or later for the round's budget) and
+    it tests from its next sample."""
+    st.counters["calibrations"] += 1
+    st.calibrated_at = {"step": st.det.k, "seq": seq, "t": now}
+    log.info("stream %s online at k=%d: tau_s=%.4g", st.id, st.det.k, st.det.tau_s)
 
 
 def account_alarm_run(st: StreamState, rec: StepRecord, ledger: Ledger, *, now: float) -> None:

@@ -126,6 +126,16 @@ class Metrics:
         self.lag = LagCollector()
         r.register(self.lag)
         self.streams = Gauge("fmguard_streams", "streams known to the service", registry=r)
+        self.calibrations_waiting = Gauge(
+            "fmguard_calibrations_waiting",
+            "streams whose calibration window is complete and whose fit waits for the "
+            "worker's calibration budget", registry=r,
+        )  # fmt: skip
+        self.calibrations_deferred = Counter(
+            "fmguard_calibrations_deferred",
+            "calibration fits run after the round that completed their window (budget)",
+            registry=r,
+        )
 
     def forget(self, sid: str) -> None:
         """Remove a deleted stream's labelled children (streams come and go: no leak)."""

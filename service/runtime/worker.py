@@ -57,6 +57,7 @@ from ..store import Store
 from .accounting import (
     Ledger,
     account_fill,
+    account_online,
     account_step,
     count_lag,
     count_rejection,
@@ -156,6 +157,21 @@ class Runtime:
         forecast the next step of every stream stepped in a round right after the round is
         published (:func:`fmguard.engine.prefetch`), so the next sample's round does not wait
         for its forecaster call (the same forecasts, made earlier; default on).
+    calibration_budget_ms
+        the worker's time per round for calibration fits (lines 6-7; 0: each fit runs in its
+        stream's step, as it did). A fit is the one step of a stream that costs milliseconds
+        (a 34-channel stream's 6.3 ms here, against about 20 us for an online step), and
+        streams started together complete their windows in the same round: 100 of them
+        stalled every stream of the service for 0.6-0.8 s (``benchmarks/calibration_burst.py``).
+        With a budget, a completed window's fit is held (:attr:`StreamDetector.hold_calibration`)
+        and run after the round's steps, oldest first, while the budget lasts (at least one a
+        round, so every stream gets there), and in the worker's idle time between rounds.
+        Each stream's thresholds are the same (the fit uses the window's first ``T_c``
+        residuals); a deferred stream tests from a few samples later, its samples meanwhile
+        treated as calibration samples (line 5), so which sample a stream first tests on
+        depends on the worker's load (0 makes it depend on the samples only).
+        ``calibrations_waiting`` and ``calibrations_deferred`` in :meth:`service_status`,
+        ``/healthz`` and ``/metrics``.
     """
 
     def __init__(
@@ -176,7 +192,10 @@ class Runtime:
         estimates_encoding: str = "json",
         limits: Limits | None = None,
         admit: str | None = None,
+        calibration_budget_ms: float = 5.0,
     ) -> None:
+        if not calibration_budget_ms >= 0:
+            raise ValueError(f"calibration_budget_ms must be >= 0, got {calibration_budget_ms}")
         self.limits = limits = limits if limits is not None else Limits()
         self.admit = admit or limits.admit or "any"
         if self.admit not in ("any", "configured", "pattern"):
@@ -196,6 +215,11 @@ class Runtime:
         )
         self.batch_wait_s = batch_wait_s
         self.prefetch = prefetch
+        self.calibration_budget_s = calibration_budget_ms / 1e3
+        #: streams whose calibration fit is held, oldest first, with the round that held it
+        self._fits: dict[str, tuple[StreamState, int]] = {}
+        #: fits that ran after the round in which their window completed
+        self.calibrations_deferred = 0
         #: encodes and puts each round's output on the sink (:attr:`sink`)
         self.publisher = Publisher(sink, estimates_encoding)
         self.metrics = Metrics()
@@ -313,6 +337,11 @@ class Runtime:
         self._tokens -= 1.0
         return None
 
+    @property
+    def calibrations_waiting(self) -> int:
+        """Streams whose calibration fit waits for the budget (``calibration_budget_ms``)."""
+        return len(self._fits)
+
     def service_status(self) -> dict[str, Any]:
         """What the limits cost and refused, for the service as a whole."""
         with self.lock:
@@ -326,6 +355,8 @@ class Runtime:
                 "refused": dict(sorted(refused.items())),
                 "shed": shed,
                 "idle_removed": self.idle_removed,
+                "calibrations_waiting": len(self._fits),
+                "calibrations_deferred": self.calibrations_deferred,
                 "memory_bytes": mem,
                 "submitted": self.intake.submitted,
                 "limits": self.limits.model_dump(),
@@ -561,9 +592,10 @@ class Runtime:
             self._wait_for_batch()
         taken, shed = self.intake.take()
         if not taken and not shed:
+            fitted = self._idle_fits() if self._fits else 0
             self._snapshot_tick()  # a stream that went quiet is snapshotted all the same
             self._housekeeping()
-            return 0
+            return fitted  # more than 0: the worker comes back at once
         t_start = time.perf_counter()
         ledger = Ledger()
         with self.lock:
@@ -584,8 +616,11 @@ class Runtime:
             for item in taken:  # ids that did not become streams keep no queue
                 if item.stream not in self.streams and self.intake.forget_if_empty(item.stream):
                     self.refused.update(self._orphan_rejects.pop(item.stream, {}))
+            self._hold_calibrations(admitted)
             self._fill(gaps, ledger)
             self._step(admitted, ledger)
+            if self._fits:
+                self._fit_calibrations(ledger, time.time())
             self.metrics.batch_size.observe(len(ledger.records))
             # the alarm log is committed before any alarm leaves the process
             if self.store is not None and (ledger.alarms or ledger.alarm_updates):
@@ -711,6 +746,54 @@ class Runtime:
             count_lag(st, item.depth, now - s.recv_t)
             admitted.append(Admitted(st, meas, s.recv_t))
         return admitted, gaps
+
+    def _hold_calibrations(self, admitted: list[Admitted]) -> None:
+        """Hold the fit of every window this round's samples complete (with a budget:
+        ``calibration_budget_ms`` of the constructor); :meth:`_fit_calibrations` runs them."""
+        if not self.calibration_budget_s:
+            return
+        held = False
+        for a in admitted:
+            det = a.state.det
+            if not det.hold_calibration and det.calibration_due:
+                det.hold_calibration = held = True
+                self._fits[a.state.id] = (a.state, self.rounds)
+        if held:
+            self.metrics.calibrations_waiting.set(len(self._fits))
+
+    def _fit_calibrations(self, ledger: Ledger, now: float, *, idle: bool = False) -> int:
+        """The held fits, oldest first, while the round's budget lasts (at least one);
+        returns how many ran."""
+        t0 = time.perf_counter()
+        fitted = 0
+        while self._fits and (not fitted or time.perf_counter() - t0 < self.calibration_budget_s):
+            sid = next(iter(self._fits))
+            st, held_in = self._fits.pop(sid)
+            if self.streams.get(sid) is not st:  # deleted or replaced since
+                continue
+            det = st.det
+            det.hold_calibration = False
+            if not det.fit_calibration():  # its step failed, or it was recalibrated
+                continue
+            fitted += 1
+            if idle or held_in != self.rounds:
+                self.calibrations_deferred += 1
+                self.metrics.calibrations_deferred.inc()
+            if det.phase is Phase.ONLINE:  # (not where calibration found it ill-conditioned)
+                account_online(st, st.last_seq, now=now)
+                ledger.phase_changes.append(sid)
+            st.dirty = True
+        self.metrics.calibrations_waiting.set(len(self._fits))
+        return fitted
+
+    def _idle_fits(self) -> int:
+        """Held fits in the worker's idle time (no sample queued), within one budget."""
+        ledger = Ledger()
+        with self.lock:
+            fitted = self._fit_calibrations(ledger, time.time(), idle=True)
+            self._snapshot_urgent.extend(ledger.phase_changes)
+            self._gc_pending |= bool(ledger.phase_changes)
+        return fitted
 
     def _fill(self, gaps: list[GapFill], ledger: Ledger) -> None:
         """Step the last missing samples of each gap with forecasts (module docstring)."""

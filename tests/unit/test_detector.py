@@ -250,3 +250,29 @@ def test_readmit_after_hands_the_buffer_back_after_n_alarms_in_a_row():
         assert all(np.array_equal(s.estimate, s.y_hat) for s in steps)  # still mitigated
     det.step(np.zeros(1), ConstantForecaster(0.0))
     assert det.consecutive_alarms == 0
+
+
+def test_a_held_calibration_fits_the_same_window_and_seeds_replay_with_the_newest():
+    """hold_calibration (the runtime's budget): the samples that arrive while the fit waits
+    are calibration samples (untested); the fit, when it runs, uses the window's first T_c
+    residuals (the same thresholds), and the replay fingerprint's ring ends at the newest
+    sample, so its lags stay those of the stream."""
+    cfg = DetectorConfig(m=3, L=10, T_c=60, tests=("step", "replay"))
+    rng = np.random.default_rng(4)
+    ys = rng.normal(size=(90, 3))
+    free, held = StreamDetector(cfg), StreamDetector(cfg)
+    fc = ConstantForecaster()
+    extra = 5
+    for j, y in enumerate(ys):
+        if held.phase is Phase.CALIBRATION and held.calibration_due:
+            held.hold_calibration = held.calibration_progress < cfg.T_c + extra - 1
+        a, b = free.step(y, fc), held.step(y, fc)
+        if j == cfg.T_w + cfg.T_c - 1:  # the window's last sample: free fits, held waits
+            assert a.phase is b.phase is Phase.CALIBRATION
+            assert free.phase is Phase.ONLINE and held.phase is Phase.CALIBRATION
+        if j == cfg.T_w + cfg.T_c + extra - 1:
+            assert held.phase is Phase.ONLINE and held.calibration_progress == 0
+            newest = held._on.replay._hist[(held._on.replay._head - 1) % held._on.replay.H]
+            np.testing.assert_allclose(newest, y / held._on.replay.d)
+    assert held.tau_s == free.tau_s and np.array_equal(held.sigma_hat, free.sigma_hat)
+    assert not held.calibration_due and not free.calibration_due

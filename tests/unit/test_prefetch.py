@@ -88,8 +88,10 @@ def test_the_runtime_publishes_the_same_estimates_with_and_without_prefetch():
     y = samples(S, m, n, seed=2)
     outs = {}
     for ahead in (False, True):
+        # fits in their steps: with a time budget, the sample a stream first tests on
+        # depends on how long the fits took (its thresholds do not)
         rt = Runtime(None, None, defaults={"L": 20, "T_c": 100}, prefetch=ahead,
-                     estimates_encoding="binary")  # fmt: skip
+                     estimates_encoding="binary", calibration_budget_ms=0.0)  # fmt: skip
         got: list = []
 
         def listen(ev, got=got):

@@ -20,4 +20,5 @@ def healthz(runtime: RuntimeDep) -> Health:
         rounds=runtime.rounds,
         uptime_s=time.time() - runtime.started_at,
         pending=runtime.pending(),
+        calibrations_waiting=runtime.calibrations_waiting,
     )
