@@ -195,6 +195,53 @@ def test_restore_resumes_phase_and_calibration(tmp_path):
         assert len(store.calibrations("r")) == 1  # no recalibration
 
 
+def test_restored_streams_are_forecast_ahead_at_start_with_the_same_estimates(tmp_path):
+    """start() forecasts every restored stream's next step before the first sample (the
+    forecaster's state is rebuilt then, not in the first rounds while samples wait); the
+    estimates after the restart are the ones a runtime that did not do it publishes (to
+    the ar update's round-off: forecast at start, the first round's fits are updated from
+    the start's, not refitted; tests/unit/test_ar_incremental.py states 1e-9)."""
+    db = tmp_path / "w.db"
+    ids = ["a", "b", "c"]
+    with Store(db) as store:
+        rt = Runtime(store, ListSink(), defaults={"L": 30, "T_c": 20})
+        for s, sid in enumerate(ids):
+            feed(rt, sid, range(70), s=s)
+        run_all(rt)
+        feed(rt, "late", range(10))  # still in warmup: needs no forecast
+        run_all(rt)
+        rt.stop()
+    outs = {}
+    for at_start in (True, False):
+        with Store(db) as store:
+            sink = ListSink()
+            rt2 = Runtime(store, sink, defaults={"L": 30, "T_c": 20})
+            assert rt2.restore() == 4
+            fc = rt2.forecaster("ar")
+            if at_start:
+                rt2.start()  # no sample queued: the worker thread stays idle
+                rt2.stop()
+                assert rt2.forecasts_ahead_at_start == 3 and fc.calls == 2  # ar: twice
+                assert rt2.service_status()["forecasts_ahead_at_start"] == 3
+                assert all(rt2.streams[sid].det.ahead is not None for sid in ids)
+                assert rt2.streams["late"].det.ahead is None
+                keys = fc.inner._index  # ar's fits exist for the restored streams
+                assert all((id(rt2.streams[sid].det), 0) in keys for sid in ids)
+            else:
+                assert all(rt2.streams[sid].det.ahead is None for sid in ids)
+            for s, sid in enumerate(ids):
+                feed(rt2, sid, range(70, 90), s=s, rng=np.random.default_rng(s))
+            run_all(rt2)
+            assert all(rt2.status(sid)["online_steps"] > 0 for sid in ids)
+            outs[at_start] = sorted(
+                (sid, e["k"], e["alarm"], e["y_hat"]) for sid, e in sink.estimates
+            )
+    assert len(outs[True]) == 60
+    assert [o[:3] for o in outs[True]] == [o[:3] for o in outs[False]]
+    y_hat = {at: np.array([o[3] for o in outs[at]]) for at in outs}
+    np.testing.assert_allclose(y_hat[True], y_hat[False], rtol=0, atol=1e-9)
+
+
 def test_streams_get_their_own_stagger_and_keep_it_across_a_restore(tmp_path):
     """Streams that come online together do their detectors' periodic work in different
     rounds (StreamDetector.stagger, from the stream id), before and after a restart."""

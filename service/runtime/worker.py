@@ -220,6 +220,8 @@ class Runtime:
         self._fits: dict[str, tuple[StreamState, int]] = {}
         #: fits that ran after the round in which their window completed
         self.calibrations_deferred = 0
+        #: streams forecast ahead by :meth:`start` (restored streams, before the first sample)
+        self.forecasts_ahead_at_start = 0
         #: encodes and puts each round's output on the sink (:attr:`sink`)
         self.publisher = Publisher(sink, estimates_encoding)
         self.metrics = Metrics()
@@ -357,6 +359,7 @@ class Runtime:
                 "idle_removed": self.idle_removed,
                 "calibrations_waiting": len(self._fits),
                 "calibrations_deferred": self.calibrations_deferred,
+                "forecasts_ahead_at_start": self.forecasts_ahead_at_start,
                 "memory_bytes": mem,
                 "submitted": self.intake.submitted,
                 "limits": self.limits.model_dump(),
@@ -412,6 +415,8 @@ class Runtime:
         # the engine's compiled kernels loaded or compiled now, not in the first online round
         # (a fresh install compiles them in about a second: fmguard.runtime.warmup)
         warm_up()
+        if self.prefetch:
+            self.forecasts_ahead_at_start = self._prefetch_restored()
         gc.freeze()  # what start-up built (imports, restored streams) is never scanned again
         if self.store is not None and self._writer is None:
             self._writer = threading.Thread(
@@ -420,6 +425,39 @@ class Runtime:
             self._writer.start()
         self._thread = threading.Thread(target=self._loop, name="fmguard-worker", daemon=True)
         self._thread.start()
+
+    def _prefetch_restored(self) -> int:
+        """The next step's forecast of every stream that needs one, before the first sample
+        (:meth:`start`, with ``prefetch``); returns how many streams got one.
+
+        After a restart every restored stream's forecaster state is gone (``ar`` keeps its
+        fits per stream: the first call refits every row from its window), so the first
+        rounds forecast everything from scratch while samples queue behind them: measured at
+        S = 100 x 34 at 50 Hz (``benchmarks/round_trace.py``), the first three rounds took 16,
+        34 and 13 ms and the oldest samples they took were 31 ms old, the largest lag of
+        the run (5 ms in the 30 s after them). Forecast here, those rounds use the forecasts
+        made ahead and the next ones update the fits. The same forecasts as the first step
+        would make (the buffers are unchanged until then; :func:`fmguard.engine.prefetch`).
+
+        A keyed forecaster is called twice: ``ar`` gives a series its sliding-window state
+        the second time it sees it at one length (its warm-up rule, a growing context is not
+        worth state), so after one call the first round's forecast ahead would still refit
+        every row; after two it updates them."""
+        with self.lock:
+            states = [st for st in self.streams.values() if st.det.needs_forecast]
+            done = 0
+            for name, group in group_by(states, lambda st: st.forecaster).items():
+                fc = self.forecaster(name)
+                try:
+                    dets = [st.det for st in group]
+                    if getattr(fc.inner, "keyed", False):
+                        prefetch(dets, fc)
+                    done += prefetch(dets, fc)
+                except Exception:  # the first step forecasts (and reports) it again
+                    log.exception("forecasting ahead at start with %s failed", name)
+        if done:
+            log.info("forecast ahead for %d restored stream(s)", done)
+        return done
 
     def _write_snapshots(self) -> None:
         """The snapshot writer: the periodic snapshots' SQLite writes, off the worker (a
