@@ -6,7 +6,8 @@ restored online, binary estimates) with a timer around each round of the worker 
 parts (``_admit``, ``_step``, ``publish``, ``_prefetch``, ``_snapshot_tick``), the worker
 thread's CPU time per round, and the garbage collections in it. It prints the bench's line,
 the round time percentiles, the slowest rounds with their split and when they ran (periodic
-work shows up as a cadence: every 10 s, every 5 s), and writes the rounds to ``--out``.
+work shows up as a cadence: every 10 s, every 5 s), the oldest samples when taken (the bench's
+``max_lag_s`` is the largest) with the round before theirs, and writes them to ``--out``.
 
     .venv/bin/python benchmarks/round_trace.py --streams 100 --duration 40
     .venv/bin/python benchmarks/round_trace.py --snapshot-interval 100000   # no snapshots
@@ -15,7 +16,10 @@ What it found (2026-12-19, S = 100 x 34 at 50 Hz): rounds of 12-15 ms of steps e
 where every stream's mismatch check, replay leads and (every 20 s) tracker refresh fell in
 the same round (streams restored together; now staggered, ``StreamDetector.stagger``), and a
 cluster of slower rounds every 5 s while the periodic snapshots were written four a round
-(now paced over the interval).
+(now paced over the interval). On 2026-12-23 the oldest samples of a 30 s run (31, 23, 16 ms
+against at most 5 ms after them) were all taken in its first 70 ms: the restored streams'
+first rounds forecast every row from scratch (now done before the first sample,
+``Runtime.start``).
 """
 
 from __future__ import annotations
@@ -75,7 +79,16 @@ def main() -> int:
 
         return timed
 
+    lags: list[tuple[float, float]] = []  # (round start, the oldest admitted sample's age)
+    admit = worker.Runtime._admit
+
+    def traced_admit(self, taken, ledger, *, now):
+        if taken:
+            lags.append((time.perf_counter(), now - min(i.sample.recv_t for i in taken)))
+        return admit(self, taken, ledger, now=now)
+
     worker.Runtime.run_round = timed_round
+    worker.Runtime._admit = traced_admit
     for name in PARTS:
         setattr(worker.Runtime, name, timer(name, getattr(worker.Runtime, name)))
     publishing.Publisher.publish = timer("publish", publishing.Publisher.publish)
@@ -112,12 +125,28 @@ def main() -> int:
                "gc": int(steady[i, 4]), **split(i)}  # fmt: skip
         rows.append(row)
         print("  " + " ".join(f"{k} {v}" for k, v in row.items()))
+    # the oldest samples: when they were taken, and what the worker did before that round
+    starts, ends = arr[:, 0], arr[:, 0] + arr[:, 1]
+    oldest = []
+    lag_arr = np.array([x for x in lags if x[0] >= arr[0, 0]])
+    print("the oldest samples when taken (lag), with the round before theirs:")
+    for j in np.argsort(lag_arr[:, 1])[::-1][: a.slowest]:
+        t0, lag = lag_arr[j]
+        i = int(np.searchsorted(starts, t0)) - 1  # the round that took them
+        row = {"t_s": round(float(t0 - arr[0, 0]), 3), "lag_ms": round(1e3 * float(lag), 2),
+               "round_ms": round(1e3 * float(arr[i, 1]), 2)}  # fmt: skip
+        if i > 0:
+            row["previous_round_ms"] = round(1e3 * float(arr[i - 1, 1]), 2)
+            row["idle_before_ms"] = round(1e3 * float(starts[i] - ends[i - 1]), 2)
+        oldest.append(row)
+        print("  " + " ".join(f"{k} {v}" for k, v in row.items()))
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps({
         "benchmark": "round_trace", "streams": a.streams, "rate_hz": a.rate,
         "duration_s": a.duration, "snapshot_interval_s": a.snapshot_interval,
         "bench": {k: v for k, v in r.items() if not isinstance(v, (list, dict))},
         "round_wall_ms": pct, "round_wall_max_ms": float(wall.max()), "slowest": rows,
+        "oldest_samples": oldest,
     }, indent=2))  # fmt: skip
     print(f"wrote {a.out}")
     return 0
