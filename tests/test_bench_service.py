@@ -24,6 +24,8 @@ def test_bench_service_small(tmp_path):
     res = json.loads(out.read_text())
     assert res["forecaster"]["name"] == "ar"
     assert res["samples_sent"] == 3 * 60 and res["lost"] == 0 and res["estimates_missing"] == 0
+    # and so no gap in any stream's sequence, and every stream got its last sample
+    assert res["missing_in_sequence"] == 0 and res["streams_short_at_end"] == 0
     assert res["phases"] == {"online": 3}
     offered = res["offered_channel_samples_per_s"]
     assert offered == 3 * 20 * 4
@@ -79,3 +81,4 @@ def test_bench_service_sharded_over_two_processes(tmp_path):
     assert res["offered_channel_samples_per_s"] == 4 * 20 * 34
     assert res["p50_latency_ms"] <= res["p99_latency_ms"]
     assert all(s["lost"] == 0 for s in res["per_shard"])
+    assert all(s["streams_short_at_end"] == 0 for s in res["per_shard"])

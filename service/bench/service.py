@@ -830,6 +830,11 @@ def bench_service(
     alarms = sum(s.counters["alarms"] for s in states)
     online_steps = sum(s.counters["online_steps"] for s in states)
     rejected = sum(sum(s.rejected.values()) for s in states)
+    # where lost samples went missing: inside the sequence (a gap, filled with forecasts) or
+    # at its end (a stream whose last sample never arrived)
+    last_k = k0 + gen["sent_per_stream"] - 1  # the load generator's last sample
+    missing_in_sequence = sum(s.counters["missing"] for s in states)
+    short_at_end = sum(1 for s in states if s.last_seq is None or s.last_seq < last_k)
     if measured:
         # from the window's first send to the last publication (drain included); one tick
         # period added so that a service that keeps up reports the offered rate
@@ -862,6 +867,8 @@ def bench_service(
         "rejected": rejected,
         "lost": gen["sent"] - accepted - unprocessed,
         "unprocessed_at_stop": unprocessed,
+        "missing_in_sequence": missing_in_sequence,
+        "streams_short_at_end": short_at_end,
         "estimates_received": gen["estimates_received"],
         "estimates_missing": gen["sent"] - gen["estimates_received"],
         "channel_samples_per_s": processed * channels / span if span > 0 else None,
@@ -1046,11 +1053,22 @@ def _summary(r: dict[str, Any]) -> str:
         f"(offered {r['offered_channel_samples_per_s']:,.0f}), "
         f"latency p50 {f(r['p50_latency_ms'])} ms p99 {f(r['p99_latency_ms'])} ms "
         f"(e2e p99 {f(r['p99_e2e_ms'])} ms), max lag {f(r['max_lag_s'], '{:.3f}')} s, "
-        f"lost {r['lost']}, estimates missing {r.get('estimates_missing', 'n/a')}, "
+        f"lost {r['lost']}{_where_lost(r)}, "
+        f"estimates missing {r.get('estimates_missing', 'n/a')}, "
         f"forecast {f(r['forecast_ms_per_round'])} ms/round "
         f"(full batch {f(r['forecast_ms_full_batch'])} ms), "
         f"{r['mean_batch_streams'] and round(r['mean_batch_streams'], 1)} streams/round, "
         f"real time: {r['real_time']}"
+    )
+
+
+def _where_lost(r: dict[str, Any]) -> str:
+    """Where the lost samples went missing, when some did (empty otherwise)."""
+    if not r["lost"] or "missing_in_sequence" not in r:
+        return ""
+    return (
+        f" ({r['missing_in_sequence']} in gaps, {r['streams_short_at_end']} streams without "
+        "their last sample)"
     )
 
 

@@ -181,6 +181,8 @@ def merge(
         "rejected": total("rejected"),
         "lost": total("lost"),
         "unprocessed_at_stop": total("unprocessed_at_stop"),
+        "missing_in_sequence": total("missing_in_sequence"),
+        "streams_short_at_end": total("streams_short_at_end"),
         "estimates_received": gen["estimates_received"],
         "estimates_missing": total("samples_sent") - gen["estimates_received"],
         "channel_samples_per_s": None if None in tput else float(sum(tput)),
@@ -224,6 +226,7 @@ def merge(
                     "p99_latency_ms",
                     "max_lag_s",
                     "lost",
+                    "streams_short_at_end",
                 )
             }  # fmt: skip
             for r in rows
