@@ -130,6 +130,7 @@ REASONS = (
     "queue_full",  # the stream's bounded queue is full (the service is behind)
     "bad_key",  # the key does not name a stream
     "forecast_failed",  # the forecaster returned a non-finite forecast for a valid sample
+    "step_failed",  # the detector's step raised (a defect, logged; the other streams go on)
     "suspected_forgery",  # k jumps more than max_jump ahead (fmguard.runtime.sequencing)
     "restart_refused",  # k = 0 after k > 0 with sequence restarts refused
     "not_admitted",  # a new stream id the admission policy does not admit (fmguard.limits)

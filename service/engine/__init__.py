@@ -9,6 +9,7 @@ from .detector import (
     DetectorParams,
     Phase,
     Step,
+    StepFailed,
     StreamDetector,
 )
 from .thresholds import ThresholdError, chi2_threshold, exact_threshold, threshold
@@ -21,6 +22,7 @@ __all__ = [
     "DetectorError",
     "Phase",
     "Step",
+    "StepFailed",
     "StreamDetector",
     "ThresholdError",
     "chi2_threshold",

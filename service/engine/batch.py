@@ -20,7 +20,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from ..forecasters.base import Forecasts, RowBlocks
-from .detector import DetectorError, Step, StreamDetector
+from .detector import DetectorError, Step, StepFailed, StreamDetector
 
 #: a context block's key and row count: ``((id(detector), buffer), m)`` (see :func:`step_batch`)
 BlockKey = tuple[tuple[int, int], int]
@@ -37,7 +37,9 @@ def step_batch(
     ``y_tilde=None`` marks a missing sample: the forecast stands in (:meth:`StreamDetector.skip`).
     A pair whose sample is invalid (wrong length, NaN) gets its :class:`DetectorError` in its
     place in the result and leaves its detector untouched; every other pair is processed.
-    A pair whose forecast is not finite gets a :class:`DetectorError` too.
+    A pair whose forecast is not finite gets a :class:`DetectorError` too, and a pair whose
+    step raised anything else a :class:`StepFailed` (one stream's defect fails its sample
+    only, not the batch).
 
     ``validated=True`` says every ``y_tilde`` is already what :meth:`StreamDetector.validate`
     returns for its detector (a finite float64 vector of shape ``(m,)``, e.g. decoded by
@@ -85,12 +87,19 @@ def step_batch(
             continue
         y = checked[i]
         y_hat = y_hats.get(i)
-        if y is None:
-            results[i] = det.skip(y_hat)
-        elif y_hat is not None and y_hat.size == 2 * det.m:
-            results[i] = det.advance(y, y_hat[: det.m], y_hat[det.m :])
-        else:
-            results[i] = det.advance(y, y_hat)
+        try:
+            if y is None:
+                results[i] = det.skip(y_hat)
+            elif y_hat is not None and y_hat.size == 2 * det.m:
+                results[i] = det.advance(y, y_hat[: det.m], y_hat[det.m :])
+            else:
+                results[i] = det.advance(y, y_hat)
+        except DetectorError as exc:
+            results[i] = exc
+        except Exception as exc:  # a defect: this pair's result, not the batch's
+            failed = StepFailed(f"the step raised {type(exc).__name__}: {exc}")
+            failed.__cause__ = exc
+            results[i] = failed
     return results  # type: ignore[return-value]
 
 

@@ -116,6 +116,11 @@ def _scale_add_outer(sigma: np.ndarray, r: np.ndarray, lam: float) -> None:
             sigma[i, j] = sigma[i, j] * keep + lam * (ri * r[j])
 
 
+#: the smallest eigenvalue the tracked ``sigma`` may reach, in units of the variances it was
+#: calibrated with (:class:`CovarianceTracker`)
+FLOOR = 1e-6
+
+
 class CovarianceTracker:
     """``sigma_hat`` and its inverse followed on non-alarmed residuals (exponential forgetting).
 
@@ -129,23 +134,45 @@ class CovarianceTracker:
     who grows the residual covariance more slowly than ``halflife`` allows, and never trips a
     test on the way, is absorbed. Residuals of alarmed steps are never used.
 
+    **The floor.** Forgetting also forgets the calibration's shrinkage: where the residuals
+    stay in a subspace (two channels that carry the same value, a feed the forecaster predicts
+    exactly), ``sigma`` decays by ``2^(-1/halflife)`` a step in the other directions, and after
+    some 50 half-lives it is singular in floating point: the refresh's inversion raised and
+    failed the service's round for every stream in it (found by the flood test: four equal
+    channels, a period-7 sawtooth that ``ar`` predicts exactly, ``halflife`` 400). At each
+    refresh ``sigma`` is held at or above :data:`FLOOR` times the calibrated variances (its
+    smallest eigenvalue in units of them; :attr:`floored` counts the refreshes that raised it),
+    and refreshes come at least every two half-lives, so between them it stays above a
+    quarter of that. Healthy data never reaches it: ``sigma`` is unchanged there, bit for bit.
+
     :meth:`update` runs both rank-1 updates in one compiled pass (:func:`_track_step`, ~1 us
     at ``m = 34`` against ~8 us for the numpy form, :meth:`update_reference`, which it equals
     bit for bit: the same operations in the same order).
     """
 
     def __init__(
-        self, sigma: np.ndarray, halflife: float, refresh: int = 1000, offset: int = 0
+        self,
+        sigma: np.ndarray,
+        halflife: float,
+        refresh: int = 1000,
+        offset: int = 0,
     ) -> None:
-        """``offset``: the refresh falls on the updates ``n`` with ``(n + offset) % refresh
-        == 0`` (streams that started together refresh at different steps:
+        """``sigma``: the calibrated covariance it starts from (the floor's units).
+        ``refresh``: updates between refreshes, at most ``2 halflife``. ``offset``: the
+        refresh falls on the updates ``n`` with ``(n + offset) % refresh == 0`` (streams that
+        started together refresh at different steps:
         :attr:`fmguard.engine.StreamDetector.stagger`)."""
         self.sigma = np.array(sigma, dtype=np.float64)
         self.inv = np.linalg.inv(self.sigma)
         self.lam = 1.0 - 2.0 ** (-1.0 / halflife)
-        self.refresh = refresh
+        # at most two half-lives between refreshes: the floor then holds to within 1/4
+        self.refresh = max(1, min(refresh, int(2 * halflife)))
         self.offset = offset
         self.updates = 0
+        #: the calibrated standard deviations (the floor's units)
+        self.sd = np.sqrt(np.diag(self.sigma)).copy()
+        #: refreshes at which ``sigma`` was raised to the floor
+        self.floored = 0
 
     def refresh_due(self) -> bool:
         """Whether the next :meth:`update` is a refresh (its inverse from ``sigma``)."""
@@ -159,7 +186,7 @@ class CovarianceTracker:
         self.updates += 1
         if (self.updates + self.offset) % self.refresh == 0:
             _scale_add_outer(self.sigma, r, lam)
-            self.inv = np.linalg.inv(self.sigma)
+            self._refresh()
             return
         if u is None:
             u = self.inv @ r
@@ -177,10 +204,24 @@ class CovarianceTracker:
         self.sigma += lam * np.outer(r, r)
         self.updates += 1
         if (self.updates + self.offset) % self.refresh == 0:
-            self.inv = np.linalg.inv(self.sigma)
+            self._refresh()
             return
         if u is None:
             u = self.inv @ r
         c = lam / (1.0 - lam)
         self.inv -= (c / (1.0 + c * g)) * np.outer(u, u)
         self.inv /= 1.0 - lam
+
+    def _refresh(self) -> None:
+        """The inverse from ``sigma``, once ``sigma`` is at or above the floor (class
+        docstring): its smallest eigenvalue in calibrated units raised to :data:`FLOOR` by
+        adding ``(FLOOR - lo)`` times the calibrated variances, where it is below."""
+        sd = self.sd
+        lo = float(np.linalg.eigvalsh(self.sigma / np.outer(sd, sd))[0])
+        if not lo >= FLOOR:
+            if np.isfinite(lo):
+                self.sigma += (FLOOR - lo) * np.diag(sd * sd)
+            else:  # not finite (no finite residual makes it so): the calibrated variances
+                self.sigma = np.diag(sd * sd)
+            self.floored += 1
+        self.inv = np.linalg.inv(self.sigma)

@@ -182,6 +182,13 @@ class DetectorError(ValueError):
     """A sample or a configuration the detector cannot use."""
 
 
+class StepFailed(DetectorError):
+    """A step that raised where it must not (a defect of the engine, e.g. a singular matrix
+    it should have prevented): :func:`fmguard.engine.step_batch` returns it in the pair's
+    place (the exception as ``__cause__``) so that the batch's other streams are stepped; the
+    service answers the sample with ``step_failed`` and logs the exception."""
+
+
 class Phase(StrEnum):
     WARMUP = "warmup"
     CALIBRATION = "calibration"
@@ -1342,7 +1349,12 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
         on.cusum = _cusum(n, cfg, tests, float(s.get("cusum_v", 1.0)))
         on.cusum.up, on.cusum.low = (float(v) for v in s["cusum"])
     if "tracker" in s:
-        on.tracker = CovarianceTracker(_load(s["tracker"]["sigma"]), cfg.tracking_halflife)
+        # built from the calibration's sigma_hat (the floor's units), then given its state
+        tracked = _load(s["tracker"]["sigma"])
+        on.tracker = CovarianceTracker(
+            tracked if on.sigma_cal is None else on.sigma_cal, cfg.tracking_halflife
+        )
+        on.tracker.sigma = tracked
         on.tracker.updates = int(s["tracker"]["updates"])
         on.tracker.inv = _load(s["tracker"]["inv"])
     if "subspace" in s:

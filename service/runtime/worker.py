@@ -49,7 +49,7 @@ import time
 from collections import Counter, deque
 from typing import Any
 
-from ..engine import DetectorError, Phase, StreamDetector, prefetch
+from ..engine import DetectorError, Phase, StepFailed, StreamDetector, prefetch
 from ..forecasters import Forecaster, make_forecaster
 from ..limits import LimitError, Limits, memory_bytes, window_excess
 from ..payloads import PayloadError, decode
@@ -838,6 +838,9 @@ class Runtime:
         for layer in fill_layers(gaps):
             for name, items in group_by(layer, lambda item: item[0].forecaster).items():
                 for st, seq, step in step_missing(items, self.forecaster(name)):
+                    if isinstance(step, StepFailed):  # a defect: logged, the gap not filled
+                        log.error("stream %s: filling k=%s failed", st.id, seq,
+                                  exc_info=step.__cause__)  # fmt: skip
                     if isinstance(step, DetectorError):  # a non-finite forecast: not filled
                         continue
                     account_fill(st, StepRecord(st.id, seq, None, None, step), ledger)
@@ -849,6 +852,11 @@ class Runtime:
             now = time.time()
             for a, before, step in results:
                 st, meas = a.state, a.meas
+                if isinstance(step, StepFailed):  # a defect: logged, this sample answered
+                    log.error("stream %s: the step of k=%s failed", st.id, meas.k,
+                              exc_info=step.__cause__)  # fmt: skip
+                    self._reject(st, Rejection(st.id, "step_failed", str(step), meas.k), ledger)
+                    continue
                 if isinstance(step, DetectorError):  # decoded samples are valid: the forecast
                     rej = Rejection(st.id, "forecast_failed", str(step), meas.k)
                     self._reject(st, rej, ledger)

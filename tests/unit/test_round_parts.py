@@ -270,6 +270,40 @@ def test_publish_survives_a_failing_sink_and_listener():
 
 
 # ------------------------------------------------------------------ the round composed
+def test_a_step_that_raises_fails_its_sample_only():
+    """A defect in one stream's step (here its detector made to raise LinAlgError, as the
+    tracker's refresh did on a singular sigma) is that sample's ``step_failed``, logged; the
+    other stream of the same round is stepped and published, and the round goes on."""
+    from fmguard.runtime import Runtime
+
+    sink = RecordingSink()
+    rt = Runtime(None, sink, defaults={"L": 10, "T_c": 8})
+    for meas in measurements(6):
+        for sid in ("ok", "bad"):
+            rt.submit(sid, *encode_json(meas.k, meas.y), recv_t=0.0)
+    while rt.run_round():
+        pass
+    bad = rt.streams["bad"].det
+
+    def broken(*args, **kwargs):
+        raise np.linalg.LinAlgError("Singular matrix")
+
+    bad.advance = broken  # type: ignore[method-assign]
+    for meas in list(measurements(8))[6:]:
+        for sid in ("ok", "bad"):
+            rt.submit(sid, *encode_json(meas.k, meas.y), recv_t=0.0)
+    while rt.run_round():
+        pass
+    assert rt.status("ok")["samples"] == 8 and rt.status("ok")["rejected"] == {}
+    st = rt.status("bad")
+    assert st["samples"] == 6 and st["rejected"] == {"step_failed": 2}
+    errs = [json.loads(p) for what, sid, p in sink.puts if what == "error"]
+    assert [(e["reason"], e["k"]) for e in errs] == [("step_failed", 6), ("step_failed", 7)]
+    assert "LinAlgError" in errs[0]["detail"]
+    estimates = [sid for what, sid, _ in sink.puts if what == "estimate"]
+    assert estimates.count("ok") == 8 and estimates.count("bad") == 6
+
+
 def test_a_non_finite_forecast_is_answered_as_forecast_failed():
     from fmguard.forecasters.base import Forecast, Forecaster
     from fmguard.runtime import Runtime
