@@ -257,7 +257,10 @@ def test_streams_get_their_own_stagger_and_keep_it_across_a_restore(tmp_path):
         run_all(rt)
         before = {sid: rt.streams[sid].det for sid in ids}
         assert all(d.stagger == stagger(sid) for sid, d in before.items())
-        assert all(d._on.tracker.offset == stagger(sid) for sid, d in before.items())
+        assert all(
+            d._on.tracker.offset == stagger(sid) % d._on.tracker.refresh
+            for sid, d in before.items()
+        )
         rt.stop()
     with Store(db) as store:
         rt2 = Runtime(store, ListSink(), defaults={"L": 30, "T_c": 20})
