@@ -26,7 +26,11 @@ import sys
 import tarfile
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any, TypeVar
+
+T = TypeVar("T")
 
 STAGES = ("round", "admit", "step_batch", "step", "publish", "ar", "prefetch")
 #: a fixed workload of the round's kind (small numpy calls and Python between them), timed
@@ -103,6 +107,45 @@ def export(rev: str, dest: Path) -> Path:
     return pkg
 
 
+def revisions(baseline: str) -> tuple[str, str]:
+    """The short hashes of ``baseline`` and of this checkout (``+edits`` when it has
+    uncommitted changes: it is HEAD with them)."""
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], check=True, capture_output=True, text=True).stdout
+
+    rev = git("rev-parse", "--short", baseline).strip()
+    head = git("rev-parse", "--short", "HEAD").strip()
+    if git("status", "--porcelain", "--untracked-files=no").strip():
+        head += "+edits"
+    return rev, head
+
+
+def alternate(
+    rev: str, repeats: int, run: Callable[[Path | None], T], show: Callable[[T], str]
+) -> dict[str, list[T]]:
+    """``run(pkg)`` for the baseline (``rev`` exported, :func:`export`) and ``run(None)`` for
+    this checkout, alternately, ``repeats`` times each (baseline first); each run's
+    ``show(result)`` printed as it ends."""
+    runs: dict[str, list[T]] = {"baseline": [], "this": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        pkg = export(rev, Path(tmp))
+        for i in range(repeats):
+            for name, where in (("baseline", pkg), ("this", None)):
+                r = run(where)
+                runs[name].append(r)
+                print(f"[{i + 1}/{repeats}] {name:8s} {show(r)}", flush=True)
+    return runs
+
+
+def write(out: str, doc: dict[str, Any]) -> None:
+    """``doc`` with the time it was written, as JSON at ``out``."""
+    doc = {**doc, "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    Path(out).write_text(json.dumps(doc, indent=2))
+    print(f"wrote {out}")
+
+
 def run_child(pkg: Path | None, streams: int) -> dict[str, float]:
     out = subprocess.run(
         [sys.executable, "-c", _CHILD, str(pkg) if pkg else "", str(streams)],
@@ -118,27 +161,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default="bench-out/round_ab.json")
     args = ap.parse_args(argv)
-    rev = subprocess.run(
-        ["git", "rev-parse", "--short", args.baseline], check=True, capture_output=True, text=True
-    ).stdout.strip()
-    head = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], check=True, capture_output=True, text=True
-    ).stdout.strip()
-    dirty = subprocess.run(
-        ["git", "status", "--porcelain", "--untracked-files=no"], check=True,
-        capture_output=True, text=True,
-    ).stdout.strip()  # fmt: skip
-    if dirty:
-        head += "+edits"  # this checkout is HEAD with uncommitted changes
-    runs: dict[str, list[dict[str, float]]] = {"baseline": [], "this": []}
-    with tempfile.TemporaryDirectory() as tmp:
-        pkg = export(rev, Path(tmp))
-        for i in range(args.repeats):
-            for name, where in (("baseline", pkg), ("this", None)):
-                r = run_child(where, args.streams)
-                runs[name].append(r)
-                line = " ".join(f"{s} {r[s]:.2f}" for s in STAGES if s in r)
-                print(f"[{i + 1}/{args.repeats}] {name:8s} ms: {line}", flush=True)
+    rev, head = revisions(args.baseline)
+    runs = alternate(
+        rev, args.repeats, lambda where: run_child(where, args.streams),
+        lambda r: "ms: " + " ".join(f"{s} {r[s]:.2f}" for s in STAGES if s in r),
+    )  # fmt: skip
     med = {
         name: {s: statistics.median(r[s] for r in rs) for s in (*STAGES, "yardstick") if s in rs[0]}
         for name, rs in runs.items()
@@ -162,16 +189,12 @@ def main(argv: list[str] | None = None) -> int:
                   f"{rel_ratio[s]:14.2f}")  # fmt: skip
     y = med["baseline"]["yardstick"], med["this"]["yardstick"]
     print(f"yardstick    {y[0]:10.2f} {y[1]:10.2f}  (the machine's speed in each run)")
-    out = {
+    write(args.out, {
         "benchmark": "round_ab", "forecaster": "ar", "streams": args.streams, "channels": 34,
         "baseline": rev, "this": head, "repeats": args.repeats, "runs": runs, "median_ms": med,
         "ratio_this_over_baseline": ratio,
         "per_yardstick": rel, "ratio_per_yardstick": rel_ratio,
-        "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-    }  # fmt: skip
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
-    print(f"wrote {args.out}")
+    })  # fmt: skip
     return 0
 
 

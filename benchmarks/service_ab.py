@@ -20,11 +20,9 @@ import json
 import statistics
 import subprocess
 import sys
-import tempfile
-import time
 from pathlib import Path
 
-from round_ab import export
+from round_ab import alternate, revisions, write
 
 FIELDS = (
     "channel_samples_per_s", "p50_latency_ms", "p99_latency_ms", "p99_e2e_ms", "max_lag_s",
@@ -68,42 +66,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="bench-out/service_ab.json")
     a = ap.parse_args(argv)
 
-    def git(*args: str) -> str:
-        return subprocess.run(["git", *args], check=True, capture_output=True, text=True).stdout
-
-    rev = git("rev-parse", "--short", a.baseline).strip()
-    head = git("rev-parse", "--short", "HEAD").strip()
-    if git("status", "--porcelain", "--untracked-files=no").strip():
-        head += "+edits"  # this checkout is HEAD with uncommitted changes
-    runs: dict[str, list[dict]] = {"baseline": [], "this": []}
-    with tempfile.TemporaryDirectory() as tmp:
-        pkg = export(rev, Path(tmp))
-        for i in range(a.repeats):
-            for name, where in (("baseline", pkg), ("this", None)):
-                r, line = run_child(where, a)
-                runs[name].append(r)
-                print(f"[{i + 1}/{a.repeats}] {name:8s} {line}", flush=True)
+    rev, head = revisions(a.baseline)
+    runs = alternate(rev, a.repeats, lambda where: run_child(where, a), lambda r: r[1])
+    results = {name: [r for r, _ in rs] for name, rs in runs.items()}
     num = [f for f in FIELDS if f != "real_time"]
     med = {
         name: {f: statistics.median(r[f] for r in rs if r[f] is not None) for f in num}
-        for name, rs in runs.items()
+        for name, rs in results.items()
     }
     print(f"\nS = {a.streams} at {a.rate:g} Hz, {a.duration:g} s, forecaster ar, medians of "
           f"{a.repeats} alternated runs:")  # fmt: skip
     print(f"{'':24s} {rev:>12s} {head:>12s}")
     for f in num:
         print(f"{f:24s} {med['baseline'][f]:12.4g} {med['this'][f]:12.4g}")
-    for name in runs:
-        lags = ", ".join(f"{1e3 * r['max_lag_s']:.1f}" for r in runs[name])
+    for name, rs in results.items():
+        lags = ", ".join(f"{1e3 * r['max_lag_s']:.1f}" for r in rs)
         print(f"max lag ms, {name}: {lags}")
-    out = {
+    write(a.out, {
         "benchmark": "service_ab", "forecaster": "ar", "streams": a.streams, "rate_hz": a.rate,
         "duration_s": a.duration, "baseline": rev, "this": head, "repeats": a.repeats,
-        "runs": runs, "median": med, "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-    }  # fmt: skip
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(json.dumps(out, indent=2))
-    print(f"wrote {a.out}")
+        "runs": results, "median": med,
+    })  # fmt: skip
     return 0
 
 
