@@ -357,7 +357,7 @@ class Runtime:
                 "refused": dict(sorted(refused.items())),
                 "shed": shed,
                 "idle_removed": self.idle_removed,
-                "calibrations_waiting": len(self._fits),
+                "calibrations_waiting": self.calibrations_waiting,
                 "calibrations_deferred": self.calibrations_deferred,
                 "forecasts_ahead_at_start": self.forecasts_ahead_at_start,
                 "memory_bytes": mem,
@@ -445,16 +445,7 @@ class Runtime:
         every row; after two it updates them."""
         with self.lock:
             states = [st for st in self.streams.values() if st.det.needs_forecast]
-            done = 0
-            for name, group in group_by(states, lambda st: st.forecaster).items():
-                fc = self.forecaster(name)
-                try:
-                    dets = [st.det for st in group]
-                    if getattr(fc.inner, "keyed", False):
-                        prefetch(dets, fc)
-                    done += prefetch(dets, fc)
-                except Exception:  # the first step forecasts (and reports) it again
-                    log.exception("forecasting ahead at start with %s failed", name)
+            done = self._forecast_ahead(states, keyed_twice=True)
         if done:
             log.info("forecast ahead for %d restored stream(s)", done)
         return done
@@ -871,12 +862,24 @@ class Runtime:
         states = {a.state.id: a.state for a in admitted}
         states.update((g.state.id, g.state) for g in gaps)
         with self.lock:
-            live = [st for sid, st in states.items() if self.streams.get(sid) is st]
-            for name, group in group_by(live, lambda st: st.forecaster).items():
-                try:
-                    prefetch([st.det for st in group], self.forecaster(name))
-                except Exception:  # the step will forecast (and report) it again
-                    log.exception("forecasting ahead with %s failed", name)
+            self._forecast_ahead([st for sid, st in states.items() if self.streams.get(sid) is st])
+
+    def _forecast_ahead(self, states: list[StreamState], *, keyed_twice: bool = False) -> int:
+        """:func:`fmguard.engine.prefetch` of ``states``' detectors, one call per forecaster
+        (twice for a keyed one with ``keyed_twice``: :meth:`_prefetch_restored`); returns how
+        many got a forecast. The caller holds the lock. A failure costs nothing but the head
+        start: the step forecasts (and reports) it again."""
+        done = 0
+        for name, group in group_by(states, lambda st: st.forecaster).items():
+            fc = self.forecaster(name)
+            dets = [st.det for st in group]
+            try:
+                if keyed_twice and getattr(fc.inner, "keyed", False):
+                    prefetch(dets, fc)
+                done += prefetch(dets, fc)
+            except Exception:
+                log.exception("forecasting ahead with %s failed", name)
+        return done
 
     def _reject(self, st: StreamState | None, rej: Rejection, ledger: Ledger) -> None:
         """Count a rejection in its stream (or, for a stream never seen with a valid sample,
