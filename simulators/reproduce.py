@@ -50,6 +50,9 @@ from .params import IEEE, LTI  # the paper's parameters (Sec. IV)
 
 log = logging.getLogger(__name__)
 
+#: where the secondary detector's calibration length comes from (:meth:`Reproduction._windows`)
+WINDOWS = ("paper", "profile")
+
 SCENARIOS = (
     "lti-replay",
     "lti-stealthy",
@@ -182,6 +185,8 @@ class Reproduction:
         out: Path,
         figures: bool = True,
         profile: str = "default",
+        windows: str | None = None,
+        tests: tuple[str, ...] | None = None,
     ) -> None:
         self.forecaster = forecaster
         # every number is labelled with the forecaster that produced it; random weights say so
@@ -193,6 +198,14 @@ class Reproduction:
         self.seed = seed
         self.threshold = threshold
         self.profile = profile
+        #: ``paper``: the paper's T_c (20, 200) for the secondary detector; ``profile``: the
+        #: profile's own calibration length (the default profile's ``max(500, 20 m)``), the
+        #: attacks shifted so they start as far after calibration as in the paper
+        self.windows = windows or ("paper" if profile == "paper" else "profile")
+        if self.windows not in WINDOWS:
+            raise SimulatorError(f"windows must be one of {WINDOWS}, got {self.windows!r}")
+        #: the secondary detector's tests (None: the profile's)
+        self.tests = tests
         self.out = out
         self.figures = figures
         self._groups: dict[str, dict] = {}
@@ -210,7 +223,8 @@ class Reproduction:
         from .observer import LuenbergerObserver
 
         if name in ("lti3", "lti1"):
-            B, N = self.trials(LTI.trials), LTI.N
+            m = 3 if name == "lti3" else 1
+            B, (N, shift, det) = self.trials(LTI.trials), self._windows(LTI, m)
             plant = MassSpring(
                 C="three" if name == "lti3" else "single",
                 trials=B,
@@ -224,12 +238,12 @@ class Reproduction:
                 )
 
             primary = factory(1)
-            g = self._primary_group(plant, X, Y, factory, run_observer, LTI, primary.tau_p)
+            g = self._primary_group(plant, X, Y, factory, run_observer, det, primary.tau_p)
             g["primary"] = primary
         elif name == "ieee14":
             from .ekf import ekf_for
 
-            B, N = self.trials(IEEE.trials), IEEE.N
+            B, (N, shift, det) = self.trials(IEEE.trials), self._windows(IEEE, IEEE.m)
             plant = IEEE14(trials=B, seed=self.seed * 1000 + 3)
             model = IEEE14()
             X, Y = plant.simulate(N)
@@ -237,37 +251,66 @@ class Reproduction:
             def factory(model=model):
                 return ekf_for(model, alpha_p=IEEE.alpha_p)
 
-            g = self._primary_group(model, X, Y, factory, run_ekf, IEEE, factory().tau_p)
+            g = self._primary_group(model, X, Y, factory, run_ekf, det, factory().tau_p)
             g["z_p0"] = np.array([ekf_step[1] for ekf_step in map(factory().update, Y[0])])
         else:
             raise SimulatorError(f"unknown plant group {name!r}")
+        g["shift"] = shift
         t = time.perf_counter()
         g["sec"] = run_secondary(
             g["Y"],
             g["detector"],
             self.forecaster,
-            snapshot_at=(LTI.stealthy.k_a,) if name == "lti1" else (),
+            snapshot_at=(LTI.stealthy.k_a + shift,) if name == "lti1" else (),
         )
         log.info("%s nominal secondary run: %.1f s", name, time.perf_counter() - t)
         self._groups[name] = g
         return g
 
-    def _primary_group(self, plant, X, Y, factory, run, params, tau_p: float) -> dict:
-        """The nominal run of one plant group: true states X, outputs Y [B, N, m], the primary
-        detector (``factory`` for ``run``) over Y, and the secondary detector's config."""
-        g_p, x_hat = run(factory, Y)
-        # the paper's windows; the profile decides the rest (``paper``: Algorithm 1 with the
-        # chosen threshold; ``default``: the engine's default tests and calibrated threshold)
+    def _windows(self, params, m: int) -> tuple[int, int, dict]:
+        """``(N, shift, detector config)`` of a plant's runs under :attr:`windows`.
+
+        The detector takes the paper's ``L``, ``T_w``, ``theta`` and ``alpha_s``, and its
+        ``T_c`` from the paper (``windows="paper"``) or from the profile (``"profile"``:
+        :class:`fmguard.engine.DetectorConfig`'s default for ``m``). ``shift`` moves every
+        attack time so that it starts as many samples after the detector is online as in
+        the paper: ``0`` for the mass-spring at the paper's windows (its attacks start at
+        ``T_w + T_c = 71`` or later), ``T_w + T_c`` for the IEEE 14-bus grid (the paper's
+        attack times fall inside its own detector's calibration; module docstring). The runs
+        grow by as much as the detector's online time moved, so every attack has the
+        paper's length and the same number of nominal samples after it.
+        """
+        from fmguard.engine import DetectorConfig
+
+        # the profile decides the rest (``paper``: Algorithm 1 with the chosen threshold;
+        # ``default``: the engine's default tests and calibrated threshold)
         det = dict(params.detector.config(), profile=self.profile)
+        if self.windows == "profile":
+            del det["T_c"]
         if self.profile == "paper":
             det["threshold"] = self.threshold
+        if self.tests is not None:
+            det["tests"] = tuple(self.tests)
+        cfg = DetectorConfig(m=m, **det)
+        assert cfg.T_w is not None  # resolved: L + 1 unless given
+        det["T_c"] = cfg.calibration_length  # resolved, so the runs and rows say it
+        online = cfg.T_w + cfg.calibration_length
+        paper = params.detector.online
+        shift = online - paper if params is LTI else online
+        return params.N + online - paper, shift, det
+
+    def _primary_group(self, plant, X, Y, factory, run, det: dict, tau_p: float) -> dict:
+        """The nominal run of one plant group: true states X, outputs Y [B, N, m], the primary
+        detector (``factory`` for ``run``) over Y, and the secondary detector's config
+        ``det`` (:meth:`_windows`)."""
+        g_p, x_hat = run(factory, Y)
         return {
             "plant": plant,
             "X": X,
             "Y": Y,
             "g_p": g_p,
             "x_hat": x_hat,
-            "N": params.N,
+            "N": Y.shape[1],
             "factory": factory,
             "tau_p": tau_p,
             "detector": det,
@@ -339,12 +382,11 @@ class Reproduction:
         )
 
     # ------------------------------------------------------------------ scenarios
-    def _replay(
-        self, scenario: str, group: str, params, offset: int, channel: int, label: str
-    ) -> list[dict]:
+    def _replay(self, scenario: str, group: str, params, channel: int, label: str) -> list[dict]:
         from .attacks import ReplayAttack
 
         g = self.group(group)
+        offset = g["shift"]
         att = ReplayAttack(params.kappa_0 + offset, params.kappa_1 + offset, params.k_a + offset)
         Yt = np.stack([att.apply(k, g["Y"][:, k]) for k in range(g["N"])], axis=1)
         sec = run_secondary(Yt, g["detector"], self.forecaster)
@@ -361,14 +403,13 @@ class Reproduction:
         return self.rows(scenario, g, Yt, sec, g_p_att, window, extra_s, extra_p)
 
     def lti_replay(self):
-        return self._replay("lti-replay", "lti3", LTI.replay, 0, 0, "y_1[k]")
+        return self._replay("lti-replay", "lti3", LTI.replay, 0, "y_1[k]")
 
     def ieee14_replay(self):
         return self._replay(
             "ieee14-replay",
             "ieee14",
             IEEE.replay,
-            IEEE.offset,
             IEEE.w_state - 13,
             "omega_2[k]",
         )
@@ -380,8 +421,8 @@ class Reproduction:
             g["primary"],
             delta_alpha_p=LTI.delta_alpha_p,
             w=LTI.w,
-            k_a=LTI.stealthy.k_a,
-            T=LTI.stealthy.T,
+            k_a=LTI.stealthy.k_a + g["shift"],
+            T=LTI.stealthy.T + g["shift"],
         )
 
     def lti_stealthy(self):
@@ -407,7 +448,7 @@ class Reproduction:
         from .attacks import StealthyEKFAttack
 
         g = self.group("ieee14")
-        o = IEEE.offset
+        o = g["shift"]
         k_a, T = IEEE.stealthy.k_a + o, IEEE.stealthy.T + o
         w = np.zeros(g["plant"].nstates)
         w[IEEE.w_state] = 1.0
@@ -676,6 +717,21 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         default="default",
         help="secondary detector: the engine's default profile, or Algorithm 1 as written",
     )
+    parser.add_argument(
+        "--windows",
+        choices=WINDOWS,
+        default=None,
+        help="the secondary detector's T_c: the paper's (20, 200) or the profile's own "
+        "(default profile: max(500, 20 m)), the attacks shifted to start as long after "
+        "calibration as in the paper (default: 'profile' for --profile default, 'paper' "
+        "for --profile paper)",
+    )
+    parser.add_argument(
+        "--tests",
+        default=None,
+        help="comma-separated tests of the secondary detector (default: the profile's; e.g. "
+        "step,cusum,lower,replay,horizon)",
+    )
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
 
@@ -698,6 +754,8 @@ def run(args: argparse.Namespace) -> int:
         args.out,
         figures=not args.no_figures,
         profile=args.profile,
+        windows=args.windows,
+        tests=tuple(args.tests.split(",")) if args.tests else None,
     )
     names = SCENARIOS if args.scenario == "all" else (args.scenario,)
     t = time.perf_counter()
@@ -710,6 +768,8 @@ def run(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "threshold": args.threshold,
         "profile": args.profile,
+        "windows": rep.windows,
+        "tests": list(rep.tests) if rep.tests else "profile",
         "wall_s": time.perf_counter() - t,
     }
     (args.out / "results.json").write_text(json.dumps(rows, indent=2))

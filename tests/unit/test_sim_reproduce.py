@@ -70,3 +70,29 @@ def test_reproduce_mitigation_and_adaptive_fields(tmp_path):
     # the reported deviation is the one of the attack actually injected
     assert r["deviation_adaptive"] == pytest.approx(r["deviation_adaptive_predicted"], rel=1e-6)
     assert not list(out.glob("*.png"))
+
+
+def test_windows_put_every_attack_as_far_after_calibration_as_the_paper_does(tmp_path):
+    """``windows="paper"``: the paper's T_c (20; 200), the mass-spring attacks at the paper's
+    times and the IEEE-14 ones shifted by its T_w + T_c = 310; ``"profile"`` (the default
+    profile's own T_c = max(500, 20 m)): every attack starts as long after the detector is
+    online as in the paper, and the runs grow by as much."""
+    from fmguard.forecasters import make_forecaster
+    from fmguard.simulators.params import IEEE, LTI
+    from fmguard.simulators.reproduce import Reproduction
+
+    ar = make_forecaster("ar")
+    paper = Reproduction(ar, 1, 0, "exact", tmp_path, figures=False, windows="paper")
+    own = Reproduction(ar, 1, 0, "exact", tmp_path, figures=False)
+    assert own.windows == "profile" and paper.windows == "paper"
+    assert Reproduction(ar, 1, 0, "exact", tmp_path, profile="paper").windows == "paper"
+    assert paper._windows(LTI, 3)[:2] == (LTI.N, 0) and paper._windows(IEEE, 34)[:2] == (520, 310)
+    N, shift, det = own._windows(LTI, 3)
+    assert det["T_c"] == 500 and (N, shift) == (150 + 480, 480)  # online at 551, not 71
+    N, shift, det = own._windows(IEEE, 34)
+    assert det["T_c"] == 680 and (N, shift) == (520 + 480, 790)  # online at 790, not 310
+    rows = own.run("lti-stealthy")
+    g_s = next(r for r in rows if r["detector"] == "g_s")
+    assert g_s["attack_window"] == [81 + 480, 101 + 480] and g_s["eval_window"] == [551, 630]
+    with pytest.raises(SimulatorError):
+        Reproduction(ar, 1, 0, "exact", tmp_path, windows="mine")
