@@ -125,23 +125,29 @@ def window_excess(spec: Any, limits: Limits) -> str | None:
 
 
 def memory_bytes(
-    m: int, L: int, T_c: int, *, history: int = 250, queue_size: int = 1024, parity_learn: int = 0
+    m: int, L: int, T_c: int, *, history: int = 250, queue_size: int = 1024, parity_learn: int = 0,
+    horizon: int = 0,
 ) -> int:
     """Estimated bytes one stream may hold: two rings of ``m x 2L`` float64 (the protected
     buffer and the raw one), the calibration residuals and measurements (``2 T_c`` vectors of
     ``m``, ~112 bytes of object each), the online covariances (~6 ``m x m``), the replay
     history (``history x m``), a full queue of JSON samples (~24 bytes a channel) and ~16 kB
     of objects and metric children; with the parity test on (``parity_learn`` > 0) its three
-    ``m x m`` learning sums and ``parity_learn / 2`` validation scores.
+    ``m x m`` learning sums and ``parity_learn / 2`` validation scores; with the horizon test
+    (``horizon`` = its ``h`` > 0) its ``h`` waiting forecasts, calibration's ``h``-step
+    residuals (``T_c`` vectors of ``m``) and one more ``m x m`` inverse.
 
     >>> memory_bytes(34, 50, 680) // 1000
     1756
     >>> memory_bytes(34, 50, 680, parity_learn=15000) // 1000
     1844
+    >>> memory_bytes(34, 50, 680, horizon=16) // 1000
+    2031
     """
     rings = 2 * m * 2 * L * 8
     calibration = 2 * T_c * (8 * m + 112)
     online = 6 * m * m * 8 + history * m * 8
     queue = queue_size * (24 * m + 200)
     parity = 3 * m * m * 8 + (parity_learn // 2) * 8 if parity_learn else 0
-    return rings + calibration + online + queue + parity + 16_384
+    far = horizon * m * 8 + T_c * (8 * m + 112) + m * m * 8 if horizon else 0
+    return rings + calibration + online + queue + parity + far + 16_384

@@ -61,7 +61,7 @@ PHASES = ("warmup", "calibration", "online")
 _PHASE_INDEX = {Phase(p): i for i, p in enumerate(PHASES)}
 TEST_BITS = (
     "step", "cusum", "lower", "subspace", "subspace_mean", "subspace_cusum", "replay",
-    "constant", "parity",
+    "constant", "parity", "horizon",
 )  # fmt: skip
 EVENT_BITS = ("resync", "recalibrate", "parity_relearn")
 

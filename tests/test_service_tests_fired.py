@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from fmguard.payloads import encode_json
+from fmguard.payloads import BINARY_ENCODING, decode_estimate, encode_json
 from fmguard.runtime import Runtime, StreamSpec
 from fmguard.store import Store
 from prometheus_client import generate_latest
@@ -92,3 +92,56 @@ def test_parity_is_published_by_name_with_its_drop_event(tmp_path):
     assert det["alarms_by_test"]["parity"] >= 100
     assert "(relearn 1)" in det["parity"]  # learning again, on top of its sums
     store.close()
+
+
+class BinarySink(ListSink):
+    def estimate(self, stream, payload):
+        self.estimates.append(decode_estimate(payload, BINARY_ENCODING))
+
+
+def _slip_feed(n: int, k_a: int) -> np.ndarray:
+    """Noisy sinusoids whose first channel slips 1.6 rad of phase over 40 steps from k_a
+    (tests/unit/test_horizon.py: only the horizon test sees it)."""
+    rng = np.random.default_rng(2)
+    k = np.arange(n)
+    y = np.sin(0.2 * k[:, None] + np.arange(3)) + 0.05 * rng.normal(size=(n, 3))
+    y[:, 0] += np.sin(0.2 * k - 0.04 * np.clip(k - k_a, 0, 40)) - np.sin(0.2 * k)
+    return y
+
+
+def test_the_horizon_test_is_published_by_name_and_survives_a_restart(tmp_path):
+    """The opt-in horizon test through the runtime, with binary estimates: the forecasts it
+    waits for are made in the round's one forecaster call (and ahead of time), and are kept
+    in the snapshot: a restart in the middle of the run publishes the same alarms."""
+    spec = StreamSpec(channels=3, L=40, T_c=300, alpha_s=0.005,
+                      tests=["step", "cusum", "lower", "replay", "horizon"])  # fmt: skip
+    n, k_a, cut = 1000, 800, 806  # cut: in the slip, its forecasts made before the restart
+    Y = _slip_feed(n, k_a)
+
+    def run(db, ks, sink=None):
+        sink = sink or BinarySink()
+        store = Store(db)
+        rt = Runtime(store, sink, estimates_encoding="binary")
+        if rt.restore() == 0:
+            rt.configure("h", spec)
+        for k in ks:
+            rt.submit("h", *encode_json(k, Y[k], None)[:2])
+            rt.run_round()
+        status = rt.status("h")
+        metrics = generate_latest(rt.metrics.registry).decode()
+        rt.stop()  # snapshots every changed stream
+        store.close()
+        return sink, status, metrics
+
+    whole, status, metrics = run(tmp_path / "a.db", range(n))
+    fired = [e for e in whole.estimates if e["test"] and "horizon" in e["test"].split("+")]
+    assert len(fired) >= 10 and min(e["k"] for e in fired) >= k_a
+    assert len([a for a in whole.alarms if a["k"] < k_a]) <= 3  # nominal: 460 steps at 0.5 %
+    assert status["detection"]["alarms_by_test"]["horizon"] == len(fired)
+    assert 'fmguard_alarms_by_test_total{stream="h",test="horizon"}' in metrics
+    # the same stream restarted at cut from its snapshot: the same alarms after it
+    first, _, _ = run(tmp_path / "b.db", range(cut))
+    second, _, _ = run(tmp_path / "b.db", range(cut, n))
+    assert [(e["k"], e["test"]) for e in second.estimates if e["alarm"]] == [
+        (e["k"], e["test"]) for e in whole.estimates if e["alarm"] and e["k"] >= cut
+    ]

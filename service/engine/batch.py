@@ -10,6 +10,12 @@ time before the next sample arrives, instead of after it: the forecaster call le
 sample-to-publish path. :func:`step_batch` uses a detector's ``ahead`` forecast when it was
 made by the same forecaster from the buffers as they still are (any push drops it), and
 forecasts the rest as before; the results are the same either way (``tests/unit/test_prefetch.py``).
+
+**Multi-step forecasts**: a detector with the horizon test (:mod:`.horizon`) uses the
+``h``-th value of each forecast too. The call then asks for the largest ``h`` of the batch
+(every row gets that many values: ``ar`` extends its recursion, TimesFM decodes up to 128
+values in one pass anyway), and each such detector gets its ``h``-th value
+(:meth:`StreamDetector.note_far`) before its step.
 """
 
 from __future__ import annotations
@@ -56,6 +62,7 @@ def step_batch(
     # O(streams x channels); row c of a block is the series (detector, buffer, c)
     keys: list[BlockKey] = []
     rows = 0
+    horizon = 1
     for i, (det, y) in enumerate(pairs):
         try:
             checked.append(y if validated or y is None else det.validate(y))
@@ -71,16 +78,26 @@ def step_batch(
                 want = 2 * det.m if raw else det.m
                 if ahead[1].size >= want:
                     ready[i] = ahead[1][:want]
+                    if ahead[2] is not None:
+                        det.note_far(ahead[2])
                     continue
             m = _add_contexts(det, raw, blocks, keys)
             slots.append((i, rows, m))
             rows += m
-    point = _forecast_once(blocks, forecaster, RowBlocks(keys))
-    if not np.isfinite(point).all():  # the per-slot check only when something is off
+            horizon = max(horizon, det.horizon)
+    point = _forecast_once(blocks, forecaster, RowBlocks(keys), horizon)
+    # the one-step forecasts as one contiguous vector (the compiled step's arrays)
+    first = point[:, 0] if horizon == 1 else np.ascontiguousarray(point[:, 0])
+    if not np.isfinite(first).all():  # the per-slot check only when something is off
         for i, a, m in slots:
-            if not np.isfinite(point[a : a + m]).all():
+            if not np.isfinite(first[a : a + m]).all():
                 results[i] = DetectorError(f"{forecaster.name} returned a non-finite forecast")
-    y_hats = {i: point[a : a + m] for i, a, m in slots}
+    y_hats = {i: first[a : a + m] for i, a, m in slots}
+    if horizon > 1:
+        for i, a, _ in slots:
+            det = pairs[i][0]
+            if det.horizon > 1 and results[i] is None:
+                det.note_far(point[a : a + det.m, det.horizon - 1])
     y_hats.update(ready)
     for i, (det, _) in enumerate(pairs):
         if results[i] is not None:
@@ -113,22 +130,26 @@ def prefetch(detectors: Sequence[StreamDetector], forecaster: Forecasts) -> int:
     keys: list[BlockKey] = []
     slots: list[tuple[StreamDetector, int, int]] = []
     rows = 0
+    horizon = 1
     for det in detectors:
         if not det.needs_forecast:
             continue
         m = _add_contexts(det, det.needs_raw_forecast, blocks, keys)
         slots.append((det, rows, m))
         rows += m
+        horizon = max(horizon, det.horizon)
     if not slots:
         return 0
     # a copy: the forecasts wait for rounds to come, past any buffer a forecaster may reuse
-    point = np.array(_forecast_once(blocks, forecaster, RowBlocks(keys)), copy=True)
+    point = np.array(_forecast_once(blocks, forecaster, RowBlocks(keys), horizon), copy=True)
+    first = np.ascontiguousarray(point[:, 0])
     finite = bool(np.isfinite(point).all())
     done = 0
     for det, a, m in slots:
-        y_hat = point[a : a + m]
+        y_hat = first[a : a + m]
         if finite or np.isfinite(y_hat).all():
-            det.ahead = (forecaster, y_hat)
+            h = det.horizon
+            det.ahead = (forecaster, y_hat, point[a : a + det.m, h - 1] if h > 1 else None)
             done += 1
     return done
 
@@ -147,21 +168,24 @@ def _add_contexts(
     return 2 * det.m
 
 
-def _forecast_once(blocks: list[np.ndarray], forecaster: Forecasts, keys: RowBlocks) -> np.ndarray:
-    """One forecaster call for all ``[m, n]`` context blocks: one 2-D array when every context
-    has the same length (the steady state), else a list of rows. The blocks' ``keys`` (one
+def _forecast_once(
+    blocks: list[np.ndarray], forecaster: Forecasts, keys: RowBlocks, horizon: int = 1
+) -> np.ndarray:
+    """One forecaster call for all ``[m, n]`` context blocks, ``[rows, horizon]``: one 2-D
+    array when every context has the same length (the steady state), else a list of rows.
+    The blocks' ``keys`` (one
     :class:`~fmguard.forecasters.RowBlocks` entry per context block) go to any forecaster
     whose ``forecast`` takes ``keys`` (every :class:`Forecaster`; those that keep no state
     ignore them); a wrapper with the old signature is called without them."""
     if not blocks:
-        return np.empty(0)
+        return np.empty((0, horizon))
     if len({b.shape[1] for b in blocks}) == 1:
         contexts: np.ndarray | list[np.ndarray] = np.concatenate(blocks, axis=0)
     else:
         contexts = [row for b in blocks for row in b]
     if _takes_keys(forecaster):
-        return forecaster.forecast(contexts, horizon=1, keys=keys).point[:, 0]
-    return forecaster.forecast(contexts, horizon=1).point[:, 0]
+        return forecaster.forecast(contexts, horizon=horizon, keys=keys).point
+    return forecaster.forecast(contexts, horizon=horizon).point
 
 
 _TAKES_KEYS: dict[type, bool] = {}

@@ -112,6 +112,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from .adaptive import AdaptiveThreshold, factor
 from .buffer import Ring, push_blend, push_pair
 from .covariance import CovarianceTracker, ledoit_wolf, residual_statistic, sample_covariance
+from .horizon import FarForecasts, HorizonTest
 from .online_tests import CUSUM, LOWER, REPLAY, STEP, online_step, pack_params
 from .parity import Parity
 from .replay import ReplayFingerprint
@@ -125,7 +126,15 @@ sigma_hat_from_residuals = sample_covariance
 
 Profile = Literal["default", "paper"]
 TestName = Literal[
-    "step", "cusum", "lower", "subspace", "subspace_mean", "subspace_cusum", "replay", "parity"
+    "step",
+    "cusum",
+    "lower",
+    "subspace",
+    "subspace_mean",
+    "subspace_cusum",
+    "replay",
+    "parity",
+    "horizon",
 ]
 #: the tests of the default profile; ``constant`` (a degenerate channel moved) is always on
 TESTS: tuple[str, ...] = ("step", "cusum", "lower", "replay")
@@ -150,6 +159,7 @@ BUDGET: dict[str, float] = {
     "subspace_mean": 0.1,
     "subspace_cusum": 0.1,
     "parity": 0.15,
+    "horizon": 0.15,
 }
 #: samples averaged by the windowed subspace test (0.5 s at 50 Hz)
 SUBSPACE_WINDOW = 25
@@ -266,6 +276,10 @@ class DetectorParams(BaseModel):
     parity_max_run: int = Field(
         default=0, ge=0, le=10_000_000,
         description="a parity alarm run this long sends the test back to learning (0: never)",
+    )  # fmt: skip
+    horizon: int = Field(
+        default=16, ge=2, le=128,
+        description="h of the horizon test: samples between a forecast and the one it tests",
     )  # fmt: skip
 
 
@@ -428,6 +442,7 @@ class _Online:
         self.adaptive: AdaptiveThreshold | None = None  # on step's threshold
         self.adaptive_cusum: AdaptiveThreshold | None = None  # on the upper CUSUM's
         self.adaptive_lower: AdaptiveThreshold | None = None  # on the lower CUSUM's
+        self.horizon: HorizonTest | None = None  # the h-step test (.horizon)
         #: the longest run of exact repeats of the sample vector in calibration (quantised or
         #: counted values); online, a run of repeats up to twice as long is no evidence of
         #: a freeze for the lower test
@@ -476,6 +491,13 @@ class StreamDetector:
         self._B_raw = Ring(config.m, config.L)  # the measurements (quarantine, resync)
         self._r: list[np.ndarray] = []  # calibration residuals r[k]
         self._y: list[np.ndarray] = []  # calibration measurements (subspace, replay)
+        #: the horizon test's forecasts waiting for their samples, and calibration's
+        #: h-step residuals with their position in the window (module .horizon)
+        self._far: FarForecasts | None = None
+        if "horizon" in config.test_names and config.profile != "paper":
+            self._far = FarForecasts(config.horizon, config.m)
+        self._r_h: list[np.ndarray] = []
+        self._r_h_at: list[int] = []
         self.sigma_hat: np.ndarray | None = None
         self.sigma_hat_inv: np.ndarray | None = None
         self.tau_s: float | None = None
@@ -491,9 +513,10 @@ class StreamDetector:
         #: samples (buffered, not tested) and the fit, when it runs, uses the first ``T_c``
         self.hold_calibration = False
         #: a forecast of the next step made ahead of its sample (:func:`.batch.prefetch`):
-        #: ``(forecaster, point)``, ``point`` from the buffer(s) as they are now; any change of
+        #: ``(forecaster, point, far)``, ``point`` from the buffer(s) as they are now, ``far``
+        #: the horizon test's value of the same forecast (None without it); any change of
         #: the buffers drops it
-        self.ahead: tuple[object, np.ndarray] | None = None
+        self.ahead: tuple[object, np.ndarray, np.ndarray | None] | None = None
 
     # ------------------------------------------------------------------ phases
     @property
@@ -510,6 +533,17 @@ class StreamDetector:
     @property
     def needs_forecast(self) -> bool:
         return self.phase is not Phase.WARMUP
+
+    @property
+    def horizon(self) -> int:
+        """Forecast values this detector uses per step: ``h`` with the horizon test, else 1."""
+        return 1 if self._far is None else self._far.h
+
+    def note_far(self, forecast: np.ndarray) -> None:
+        """Keep the ``h``-th value of the forecast made for the next sample (the forecast of
+        sample ``k + h``), for the horizon test (:mod:`.horizon`); call before the step."""
+        if self._far is not None and np.isfinite(forecast).all():
+            self._far.put(self.k + self._far.h, forecast)
 
     @property
     def needs_raw_forecast(self) -> bool:
@@ -608,6 +642,11 @@ class StreamDetector:
             r = y_tilde - y_hat
             self._r.append(r)
             self._y.append(y_tilde)
+            if self._far is not None:
+                far = self._far.get(self.k)
+                if far is not None:
+                    self._r_h.append(y_tilde - far)
+                    self._r_h_at.append(len(self._r) - 1)
             self._push(y_tilde)
             events: tuple[str, ...] = ()
             if len(self._r) >= cfg.calibration_length and not self.hold_calibration:
@@ -806,6 +845,14 @@ class StreamDetector:
         fired: list[str] = []
         events: list[str] = []
         g_s, u, r, c_s = self._tests(y_tilde, y_hat, tau_s, fired)
+        if on.horizon is not None:
+            assert self._far is not None  # the horizon test has its forecasts
+            far = self._far.get(self.k)
+            if far is not None:
+                g_h = on.horizon.statistic(y_tilde, far, None if on.all_active else on.active)
+                reported = "step" in fired or "cusum" in fired
+                if on.horizon.update(g_h, reported):
+                    fired.append("horizon")  # buffer-dependent: a resync overrules it
         # buffer-independent tests
         independent: list[str] = []
         if on.subspace is not None:
@@ -927,12 +974,17 @@ class StreamDetector:
         """Forecast from this detector's own context(s), then :meth:`update` (single stream)."""
         if not self.needs_forecast:
             return self.update(y_tilde, None)
+        h = self.horizon
         if self.needs_raw_forecast:
             both = np.concatenate([self.context_view(), self.raw_context_view()])
-            point = forecaster.forecast(both, horizon=1).point[:, 0]
-            return self.update(y_tilde, point[: self.m], point[self.m :])
-        point = forecaster.forecast(self.context(), horizon=1).point[:, 0]  # one [m, n] block
-        return self.update(y_tilde, point)
+            point = forecaster.forecast(both, horizon=h).point
+            if h > 1:
+                self.note_far(point[: self.m, h - 1])
+            return self.update(y_tilde, point[: self.m, 0], point[self.m :, 0])
+        point = forecaster.forecast(self.context(), horizon=h).point  # one [m, n] block
+        if h > 1:
+            self.note_far(point[:, h - 1])
+        return self.update(y_tilde, point[:, 0])
 
     # ------------------------------------------------------------------ calibration
     def _finish_calibration(self) -> None:
@@ -943,12 +995,15 @@ class StreamDetector:
         T_c = self.config.calibration_length
         Y_all = np.asarray(self._y)
         R = np.asarray(self._r[:T_c])
+        R_h = np.asarray([r for r, at in zip(self._r_h, self._r_h_at, strict=True) if at < T_c])
         self._r.clear()
         self._y.clear()
+        self._r_h.clear()
+        self._r_h_at.clear()
         if self.paper:
             self._calibrate_paper(R)
         else:
-            self._calibrate(R, Y_all[:T_c], Y_all)
+            self._calibrate(R, Y_all[:T_c], Y_all, R_h.reshape(-1, self.m))
 
     def _calibrate_paper(self, R: np.ndarray) -> None:
         # line 7: sigma_hat = 1/(T_c - 1) sum r r'
@@ -967,7 +1022,10 @@ class StreamDetector:
         # line 7: tau_s via Proposition 1 (or its exact finite-sample form)
         self.tau_s = self.config.tau_s
 
-    def _calibrate(self, R: np.ndarray, Y: np.ndarray, Y_recent: np.ndarray | None = None) -> None:
+    def _calibrate(
+        self, R: np.ndarray, Y: np.ndarray, Y_recent: np.ndarray | None = None,
+        R_h: np.ndarray | None = None,
+    ) -> None:  # fmt: skip
         cfg = self.config
         Y_recent = Y if Y_recent is None else Y_recent
         on = _Online()
@@ -989,21 +1047,8 @@ class StreamDetector:
         Ra = R[:, on.active]
         ma = Ra.shape[1]
         sigma_hat, _ = ledoit_wolf(Ra)
-        # cross-fitted scores: each fold under the covariance of the other folds
-        scores = np.empty(n)
-        edges = np.linspace(0, n, FOLDS + 1).astype(int)
-        for a, b in zip(edges[:-1], edges[1:], strict=True):
-            S_r, _ = ledoit_wolf(np.concatenate([Ra[:a], Ra[b:]]))
-            X = Ra[a:b]
-            scores[a:b] = np.einsum("ij,ij->i", X @ np.linalg.inv(S_r), X)
-        tau_floor = threshold("exact", ma, cfg.alpha("step"), n)
-        if cfg.threshold == "empirical" and n >= MIN_EMPIRICAL:
-            self.tau_s = max(empirical_threshold(scores, cfg.alpha("step")), tau_floor)
-        elif cfg.threshold == "empirical":
-            self.tau_s = tau_floor  # too few scores for a tail: the exact F value
-            on.off["empirical"] = f"T_c={n} < {MIN_EMPIRICAL}: the exact threshold is used"
-        else:
-            self.tau_s = threshold(cfg.threshold_kind, ma, cfg.alpha("step"), n)
+        scores = cross_fitted_scores(Ra)
+        self.tau_s = self._calibrated_threshold(scores, ma, "step", on)
         self.sigma_hat = sigma_hat
         self.sigma_hat_inv = np.linalg.inv(sigma_hat)
         on.sigma_cal = sigma_hat
@@ -1012,6 +1057,8 @@ class StreamDetector:
         if cfg.scale_halflife:
             on.scale = LocalScale.from_scores(scores, self.tau_s, cfg.scale_halflife)
         tests = set(cfg.tests or ())
+        if "horizon" in tests:
+            self._calibrate_horizon(on, np.zeros((0, self.m)) if R_h is None else R_h)
         if "cusum" in tests or "lower" in tests:
             # the calibration scores are in time order: their serial correlation sizes v
             on.cusum = _cusum(n, cfg, tests, long_run_factor(on.scores.many(scores)))
@@ -1066,6 +1113,43 @@ class StreamDetector:
                 on.replay.reset()
         self._on = on
         self.stagger = self._stagger
+
+    def _calibrated_threshold(self, scores: np.ndarray, ma: int, test: str, on: _Online) -> float:
+        """The threshold of ``test`` from its ``n`` cross-fitted calibration ``scores`` on
+        ``ma`` channels: the ``empirical`` one (conformal or GPD) never below the ``exact`` F
+        value, the ``exact`` value alone from fewer than :data:`MIN_EMPIRICAL` scores, or the
+        configured parametric kind."""
+        cfg, n = self.config, scores.size
+        alpha = cfg.alpha(test)
+        tau_floor = threshold("exact", ma, alpha, n)
+        if cfg.threshold == "empirical" and n >= MIN_EMPIRICAL:
+            return max(empirical_threshold(scores, alpha), tau_floor)
+        if cfg.threshold == "empirical":
+            # too few scores for a tail: the exact F value
+            key = "empirical" if test == "step" else f"{test}_empirical"
+            on.off[key] = f"T_c={n} < {MIN_EMPIRICAL}: the exact threshold is used"
+            return tau_floor
+        return threshold(cfg.threshold_kind, ma, alpha, n)
+
+    def _calibrate_horizon(self, on: _Online, R_h: np.ndarray) -> None:
+        """The horizon test (:mod:`.horizon`) from calibration's ``h``-step residuals
+        ``R_h`` (one per calibration sample whose forecast ``h`` steps back existed): the
+        shrunk covariance, the threshold of the cross-fitted scores, its own local scale
+        and online correction."""
+        cfg = self.config
+        Ra = R_h[:, on.active]
+        n, ma = Ra.shape
+        if n <= max(ma, FOLDS) + 1:
+            on.off["horizon"] = f"{n} {cfg.horizon}-step residuals in calibration: too few"
+            return
+        sigma, _ = ledoit_wolf(Ra)
+        scores = cross_fitted_scores(Ra)
+        tau = self._calibrated_threshold(scores, ma, "horizon", on)
+        scale = None
+        if cfg.scale_halflife:
+            scale = LocalScale.from_scores(scores, tau, cfg.scale_halflife)
+        adaptive = _adaptive(cfg, "horizon") if cfg.adapt_rate else None
+        on.horizon = HorizonTest(np.linalg.inv(sigma), tau, cfg.horizon, scale, adaptive)
 
     @property
     def stagger(self) -> int:
@@ -1155,6 +1239,8 @@ class StreamDetector:
         self._on = None
         self._r.clear()
         self._y.clear()
+        self._r_h.clear()
+        self._r_h_at.clear()
         self.ahead = None
         if not self.paper:  # calibrate on measurements, not on quarantine forecasts
             self._B.copy_from(self._B_raw)
@@ -1203,6 +1289,12 @@ class StreamDetector:
             "resyncs": self.resyncs,
             "alarms_by_test": dict(self.alarms_by_test),
         }
+        if self._far is not None:
+            state["horizon"] = {
+                "far": self._far.state(_arr),
+                "residuals": _arr(np.asarray(self._r_h).reshape(-1, self.m)),
+                "at": list(self._r_h_at),
+            }
         on = self._on
         if on is not None:
             state["online"] = _online_state(on)
@@ -1225,6 +1317,11 @@ class StreamDetector:
         det._consistent = int(state.get("consistent", 0))
         det.resyncs = int(state.get("resyncs", 0))
         det.alarms_by_test = {str(k): int(v) for k, v in state.get("alarms_by_test", {}).items()}
+        if det._far is not None and state.get("horizon") is not None:
+            h = state["horizon"]
+            det._far.load(h["far"], _load)
+            det._r_h = list(_load(h["residuals"]).reshape(-1, det.m))
+            det._r_h_at = [int(a) for a in h["at"]]
         if state.get("sigma_hat") is not None:
             det.sigma_hat = _load(state["sigma_hat"])
             det.tau_s = float(state["tau_s"])
@@ -1236,6 +1333,21 @@ class StreamDetector:
             if state.get("online") is not None:
                 det._on = _online_from_state(state["online"], det.config)
         return det
+
+
+def cross_fitted_scores(Ra: np.ndarray) -> np.ndarray:
+    """``r' S^-1 r`` of each calibration residual (rows of ``Ra``), each of :data:`FOLDS`
+    folds in time order under the Ledoit-Wolf covariance of the other folds: scored as an
+    online residual is, by a covariance that never saw it (in-sample scores are smaller,
+    and a threshold from them too low)."""
+    n = Ra.shape[0]
+    scores = np.empty(n)
+    edges = np.linspace(0, n, FOLDS + 1).astype(int)
+    for a, b in zip(edges[:-1], edges[1:], strict=True):
+        S_r, _ = ledoit_wolf(np.concatenate([Ra[:a], Ra[b:]]))
+        X = Ra[a:b]
+        scores[a:b] = np.einsum("ij,ij->i", X @ np.linalg.inv(S_r), X)
+    return scores
 
 
 def longest_run(flags: np.ndarray) -> int:
@@ -1322,6 +1434,8 @@ def _online_state(on: _Online) -> dict[str, Any]:
             s[attr] = correction.state()
     if on.parity is not None:
         s["parity"] = on.parity.state(_arr)
+    if on.horizon is not None:
+        s["horizon"] = on.horizon.state(_arr)
     if on.replay is not None:
         rp = on.replay
         s["replay"] = {"d": _arr(rp.d), "eps": rp.eps, "hist": _arr(rp._hist[: rp.H]), "n": rp._n,
@@ -1384,6 +1498,15 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
     if "parity" in s and "parity" in tests:
         on.parity = _parity(cfg, int(on.active.sum()))
         on.parity.load(s["parity"], _load)
+    if "horizon" in s and "horizon" in tests:
+        h = s["horizon"]
+        scale = None
+        if "scale" in h and cfg.scale_halflife:
+            sc = h["scale"]
+            scale = LocalScale(sc["g_bar"], sc["tau"], cfg.scale_halflife, sc["ewma"])
+        adaptive = _adaptive(cfg, "horizon", h.get("adaptive")) if cfg.adapt_rate else None
+        on.horizon = HorizonTest(_load(h["inv"]), float(h["tau"]), cfg.horizon, scale, adaptive)
+        on.horizon.quiet = int(h.get("quiet", 0))
     if "replay" in s:
         rp = s["replay"]
         on.replay = ReplayFingerprint(
@@ -1414,7 +1537,7 @@ def _compiled_tests_apply(on: _Online, cfg: DetectorConfig) -> bool:
     """Whether :func:`fmguard.engine.online_tests.online_tests` computes exactly what the
     Python tests would (its module docstring): every channel active, the step, CUSUM and
     lower tests with their three corrections, the local scale, no exact repeats in
-    calibration, and no subspace or parity test (they stay in Python)."""
+    calibration, and no subspace, parity or horizon test (they stay in Python)."""
     return (
         on.all_active
         and not on.repeats
@@ -1427,6 +1550,7 @@ def _compiled_tests_apply(on: _Online, cfg: DetectorConfig) -> bool:
         and on.adaptive_lower is not None
         and on.subspace is None
         and on.parity is None
+        and on.horizon is None
     )
 
 

@@ -532,6 +532,7 @@ class Runtime:
             cfg.m, cfg.L, cfg.calibration_length, history=cfg.replay_history,
             queue_size=self.intake.queue_size,
             parity_learn=cfg.parity_learn if "parity" in cfg.test_names else 0,
+            horizon=cfg.horizon if "horizon" in cfg.test_names else 0,
         )  # fmt: skip
         m = self.metrics
         st.metrics = m.for_stream(sid)

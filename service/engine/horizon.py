@@ -1,0 +1,173 @@
+"""The horizon test: each measurement against the forecast made ``h`` steps before it.
+
+Algorithm 1 tests the *one-step* residual ``y~[k] - y_hat[k]``, the forecast made from the
+buffer up to ``k - 1``. A forecaster that reads its context afresh every step (TimesFM's
+in-context inference, the ``ar`` refit) follows a corruption that is smooth: the Theorem 1
+attack on the mass-spring's single sensor moves the measurement by up to 7.6 noise sd over
+20 steps, but each step only by what a smooth curve does from one step to the next, and the
+one-step residual barely changes (``fmguard reproduce lti-mitigation``: 3 of 10 trials
+detected at the default profile's windows). Measured from the same forecasts, the residual
+against the forecast made ``h`` steps earlier, from a context the corruption had not yet
+reached, carries the whole deviation from the plant's own evolution over those ``h`` steps:
+18-20 of 20 trials for ``h`` of 10 to 20, against 2 for ``h = 1`` (forecaster ``ar``, raw
+context, a chi-square threshold at 0.1 %).
+
+The statistic, per online step ``k``::
+
+    r_h[k] = y~[k] - y_hat[k | k - h],   g_h[k] = r_h' sigma_h^-1 r_h,
+
+``y_hat[k | k - h]`` the ``h``-th value of the multi-step forecast made at step ``k - h + 1``
+from the buffer up to ``k - h`` (the forecaster is asked for ``h`` values instead of one:
+the same call, :func:`fmguard.engine.step_batch`); ``sigma_h`` the shrunk (Ledoit-Wolf)
+covariance of calibration's ``h``-step residuals. The alarm is ``g_h > tau_h s_h c_h``, with
+``tau_h`` the empirical threshold of the cross-fitted calibration scores at the test's share
+of ``alpha_s`` (conformal or GPD, never below the ``exact`` F value, as the step test), ``s_h``
+its own local scale (:mod:`.scale`) and ``c_h`` its own online correction (:mod:`.adaptive`).
+
+Guarantee: ``P(g_h > tau_h) <= alpha_h`` where an online ``h``-step score is exchangeable
+with the calibration ones (the conformal argument is marginal, per step); the online
+correction bounds the rate over any counted steps whatever the sequence (:mod:`.adaptive`).
+An alarm puts the forecast in the protected buffer like any alarm; it does not block a
+resynchronisation (it depends on the buffer the forecasts came from), so a nominal run ends
+as the step test's does.
+
+Abrupt events: a step in the plant (a valve jump, a load switch) is reported by the one-step
+tests at once, and every ``h``-step forecast made before it is wrong for the next ``h``
+samples. So the test is quiet for ``h`` samples after any sample the ``step`` or ``cusum``
+test fired on (it has nothing to add there: the event is already reported); measured over 10
+minutes (``fmguard evaluate``, 2 trials, alpha_s = 0.001) this took its alarms on the
+stirred-tank reactor from 106 to 74, on ``water`` from 69 to 13, on the PMU-grade grid from 39
+to 27, and changed no detection of ``fmguard reproduce``.
+
+Why it is opt-in (``tests=(..., "horizon")``, share ``0.15 alpha_s`` on top of the default
+budget): consecutive ``h``-step residuals share ``h - 1`` steps of noise, so the ``T_c``
+calibration residuals hold about ``T_c / h`` independent values of the tail the threshold
+extrapolates. Over an attack-free hour at alpha_s = 0.001 (1 trial each,
+``experiments/evaluate-60min-horizon.md``) it alarmed at 0.9-1.5x its share on
+``ieee14-realistic``, ``ieee14-pmu``, ``quadtank``, ``thermal`` and ``water`` (the whole
+detector 0.81-1.73x alpha_s, against 0.68-1.6x without it), but at 8.1x on the stirred-tank
+reactor (``cstr``: a sample-and-hold analyser and stick-slip valves; 2.69x alpha_s in all,
+against 1.5x without it), outside the default profile's [0.5, 2] x alpha_s. ``h = 8`` halves
+that excess (35 alarms against 65 over 10 minutes) and sees less of a smooth attack.
+
+Leakage, stated: a corruption whose deviation from the plant's free evolution over ``h``
+steps stays within the ``h``-step forecast noise is not seen; one slower than the local
+scale's half-life raises ``s_h`` and is absorbed, as for the step test; an attacker who
+makes the one-step tests fire every ``h`` samples keeps this test quiet (and is reported by
+them).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .adaptive import AdaptiveThreshold, factor
+from .covariance import residual_statistic
+from .scale import LocalScale
+
+
+class FarForecasts:
+    """The ``h``-step forecasts waiting for their sample: a ring indexed by target step.
+
+    >>> far = FarForecasts(h=3, m=1)
+    >>> far.put(5, np.array([1.5]))           # made at step 3, for sample 5
+    >>> far.get(5), far.get(4)
+    (array([1.5]), None)
+    """
+
+    def __init__(self, h: int, m: int) -> None:
+        if h < 2:
+            raise ValueError(f"a horizon test needs h >= 2, got {h}")
+        self.h = int(h)
+        self.values = np.full((self.h, m), np.nan)
+        self.target = np.full(self.h, -1, dtype=np.int64)
+
+    def put(self, target: int, forecast: np.ndarray) -> None:
+        """Keep ``forecast``, the forecast of sample ``target``."""
+        i = target % self.h
+        self.values[i] = forecast
+        self.target[i] = target
+
+    def get(self, k: int) -> np.ndarray | None:
+        """The forecast of sample ``k`` made ``h`` steps before it, or None (none was made:
+        warmup, a restart, a forecast that was not finite)."""
+        i = k % self.h
+        return self.values[i] if self.target[i] == k else None
+
+    def state(self, arr) -> dict[str, Any]:
+        return {"values": arr(self.values), "target": arr(self.target)}
+
+    def load(self, s: dict[str, Any], load) -> None:
+        values, target = load(s["values"]), load(s["target"], np.int64)
+        if values.shape == self.values.shape and target.shape == self.target.shape:
+            self.values, self.target = values, target
+
+
+class HorizonTest:
+    """``g_h > tau_h s_h c_h`` (module docstring): :meth:`statistic`, then :meth:`update`,
+    per online step."""
+
+    def __init__(
+        self,
+        inv: np.ndarray,
+        tau: float,
+        h: int,
+        scale: LocalScale | None = None,
+        adaptive: AdaptiveThreshold | None = None,
+    ) -> None:
+        self.inv = np.ascontiguousarray(inv, dtype=np.float64)
+        self.tau = float(tau)
+        self.h = int(h)
+        self.scale = scale
+        self.adaptive = adaptive
+        #: ``[quiet]``: samples left whose ``h``-step forecast predates an event a one-step
+        #: test reported (an int64 array the compiled online step updates in place)
+        self.values = np.zeros(1, dtype=np.int64)
+        self.g: float | None = None  # the newest g_h (status, tests)
+
+    @property
+    def quiet(self) -> int:
+        return int(self.values[0])
+
+    @quiet.setter
+    def quiet(self, value: int) -> None:
+        self.values[0] = int(value)
+
+    def statistic(self, y: np.ndarray, far: np.ndarray, active: np.ndarray | None) -> float:
+        """``g_h = r_h' sigma_h^-1 r_h``, ``r_h = y - far`` on the ``active`` channels (None:
+        all of them, in the compiled pass the online step uses too)."""
+        if active is None:
+            r, u = np.empty(y.shape[0]), np.empty(y.shape[0])
+            return residual_statistic(y, far, self.inv, r, u)
+        r = (y - far)[active]
+        return float(r @ self.inv @ r)
+
+    def update(self, g: float, reported: bool = False) -> bool:
+        """Test ``g_h`` and fold it in; ``reported``: a one-step test fired on this sample
+        (the forecasts of this and the next ``h - 1`` samples were made before it: the test
+        is quiet for them, module docstring)."""
+        self.g = g
+        v = self.values
+        if reported:
+            v[0] = self.h
+        if v[0] > 0:
+            v[0] -= 1
+            return False
+        s = 1.0 if self.scale is None else self.scale.s
+        alarm = g > self.tau * s * factor(self.adaptive)
+        if self.adaptive is not None:
+            self.adaptive.update(alarm)
+        if self.scale is not None:
+            self.scale.update(g)
+        return alarm
+
+    def state(self, arr) -> dict[str, Any]:
+        s: dict[str, Any] = {"inv": arr(self.inv), "tau": self.tau, "quiet": self.quiet}
+        if self.scale is not None:
+            s["scale"] = {"g_bar": self.scale.g_bar, "tau": self.scale.tau,
+                          "ewma": self.scale.ewma}  # fmt: skip
+        if self.adaptive is not None:
+            s["adaptive"] = self.adaptive.state()
+        return s

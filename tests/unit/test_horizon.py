@@ -1,0 +1,152 @@
+"""The horizon test (:mod:`fmguard.engine.horizon`): its share of the false-alarm budget on
+nominal data, no lock-in, the smooth attack it exists for, and the same steps through
+batching, forecasting ahead and a snapshot."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from fmguard.engine import DetectorConfig, StreamDetector, prefetch, step_batch
+from fmguard.engine.detector import BUDGET, TESTS, longest_run
+from fmguard.forecasters import make_forecaster
+from fmguard.simulators.reproduce import Reproduction
+
+HORIZON = (*TESTS, "horizon")
+
+
+def ou_channels(n: int, m: int, rng, tau: float = 30.0, noise: float = 0.05) -> np.ndarray:
+    """``m`` noisy channels of one slow Ornstein-Uhlenbeck process each."""
+    a = np.exp(-1 / tau)
+    x = np.zeros((n, m))
+    e = rng.normal(size=(n, m)) * np.sqrt(1 - a * a)
+    for k in range(1, n):
+        x[k] = a * x[k - 1] + e[k]
+    return x + rng.normal(0, noise, (n, m))
+
+
+def test_the_horizon_test_keeps_its_share_and_its_runs_end():
+    """Nominal data the forecaster cannot follow exactly: the horizon test alarms at no more
+    than its share of alpha_s (plus the conformal slack), and its runs stay short (consecutive
+    h-step residuals share h - 1 steps of noise); the whole detector stays within its
+    budget with the test's share added."""
+    alpha_s, m, n = 0.02, 3, 14000
+    ar = make_forecaster("ar")
+    rates, runs, totals = [], [], []
+    for seed in (1, 2):
+        y = ou_channels(n, m, np.random.default_rng(seed))
+        det = StreamDetector(DetectorConfig(m=m, L=50, T_c=500, alpha_s=alpha_s, tests=HORIZON))
+        steps = [det.step(v, ar) for v in y]
+        online = steps[det.config.T_w + det.config.T_c :]
+        fired = np.array(["horizon" in s.tests for s in online])
+        rates.append(fired.mean())
+        runs.append(longest_run(fired))
+        totals.append(np.mean([s.alarm for s in online]))
+        assert det._on is not None and det._on.horizon is not None  # calibrated, testing
+    share = alpha_s * BUDGET["horizon"]  # 0.003
+    assert max(rates) <= 2 * share, rates
+    assert max(rates) > 0, rates  # the test runs (and can fire) on these feeds
+    assert max(runs) <= det.config.horizon, runs
+    assert max(totals) <= 2 * alpha_s * (1 + BUDGET["horizon"]), totals
+
+
+def test_a_smooth_single_sensor_attack_is_seen_h_steps_later(tmp_path: Path):
+    """The Theorem 1 attack on the mass-spring's one sensor (``lti-mitigation``): the one-step
+    tests follow it (the forecaster reads the corrupted context afresh); the forecast made
+    h steps earlier does not."""
+    ar = make_forecaster("ar")
+    rate = {}
+    for name, tests in (("default", None), ("horizon", HORIZON)):
+        rep = Reproduction(ar, 10, 3, "exact", tmp_path / name, figures=False, tests=tests)
+        row = next(r for r in rep.run("lti-mitigation") if r["detector"] == "g_s")
+        rate[name] = row["detection_rate"]
+        assert row["nominal_far"] <= 2 * 0.005 * (1 + BUDGET["horizon"]), row
+    assert rate["horizon"] >= 0.9, rate
+    assert rate["default"] <= 0.6, rate  # what the horizon test adds
+
+
+def _phase_slip(n: int, m: int, k_a: int, seed: int) -> np.ndarray:
+    """Noisy sinusoids; from ``k_a`` channel 0 slips 1.6 rad of phase over 40 steps (a
+    slower oscillation for a while): smooth, so the one-step tests follow it, but 12 noise
+    sd away from where it was heading 16 steps earlier."""
+    rng = np.random.default_rng(seed)
+    k = np.arange(n)
+    y = np.sin(0.2 * k[:, None] + np.arange(m)) + 0.05 * rng.normal(size=(n, m))
+    phi = 0.04 * np.clip(k - k_a, 0, 40)
+    y[:, 0] += np.sin(0.2 * k - phi) - np.sin(0.2 * k)
+    return y
+
+
+def test_a_smooth_phase_slip_is_seen_by_the_horizon_test():
+    """Seeds 0-5 (measured: the default profile alarms within 60 steps of the slip in 1 of
+    6, the horizon test in 6 of 6, 16-24 times)."""
+    m, n, k_a = 2, 1100, 800
+    ar = make_forecaster("ar")
+    seen = {None: 0, HORIZON: 0}
+    for seed in range(6):
+        y = _phase_slip(n, m, k_a, seed)
+        for tests in seen:
+            det = StreamDetector(DetectorConfig(m=m, L=40, T_c=300, tests=tests))
+            steps = [det.step(v, ar) for v in y]
+            before = [s.alarm for s in steps[det.config.T_w + det.config.T_c : k_a]]
+            window = [s.tests for s in steps[k_a : k_a + 60]]
+            assert sum(before) <= 2
+            seen[tests] += any(window)
+            if tests is HORIZON:
+                assert sum("horizon" in t for t in window) >= 10, seed
+    assert seen[HORIZON] == 6 and seen[None] <= 2, seen
+
+
+def test_batched_and_ahead_forecasts_feed_it_as_a_single_stream_does():
+    """step_batch (one call with horizon h for every row) with and without forecasting ahead:
+    the same steps bit for bit; and the same alarms and tests as each detector stepping
+    alone; the phase slip fires the horizon test."""
+    S, m, n, k_a = 3, 2, 1100, 800
+    Y = np.stack([_phase_slip(n, m, k_a, s + 1) for s in range(S)], axis=1)
+    cfgs = [DetectorConfig(m=m, L=40, T_c=300, tests=HORIZON)] * 2 + [
+        DetectorConfig(m=m, L=40, T_c=300)
+    ]  # one stream without the test: its forecasts ride in the same call
+
+    def batched(ahead: bool) -> list:
+        ar = make_forecaster("ar")
+        dets = [StreamDetector(c) for c in cfgs]
+        out = []
+        for t in range(n):
+            pairs = [(d, None if (t == 950 and s == 0) else Y[t, s]) for s, d in enumerate(dets)]
+            steps = step_batch(pairs, ar)
+            out.append([(st.k, st.alarm, st.tests, st.g_s) for st in steps])
+            if ahead:
+                prefetch(dets, ar)
+        return out
+
+    now, early = batched(False), batched(True)
+    assert early == now
+    alone = []
+    for s, c in enumerate(cfgs):
+        det, ar = StreamDetector(c), make_forecaster("ar")
+        alone.append([det.step(Y[t, s], ar) for t in range(900)])
+    for s in range(S):
+        assert [row[s][1] for row in now[:900]] == [st.alarm for st in alone[s][:900]]
+    fired = [set().union(*(row[s][2] for row in now[k_a:])) for s in range(S)]
+    assert "horizon" in fired[0] and "horizon" in fired[1] and "horizon" not in fired[2]
+
+
+def test_its_state_survives_a_snapshot():
+    m, n, cut = 2, 1000, 700
+    y = _phase_slip(n, m, 850, 7)
+    cfg = DetectorConfig(m=m, L=40, T_c=300, tests=HORIZON)
+    ar = make_forecaster("ar")
+    det = StreamDetector(cfg)
+    for v in y[:cut]:
+        det.step(v, ar)
+    clone = StreamDetector.from_state(det.to_state())
+    a = [det.step(v, ar) for v in y[cut:]]
+    b = [clone.step(v, make_forecaster("ar")) for v in y[cut:]]
+    assert [(s.alarm, s.tests) for s in a] == [(s.alarm, s.tests) for s in b]
+    assert np.allclose([s.g_s for s in a], [s.g_s for s in b], rtol=1e-9)
+    assert any("horizon" in s.tests for s in a)  # the slip, after the snapshot
+    # a snapshot in calibration keeps the h-step residuals collected so far
+    mid = StreamDetector(cfg)
+    for v in y[:200]:
+        mid.step(v, ar)
+    assert len(StreamDetector.from_state(mid.to_state())._r_h) == len(mid._r_h) > 100
