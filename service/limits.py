@@ -125,7 +125,13 @@ def window_excess(spec: Any, limits: Limits) -> str | None:
 
 
 def memory_bytes(
-    m: int, L: int, T_c: int, *, history: int = 250, queue_size: int = 1024, parity_learn: int = 0,
+    m: int,
+    L: int,
+    T_c: int,
+    *,
+    history: int = 250,
+    queue_size: int = 1024,
+    parity_learn: int = 0,
     horizon: int = 0,
 ) -> int:
     """Estimated bytes one stream may hold: two rings of ``m x 2L`` float64 (the protected
