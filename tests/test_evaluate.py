@@ -239,7 +239,7 @@ def test_cli_writes_json_and_markdown(tmp_path):
     doc = json.loads((out / "evaluate.json").read_text())
     assert set(doc) >= {"config", "forecaster", "plants", "rows", "wall_s"}
     assert doc["config"]["forecaster"] == doc["forecaster"] == "ar"
-    assert len(doc["rows"]) == 3 * 3  # attacks x (paper, default, parity)
+    assert len(doc["rows"]) == 3 * 4  # attacks x (paper, default, parity, horizon)
     ok = [r for r in doc["rows"] if r["status"] == "ok"]
     assert {r["attack"] for r in ok} == {"bias", "freeze"}
     for r in ok:
@@ -257,7 +257,7 @@ def test_cli_writes_json_and_markdown(tmp_path):
             "forecaster",
         ):
             assert key in r
-    assert [r["status"] for r in doc["rows"] if r["attack"] == "theorem2"] == ["n/a"] * 3
+    assert [r["status"] for r in doc["rows"] if r["attack"] == "theorem2"] == ["n/a"] * 4
     md = (out / "evaluate.md").read_text()
     assert "## mass-spring" in md and "Detection rule" in md and "`ar`" in md
     assert "confounded" in md and "control alarm rate" in md
