@@ -180,6 +180,13 @@ SCALE_HALFLIFE_MIN = 100.0
 #: (:mod:`.adaptive`): 5 % per counted alarm; the rate bound over N steps is
 #: ``alpha + (log c_max + eta run) / (eta N)``
 ADAPT_RATE = 0.05
+#: a channel that repeats its previous value exactly on more than this fraction of
+#: calibration's samples holds its value (sample-and-hold, report by exception, counts):
+#: the horizon test leaves it out (:mod:`.horizon`)
+HELD_FRACTION = 0.5
+#: the horizon test clips each channel's one-step residual at this many calibrated sd
+#: (:mod:`.horizon`): a single bad sample is the step test's, not a trajectory's drift
+HORIZON_CLIP = 3.0
 #: fewest calibration scores for the ``empirical`` threshold (below: the ``exact`` F value)
 MIN_EMPIRICAL = 40
 #: fewest calibration samples to learn the channel subspace
@@ -645,7 +652,7 @@ class StreamDetector:
             if self._far is not None:
                 far = self._far.get(self.k)
                 if far is not None:
-                    self._r_h.append(y_tilde - far)
+                    self._r_h.append(y_hat - far)  # the revision (module .horizon)
                     self._r_h_at.append(len(self._r) - 1)
             self._push(y_tilde)
             events: tuple[str, ...] = ()
@@ -849,7 +856,7 @@ class StreamDetector:
             assert self._far is not None  # the horizon test has its forecasts
             far = self._far.get(self.k)
             if far is not None:
-                g_h = on.horizon.statistic(y_tilde, far, None if on.all_active else on.active)
+                g_h = on.horizon.statistic(y_tilde, y_hat, far)
                 reported = "step" in fired or "cusum" in fired
                 if on.horizon.update(g_h, reported):
                     fired.append("horizon")  # buffer-dependent: a resync overrules it
@@ -995,7 +1002,9 @@ class StreamDetector:
         T_c = self.config.calibration_length
         Y_all = np.asarray(self._y)
         R = np.asarray(self._r[:T_c])
-        R_h = np.asarray([r for r, at in zip(self._r_h, self._r_h_at, strict=True) if at < T_c])
+        kept = [(d, at) for d, at in zip(self._r_h, self._r_h_at, strict=True) if at < T_c]
+        D = np.asarray([d for d, _ in kept]).reshape(-1, self.m)
+        R_1 = R[[at for _, at in kept]].reshape(-1, self.m)  # the same samples' residuals
         self._r.clear()
         self._y.clear()
         self._r_h.clear()
@@ -1003,7 +1012,7 @@ class StreamDetector:
         if self.paper:
             self._calibrate_paper(R)
         else:
-            self._calibrate(R, Y_all[:T_c], Y_all, R_h.reshape(-1, self.m))
+            self._calibrate(R, Y_all[:T_c], Y_all, (D, R_1))
 
     def _calibrate_paper(self, R: np.ndarray) -> None:
         # line 7: sigma_hat = 1/(T_c - 1) sum r r'
@@ -1024,7 +1033,7 @@ class StreamDetector:
 
     def _calibrate(
         self, R: np.ndarray, Y: np.ndarray, Y_recent: np.ndarray | None = None,
-        R_h: np.ndarray | None = None,
+        horizon: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:  # fmt: skip
         cfg = self.config
         Y_recent = Y if Y_recent is None else Y_recent
@@ -1058,7 +1067,8 @@ class StreamDetector:
             on.scale = LocalScale.from_scores(scores, self.tau_s, cfg.scale_halflife)
         tests = set(cfg.tests or ())
         if "horizon" in tests:
-            self._calibrate_horizon(on, np.zeros((0, self.m)) if R_h is None else R_h)
+            empty = np.zeros((0, self.m))
+            self._calibrate_horizon(on, *(horizon or (empty, empty)), Y, sigma_hat)
         if "cusum" in tests or "lower" in tests:
             # the calibration scores are in time order: their serial correlation sizes v
             on.cusum = _cusum(n, cfg, tests, long_run_factor(on.scores.many(scores)))
@@ -1131,14 +1141,25 @@ class StreamDetector:
             return tau_floor
         return threshold(cfg.threshold_kind, ma, alpha, n)
 
-    def _calibrate_horizon(self, on: _Online, R_h: np.ndarray) -> None:
-        """The horizon test (:mod:`.horizon`) from calibration's ``h``-step residuals
-        ``R_h`` (one per calibration sample whose forecast ``h`` steps back existed): the
-        shrunk covariance, the threshold of the cross-fitted scores, its own local scale
+    def _calibrate_horizon(
+        self, on: _Online, D: np.ndarray, R_1: np.ndarray, Y: np.ndarray, sigma_hat: np.ndarray
+    ) -> None:
+        """The horizon test (:mod:`.horizon`) from calibration's forecast revisions ``D``
+        and one-step residuals ``R_1`` (one row per calibration sample whose forecast ``h``
+        steps back existed), on the active channels that do not hold their value (``Y``:
+        calibration's measurements; ``sigma_hat`` on the active channels, for the clip):
+        the shrunk covariance, the threshold of the cross-fitted scores, its own local scale
         and online correction."""
         cfg = self.config
-        Ra = R_h[:, on.active]
+        held = np.mean(Y[1:] == Y[:-1], axis=0) > HELD_FRACTION if len(Y) > 1 else on.active
+        channels = on.active & ~held
+        clip = np.full(self.m, np.inf)
+        clip[on.active] = HORIZON_CLIP * np.sqrt(np.diag(sigma_hat))
+        Ra = (D + np.clip(R_1, -clip, clip))[:, channels]
         n, ma = Ra.shape
+        if ma == 0:
+            on.off["horizon"] = "every active channel holds its value (sample-and-hold, counts)"
+            return
         if n <= max(ma, FOLDS) + 1:
             on.off["horizon"] = f"{n} {cfg.horizon}-step residuals in calibration: too few"
             return
@@ -1149,7 +1170,8 @@ class StreamDetector:
         if cfg.scale_halflife:
             scale = LocalScale.from_scores(scores, tau, cfg.scale_halflife)
         adaptive = _adaptive(cfg, "horizon") if cfg.adapt_rate else None
-        on.horizon = HorizonTest(np.linalg.inv(sigma), tau, cfg.horizon, scale, adaptive)
+        on.horizon = HorizonTest(np.linalg.inv(sigma), tau, cfg.horizon, clip, scale, adaptive,
+                                 None if channels.all() else np.flatnonzero(channels))  # fmt: skip
 
     @property
     def stagger(self) -> int:
@@ -1505,7 +1527,9 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
             sc = h["scale"]
             scale = LocalScale(sc["g_bar"], sc["tau"], cfg.scale_halflife, sc["ewma"])
         adaptive = _adaptive(cfg, "horizon", h.get("adaptive")) if cfg.adapt_rate else None
-        on.horizon = HorizonTest(_load(h["inv"]), float(h["tau"]), cfg.horizon, scale, adaptive)
+        channels = None if h.get("channels") is None else _load(h["channels"], np.int64)
+        on.horizon = HorizonTest(_load(h["inv"]), float(h["tau"]), cfg.horizon, _load(h["clip"]),
+                                 scale, adaptive, channels)  # fmt: skip
         on.horizon.quiet = int(h.get("quiet", 0))
     if "replay" in s:
         rp = s["replay"]

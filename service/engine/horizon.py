@@ -4,8 +4,8 @@ Algorithm 1 tests the *one-step* residual ``y~[k] - y_hat[k]``, the forecast mad
 buffer up to ``k - 1``. A forecaster that reads its context afresh every step (TimesFM's
 in-context inference, the ``ar`` refit) follows a corruption that is smooth: the Theorem 1
 attack on the mass-spring's single sensor moves the measurement by up to 7.6 noise sd over
-20 steps, but each step only by what a smooth curve does from one step to the next, and the
-one-step residual barely changes (``fmguard reproduce lti-mitigation``: 3 of 10 trials
+20 steps, but each step only by what a smooth curve does from one step to the next, the
+forecast moves with it, and the one-step residual barely changes (``fmguard reproduce lti-mitigation``: 3 of 10 trials
 detected at the default profile's windows). Measured from the same forecasts, the residual
 against the forecast made ``h`` steps earlier, from a context the corruption had not yet
 reached, carries the whole deviation from the plant's own evolution over those ``h`` steps:
@@ -14,15 +14,33 @@ context, a chi-square threshold at 0.1 %).
 
 The statistic, per online step ``k``::
 
-    r_h[k] = y~[k] - y_hat[k | k - h],   g_h[k] = r_h' sigma_h^-1 r_h,
+    r_h[k] = (y_hat[k] - y_hat[k | k - h]) + clip(y~[k] - y_hat[k], +-3 sd),
+    g_h[k] = r_h' sigma_h^-1 r_h,
 
 ``y_hat[k | k - h]`` the ``h``-th value of the multi-step forecast made at step ``k - h + 1``
 from the buffer up to ``k - h`` (the forecaster is asked for ``h`` values instead of one:
-the same call, :func:`fmguard.engine.step_batch`); ``sigma_h`` the shrunk (Ledoit-Wolf)
-covariance of calibration's ``h``-step residuals. The alarm is ``g_h > tau_h s_h c_h``, with
+the same call, :func:`fmguard.engine.step_batch`), ``y_hat[k]`` this step's one-step
+forecast. The first term is the *revision*: how far the forecaster's view of sample ``k``
+moved in ``h - 1`` steps, which a smooth corruption moves and a bad sample at ``k`` does not;
+the second is the one-step residual, each channel clipped at 3 of its calibrated sd
+(:data:`fmguard.engine.detector.HORIZON_CLIP`), so that the test keeps the part of the
+current sample's deviation a smooth corruption has (a few sd) and leaves a single spike to
+the step test. Unclipped, ``r_h`` is the plain ``h``-step residual ``y~[k] - y_hat[k | k - h]``;
+measured on the stirred-tank reactor (10 minutes, seed 11), its alarms were single-sample
+flow-meter spikes of 7-10 sd that the step test's heavier calibrated tail let through (15 of
+15 once held channels were left out, below); clipped: none, and the same detections in
+``fmguard reproduce`` (178 of 180 trials over three seeds). ``sigma_h`` is the shrunk
+(Ledoit-Wolf) covariance of calibration's ``r_h``. The alarm is ``g_h > tau_h s_h c_h``, with
 ``tau_h`` the empirical threshold of the cross-fitted calibration scores at the test's share
 of ``alpha_s`` (conformal or GPD, never below the ``exact`` F value, as the step test), ``s_h``
 its own local scale (:mod:`.scale`) and ``c_h`` its own online correction (:mod:`.adaptive`).
+
+Held channels are left out: a channel that repeats its previous value exactly on more than
+half of calibration's samples (:data:`fmguard.engine.detector.HELD_FRACTION`: a
+sample-and-hold analyser, report by exception, counts) is piecewise constant, and a
+multi-step forecast from a context that ends in one of its jumps extrapolates the jump (on
+the stirred-tank reactor 39 of 41 alarms over 10 minutes came ``h`` samples after an update
+of its 2 s sample-and-hold analyser). With no channel left the test is off, with the reason.
 
 Guarantee: ``P(g_h > tau_h) <= alpha_h`` where an online ``h``-step score is exchangeable
 with the calibration ones (the conformal argument is marginal, per step); the online
@@ -64,7 +82,6 @@ from typing import Any
 import numpy as np
 
 from .adaptive import AdaptiveThreshold, factor
-from .covariance import residual_statistic
 from .scale import LocalScale
 
 
@@ -114,12 +131,18 @@ class HorizonTest:
         inv: np.ndarray,
         tau: float,
         h: int,
+        clip: np.ndarray,
         scale: LocalScale | None = None,
         adaptive: AdaptiveThreshold | None = None,
+        channels: np.ndarray | None = None,
     ) -> None:
         self.inv = np.ascontiguousarray(inv, dtype=np.float64)
+        #: the channels tested (indices; None: every channel)
+        self.channels = None if channels is None else np.asarray(channels, dtype=np.int64)
         self.tau = float(tau)
         self.h = int(h)
+        #: per channel, the bound of the one-step residual's part of ``r_h`` (module docstring)
+        self.clip = np.asarray(clip, dtype=np.float64)
         self.scale = scale
         self.adaptive = adaptive
         #: ``[quiet]``: samples left whose ``h``-step forecast predates an event a one-step
@@ -135,13 +158,12 @@ class HorizonTest:
     def quiet(self, value: int) -> None:
         self.values[0] = int(value)
 
-    def statistic(self, y: np.ndarray, far: np.ndarray, active: np.ndarray | None) -> float:
-        """``g_h = r_h' sigma_h^-1 r_h``, ``r_h = y - far`` on the ``active`` channels (None:
-        all of them, in the compiled pass the online step uses too)."""
-        if active is None:
-            r, u = np.empty(y.shape[0]), np.empty(y.shape[0])
-            return residual_statistic(y, far, self.inv, r, u)
-        r = (y - far)[active]
+    def statistic(self, y: np.ndarray, y_hat: np.ndarray, far: np.ndarray) -> float:
+        """``g_h = r_h' sigma_h^-1 r_h`` on the tested channels, ``r_h`` the revision
+        ``y_hat - far`` plus the one-step residual ``y - y_hat`` clipped (module docstring)."""
+        r = (y_hat - far) + np.clip(y - y_hat, -self.clip, self.clip)
+        if self.channels is not None:
+            r = r[self.channels]
         return float(r @ self.inv @ r)
 
     def update(self, g: float, reported: bool = False) -> bool:
@@ -164,7 +186,13 @@ class HorizonTest:
         return alarm
 
     def state(self, arr) -> dict[str, Any]:
-        s: dict[str, Any] = {"inv": arr(self.inv), "tau": self.tau, "quiet": self.quiet}
+        s: dict[str, Any] = {
+            "inv": arr(self.inv),
+            "tau": self.tau,
+            "quiet": self.quiet,
+            "clip": arr(self.clip),
+            "channels": None if self.channels is None else arr(self.channels),
+        }
         if self.scale is not None:
             s["scale"] = {"g_bar": self.scale.g_bar, "tau": self.scale.tau,
                           "ewma": self.scale.ewma}  # fmt: skip

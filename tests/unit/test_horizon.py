@@ -150,3 +150,35 @@ def test_its_state_survives_a_snapshot():
     for v in y[:200]:
         mid.step(v, ar)
     assert len(StreamDetector.from_state(mid.to_state())._r_h) == len(mid._r_h) > 100
+
+
+def test_held_channels_are_left_out_and_a_single_spike_is_the_step_tests():
+    """A sample-and-hold channel (a new value every 20 samples) is not tested by the horizon
+    test (a multi-step forecast from a context ending in one of its jumps extrapolates the
+    jump); a single 30-sd spike is flagged by ``step``, never by ``horizon`` (the current
+    sample's residual enters it clipped at 3 sd); a stream whose every channel holds has the
+    test off, with the reason."""
+    rng = np.random.default_rng(3)
+    n, m = 1100, 3
+    k = np.arange(n)
+    y = np.sin(0.2 * k[:, None] + np.arange(m)) + 0.05 * rng.normal(size=(n, m))
+    y[:, 2] = y[(k // 20) * 20, 2]  # sample-and-hold
+    spikes = (800, 900, 1000)
+    y[list(spikes), 0] += 1.5  # 30 noise sd, one sample each
+    ar = make_forecaster("ar")
+    det = StreamDetector(DetectorConfig(m=m, L=40, T_c=300, tests=HORIZON))
+    steps = {s.k: s for s in (det.step(v, ar) for v in y)}
+    assert det._on is not None and det._on.horizon is not None
+    assert det._on.horizon.channels.tolist() == [0, 1]
+    for j in spikes:
+        assert "step" in steps[j + 1].tests and "horizon" not in steps[j + 1].tests
+    h, zero = det._on.horizon, np.zeros(m)
+    sd = h.clip[0] / 3.0  # the clip: 3 calibrated sd of the one-step residual
+    g = [h.statistic(np.array([c * sd, 0.0, 0.0]), zero, zero) for c in (1.0, 3.0, 30.0)]
+    assert g[0] < g[1] == g[2]  # a spike counts as 3 sd; the revision term is unclipped
+    assert h.statistic(zero, np.array([30 * sd, 0, 0]), zero) > 50 * g[2]
+    held = StreamDetector(DetectorConfig(m=1, L=40, T_c=300, tests=HORIZON))
+    for v in y[:, 2:]:
+        held.step(v, ar)
+    assert held._on is not None and held._on.horizon is None
+    assert "holds its value" in held._on.off["horizon"]
