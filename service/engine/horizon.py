@@ -5,12 +5,12 @@ buffer up to ``k - 1``. A forecaster that reads its context afresh every step (T
 in-context inference, the ``ar`` refit) follows a corruption that is smooth: the Theorem 1
 attack on the mass-spring's single sensor moves the measurement by up to 7.6 noise sd over
 20 steps, but each step only by what a smooth curve does from one step to the next, the
-forecast moves with it, and the one-step residual barely changes (``fmguard reproduce lti-mitigation``: 3 of 10 trials
-detected at the default profile's windows). Measured from the same forecasts, the residual
-against the forecast made ``h`` steps earlier, from a context the corruption had not yet
-reached, carries the whole deviation from the plant's own evolution over those ``h`` steps:
-18-20 of 20 trials for ``h`` of 10 to 20, against 2 for ``h = 1`` (forecaster ``ar``, raw
-context, a chi-square threshold at 0.1 %).
+forecast moves with it, and the one-step residual barely changes (``fmguard reproduce
+lti-mitigation``: 3 of 10 trials detected at the default profile's windows). Measured
+from the same forecasts, the residual against the forecast made ``h`` steps earlier, from
+a context the corruption had not yet reached, carries the whole deviation from the plant's
+own evolution over those ``h`` steps: 18-20 of 20 trials for ``h`` of 10 to 20, against 2
+for ``h = 1`` (forecaster ``ar``, raw context, a chi-square threshold at 0.1 %).
 
 The statistic, per online step ``k``::
 
