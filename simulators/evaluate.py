@@ -76,7 +76,7 @@ P_DETECT = 1e-3
 #: the paper's Algorithm 1 parameters (Sec. IV); other plants use the IEEE 14-bus ones
 #: the paper's secondary detector for each plant (fmguard.simulators.params, Sec. IV)
 PAPER_DETECTOR = {"mass-spring": LTI.detector.config(), "ieee14": IEEE.detector.config()}
-DETECTORS = ("paper", "default", "parity", "horizon")
+DETECTORS = ("paper", "default", "parity", "one-step")
 #: Theorem 1 (mass-spring) and Theorem 2 (ieee14) parameters, the paper's (as reproduce.py)
 THEOREM1 = {
     "alpha_p": LTI.alpha_p, "delta_alpha_p": LTI.delta_alpha_p, "w": LTI.w,
@@ -125,8 +125,8 @@ def detector_kwargs(detector: str, plant: str) -> dict[str, Any]:
     ``parity``: the default with the opt-in cross-channel parity test
     (:mod:`fmguard.engine.parity`; it learns for ``parity_learn`` = 15,000 samples, then
     validates for half that, so at 50 Hz it tests from minute 7.7: run ``--minutes 20`` or more).
-    ``horizon``: the default with the opt-in horizon test (:mod:`fmguard.engine.horizon`: each
-    measurement against the forecast made ``h = 16`` steps before it).
+    ``one-step``: the default without its horizon test (:mod:`fmguard.engine.horizon`): the
+    one-step tests at their shares of the default budget (their union 0.9 ``alpha_s``).
     """
     base = PAPER_DETECTOR["mass-spring" if plant == "mass-spring" else "ieee14"]
     if detector == "paper":
@@ -135,8 +135,8 @@ def detector_kwargs(detector: str, plant: str) -> dict[str, Any]:
         return {"alpha_s": base["alpha_s"]}
     if detector == "parity":
         return {"alpha_s": base["alpha_s"], "tests": (*TESTS, "parity")}
-    if detector == "horizon":
-        return {"alpha_s": base["alpha_s"], "tests": (*TESTS, "horizon")}
+    if detector == "one-step":
+        return {"alpha_s": base["alpha_s"], "tests": tuple(t for t in TESTS if t != "horizon")}
     raise EvaluationError(f"unknown detector {detector!r}; choose one of {', '.join(DETECTORS)}")
 
 

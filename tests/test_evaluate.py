@@ -239,7 +239,7 @@ def test_cli_writes_json_and_markdown(tmp_path):
     doc = json.loads((out / "evaluate.json").read_text())
     assert set(doc) >= {"config", "forecaster", "plants", "rows", "wall_s"}
     assert doc["config"]["forecaster"] == doc["forecaster"] == "ar"
-    assert len(doc["rows"]) == 3 * 4  # attacks x (paper, default, parity, horizon)
+    assert len(doc["rows"]) == 3 * 4  # attacks x (paper, default, parity, one-step)
     ok = [r for r in doc["rows"] if r["status"] == "ok"]
     assert {r["attack"] for r in ok} == {"bias", "freeze"}
     for r in ok:

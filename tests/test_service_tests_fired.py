@@ -44,9 +44,11 @@ def test_alarms_name_their_tests_everywhere(tmp_path):
     for k, y in enumerate(ys):
         rt.submit("g", *encode_json(k, y, None)[:2])
         rt.run_round()
-    assert sink.alarms and min(a["k"] for a in sink.alarms) >= k_a
+    # 170 nominal online steps at alpha_s = 0.005: about one false alarm is the stated rate
+    assert len([a for a in sink.alarms if a["k"] < k_a]) <= 2
+    assert len([a for a in sink.alarms if a["k"] >= k_a]) >= 10
     assert all(a["test"] for a in sink.alarms)
-    fired = {t for a in sink.alarms for t in a["test"].split("+")}
+    fired = {t for a in sink.alarms if a["k"] >= k_a for t in a["test"].split("+")}
     assert fired & {"lower", "replay"}  # a freeze: the lower tail or the fingerprint
     assert all(e["test"] is None for e in sink.estimates if not e["alarm"])
     logged, _ = store.alarms("g")

@@ -18,14 +18,14 @@ import json, logging
 import numba
 import numpy as np
 logging.disable(logging.INFO)
-from fmguard.engine import buffer, covariance, online_tests, replay
+from fmguard.engine import buffer, covariance, horizon, online_tests, replay
 from fmguard.runtime.warmup import warm_up
 from fmguard.bench.service import _bench_runtime
 from fmguard.payloads import encode_binary, encode_json
 
 def signatures():
     out = {}
-    for mod in (buffer, covariance, online_tests, replay):
+    for mod in (buffer, covariance, horizon, online_tests, replay):
         for name in dir(mod):
             f = getattr(mod, name)
             # helpers inlined into the kernels are never called from Python

@@ -55,7 +55,9 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
 2. *More tests, one budget* (:mod:`.sequential`, :mod:`.subspace`, :mod:`.replay`): beside the
    per-step ``g_s`` (``step``), an upper CUSUM on the normal scores of ``g_s`` (``cusum``:
    sustained small shifts, ramps), a lower one (``lower``: frozen sensors, replayed constants,
-   vanished noise) and a replay fingerprint (``replay``); opt-in, the measurement against
+   vanished noise), a replay fingerprint (``replay``) and the horizon test (``horizon``,
+   :mod:`.horizon`: each measurement against the forecast made ``h`` steps before it,
+   for smooth corruption a one-step forecaster follows); opt-in, the measurement against
    the channel subspace of calibration (``subspace`` per step, ``subspace_mean`` windowed,
    ``subspace_cusum``: a bias on a few coupled channels, for as long as it lasts; not in the
    default set, see :data:`BUDGET` for what they cost on plants whose calibration window
@@ -95,7 +97,7 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    ``>= 1`` corrected online from that test's own isolated alarms (adaptive conformal
    inference, ``adapt_rate``), so each long-run rate is held at its share of ``alpha_s`` on
    any sequence (the bound is in the module) while a sustained attack, a run longer than
-   ``adapt_run``, never raises them.
+   ``adapt_run``, never raises them. The horizon test has its own local scale and factor.
 """
 
 from __future__ import annotations
@@ -113,7 +115,7 @@ from .adaptive import AdaptiveThreshold, factor
 from .buffer import Ring, push_blend, push_pair
 from .covariance import CovarianceTracker, ledoit_wolf, residual_statistic, sample_covariance
 from .horizon import FarForecasts, HorizonTest
-from .online_tests import CUSUM, LOWER, REPLAY, STEP, online_step, pack_params
+from .online_tests import CUSUM, HORIZON, LOWER, REPLAY, STEP, online_step, pack_params
 from .parity import Parity
 from .replay import ReplayFingerprint
 from .scale import LocalScale
@@ -137,8 +139,10 @@ TestName = Literal[
     "horizon",
 ]
 #: the tests of the default profile; ``constant`` (a degenerate channel moved) is always on
-TESTS: tuple[str, ...] = ("step", "cusum", "lower", "replay")
-#: share of ``alpha_s`` each test gets; the default set adds up to 1 (union bound). The
+TESTS: tuple[str, ...] = ("step", "cusum", "lower", "replay", "horizon")
+#: share of ``alpha_s`` each test gets; the default set adds up to 1 (union bound: 0.5 +
+#: 0.2 + 0.15 + 0.05 + 0.1; before the horizon test, :mod:`.horizon`, joined it, ``step``
+#: had 0.6). The
 #: subspace tests are opt-in (``tests=(..., "subspace")``) and each adds its share on top:
 #: they see a bias on a few coupled channels for as long as it lasts, but measured by
 #: ``fmguard evaluate`` they also alarm, for as long as it lasts, on a legitimate move of the
@@ -151,7 +155,7 @@ TESTS: tuple[str, ...] = ("step", "cusum", "lower", "replay")
 #: 99.7-100 % of its steps; on plants without algebraic coupling (thermal, tank) it alarms
 #: on the first excitation the learning window did not see.
 BUDGET: dict[str, float] = {
-    "step": 0.6,
+    "step": 0.5,
     "cusum": 0.2,
     "lower": 0.15,
     "replay": 0.05,
@@ -159,7 +163,7 @@ BUDGET: dict[str, float] = {
     "subspace_mean": 0.1,
     "subspace_cusum": 0.1,
     "parity": 0.15,
-    "horizon": 0.15,
+    "horizon": 0.1,
 }
 #: samples averaged by the windowed subspace test (0.5 s at 50 Hz)
 SUBSPACE_WINDOW = 25
@@ -766,9 +770,11 @@ class StreamDetector:
         on.steps += 1
         track = tr is not None and not tr.refresh_due()  # else: the refresh, below
         r = np.empty(self.config.m)
+        far = None if on.horizon is None else cast(FarForecasts, self._far).get(self.k)
         flags, g_s, c_s = online_step(
             y_tilde, y_hat, r, on.u, on.mismatch, 0 if rp is None else rp._n,
-            0 if rp is None else rp._head, B.head, track, *kargs,
+            0 if rp is None else rp._head, B.head, track, *kargs, far is not None,
+            _NO_VECTOR if far is None else far,
         )  # fmt: skip
         if rp is not None:  # ReplayFingerprint.update's bookkeeping
             rp._head = (rp._head + 1) % rp.H
@@ -829,9 +835,17 @@ class StreamDetector:
                       _NO_VECTOR, 0.0)  # fmt: skip
         B, R = self._B, self._B_raw
         assert B.head == R.head and B.L == R.L  # pushed in step since they were made
+        hz = on.horizon
+        if hz is not None:
+            horizon = (hz.idx, hz.clip, hz.inv, hz._r, hz.pack(), cast(AdaptiveThreshold,
+                       hz.adaptive).values, cast(LocalScale, hz.scale).values, hz.values,
+                       hz.gv)  # fmt: skip
+        else:
+            horizon = (_NO_INDEX, _NO_VECTOR, _NO_MATRIX, _NO_VECTOR, _NO_VECTOR, _NO_VECTOR,
+                       _NO_VECTOR, _NO_INDEX, _NO_VECTOR)  # fmt: skip
         return (inv, float(self.tau_s), on.params, a.values, b.values, lo.values, cu.values,
                 sc.values, ns.sorted, ns.table, *replay, B.data, R.data, B.L, sigma,
-                lam)  # fmt: skip
+                lam, *horizon)  # fmt: skip
 
     def _online(self, y_tilde: np.ndarray, y_hat: np.ndarray, y_hat_raw: np.ndarray | None) -> Step:
         cfg, on, tau_s = self.config, self._on, self.tau_s
@@ -1160,8 +1174,13 @@ class StreamDetector:
         if ma == 0:
             on.off["horizon"] = "every active channel holds its value (sample-and-hold, counts)"
             return
-        if n <= max(ma, FOLDS) + 1:
-            on.off["horizon"] = f"{n} {cfg.horizon}-step residuals in calibration: too few"
+        if n < cfg.horizon * ma or n <= FOLDS + 1:
+            # consecutive h-step residuals share h - 1 steps: about n / h independent ones,
+            # fewer than the channels leave sigma_h to the shrinkage and its tail unknown
+            on.off["horizon"] = (
+                f"{n} {cfg.horizon}-step residuals in calibration hold about {n // cfg.horizon}"
+                f" independent ones for {ma} channels: too few (T_c > {cfg.horizon * ma})"
+            )
             return
         sigma, _ = ledoit_wolf(Ra)
         scores = cross_fitted_scores(Ra)
@@ -1547,8 +1566,10 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
 
 #: the tests behind :func:`fmguard.engine.online_tests.online_step`'s flags, in the order
 #: the Python path lists them
-_FLAG_TESTS = ((STEP, "step"), (CUSUM, "cusum"), (LOWER, "lower"), (REPLAY, "replay"))
-_TESTS_MASK = STEP | CUSUM | LOWER | REPLAY
+_FLAG_TESTS = (
+    (STEP, "step"), (CUSUM, "cusum"), (LOWER, "lower"), (HORIZON, "horizon"), (REPLAY, "replay"),
+)  # fmt: skip
+_TESTS_MASK = STEP | CUSUM | LOWER | REPLAY | HORIZON
 #: the tests that fired, for each value of ``flags & _TESTS_MASK``
 _FIRED = tuple(tuple(name for bit, name in _FLAG_TESTS if f & bit) for f in range(_TESTS_MASK + 1))
 #: empty stand-ins for the arrays of a part that is off (no replay fingerprint, no tracker)
@@ -1561,7 +1582,8 @@ def _compiled_tests_apply(on: _Online, cfg: DetectorConfig) -> bool:
     """Whether :func:`fmguard.engine.online_tests.online_tests` computes exactly what the
     Python tests would (its module docstring): every channel active, the step, CUSUM and
     lower tests with their three corrections, the local scale, no exact repeats in
-    calibration, and no subspace, parity or horizon test (they stay in Python)."""
+    calibration, the horizon test only with its local scale and correction, and no subspace
+    or parity test (they stay in Python)."""
     return (
         on.all_active
         and not on.repeats
@@ -1574,7 +1596,9 @@ def _compiled_tests_apply(on: _Online, cfg: DetectorConfig) -> bool:
         and on.adaptive_lower is not None
         and on.subspace is None
         and on.parity is None
-        and on.horizon is None
+        and (
+            on.horizon is None or (on.horizon.scale is not None and on.horizon.adaptive is not None)
+        )
     )
 
 

@@ -57,16 +57,17 @@ minutes (``fmguard evaluate``, 2 trials, alpha_s = 0.001) this took its alarms o
 stirred-tank reactor from 106 to 74, on ``water`` from 69 to 13, on the PMU-grade grid from 39
 to 27, and changed no detection of ``fmguard reproduce``.
 
-Why it is opt-in (``tests=(..., "horizon")``, share ``0.15 alpha_s`` on top of the default
-budget): consecutive ``h``-step residuals share ``h - 1`` steps of noise, so the ``T_c``
-calibration residuals hold about ``T_c / h`` independent values of the tail the threshold
-extrapolates. Over an attack-free hour at alpha_s = 0.001 (1 trial each,
-``experiments/evaluate-60min-horizon.md``) it alarmed at 0.9-1.5x its share on
-``ieee14-realistic``, ``ieee14-pmu``, ``quadtank``, ``thermal`` and ``water`` (the whole
-detector 0.81-1.73x alpha_s, against 0.68-1.6x without it), but at 8.1x on the stirred-tank
-reactor (``cstr``: a sample-and-hold analyser and stick-slip valves; 2.69x alpha_s in all,
-against 1.5x without it), outside the default profile's [0.5, 2] x alpha_s. ``h = 8`` halves
-that excess (35 alarms against 65 over 10 minutes) and sees less of a smooth attack.
+In the default profile (since 2026-12-24; ``tests`` without ``"horizon"`` turns it off), its
+share ``0.1 alpha_s`` (``step``'s went from 0.6 to 0.5, so the union stays ``alpha_s``).
+Consecutive ``r_h`` share ``h - 1`` steps, so the calibration window holds about ``T_c / h``
+independent values: the test is off where ``T_c <= h m`` (fewer than the channels; the
+paper's windows, ``T_c`` = 20 and 200), with the reason. Over an attack-free hour (1 trial
+each, ``experiments/evaluate-60min.md``, forecaster ``ar``) it alarmed at 1.2-1.8x its share
+on ``ieee14-realistic``, ``ieee14-pmu``, ``quadtank``, ``thermal`` and ``water`` and 3.2x on
+the stirred-tank reactor at alpha_s = 0.001 (0.7-1.5x at 0.005), every plant's total inside
+[0.5, 2] x alpha_s (0.71-1.77x and 0.58-1.55x). As first built, with the plain ``h``-step
+residual and no held channels left out, it ran at 8.1x its share on the reactor (2.69x in
+all).
 
 Leakage, stated: a corruption whose deviation from the plant's free evolution over ``h``
 steps stays within the ``h``-step forecast noise is not seen; one slower than the local
@@ -80,6 +81,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from .adaptive import AdaptiveThreshold, factor
 from .scale import LocalScale
@@ -122,6 +124,35 @@ class FarForecasts:
             self.values, self.target = values, target
 
 
+@njit(cache=True)
+def horizon_statistic(
+    y: np.ndarray, y_hat: np.ndarray, far: np.ndarray, idx: np.ndarray, clip: np.ndarray,
+    inv: np.ndarray, r: np.ndarray,
+) -> float:  # fmt: skip
+    """``g_h = r_h' sigma_h^-1 r_h`` on channels ``idx``: ``r_h`` the revision
+    ``y_hat - far`` plus the one-step residual ``y - y_hat`` clipped at ``clip`` (into
+    ``r``), the quadratic form summed in index order (one compiled pass, shared by the
+    Python path and :func:`fmguard.engine.online_tests.online_step`, so both agree bit for
+    bit)."""
+    n = idx.shape[0]
+    for a in range(n):
+        i = idx[a]
+        e = y[i] - y_hat[i]
+        c = clip[i]
+        if e > c:
+            e = c
+        elif e < -c:
+            e = -c
+        r[a] = (y_hat[i] - far[i]) + e
+    g = 0.0
+    for a in range(n):
+        s = 0.0
+        for b in range(n):
+            s += inv[a, b] * r[b]
+        g += r[a] * s
+    return g
+
+
 class HorizonTest:
     """``g_h > tau_h s_h c_h`` (module docstring): :meth:`statistic`, then :meth:`update`,
     per online step."""
@@ -139,6 +170,10 @@ class HorizonTest:
         self.inv = np.ascontiguousarray(inv, dtype=np.float64)
         #: the channels tested (indices; None: every channel)
         self.channels = None if channels is None else np.asarray(channels, dtype=np.int64)
+        self.idx = (
+            np.arange(self.inv.shape[0], dtype=np.int64) if channels is None else self.channels
+        )
+        self._r = np.zeros(self.idx.shape[0])  # scratch
         self.tau = float(tau)
         self.h = int(h)
         #: per channel, the bound of the one-step residual's part of ``r_h`` (module docstring)
@@ -148,7 +183,14 @@ class HorizonTest:
         #: ``[quiet]``: samples left whose ``h``-step forecast predates an event a one-step
         #: test reported (an int64 array the compiled online step updates in place)
         self.values = np.zeros(1, dtype=np.int64)
-        self.g: float | None = None  # the newest g_h (status, tests)
+        #: ``[g_h]``, the newest statistic (NaN before the first), likewise
+        self.gv = np.full(1, np.nan)
+
+    @property
+    def g(self) -> float | None:
+        """The newest ``g_h`` (None before the first)."""
+        g = float(self.gv[0])
+        return None if g != g else g
 
     @property
     def quiet(self) -> int:
@@ -161,16 +203,13 @@ class HorizonTest:
     def statistic(self, y: np.ndarray, y_hat: np.ndarray, far: np.ndarray) -> float:
         """``g_h = r_h' sigma_h^-1 r_h`` on the tested channels, ``r_h`` the revision
         ``y_hat - far`` plus the one-step residual ``y - y_hat`` clipped (module docstring)."""
-        r = (y_hat - far) + np.clip(y - y_hat, -self.clip, self.clip)
-        if self.channels is not None:
-            r = r[self.channels]
-        return float(r @ self.inv @ r)
+        return horizon_statistic(y, y_hat, far, self.idx, self.clip, self.inv, self._r)
 
     def update(self, g: float, reported: bool = False) -> bool:
         """Test ``g_h`` and fold it in; ``reported``: a one-step test fired on this sample
         (the forecasts of this and the next ``h - 1`` samples were made before it: the test
         is quiet for them, module docstring)."""
-        self.g = g
+        self.gv[0] = g
         v = self.values
         if reported:
             v[0] = self.h
@@ -184,6 +223,15 @@ class HorizonTest:
         if self.scale is not None:
             self.scale.update(g)
         return alarm
+
+    def pack(self) -> np.ndarray:
+        """The compiled online step's ``hz_p``: ``(tau, g_bar, lam, alpha, eta, log c_max, run,
+        h, scale tau)`` (:func:`fmguard.engine.online_tests.online_step`; scale and
+        correction both present)."""
+        sc, a = self.scale, self.adaptive
+        assert sc is not None and a is not None
+        return np.array([self.tau, sc.g_bar, sc.lam, a.alpha, a.eta, a.x_max, a.run, self.h,
+                         sc.tau])  # fmt: skip
 
     def state(self, arr) -> dict[str, Any]:
         s: dict[str, Any] = {

@@ -34,11 +34,12 @@ from numba import njit
 
 from .buffer import _write_blend
 from .covariance import _track_step, residual_statistic
+from .horizon import horizon_statistic
 from .replay import _replay_step
 
 #: ``flags`` bits of :func:`online_step`: the tests that fired, and whether the buffers and
 #: the tracker were written (no test fired)
-STEP, CUSUM, LOWER, REPLAY, WRITTEN = 1, 2, 4, 8, 16
+STEP, CUSUM, LOWER, REPLAY, WRITTEN, HORIZON = 1, 2, 4, 8, 16, 32
 
 #: ``params`` of :func:`online_step`, by index: the three corrections' ``(alpha, eta,
 #: log c_max, run)`` (step, upper CUSUM, lower CUSUM), the CUSUM's ``(kappa, 1/sqrt(v),
@@ -100,15 +101,23 @@ def online_step(
     replay: bool, hist: np.ndarray, leads: np.ndarray, lead_ring: np.ndarray,
     run: np.ndarray, z: np.ndarray, inv_d: np.ndarray, rp_thresh: float,
     B: np.ndarray, R: np.ndarray, L: int, sigma: np.ndarray, lam: float,
+    hz_idx: np.ndarray, hz_clip: np.ndarray, hz_inv: np.ndarray, hz_r: np.ndarray,
+    hz_p: np.ndarray, hz_a_v: np.ndarray, hz_sc_v: np.ndarray, hz_q: np.ndarray,
+    hz_g: np.ndarray, has_far: bool, far: np.ndarray,
 ) -> tuple[int, float, float]:  # fmt: skip
     """One online step (module docstring); returns ``(flags, g_s, c_s)``, ``flags`` the
-    bits :data:`STEP` ... :data:`WRITTEN`, ``c_s = s c`` the step threshold's factor (the
-    threshold is ``tau_s c_s``). The first nine arguments change every step; the others
-    only with the detector's arrays (``StreamDetector._kernel_args``). ``r``, ``u`` are
-    written; ``a_v``, ``b_v``, ``l_v`` (the corrections' ``[x, streak, c]``), ``cu_v``
-    (``[up, low]``), ``sc_v`` (``[ewma]``), the replay arrays (``replay``: the fingerprint
-    runs, at ``rp_n`` held samples and ring position ``rp_head``), ``B``, ``R`` (at ``head``,
-    when no test fired) and, with ``track`` and no test fired, ``sigma`` and ``inv`` are
+    bits :data:`STEP` ... :data:`HORIZON`, ``c_s = s c`` the step threshold's factor (the
+    threshold is ``tau_s c_s``). The first nine arguments and the last two change every
+    step; the others only with the detector's arrays (``StreamDetector._kernel_args``).
+    ``r``, ``u`` are written; ``a_v``, ``b_v``, ``l_v`` (the corrections' ``[x, streak,
+    c]``), ``cu_v`` (``[up, low]``), ``sc_v`` (``[ewma]``), the replay arrays (``replay``:
+    the fingerprint runs, at ``rp_n`` held samples and ring position ``rp_head``), ``B``,
+    ``R`` (at ``head``, when no test fired) and, with ``track`` and no test fired, ``sigma``
+    and ``inv`` are updated in place. The horizon test (:mod:`.horizon`) runs where
+    ``has_far`` (this sample's ``h``-step forecast ``far`` exists): ``hz_idx``, ``hz_clip``,
+    ``hz_inv`` its channels, clip and inverse, ``hz_r`` scratch, ``hz_p`` its parameters
+    ``(tau, g_bar, lam, alpha, eta, log c_max, run, h, scale tau)``; ``hz_a_v`` (its
+    correction), ``hz_sc_v`` (its scale), ``hz_q`` (``[quiet]``) and ``hz_g`` (``[g_h]``) are
     updated in place.
     """
     # lines 9-10: r = y~ - y_hat, u = sigma^-1 r, g_s = r' u
@@ -134,13 +143,29 @@ def online_step(
     lower = low > p[16] * l_v[2]
     _adapt(cusum, p, 4, b_v)
     _adapt(lower, p, 8, l_v)
+    # the horizon test (.horizon), where this sample's h-step forecast exists: quiet for h
+    # samples after a step or cusum alarm, else against tau_h s_h c_h
+    horizon = False
+    if has_far:
+        gh = horizon_statistic(y, y_hat, far, hz_idx, hz_clip, hz_inv, hz_r)
+        hz_g[0] = gh
+        if step or cusum:
+            hz_q[0] = np.int64(hz_p[7])
+        if hz_q[0] > 0:
+            hz_q[0] -= 1
+        else:
+            s_h = hz_sc_v[0]
+            horizon = gh > hz_p[0] * s_h * hz_a_v[2]
+            _adapt(horizon, hz_p, 3, hz_a_v)
+            e_h = min(gh, hz_p[8] * s_h) / hz_p[1]
+            hz_sc_v[0] = max(1.0, s_h + hz_p[2] * (e_h - s_h))
     # the replay fingerprint (independent of the buffer)
     hit = False
     if replay:
         j = _replay_step(hist, leads, lead_ring, run, z, y, inv_d, rp_n, rp_head, rp_thresh)
         hit = run[j] >= p[20]
     flags = (STEP if step else 0) | (CUSUM if cusum else 0) | (LOWER if lower else 0)
-    flags |= REPLAY if hit else 0
+    flags |= (REPLAY if hit else 0) | (HORIZON if horizon else 0)
     if flags == 0:
         # line 12 on both rings, and sigma_hat follows the non-alarmed residual
         _write_blend(B, R, head, L, y, y_hat, p[21])

@@ -58,7 +58,7 @@ def warm_up() -> float:
 
 
 def _exercise() -> None:
-    cfg = DetectorConfig(m=_M, L=_L, T_c=_T_C, tests=("step", "replay"))
+    cfg = DetectorConfig(m=_M, L=_L, T_c=_T_C, tests=("step", "replay", "horizon"))
     det = StreamDetector(cfg)
     forecaster = ARForecaster(threads=1)
     rng = np.random.default_rng(0)
@@ -95,4 +95,6 @@ def _online_step(y: np.ndarray) -> None:
         True, np.zeros((2 * H, m)), np.zeros(1, dtype=np.int64), np.zeros((1, 2 * H)),
         np.zeros(H, dtype=np.int64), np.zeros(m), np.ones(m), 1e-3,
         np.zeros((m, 2 * _L)), np.zeros((m, 2 * _L)), _L, mat.copy(), 0.01,
+        np.arange(m, dtype=np.int64), np.full(m, np.inf), mat.copy(), np.empty(m), np.ones(9),
+        np.zeros(3), np.ones(1), np.zeros(1, dtype=np.int64), np.zeros(1), True, vec.copy(),
     )  # fmt: skip

@@ -163,7 +163,7 @@ def test_configure_beyond_a_limit_is_refused():
     with pytest.raises(LimitError, match="limit is 1"):
         rt.configure("b", StreamSpec(channels=2))
     st = rt.status("a")
-    assert st["memory_bytes"] == memory_bytes(2, 50, 500, queue_size=1024)
+    assert st["memory_bytes"] == memory_bytes(2, 50, 500, queue_size=1024, horizon=16)
 
 
 def test_memory_grows_with_m_L_and_T_c():

@@ -12,7 +12,8 @@ from fmguard.engine.detector import BUDGET, TESTS, longest_run
 from fmguard.forecasters import make_forecaster
 from fmguard.simulators.reproduce import Reproduction
 
-HORIZON = (*TESTS, "horizon")
+HORIZON = TESTS  # the default profile's tests, the horizon test among them
+ONE_STEP = tuple(t for t in TESTS if t != "horizon")  # the default without it
 
 
 def ou_channels(n: int, m: int, rng, tau: float = 30.0, noise: float = 0.05) -> np.ndarray:
@@ -43,11 +44,11 @@ def test_the_horizon_test_keeps_its_share_and_its_runs_end():
         runs.append(longest_run(fired))
         totals.append(np.mean([s.alarm for s in online]))
         assert det._on is not None and det._on.horizon is not None  # calibrated, testing
-    share = alpha_s * BUDGET["horizon"]  # 0.003
+    share = alpha_s * BUDGET["horizon"]  # 0.002
     assert max(rates) <= 2 * share, rates
     assert max(rates) > 0, rates  # the test runs (and can fire) on these feeds
     assert max(runs) <= det.config.horizon, runs
-    assert max(totals) <= 2 * alpha_s * (1 + BUDGET["horizon"]), totals
+    assert max(totals) <= 2 * alpha_s, totals  # the default budget, the test in it
 
 
 def test_a_smooth_single_sensor_attack_is_seen_h_steps_later(tmp_path: Path):
@@ -56,13 +57,13 @@ def test_a_smooth_single_sensor_attack_is_seen_h_steps_later(tmp_path: Path):
     h steps earlier does not."""
     ar = make_forecaster("ar")
     rate = {}
-    for name, tests in (("default", None), ("horizon", HORIZON)):
+    for name, tests in (("one-step", ONE_STEP), ("horizon", HORIZON)):
         rep = Reproduction(ar, 10, 3, "exact", tmp_path / name, figures=False, tests=tests)
         row = next(r for r in rep.run("lti-mitigation") if r["detector"] == "g_s")
         rate[name] = row["detection_rate"]
-        assert row["nominal_far"] <= 2 * 0.005 * (1 + BUDGET["horizon"]), row
+        assert row["nominal_far"] <= 2 * 0.005, row
     assert rate["horizon"] >= 0.9, rate
-    assert rate["default"] <= 0.6, rate  # what the horizon test adds
+    assert rate["one-step"] <= 0.6, rate  # what the horizon test adds
 
 
 def _phase_slip(n: int, m: int, k_a: int, seed: int) -> np.ndarray:
@@ -82,7 +83,7 @@ def test_a_smooth_phase_slip_is_seen_by_the_horizon_test():
     6, the horizon test in 6 of 6, 16-24 times)."""
     m, n, k_a = 2, 1100, 800
     ar = make_forecaster("ar")
-    seen = {None: 0, HORIZON: 0}
+    seen = {ONE_STEP: 0, HORIZON: 0}
     for seed in range(6):
         y = _phase_slip(n, m, k_a, seed)
         for tests in seen:
@@ -94,7 +95,7 @@ def test_a_smooth_phase_slip_is_seen_by_the_horizon_test():
             seen[tests] += any(window)
             if tests is HORIZON:
                 assert sum("horizon" in t for t in window) >= 10, seed
-    assert seen[HORIZON] == 6 and seen[None] <= 2, seen
+    assert seen[HORIZON] == 6 and seen[ONE_STEP] <= 2, seen
 
 
 def test_batched_and_ahead_forecasts_feed_it_as_a_single_stream_does():
@@ -104,7 +105,7 @@ def test_batched_and_ahead_forecasts_feed_it_as_a_single_stream_does():
     S, m, n, k_a = 3, 2, 1100, 800
     Y = np.stack([_phase_slip(n, m, k_a, s + 1) for s in range(S)], axis=1)
     cfgs = [DetectorConfig(m=m, L=40, T_c=300, tests=HORIZON)] * 2 + [
-        DetectorConfig(m=m, L=40, T_c=300)
+        DetectorConfig(m=m, L=40, T_c=300, tests=ONE_STEP)
     ]  # one stream without the test: its forecasts ride in the same call
 
     def batched(ahead: bool) -> list:

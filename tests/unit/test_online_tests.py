@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from fmguard.engine import DetectorConfig, Phase, StreamDetector
+from fmguard.engine.detector import TESTS
 from fmguard.forecasters import make_forecaster
 
 
@@ -23,7 +24,9 @@ def _feed(n: int, m: int, seed: int) -> np.ndarray:
     y[2000::97] += 3.0  # isolated spikes: step alarms, quarantine, resync
     y[2600:2700] += 0.12  # a small bias: the upper CUSUM
     y[3000:3060] = y[2999]  # a freeze: the lower CUSUM
-    return y
+    k = np.arange(3100, n)
+    y[3100:, 0] += np.sin(0.25 * k - 0.04 * np.clip(k - 3100, 0, 40)) - np.sin(0.25 * k)
+    return y  # from 3100 a smooth phase slip on channel 0: the horizon test
 
 
 def _state(det: StreamDetector) -> tuple[float, ...]:
@@ -49,11 +52,13 @@ def _assert_same_arrays(fast: StreamDetector, slow: StreamDetector, k: int) -> N
     np.testing.assert_array_equal(f.replay._ring, s.replay._ring, err_msg=str(k))
 
 
-@pytest.mark.parametrize("stagger", [0, 731])
-def test_compiled_tests_equal_the_python_path(stagger: int) -> None:
+@pytest.mark.parametrize(
+    ("stagger", "tests"), [(0, None), (731, None), (0, tuple(t for t in TESTS if t != "horizon"))]
+)
+def test_compiled_tests_equal_the_python_path(stagger: int, tests) -> None:
     m = 5
     y = _feed(3400, m, seed=3)
-    cfg = DetectorConfig(m=m, L=40, T_c=400, alpha_s=0.005)
+    cfg = DetectorConfig(m=m, L=40, T_c=400, alpha_s=0.005, tests=tests)
     fast, slow = StreamDetector(cfg), StreamDetector(cfg)
     fast.stagger = slow.stagger = stagger  # the periodic work at other steps, both ways
     ar = make_forecaster("ar")
@@ -74,12 +79,20 @@ def test_compiled_tests_equal_the_python_path(stagger: int) -> None:
         np.testing.assert_array_equal(a.estimate, b.estimate)
         assert a.tau_s == b.tau_s or abs(a.tau_s / b.tau_s - 1) < 1e-14, k  # exp's last bit
         np.testing.assert_allclose(_state(fast), _state(slow), rtol=1e-13, atol=0, err_msg=k)
+        hf, hs = fast._on.horizon, slow._on.horizon
+        if hf is not None:
+            assert (hf.quiet, hf.g) == (hs.quiet, hs.g), k  # the same statistic, bit for bit
+            np.testing.assert_allclose(
+                [hf.adaptive.x, hf.adaptive.streak, hf.scale.ewma],
+                [hs.adaptive.x, hs.adaptive.streak, hs.scale.ewma], rtol=1e-13, atol=0,
+            )  # fmt: skip
         if k % 50 == 0 or a.alarm:
             _assert_same_arrays(fast, slow, k)
         fired += a.alarm
         seen.update(a.tests)
     assert compiled_steps > 2000
     assert {"step", "cusum", "lower"} <= seen, seen
+    assert ("horizon" in seen) == (tests is None), seen  # the default has the horizon test
     assert fast.resyncs == slow.resyncs > 0
     assert fired > 50
     assert fast._on.tracker.updates > fast._on.tracker.refresh  # a refresh step ran
