@@ -771,10 +771,10 @@ class StreamDetector:
         track = tr is not None and not tr.refresh_due()  # else: the refresh, below
         r = np.empty(self.config.m)
         far = None if on.horizon is None else cast(FarForecasts, self._far).get(self.k)
+        args: tuple[Any, ...] = (*kargs, far is not None, _NO_VECTOR if far is None else far)
         flags, g_s, c_s = online_step(
             y_tilde, y_hat, r, on.u, on.mismatch, 0 if rp is None else rp._n,
-            0 if rp is None else rp._head, B.head, track, *kargs, far is not None,
-            _NO_VECTOR if far is None else far,
+            0 if rp is None else rp._head, B.head, track, *args,
         )  # fmt: skip
         if rp is not None:  # ReplayFingerprint.update's bookkeeping
             rp._head = (rp._head + 1) % rp.H
@@ -1082,7 +1082,8 @@ class StreamDetector:
         tests = set(cfg.tests or ())
         if "horizon" in tests:
             empty = np.zeros((0, self.m))
-            self._calibrate_horizon(on, *(horizon or (empty, empty)), Y, sigma_hat)
+            D, R_1 = horizon or (empty, empty)
+            self._calibrate_horizon(on, D, R_1, Y, sigma_hat)
         if "cusum" in tests or "lower" in tests:
             # the calibration scores are in time order: their serial correlation sizes v
             on.cusum = _cusum(n, cfg, tests, long_run_factor(on.scores.many(scores)))

@@ -170,8 +170,9 @@ class HorizonTest:
         self.inv = np.ascontiguousarray(inv, dtype=np.float64)
         #: the channels tested (indices; None: every channel)
         self.channels = None if channels is None else np.asarray(channels, dtype=np.int64)
+        n = self.inv.shape[0]
         self.idx = (
-            np.arange(self.inv.shape[0], dtype=np.int64) if channels is None else self.channels
+            np.arange(n, dtype=np.int64) if channels is None else np.asarray(channels, np.int64)
         )
         self._r = np.zeros(self.idx.shape[0])  # scratch
         self.tau = float(tau)
