@@ -87,8 +87,8 @@ class Detection(BaseModel):
     the calibration window; above 1 in a louder regime, ``fmguard.engine.scale``), and
     ``threshold_factor``, the online correction ``c`` on the step threshold (1 until the
     test's isolated alarms run above its rate; at ``adapt_max`` the rate is no longer held,
-    ``fmguard.engine.adaptive``), ``cusum_factor`` and ``lower_factor`` the same on the upper
-    and lower CUSUMs' thresholds;
+    ``fmguard.engine.adaptive``), ``cusum_factor``, ``lower_factor`` and ``horizon_factor`` the
+    same on the upper and lower CUSUMs' and the horizon test's thresholds;
     ``warning`` says when the calibration window was quieter than what followed or a correction
     sits at its cap; ``parity``, where the opt-in parity test is configured, what it is doing
     (``learning 1234 of 15000 samples``, ``validating ...``, ``testing q=7``, ``off: why``;
@@ -105,6 +105,7 @@ class Detection(BaseModel):
     threshold_factor: float = 1.0
     cusum_factor: float = 1.0
     lower_factor: float = 1.0
+    horizon_factor: float = 1.0
     warning: str | None = None
     parity: str | None = None
 

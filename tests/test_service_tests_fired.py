@@ -140,6 +140,9 @@ def test_the_horizon_test_is_published_by_name_and_survives_a_restart(tmp_path):
     assert len(fired) >= 10 and min(e["k"] for e in fired) >= k_a
     assert len([a for a in whole.alarms if a["k"] < k_a]) <= 3  # nominal: 460 steps at 0.5 %
     assert status["detection"]["alarms_by_test"]["horizon"] == len(fired)
+    assert (
+        status["detection"]["horizon_factor"] >= 1.0 and "horizon" in status["detection"]["tests"]
+    )
     assert 'fmguard_alarms_by_test_total{stream="h",test="horizon"}' in metrics
     # the same stream restarted at cut from its snapshot: the same alarms after it
     first, _, _ = run(tmp_path / "b.db", range(cut))

@@ -1266,6 +1266,12 @@ class StreamDetector:
         return 1.0 if self._on is None else factor(self._on.adaptive_lower)
 
     @property
+    def horizon_factor(self) -> float:
+        """The same correction on the horizon test's threshold (1: none, :mod:`.horizon`)."""
+        on = self._on
+        return 1.0 if on is None or on.horizon is None else factor(on.horizon.adaptive)
+
+    @property
     def calibration_mismatch(self) -> float:
         """``tr(sigma_cal^-1 sigma_now) / m``: ~1 while the plant looks like its calibration
         window; well above 1 when the window was quieter than what followed (reported)."""

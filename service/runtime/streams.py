@@ -208,11 +208,13 @@ def _detection(det: StreamDetector) -> Detection:
             "window was quieter than what followed (recalibrate, or keep tracking on)"
         )
     cap = det.config.adapt_max
+    factors = (
+        ("step", det.threshold_factor), ("cusum", det.cusum_factor),
+        ("lower", det.lower_factor), ("horizon", det.horizon_factor),
+    )  # fmt: skip
     capped = [
-        name for name, c in (("step", det.threshold_factor), ("cusum", det.cusum_factor),
-                             ("lower", det.lower_factor))  # fmt: skip
-        if det.config.adapt_rate and cap > 1.0 and c >= AT_CAP * cap
-    ]  # fmt: skip
+        name for name, c in factors if det.config.adapt_rate and cap > 1.0 and c >= AT_CAP * cap
+    ]
     if capped:
         warnings.append(
             f"the {' and '.join(capped)} threshold correction is at its cap ({cap:g}x): the "
@@ -232,6 +234,7 @@ def _detection(det: StreamDetector) -> Detection:
         threshold_factor=det.threshold_factor,
         cusum_factor=det.cusum_factor,
         lower_factor=det.lower_factor,
+        horizon_factor=det.horizon_factor,
         warning=warning,
         parity=det.parity_status,
     )
