@@ -317,15 +317,6 @@ class Bus:
                     self._pubs[(sid, kind)] = pub
         return pub
 
-    def declare(self, streams: list[str]) -> int:
-        """Declare the estimates publishers of ``streams`` now (the service's restored
-        streams, before its subscriber: not in the first rounds, where 1,000 declarations
-        went out on the link with the first estimates); returns how many were new."""
-        new = sum((sid, "estimates") not in self._pubs for sid in streams)
-        for sid in streams:
-            self._pub(sid, "estimates")
-        return new
-
     def estimate(self, stream: str, payload: bytes) -> None:
         self._pub(stream, "estimates").put(payload)
 

@@ -306,9 +306,6 @@ class Service:
             block_timeout_s=self.limits.publish_block_timeout_s,
         )
         self.runtime.sink = self.bus
-        declared = self.bus.declare(list(self.runtime.streams))
-        if declared:
-            log.info("declared the estimates publishers of %d restored stream(s)", declared)
         self.runtime.start()
         self.bus.start()
         if self.settings.http:

@@ -109,19 +109,3 @@ def test_key_expression_splits_a_feed(
     wait_for(lambda: len(est) == 9, 10, what="9 estimates")
     assert sorted(a.runtime.streams) == ["sub-a1"]
     assert sorted(b.runtime.streams) == ["sub-b1", "sub-b2"]
-
-
-def test_restored_streams_get_their_publishers_at_start(service, tmp_path):
-    """A service restarted on a store with streams declares their estimates publishers before
-    it subscribes (not in its first rounds); a stream first seen later gets its own at its
-    first estimate, as before."""
-    from fmguard.runtime import StreamSpec
-
-    db = tmp_path / "restart.db"
-    first = service(db=db, http=False)
-    for sid in ("a", "b", "c"):
-        first.runtime.configure(sid, StreamSpec(channels=2))
-    first.stop()
-    second = service(db=db, http=False)
-    assert {sid for sid, kind in second.bus._pubs if kind == "estimates"} == {"a", "b", "c"}
-    assert second.bus.declare(["a", "d"]) == 1  # only the new one
