@@ -99,8 +99,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                    help="detector profile (default)")  # fmt: skip
     d.add_argument(
         "--tests", type=_test_list, default=None,
-        help="tests, comma-separated (default: step,cusum,lower,replay; a grid feed: "
-        "step,cusum,lower,replay,parity)",
+        help="tests, comma-separated (default: step,cusum,lower,replay,horizon; a grid feed: "
+        "step,cusum,lower,replay,horizon,parity)",
     )  # fmt: skip
     h = parser.add_argument_group("http")
     h.add_argument("--http-host", default=None, help="bind address (127.0.0.1)")
