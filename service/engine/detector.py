@@ -1474,8 +1474,7 @@ def _online_state(on: _Online) -> dict[str, Any]:
             s["subspace"]["scores"] = _arr(on.subspace_scores.sorted)
             s["subspace"]["cusum"] = on.subspace_cusum.up
     if on.scale is not None:
-        sc = on.scale
-        s["scale"] = {"g_bar": sc.g_bar, "tau": sc.tau, "ewma": sc.ewma}
+        s["scale"] = on.scale.state()
     for attr, _ in _CORRECTIONS:
         correction = getattr(on, attr)
         if correction is not None:
@@ -1540,8 +1539,7 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
             )
             on.subspace_cusum.up = float(sub["cusum"])
     if "scale" in s and cfg.scale_halflife:
-        sc = s["scale"]
-        on.scale = LocalScale(sc["g_bar"], sc["tau"], cfg.scale_halflife, sc["ewma"])
+        on.scale = LocalScale.from_state(s["scale"], cfg.scale_halflife)
     _attach_corrections(on, cfg, tests, s)  # a snapshot from before one: its c starts at 1
     if "parity" in s and "parity" in tests:
         on.parity = _parity(cfg, int(on.active.sum()))
@@ -1550,8 +1548,7 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
         h = s["horizon"]
         scale = None
         if "scale" in h and cfg.scale_halflife:
-            sc = h["scale"]
-            scale = LocalScale(sc["g_bar"], sc["tau"], cfg.scale_halflife, sc["ewma"])
+            scale = LocalScale.from_state(h["scale"], cfg.scale_halflife)
         adaptive = _adaptive(cfg, "horizon", h.get("adaptive")) if cfg.adapt_rate else None
         channels = None if h.get("channels") is None else _load(h["channels"], np.int64)
         on.horizon = HorizonTest(_load(h["inv"]), float(h["tau"]), cfg.horizon, _load(h["clip"]),

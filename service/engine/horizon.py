@@ -243,8 +243,7 @@ class HorizonTest:
             "channels": None if self.channels is None else arr(self.channels),
         }
         if self.scale is not None:
-            s["scale"] = {"g_bar": self.scale.g_bar, "tau": self.scale.tau,
-                          "ewma": self.scale.ewma}  # fmt: skip
+            s["scale"] = self.scale.state()
         if self.adaptive is not None:
             s["adaptive"] = self.adaptive.state()
         return s

@@ -72,6 +72,15 @@ class LocalScale:
         g_bar = float(np.mean(np.minimum(np.asarray(scores, dtype=np.float64), tau)))
         return cls(max(g_bar, 1e-300), tau, halflife)
 
+    def state(self) -> dict[str, float]:
+        """What a snapshot keeps (:meth:`from_state` reads it back)."""
+        return {"g_bar": self.g_bar, "tau": self.tau, "ewma": self.ewma}
+
+    @classmethod
+    def from_state(cls, s: dict[str, float], halflife: float) -> LocalScale:
+        """A scale from :meth:`state`, its half-life from the configuration."""
+        return cls(s["g_bar"], s["tau"], halflife, s["ewma"])
+
     def update(self, g: float) -> None:
         """Fold in this step's ``g_s`` (clipped at ``tau s``) for the next step's scale."""
         ewma = float(self.values[0])

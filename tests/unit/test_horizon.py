@@ -11,19 +11,10 @@ from fmguard.engine import DetectorConfig, StreamDetector, prefetch, step_batch
 from fmguard.engine.detector import BUDGET, TESTS, longest_run
 from fmguard.forecasters import make_forecaster
 from fmguard.simulators.reproduce import Reproduction
+from test_detection import ou_channels  # m noisy slow OU channels
 
 HORIZON = TESTS  # the default profile's tests, the horizon test among them
 ONE_STEP = tuple(t for t in TESTS if t != "horizon")  # the default without it
-
-
-def ou_channels(n: int, m: int, rng, tau: float = 30.0, noise: float = 0.05) -> np.ndarray:
-    """``m`` noisy channels of one slow Ornstein-Uhlenbeck process each."""
-    a = np.exp(-1 / tau)
-    x = np.zeros((n, m))
-    e = rng.normal(size=(n, m)) * np.sqrt(1 - a * a)
-    for k in range(1, n):
-        x[k] = a * x[k - 1] + e[k]
-    return x + rng.normal(0, noise, (n, m))
 
 
 def test_the_horizon_test_keeps_its_share_and_its_runs_end():
