@@ -143,7 +143,7 @@ def prefetch(detectors: Sequence[StreamDetector], forecaster: Forecasts) -> int:
     # a copy: the forecasts wait for rounds to come, past any buffer a forecaster may reuse
     point = np.array(_forecast_once(blocks, forecaster, RowBlocks(keys), horizon), copy=True)
     first = np.ascontiguousarray(point[:, 0])
-    finite = bool(np.isfinite(point).all())
+    finite = bool(np.isfinite(first).all())  # a non-finite far value: note_far drops it
     done = 0
     for det, a, m in slots:
         y_hat = first[a : a + m]

@@ -168,8 +168,7 @@ class HorizonTest:
         channels: np.ndarray | None = None,
     ) -> None:
         self.inv = np.ascontiguousarray(inv, dtype=np.float64)
-        #: the channels tested (indices; None: every channel)
-        self.channels = None if channels is None else np.asarray(channels, dtype=np.int64)
+        #: the channels tested, by index (``channels``; None: every channel)
         n = self.inv.shape[0]
         self.idx = (
             np.arange(n, dtype=np.int64) if channels is None else np.asarray(channels, np.int64)
@@ -240,7 +239,7 @@ class HorizonTest:
             "tau": self.tau,
             "quiet": self.quiet,
             "clip": arr(self.clip),
-            "channels": None if self.channels is None else arr(self.channels),
+            "channels": arr(self.idx),
         }
         if self.scale is not None:
             s["scale"] = self.scale.state()

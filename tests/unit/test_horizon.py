@@ -161,7 +161,7 @@ def test_held_channels_are_left_out_and_a_single_spike_is_the_step_tests():
     det = StreamDetector(DetectorConfig(m=m, L=40, T_c=300, tests=HORIZON))
     steps = {s.k: s for s in (det.step(v, ar) for v in y)}
     assert det._on is not None and det._on.horizon is not None
-    assert det._on.horizon.channels.tolist() == [0, 1]
+    assert det._on.horizon.idx.tolist() == [0, 1]
     for j in spikes:
         assert "step" in steps[j + 1].tests and "horizon" not in steps[j + 1].tests
     h, zero = det._on.horizon, np.zeros(m)
