@@ -131,6 +131,12 @@ class _Experiment:
         return delta_alpha(self.delta_tau_p, self.alpha_p, self.m)
 
     @property
+    def offset(self) -> int:
+        """The shift of the paper's attack times at its own windows: none where they start
+        after its detector is online (the mass-spring)."""
+        return 0
+
+    @property
     def alarm_probability(self) -> float:
         """P(g_p^a > tau_p) under the stealthy attack: alpha_p + Delta alpha_p."""
         return self.alpha_p + self.delta_alpha_p

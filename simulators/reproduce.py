@@ -295,9 +295,8 @@ class Reproduction:
         assert cfg.T_w is not None  # resolved: L + 1 unless given
         det["T_c"] = cfg.calibration_length  # resolved, so the runs and rows say it
         online = cfg.T_w + cfg.calibration_length
-        paper = params.detector.online
-        shift = online - paper if params is LTI else online
-        return params.N + online - paper, shift, det
+        moved = online - params.detector.online  # how far the detector's online time moved
+        return params.N + moved, params.offset + moved, det
 
     def _primary_group(self, plant, X, Y, factory, run, det: dict, tau_p: float) -> dict:
         """The nominal run of one plant group: true states X, outputs Y [B, N, m], the primary
