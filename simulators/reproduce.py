@@ -116,9 +116,11 @@ def run_secondary(Y: np.ndarray, config: dict, forecaster, snapshot_at=()) -> Se
     return SecondaryRun(g_s, alarm, estimate, tau_s, snaps, residual)
 
 
-def query_g_s(snapshots, Y_window: np.ndarray, forecaster):
-    """The adaptive attacker's black-box oracle: g_s of candidate offsets from a detector
-    snapshot taken at k_a (copies; the operator's detector is untouched)."""
+def query_g_s(snapshots, Y_window: np.ndarray, forecaster, measure=None):
+    """The adaptive attacker's black-box oracle: ``measure(detector, step)`` of candidate
+    offsets, stepped from detector snapshots taken at k_a (copies; the operator's detector
+    is untouched). ``measure`` defaults to ``g_s`` (the paper's attacker, Sec. IV-A.4);
+    :func:`fmguard.engine.margins.overall_margin` is the attacker that sees every test."""
     from fmguard.engine import step_batch
 
     def query(a: np.ndarray, rows: np.ndarray) -> np.ndarray:
@@ -135,7 +137,10 @@ def query_g_s(snapshots, Y_window: np.ndarray, forecaster):
             for p, s in enumerate(steps):
                 if isinstance(s, Exception):
                     raise s
-                g[p, i] = np.nan if s.g_s is None else s.g_s
+                if measure is not None:
+                    g[p, i] = measure(clones[p], s)
+                else:
+                    g[p, i] = np.nan if s.g_s is None else s.g_s
         return g
 
     return query
@@ -573,6 +578,7 @@ class Reproduction:
             "oblivious_g_s_attack_alarm_rate": obl["attack_alarm_rate"],
             "oblivious_g_s_detection_rate": obl["detection_rate"],
         }
+        info.update(self._adaptive_all(g, base, snaps, Y, window, dev_obl))
         if self.figures:
             from .figures import adaptive_figure
 
@@ -596,6 +602,42 @@ class Reproduction:
             "g_p": g["g_p"][:n_tr],
         }
         return self.rows("lti-adaptive", gs, Y_adp, sec_adp, g_p_adp, window, info, info)
+
+    def _adaptive_all(self, g, base, snaps, Y, window, dev_obl) -> dict:
+        """The adaptive attacker that sees every test: the same SPSA search and FAR scaling,
+        on the largest test margin of each step (:func:`fmguard.engine.margins.overall_margin`:
+        ``> 1`` exactly where the detector alarms) instead of ``g_s`` against ``tau_s``. With
+        ``--profile paper`` the one test is ``g_s``, and it is the paper's attacker again."""
+        from fmguard.engine.margins import overall_margin
+
+        from .attacks.adaptive import SPSAAttacker
+
+        a, T = window
+        n_tr = Y.shape[0]
+        spsa = SPSAAttacker(
+            base,
+            alpha_s=g["detector"]["alpha_s"],
+            tau_s=np.ones(n_tr),  # margins: the threshold of every test is 1
+            iterations=LTI.spsa_iterations,
+            seed=self.seed * 1000 + 8,
+        )
+        u = spsa.design(query_g_s(snaps, Y[:, a:T], self.forecaster, overall_margin))
+        Y_all = Y.copy()
+        Y_all[:, a:T] += spsa.attack_of(u)
+        sec = run_secondary(Y_all, g["detector"], self.forecaster)
+        _, x = g["run_primary"](Y_all)
+        dev = (x[:, T] - g["x_hat"][:n_tr, T]) @ np.asarray(LTI.w)
+        got = alarm_metrics(g["sec"].alarm[:n_tr], sec.alarm, (g["online"], g["N"]), window)
+        return {
+            "all_tests_deviation": float(np.mean(dev)),
+            "all_tests_scale_mean": float(np.mean(spsa.scale)),
+            "all_tests_deviation_ratio": float(np.mean(dev_obl) / np.mean(dev))
+            if np.mean(dev) != 0
+            else None,
+            "all_tests_detection_rate": got["detection_rate"],
+            "all_tests_attack_alarm_rate": got["attack_alarm_rate"],
+            "all_tests_queries": spsa.queries,
+        }
 
     def run(self, scenario: str) -> list[dict]:
         fn = {
@@ -649,6 +691,7 @@ def results_markdown(rows: list[dict], meta: dict) -> str:
                 "deviation_measured",
                 "deviation_oblivious",
                 "deviation_adaptive",
+                "all_tests_deviation",
                 "state_error_nominal",
                 "state_error_unprotected",
                 "state_error_protected",
@@ -662,6 +705,12 @@ def results_markdown(rows: list[dict], meta: dict) -> str:
                 notes.append(
                     f"oblivious attack: detection {r['oblivious_g_s_detection_rate']:.2f}"
                     f", alarm rate {100 * r['oblivious_g_s_attack_alarm_rate']:.1f} %"
+                )
+            if "all_tests_deviation" in r:
+                notes.append(
+                    f"attacker querying every test: scale {r['all_tests_scale_mean']:.2f}, "
+                    f"deviation {r['all_tests_deviation']:.4g}, "
+                    f"detection {r['all_tests_detection_rate']:.2f}"
                 )
             notes.append(f"tau_s={r['threshold']:.3g}")
         if "shapiro_pass_5pct" in r:

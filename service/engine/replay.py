@@ -190,6 +190,11 @@ class ReplayFingerprint:
             pairs += D.size
         return hits / max(pairs, 1)
 
+    @property
+    def run(self) -> int:
+        """The longest current near-match run over the lags held (it fires at ``W``)."""
+        return int(self._run.max()) if self._run.size else 0
+
     def update(self, y: np.ndarray) -> tuple[bool, int, int]:
         """Fold in sample ``y``; returns ``(fired, longest run, its lag)``."""
         y = np.ascontiguousarray(y, dtype=np.float64)

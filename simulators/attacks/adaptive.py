@@ -16,6 +16,11 @@ L_p L_p' = Sigma_p and |u[k]| <= 1, which is exactly the g_p-stealthy set of The
   number of g_s alarms in the window within the empirical FAR constraint: at most
   max(floor(alpha_s * n), the alarms the detector raises on the unattacked window).
 
+The same search adapts to every test of the default profile when the query returns each
+step's largest test margin (:func:`fmguard.engine.margins.overall_margin`, above 1 exactly
+where the detector alarms) and ``tau_s`` is 1: ``fmguard reproduce lti-adaptive`` reports
+both attackers (``deviation_adaptive``, and ``all_tests_deviation`` for this one).
+
 The authors' script scores a different sequence than it injects; here the deviation reported is
 recomputed from the scaled attack that is injected (and the reproduction checks it against an
 observer run).
