@@ -24,7 +24,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 
 
 class AlarmRecord(BaseModel):
@@ -92,7 +92,9 @@ class Detection(BaseModel):
     ``warning`` says when the calibration window was quieter than what followed or a correction
     sits at its cap; ``parity``, where the opt-in parity test is configured, what it is doing
     (``learning 1234 of 15000 samples``, ``validating ...``, ``testing q=7``, ``off: why``;
-    ``fmguard.engine.parity``)."""
+    ``fmguard.engine.parity``); ``margins``, each running test's newest statistic over the
+    threshold it applies (above 1: that test fires; ``fmguard.engine.margins``), how near
+    the stream is to an alarm and by which test."""
 
     profile: str
     tests: list[str]
@@ -108,6 +110,7 @@ class Detection(BaseModel):
     horizon_factor: float = 1.0
     warning: str | None = None
     parity: str | None = None
+    margins: dict[str, float] = Field(default_factory=dict)
 
 
 class Calibration(BaseModel):

@@ -144,6 +144,10 @@ def test_the_horizon_test_is_published_by_name_and_survives_a_restart(tmp_path):
         status["detection"]["horizon_factor"] >= 1.0 and "horizon" in status["detection"]["tests"]
     )
     assert 'fmguard_alarms_by_test_total{stream="h",test="horizon"}' in metrics
+    # how near each test is to its alarm at the last step (fmguard.engine.margins)
+    margins = status["detection"]["margins"]
+    assert set(margins) == {"step", "cusum", "lower", "replay", "horizon"}, margins
+    assert 0.0 < margins["step"] < 1.0 and all(0.0 <= v < 1.0 for v in margins.values())
     # the same stream restarted at cut from its snapshot: the same alarms after it
     first, _, _ = run(tmp_path / "b.db", range(cut))
     second, _, _ = run(tmp_path / "b.db", range(cut, n))

@@ -35,12 +35,13 @@ if TYPE_CHECKING:
 ABOVE = 1.0 + 1e-9
 
 
-def margins(det: StreamDetector, step: Step) -> dict[str, float]:
-    """Each running test's newest statistic over its threshold (module docstring); empty
-    before the detector is online or for a step without a statistic (a missing sample)."""
-    if step.g_s is None or step.tau_s is None or not step.tau_s > 0:
+def margins(det: StreamDetector, g_s: float | None, threshold: float | None) -> dict[str, float]:
+    """Each running test's newest statistic over its threshold (module docstring), from the
+    newest step's ``g_s`` and the threshold it was tested against (``Step.g_s``,
+    ``Step.tau_s``); empty before the detector is online or without a statistic."""
+    if g_s is None or threshold is None or not threshold > 0 or det.phase != "online":
         return {}
-    out = {"step": step.g_s / step.tau_s}
+    out = {"step": g_s / threshold}
     on = det._on
     if on is None:  # Algorithm 1 as written: the per-step test only
         return out
@@ -63,5 +64,5 @@ def overall_margin(det: StreamDetector, step: Step) -> float:
     """The largest of :func:`margins`, made to agree with the step's decision: above 1
     (at least :data:`ABOVE`) where the step alarmed, at most 1 where it did not; 0 for a
     step without a statistic that did not alarm."""
-    m = max(margins(det, step).values(), default=0.0)
+    m = max(margins(det, step.g_s, step.tau_s).values(), default=0.0)
     return max(m, ABOVE) if step.alarm else min(m, 1.0)

@@ -97,6 +97,7 @@ def account_step(
     st.dirty = True
     if step.g_s is not None:
         st.last_g_s = step.g_s
+        st.last_threshold = step.tau_s
     if before is Phase.ONLINE:
         c["online_steps"] += 1
         st.count_alarm_rate(step.alarm)

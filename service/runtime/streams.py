@@ -10,6 +10,7 @@ from typing import Any
 from pydantic import ConfigDict, Field, ValidationError, model_validator
 
 from ..engine import DetectorConfig, DetectorParams, Phase, StreamDetector
+from ..engine.margins import margins
 from ..forecasters import NAMES as FORECASTERS
 from ..models import Calibration, Detection, Lag, StreamStatus
 from ..payloads import MAX_CHANNELS
@@ -78,6 +79,8 @@ class StreamState:
         self.counters: Counter[str] = Counter()
         self.rejected: Counter[str] = Counter()
         self.last_g_s: float | None = None
+        #: the threshold the newest g_s was tested against (tau_s s c; Step.tau_s)
+        self.last_threshold: float | None = None
         self.recent_alarm_rate = 0.0  # EWMA over ~RATE_WINDOW online steps
         self.lag_samples = 0
         self.lag_s = 0.0
@@ -122,6 +125,7 @@ class StreamState:
             "counters": dict(self.counters),
             "rejected": dict(self.rejected),
             "last_g_s": self.last_g_s,
+            "last_threshold": self.last_threshold,
             "recent_alarm_rate": self.recent_alarm_rate,
             "max_lag_s": self.max_lag_s,
             "calibrated_at": self.calibrated_at,
@@ -131,6 +135,7 @@ class StreamState:
         self.counters.update(d.get("counters", {}))
         self.rejected.update(d.get("rejected", {}))
         self.last_g_s = d.get("last_g_s")
+        self.last_threshold = d.get("last_threshold")
         self.recent_alarm_rate = float(d.get("recent_alarm_rate", 0.0))
         self.max_lag_s = float(d.get("max_lag_s", 0.0))
         self.calibrated_at = d.get("calibrated_at")
@@ -189,7 +194,7 @@ class StreamState:
                 "phase": self.snapshot_phase,
                 "at": self.snapshot_at,
             },
-            detection=_detection(det),
+            detection=_detection(det, self.last_g_s, self.last_threshold),
         )
 
 
@@ -199,7 +204,7 @@ MISMATCH_WARNING = 1.5
 AT_CAP = 0.99
 
 
-def _detection(det: StreamDetector) -> Detection:
+def _detection(det: StreamDetector, g_s: float | None, threshold: float | None) -> Detection:
     mismatch = det.calibration_mismatch
     warnings = []
     if mismatch > MISMATCH_WARNING:
@@ -237,6 +242,7 @@ def _detection(det: StreamDetector) -> Detection:
         horizon_factor=det.horizon_factor,
         warning=warning,
         parity=det.parity_status,
+        margins=margins(det, g_s, threshold),
     )
 
 

@@ -20,7 +20,7 @@ def _run(y: np.ndarray, **config):
     out = []
     for v in y:
         s = det.step(v, ar)
-        out.append((s, margins(det, s), overall_margin(det, s)))
+        out.append((s, margins(det, s.g_s, s.tau_s), overall_margin(det, s)))
     return det, out
 
 
