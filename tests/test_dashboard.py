@@ -311,6 +311,7 @@ def test_browser_stream_online_plot_updates_and_attack_raises_alarm(
     )
     assert abs(float(cal["τ_s"]) - status["tau_s"]) < 1e-3
     assert cal["threshold"].startswith(status["config"]["threshold"])  # empirical by default
+    assert cal["margins (> 1 fires)"].startswith("step ")  # how near each test is to alarm
     page.screenshot(tmp_path / "dashboard-online.png")
 
     # the attack (from the attacker process at k_a)

@@ -45,6 +45,8 @@ def margins(det: StreamDetector, g_s: float | None, threshold: float | None) -> 
     on = det._on
     if on is None:  # Algorithm 1 as written: the per-step test only
         return out
+    if "step" not in det.config.test_names:  # g_s feeds the CUSUMs, but does not alarm
+        del out["step"]
     if on.cusum is not None:
         cu = on.cusum
         if cu.h_up < float("inf"):

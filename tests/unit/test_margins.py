@@ -69,6 +69,13 @@ def test_the_overall_margin_agrees_with_every_decision():
     assert alarms >= 3
 
 
+def test_only_the_configured_tests_have_margins():
+    y = ou_channels(900, 2, np.random.default_rng(8))
+    _, out = _run(y, tests=("cusum", "lower"))
+    got = [mg for s, mg, _ in out if s.g_s is not None and s.phase == "online"]
+    assert got and all(set(mg) == {"cusum", "lower"} for mg in got)
+
+
 def test_the_paper_profile_has_the_one_margin():
     y = ou_channels(400, 2, np.random.default_rng(7))
     _, out = _run(y, profile="paper", T_c=100)

@@ -347,16 +347,19 @@
     }
   }
 
-  // the detection section of the status: tests, alarms by test, resyncs, what is off and why
+  // the detection section of the status: tests, alarms by test, resyncs, margins, what is off and why
   function detectionRows(d) {
     if (!d) return [];
     const byTest = Object.entries(d.alarms_by_test || {}).map(([k, v]) => `${k} ${v}`).join(", ");
     const off = Object.entries(d.tests_off || {}).map(([k, v]) => `${k}: ${v}`).join("; ");
+    // each test's newest statistic over its threshold (fmguard.engine.margins)
+    const margins = Object.entries(d.margins || {}).map(([k, v]) => `${k} ${fmt(v, 2)}`).join(", ");
     return [
       ["profile / tests", `${d.profile}: ${d.tests.join(", ")}`, true],
       ["alarms by test", byTest || "—", true],
       ["resyncs", d.resyncs],
-      ["corrections", `step ${fmt(d.threshold_factor, 3)}, cusum ${fmt(d.cusum_factor, 3)}, lower ${fmt(d.lower_factor, 3)}`],
+      ["corrections", `step ${fmt(d.threshold_factor, 3)}, cusum ${fmt(d.cusum_factor, 3)}, lower ${fmt(d.lower_factor, 3)}, horizon ${fmt(d.horizon_factor, 3)}`],
+      ...(margins ? [["margins (> 1 fires)", margins, true]] : []),
       ...(off ? [["tests off", off, true]] : []),
       ...(d.parity ? [["parity", d.parity, true]] : []),
       ...(d.degenerate_channels.length ? [["constant channels", d.degenerate_channels.join(", ")]] : []),
