@@ -50,7 +50,6 @@ class Settings(Limits):
     forecaster: str = "ar"
     queue_size: int = Field(default=1024, ge=1)
     snapshot_interval: float = Field(default=5.0, gt=0)
-    estimates_block: bool = True
     batch_wait_ms: float = Field(default=0.0, ge=0.0, le=10_000.0)
     prefetch: bool = True
     calibration_budget_ms: float = Field(
