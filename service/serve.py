@@ -69,6 +69,12 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         "--estimates-encoding", choices=("json", "binary"), default=None,
         help="estimates as JSON (default) or binary (fmguard.payloads.encode_estimate_binary)",
     )  # fmt: skip
+    g.add_argument(
+        "--estimates-burst-kb", type=int, default=None,
+        help="pause 0.5 ms after every this many KiB of a round's estimates, so Zenoh's "
+        "transmit thread sends them before its queue (768 KiB on TCP) overflows and drops "
+        "(default 256; 0: never; fmguard.runtime.publishing)",
+    )  # fmt: skip
     lim = parser.add_argument_group(
         "limits (bus and runtime; each also FMGUARD_<NAME>, e.g. FMGUARD_MAX_STREAMS)"
     )
@@ -180,7 +186,8 @@ def settings_from_args(args: argparse.Namespace):
     overrides: dict[str, Any] = {}
     for name in (
         "http_host", "http_port", "token", "db", "prefix", "keys", "forecaster", "queue_size",
-        "snapshot_interval", "estimates_encoding", "batch_wait_ms", "prefetch",
+        "snapshot_interval", "estimates_encoding", "estimates_burst_kb", "batch_wait_ms",
+        "prefetch",
         "calibration_budget_ms", "max_body_bytes",
         "header_timeout", "body_timeout", "timeout_keep_alive", "max_header_bytes",
         "limit_concurrency", "max_sse_clients", "rate_limit_per_s", "rate_limit_burst",
@@ -257,6 +264,7 @@ class Service:
             queue_size=settings.queue_size,
             snapshot_interval=settings.snapshot_interval,
             estimates_encoding=settings.estimates_encoding,
+            estimates_burst_bytes=settings.estimates_burst_kb * 1024,
             batch_wait_s=settings.batch_wait_ms / 1e3,
             prefetch=settings.prefetch,
             calibration_budget_ms=settings.calibration_budget_ms,

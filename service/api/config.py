@@ -57,6 +57,10 @@ class Settings(Limits):
         description="worker time per round for calibration fits (0: each in its step)",
     )  # fmt: skip
     estimates_encoding: Literal["json", "binary"] = "json"
+    estimates_burst_kb: int = Field(
+        default=256, ge=0,
+        description="pause 0.5 ms after every this many KiB of a round's estimates (0: never)",
+    )  # fmt: skip
 
     # HTTP limits (README, "Limits and hardening")
     max_body_bytes: int = Field(default=65_536, ge=1, description="request body limit (413)")

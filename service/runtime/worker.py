@@ -142,6 +142,11 @@ class Runtime:
     estimates_encoding
         ``"json"`` (default) or ``"binary"`` (:func:`fmguard.payloads.encode_estimate_binary`);
         alarms are always JSON.
+    estimates_burst_bytes
+        after every this many bytes of a round's estimates, a pause of
+        :data:`fmguard.runtime.publishing.PAUSE_S` for Zenoh's transmit thread, which would
+        otherwise drop what overflows its estimates queue (0: never pause; module
+        :mod:`fmguard.runtime.publishing`).
     limits
         :class:`fmguard.limits.Limits` (``None``: the defaults); ``max_payload_bytes``, if
         given, overrides ``limits.max_payload_bytes``.
@@ -193,6 +198,7 @@ class Runtime:
         limits: Limits | None = None,
         admit: str | None = None,
         calibration_budget_ms: float = 5.0,
+        estimates_burst_bytes: int = 0,
     ) -> None:
         if not calibration_budget_ms >= 0:
             raise ValueError(f"calibration_budget_ms must be >= 0, got {calibration_budget_ms}")
@@ -223,7 +229,7 @@ class Runtime:
         #: streams forecast ahead by :meth:`start` (restored streams, before the first sample)
         self.forecasts_ahead_at_start = 0
         #: encodes and puts each round's output on the sink (:attr:`sink`)
-        self.publisher = Publisher(sink, estimates_encoding)
+        self.publisher = Publisher(sink, estimates_encoding, burst_bytes=estimates_burst_bytes)
         self.metrics = Metrics()
         #: guards ``streams`` and every detector (worker rounds, API calls, status queries)
         self.lock = threading.RLock()
@@ -360,6 +366,7 @@ class Runtime:
                 "calibrations_waiting": self.calibrations_waiting,
                 "calibrations_deferred": self.calibrations_deferred,
                 "forecasts_ahead_at_start": self.forecasts_ahead_at_start,
+                "publish_pauses": self.publisher.pauses,
                 "memory_bytes": mem,
                 "submitted": self.intake.submitted,
                 "limits": self.limits.model_dump(),

@@ -224,6 +224,25 @@ def test_serve_flags_override_the_environment(monkeypatch):
     assert limits_from_args(build_parser().parse_args(["serve"])).estimates_block is False
 
 
+def test_the_estimates_burst_is_a_flag_over_the_environment(monkeypatch):
+    """``--estimates-burst-kb`` (fmguard.runtime.publishing) over FMGUARD_ESTIMATES_BURST_KB,
+    in KiB, down to the runtime's publisher; negative is refused."""
+    from fmguard.cli import build_parser
+    from fmguard.serve import Service, settings_from_args
+
+    monkeypatch.setenv("FMGUARD_ESTIMATES_BURST_KB", "64")
+    parse = build_parser().parse_args
+    assert settings_from_args(parse(["serve"])).estimates_burst_kb == 64
+    settings = settings_from_args(parse(["serve", "--estimates-burst-kb", "128", "--no-http",
+                                         "--db", ":memory:"]))  # fmt: skip
+    svc = Service(settings, None)
+    assert svc.runtime.publisher.burst_bytes == 128 * 1024
+    svc.store.close()
+    monkeypatch.setenv("FMGUARD_ESTIMATES_BURST_KB", "-1")
+    with pytest.raises(ValueError, match="estimates_burst_kb"):
+        settings_from_args(parse(["serve"]))
+
+
 def test_serve_stream_defaults_take_profile_and_tests():
     """``--tests`` and ``--profile`` set the defaults of streams first seen on the bus (a grid
     feed with the parity test, without a PUT per stream); an unknown test is refused by

@@ -254,6 +254,25 @@ def test_publish_errors_first_then_alarm_and_estimate_per_step(encoding):
     assert events[1].step is ALARM and events[1].payload == sink.puts[3][2]
 
 
+def test_a_round_pauses_after_each_burst_of_estimates():
+    """After every ``burst_bytes`` of a round's estimates the worker pauses for Zenoh's
+    transmit thread (fmguard.runtime.publishing); the count restarts every round, a round
+    below the burst never pauses, and alarms do not count towards it."""
+    sink, pauses = RecordingSink(), []
+    pub = Publisher(sink, "binary", burst_bytes=1000, pause=pauses.append)
+    size = len(Publisher(None, "binary")._encode("a", 1, QUIET, None))  # one estimate
+    n = 10
+    records = [StepRecord("a", k, None, None, ALARM if k == 3 else QUIET) for k in range(n)]
+    pub.publish(records)
+    per = -(-1000 // size)  # estimates per burst
+    assert pauses == [0.0005] * (n // per) and pub.pauses == n // per
+    assert [w for w, _, _ in sink.puts].count("estimate") == n
+    pub.publish(records[: per - 1])  # a round below the burst
+    assert pub.pauses == n // per
+    with pytest.raises(ValueError, match="burst_bytes"):
+        Publisher(None, burst_bytes=-1)
+
+
 def test_publish_survives_a_failing_sink_and_listener():
     class Broken(RecordingSink):
         def estimate(self, stream, payload):
