@@ -133,11 +133,13 @@ def make_config(
 
 #: the service's transport settings (json5 values by key), where its configuration leaves
 #: Zenoh's defaults (:func:`service_transport`). ``data_low`` is the queue of the estimates
-#: (priority DATA_LOW, congestion control DROP): Zenoh's 2 batches of 64 KB hold 216 binary
-#: 34-channel estimates, less than one round of a loaded service (a round publishes one per
-#: stream, up to several hundred), and a DROP put into a full queue waits up to
+#: (priority DATA_LOW, congestion control DROP): Zenoh's 2 batches (96 KiB on TCP) hold about
+#: 160 binary 34-channel estimates, less than one round of a loaded service (a round publishes
+#: one per stream, up to several hundred), and a DROP put into a full queue waits up to
 #: ``congestion_control/drop/wait_before_drop`` (1 ms) on the worker before it drops. 16
-#: batches (1 MB, allocated lazily) hold a round of 1,000 such streams. Measured
+#: batches, the most Zenoh allows (17 or more panics when a link opens), allocated lazily: on
+#: a TCP link here a batch is 48 KiB, so 768 KiB, about 1,300 binary estimates or 500 JSON ones
+#: (a larger round pauses for the transmit thread: ``fmguard.runtime.publishing``). Measured
 #: (``fmguard bench service --restore-online --streams 1000 --rate 5 --duration 30``, JSON
 #: estimates, alternated): estimates the subscriber never got 10,049 and 6,459 with 2, 347 and
 #: 1 with 16; p99 502 and 319 ms against 231 and 244 ms; max lag 0.47 and 0.29 s against 0.21

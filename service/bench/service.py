@@ -557,7 +557,12 @@ def loadgen(
     from .shards import stream_name
 
     endpoints = endpoint.split(",")
-    mode = "client" if len(endpoints) == 1 else "peer"  # a client has one router or peer
+    # a peer, not a client, even with one endpoint: measured at S = 1,000 x 5 Hz (README,
+    # "fmguard bench service"), a client session whose link carries both its measurements and
+    # the estimates coming back stopped reading that link for Zenoh's lease (10 s) in 7 of 22
+    # runs of 40 s, and the ticks in flight were lost when the lease closed it; as a peer, in
+    # none of 20
+    mode = "peer"
     session = zenoh.open(make_config(mode, connect=endpoints, listen=[]))
     sent = 0
     tick_times: list[float] = []
