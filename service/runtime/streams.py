@@ -204,7 +204,9 @@ MISMATCH_WARNING = 1.5
 AT_CAP = 0.99
 
 
-def _detection(det: StreamDetector, g_s: float | None, threshold: float | None) -> Detection:
+def _detection(
+    det: StreamDetector, g_s: float | None = None, threshold: float | None = None
+) -> Detection:
     mismatch = det.calibration_mismatch
     warnings = []
     if mismatch > MISMATCH_WARNING:
