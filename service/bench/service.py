@@ -559,7 +559,7 @@ def loadgen(
     endpoints = endpoint.split(",")
     # a peer, not a client, even with one endpoint: measured at S = 1,000 x 5 Hz (README,
     # "fmguard bench service"), a client session whose link carries both its measurements and
-    # the estimates coming back stopped reading that link for Zenoh's lease (10 s) in 7 of 22
+    # the estimates coming back stopped reading that link for Zenoh's lease (10 s) in 5 of 15
     # runs of 40 s, and the ticks in flight were lost when the lease closed it; as a peer, in
     # none of 20
     mode = "peer"
