@@ -532,8 +532,6 @@ class Reproduction:
         return self.rows("lti-mitigation", g, Yt, sec, g_p_att, window, info, info)
 
     def lti_adaptive(self):
-        from .attacks.adaptive import SPSAAttacker
-
         g = self.group("lti1")
         base = self.lti_theorem1(g)
         a, T = base.k_a, base.T
@@ -541,26 +539,14 @@ class Reproduction:
         Y = g["Y"][:n_tr]
         snaps = g["sec"].snapshots[a][:n_tr]
         tau_s = np.array([s.tau_s for s in snaps])
-        spsa = SPSAAttacker(
-            base,
-            alpha_s=g["detector"]["alpha_s"],
-            tau_s=tau_s,
-            iterations=LTI.spsa_iterations,
-            seed=self.seed * 1000 + 7,
-        )
-        u = spsa.design(query_g_s(snaps, Y[:, a:T], self.forecaster))
-        a_adp = spsa.attack_of(u)
-        Y_adp = Y.copy()
-        Y_adp[:, a:T] += a_adp
-        Y_obl = np.stack([base.apply(k, Y[:, k]) for k in range(g["N"])], axis=1)
-        sec_adp = run_secondary(Y_adp, g["detector"], self.forecaster)
-        sec_obl = run_secondary(Y_obl, g["detector"], self.forecaster)
-        g_p_adp, xa = g["run_primary"](Y_adp)
-        _, xo = g["run_primary"](Y_obl)
-        w = np.asarray(LTI.w)
-        dev_adp = (xa[:, T] - g["x_hat"][:n_tr, T]) @ w
-        dev_obl = (xo[:, T] - g["x_hat"][:n_tr, T]) @ w
         window = (a, T)
+        spsa, u, Y_adp, sec_adp, g_p_adp, dev_adp = self._spsa_attack(
+            g, base, snaps, Y, window, tau_s, self.seed * 1000 + 7
+        )
+        Y_obl = np.stack([base.apply(k, Y[:, k]) for k in range(g["N"])], axis=1)
+        sec_obl = run_secondary(Y_obl, g["detector"], self.forecaster)
+        _, xo = g["run_primary"](Y_obl)
+        dev_obl = (xo[:, T] - g["x_hat"][:n_tr, T]) @ np.asarray(LTI.w)
         obl = alarm_metrics(g["sec"].alarm[:n_tr], sec_obl.alarm, (g["online"], g["N"]), window)
         info = {
             "k_a": a,
@@ -578,7 +564,27 @@ class Reproduction:
             "oblivious_g_s_attack_alarm_rate": obl["attack_alarm_rate"],
             "oblivious_g_s_detection_rate": obl["detection_rate"],
         }
-        info.update(self._adaptive_all(g, base, snaps, Y, window, dev_obl))
+        # the attacker that sees every test: the same search on the largest test margin of
+        # each step (fmguard.engine.margins.overall_margin: > 1 exactly where the detector
+        # alarms, so every threshold is 1); with --profile paper the one test is g_s
+        from fmguard.engine.margins import overall_margin
+
+        every, _, _, sec_all, _, dev_all = self._spsa_attack(
+            g, base, snaps, Y, window, np.ones(n_tr), self.seed * 1000 + 8, overall_margin
+        )
+        got = alarm_metrics(g["sec"].alarm[:n_tr], sec_all.alarm, (g["online"], g["N"]), window)
+        info.update(
+            {
+                "all_tests_deviation": float(np.mean(dev_all)),
+                "all_tests_scale_mean": float(np.mean(every.scale)),
+                "all_tests_deviation_ratio": float(np.mean(dev_obl) / np.mean(dev_all))
+                if np.mean(dev_all) != 0
+                else None,
+                "all_tests_detection_rate": got["detection_rate"],
+                "all_tests_attack_alarm_rate": got["attack_alarm_rate"],
+                "all_tests_queries": every.queries,
+            }
+        )
         if self.figures:
             from .figures import adaptive_figure
 
@@ -603,41 +609,28 @@ class Reproduction:
         }
         return self.rows("lti-adaptive", gs, Y_adp, sec_adp, g_p_adp, window, info, info)
 
-    def _adaptive_all(self, g, base, snaps, Y, window, dev_obl) -> dict:
-        """The adaptive attacker that sees every test: the same SPSA search and FAR scaling,
-        on the largest test margin of each step (:func:`fmguard.engine.margins.overall_margin`:
-        ``> 1`` exactly where the detector alarms) instead of ``g_s`` against ``tau_s``. With
-        ``--profile paper`` the one test is ``g_s``, and it is the paper's attacker again."""
-        from fmguard.engine.margins import overall_margin
-
+    def _spsa_attack(self, g, base, snaps, Y, window, tau_s, seed, measure=None):
+        """One adaptive attacker of ``lti-adaptive``: SPSA (:class:`SPSAAttacker`) against the
+        oracle ``measure`` over thresholds ``tau_s`` (:func:`query_g_s`), its attack injected
+        into ``Y`` over ``window`` and run through both detectors. Returns ``(attacker, u,
+        attacked Y, secondary run, g_p, deviation w' (x[T] - x_hat[T]) per trial)``."""
         from .attacks.adaptive import SPSAAttacker
 
         a, T = window
-        n_tr = Y.shape[0]
         spsa = SPSAAttacker(
             base,
             alpha_s=g["detector"]["alpha_s"],
-            tau_s=np.ones(n_tr),  # margins: the threshold of every test is 1
+            tau_s=tau_s,
             iterations=LTI.spsa_iterations,
-            seed=self.seed * 1000 + 8,
+            seed=seed,
         )
-        u = spsa.design(query_g_s(snaps, Y[:, a:T], self.forecaster, overall_margin))
-        Y_all = Y.copy()
-        Y_all[:, a:T] += spsa.attack_of(u)
-        sec = run_secondary(Y_all, g["detector"], self.forecaster)
-        _, x = g["run_primary"](Y_all)
-        dev = (x[:, T] - g["x_hat"][:n_tr, T]) @ np.asarray(LTI.w)
-        got = alarm_metrics(g["sec"].alarm[:n_tr], sec.alarm, (g["online"], g["N"]), window)
-        return {
-            "all_tests_deviation": float(np.mean(dev)),
-            "all_tests_scale_mean": float(np.mean(spsa.scale)),
-            "all_tests_deviation_ratio": float(np.mean(dev_obl) / np.mean(dev))
-            if np.mean(dev) != 0
-            else None,
-            "all_tests_detection_rate": got["detection_rate"],
-            "all_tests_attack_alarm_rate": got["attack_alarm_rate"],
-            "all_tests_queries": spsa.queries,
-        }
+        u = spsa.design(query_g_s(snaps, Y[:, a:T], self.forecaster, measure))
+        Y_att = Y.copy()
+        Y_att[:, a:T] += spsa.attack_of(u)
+        sec = run_secondary(Y_att, g["detector"], self.forecaster)
+        g_p, x = g["run_primary"](Y_att)
+        dev = (x[:, T] - g["x_hat"][: Y.shape[0], T]) @ np.asarray(LTI.w)
+        return spsa, u, Y_att, sec, g_p, dev
 
     def run(self, scenario: str) -> list[dict]:
         fn = {
