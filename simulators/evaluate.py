@@ -102,12 +102,21 @@ def plant_names() -> tuple[str, ...]:
     return PLANT_NAMES
 
 
-def _plant(name: str, seed: int):
-    """One plant realisation: ``simulate(n) -> (x, y)``, ``dt``, ``noise_sd``, ``channel_names``."""
+def _plant(name: str, seed: int, overrides: dict[str, Any] | None = None):
+    """One plant realisation: ``simulate(n) -> (x, y)``, ``dt``, ``noise_sd``, ``channel_names``;
+    ``overrides``: fields of the plant's configuration (``--plant-params``)."""
     try:
-        return make_plant(name, seed)
+        return make_plant(name, seed, **(overrides or {}))
     except SimulatorError as exc:
         raise EvaluationError(str(exc)) from None
+    except (TypeError, ValueError) as exc:  # an unknown field, or a value out of range
+        errs = getattr(exc, "errors", None)
+        msg = (
+            "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in errs())
+            if callable(errs)
+            else str(exc)
+        )
+        raise EvaluationError(f"plant {name!r} does not take {overrides}: {msg}") from None
 
 
 def _model(plant):
@@ -534,6 +543,8 @@ class EvaluationConfig(BaseModel):
     forecaster_info: dict[str, Any] = {}
     #: DetectorParams fields set on every configuration (``--detector-params``)
     detector_params: dict[str, Any] = {}
+    #: plant configuration fields set on every plant (``--plant-params``)
+    plant_params: dict[str, Any] = {}
     attack_at: float = ATTACK_AT
     p_detect: float = P_DETECT
     detection_rule: str = (
@@ -620,8 +631,10 @@ def _step(dets, inputs, k: int, forecaster, rec: _Streams, rows: Sequence[int]) 
                 rec.tests[s][k] = tuple(fired)
 
 
-def _simulate(plant_name: str, seeds: Sequence[int], N: int) -> tuple[list, np.ndarray]:
-    plants = [_plant(plant_name, s) for s in seeds]
+def _simulate(
+    plant_name: str, seeds: Sequence[int], N: int, overrides: dict[str, Any] | None = None
+) -> tuple[list, np.ndarray]:
+    plants = [_plant(plant_name, s, overrides) for s in seeds]
     Y = np.stack([np.asarray(p.simulate(N)[1], dtype=np.float64) for p in plants])
     return plants, Y
 
@@ -704,9 +717,10 @@ def _evaluate_plant(
     label: str,
     alpha_s: float | None = None,
     detector_params: dict[str, Any] | None = None,
+    plant_params: dict[str, Any] | None = None,
 ) -> tuple[PlantRun, list[ResultRow]]:
     t0 = time.perf_counter()
-    probe = _plant(plant_name, seed * 1000)
+    probe = _plant(plant_name, seed * 1000, plant_params)
     dt, noise_sd = float(probe.dt), np.asarray(probe.noise_sd, dtype=np.float64)
     m = len(noise_sd)
     rows: list[ResultRow] = []
@@ -741,8 +755,8 @@ def _evaluate_plant(
         log.warning("%s: %s", plant_name, n)
     seeds = [seed * 1000 + b for b in range(trials)]
     free_seeds = [seed * 1000 + 500 + b for b in range(trials)]
-    plants, Y = _simulate(plant_name, seeds, N)
-    _, Y_free = _simulate(plant_name, free_seeds, N)
+    plants, Y = _simulate(plant_name, seeds, N, plant_params)
+    _, Y_free = _simulate(plant_name, free_seeds, N, plant_params)
     ctx = Context(plant_name, plants, Y, dt, noise_sd, k_a, N, seed, list(probe.channel_names))
 
     # attack scenarios (independent of the detector)
@@ -903,12 +917,17 @@ def run_evaluation(
     forecaster="ar",
     alpha_s: float | None = None,
     detector_params: dict[str, Any] | None = None,
+    plant_params: dict[str, Any] | None = None,
 ) -> EvaluationResult:
     """Evaluate every plant x attack x detector configuration (module docstring).
 
     ``detector_params``: :class:`fmguard.engine.DetectorParams` fields set on every
     configuration (after ``alpha_s``), e.g. ``{"parity_learn": 90000}``; an invalid value is
     reported per configuration, as any invalid configuration.
+    ``plant_params``: fields of every plant's configuration (e.g. ``{"noise_fraction":
+    0.2}`` for the realistic grids; :func:`fmguard.simulators.plants.make_plant`'s
+    ``overrides``), so a variant the detector was not built on runs through the same table;
+    a field a plant does not take is an :class:`EvaluationError`.
     ``plants``, ``attacks`` and ``detectors``: names, comma-separated strings or ``"all"``;
     ``forecaster``: a :class:`fmguard.forecasters.base.Forecaster` or a name for
     :func:`fmguard.forecasters.make_forecaster`.
@@ -937,12 +956,23 @@ def run_evaluation(
             forecaster=label,
             forecaster_info=forecaster.describe(),
             detector_params=dict(detector_params or {}),
+            plant_params=dict(plant_params or {}),
         ),
         forecaster=label,
     )
     for p in P:
         run, rows = _evaluate_plant(
-            p, A, D, minutes, trials, seed, forecaster, label, alpha_s, detector_params
+            p,
+            A,
+            D,
+            minutes,
+            trials,
+            seed,
+            forecaster,
+            label,
+            alpha_s,
+            detector_params,
+            plant_params,
         )
         result.plants.append(run)
         result.rows.extend(rows)

@@ -72,6 +72,8 @@ def evaluation_markdown(result: EvaluationResult) -> str:
     ]
     if c.detector_params:
         lines += [f"Set on every configuration: `{json.dumps(c.detector_params)}`.", ""]
+    if c.plant_params:
+        lines += [f"Set on every plant: `{json.dumps(c.plant_params)}`.", ""]
     for run in result.plants:
         rows = [r for r in result.rows if r.plant == run.plant]
         note = (
@@ -183,6 +185,13 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         help="detector parameters set on every configuration, e.g. '{\"parity_learn\": 90000}'",
     )
     parser.add_argument(
+        "--plant-params",
+        type=_json_object,
+        default=None,
+        metavar="JSON",
+        help="plant configuration fields set on every plant, e.g. '{\"noise_fraction\": 0.2}'",
+    )
+    parser.add_argument(
         "--forecaster",
         default="ar",
         choices=("ar", "timesfm", "persistence", "auto"),
@@ -196,7 +205,7 @@ def _json_object(text: str) -> dict:
     except json.JSONDecodeError as exc:
         raise argparse.ArgumentTypeError(f"not JSON: {exc}") from None
     if not isinstance(value, dict):
-        raise argparse.ArgumentTypeError("must be a JSON object of detector parameters")
+        raise argparse.ArgumentTypeError("must be a JSON object of parameters")
     return value
 
 
@@ -219,6 +228,7 @@ def run(args: argparse.Namespace) -> int:
             forecaster,
             alpha_s=args.alpha_s,
             detector_params=args.detector_params,
+            plant_params=args.plant_params,
         )
     except EvaluationError as exc:
         log.error("%s", exc)

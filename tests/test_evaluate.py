@@ -403,3 +403,29 @@ def test_detector_params_reach_every_configuration(tmp_path):
     assert main(bad) == 0
     doc = json.loads((out / "evaluate.json").read_text())
     assert doc["rows"][0]["status"] == "error" and "greater than 0" in doc["rows"][0]["reason"]
+
+
+def test_plant_params_reach_the_plant_and_a_bad_field_is_a_clear_error(tmp_path, caplog):
+    """``--plant-params`` sets plant configuration fields (a variant the detector was not
+    built on): the runs use them (the grid's line-flow sensor noise), they are
+    recorded in the config and the report, and a field the plant does not take exits 2 with
+    the field named, no traceback."""
+    from fmguard.cli import main
+
+    quiet = ev._plant("ieee14-realistic", 0).simulate(200)[1]
+    loud = ev._plant("ieee14-realistic", 0, {"sigma_f": 0.5}).simulate(200)[1]
+    assert np.std(np.diff(loud[:, 14:], axis=0)) > 5 * np.std(np.diff(quiet[:, 14:], axis=0))
+    out = tmp_path / "pp"
+    argv = ["evaluate", "--plant", "quadtank", "--attack", "bias", "--detector", "default",
+            "--minutes", "1", "--trials", "1", "--out", str(out),
+            "--plant-params", '{"sigma_h": 0.1}']  # fmt: skip
+    assert main(argv) == 0
+    doc = json.loads((out / "evaluate.json").read_text())
+    assert doc["config"]["plant_params"] == {"sigma_h": 0.1}
+    assert '"sigma_h": 0.1' in (out / "evaluate.md").read_text()
+    assert doc["rows"][0]["status"] == "ok"
+    with pytest.raises(ev.EvaluationError, match="no_such_field"):
+        ev._plant("quadtank", 0, {"no_such_field": 1})
+    bad = argv[:-1] + ['{"sigma_h": -1}']
+    assert main(bad) == 2
+    assert "sigma_h" in caplog.text and "greater than or equal to 0" in caplog.text
