@@ -78,6 +78,34 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    lower-tail and replay tests is re-admitted after ``resync_after`` alarmed steps, with a
    ``resync`` event the operator sees. A bias on coupled channels stays visible through the
    subspace tests, a replay through the fingerprint, a freeze through the lower CUSUM.
+3b. *Level changes* (``resync_level``, default profile): a plant's abrupt event (a load or a
+   large consumer switching, a setpoint change) is a jump the one-step tests report at its
+   onset, as they must (nothing tells it from a bias's onset). Two things made it cost about
+   ten alarms: a forecaster refitted on a window that ends in a jump rings for several steps
+   (``ar``: its one-step residual at 0.1-110x the threshold for 6-8 steps, measured on the
+   water network and the thermal plant), so the raw forecast took that long to explain
+   ``resync_after`` samples in a row; and after the resync the window still held the jump,
+   so the ringing raised a second run. So a sample also explains itself when the previous
+   measurement does (``g`` of ``y[k] - y[k-1]`` within ``tau_s``: a level held), and when
+   the ``resync_after`` samples of a resync all held a level, the history before the alarm
+   run is moved, in both buffers, by ``d``, the mean residual of those samples against
+   ``B``'s forecasts, on the channels where ``d`` stands out of the noise (:data:`LEVEL_Z`
+   sd of a ``resync_after``-sample mean), and the resync sample enters ``B`` as measured
+   (line 12's blend would mix in the ringing forecast): the forecaster sees the plant at its
+   new level, not a jump. A trajectory the raw forecast explains but the previous sample does
+   not (a ramp or an oscillation moving more than the noise per step) is re-synchronised as
+   before, its history unmoved (moving it too cost the mass-spring ramp's detection).
+   Measured (forecaster ``ar``, alpha_s = 0.001): an event costs 3 alarms (the onset and the
+   samples to the resync); over an attack-free hour the water network 1.59x -> 0.75x alpha_s
+   (longest run 12 -> 4), the reactor 1.77x -> 1.63x, the thermal plant 0.90x -> 0.78x (run
+   10 -> 3), the grids and the tank unchanged (0.71-0.80x); on plant variants with events
+   5-15x as often, 3.0-4.1x -> 1.6-2.2x (``experiments/plant_variants.py``); ``fmguard
+   reproduce all`` 177 of 180 trials before and after.
+   Leakage, stated: a corrupted trajectory that holds a level (or is forecastable from its
+   own past) and trips no buffer-independent test is re-admitted after ``resync_after``
+   alarmed steps as before, and the context then shows it as the plant's new level from
+   the start of the window; the onset-only detections this cost are listed in the README
+   ("Evaluating").
 4. *Degenerate channels*: a channel the forecaster predicts exactly over calibration
    (constant, or noiseless) is set aside (``degenerate``, reported) instead of restarting
    calibration forever on a singular ``sigma_hat``; if it then moves, the ``constant`` test
@@ -184,6 +212,9 @@ SCALE_HALFLIFE_MIN = 100.0
 #: (:mod:`.adaptive`): 5 % per counted alarm; the rate bound over N steps is
 #: ``alpha + (log c_max + eta run) / (eta N)``
 ADAPT_RATE = 0.05
+#: a resync moves the history of a channel whose level changed by more than this many sd of
+#: the mean of ``resync_after`` residuals (module doc, 3b.)
+LEVEL_Z = 3.0
 #: a channel that repeats its previous value exactly on more than this fraction of
 #: calibration's samples holds its value (sample-and-hold, report by exception, counts):
 #: the horizon test leaves it out (:mod:`.horizon`)
@@ -249,6 +280,12 @@ class DetectorParams(BaseModel):
         default=None,
         ge=0,
         description="re-synchronise B after this many self-consistent alarmed samples (0: off)",
+    )
+    resync_level: bool = Field(
+        default=True,
+        description="a level change re-synchronises in resync_after samples: the previous "
+        "measurement also explains a sample, and B's history before the alarm run moves to "
+        "the new level (False: the raw forecast alone, the raw buffer as it is)",
     )
     track_halflife: float | None = Field(
         default=None, ge=0.0, description="half-life of sigma_hat tracking in steps (0: off)"
@@ -515,6 +552,10 @@ class StreamDetector:
         self.calibration_error: str | None = None
         self.consecutive_alarms = 0
         self._consistent = 0  # self-consistent samples in a row while quarantined
+        #: of those, the ones in a row the previous measurement explained (a level held), and
+        #: the sum of their residuals against B's forecasts: the level they hold (3b.)
+        self._held = 0
+        self._level = np.zeros(config.m)
         self._on: _Online | None = None
         self.resyncs = 0
         self.alarms_by_test: dict[str, int] = {}
@@ -792,7 +833,7 @@ class StreamDetector:
                         y_hat, False, fired, ())  # fmt: skip
         # the kernel wrote line 12 into both rings and stepped the tracker
         self.consecutive_alarms = 0
-        self._consistent = 0
+        self._consistent = self._held = 0
         self.ahead = None
         B._advance()
         self._B_raw._advance()
@@ -913,11 +954,25 @@ class StreamDetector:
         resync = False
         if y_hat_raw is not None and self.consecutive_alarms > 0:
             g_raw, _, r_raw = self._statistic(y_tilde, y_hat_raw)
+            level_held = False
+            if cfg.resync_level:  # the previous measurement explains a level held (3b.)
+                held = self._B_raw.newest().copy()
+                g_held, _, r_held = self._statistic(y_tilde, held)
+                level_held = g_held <= tau_s * c_s
+                if g_held < g_raw:
+                    y_hat_raw, g_raw, r_raw = held, g_held, r_held
             consistent = g_raw <= tau_s * c_s and not blocking
             self._consistent = self._consistent + 1 if consistent else 0
+            # the consistent samples in a row that held a level, and the level they hold
+            self._held = self._held + 1 if consistent and level_held else 0
+            if self._held:
+                self._level = r.copy() if self._held == 1 else self._level + r
             if self._consistent >= cfg.resync_steps:
                 resync = True
                 self._B.copy_from(self._B_raw)
+                if self._held >= cfg.resync_steps:  # a level change, not a trajectory
+                    self._move_history(self._level / self._held, self.consecutive_alarms)
+                self._held = 0
                 if on.cusum is not None:
                     on.cusum.reset()
                 self.resyncs += 1
@@ -929,12 +984,15 @@ class StreamDetector:
         alarm = bool(fired)
         self.consecutive_alarms = self.consecutive_alarms + 1 if alarm else 0
         if not alarm:
-            self._consistent = 0
+            self._consistent = self._held = 0
         for t in fired:
             self.alarms_by_test[t] = self.alarms_by_test.get(t, 0) + 1
         if alarm:
             self._push(y_hat, y_tilde)  # protected buffer: the forecast stands in
             estimate = y_hat
+        elif resync and cfg.resync_level:
+            self._push(y_tilde, y_tilde)  # B is the raw ring again, this sample too (3b.)
+            estimate = y_tilde
         else:
             self._push_blend(y_tilde, y_hat)  # line 12
             estimate = y_tilde
@@ -949,6 +1007,32 @@ class StreamDetector:
             self.recalibrate()
             step = replace(step, events=(*step.events, "recalibrate"))
         return step
+
+    def _move_history(self, d: np.ndarray, run: int) -> None:
+        """At a resync (module doc, 3b.): add ``d``, the mean residual of the self-consistent
+        samples against ``B``'s forecasts, to the values of the re-synchronised ``B`` older
+        than the alarm run's ``run`` samples, on the channels where ``d`` stands out of
+        their noise (``|d_i| > 3 sd_i / sqrt(resync_after)``, ``sd_i`` from ``sigma_hat``;
+        active channels only), so the forecaster's window shows the plant at its new level
+        instead of a jump."""
+        on, B = self._on, self._B
+        assert on is not None and self.sigma_hat is not None  # online: calibration happened
+        older = B.n - run
+        if older <= 0:
+            return
+        sd = np.full(self.m, np.inf)
+        sd[on.active] = np.sqrt(np.diag(self.sigma_hat))
+        move = np.abs(d) > LEVEL_Z * sd / np.sqrt(max(1, self.config.resync_steps))
+        if not move.any():
+            return
+        shift = np.where(move, d, 0.0)[:, None]
+        L, h = B.L, B.head
+        at = np.arange(h + L - B.n, h + L - run) % L  # ring positions, oldest first
+        # both rings (each stores a value twice, module .buffer): a later resync copies the
+        # raw ring again, which must not bring the jump back
+        for ring in (B, self._B_raw):
+            ring.data[:, at] += shift
+            ring.data[:, at + L] += shift
 
     def _repeats_last(self, y: np.ndarray) -> bool:
         """``y`` equals the previous measurement exactly, on every channel."""
@@ -1283,7 +1367,7 @@ class StreamDetector:
         self.sigma_hat_inv = None
         self.tau_s = None
         self.consecutive_alarms = 0
-        self._consistent = 0
+        self._consistent = self._held = 0
         self._on = None
         self._r.clear()
         self._y.clear()
@@ -1334,6 +1418,8 @@ class StreamDetector:
             "tau_s": self.tau_s,
             "consecutive_alarms": self.consecutive_alarms,
             "consistent": self._consistent,
+            "held": self._held,
+            "level": _arr(self._level),
             "resyncs": self.resyncs,
             "alarms_by_test": dict(self.alarms_by_test),
         }
@@ -1363,6 +1449,10 @@ class StreamDetector:
         det._y = list(_load(state.get("calibration_measurements", [])).reshape(-1, det.m))
         det.consecutive_alarms = int(state.get("consecutive_alarms", 0))
         det._consistent = int(state.get("consistent", 0))
+        det._held = int(state.get("held", 0))
+        level = _load(state.get("level", np.zeros(det.m)))
+        if level.shape == (det.m,):
+            det._level = level
         det.resyncs = int(state.get("resyncs", 0))
         det.alarms_by_test = {str(k): int(v) for k, v in state.get("alarms_by_test", {}).items()}
         if det._far is not None and state.get("horizon") is not None:

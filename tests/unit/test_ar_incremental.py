@@ -338,7 +338,7 @@ def test_step_batch_with_keys_tracks_the_full_refit_through_alarms():
     inc_dets = [StreamDetector(cfg) for _ in range(S)]
     full_dets = [StreamDetector(cfg) for _ in range(S)]
     inc, full = ARForecaster(), ARForecaster(incremental=False)
-    alarms = raw_rows = 0
+    alarms = raw_rows = resyncs = 0
     for k in range(n):
         a = step_batch([(d, y[k]) for d, y in zip(inc_dets, ys, strict=True)], inc)
         b = step_batch([(d, y[k]) for d, y in zip(full_dets, ys, strict=True)], full)
@@ -347,8 +347,10 @@ def test_step_batch_with_keys_tracks_the_full_refit_through_alarms():
             if sa.y_hat is not None:
                 np.testing.assert_allclose(sa.y_hat, sb.y_hat, rtol=0, atol=1e-9)
             alarms += bool(sa.alarm)
+            resyncs += "resync" in sa.events
         rows = [v[1].size for k, v in inc._index.items() if k[1] == 1]
         rows += [v[1] for k, v in inc._pending.items() if k[1] == 1]
         raw_rows = max(raw_rows, sum(rows))
-    assert alarms >= 20
+    # each offset's onset and end: alarms, then a resync (its history moved to the new level)
+    assert alarms >= 8 and resyncs >= 4, (alarms, resyncs)
     assert raw_rows >= 2 * m  # quarantined streams: their raw buffers were forecast, keyed

@@ -353,3 +353,44 @@ def test_exact_repeats_alarm_lower_only_beyond_what_calibration_repeated():
             assert lower[name][: 2 * R].sum() == 0  # as long as calibration's: no alarm
     assert np.mean(lower["counts"][100:]) >= 0.9  # a stall far longer: a freeze
     assert np.mean(lower["continuous"][30:]) >= 0.9
+
+
+def test_a_level_change_costs_its_onset_and_the_resync_not_a_ringing_run():
+    """A plant's abrupt event (a level step on two of four channels, 30 noise sd) is alarmed
+    at its onset and re-synchronised ``resync_after`` samples later (``resync_level``):
+    at most 3 alarms an event, where the raw forecast alone (the ``ar`` refit rings on a
+    window that ends in a jump) took longer; after the resync B's history before the run
+    holds the new level on the stepped channels only (no jump left in the window), and the
+    rate between events is nominal."""
+    rng = np.random.default_rng(11)
+    m, n = 4, 3200
+    y = ou_channels(n, m, rng, tau=200.0, noise=0.05) * 0.2
+    events = np.arange(1100, n - 200, 400)
+    for j, k in enumerate(events):
+        y[k:, :2] += (1.5 if j % 2 == 0 else -1.5) * 1.0  # 30 noise sd, channels 0 and 1
+    ar = make_forecaster("ar")
+    counts, history = {}, None
+    for level in (True, False):
+        det = StreamDetector(DetectorConfig(m=m, L=50, T_c=400, alpha_s=0.005,
+                                            resync_level=level))  # fmt: skip
+        steps = []
+        for k, v in enumerate(y):
+            steps.append(det.step(v, ar))
+            if level and k == events[0] + 10:
+                history = det.context_view().copy()
+        alarms = np.array([s.alarm for s in steps])
+        per_event = [int(alarms[k : k + 40].sum()) for k in events]
+        assert all(alarms[k] for k in events)  # every onset is reported
+        counts[level] = per_event
+        if level:
+            assert max(per_event) <= 3, per_event
+            assert sum("resync" in s.events for s in steps) >= len(events)
+            between = np.concatenate([alarms[k + 40 : k + 400] for k in events])
+            assert between.mean() < 0.02
+    assert sum(counts[False]) > sum(counts[True]), counts
+    # the window 10 samples after the first event: the stepped channels sit at the new
+    # level throughout (the old part moved by +1.5), the others did not move
+    old, new = history[:, :30], history[:, -5:]
+    assert np.all(np.abs(old[:2].mean(axis=1) - new[:2].mean(axis=1)) < 0.3)
+    raw_old = y[events[0] + 11 - 50 : events[0] + 11 - 20]
+    assert np.allclose(old[2:], raw_old[:, 2:].T)
