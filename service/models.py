@@ -102,6 +102,9 @@ class Detection(BaseModel):
     alarms_by_test: dict[str, int]
     resyncs: int
     degenerate_channels: list[int]
+    #: resyncs that moved the window's history to a new level (``fmguard.engine.detector``,
+    #: ``resync_level``: a plant's abrupt event accepted as its new level; event ``level_shift``)
+    level_shifts: int = 0
     calibration_mismatch: float
     local_scale: float = 1.0
     threshold_factor: float = 1.0

@@ -63,7 +63,7 @@ TEST_BITS = (
     "step", "cusum", "lower", "subspace", "subspace_mean", "subspace_cusum", "replay",
     "constant", "parity", "horizon",
 )  # fmt: skip
-EVENT_BITS = ("resync", "recalibrate", "parity_relearn")
+EVENT_BITS = ("resync", "recalibrate", "parity_relearn", "level_shift")
 
 
 def _bits(names: tuple[str, ...], table: tuple[str, ...]) -> int:

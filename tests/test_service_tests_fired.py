@@ -154,3 +154,38 @@ def test_the_horizon_test_is_published_by_name_and_survives_a_restart(tmp_path):
     assert [(e["k"], e["test"]) for e in second.estimates if e["alarm"]] == [
         (e["k"], e["test"]) for e in whole.estimates if e["alarm"] and e["k"] >= cut
     ]
+
+
+def test_a_level_shift_is_published_as_an_event_and_counted_in_status(tmp_path):
+    """A plant's abrupt level change through the runtime (``resync_level``): the estimates
+    carry ``level_shift`` beside ``resync`` (JSON and binary), the alarms are the onset's few,
+    status counts it, and a restart from the snapshot keeps the count."""
+    rng = np.random.default_rng(2)
+    n, k_a = 900, 700
+    a = np.exp(-1 / 200)
+    x = np.zeros((n, 3))
+    for k in range(1, n):
+        x[k] = a * x[k - 1] + 0.005 * rng.normal(size=3)  # a slow plant, sampled fast
+    Y = x + 0.01 * rng.normal(size=(n, 3))
+    Y[k_a:, 1] += 0.5  # 50 noise sd on one channel, for good
+    spec = StreamSpec(channels=3, L=30, T_c=300, alpha_s=0.005)
+    for encoding, sink in (("json", ListSink()), ("binary", BinarySink())):
+        db = tmp_path / f"{encoding}.db"
+        rt = Runtime(Store(db), sink, estimates_encoding=encoding)
+        rt.configure("s", spec)
+        for k, y in enumerate(Y):
+            rt.submit("s", *encode_json(k, y, None)[:2])
+            rt.run_round()
+        shifted = [e for e in sink.estimates if "level_shift" in (e.get("events") or [])]
+        assert all("resync" in e["events"] for e in shifted), encoding
+        assert [e["k"] for e in shifted if e["k"] >= k_a] == [k_a + 3]  # onset + 2, then this
+        assert len([al for al in sink.alarms if al["k"] >= k_a]) == 3
+        count = len(shifted)
+        assert rt.status("s")["detection"]["level_shifts"] == count
+        rt.stop()  # snapshots every changed stream
+        rt.store.close()
+        again = Runtime(Store(db), ListSink())
+        assert again.restore() == 1
+        assert again.status("s")["detection"]["level_shifts"] == count
+        again.stop()
+        again.store.close()

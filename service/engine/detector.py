@@ -90,11 +90,13 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    the ``resync_after`` samples of a resync all held a level, the history before the alarm
    run is moved, in both buffers, by ``d``, the mean residual of those samples against
    ``B``'s forecasts, on the channels where ``d`` stands out of the noise (:data:`LEVEL_Z`
-   sd of a ``resync_after``-sample mean), and the resync sample enters ``B`` as measured
-   (line 12's blend would mix in the ringing forecast): the forecaster sees the plant at its
-   new level, not a jump. A trajectory the raw forecast explains but the previous sample does
-   not (a ramp or an oscillation moving more than the noise per step) is re-synchronised as
-   before, its history unmoved (moving it too cost the mass-spring ramp's detection).
+   sd of a ``resync_after``-sample mean; event ``level_shift`` beside the ``resync``,
+   counted in :attr:`StreamDetector.level_shifts`), and the resync sample enters ``B`` as
+   measured (line 12's blend would mix in the ringing forecast): the forecaster sees the
+   plant at its new level, not a jump. A trajectory the raw forecast explains but the
+   previous sample does not (a ramp or an oscillation moving more than the noise per step) is
+   re-synchronised as before, its history unmoved (moving it too cost the mass-spring ramp's
+   detection).
    Measured (forecaster ``ar``, alpha_s = 0.001): an event costs 3 alarms (the onset and the
    samples to the resync); over an attack-free hour the water network 1.59x -> 0.75x alpha_s
    (longest run 12 -> 4), the reactor 1.77x -> 1.63x, the thermal plant 0.90x -> 0.78x (run
@@ -423,7 +425,7 @@ class Step:
     """What one call of Algorithm 1's loop produced for sample ``k`` (1-based, as the paper).
 
     ``tests`` names the tests that fired (empty when there is no alarm); ``events`` what the
-    detector did beside testing (``resync``, ``recalibrate``).
+    detector did beside testing (``resync``, ``level_shift``, ``recalibrate``).
 
     A value: nothing changes a step once made (:func:`dataclasses.replace` makes a new one).
     Not ``frozen``: one is built per sample, and a frozen dataclass of these 12 fields cost
@@ -558,6 +560,8 @@ class StreamDetector:
         self._level = np.zeros(config.m)
         self._on: _Online | None = None
         self.resyncs = 0
+        #: resyncs that moved the history to a new level (event ``level_shift``, 3b.)
+        self.level_shifts = 0
         self.alarms_by_test: dict[str, int] = {}
         self._stagger = 0
         #: set by the caller (the runtime's calibration budget, :attr:`calibration_due`): the
@@ -970,8 +974,11 @@ class StreamDetector:
             if self._consistent >= cfg.resync_steps:
                 resync = True
                 self._B.copy_from(self._B_raw)
-                if self._held >= cfg.resync_steps:  # a level change, not a trajectory
-                    self._move_history(self._level / self._held, self.consecutive_alarms)
+                if self._held >= cfg.resync_steps and self._move_history(
+                    self._level / self._held, self.consecutive_alarms
+                ):  # a level change, not a trajectory: the window shows the new level
+                    self.level_shifts += 1
+                    events.append("level_shift")
                 self._held = 0
                 if on.cusum is not None:
                     on.cusum.reset()
@@ -1008,23 +1015,28 @@ class StreamDetector:
             step = replace(step, events=(*step.events, "recalibrate"))
         return step
 
-    def _move_history(self, d: np.ndarray, run: int) -> None:
+    def _move_history(self, d: np.ndarray, run: int) -> bool:
         """At a resync (module doc, 3b.): add ``d``, the mean residual of the self-consistent
         samples against ``B``'s forecasts, to the values of the re-synchronised ``B`` older
         than the alarm run's ``run`` samples, on the channels where ``d`` stands out of
         their noise (``|d_i| > 3 sd_i / sqrt(resync_after)``, ``sd_i`` from ``sigma_hat``;
         active channels only), so the forecaster's window shows the plant at its new level
-        instead of a jump."""
+        instead of a jump; whether anything moved. (The residuals against ``B``'s forecasts,
+        forecasts of forecasts while the run lasts, not the jump in the measurements, the
+        mean of the held samples minus that of the ``resync_after`` before the run: measured
+        with that instead, ``cstr`` ran at 5.4x alpha_s = 0.001 over 3 minutes against 4.3x,
+        the water network switching every 30 s at 2.6x against 2.2x, the other plants and
+        variants the same or within 0.1x.)"""
         on, B = self._on, self._B
         assert on is not None and self.sigma_hat is not None  # online: calibration happened
         older = B.n - run
         if older <= 0:
-            return
+            return False
         sd = np.full(self.m, np.inf)
         sd[on.active] = np.sqrt(np.diag(self.sigma_hat))
         move = np.abs(d) > LEVEL_Z * sd / np.sqrt(max(1, self.config.resync_steps))
         if not move.any():
-            return
+            return False
         shift = np.where(move, d, 0.0)[:, None]
         L, h = B.L, B.head
         at = np.arange(h + L - B.n, h + L - run) % L  # ring positions, oldest first
@@ -1033,6 +1045,7 @@ class StreamDetector:
         for ring in (B, self._B_raw):
             ring.data[:, at] += shift
             ring.data[:, at + L] += shift
+        return True
 
     def _repeats_last(self, y: np.ndarray) -> bool:
         """``y`` equals the previous measurement exactly, on every channel."""
@@ -1421,6 +1434,7 @@ class StreamDetector:
             "held": self._held,
             "level": _arr(self._level),
             "resyncs": self.resyncs,
+            "level_shifts": self.level_shifts,
             "alarms_by_test": dict(self.alarms_by_test),
         }
         if self._far is not None:
@@ -1454,6 +1468,7 @@ class StreamDetector:
         if level.shape == (det.m,):
             det._level = level
         det.resyncs = int(state.get("resyncs", 0))
+        det.level_shifts = int(state.get("level_shifts", 0))
         det.alarms_by_test = {str(k): int(v) for k, v in state.get("alarms_by_test", {}).items()}
         if det._far is not None and state.get("horizon") is not None:
             h = state["horizon"]

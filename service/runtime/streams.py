@@ -235,6 +235,7 @@ def _detection(
         tests_off=det.tests_off,
         alarms_by_test=dict(det.alarms_by_test),
         resyncs=det.resyncs,
+        level_shifts=det.level_shifts,
         degenerate_channels=det.degenerate_channels,
         calibration_mismatch=mismatch,
         local_scale=det.local_scale,

@@ -385,6 +385,11 @@ def test_a_level_change_costs_its_onset_and_the_resync_not_a_ringing_run():
         if level:
             assert max(per_event) <= 3, per_event
             assert sum("resync" in s.events for s in steps) >= len(events)
+            shifts = [s for s in steps if "level_shift" in s.events]
+            assert len(shifts) == det.level_shifts >= len(events)
+            assert all("resync" in s.events for s in shifts)
+            restored = StreamDetector.from_state(json.loads(json.dumps(det.to_state())))
+            assert restored.level_shifts == det.level_shifts
             between = np.concatenate([alarms[k + 40 : k + 400] for k in events])
             assert between.mean() < 0.02
     assert sum(counts[False]) > sum(counts[True]), counts

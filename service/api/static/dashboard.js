@@ -357,7 +357,7 @@
     return [
       ["profile / tests", `${d.profile}: ${d.tests.join(", ")}`, true],
       ["alarms by test", byTest || "—", true],
-      ["resyncs", d.resyncs],
+      ["resyncs (level shifts)", `${d.resyncs} (${d.level_shifts ?? 0})`],
       ["corrections", `step ${fmt(d.threshold_factor, 3)}, cusum ${fmt(d.cusum_factor, 3)}, lower ${fmt(d.lower_factor, 3)}, horizon ${fmt(d.horizon_factor, 3)}`],
       ...(margins ? [["margins (> 1 fires)", margins, true]] : []),
       ...(off ? [["tests off", off, true]] : []),
