@@ -121,7 +121,9 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    tracked ``sigma_hat``), and where the calibration window repeated samples exactly
    (counted or coarsely quantised values) a run of exact repeats up to twice the longest one
    of calibration is no evidence for ``lower`` (the stated cost: a freeze of such a feed is
-   flagged only once it outlasts that).
+   flagged only once it outlasts that); ``repeat_allowance`` raises that allowance for a feed
+   the operator knows to stall (a metrics exporter, report by exception), at the same stated
+   cost: a freeze shorter than the allowance is not flagged by ``lower``.
 6. *Thresholds that hold for hours* (:mod:`.adaptive`): ``step`` compares ``g_s`` with
    ``tau_s s c`` and each CUSUM its sum with its threshold times its own factor, every factor
    ``>= 1`` corrected online from that test's own isolated alarms (adaptive conformal
@@ -307,6 +309,13 @@ class DetectorParams(BaseModel):
     )
     tests: tuple[TestName, ...] | None = Field(default=None, description="tests to run")
     cusum_kappa: float = Field(default=0.5, gt=0.0, le=3.0, description="CUSUM reference")
+    repeat_allowance: int = Field(
+        default=0,
+        ge=0,
+        description="runs of exact repeats of the sample vector up to this many samples are "
+        "no evidence for `lower` (a feed known to stall or hold its value; 0: twice the "
+        "longest run of the calibration window alone)",
+    )
     replay_history: int = Field(default=250, ge=2, le=5000, description="replay lags H")
     replay_window: int = Field(default=4, ge=2, le=1000, description="replay run W")
     parity_learn: int = Field(
@@ -781,9 +790,10 @@ class StreamDetector:
             # (tracking follows a loud regime; coming back to calibration's noise is no freeze)
             c = max(1.0, on.mismatch)
             z = z_up if s == c == 1.0 else on.scores(g_s * c)
-            if on.repeats:
+            allowed = max(2 * on.repeats, cfg.repeat_allowance)
+            if allowed:
                 on.repeat_run = on.repeat_run + 1 if self._repeats_last(y_tilde) else 0
-                if 0 < on.repeat_run <= 2 * on.repeats:
+                if 0 < on.repeat_run <= allowed:
                     z = 0.0  # a repeat no longer than calibration's: neutral for `lower`
             up, low = on.cusum.update(z_up, z, factor(on.adaptive_cusum), factor(on.adaptive_lower))
             if on.adaptive_cusum is not None:
@@ -1691,11 +1701,12 @@ def _compiled_tests_apply(on: _Online, cfg: DetectorConfig) -> bool:
     """Whether :func:`fmguard.engine.online_tests.online_tests` computes exactly what the
     Python tests would (its module docstring): every channel active, the step, CUSUM and
     lower tests with their three corrections, the local scale, no exact repeats in
-    calibration, the horizon test only with its local scale and correction, and no subspace
-    or parity test (they stay in Python)."""
+    calibration nor an allowance for them, the horizon test only with its local scale and
+    correction, and no subspace or parity test (they stay in Python)."""
     return (
         on.all_active
         and not on.repeats
+        and not cfg.repeat_allowance
         and "step" in cfg.test_names
         and on.cusum is not None
         and on.scores is not None

@@ -355,6 +355,31 @@ def test_exact_repeats_alarm_lower_only_beyond_what_calibration_repeated():
     assert np.mean(lower["continuous"][30:]) >= 0.9
 
 
+def test_a_repeat_allowance_keeps_known_stalls_quiet_and_flags_a_longer_freeze():
+    """A metric feed that stalls for 60 samples now and then (``repeat_allowance=120``, the
+    operator's knowledge of the feed): no ``lower`` alarm in any stall, where the default
+    flags each; a freeze of 400 samples is still flagged once it outlasts the allowance."""
+    rng = np.random.default_rng(15)
+    n = 4000
+    y = (200 + np.cumsum(rng.normal(0, 1, n)) * 0.3 + rng.normal(0, 3, n)).round()[:, None]
+    stalls = (1200, 1800, 2400)
+    for k in stalls:
+        y[k : k + 60] = y[k - 1]
+    k_f = 3000
+    y[k_f : k_f + 400] = y[k_f - 1]
+    ar = make_forecaster("ar")
+    lower = {}
+    for allowance in (0, 120):
+        det = StreamDetector(DetectorConfig(m=1, L=30, T_c=500, alpha_s=0.005,
+                                            repeat_allowance=allowance))  # fmt: skip
+        steps = [det.step(v, ar) for v in y]
+        lower[allowance] = np.array(["lower" in s.tests for s in steps])
+    in_stalls = {a: sum(int(v[k : k + 60].sum()) for k in stalls) for a, v in lower.items()}
+    assert in_stalls[120] == 0 and in_stalls[0] >= 60, in_stalls
+    freeze = lower[120][k_f : k_f + 400]
+    assert freeze[:120].sum() == 0 and freeze[150:].mean() >= 0.9
+
+
 def test_a_level_change_costs_its_onset_and_the_resync_not_a_ringing_run():
     """A plant's abrupt event (a level step on two of four channels, 30 noise sd) is alarmed
     at its onset and re-synchronised ``resync_after`` samples later (``resync_level``):
