@@ -385,15 +385,19 @@ def test_a_run_too_short_for_parity_says_so(tmp_path):
     assert "parity test starts testing" in (out / "evaluate.md").read_text()
 
 
+def _one_minute(plant: str, out, *extra: str) -> list[str]:
+    """``fmguard evaluate`` argv: one 1-minute trial of the default detector against a bias."""
+    return ["evaluate", "--plant", plant, "--attack", "bias", "--detector", "default",
+            "--minutes", "1", "--trials", "1", "--out", str(out), *extra]  # fmt: skip
+
+
 def test_detector_params_reach_every_configuration(tmp_path):
     """``--detector-params`` sets detector fields on every configuration, is recorded in the
     config and the report, and a bad value is a per-configuration error, not a crash."""
     from fmguard.cli import main
 
     out = tmp_path / "dp"
-    argv = ["evaluate", "--plant", "mass-spring", "--attack", "bias", "--detector", "default",
-            "--minutes", "1", "--trials", "1", "--out", str(out),
-            "--detector-params", '{"cusum_kappa": 1.0}']  # fmt: skip
+    argv = _one_minute("mass-spring", out, "--detector-params", '{"cusum_kappa": 1.0}')
     assert main(argv) == 0
     doc = json.loads((out / "evaluate.json").read_text())
     assert doc["config"]["detector_params"] == {"cusum_kappa": 1.0}
@@ -416,9 +420,7 @@ def test_plant_params_reach_the_plant_and_a_bad_field_is_a_clear_error(tmp_path,
     loud = ev._plant("ieee14-realistic", 0, {"sigma_f": 0.5}).simulate(200)[1]
     assert np.std(np.diff(loud[:, 14:], axis=0)) > 5 * np.std(np.diff(quiet[:, 14:], axis=0))
     out = tmp_path / "pp"
-    argv = ["evaluate", "--plant", "quadtank", "--attack", "bias", "--detector", "default",
-            "--minutes", "1", "--trials", "1", "--out", str(out),
-            "--plant-params", '{"sigma_h": 0.1}']  # fmt: skip
+    argv = _one_minute("quadtank", out, "--plant-params", '{"sigma_h": 0.1}')
     assert main(argv) == 0
     doc = json.loads((out / "evaluate.json").read_text())
     assert doc["config"]["plant_params"] == {"sigma_h": 0.1}
