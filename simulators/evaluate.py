@@ -110,12 +110,9 @@ def _plant(name: str, seed: int, overrides: dict[str, Any] | None = None):
     except SimulatorError as exc:
         raise EvaluationError(str(exc)) from None
     except (TypeError, ValueError) as exc:  # an unknown field, or a value out of range
-        errs = getattr(exc, "errors", None)
-        msg = (
-            "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in errs())
-            if callable(errs)
-            else str(exc)
-        )
+        from fmguard.api.config import one_line  # "field: message; ..." of a pydantic error
+
+        msg = one_line(exc)
         raise EvaluationError(f"plant {name!r} does not take {overrides}: {msg}") from None
 
 
