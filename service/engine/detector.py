@@ -55,7 +55,9 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
 2. *More tests, one budget* (:mod:`.sequential`, :mod:`.subspace`, :mod:`.replay`): beside the
    per-step ``g_s`` (``step``), an upper CUSUM on the normal scores of ``g_s`` (``cusum``:
    sustained small shifts, ramps), a lower one (``lower``: frozen sensors, replayed constants,
-   vanished noise), a replay fingerprint (``replay``) and the horizon test (``horizon``,
+   vanished noise; with ``cusum_ceiling``, opt-in, each is held at most that many steps of
+   its drift above its threshold, so that an alarm ends with its evidence: :mod:`.sequential`,
+   it never adds an alarm), a replay fingerprint (``replay``) and the horizon test (``horizon``,
    :mod:`.horizon`: each measurement against the forecast made ``h`` steps before it,
    for smooth corruption a one-step forecaster follows); opt-in, the measurement against
    the channel subspace of calibration (``subspace`` per step, ``subspace_mean`` windowed,
@@ -204,6 +206,17 @@ FOLDS = 5
 #: T_c = 680), so a large reference loses little delay and makes the lower side robust to
 #: the small downward shift of online scores against the cross-fitted ones (about -0.1)
 LOWER_KAPPA = 1.0
+#: the CUSUMs' ceiling, in steps of each side's drift above its threshold (:mod:`.sequential`;
+#: 0: none, the default). A nominal CUSUM alarm then ends about that many steps after its
+#: evidence; the cost is coverage of a persistent attack with weak evidence, whose ``S`` dips
+#: below the threshold from the ceiling. Measured (``fmguard evaluate``, forecaster ``ar``,
+#: 3 minutes, 2 trials): noise removal on the thermal plant flagged on 98 % of its steps
+#: without, 85 / 91 / 96 % with 3 / 6 / 10; on the tank 88 % against 82 / 84 / 86 %; the
+#: nominal runs it shortened were few (an hour of ``metric``: 19.7x -> 17.4x alpha_s, run
+#: 51 -> 46; the coarsely quantised tank variant at alpha_s 0.005: run 42 -> 26), the
+#: physical plants' hours and ``fmguard reproduce`` (seeds 0-2) unchanged with 3. So it is
+#: per stream, for a feed whose operator prefers alarms that end with their evidence.
+CUSUM_CEILING = 0.0
 #: half-life (steps) of the subspace test's level tracking on non-alarmed samples
 SUBSPACE_HALFLIFE = 250.0
 _SUBSPACE_LAM = 1.0 - 2.0 ** (-1.0 / SUBSPACE_HALFLIFE)
@@ -309,6 +322,11 @@ class DetectorParams(BaseModel):
     )
     tests: tuple[TestName, ...] | None = Field(default=None, description="tests to run")
     cusum_kappa: float = Field(default=0.5, gt=0.0, le=3.0, description="CUSUM reference")
+    cusum_ceiling: float = Field(
+        default=CUSUM_CEILING, ge=0.0, le=1000.0,
+        description="each CUSUM is held at most this many steps of its drift above its "
+        "threshold: an alarm run ends about that many steps after its evidence (0: no ceiling)",
+    )  # fmt: skip
     repeat_allowance: int = Field(
         default=0,
         ge=0,
@@ -1535,6 +1553,7 @@ def _cusum(n: int, cfg: DetectorConfig, tests: AbstractSet[str], v: float) -> Cu
         cfg.alpha("lower") if "lower" in tests else None,
         kappa_low=LOWER_KAPPA,
         v=v,
+        ceiling=cfg.cusum_ceiling,
     )
 
 

@@ -43,9 +43,9 @@ STEP, CUSUM, LOWER, REPLAY, WRITTEN, HORIZON = 1, 2, 4, 8, 16, 32
 
 #: ``params`` of :func:`online_step`, by index: the three corrections' ``(alpha, eta,
 #: log c_max, run)`` (step, upper CUSUM, lower CUSUM), the CUSUM's ``(kappa, 1/sqrt(v),
-#: kappa_low, h_up, h_low)``, the local scale's ``(g_bar, tau, lam)``, the replay window ``W``
-#: and line 12's ``theta``
-N_PARAMS = 22
+#: kappa_low, h_up, h_low)``, the local scale's ``(g_bar, tau, lam)``, the replay window ``W``,
+#: line 12's ``theta`` and the CUSUMs' ceiling ``R`` (:mod:`.sequential`; 0: none)
+N_PARAMS = 23
 
 
 @njit(cache=True, inline="always")
@@ -135,12 +135,17 @@ def online_step(
     z_scale = p[13]
     zl = zs * z_scale
     zu = z_up * z_scale
+    h_up = p[15] * b_v[2]
+    h_low = p[16] * l_v[2]
     up = max(0.0, cu_v[0] + zu - p[12])
     low = max(0.0, cu_v[1] - zl - p[14])
+    if p[22] > 0.0:  # the ceiling: an alarm ends with its evidence
+        up = min(up, h_up + p[22] * p[12])
+        low = min(low, h_low + p[22] * p[14])
     cu_v[0] = up
     cu_v[1] = low
-    cusum = up > p[15] * b_v[2]
-    lower = low > p[16] * l_v[2]
+    cusum = up > h_up
+    lower = low > h_low
     _adapt(cusum, p, 4, b_v)
     _adapt(lower, p, 8, l_v)
     # the horizon test (.horizon), where this sample's h-step forecast exists: quiet for h
@@ -191,4 +196,5 @@ def pack_params(
     p[17:20] = (scale.g_bar, scale.tau, scale.lam)
     p[20] = replay_window
     p[21] = theta
+    p[22] = cusum.ceiling
     return p

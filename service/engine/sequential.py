@@ -18,6 +18,32 @@ The alarm is ``S > h``; ``S`` is not reset by an alarm, so a persistent shift ke
 alarming for as long as it lasts, and a nominal excursion ends once ``S`` falls back
 (``S`` drifts down by ``kappa`` per step on average).
 
+A ceiling ends the alarm with its evidence (``ceiling`` ``R``, :class:`Cusum`): each side is
+held at or below its applied threshold plus ``R`` steps of its drift,
+
+    S <- min(S, h c + R kappa),
+
+``c`` the side's online correction (:mod:`.adaptive`). Without it a run is as long as ``S``
+takes to drift back down from wherever the evidence left it: a coarsely quantised tank that
+held its sample vector for 40 samples (its calibration's longest hold was 12) left the lower
+side at 6.2 times its threshold and alarming 20 samples after the hold had ended (a run of
+42), a quiet stretch of the grid at 25 Hz a run of 15 (``experiments/plant_variants.py``,
+seed 11, ``alpha_s = 0.005``, forecaster ``ar``). With the ceiling an alarm ends about ``R``
+steps after the evidence stops, and for as long as the evidence lasts (a freeze, a replayed
+constant, a sustained shift) ``S`` stays at the ceiling, above the threshold: flagged
+throughout, as before. Guarantee, stated: the ceiling lies above the threshold, so the
+first alarm comes at the same step, and ``min`` and ``max(0, .)`` are monotone, so the capped
+``S`` never exceeds the uncapped one on any sequence: the capped test alarms on a subset of
+the uncapped test's steps, and its per-step rate is at most the rate :func:`cusum_threshold`
+gives (exactly that for first alarms, lower in alarmed steps: runs are shorter).
+
+Cost, stated and measured: a persistent attack whose evidence per step is weak sits close to
+the ceiling and dips below the threshold on a step that happens to look nominal (a noise
+removal on the thermal plant was flagged on 98 % of its steps without a ceiling, 85 % with
+``R = 3``, 96 % with 10; ``fmguard evaluate``, forecaster ``ar``), and the nominal runs it
+shortened were few. So the default profile has no ceiling (``cusum_ceiling = 0``); it is a
+per-stream choice.
+
 Serial correlation: one-step residuals of a real plant are not quite white, and a CUSUM sums
 scores, so positively correlated scores cross ``h`` far more often than independent ones
 (measured by ``fmguard evaluate`` before this correction: 3-25x the CUSUM's share of
@@ -177,12 +203,15 @@ class Cusum:
         alpha_low: float | None,
         kappa_low: float | None = None,
         v: float = 1.0,
+        ceiling: float = 0.0,
     ) -> None:
         """``alpha_up`` / ``alpha_low``: per-step rate of each side (``None``: that side off);
         ``kappa_low``: the lower side's reference (default ``kappa``); ``v``: the scores'
-        long-run variance factor (:func:`long_run_factor`; 1 for independent scores)."""
+        long-run variance factor (:func:`long_run_factor`; 1 for independent scores);
+        ``ceiling``: ``R`` of the module docstring, in steps of each side's drift (0: none)."""
         self.kappa = kappa
         self.v = v
+        self.ceiling = float(ceiling)
         self._scale = 1.0 / float(np.sqrt(v))
         self.kappa_low = kappa if kappa_low is None else kappa_low
         inf = float("inf")
@@ -207,10 +236,14 @@ class Cusum:
         zl = (z if z_low is None else z_low) * self._scale
         z *= self._scale
         v = self.values
+        h_up, h_low = self.h_up * up_factor, self.h_low * low_factor
         up = max(0.0, float(v[0]) + z - self.kappa)
         low = max(0.0, float(v[1]) - zl - self.kappa_low)
+        if self.ceiling:  # the alarm ends with its evidence (module docstring)
+            up = min(up, h_up + self.ceiling * self.kappa)
+            low = min(low, h_low + self.ceiling * self.kappa_low)
         v[0], v[1] = up, low
-        return up > self.h_up * up_factor, low > self.h_low * low_factor
+        return up > h_up, low > h_low
 
     def reset(self) -> None:
         self.values[:] = 0.0

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from fmguard.engine import DetectorConfig, StreamDetector, step_batch
 from fmguard.engine.detector import longest_run
-from fmguard.engine.sequential import NormalScores, cusum_threshold, long_run_factor
+from fmguard.engine.sequential import Cusum, NormalScores, cusum_threshold, long_run_factor
 from fmguard.engine.thresholds import conformal_threshold, gpd_threshold
 from fmguard.forecasters import Forecast, Forecaster, make_forecaster
 
@@ -99,6 +99,41 @@ def test_cusum_keeps_its_rate_on_scores_correlated_over_many_lags():
     }
     assert rates["bartlett"] <= 2 * alpha, rates
     assert rates["ar1"] > 3 * alpha, rates  # what the AR(1) form gave
+
+
+def test_the_cusum_ceiling_ends_an_alarm_with_its_evidence_and_never_adds_one():
+    """Both sides over 40,000 exchangeable scores with two 60-step stretches of evidence (a
+    shift up, then a hold: scores at their minimum): with the ceiling, the alarmed steps are
+    a subset of those without, the first alarm of each stretch comes at the same step, the
+    stretch stays flagged after it (all of the hold; at least 95 % of the shift, where one
+    score 3 sd low takes the upper side 1.5 below its ceiling: the stated cost), and the
+    alarm ends within 8 steps of the stretch (R = 3 steps of drift); without the ceiling (the
+    default, ``cusum_ceiling = 0``) it outlasts each stretch by more than 20 steps."""
+    n, rng = 500, np.random.default_rng(5)
+    ns = NormalScores(rng.normal(size=n))
+    z = ns.many(rng.normal(size=40_000))
+    up_at, low_at, span = 10_000, 30_000, 60
+    z[up_at : up_at + span] += 2.0  # a sustained shift (upper side)
+    z[low_at : low_at + span] = ns.table[0]  # a freeze: the lowest score (lower side)
+
+    def run(ceiling: float) -> np.ndarray:
+        c = Cusum(n, 0.5, 1e-3, 1e-3, kappa_low=1.0, ceiling=ceiling)
+        return np.array([c.update(float(x)) for x in z])
+
+    capped, free = run(3.0), run(0.0)
+    assert not (capped & ~free).any()  # never an alarm the uncapped test would not raise
+    for side, at in ((0, up_at), (1, low_at)):
+        first = at + int(np.argmax(free[at:, side]))
+        assert first < at + span and capped[first, side] and not capped[at:first, side].any()
+        flagged = capped[first : at + span, side].mean()  # a persistent attack stays flagged
+        assert flagged == 1.0 if side else flagged >= 0.95, (side, flagged)
+        after_capped = int(np.argmin(capped[at + span :, side]))  # steps still alarmed
+        after_free = int(np.argmin(free[at + span :, side]))
+        assert after_capped <= 8 < 20 < after_free, (side, after_capped, after_free)
+    # nominal steps alarm at most at the rate without the ceiling (a subset), about 2e-3
+    nominal = np.ones(z.size, dtype=bool)
+    nominal[up_at : up_at + span + 100] = nominal[low_at : low_at + span + 100] = False
+    assert capped[nominal].sum(axis=0).max() <= free[nominal].sum(axis=0).max()
 
 
 @pytest.mark.slow

@@ -53,12 +53,14 @@ def _assert_same_arrays(fast: StreamDetector, slow: StreamDetector, k: int) -> N
 
 
 @pytest.mark.parametrize(
-    ("stagger", "tests"), [(0, None), (731, None), (0, tuple(t for t in TESTS if t != "horizon"))]
-)
-def test_compiled_tests_equal_the_python_path(stagger: int, tests) -> None:
+    ("stagger", "tests", "ceiling"),
+    [(0, None, 0.0), (731, None, 0.0), (0, tuple(t for t in TESTS if t != "horizon"), 0.0),
+     (0, None, 3.0)],
+)  # fmt: skip
+def test_compiled_tests_equal_the_python_path(stagger: int, tests, ceiling: float) -> None:
     m = 5
     y = _feed(3400, m, seed=3)
-    cfg = DetectorConfig(m=m, L=40, T_c=400, alpha_s=0.005, tests=tests)
+    cfg = DetectorConfig(m=m, L=40, T_c=400, alpha_s=0.005, tests=tests, cusum_ceiling=ceiling)
     fast, slow = StreamDetector(cfg), StreamDetector(cfg)
     fast.stagger = slow.stagger = stagger  # the periodic work at other steps, both ways
     ar = make_forecaster("ar")
