@@ -51,6 +51,36 @@ alarm the operator sees; it decays back by ``eta alpha`` per step (an e-fold in
 except where they compare with the step threshold (the resync check). ``adapt_rate = 0``
 turns it off (as in ``profile: paper``).
 
+A warm start, where the calibration window misjudged the tail: a stream comes online after
+``T_c`` samples (10 s at 50 Hz with the defaults), and a plant whose tail that window did not
+hold (the stirred-tank reactor's sticky valves jump every few seconds; its 10 s window holds
+one jump at most) runs far above its rate until the corrections have caught up: ``log c /
+eta`` counted alarms for each (28 to reach ``c = 4``). So once a correction's counted
+alarm episodes are implausible under its ``alpha`` (``k`` of them in ``n`` steps, the
+Chernoff bound on the binomial tail below ``1e-3``: :func:`implausible`; a run counts once,
+since serially dependent scores alarm in clusters: counting alarms, one run of two horizon
+alarms on the paper's grid engaged it), its rate jumps to ``K eta`` and decays back,
+
+    eta_n = eta max(1, K T_0 / (T_0 + n - t0)),
+
+``t0`` the step it engaged at (once per calibration), ``K = adapt_boost = 4``, ``T_0 =
+adapt_warmup`` (default ``5 T_c``): back to ``eta`` ``(K - 1) T_0`` steps later (7,500
+steps, 2.5 minutes at 50 Hz, for ``T_c = 500``). A plant its calibration describes rarely
+engages it, and its thresholds move as before (an unconditional warm start, measured
+first, cost the Theorem 2 attack on the paper's grid one of two trials over 3 minutes: the
+plant's few early alarms raised the thresholds four times as fast).
+
+Guarantee, stated: ``err - alpha <= (x[n+1] - x[n]) / eta_n`` at every counted step (the clip
+at 0 only raises ``x``); summed by parts, ``sum (err - alpha) <= x[N+1] / eta_N + sum_n x[n]
+(1 / eta[n-1] - 1 / eta[n])``, whose terms are positive only where the rate rises, at ``t0``,
+and there at most ``log c_max (1 / eta - 1 / (K eta))``. So over any ``N`` counted steps with
+``x`` below its cap, each test's rate is at most ``alpha + ((2 - 1/K) log c_max + eta run) /
+(eta N)`` (+3.0e-4 over an hour at 50 Hz with the defaults, +1.8e-4 without the warm start).
+Leakage, stated: once engaged, for ``T_0`` steps an isolated alarm raises ``c`` up to ``K``
+times as much (7 alarms to reach 4, not 28); engaging it takes alarms implausible under the
+test's rate, each one an alarm the operator sees. Measured (``fmguard evaluate``, forecaster
+``ar``): the README, "Detection", the ``hours`` row.
+
 The upper CUSUM (:mod:`.sequential`) gets a correction of its own on its threshold ``h``
 (alarm when ``S > h c``), from its own alarms at its share of ``alpha_s``, with the same bound
 and the same rule for runs: its stationary rate comes from the calibration scores' law, which
@@ -73,6 +103,9 @@ import numpy as np
 
 from .slots import Slot
 
+#: the length of :attr:`AdaptiveThreshold.values` (the compiled online step writes its entries)
+N_STATE = 6
+
 
 class AdaptiveThreshold:
     """``c`` of the module docstring; :meth:`update` once per online step.
@@ -85,44 +118,98 @@ class AdaptiveThreshold:
     """
 
     def __init__(
-        self, alpha: float, eta: float, c_max: float, run: int, x: float = 0.0, streak: int = 0
-    ) -> None:
+        self, alpha: float, eta: float, c_max: float, run: int, x: float = 0.0, streak: int = 0,
+        boost: float = 1.0, warm: float = 0.0, n: float = 0.0, k: float = 0.0, t0: float = 0.0,
+    ) -> None:  # fmt: skip
+        """``boost``, ``warm``: the warm start's ``K`` and ``T_0`` (module docstring; ``warm =
+        0``: none); ``x``, ``streak``, ``n``, ``k``, ``t0``: the state (a snapshot's)."""
         if not 0.0 < alpha < 1.0:
             raise ValueError(f"alpha must be in (0, 1), not {alpha}")
-        if eta <= 0.0 or c_max < 1.0 or run < 1:
-            raise ValueError(f"need eta > 0, c_max >= 1, run >= 1 (got {eta}, {c_max}, {run})")
+        if eta <= 0.0 or c_max < 1.0 or run < 1 or boost < 1.0 or warm < 0.0:
+            raise ValueError(
+                f"need eta > 0, c_max >= 1, run >= 1, boost >= 1, warm >= 0 (got {eta}, "
+                f"{c_max}, {run}, {boost}, {warm})"
+            )
         self.alpha = float(alpha)
         self.eta = float(eta)
         self.x_max = math.log(c_max)
         self.run = int(run)
-        #: the state ``[x, streak, c]`` in one float64 array, which the compiled online step
-        #: updates in place (:mod:`.online_tests`): ``x = log c``; ``streak`` the current run
-        #: of exceedances, counted when it ends if no longer than ``run``
-        self.values = np.array([float(x), float(int(streak)), math.exp(float(x))])
+        self.boost = float(boost)
+        self.warm = float(warm)
+        #: the state ``[x, streak, c, n, k, t0]`` in one float64 array, which the compiled
+        #: online step updates in place (:mod:`.online_tests`): ``x = log c``; ``streak`` the
+        #: current run of exceedances, counted when it ends if no longer than ``run``; ``n``
+        #: the steps folded in, ``k`` the counted runs of exceedances (episodes), ``t0`` the
+        #: step at which the warm start engaged (0: not engaged)
+        self.values = np.array(
+            [float(x), float(int(streak)), math.exp(float(x)), float(n), float(k), float(t0)]
+        )
+        assert self.values.size == N_STATE
 
     x = Slot(0, readonly=True)
     streak = Slot(1, int, readonly=True)
     c = Slot(
         2, doc="The step threshold's factor for this step (past steps only), >= 1.", readonly=True
     )
+    n = Slot(3, readonly=True, doc="The steps folded in so far.")
+    k = Slot(4, readonly=True, doc="The counted runs of exceedances (episodes) so far.")
+    t0 = Slot(5, readonly=True, doc="The step the warm start engaged at (0: not engaged).")
+
+    def rate(self) -> float:
+        """``eta_n = eta max(1, K T_0 / (T_0 + n - t0))`` once the warm start has engaged at
+        step ``t0`` (module docstring), ``eta`` before and without one."""
+        v = self.values
+        if not v[5]:
+            return self.eta
+        return self.eta * max(1.0, self.boost * self.warm / (self.warm + v[3] - v[5]))
 
     def update(self, exceeded: bool) -> None:
         """Fold in this step's outcome of ``g_s > tau_s s c``."""
         v = self.values
+        v[3] += 1.0
         if exceeded:
             v[1] += 1.0
             return
         x, streak = float(v[0]), float(v[1])
         if x == 0.0 and streak == 0.0:
             return  # at its floor with nothing to count: x stays 0, c stays 1 (most steps)
-        x = x - self.eta * self.alpha
+        if 0.0 < streak <= self.run:
+            v[4] += 1.0  # an episode: a run counts once (serially dependent scores cluster)
+            if self.warm and not v[5] and implausible(float(v[4]), float(v[3]), self.alpha):
+                v[5] = v[3]  # the warm start engages: the calibrated tail does not hold
+        eta = self.rate()
+        x = x - eta * self.alpha
         if streak <= self.run:
-            x += self.eta * (1.0 - self.alpha) * streak  # the short run, counted now
+            x += eta * (1.0 - self.alpha) * streak  # the short run, counted now
         x = min(self.x_max, max(0.0, x))
         v[0], v[1], v[2] = x, 0.0, math.exp(x)
 
     def state(self) -> dict[str, float | int]:
-        return {"x": self.x, "streak": self.streak}
+        return {"x": self.x, "streak": self.streak, "n": self.n, "k": self.k, "t0": self.t0}
+
+
+#: the warm start engages when the counted exceedances are this improbable under ``alpha``
+ENGAGE_P = 1e-3
+_LOG_ENGAGE = math.log(1.0 / ENGAGE_P)
+
+
+def implausible(k: float, n: float, alpha: float) -> bool:
+    """Whether ``k`` exceedances in ``n`` steps are implausible at rate ``alpha``: the
+    Chernoff bound ``exp(-n D(k/n || alpha))`` on the binomial tail ``P(X >= k)`` (``D`` the
+    Bernoulli Kullback-Leibler divergence) is below :data:`ENGAGE_P`, so the exact tail is
+    too. Plain arithmetic: the compiled online step compiles this same function.
+
+    >>> implausible(3.0, 1000.0, 1e-3), implausible(12.0, 1000.0, 1e-3)
+    (False, True)
+    """
+    if n <= 0.0 or k <= n * alpha:
+        return False
+    a = k / n
+    if a >= 1.0:
+        d = math.log(1.0 / alpha)
+    else:
+        d = a * math.log(a / alpha) + (1.0 - a) * math.log((1.0 - a) / (1.0 - alpha))
+    return n * d > _LOG_ENGAGE
 
 
 def factor(correction: AdaptiveThreshold | None) -> float:

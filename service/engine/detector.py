@@ -229,6 +229,10 @@ SCALE_HALFLIFE_MIN = 100.0
 #: (:mod:`.adaptive`): 5 % per counted alarm; the rate bound over N steps is
 #: ``alpha + (log c_max + eta run) / (eta N)``
 ADAPT_RATE = 0.05
+#: the corrections' warm start (:mod:`.adaptive`): the rate starts at ``ADAPT_BOOST`` times
+#: ``eta`` and decays as ``T_0 / (T_0 + n)`` to it, ``T_0 = ADAPT_WARMUP T_c`` online steps
+ADAPT_BOOST = 4.0
+ADAPT_WARMUP = 5
 #: a resync moves the history of a channel whose level changed by more than this many sd of
 #: the mean of ``resync_after`` residuals (module doc, 3b.)
 LEVEL_Z = 3.0
@@ -273,8 +277,9 @@ class DetectorParams(BaseModel):
     (paper) or all of :data:`TESTS` (default); ``resync_after`` = off (paper) or 3 (default);
     ``track_halflife`` = off (paper) or ``10 T_c`` steps (default); ``scale_halflife`` = off
     (paper) or ``max(100, T_c / 5)`` steps (default, :mod:`.scale`); ``adapt_rate`` = off
-    (paper) or :data:`ADAPT_RATE` (default, :mod:`.adaptive`). The service's stream
-    configuration embeds these fields (``fmguard.runtime.StreamSpec``).
+    (paper) or :data:`ADAPT_RATE` (default, :mod:`.adaptive`); ``adapt_warmup`` = off (paper)
+    or :data:`ADAPT_WARMUP` ``T_c`` steps (default, the corrections' warm start). The
+    service's stream configuration embeds these fields (``fmguard.runtime.StreamSpec``).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -320,6 +325,16 @@ class DetectorParams(BaseModel):
     adapt_run: int = Field(
         default=5, ge=1, le=1000, description="longest alarm run the correction counts"
     )
+    adapt_boost: float = Field(
+        default=ADAPT_BOOST, ge=1.0, le=100.0,
+        description="the online corrections' warm start: their rate starts this many times "
+        "adapt_rate and decays to it over the first (adapt_boost - 1) adapt_warmup steps",
+    )  # fmt: skip
+    adapt_warmup: int | None = Field(
+        default=None, ge=0,
+        description="T_0 of the corrections' warm start, in online steps (default 5 T_c; 0: "
+        "no warm start)",
+    )  # fmt: skip
     tests: tuple[TestName, ...] | None = Field(default=None, description="tests to run")
     cusum_kappa: float = Field(default=0.5, gt=0.0, le=3.0, description="CUSUM reference")
     cusum_ceiling: float = Field(
@@ -391,6 +406,8 @@ class DetectorConfig(DetectorParams):
             d["scale_halflife"] = 0.0 if paper else max(SCALE_HALFLIFE_MIN, 0.2 * T_c)
         if d.get("adapt_rate") is None:
             d["adapt_rate"] = 0.0 if paper else ADAPT_RATE
+        if d.get("adapt_warmup") is None:
+            d["adapt_warmup"] = 0 if paper else ADAPT_WARMUP * int(d["T_c"])
         return d
 
     @model_validator(mode="after")
@@ -1397,6 +1414,20 @@ class StreamDetector:
         return 1.0 if on is None or on.horizon is None else factor(on.horizon.adaptive)
 
     @property
+    def warm_started(self) -> list[str]:
+        """The tests whose threshold correction engaged its warm start (:mod:`.adaptive`:
+        their alarms came implausibly often for their rate: the calibration window misjudged
+        the feed's tail, and the correction learns faster for a while)."""
+        on = self._on
+        if on is None:
+            return []
+        corrections = (
+            ("step", on.adaptive), ("cusum", on.adaptive_cusum), ("lower", on.adaptive_lower),
+            ("horizon", None if on.horizon is None else on.horizon.adaptive),
+        )  # fmt: skip
+        return [name for name, a in corrections if a is not None and a.t0 > 0]
+
+    @property
     def calibration_mismatch(self) -> float:
         """``tr(sigma_cal^-1 sigma_now) / m``: ~1 while the plant looks like its calibration
         window; well above 1 when the window was quieter than what followed (reported)."""
@@ -1772,6 +1803,9 @@ def _adaptive(cfg: DetectorConfig, test: str, state: dict[str, Any] | None = Non
     """The online correction of ``test``'s threshold (:mod:`.adaptive`), from a snapshot's
     ``state`` when there is one."""
     a = state or {}
+    # a snapshot from before the warm start: its stream is past it (n as good as infinite)
+    n = float(a.get("n", 1e18 if a else 0.0))
     return AdaptiveThreshold(cfg.alpha(test), cast(float, cfg.adapt_rate), cfg.adapt_max,
-                             cfg.adapt_run, float(a.get("x", 0.0)),
-                             int(a.get("streak", 0)))  # fmt: skip
+                             cfg.adapt_run, float(a.get("x", 0.0)), int(a.get("streak", 0)),
+                             cfg.adapt_boost, float(cfg.adapt_warmup or 0), n,
+                             float(a.get("k", 0.0)), float(a.get("t0", 0.0)))  # fmt: skip

@@ -86,6 +86,9 @@ from numba import njit
 from .adaptive import AdaptiveThreshold, factor
 from .scale import LocalScale
 
+#: the length of :meth:`HorizonTest.pack` (the compiled online step reads its entries)
+N_HORIZON_PARAMS = 11
+
 
 class FarForecasts:
     """The ``h``-step forecasts waiting for their sample: a ring indexed by target step.
@@ -226,12 +229,14 @@ class HorizonTest:
 
     def pack(self) -> np.ndarray:
         """The compiled online step's ``hz_p``: ``(tau, g_bar, lam, alpha, eta, log c_max, run,
-        h, scale tau)`` (:func:`fmguard.engine.online_tests.online_step`; scale and
+        K, T_0, h, scale tau)`` (:func:`fmguard.engine.online_tests.online_step`; scale and
         correction both present)."""
         sc, a = self.scale, self.adaptive
         assert sc is not None and a is not None
-        return np.array([self.tau, sc.g_bar, sc.lam, a.alpha, a.eta, a.x_max, a.run, self.h,
-                         sc.tau])  # fmt: skip
+        p = np.array([self.tau, sc.g_bar, sc.lam, a.alpha, a.eta, a.x_max, a.run, a.boost,
+                      a.warm, self.h, sc.tau])  # fmt: skip
+        assert p.size == N_HORIZON_PARAMS
+        return p
 
     def state(self, arr) -> dict[str, Any]:
         s: dict[str, Any] = {

@@ -32,6 +32,7 @@ import math
 import numpy as np
 from numba import njit
 
+from .adaptive import implausible
 from .buffer import _write_blend
 from .covariance import _track_step, residual_statistic
 from .horizon import horizon_statistic
@@ -42,16 +43,21 @@ from .replay import _replay_step
 STEP, CUSUM, LOWER, REPLAY, WRITTEN, HORIZON = 1, 2, 4, 8, 16, 32
 
 #: ``params`` of :func:`online_step`, by index: the three corrections' ``(alpha, eta,
-#: log c_max, run)`` (step, upper CUSUM, lower CUSUM), the CUSUM's ``(kappa, 1/sqrt(v),
-#: kappa_low, h_up, h_low)``, the local scale's ``(g_bar, tau, lam)``, the replay window ``W``,
-#: line 12's ``theta`` and the CUSUMs' ceiling ``R`` (:mod:`.sequential`; 0: none)
-N_PARAMS = 23
+#: log c_max, run, K, T_0)`` (step, upper CUSUM, lower CUSUM; ``K``, ``T_0`` the warm start,
+#: ``T_0 = 0`` none), the CUSUM's ``(kappa, 1/sqrt(v), kappa_low, h_up, h_low)``, the local
+#: scale's ``(g_bar, tau, lam)``, the replay window ``W``, line 12's ``theta`` and the CUSUMs'
+#: ceiling ``R`` (:mod:`.sequential`; 0: none)
+N_PARAMS = 29
+
+
+_implausible = njit(cache=True, inline="always")(implausible)
 
 
 @njit(cache=True, inline="always")
 def _adapt(exceeded: bool, p: np.ndarray, i: int, v: np.ndarray) -> None:
-    """:meth:`fmguard.engine.adaptive.AdaptiveThreshold.update` on ``v = [x, streak, c]``
-    with the parameters ``p[i : i + 4] = (alpha, eta, log c_max, run)``."""
+    """:meth:`fmguard.engine.adaptive.AdaptiveThreshold.update` on ``v = [x, streak, c, n,
+    k, t0]`` with the parameters ``p[i : i + 6] = (alpha, eta, log c_max, run, K, T_0)``."""
+    v[3] += 1.0
     if exceeded:
         v[1] += 1.0
         return
@@ -59,6 +65,12 @@ def _adapt(exceeded: bool, p: np.ndarray, i: int, v: np.ndarray) -> None:
     if x == 0.0 and streak == 0.0:
         return
     alpha, eta = p[i], p[i + 1]
+    if 0.0 < streak <= p[i + 3]:
+        v[4] += 1.0  # an episode
+        if p[i + 5] != 0.0 and v[5] == 0.0 and _implausible(v[4], v[3], alpha):
+            v[5] = v[3]  # the warm start engages
+    if v[5] != 0.0:  # the warm start (AdaptiveThreshold.rate)
+        eta = eta * max(1.0, p[i + 4] * p[i + 5] / (p[i + 5] + v[3] - v[5]))
     x = x - eta * alpha
     if streak <= p[i + 3]:
         x += eta * (1.0 - alpha) * streak
@@ -132,22 +144,22 @@ def online_step(
     z_up = _score(sorted_, table, g / s)
     cm = max(1.0, mismatch)
     zs = z_up if (s == 1.0 and cm == 1.0) else _score(sorted_, table, g * cm)
-    z_scale = p[13]
+    z_scale = p[19]
     zl = zs * z_scale
     zu = z_up * z_scale
-    h_up = p[15] * b_v[2]
-    h_low = p[16] * l_v[2]
-    up = max(0.0, cu_v[0] + zu - p[12])
-    low = max(0.0, cu_v[1] - zl - p[14])
-    if p[22] > 0.0:  # the ceiling: an alarm ends with its evidence
-        up = min(up, h_up + p[22] * p[12])
-        low = min(low, h_low + p[22] * p[14])
+    h_up = p[21] * b_v[2]
+    h_low = p[22] * l_v[2]
+    up = max(0.0, cu_v[0] + zu - p[18])
+    low = max(0.0, cu_v[1] - zl - p[20])
+    if p[28] > 0.0:  # the ceiling: an alarm ends with its evidence
+        up = min(up, h_up + p[28] * p[18])
+        low = min(low, h_low + p[28] * p[20])
     cu_v[0] = up
     cu_v[1] = low
     cusum = up > h_up
     lower = low > h_low
-    _adapt(cusum, p, 4, b_v)
-    _adapt(lower, p, 8, l_v)
+    _adapt(cusum, p, 6, b_v)
+    _adapt(lower, p, 12, l_v)
     # the horizon test (.horizon), where this sample's h-step forecast exists: quiet for h
     # samples after a step or cusum alarm, else against tau_h s_h c_h
     horizon = False
@@ -155,32 +167,32 @@ def online_step(
         gh = horizon_statistic(y, y_hat, far, hz_idx, hz_clip, hz_inv, hz_r)
         hz_g[0] = gh
         if step or cusum:
-            hz_q[0] = np.int64(hz_p[7])
+            hz_q[0] = np.int64(hz_p[9])
         if hz_q[0] > 0:
             hz_q[0] -= 1
         else:
             s_h = hz_sc_v[0]
             horizon = gh > hz_p[0] * s_h * hz_a_v[2]
             _adapt(horizon, hz_p, 3, hz_a_v)
-            e_h = min(gh, hz_p[8] * s_h) / hz_p[1]
+            e_h = min(gh, hz_p[10] * s_h) / hz_p[1]
             hz_sc_v[0] = max(1.0, s_h + hz_p[2] * (e_h - s_h))
     # the replay fingerprint (independent of the buffer)
     hit = False
     if replay:
         j = _replay_step(hist, leads, lead_ring, run, z, y, inv_d, rp_n, rp_head, rp_thresh)
-        hit = run[j] >= p[20]
+        hit = run[j] >= p[26]
     flags = (STEP if step else 0) | (CUSUM if cusum else 0) | (LOWER if lower else 0)
     flags |= (REPLAY if hit else 0) | (HORIZON if horizon else 0)
     if flags == 0:
         # line 12 on both rings, and sigma_hat follows the non-alarmed residual
-        _write_blend(B, R, head, L, y, y_hat, p[21])
+        _write_blend(B, R, head, L, y, y_hat, p[27])
         if track:
             c = lam / (1.0 - lam)
             _track_step(sigma, inv, r, u, lam, c / (1.0 + c * g))
         flags |= WRITTEN
     # the local scale folds in this step's g_s (clipped at tau s) for the next step
-    e = min(g, p[18] * s) / p[17]
-    sc_v[0] = max(1.0, s + p[19] * (e - s))
+    e = min(g, p[24] * s) / p[23]
+    sc_v[0] = max(1.0, s + p[25] * (e - s))
     return flags, g, c_s
 
 
@@ -191,10 +203,10 @@ def pack_params(
     calibration: none of these change online)."""
     p = np.empty(N_PARAMS)
     for k, a in enumerate(corrections):
-        p[4 * k : 4 * k + 4] = (a.alpha, a.eta, a.x_max, a.run)
-    p[12:17] = (cusum.kappa, cusum._scale, cusum.kappa_low, cusum.h_up, cusum.h_low)
-    p[17:20] = (scale.g_bar, scale.tau, scale.lam)
-    p[20] = replay_window
-    p[21] = theta
-    p[22] = cusum.ceiling
+        p[6 * k : 6 * k + 6] = (a.alpha, a.eta, a.x_max, a.run, a.boost, a.warm)
+    p[18:23] = (cusum.kappa, cusum._scale, cusum.kappa_low, cusum.h_up, cusum.h_low)
+    p[23:26] = (scale.g_bar, scale.tau, scale.lam)
+    p[26] = replay_window
+    p[27] = theta
+    p[28] = cusum.ceiling
     return p

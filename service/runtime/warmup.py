@@ -27,7 +27,9 @@ import time
 import numpy as np
 
 from ..engine import DetectorConfig, StreamDetector, prefetch, step_batch
+from ..engine.adaptive import N_STATE
 from ..engine.covariance import CovarianceTracker
+from ..engine.horizon import N_HORIZON_PARAMS
 from ..engine.online_tests import N_PARAMS, online_step
 from ..forecasters.ar import ARForecaster
 from ..payloads import decode, encode_binary, encode_json
@@ -90,11 +92,13 @@ def _online_step(y: np.ndarray) -> None:
     mat = np.eye(m)
     online_step(
         y, vec.copy(), np.empty(m), np.empty(m), 1.0, 0, 0, 0, True,
-        mat.copy(), 10.0, np.ones(N_PARAMS), np.zeros(3), np.zeros(3), np.zeros(3),
+        mat.copy(), 10.0, np.ones(N_PARAMS), np.zeros(N_STATE), np.zeros(N_STATE),
+        np.zeros(N_STATE),
         np.zeros(2), np.ones(1), np.arange(4.0), np.zeros(9),
         True, np.zeros((2 * H, m)), np.zeros(1, dtype=np.int64), np.zeros((1, 2 * H)),
         np.zeros(H, dtype=np.int64), np.zeros(m), np.ones(m), 1e-3,
         np.zeros((m, 2 * _L)), np.zeros((m, 2 * _L)), _L, mat.copy(), 0.01,
-        np.arange(m, dtype=np.int64), np.full(m, np.inf), mat.copy(), np.empty(m), np.ones(9),
-        np.zeros(3), np.ones(1), np.zeros(1, dtype=np.int64), np.zeros(1), True, vec.copy(),
+        np.arange(m, dtype=np.int64), np.full(m, np.inf), mat.copy(), np.empty(m),
+        np.ones(N_HORIZON_PARAMS), np.zeros(N_STATE), np.ones(1), np.zeros(1, dtype=np.int64),
+        np.zeros(1), True, vec.copy(),
     )  # fmt: skip

@@ -239,3 +239,68 @@ def test_the_lower_cusum_holds_its_rate_when_online_scores_sit_low():
     assert back.lower_factor == det.lower_factor > 1.0
     frozen = [det.step(np.zeros(m), Zero()).alarm for _ in range(500)]  # vanished noise
     assert np.mean(frozen[20:]) > 0.95
+
+
+def test_the_warm_start_engages_on_a_misjudged_tail_catches_up_sooner_and_keeps_the_bound():
+    """Scores whose tail is heavier than the calibrated threshold assumes (Student-t(6)
+    components of unit variance: c of about 2 needed) from the first online step, as on a
+    plant whose calibration window held none of its jumps: the warm start (K = 4, T_0 =
+    2,500) engages within the first 2,000 steps of at least 7 of 8 seeds, the correction's
+    excess alarms over the first 10,000 steps are fewer than without it by at least a third,
+    and over the whole run the rate keeps the module's bound for one engagement, ``((2 -
+    1/K) log c_max + eta run) / (eta N)`` above alpha. On scores like the calibration ones it
+    engages in at most one of eight runs and the rate stays at most alpha. (A milder
+    misjudgment, Student-t(12) components, 4.1x alpha uncorrected, is held by the plain
+    correction and does not engage it.)"""
+    alpha, eta, c_max, r, m, K = 2e-3, 0.05, 4.0, 5, 8, 4.0
+    N, early = 100_000, 10_000
+    tau = stats.chi2.ppf(1 - alpha, m)
+    bound = alpha + ((2 - 1 / K) * math.log(c_max) + eta * r) / (eta * N)
+    excess, engaged = {}, []
+    for warm in (0.0, 2500.0):
+        rows = []
+        for seed in range(8):
+            rng = np.random.default_rng(100 + seed)
+            g = np.sum((rng.standard_t(6, (N, m)) / math.sqrt(6 / 4)) ** 2, axis=1)
+            a = AdaptiveThreshold(alpha, eta, c_max, r, boost=K, warm=warm)
+            alarms, c_top = run(g, tau, a)
+            assert c_top < c_max  # the bound's condition
+            assert alarms.mean() <= bound
+            rows.append(alarms[:early].sum() - alpha * early)
+            if warm:
+                engaged.append(a.t0)
+        excess[warm] = float(np.mean(rows))
+    assert excess[2500.0] <= (2 / 3) * excess[0.0], excess
+    assert sum(0 < t0 <= 2000 for t0 in engaged) >= 7, engaged
+    calm = 0
+    for seed in range(8):
+        g = np.random.default_rng(200 + seed).chisquare(m, N)
+        a = AdaptiveThreshold(alpha, eta, c_max, r, boost=K, warm=2500.0)
+        alarms, _ = run(g, tau, a)
+        calm += a.t0 > 0
+        assert alarms.mean() <= alpha
+    assert calm <= 1, calm
+
+
+def test_engaging_needs_implausibly_many_alarms_and_then_speeds_the_correction_by_K():
+    """Isolated alarms at alpha = 1e-3, three in the first 300 steps and a fourth at step 301
+    (the Chernoff bound on P(X >= 4) is 1.3e-3): not engaged, each raises c by exp(eta (1 -
+    alpha)); a fifth at step 303 (bound 8.8e-5 < 1e-3) engages the warm start, and from then
+    on an alarm raises c by up to exp(K eta)."""
+    alpha, eta = 1e-3, 0.05
+    a = AdaptiveThreshold(alpha, eta, 4.0, 5, boost=4.0, warm=2500.0)
+    for _ in range(3):
+        a.update(True)
+        for _ in range(99):
+            a.update(False)
+    a.update(True)
+    a.update(False)
+    assert a.t0 == 0 and a.rate() == eta and a.k == 4
+    assert a.c == pytest.approx(math.exp(4 * eta * (1 - alpha) - 298 * eta * alpha), rel=1e-9)
+    a.update(True)
+    a.update(False)
+    assert a.t0 == a.n == 304 and a.rate() == pytest.approx(4.0 * eta)
+    c = a.c
+    a.update(True)
+    a.update(False)
+    assert c < a.c <= c * math.exp(4.0 * eta)
