@@ -88,13 +88,15 @@ class Detection(BaseModel):
     ``threshold_factor``, the online correction ``c`` on the step threshold (1 until the
     test's isolated alarms run above its rate; at ``adapt_max`` the rate is no longer held,
     ``fmguard.engine.adaptive``), ``cusum_factor``, ``lower_factor`` and ``horizon_factor`` the
-    same on the upper and lower CUSUMs' and the horizon test's thresholds;
-    ``warning`` says when the calibration window was quieter than what followed or a correction
-    sits at its cap; ``parity``, where the opt-in parity test is configured, what it is doing
-    (``learning 1234 of 15000 samples``, ``validating ...``, ``testing q=7``, ``off: why``;
-    ``fmguard.engine.parity``); ``margins``, each running test's newest statistic over the
-    threshold it applies (above 1: that test fires; ``fmguard.engine.margins``), how near
-    the stream is to an alarm and by which test."""
+    same on the upper and lower CUSUMs' and the horizon test's thresholds; ``warm_start``
+    the tests whose correction engaged its warm start (their alarms came implausibly often for
+    their rate: the calibration window misjudged the feed's tail, and the correction learns
+    faster for a while); ``warning`` says when the calibration window was quieter than what
+    followed or a correction sits at its cap; ``parity``, where the opt-in parity test is
+    configured, what it is doing (``learning 1234 of 15000 samples``, ``validating ...``,
+    ``testing q=7``, ``off: why``; ``fmguard.engine.parity``); ``margins``, each running
+    test's newest statistic over the threshold it applies (above 1: that test fires;
+    ``fmguard.engine.margins``), how near the stream is to an alarm and by which test."""
 
     profile: str
     tests: list[str]
@@ -111,6 +113,7 @@ class Detection(BaseModel):
     cusum_factor: float = 1.0
     lower_factor: float = 1.0
     horizon_factor: float = 1.0
+    warm_start: list[str] = Field(default_factory=list)
     warning: str | None = None
     parity: str | None = None
     margins: dict[str, float] = Field(default_factory=dict)

@@ -189,3 +189,39 @@ def test_a_level_shift_is_published_as_an_event_and_counted_in_status(tmp_path):
         assert again.status("s")["detection"]["level_shifts"] == count
         again.stop()
         again.store.close()
+
+
+def test_status_names_the_tests_whose_correction_engaged_its_warm_start(tmp_path):
+    """A feed calibrated on Gaussian noise whose online samples have a far heavier tail
+    (Student-t(2.5) of the same scale: the calibration window misjudged it): its step test's
+    alarms come implausibly often for its rate, the correction engages its warm start
+    (``fmguard.engine.adaptive``) and status says so, before and after a restart; a feed like
+    its calibration window engages nothing."""
+    spec = StreamSpec(channels=3, L=30, T_c=300, alpha_s=0.02, tests=["step"])
+    rng = np.random.default_rng(4)
+    warm = 31 + 300
+    heavy = np.vstack([rng.normal(size=(warm, 3)), rng.standard_t(2.5, (1500, 3))])
+    calm = rng.normal(size=(warm + 1500, 3))
+
+    def run(db, feeds):
+        store = Store(db)
+        rt = Runtime(store, ListSink())
+        if rt.restore() == 0:
+            for name in feeds:
+                rt.configure(name, spec)
+        for k in range(max((len(Y) for Y in feeds.values()), default=0)):
+            for name, Y in feeds.items():
+                if k < len(Y):
+                    rt.submit(name, *encode_json(k, Y[k], None)[:2])
+            rt.run_round()
+        status = {name: rt.status(name)["detection"] for name in ("heavy", "calm")}
+        rt.stop()
+        store.close()
+        return status
+
+    db = tmp_path / "w.db"
+    first = run(db, {"heavy": heavy, "calm": calm})
+    assert first["heavy"]["warm_start"] == ["step"] and first["calm"]["warm_start"] == []
+    assert first["heavy"]["threshold_factor"] > 1.0
+    again = run(db, {})  # restored from the snapshots, no new samples
+    assert again["heavy"]["warm_start"] == ["step"] and again["calm"]["warm_start"] == []

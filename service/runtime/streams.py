@@ -243,6 +243,7 @@ def _detection(
         cusum_factor=det.cusum_factor,
         lower_factor=det.lower_factor,
         horizon_factor=det.horizon_factor,
+        warm_start=det.warm_started,
         warning=warning,
         parity=det.parity_status,
         margins=margins(det, g_s, threshold),
