@@ -159,9 +159,7 @@ class AdaptiveThreshold:
         """``eta_n = eta max(1, K T_0 / (T_0 + n - t0))`` once the warm start has engaged at
         step ``t0`` (module docstring), ``eta`` before and without one."""
         v = self.values
-        if not v[5]:
-            return self.eta
-        return self.eta * max(1.0, self.boost * self.warm / (self.warm + v[3] - v[5]))
+        return boosted(self.eta, self.boost, self.warm, float(v[3]), float(v[5]))
 
     def update(self, exceeded: bool) -> None:
         """Fold in this step's outcome of ``g_s > tau_s s c``."""
@@ -191,6 +189,18 @@ class AdaptiveThreshold:
 #: the warm start engages when the counted exceedances are this improbable under ``alpha``
 ENGAGE_P = 1e-3
 _LOG_ENGAGE = math.log(1.0 / ENGAGE_P)
+
+
+def boosted(eta: float, boost: float, warm: float, n: float, t0: float) -> float:
+    """``eta max(1, K T_0 / (T_0 + n - t0))`` once engaged at ``t0 > 0``, else ``eta`` (module
+    docstring). Plain arithmetic: the compiled online step compiles this same function.
+
+    >>> boosted(0.05, 4.0, 100.0, 50.0, 0.0), boosted(0.05, 4.0, 100.0, 50.0, 50.0)
+    (0.05, 0.2)
+    """
+    if t0 == 0.0:
+        return eta
+    return eta * max(1.0, boost * warm / (warm + n - t0))
 
 
 def implausible(k: float, n: float, alpha: float) -> bool:

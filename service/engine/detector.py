@@ -229,8 +229,9 @@ SCALE_HALFLIFE_MIN = 100.0
 #: (:mod:`.adaptive`): 5 % per counted alarm; the rate bound over N steps is
 #: ``alpha + (log c_max + eta run) / (eta N)``
 ADAPT_RATE = 0.05
-#: the corrections' warm start (:mod:`.adaptive`): the rate starts at ``ADAPT_BOOST`` times
-#: ``eta`` and decays as ``T_0 / (T_0 + n)`` to it, ``T_0 = ADAPT_WARMUP T_c`` online steps
+#: the corrections' warm start (:mod:`.adaptive`): once a test's alarm episodes are
+#: implausible under its rate, its rate jumps to ``ADAPT_BOOST`` times ``eta`` and decays
+#: back as ``T_0 / (T_0 + n - t0)``, ``T_0 = ADAPT_WARMUP T_c`` online steps
 ADAPT_BOOST = 4.0
 ADAPT_WARMUP = 5
 #: a resync moves the history of a channel whose level changed by more than this many sd of
@@ -327,8 +328,9 @@ class DetectorParams(BaseModel):
     )
     adapt_boost: float = Field(
         default=ADAPT_BOOST, ge=1.0, le=100.0,
-        description="the online corrections' warm start: their rate starts this many times "
-        "adapt_rate and decays to it over the first (adapt_boost - 1) adapt_warmup steps",
+        description="the online corrections' warm start: once a test's alarm episodes are "
+        "implausible under its rate, its correction's rate jumps to this many times adapt_rate "
+        "and decays back over (adapt_boost - 1) adapt_warmup steps",
     )  # fmt: skip
     adapt_warmup: int | None = Field(
         default=None, ge=0,
@@ -1421,10 +1423,9 @@ class StreamDetector:
         on = self._on
         if on is None:
             return []
-        corrections = (
-            ("step", on.adaptive), ("cusum", on.adaptive_cusum), ("lower", on.adaptive_lower),
-            ("horizon", None if on.horizon is None else on.horizon.adaptive),
-        )  # fmt: skip
+        corrections = [(test, getattr(on, attr)) for attr, test in _CORRECTIONS]
+        if on.horizon is not None:
+            corrections.append(("horizon", on.horizon.adaptive))
         return [name for name, a in corrections if a is not None and a.t0 > 0]
 
     @property

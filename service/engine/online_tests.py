@@ -32,7 +32,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .adaptive import implausible
+from .adaptive import boosted, implausible
 from .buffer import _write_blend
 from .covariance import _track_step, residual_statistic
 from .horizon import horizon_statistic
@@ -51,6 +51,7 @@ N_PARAMS = 29
 
 
 _implausible = njit(cache=True, inline="always")(implausible)
+_boosted = njit(cache=True, inline="always")(boosted)
 
 
 @njit(cache=True, inline="always")
@@ -64,13 +65,12 @@ def _adapt(exceeded: bool, p: np.ndarray, i: int, v: np.ndarray) -> None:
     x, streak = v[0], v[1]
     if x == 0.0 and streak == 0.0:
         return
-    alpha, eta = p[i], p[i + 1]
+    alpha = p[i]
     if 0.0 < streak <= p[i + 3]:
         v[4] += 1.0  # an episode
         if p[i + 5] != 0.0 and v[5] == 0.0 and _implausible(v[4], v[3], alpha):
             v[5] = v[3]  # the warm start engages
-    if v[5] != 0.0:  # the warm start (AdaptiveThreshold.rate)
-        eta = eta * max(1.0, p[i + 4] * p[i + 5] / (p[i + 5] + v[3] - v[5]))
+    eta = _boosted(p[i + 1], p[i + 4], p[i + 5], v[3], v[5])  # AdaptiveThreshold.rate
     x = x - eta * alpha
     if streak <= p[i + 3]:
         x += eta * (1.0 - alpha) * streak
