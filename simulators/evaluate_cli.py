@@ -179,14 +179,14 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--detector-params",
-        type=_json_object,
+        type=json_object,
         default=None,
         metavar="JSON",
         help="detector parameters set on every configuration, e.g. '{\"parity_learn\": 90000}'",
     )
     parser.add_argument(
         "--plant-params",
-        type=_json_object,
+        type=json_object,
         default=None,
         metavar="JSON",
         help="plant configuration fields set on every plant, e.g. '{\"noise_fraction\": 0.2}'",
@@ -199,7 +199,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _json_object(text: str) -> dict:
+def json_object(text: str) -> dict:
     try:
         value = json.loads(text)
     except json.JSONDecodeError as exc:

@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from .base import SimulatorError
+from .evaluate_cli import json_object
 from .metrics import alarm_metrics
 from .params import IEEE, LTI  # the paper's parameters (Sec. IV)
 
@@ -192,6 +193,7 @@ class Reproduction:
         profile: str = "default",
         windows: str | None = None,
         tests: tuple[str, ...] | None = None,
+        detector_params: dict | None = None,
     ) -> None:
         self.forecaster = forecaster
         # every number is labelled with the forecaster that produced it; random weights say so
@@ -211,6 +213,8 @@ class Reproduction:
             raise SimulatorError(f"windows must be one of {WINDOWS}, got {self.windows!r}")
         #: the secondary detector's tests (None: the profile's)
         self.tests = tests
+        #: :class:`fmguard.engine.DetectorParams` fields set on the secondary detector
+        self.detector_params = dict(detector_params or {})
         self.out = out
         self.figures = figures
         self._groups: dict[str, dict] = {}
@@ -296,6 +300,7 @@ class Reproduction:
             det["threshold"] = self.threshold
         if self.tests is not None:
             det["tests"] = tuple(self.tests)
+        det.update(self.detector_params)
         cfg = DetectorConfig(m=m, **det)
         assert cfg.T_w is not None  # resolved: L + 1 unless given
         det["T_c"] = cfg.calibration_length  # resolved, so the runs and rows say it
@@ -669,6 +674,11 @@ def results_markdown(rows: list[dict], meta: dict) -> str:
         "",
         f"Forecaster: `{json.dumps(meta.get('forecaster_info', {}))}`",
         "",
+        *(
+            [f"Set on the secondary detector: `{json.dumps(meta['detector_params'])}`.", ""]
+            if meta.get("detector_params")
+            else []
+        ),
         "| scenario | detector | trials | nominal FAR | attack alarm rate | detection rate "
         "| median delay | notes |",
         "|---|---|---|---|---|---|---|---|",
@@ -773,6 +783,14 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         help="comma-separated tests of the secondary detector (default: the profile's; e.g. "
         "step,cusum,lower,replay,horizon)",
     )
+    parser.add_argument(
+        "--detector-params",
+        type=json_object,
+        default=None,
+        metavar="JSON",
+        help="secondary detector parameters (DetectorParams fields), e.g. "
+        "'{\"horizon_halflife\": 272}'",
+    )
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
 
@@ -781,6 +799,13 @@ def run(args: argparse.Namespace) -> int:
 
     if args.trials is not None and args.trials < 1:
         raise SystemExit("--trials must be >= 1")
+    from fmguard.engine import DetectorParams
+
+    params = getattr(args, "detector_params", None) or {}
+    unknown = sorted(set(params) - set(DetectorParams.model_fields))
+    if unknown:
+        log.error("--detector-params: not a detector parameter: %s", ", ".join(unknown))
+        return 2
     args.out.mkdir(parents=True, exist_ok=True)
     try:
         forecaster = make_forecaster(args.forecaster)
@@ -797,6 +822,7 @@ def run(args: argparse.Namespace) -> int:
         profile=args.profile,
         windows=args.windows,
         tests=tuple(args.tests.split(",")) if args.tests else None,
+        detector_params=params,
     )
     names = SCENARIOS if args.scenario == "all" else (args.scenario,)
     t = time.perf_counter()
@@ -811,6 +837,7 @@ def run(args: argparse.Namespace) -> int:
         "profile": args.profile,
         "windows": rep.windows,
         "tests": list(rep.tests) if rep.tests else "profile",
+        "detector_params": params,
         "wall_s": time.perf_counter() - t,
     }
     (args.out / "results.json").write_text(json.dumps(rows, indent=2))

@@ -375,6 +375,11 @@ class DetectorParams(BaseModel):
         default=16, ge=2, le=128,
         description="h of the horizon test: samples between a forecast and the one it tests",
     )  # fmt: skip
+    horizon_halflife: float | None = Field(
+        default=None, ge=0.0,
+        description="half-life of the horizon test's own local scale in steps (None: "
+        "scale_halflife; 0: off)",
+    )  # fmt: skip
 
 
 class DetectorConfig(DetectorParams):
@@ -406,6 +411,8 @@ class DetectorConfig(DetectorParams):
         if d.get("scale_halflife") is None:
             T_c = int(d["T_c"])
             d["scale_halflife"] = 0.0 if paper else max(SCALE_HALFLIFE_MIN, 0.2 * T_c)
+        if d.get("horizon_halflife") is None:
+            d["horizon_halflife"] = d["scale_halflife"]
         if d.get("adapt_rate") is None:
             d["adapt_rate"] = 0.0 if paper else ADAPT_RATE
         if d.get("adapt_warmup") is None:
@@ -1331,8 +1338,8 @@ class StreamDetector:
         scores = cross_fitted_scores(Ra)
         tau = self._calibrated_threshold(scores, ma, "horizon", on)
         scale = None
-        if cfg.scale_halflife:
-            scale = LocalScale.from_scores(scores, tau, cfg.scale_halflife)
+        if cfg.horizon_halflife:
+            scale = LocalScale.from_scores(scores, tau, cfg.horizon_halflife)
         adaptive = _adaptive(cfg, "horizon") if cfg.adapt_rate else None
         on.horizon = HorizonTest(np.linalg.inv(sigma), tau, cfg.horizon, clip, scale, adaptive,
                                  None if channels.all() else np.flatnonzero(channels))  # fmt: skip
@@ -1713,8 +1720,8 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
     if "horizon" in s and "horizon" in tests:
         h = s["horizon"]
         scale = None
-        if "scale" in h and cfg.scale_halflife:
-            scale = LocalScale.from_state(h["scale"], cfg.scale_halflife)
+        if "scale" in h and cfg.horizon_halflife:
+            scale = LocalScale.from_state(h["scale"], cfg.horizon_halflife)
         adaptive = _adaptive(cfg, "horizon", h.get("adaptive")) if cfg.adapt_rate else None
         channels = None if h.get("channels") is None else _load(h["channels"], np.int64)
         on.horizon = HorizonTest(_load(h["inv"]), float(h["tau"]), cfg.horizon, _load(h["clip"]),

@@ -96,3 +96,27 @@ def test_windows_put_every_attack_as_far_after_calibration_as_the_paper_does(tmp
     assert g_s["attack_window"] == [81 + 480, 101 + 480] and g_s["eval_window"] == [551, 630]
     with pytest.raises(SimulatorError):
         Reproduction(ar, 1, 0, "exact", tmp_path, windows="mine")
+
+
+def test_detector_params_reach_the_secondary_detector_and_an_unknown_one_exits_2(tmp_path, caplog):
+    """``--detector-params``: fields of :class:`fmguard.engine.DetectorParams` set on the
+    secondary detector (here the horizon test's own local scale half-life and the step
+    test's, both visible in the resolved configuration and in results.md); a name that is no
+    detector parameter exits 2 and names it, before anything runs."""
+    from fmguard.forecasters import make_forecaster
+    from fmguard.simulators.params import IEEE
+    from fmguard.simulators.reproduce import Reproduction
+
+    params = {"horizon_halflife": 272.0, "scale_halflife": 90.0}
+    rep = Reproduction(make_forecaster("ar"), 1, 0, "exact", tmp_path, detector_params=params)
+    _, _, det = rep._windows(IEEE, 34)
+    assert det["horizon_halflife"] == 272.0 and det["scale_halflife"] == 90.0
+    out = tmp_path / "r"
+    rc = main(["reproduce", "lti-stealthy", "--trials", "1", "--out", str(out), "--no-figures",
+               "--detector-params", json.dumps(params)])  # fmt: skip
+    assert rc == 0
+    assert json.dumps(params) in (out / "results.md").read_text()
+    bad = tmp_path / "bad"
+    rc = main(["reproduce", "lti-stealthy", "--out", str(bad), "--detector-params", '{"nope": 1}'])
+    assert rc == 2 and not bad.exists()
+    assert "nope" in caplog.text
