@@ -158,7 +158,7 @@ def test_the_horizon_test_is_published_by_name_and_survives_a_restart(tmp_path):
 
 def test_a_level_shift_is_published_as_an_event_and_counted_in_status(tmp_path):
     """A plant's abrupt level change through the runtime (``resync_level``): the estimates
-    carry ``level_shift`` beside ``resync`` (JSON and binary), the alarms are the onset's few,
+    carry ``level_shift`` beside ``resync`` (JSON and binary), the alarm is the onset's,
     status counts it, and a restart from the snapshot keeps the count."""
     rng = np.random.default_rng(2)
     n, k_a = 900, 700
@@ -178,8 +178,10 @@ def test_a_level_shift_is_published_as_an_event_and_counted_in_status(tmp_path):
             rt.run_round()
         shifted = [e for e in sink.estimates if "level_shift" in (e.get("events") or [])]
         assert all("resync" in e["events"] for e in shifted), encoding
-        assert [e["k"] for e in shifted if e["k"] >= k_a] == [k_a + 3]  # onset + 2, then this
-        assert len([al for al in sink.alarms if al["k"] >= k_a]) == 3
+        # an abrupt onset whose next sample holds the new level re-synchronises there
+        # (``resync_jump``): the onset is the one alarm
+        assert [e["k"] for e in shifted if e["k"] >= k_a] == [k_a + 1]
+        assert len([al for al in sink.alarms if al["k"] >= k_a]) == 1
         count = len(shifted)
         assert rt.status("s")["detection"]["level_shifts"] == count
         rt.stop()  # snapshots every changed stream

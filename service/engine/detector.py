@@ -110,6 +110,28 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    alarmed steps as before, and the context then shows it as the plant's new level from
    the start of the window; the onset-only detections this cost are listed in the README
    ("Evaluating").
+3c. *Abrupt onsets* (``resync_jump``, default profile, since 2026-12-24): where the run's
+   first sample was abrupt (its one-step residual above ``resync_jump`` times the step
+   threshold, 1 by default: the ``step`` test fired on it) and the next sample holds the new
+   level (3b.) and is self-consistent, the resync and the level move happen at that next
+   sample instead of ``resync_after`` samples on: a plant's switch costs its onset's one
+   alarm. A corruption that is not abrupt (a ramp, the smooth Theorem 1 and 2 attacks, noise
+   removal) or does not hold a level keeps the ``resync_after`` samples of quarantine.
+   Measured (forecaster ``ar``, alpha_s = 0.001, the same runs with ``resync_jump = 0``): the
+   water network switching every 30 s 2.17x -> 1.27x over 10 minutes, every 60 s 1.77x ->
+   1.19x, the busy thermal plant 1.46x -> 1.32x, ``cstr`` with a noisy feed 1.35x -> 1.21x
+   (plant variants, seed 3); over 3 minutes ``water`` 1.07x -> 0.95x, ``cstr`` at alpha_s =
+   0.005 1.98x -> 1.44x; the cost: the thermal plant 1.07x -> 1.24x over 3 minutes (a
+   setpoint change's transient after an early resync raised a CUSUM run), a replay caught
+   (two alarms) 3 steps in instead of 1 on the grids (its onset no longer holds two more
+   alarms before the fingerprint fires); ``fmguard reproduce all`` (seeds 0-2) and every
+   other detection of ``fmguard evaluate`` unchanged. Measured and not adopted: resyncing
+   after one held sample whatever the onset (water every 30 s 1.2x too, but the paper grid's
+   Theorem 2 attack lost in one of two 3-minute trials and noise removal on the grids
+   flagged on 45 % / 28 % of its steps instead of 74 % / 63 %: smooth corruptions hold a
+   level too). Leakage, stated: a corruption with an abrupt onset that holds a level and
+   trips no buffer-independent test is re-admitted after 1 alarmed step instead of
+   ``resync_after``.
 4. *Degenerate channels*: a channel the forecaster predicts exactly over calibration
    (constant, or noiseless) is set aside (``degenerate``, reported) instead of restarting
    calibration forever on a singular ``sigma_hat``; if it then moves, the ``constant`` test
@@ -234,6 +256,10 @@ ADAPT_RATE = 0.05
 #: back as ``T_0 / (T_0 + n - t0)``, ``T_0 = ADAPT_WARMUP T_c`` online steps
 ADAPT_BOOST = 4.0
 ADAPT_WARMUP = 5
+#: an alarm run whose first sample's ``g_s`` was above this many times the step threshold (an
+#: abrupt onset: 1, the ``step`` test fired on it), its level held by the next sample,
+#: re-synchronises at that next sample (module doc, 3c.)
+RESYNC_JUMP = 1.0
 #: a resync moves the history of a channel whose level changed by more than this many sd of
 #: the mean of ``resync_after`` residuals (module doc, 3b.)
 LEVEL_Z = 3.0
@@ -309,6 +335,13 @@ class DetectorParams(BaseModel):
         description="a level change re-synchronises in resync_after samples: the previous "
         "measurement also explains a sample, and B's history before the alarm run moves to "
         "the new level (False: the raw forecast alone, the raw buffer as it is)",
+    )
+    resync_jump: float = Field(
+        default=RESYNC_JUMP,
+        ge=0.0,
+        description="with resync_level, an alarm run whose first sample was abrupt (its "
+        "one-step g_s above this many times the step threshold) and whose next sample holds "
+        "the new level re-synchronises at that next sample (0: off, resync_after always)",
     )
     track_halflife: float | None = Field(
         default=None, ge=0.0, description="half-life of sigma_hat tracking in steps (0: off)"
@@ -1025,11 +1058,20 @@ class StreamDetector:
             self._held = self._held + 1 if consistent and level_held else 0
             if self._held:
                 self._level = r.copy() if self._held == 1 else self._level + r
-            if self._consistent >= cfg.resync_steps:
+            # a step of the plant: the run's first sample jumped far outside the noise and
+            # this one holds its level (3c.): re-synchronise now, not resync_after samples on
+            jumped = (
+                self._held == 1
+                and self.consecutive_alarms == 1
+                and cfg.resync_level
+                and cfg.resync_jump > 0
+                and self._jumped(tau_s * c_s * cfg.resync_jump)
+            )
+            if jumped or self._consistent >= cfg.resync_steps:
                 resync = True
                 self._B.copy_from(self._B_raw)
-                if self._held >= cfg.resync_steps and self._move_history(
-                    self._level / self._held, self.consecutive_alarms
+                if (jumped or self._held >= cfg.resync_steps) and self._move_history(
+                    self._level / self._held, self.consecutive_alarms, self._held
                 ):  # a level change, not a trajectory: the window shows the new level
                     self.level_shifts += 1
                     events.append("level_shift")
@@ -1069,11 +1111,21 @@ class StreamDetector:
             step = replace(step, events=(*step.events, "recalibrate"))
         return step
 
-    def _move_history(self, d: np.ndarray, run: int) -> bool:
+    def _jumped(self, limit: float) -> bool:
+        """The alarm run's first sample (the newest in the raw ring, read at the run's second
+        step) was abrupt: its one-step residual against the forecast that stands in ``B`` for
+        it (what was tested) has ``g > limit`` (module doc, 3c.)."""
+        if self._B_raw.n < 2:
+            return False
+        g, _, _ = self._statistic(self._B_raw.newest(), self._B.newest())
+        return bool(g > limit)
+
+    def _move_history(self, d: np.ndarray, run: int, n: int) -> bool:
         """At a resync (module doc, 3b.): add ``d``, the mean residual of the self-consistent
         samples against ``B``'s forecasts, to the values of the re-synchronised ``B`` older
         than the alarm run's ``run`` samples, on the channels where ``d`` stands out of
-        their noise (``|d_i| > 3 sd_i / sqrt(resync_after)``, ``sd_i`` from ``sigma_hat``;
+        their noise (``|d_i| > 3 sd_i / sqrt(n)``, ``n`` the held samples averaged, ``sd_i`` from
+        ``sigma_hat``;
         active channels only), so the forecaster's window shows the plant at its new level
         instead of a jump; whether anything moved. (The residuals against ``B``'s forecasts,
         forecasts of forecasts while the run lasts, not the jump in the measurements, the
@@ -1088,7 +1140,7 @@ class StreamDetector:
             return False
         sd = np.full(self.m, np.inf)
         sd[on.active] = np.sqrt(np.diag(self.sigma_hat))
-        move = np.abs(d) > LEVEL_Z * sd / np.sqrt(max(1, self.config.resync_steps))
+        move = np.abs(d) > LEVEL_Z * sd / np.sqrt(max(1, n))
         if not move.any():
             return False
         shift = np.where(move, d, 0.0)[:, None]

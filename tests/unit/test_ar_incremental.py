@@ -334,7 +334,9 @@ def test_step_batch_with_keys_tracks_the_full_refit_through_alarms():
     ys = [np.sin(0.05 * (s + 1) * t + np.arange(m)) + rng.normal(0, 0.05, (n, m)) for s in range(S)]
     for y in ys[:2]:
         y[400:430] += 3.0  # an alarm run: buffers protected, raw buffer forecast too
-    cfg = DetectorConfig(m=m, L=60, T_c=200, alpha_s=0.01)
+    # resync_jump off: each offset keeps resync_after samples of quarantine (raw forecasts)
+    # instead of one (an abrupt onset that holds its level)
+    cfg = DetectorConfig(m=m, L=60, T_c=200, alpha_s=0.01, resync_jump=0.0)
     inc_dets = [StreamDetector(cfg) for _ in range(S)]
     full_dets = [StreamDetector(cfg) for _ in range(S)]
     inc, full = ARForecaster(), ARForecaster(incremental=False)

@@ -459,3 +459,48 @@ def test_a_level_change_costs_its_onset_and_the_resync_not_a_ringing_run():
     assert np.all(np.abs(old[:2].mean(axis=1) - new[:2].mean(axis=1)) < 0.3)
     raw_old = y[events[0] + 11 - 50 : events[0] + 11 - 20]
     assert np.allclose(old[2:], raw_old[:, 2:].T)
+
+
+def test_an_abrupt_level_change_costs_its_onset_alone_and_a_gradual_one_its_resync_after():
+    """``resync_jump`` (module doc, 3c.): a level step whose first sample fires the step test
+    and whose next sample holds the new level is re-synchronised at that next sample (one
+    alarm an event, ``resync`` and ``level_shift`` at ``k + 1``); the same change spread over
+    8 samples is not held at ``k + 1`` and keeps the ``resync_after`` samples of
+    quarantine (its leakage is unchanged); with ``resync_jump = 0`` a step costs 3 as
+    before."""
+    rng = np.random.default_rng(11)
+    m, n = 4, 3200
+    base = ou_channels(n, m, rng, tau=200.0, noise=0.05) * 0.2
+    events = np.arange(1100, n - 200, 400)
+    ar = make_forecaster("ar")
+
+    def run(ramp, **params):
+        y = base.copy()
+        for j, k in enumerate(events):
+            sign = 1.0 if j % 2 == 0 else -1.0
+            y[k:, :2] += sign * 1.5 * np.minimum(1.0, np.arange(1, n - k + 1) / ramp)[:, None]
+        det = StreamDetector(DetectorConfig(m=m, L=50, T_c=400, alpha_s=0.005, **params))
+        steps = [det.step(v, ar) for v in y]
+        alarms = np.array([s.alarm for s in steps])
+        first_resync = []
+        for k in events:
+            assert alarms[k], k  # every onset is reported
+            after = [s.k - 1 - k for s in steps[k : k + 40] if "resync" in s.events]
+            first_resync.append(after[0] if after else None)
+        return [int(alarms[k : k + 40].sum()) for k in events], first_resync, steps
+
+    per_event, first, steps = run(1)
+    assert first == [1] * len(events), first
+    # the onset alone (one event of five had a single later alarm at 1.08x the threshold:
+    # the step test's nominal 0.25 % over the 200 samples read here)
+    assert sum(per_event) <= len(events) + 1, per_event
+    shifts = {s.k - 1 for s in steps if "level_shift" in s.events}
+    assert {int(k) + 1 for k in events} <= shifts
+    between = np.concatenate([[s.alarm for s in steps[k + 40 : k + 400]] for k in events])
+    assert between.mean() < 0.02
+    fast = sum(per_event)
+    per_event, first, _ = run(1, resync_jump=0.0)
+    assert max(per_event) <= 3 and all(f is not None and f >= 3 for f in first), (per_event, first)
+    assert sum(per_event) >= fast + 2 * len(events) - 1, per_event
+    per_event, first, _ = run(8)
+    assert all(f is None or f >= 3 for f in first), first  # never re-admitted at k + 1
