@@ -247,6 +247,12 @@ _SUBSPACE_LAM = 1.0 - 2.0 ** (-1.0 / SUBSPACE_HALFLIFE)
 #: follows a heteroscedastic feed more closely and hands a slow attacker more (measured with
 #: the paper's short windows, T_c = 20: a 4-step half-life halved the stealthy detections)
 SCALE_HALFLIFE_MIN = 100.0
+#: the horizon test's own local scale (:mod:`.horizon`) has this many times the step test's
+#: half-life: consecutive ``h``-step scores share ``h - 1`` steps, so an average over the
+#: same number of steps holds about ``h`` times fewer independent ones, and a smooth attack
+#: near the horizon threshold raised the shorter one within its own length (the paper grid's
+#: Theorem 2 attack, 51 steps: ``s_h`` 1.04 -> 1.41 in the two trials of 30 it was missed)
+HORIZON_HALFLIFE_FACTOR = 2.0
 #: the online correction rate ``eta`` of the step and both CUSUM thresholds
 #: (:mod:`.adaptive`): 5 % per counted alarm; the rate bound over N steps is
 #: ``alpha + (log c_max + eta run) / (eta N)``
@@ -410,7 +416,7 @@ class DetectorParams(BaseModel):
     )  # fmt: skip
     horizon_halflife: float | None = Field(
         default=None, ge=0.0,
-        description="half-life of the horizon test's own local scale in steps (None: "
+        description="half-life of the horizon test's own local scale in steps (None: twice "
         "scale_halflife; 0: off)",
     )  # fmt: skip
 
@@ -445,7 +451,7 @@ class DetectorConfig(DetectorParams):
             T_c = int(d["T_c"])
             d["scale_halflife"] = 0.0 if paper else max(SCALE_HALFLIFE_MIN, 0.2 * T_c)
         if d.get("horizon_halflife") is None:
-            d["horizon_halflife"] = d["scale_halflife"]
+            d["horizon_halflife"] = HORIZON_HALFLIFE_FACTOR * float(d["scale_halflife"])
         if d.get("adapt_rate") is None:
             d["adapt_rate"] = 0.0 if paper else ADAPT_RATE
         if d.get("adapt_warmup") is None:

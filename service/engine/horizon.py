@@ -74,6 +74,19 @@ steps stays within the ``h``-step forecast noise is not seen; one slower than th
 scale's half-life raises ``s_h`` and is absorbed, as for the step test; an attacker who
 makes the one-step tests fire every ``h`` samples keeps this test quiet (and is reported by
 them).
+
+The local scale's half-life is ``horizon_halflife``, by default twice the step test's
+(:data:`fmguard.engine.detector.HORIZON_HALFLIFE_FACTOR`; since 2026-12-24): consecutive
+``g_h`` share ``h - 1`` steps, so the same half-life averages about ``h`` times fewer
+independent scores, and a smooth attack that holds ``g_h`` near its threshold raised the
+shorter one within its own length. Measured (forecaster ``ar``, ``fmguard reproduce
+ieee14-stealthy``, 10 trials a seed): with the step's half-life (136 steps on the grid)
+9, 9 and 10 trials detected at seeds 0-2, the missed trial at seed 0 peaking at 0.93 of its
+threshold while ``s_h`` climbed 1.04 -> 1.41 in the attack's 51 steps; with twice it 10, 10
+and 10 (200 and 600 steps: the same); at seeds 4 and 5 9 and 9 with either (the missed
+trial's ``g_h`` peaks at 0.83 of its threshold, ``s_h`` at 1.02-1.12: within the noise).
+Nominal rates moved by at most 0.06x (``fmguard evaluate`` over 3 minutes and the hour, the
+plant variants, ``experiments/univariate.py``).
 """
 
 from __future__ import annotations

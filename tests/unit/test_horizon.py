@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 from fmguard.engine import DetectorConfig, StreamDetector, prefetch, step_batch
 from fmguard.engine.detector import BUDGET, TESTS, longest_run
 from fmguard.forecasters import make_forecaster
@@ -55,6 +56,24 @@ def test_a_smooth_single_sensor_attack_is_seen_h_steps_later(tmp_path: Path):
         assert row["nominal_far"] <= 2 * 0.005, row
     assert rate["horizon"] >= 0.9, rate
     assert rate["one-step"] <= 0.6, rate  # what the horizon test adds
+
+
+@pytest.mark.slow
+def test_its_local_scale_does_not_absorb_the_paper_grids_theorem2_attack(tmp_path: Path):
+    """The Theorem 2 attack on the paper's IEEE-14 grid (``ieee14-stealthy``, 51 steps) keeps
+    the horizon statistic near its threshold for most of its length; a horizon scale with the
+    step test's half-life (136 steps here) rose within it (1.04 -> 1.41 in the missed trial)
+    and lost one trial of 10 at seed 0; the default, twice that, catches all 10, at the same
+    nominal rate."""
+    ar = make_forecaster("ar")
+    rows = {}
+    for name, params in (("default", {}), ("step's half-life", {"horizon_halflife": 136.0})):
+        rep = Reproduction(ar, 10, 0, "exact", tmp_path / name, figures=False,
+                           detector_params=params)  # fmt: skip
+        rows[name] = next(r for r in rep.run("ieee14-stealthy") if r["detector"] == "g_s")
+    assert rows["default"]["detection_rate"] == 1.0, rows
+    assert rows["step's half-life"]["detection_rate"] <= 0.9, rows  # what the longer one adds
+    assert rows["default"]["nominal_far"] <= 2 * 0.001, rows
 
 
 def _phase_slip(n: int, m: int, k_a: int, seed: int) -> np.ndarray:
