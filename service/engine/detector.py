@@ -147,7 +147,13 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    of calibration is no evidence for ``lower`` (the stated cost: a freeze of such a feed is
    flagged only once it outlasts that); ``repeat_allowance`` raises that allowance for a feed
    the operator knows to stall (a metrics exporter, report by exception), at the same stated
-   cost: a freeze shorter than the allowance is not flagged by ``lower``.
+   cost: a freeze shorter than the allowance is not flagged by ``lower``. Where the sample
+   vector repeated exactly on more than half of calibration's samples
+   (:data:`HELD_FRACTION`), the CUSUMs' reference is the scores of the samples that moved
+   (a reference mostly of ties at zero ranks every moving sample at its top, and the upper
+   CUSUM then alarmed every few dozen samples of a noisy stretch: 3.0-3.5 % of the online
+   steps of two series of ``experiments/univariate.py``, 0.03-0.09 % after), and with fewer
+   than :data:`MIN_MOVING` of those both CUSUMs are off, with the reason.
 6. *Thresholds that hold for hours* (:mod:`.adaptive`): ``step`` compares ``g_s`` with
    ``tau_s s c`` and each CUSUM its sum with its threshold times its own factor, every factor
    ``>= 1`` corrected online from that test's own isolated alarms (adaptive conformal
@@ -280,6 +286,9 @@ HORIZON_CLIP = 3.0
 MIN_EMPIRICAL = 40
 #: fewest calibration samples to learn the channel subspace
 MIN_STRUCTURE = 100
+#: fewest calibration samples that moved (not an exact repeat of the previous sample vector)
+#: for the CUSUMs' reference scores, where calibration held its value (module doc, 5.)
+MIN_MOVING = 100
 #: fewest calibration samples to measure the replay near-match rate (every pair within H)
 MIN_REPLAY = 20
 
@@ -1284,8 +1293,15 @@ class StreamDetector:
         self.sigma_hat = sigma_hat
         self.sigma_hat_inv = np.linalg.inv(sigma_hat)
         on.sigma_cal = sigma_hat
-        on.scores = NormalScores(scores)
-        on.repeats = longest_run(np.all(Y[1:] == Y[:-1], axis=1))
+        repeat = np.zeros(n, dtype=bool)
+        repeat[1:] = np.all(Y[1:] == Y[:-1], axis=1)
+        on.repeats = longest_run(repeat[1:])
+        # the CUSUMs' reference: where calibration mostly held its value, the scores of the
+        # samples that moved (a reference of ties at zero ranks every moving sample at its
+        # top: module doc, 5.)
+        held = repeat.mean() > HELD_FRACTION
+        moved = scores[~repeat] if held else scores
+        on.scores = NormalScores(moved if moved.size else scores)
         if cfg.scale_halflife:
             on.scale = LocalScale.from_scores(scores, self.tau_s, cfg.scale_halflife)
         tests = set(cfg.tests or ())
@@ -1293,9 +1309,17 @@ class StreamDetector:
             empty = np.zeros((0, self.m))
             D, R_1 = horizon or (empty, empty)
             self._calibrate_horizon(on, D, R_1, Y, sigma_hat)
-        if "cusum" in tests or "lower" in tests:
+        if ("cusum" in tests or "lower" in tests) and moved.size < MIN_MOVING:
+            for t in ("cusum", "lower"):
+                if t in tests:
+                    on.off[t] = (
+                        f"the sample vector repeated exactly on {n - moved.size} of {n} "
+                        f"calibration samples: {moved.size} that moved are too few "
+                        f"(< {MIN_MOVING}) for the CUSUMs' reference"
+                    )
+        elif "cusum" in tests or "lower" in tests:
             # the calibration scores are in time order: their serial correlation sizes v
-            on.cusum = _cusum(n, cfg, tests, long_run_factor(on.scores.many(scores)))
+            on.cusum = _cusum(moved.size, cfg, tests, long_run_factor(on.scores.many(moved)))
         _attach_corrections(on, cfg, tests, {})
         if cfg.track_halflife:
             on.tracker = CovarianceTracker(sigma_hat, cfg.track_halflife)

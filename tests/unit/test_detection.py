@@ -390,6 +390,46 @@ def test_exact_repeats_alarm_lower_only_beyond_what_calibration_repeated():
     assert np.mean(lower["continuous"][30:]) >= 0.9
 
 
+def test_a_calibration_window_that_held_its_value_turns_the_cusums_off_with_the_reason():
+    """A feed that held its value through calibration but for one level step, then alternates
+    noisy and held stretches: the CUSUMs' reference would be ties at zero, every noisy
+    sample its top rank and the upper CUSUM an alarm every few dozen samples (3.5 % of the
+    online steps here, as on a series of ``experiments/univariate.py``). With fewer than
+    ``MIN_MOVING`` calibration
+    samples that moved, both CUSUMs are off with the reason (status ``tests_off``, kept by a
+    snapshot) and the stream stays near its budget. Where calibration held its value on more
+    than half of its samples but enough moved, the reference is the scores of those that
+    moved; a counted feed (repeats in a minority of samples) keeps every score."""
+    from fmguard.engine.detector import MIN_MOVING
+
+    rng = np.random.default_rng(16)
+    y = np.full(4000, 5.0)
+    y[400:] += 1.5  # one level step inside calibration
+    for start in range(900, 4000, 600):
+        y[start : start + 300] = 6.0 + rng.normal(0, 1, min(300, 4000 - start))
+    ar = make_forecaster("ar")
+    det = StreamDetector(DetectorConfig(m=1, L=30, T_c=500, alpha_s=0.005))
+    steps = [det.step(np.array([v]), ar) for v in y]
+    assert det.phase.value == "online"
+    assert det._on.cusum is None and {"cusum", "lower"} <= set(det._on.off)
+    assert "repeated exactly" in det._on.off["cusum"]
+    online = [s.alarm for s in steps if s.phase.value == "online"]
+    assert np.mean(online) <= 2 * 0.005, np.mean(online)
+    restored = StreamDetector.from_state(json.loads(json.dumps(det.to_state())))
+    assert restored._on.cusum is None and restored._on.off == det._on.off
+    counts = rng.poisson(20, size=(1400, 1)).astype(float)
+    det = StreamDetector(DetectorConfig(m=1, L=30, T_c=500, alpha_s=0.005))
+    for v in counts:
+        det.step(v, ar)
+    assert det._on.cusum is not None and det._on.repeats > 0 and det._on.scores.n == 500
+    mostly_held = np.repeat(rng.normal(0, 1, 700), 3)[:, None]  # each value held 3 samples
+    det = StreamDetector(DetectorConfig(m=1, L=30, T_c=500, alpha_s=0.005))
+    for v in mostly_held:
+        det.step(v, ar)
+    assert det._on.cusum is not None
+    assert MIN_MOVING <= det._on.scores.n < 250  # the calibration samples that moved
+
+
 def test_a_repeat_allowance_keeps_known_stalls_quiet_and_flags_a_longer_freeze():
     """A metric feed that stalls for 60 samples now and then (``repeat_allowance=120``, the
     operator's knowledge of the feed): no ``lower`` alarm in any stall, where the default
