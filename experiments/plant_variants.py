@@ -114,6 +114,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--alpha-s", type=float, default=0.001)
     p.add_argument("--only", default=None, help="variant names, comma-separated")
     p.add_argument("--out", type=Path, default=Path("bench-out/variants"))
+    p.add_argument("--detector-params", default="{}", help="DetectorParams fields as JSON")
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     only = set(a.only.split(",")) if a.only else None
@@ -122,7 +123,9 @@ def main(argv: list[str] | None = None) -> None:
                  "variants": []}  # fmt: skip
     lines = [
         f"# The default profile on plant variants (forecaster `ar`, alpha_s = {a.alpha_s:g}, "
-        f"{a.minutes:g} minutes, {a.trials} trials, seed {a.seed})",
+        f"{a.minutes:g} minutes, {a.trials} trials, seed {a.seed}"
+        + (f", detector parameters `{a.detector_params}`" if json.loads(a.detector_params) else "")
+        + ")",
         "",
         "| variant | what changes | nominal alarm rate (x alpha_s) | longest nominal run "
         "| alarms by test (attack-free) | detection rate / median delay (steps) |",
@@ -132,7 +135,8 @@ def main(argv: list[str] | None = None) -> None:
         if only and name not in only:
             continue
         res = run_evaluation(plant, ATTACKS, "default", a.minutes, a.trials, seed=a.seed,
-                             alpha_s=a.alpha_s, plant_params=params)  # fmt: skip
+                             alpha_s=a.alpha_s, plant_params=params,
+                             detector_params=json.loads(a.detector_params))  # fmt: skip
         rows = [r.model_dump() for r in res.rows]
         doc["forecaster"] = res.forecaster
         doc["variants"].append({"name": name, "plant": plant, "plant_params": params,
