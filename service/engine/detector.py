@@ -235,16 +235,16 @@ FOLDS = 5
 #: the small downward shift of online scores against the cross-fitted ones (about -0.1)
 LOWER_KAPPA = 1.0
 #: the CUSUMs' ceiling, in steps of each side's drift above its threshold (:mod:`.sequential`;
-#: 0: none, the default). A nominal CUSUM alarm then ends about that many steps after its
-#: evidence; the cost is coverage of a persistent attack with weak evidence, whose ``S`` dips
-#: below the threshold from the ceiling. Measured (``fmguard evaluate``, forecaster ``ar``,
-#: 3 minutes, 2 trials): noise removal on the thermal plant flagged on 98 % of its steps
-#: without, 85 / 91 / 96 % with 3 / 6 / 10; on the tank 88 % against 82 / 84 / 86 %; the
-#: nominal runs it shortened were few (an hour of ``metric``: 19.7x -> 17.4x alpha_s, run
-#: 51 -> 46; the coarsely quantised tank variant at alpha_s 0.005: run 42 -> 26), the
-#: physical plants' hours and ``fmguard reproduce`` (seeds 0-2) unchanged with 3. So it is
-#: per stream, for a feed whose operator prefers alarms that end with their evidence.
-CUSUM_CEILING = 0.0
+#: 0: none). A CUSUM alarm then ends about that many steps after its evidence instead of as
+#: long after it as the evidence lasted; the cost is coverage of a persistent attack with weak
+#: evidence, whose ``S`` dips below the threshold from the ceiling. Measured (``fmguard
+#: evaluate``, forecaster ``ar``, 3 minutes, 2 trials): noise removal on the thermal plant
+#: flagged on 98 % of its steps without, 85 / 91 / 95-96 / 96 % with 3 / 6 / 10 / 30; on the
+#: tank 88-89 % against 82 / 84 / 86 / 87.5 %. The default since 2026-12-24 is 30: on
+#: univariate series a 507-sample freeze left the lower CUSUM alarming through the next 549
+#: noisy samples (``experiments/univariate.py --seeds 6``: a run of 1,113 without, 519 with
+#: 30: the freeze itself, flagged), and every nominal rate over 3 minutes was the same.
+CUSUM_CEILING = 30.0
 #: half-life (steps) of the subspace test's level tracking on non-alarmed samples
 SUBSPACE_HALFLIFE = 250.0
 _SUBSPACE_LAM = 1.0 - 2.0 ** (-1.0 / SUBSPACE_HALFLIFE)

@@ -40,9 +40,11 @@ gives (exactly that for first alarms, lower in alarmed steps: runs are shorter).
 Cost, stated and measured: a persistent attack whose evidence per step is weak sits close to
 the ceiling and dips below the threshold on a step that happens to look nominal (a noise
 removal on the thermal plant was flagged on 98 % of its steps without a ceiling, 85 % with
-``R = 3``, 96 % with 10; ``fmguard evaluate``, forecaster ``ar``), and the nominal runs it
-shortened were few. So the default profile has no ceiling (``cusum_ceiling = 0``); it is a
-per-stream choice.
+``R = 3``, 96 % with 10 and 30; ``fmguard evaluate``, forecaster ``ar``). The default
+profile's ceiling is ``R = 30`` (``cusum_ceiling``, since 2026-12-24; it had none before):
+large enough to cost noise removal's coverage 1-2 points, small enough that the alarm after
+a long freeze ends about 30 steps after it (a 507-sample freeze of a univariate feed left the
+uncapped lower side alarming through the next 549 noisy samples).
 
 Serial correlation: one-step residuals of a real plant are not quite white, and a CUSUM sums
 scores, so positively correlated scores cross ``h`` far more often than independent ones
