@@ -1073,8 +1073,9 @@ class StreamDetector:
             self._held = self._held + 1 if consistent and level_held else 0
             if self._held:
                 self._level = r.copy() if self._held == 1 else self._level + r
-            # a step of the plant: the run's first sample jumped far outside the noise and
-            # this one holds its level (3c.): re-synchronise now, not resync_after samples on
+            # an abrupt onset: the run's first sample fired the step test (its g_s above
+            # resync_jump times the threshold) and this one holds its level (3c.):
+            # re-synchronise now, not resync_after samples on
             jumped = (
                 self._held == 1
                 and self.consecutive_alarms == 1
@@ -1309,7 +1310,7 @@ class StreamDetector:
             empty = np.zeros((0, self.m))
             D, R_1 = horizon or (empty, empty)
             self._calibrate_horizon(on, D, R_1, Y, sigma_hat)
-        if ("cusum" in tests or "lower" in tests) and moved.size < MIN_MOVING:
+        if ("cusum" in tests or "lower" in tests) and held and moved.size < MIN_MOVING:
             for t in ("cusum", "lower"):
                 if t in tests:
                     on.off[t] = (

@@ -428,6 +428,10 @@ def test_a_calibration_window_that_held_its_value_turns_the_cusums_off_with_the_
         det.step(v, ar)
     assert det._on.cusum is not None
     assert MIN_MOVING <= det._on.scores.n < 250  # the calibration samples that moved
+    short = StreamDetector(DetectorConfig(m=1, L=10, T_c=60, alpha_s=0.005))
+    for v in rng.normal(0, 1, (200, 1)):
+        short.step(v, ar)
+    assert short._on.cusum is not None  # a short window that moved keeps them (T_c < 100)
 
 
 def test_a_repeat_allowance_keeps_known_stalls_quiet_and_flags_a_longer_freeze():
