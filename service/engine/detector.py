@@ -55,9 +55,9 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
 2. *More tests, one budget* (:mod:`.sequential`, :mod:`.subspace`, :mod:`.replay`): beside the
    per-step ``g_s`` (``step``), an upper CUSUM on the normal scores of ``g_s`` (``cusum``:
    sustained small shifts, ramps), a lower one (``lower``: frozen sensors, replayed constants,
-   vanished noise; with ``cusum_ceiling``, opt-in, each is held at most that many steps of
-   its drift above its threshold, so that an alarm ends with its evidence: :mod:`.sequential`,
-   it never adds an alarm), a replay fingerprint (``replay``) and the horizon test (``horizon``,
+   vanished noise; with ``cusum_ceiling`` (30 by default), each is held at most that many
+   steps of its drift above its threshold, so that an alarm ends with its evidence:
+   :mod:`.sequential`, it never adds an alarm), a replay fingerprint (``replay``) and the horizon test (``horizon``,
    :mod:`.horizon`: each measurement against the forecast made ``h`` steps before it,
    for smooth corruption a one-step forecaster follows); opt-in, the measurement against
    the channel subspace of calibration (``subspace`` per step, ``subspace_mean`` windowed,
