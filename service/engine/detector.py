@@ -58,9 +58,9 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    vanished noise; with ``cusum_ceiling`` (30 by default), each is held at most that many
    steps of its drift above its threshold, so that an alarm ends with its evidence:
    :mod:`.sequential`, it never adds an alarm), a replay fingerprint (``replay``) and the
-   horizon test (``horizon``, :mod:`.horizon`: each measurement against the forecast made ``h`` steps before it,
-   for smooth corruption a one-step forecaster follows); opt-in, the measurement against
-   the channel subspace of calibration (``subspace`` per step, ``subspace_mean`` windowed,
+   horizon test (``horizon``, :mod:`.horizon`: each measurement against the forecast made
+   ``h`` steps before it, for smooth corruption a one-step forecaster follows); opt-in, the
+   measurement against the channel subspace of calibration (``subspace`` per step, ``subspace_mean`` windowed,
    ``subspace_cusum``: a bias on a few coupled channels, for as long as it lasts; not in the
    default set, see :data:`BUDGET` for what they cost on plants whose calibration window
    does not span their operating range), and the cross-channel ``parity`` test
