@@ -52,23 +52,24 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    so the scores are out-of-sample): conformal where the window has enough scores for
    ``alpha``, a peaks-over-threshold tail fit where not, and never below the ``exact`` F
    value; ``sigma_hat`` then follows the plant slowly on non-alarmed residuals.
-2. *More tests, one budget* (:mod:`.sequential`, :mod:`.subspace`, :mod:`.replay`): beside the
-   per-step ``g_s`` (``step``), an upper CUSUM on the normal scores of ``g_s`` (``cusum``:
-   sustained small shifts, ramps), a lower one (``lower``: frozen sensors, replayed constants,
-   vanished noise; with ``cusum_ceiling`` (30 by default), each is held at most that many
-   steps of its drift above its threshold, so that an alarm ends with its evidence:
-   :mod:`.sequential`, it never adds an alarm), a replay fingerprint (``replay``) and the
-   horizon test (``horizon``, :mod:`.horizon`: each measurement against the forecast made
-   ``h`` steps before it, for smooth corruption a one-step forecaster follows); opt-in, the
-   measurement against the channel subspace of calibration (``subspace`` per step, ``subspace_mean`` windowed,
-   ``subspace_cusum``: a bias on a few coupled channels, for as long as it lasts; not in the
-   default set, see :data:`BUDGET` for what they cost on plants whose calibration window
-   does not span their operating range), and the cross-channel ``parity`` test
-   (:mod:`.parity`, opt-in: constraints between channels learned online over minutes, for
-   grids and other plants with algebraic coupling). ``alpha_s`` is the budget of the default tests
-   together: each gets a share (:data:`BUDGET`), so by the union bound the stream's nominal
-   alarm rate is at most ``alpha_s`` under the tests' assumptions (exchangeable, independent
-   calibration-like scores). Each alarm names the tests that fired.
+2. *More tests, one budget* (:mod:`.sequential`, :mod:`.subspace`, :mod:`.replay`): beside
+   the per-step ``g_s`` (``step``), an upper CUSUM on the normal scores of ``g_s``
+   (``cusum``: sustained small shifts, ramps), a lower one (``lower``: frozen sensors,
+   replayed constants, vanished noise; with ``cusum_ceiling`` (30 by default), each is held
+   at most that many steps of its drift above its threshold, so that an alarm ends with its
+   evidence: :mod:`.sequential`, it never adds an alarm), a replay fingerprint (``replay``)
+   and the horizon test (``horizon``, :mod:`.horizon`: each measurement against the forecast
+   made ``h`` steps before it, for smooth corruption a one-step forecaster follows); opt-in,
+   the measurement against the channel subspace of calibration (``subspace`` per step,
+   ``subspace_mean`` windowed, ``subspace_cusum``: a bias on a few coupled channels, for as
+   long as it lasts; not in the default set, see :data:`BUDGET` for what they cost on plants
+   whose calibration window does not span their operating range), and the cross-channel
+   ``parity`` test (:mod:`.parity`, opt-in: constraints between channels learned online over
+   minutes, for grids and other plants with algebraic coupling). ``alpha_s`` is the budget
+   of the default tests together: each gets a share (:data:`BUDGET`), so by the union bound
+   the stream's nominal alarm rate is at most ``alpha_s`` under the tests' assumptions
+   (exchangeable, independent calibration-like scores). Each alarm names the tests that
+   fired.
 3. *No lock-in* (quarantine and re-synchronisation): the protected buffer ``B`` keeps
    forecasts in place of alarmed samples, and a raw buffer keeps the measurements. While
    alarms last, the forecaster also runs on the raw buffer; once ``resync_after``
