@@ -799,12 +799,14 @@ def run(args: argparse.Namespace) -> int:
 
     if args.trials is not None and args.trials < 1:
         raise SystemExit("--trials must be >= 1")
+    from fmguard.api.config import one_line  # "field: message; ..." of a pydantic error
     from fmguard.engine import DetectorParams
 
-    params = getattr(args, "detector_params", None) or {}
-    unknown = sorted(set(params) - set(DetectorParams.model_fields))
-    if unknown:
-        log.error("--detector-params: not a detector parameter: %s", ", ".join(unknown))
+    params = args.detector_params or {}
+    try:  # an unknown name or a bad value, before anything runs
+        DetectorParams.model_validate(params)
+    except ValueError as exc:
+        log.error("--detector-params: %s", one_line(exc))
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     try:

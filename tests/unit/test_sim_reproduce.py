@@ -102,7 +102,8 @@ def test_detector_params_reach_the_secondary_detector_and_an_unknown_one_exits_2
     """``--detector-params``: fields of :class:`fmguard.engine.DetectorParams` set on the
     secondary detector (here the horizon test's own local scale half-life and the step
     test's, both visible in the resolved configuration and in results.md); a name that is no
-    detector parameter exits 2 and names it, before anything runs."""
+    detector parameter, or a value out of its bounds, exits 2 and names it, before anything
+    runs."""
     from fmguard.forecasters import make_forecaster
     from fmguard.simulators.params import IEEE
     from fmguard.simulators.reproduce import Reproduction
@@ -120,3 +121,7 @@ def test_detector_params_reach_the_secondary_detector_and_an_unknown_one_exits_2
     rc = main(["reproduce", "lti-stealthy", "--out", str(bad), "--detector-params", '{"nope": 1}'])
     assert rc == 2 and not bad.exists()
     assert "nope" in caplog.text
+    rc = main(["reproduce", "lti-stealthy", "--out", str(bad), "--detector-params",
+               '{"resync_jump": -1}'])  # fmt: skip
+    assert rc == 2 and not bad.exists()
+    assert "resync_jump: Input should be greater than or equal to 0" in caplog.text
