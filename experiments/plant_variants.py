@@ -114,7 +114,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--alpha-s", type=float, default=0.001)
     p.add_argument("--only", default=None, help="variant names, comma-separated")
     p.add_argument("--out", type=Path, default=Path("bench-out/variants"))
-    p.add_argument("--detector-params", default="{}", help="DetectorParams fields as JSON")
+    p.add_argument("--detector-params", type=json.loads, default={},
+                   help="DetectorParams fields as JSON")  # fmt: skip
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     only = set(a.only.split(",")) if a.only else None
@@ -124,7 +125,7 @@ def main(argv: list[str] | None = None) -> None:
     lines = [
         f"# The default profile on plant variants (forecaster `ar`, alpha_s = {a.alpha_s:g}, "
         f"{a.minutes:g} minutes, {a.trials} trials, seed {a.seed}"
-        + (f", detector parameters `{a.detector_params}`" if json.loads(a.detector_params) else "")
+        + (f", detector parameters `{json.dumps(a.detector_params)}`" if a.detector_params else "")
         + ")",
         "",
         "| variant | what changes | nominal alarm rate (x alpha_s) | longest nominal run "
@@ -136,7 +137,7 @@ def main(argv: list[str] | None = None) -> None:
             continue
         res = run_evaluation(plant, ATTACKS, "default", a.minutes, a.trials, seed=a.seed,
                              alpha_s=a.alpha_s, plant_params=params,
-                             detector_params=json.loads(a.detector_params))  # fmt: skip
+                             detector_params=a.detector_params)  # fmt: skip
         rows = [r.model_dump() for r in res.rows]
         doc["forecaster"] = res.forecaster
         doc["variants"].append({"name": name, "plant": plant, "plant_params": params,

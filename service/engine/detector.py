@@ -1311,7 +1311,7 @@ class StreamDetector:
             empty = np.zeros((0, self.m))
             D, R_1 = horizon or (empty, empty)
             self._calibrate_horizon(on, D, R_1, Y, sigma_hat)
-        if ("cusum" in tests or "lower" in tests) and held and moved.size < MIN_MOVING:
+        if held and moved.size < MIN_MOVING:
             for t in ("cusum", "lower"):
                 if t in tests:
                     on.off[t] = (
