@@ -85,8 +85,9 @@ class Detection(BaseModel):
     plant looks like its calibration window; a warning when it is far above), and
     ``local_scale``, the factor the upper-tail tests' threshold carries now (1 on data like
     the calibration window; above 1 in a louder regime, ``fmguard.engine.scale``), and
-    ``threshold_factor``, the online correction ``c`` on the step threshold (1 until the
-    test's isolated alarms run above its rate; at ``adapt_max`` the rate is no longer held,
+    ``threshold_factor``, the online correction ``c`` on the step threshold (1 at the start,
+    above 1 while the test's isolated alarms run above its rate, down to ``adapt_min`` while
+    they run below it; at ``adapt_max`` the rate is no longer held,
     ``fmguard.engine.adaptive``), ``cusum_factor``, ``lower_factor`` and ``horizon_factor`` the
     same on the upper and lower CUSUMs' and the horizon test's thresholds; ``warm_start``
     the tests whose correction engaged its warm start (their alarms came implausibly often for

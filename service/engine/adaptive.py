@@ -11,27 +11,37 @@ No window taken in the first seconds of a feed can hold a 1e-3 tail for the hour
 So the test's threshold carries a factor ``c = exp(x)`` updated from the test's own errors, the
 adaptive conformal inference of Gibbs and Candes (NeurIPS 2021) in log space:
 
-    x[k+1] = clip(x[k] + eta (err[k] - alpha), 0, log c_max),   err[k] = 1[g_s > tau_s s c],
+    x[k+1] = clip(x[k] + eta (err[k] - alpha), log c_min, log c_max),
+    err[k] = 1[g_s > tau_s s c],
 
 with ``alpha`` the step test's share of ``alpha_s`` and ``s`` the local scale (:mod:`.scale`).
 Two changes to the plain rule:
 
-* ``x >= 0`` (``c >= 1``): the threshold never drops below the calibrated one, so on data
-  like the calibration window the test is as before (at most its rate: the calibrated
-  threshold is a floor), and a quiet stretch does not leave a low threshold behind that
-  the return of ordinary noise would trip in a burst of false alarms. The cost: a threshold
-  calibrated on a loud start stays conservative (fewer alarms than ``alpha``, and less power).
+* A floor ``c >= c_min`` (``adapt_min``: 0.9 on the step and horizon tests of the default
+  profile; 1, the calibrated threshold itself, in this class, on the CUSUMs, whose alarms
+  come in runs that a lower threshold lengthens, and everywhere before 2026-12-24): the
+  correction moves both ways, towards the test's share, so a calibration window louder than what
+  follows no longer leaves the test conservative for good; the floor keeps what a quiet
+  stretch can leave behind small (a threshold 10 % below the calibrated one, where the
+  chi-square tails of ``g_s`` run at about 2-7x the share: a few isolated alarms, each
+  raising ``c`` 5 %, when ordinary noise returns, and never long runs, which the correction
+  would not count). Measured with the floor at 1 (forecaster ``ar``): at ``alpha_s = 0.005``
+  every plant variant of ``experiments/plant_variants.py`` (seed 11) ran below its rate,
+  seven of sixteen at 0.27-0.49x, the step test at 0.5-0.9x of its share and ``lower`` and
+  ``replay`` near none of theirs; the README, "Detection", has what the floor changed.
 * Exceedances are counted only in runs of at most ``run`` (5) steps, once the run has ended;
   the steps of a longer run (a persistent attack, or a nominal excursion the other tests
   treat) are left out of the sequence. A sustained attack therefore never raises ``c`` (this
   one is for the attacker).
 
-Guarantee, stated (Gibbs-Candes Prop. 4.1, one-sided): over any ``N`` counted steps during
-which ``x`` never reaches ``log c_max``, the ``step`` test's alarm rate is at most
-``alpha + (log c_max + eta run) / (eta N)`` (``x`` only grows by the clip at 0, so the
-running sum of ``err - alpha`` is at most ``log c_max / eta`` plus a pending run): with the
-defaults (``eta = 0.05``, ``c_max = 4``) and ``alpha = 0.6e-3``, an hour at 50 Hz (180,000
-steps) adds at most 1.8e-4. No distributional assumption: it holds for any sequence. If
+Guarantee, stated (Gibbs-Candes Prop. 4.1): over any ``N`` counted steps during which ``x``
+never reaches ``log c_max``, the test's alarm rate is at most ``alpha + (log (c_max / c_min) +
+eta run) / (eta N)`` (the clip at the floor only raises ``x``, so the running sum of ``err -
+alpha`` is at most ``(x[N+1] - x[1]) / eta <= log (c_max / c_min) / eta`` plus a pending
+run), and where ``x`` never reaches ``log c_min`` either, at least ``alpha`` minus the same
+term: with the defaults (``eta = 0.05``, ``c_max = 4``, ``c_min = 0.9``) and ``alpha =
+0.5e-3``, an hour at 50 Hz (180,000 steps) is held within 1.9e-4 (1.8e-4 with the floor at
+1, which held no lower bound). No distributional assumption: it holds for any sequence. If
 ``x`` sits at ``log c_max`` the feed's tail is beyond ``c_max`` times the calibrated one and
 the rate is not held (``threshold_factor`` in status says so). ``c`` moves about the level
 the feed needs (5 % up per counted alarm, down between them): measured on Student-t(12) scores whose
@@ -70,12 +80,13 @@ engages it, and its thresholds move as before (an unconditional warm start, meas
 first, cost the Theorem 2 attack on the paper's grid one of two trials over 3 minutes: the
 plant's few early alarms raised the thresholds four times as fast).
 
-Guarantee, stated: ``err - alpha <= (x[n+1] - x[n]) / eta_n`` at every counted step (the clip
-at 0 only raises ``x``); summed by parts, ``sum (err - alpha) <= x[N+1] / eta_N + sum_n x[n]
-(1 / eta[n-1] - 1 / eta[n])``, whose terms are positive only where the rate rises, at ``t0``,
-and there at most ``log c_max (1 / eta - 1 / (K eta))``. So over any ``N`` counted steps with
-``x`` below its cap, each test's rate is at most ``alpha + ((2 - 1/K) log c_max + eta run) /
-(eta N)`` (+3.0e-4 over an hour at 50 Hz with the defaults, +1.8e-4 without the warm start).
+Guarantee, stated: ``err - alpha <= (y[n+1] - y[n]) / eta_n`` at every counted step, ``y = x -
+log c_min >= 0`` (the clip at the floor only raises ``x``); summed by parts, ``sum (err -
+alpha) <= y[N+1] / eta_N + sum_n y[n] (1 / eta[n-1] - 1 / eta[n])``, whose terms are
+positive only where the rate rises, at ``t0``, and there at most ``log (c_max / c_min) (1 /
+eta - 1 / (K eta))``. So over any ``N`` counted steps with ``x`` below its cap, each test's
+rate is at most ``alpha + ((2 - 1/K) log (c_max / c_min) + eta run) / (eta N)`` (+3.2e-4 over
+an hour at 50 Hz with the defaults, +1.9e-4 without the warm start).
 Leakage, stated: once engaged, for ``T_0`` steps an isolated alarm raises ``c`` up to ``K``
 times as much (7 alarms to reach 4, not 28); engaging it takes alarms implausible under the
 test's rate, each one an alarm the operator sees. Measured (``fmguard evaluate``, forecaster
@@ -120,9 +131,12 @@ class AdaptiveThreshold:
     def __init__(
         self, alpha: float, eta: float, c_max: float, run: int, x: float = 0.0, streak: int = 0,
         boost: float = 1.0, warm: float = 0.0, n: float = 0.0, k: float = 0.0, t0: float = 0.0,
+        c_min: float = 1.0,
     ) -> None:  # fmt: skip
         """``boost``, ``warm``: the warm start's ``K`` and ``T_0`` (module docstring; ``warm =
-        0``: none); ``x``, ``streak``, ``n``, ``k``, ``t0``: the state (a snapshot's)."""
+        0``: none); ``c_min``: the floor of ``c`` (module docstring, two-sided; 1: the
+        calibrated threshold is a floor); ``x``, ``streak``, ``n``, ``k``, ``t0``: the state
+        (a snapshot's)."""
         if not 0.0 < alpha < 1.0:
             raise ValueError(f"alpha must be in (0, 1), not {alpha}")
         if eta <= 0.0 or c_max < 1.0 or run < 1 or boost < 1.0 or warm < 0.0:
@@ -130,9 +144,12 @@ class AdaptiveThreshold:
                 f"need eta > 0, c_max >= 1, run >= 1, boost >= 1, warm >= 0 (got {eta}, "
                 f"{c_max}, {run}, {boost}, {warm})"
             )
+        if not 0.0 < c_min <= 1.0:
+            raise ValueError(f"c_min must be in (0, 1], not {c_min}")
         self.alpha = float(alpha)
         self.eta = float(eta)
         self.x_max = math.log(c_max)
+        self.x_min = math.log(c_min)
         self.run = int(run)
         self.boost = float(boost)
         self.warm = float(warm)
@@ -149,7 +166,7 @@ class AdaptiveThreshold:
     x = Slot(0, readonly=True)
     streak = Slot(1, int, readonly=True)
     c = Slot(
-        2, doc="The step threshold's factor for this step (past steps only), >= 1.", readonly=True
+        2, doc="The threshold's factor for this step (past steps only), >= c_min.", readonly=True
     )
     n = Slot(3, readonly=True, doc="The steps folded in so far.")
     k = Slot(4, readonly=True, doc="The counted runs of exceedances (episodes) so far.")
@@ -169,8 +186,8 @@ class AdaptiveThreshold:
             v[1] += 1.0
             return
         x, streak = float(v[0]), float(v[1])
-        if x == 0.0 and streak == 0.0:
-            return  # at its floor with nothing to count: x stays 0, c stays 1 (most steps)
+        if x == self.x_min and streak == 0.0:
+            return  # at its floor with nothing to count: x and c stay (most steps)
         if 0.0 < streak <= self.run:
             v[4] += 1.0  # an episode: a run counts once (serially dependent scores cluster)
             if self.warm and not v[5] and implausible(float(v[4]), float(v[3]), self.alpha):
@@ -179,7 +196,7 @@ class AdaptiveThreshold:
         x = x - eta * self.alpha
         if streak <= self.run:
             x += eta * (1.0 - self.alpha) * streak  # the short run, counted now
-        x = min(self.x_max, max(0.0, x))
+        x = min(self.x_max, max(self.x_min, x))
         v[0], v[1], v[2] = x, 0.0, math.exp(x)
 
     def state(self) -> dict[str, float | int]:

@@ -157,9 +157,11 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    than :data:`MIN_MOVING` of those both CUSUMs are off, with the reason.
 6. *Thresholds that hold for hours* (:mod:`.adaptive`): ``step`` compares ``g_s`` with
    ``tau_s s c`` and each CUSUM its sum with its threshold times its own factor, every factor
-   ``>= 1`` corrected online from that test's own isolated alarms (adaptive conformal
-   inference, ``adapt_rate``), so each long-run rate is held at its share of ``alpha_s`` on
-   any sequence (the bound is in the module) while a sustained attack, a run longer than
+   in ``[adapt_min, adapt_max]`` (0.9 and 4; the CUSUMs' floor is 1, :data:`FLOORED`)
+   corrected online from that test's own isolated alarms (adaptive conformal inference,
+   ``adapt_rate``), so each long-run rate is held at its share of ``alpha_s`` on any
+   sequence, from above and, where the factor stays off its floor, from below (the bounds
+   are in the module), while a sustained attack, a run longer than
    ``adapt_run``, never raises them. The horizon test has its own local scale and factor.
 """
 
@@ -269,6 +271,15 @@ ADAPT_RATE = 0.05
 #: back as ``T_0 / (T_0 + n - t0)``, ``T_0 = ADAPT_WARMUP T_c`` online steps
 ADAPT_BOOST = 4.0
 ADAPT_WARMUP = 5
+#: the corrections' floor ``c_min`` (:mod:`.adaptive`, two-sided): a threshold calibrated on a
+#: window louder than what follows is pulled down to this fraction of itself, no further
+ADAPT_MIN = 0.9
+#: the tests whose correction has that floor: the one-shot ones. A CUSUM's alarms come in
+#: runs (its sum stays above its threshold for several steps), a lowered CUSUM threshold
+#: lengthens them, and runs longer than ``adapt_run`` are not counted to raise it again
+#: (measured with 0.9 on both CUSUMs too: a ``lower`` run of 8 on a thermal plant variant
+#: where the floor at 1 had 3); the CUSUMs keep the calibrated threshold as their floor
+FLOORED = frozenset({"step", "horizon"})
 #: an alarm run whose first sample's ``g_s`` was above this many times the step threshold (an
 #: abrupt onset: 1, the ``step`` test fired on it), its level held by the next sample,
 #: re-synchronises at that next sample (module doc, 3c.)
@@ -372,6 +383,12 @@ class DetectorParams(BaseModel):
     adapt_max: float = Field(
         default=4.0, ge=1.0, le=100.0, description="largest correction of any threshold"
     )
+    adapt_min: float = Field(
+        default=ADAPT_MIN, gt=0.0, le=1.0,
+        description="smallest correction of the step and horizon thresholds: a test quieter "
+        "than its share pulls its threshold down to this fraction of the calibrated one (1: "
+        "the calibrated threshold is a floor; the CUSUMs' floor is always 1)",
+    )  # fmt: skip
     adapt_run: int = Field(
         default=5, ge=1, le=1000, description="longest alarm run the correction counts"
     )
@@ -1900,4 +1917,5 @@ def _adaptive(cfg: DetectorConfig, test: str, state: dict[str, Any] | None = Non
     return AdaptiveThreshold(cfg.alpha(test), cast(float, cfg.adapt_rate), cfg.adapt_max,
                              cfg.adapt_run, float(a.get("x", 0.0)), int(a.get("streak", 0)),
                              cfg.adapt_boost, float(cfg.adapt_warmup or 0), n,
-                             float(a.get("k", 0.0)), float(a.get("t0", 0.0)))  # fmt: skip
+                             float(a.get("k", 0.0)), float(a.get("t0", 0.0)),
+                             cfg.adapt_min if test in FLOORED else 1.0)  # fmt: skip

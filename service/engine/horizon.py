@@ -100,7 +100,7 @@ from .adaptive import AdaptiveThreshold, factor
 from .scale import LocalScale
 
 #: the length of :meth:`HorizonTest.pack` (the compiled online step reads its entries)
-N_HORIZON_PARAMS = 11
+N_HORIZON_PARAMS = 12
 
 
 class FarForecasts:
@@ -242,12 +242,12 @@ class HorizonTest:
 
     def pack(self) -> np.ndarray:
         """The compiled online step's ``hz_p``: ``(tau, g_bar, lam, alpha, eta, log c_max, run,
-        K, T_0, h, scale tau)`` (:func:`fmguard.engine.online_tests.online_step`; scale and
-        correction both present)."""
+        K, T_0, h, scale tau, log c_min)`` (:func:`fmguard.engine.online_tests.online_step`;
+        scale and correction both present)."""
         sc, a = self.scale, self.adaptive
         assert sc is not None and a is not None
         p = np.array([self.tau, sc.g_bar, sc.lam, a.alpha, a.eta, a.x_max, a.run, a.boost,
-                      a.warm, self.h, sc.tau])  # fmt: skip
+                      a.warm, self.h, sc.tau, a.x_min])  # fmt: skip
         assert p.size == N_HORIZON_PARAMS
         return p
 

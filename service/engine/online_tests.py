@@ -45,9 +45,9 @@ STEP, CUSUM, LOWER, REPLAY, WRITTEN, HORIZON = 1, 2, 4, 8, 16, 32
 #: ``params`` of :func:`online_step`, by index: the three corrections' ``(alpha, eta,
 #: log c_max, run, K, T_0)`` (step, upper CUSUM, lower CUSUM; ``K``, ``T_0`` the warm start,
 #: ``T_0 = 0`` none), the CUSUM's ``(kappa, 1/sqrt(v), kappa_low, h_up, h_low)``, the local
-#: scale's ``(g_bar, tau, lam)``, the replay window ``W``, line 12's ``theta`` and the CUSUMs'
-#: ceiling ``R`` (:mod:`.sequential`; 0: none)
-N_PARAMS = 29
+#: scale's ``(g_bar, tau, lam)``, the replay window ``W``, line 12's ``theta``, the CUSUMs'
+#: ceiling ``R`` (:mod:`.sequential`; 0: none) and the three corrections' floors ``log c_min``
+N_PARAMS = 32
 
 
 _implausible = njit(cache=True, inline="always")(implausible)
@@ -55,15 +55,16 @@ _boosted = njit(cache=True, inline="always")(boosted)
 
 
 @njit(cache=True, inline="always")
-def _adapt(exceeded: bool, p: np.ndarray, i: int, v: np.ndarray) -> None:
+def _adapt(exceeded: bool, p: np.ndarray, i: int, v: np.ndarray, x_min: float) -> None:
     """:meth:`fmguard.engine.adaptive.AdaptiveThreshold.update` on ``v = [x, streak, c, n,
-    k, t0]`` with the parameters ``p[i : i + 6] = (alpha, eta, log c_max, run, K, T_0)``."""
+    k, t0]`` with the parameters ``p[i : i + 6] = (alpha, eta, log c_max, run, K, T_0)`` and
+    the floor ``x_min = log c_min``."""
     v[3] += 1.0
     if exceeded:
         v[1] += 1.0
         return
     x, streak = v[0], v[1]
-    if x == 0.0 and streak == 0.0:
+    if x == x_min and streak == 0.0:
         return
     alpha = p[i]
     if 0.0 < streak <= p[i + 3]:
@@ -74,7 +75,7 @@ def _adapt(exceeded: bool, p: np.ndarray, i: int, v: np.ndarray) -> None:
     x = x - eta * alpha
     if streak <= p[i + 3]:
         x += eta * (1.0 - alpha) * streak
-    x = min(p[i + 2], max(0.0, x))
+    x = min(p[i + 2], max(x_min, x))
     v[0] = x
     v[1] = 0.0
     v[2] = math.exp(x)
@@ -128,7 +129,8 @@ def online_step(
     and ``inv`` are updated in place. The horizon test (:mod:`.horizon`) runs where
     ``has_far`` (this sample's ``h``-step forecast ``far`` exists): ``hz_idx``, ``hz_clip``,
     ``hz_inv`` its channels, clip and inverse, ``hz_r`` scratch, ``hz_p`` its parameters
-    ``(tau, g_bar, lam, alpha, eta, log c_max, run, h, scale tau)``; ``hz_a_v`` (its
+    ``(tau, g_bar, lam, alpha, eta, log c_max, run, K, T_0, h, scale tau, log c_min)``;
+    ``hz_a_v`` (its
     correction), ``hz_sc_v`` (its scale), ``hz_q`` (``[quiet]``) and ``hz_g`` (``[g_h]``) are
     updated in place.
     """
@@ -138,7 +140,7 @@ def online_step(
     s = sc_v[0]
     c_s = s * a_v[2]
     step = g > tau_s * c_s
-    _adapt(step, p, 0, a_v)
+    _adapt(step, p, 0, a_v, p[29])
     # the CUSUMs on normal scores: the upper side on the locally scaled score, the lower
     # side against the louder of the calibrated and the tracked sigma_hat
     z_up = _score(sorted_, table, g / s)
@@ -158,8 +160,8 @@ def online_step(
     cu_v[1] = low
     cusum = up > h_up
     lower = low > h_low
-    _adapt(cusum, p, 6, b_v)
-    _adapt(lower, p, 12, l_v)
+    _adapt(cusum, p, 6, b_v, p[30])
+    _adapt(lower, p, 12, l_v, p[31])
     # the horizon test (.horizon), where this sample's h-step forecast exists: quiet for h
     # samples after a step or cusum alarm, else against tau_h s_h c_h
     horizon = False
@@ -173,7 +175,7 @@ def online_step(
         else:
             s_h = hz_sc_v[0]
             horizon = gh > hz_p[0] * s_h * hz_a_v[2]
-            _adapt(horizon, hz_p, 3, hz_a_v)
+            _adapt(horizon, hz_p, 3, hz_a_v, hz_p[11])
             e_h = min(gh, hz_p[10] * s_h) / hz_p[1]
             hz_sc_v[0] = max(1.0, s_h + hz_p[2] * (e_h - s_h))
     # the replay fingerprint (independent of the buffer)
@@ -209,4 +211,5 @@ def pack_params(
     p[26] = replay_window
     p[27] = theta
     p[28] = cusum.ceiling
+    p[29:32] = [a.x_min for a in corrections]
     return p

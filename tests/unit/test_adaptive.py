@@ -74,6 +74,41 @@ def test_it_stays_near_one_and_conservative_on_calibration_like_scores():
     assert np.mean(cs) < 1.15 and min(cs) == 1.0
 
 
+def test_a_floor_below_one_pulls_a_loud_calibrations_threshold_down_to_the_rate():
+    """tau is the chi2(8) quantile at alpha; online the scores are 8 % quieter (a calibration
+    window louder than what follows): with the calibrated threshold as a floor (``c_min = 1``)
+    the test runs at about half its rate; with the floor at 0.9 the correction moves below 1
+    (it spends part of the run at its floor, where the feed is quieter than 0.9 tau allows)
+    and the rate comes back to within 0.75-1 alpha, never above the two-sided bound."""
+    alpha, eta, c_max, c_min, r = 2e-3, 0.05, 4.0, 0.9, 5
+    N, m = 200_000, 8
+    rng = np.random.default_rng(23)
+    g = 0.92 * rng.chisquare(m, N)
+    tau = stats.chi2.ppf(1 - alpha, m)
+    floor_one = run(g, tau, AdaptiveThreshold(alpha, eta, c_max, r))[0].mean()
+    a = AdaptiveThreshold(alpha, eta, c_max, r, c_min=c_min)
+    alarms = np.empty(N, dtype=bool)
+    cs = np.empty(N)
+    for i, gi in enumerate(g):
+        cs[i] = a.c
+        alarms[i] = hit = gi > tau * a.c
+        a.update(bool(hit))
+    held = alarms.mean()
+    bound = (math.log(c_max / c_min) + eta * r) / (eta * N)
+    assert floor_one < 0.6 * alpha, floor_one
+    assert cs.min() == pytest.approx(c_min) and np.mean(cs[N // 2 :]) < 1.0
+    assert 0.75 * alpha <= held <= alpha + bound, (held, bound)
+
+
+def test_a_floor_below_one_is_a_fraction_of_the_calibrated_threshold_and_no_lower():
+    a = AdaptiveThreshold(1e-3, 0.05, 4.0, 5, c_min=0.9)
+    for _ in range(100_000):  # a long quiet stretch
+        a.update(False)
+    assert a.c == pytest.approx(0.9) and a.x == pytest.approx(math.log(0.9))
+    with pytest.raises(ValueError, match="c_min"):
+        AdaptiveThreshold(1e-3, 0.05, 4.0, 5, c_min=1.5)
+
+
 def test_a_sustained_attack_never_raises_the_step_threshold():
     a = AdaptiveThreshold(1e-3, 0.05, 2.0, 5, x=0.3)
     for _ in range(5000):  # a persistent attack: every step alarms
@@ -116,6 +151,39 @@ def gaussian_then(test, online, factor, seed, m=3, S=8, n_online=6000, alpha_s=0
         rates[rate] = np.mean(alarms)
         factors[rate] = [getattr(d, factor) for d in dets]
     return rates, factors
+
+
+def test_a_quieter_feed_pulls_the_step_threshold_down_to_its_floor_and_the_cusums_not_below_one():
+    """Calibration sees Gaussian residuals; online they are 10 % quieter. The step test's
+    correction moves below 1 (to ``adapt_min`` at the lowest) and its rate rises from 0.6x
+    to about its share; the CUSUMs' corrections keep the calibrated threshold as their floor (their
+    alarms come in runs a lower threshold would lengthen); a snapshot carries ``c < 1``."""
+    m, alpha_s = 3, 0.02
+    cfg = DetectorConfig(m=m, L=10, T_w=11, T_c=300, alpha_s=alpha_s)
+    runs = {}
+    for floor in (cfg.adapt_min, 1.0):
+        det = StreamDetector(cfg.model_copy(update={"adapt_min": floor}))
+        rng = np.random.default_rng(29)
+        for _ in range(cfg.T_w + cfg.T_c):
+            det.step(rng.normal(size=m), Zero())
+        step_alarms, c_step, c_cusums = 0, [], []
+        for _ in range(20_000):
+            s = det.step(0.9 * rng.normal(size=m), Zero())
+            step_alarms += "step" in s.tests
+            c_step.append(det.threshold_factor)
+            c_cusums.append(min(det.cusum_factor, det.lower_factor))
+        runs[floor] = (step_alarms, min(c_step), min(c_cusums), det)
+    (n_floor, c_low, cu_low, det), (n_one, c_one, cu_one, _) = runs[0.9], runs[1.0]
+    assert cfg.adapt_min == 0.9 and c_low == pytest.approx(0.9) and c_one == 1.0
+    assert cu_low >= 1.0 and cu_one >= 1.0
+    expected = 0.5 * alpha_s * 20_000  # the step test's share
+    assert n_one < 0.7 * expected and 0.75 * expected <= n_floor <= 1.25 * expected, (
+        n_floor,
+        n_one,
+    )
+    back = StreamDetector.from_state(det.to_state())
+    assert back.threshold_factor == det.threshold_factor
+    assert back.to_state() == det.to_state()
 
 
 def test_the_detector_holds_its_step_rate_when_online_tails_are_heavier_than_calibration():
