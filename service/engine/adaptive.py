@@ -28,7 +28,7 @@ Two changes to the plain rule:
   would not count). Measured with the floor at 1 (forecaster ``ar``): at ``alpha_s = 0.005``
   every plant variant of ``experiments/plant_variants.py`` (seed 11) ran below its rate,
   seven of sixteen at 0.27-0.49x, the step test at 0.5-0.9x of its share and ``lower`` and
-  ``replay`` near none of theirs; the README, "Detection", has what the floor changed.
+  ``replay`` near none of theirs; the README ("Evaluating") has what the floor changed.
 * Exceedances are counted only in runs of at most ``run`` (5) steps, once the run has ended;
   the steps of a longer run (a persistent attack, or a nominal excursion the other tests
   treat) are left out of the sequence. A sustained attack therefore never raises ``c`` (this
