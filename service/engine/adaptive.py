@@ -18,15 +18,17 @@ with ``alpha`` the step test's share of ``alpha_s`` and ``s`` the local scale (:
 Two changes to the plain rule:
 
 * A floor ``c >= c_min`` (``adapt_min``: 0.9 on the step and horizon tests of the default
-  profile; 1, the calibrated threshold itself, in this class, on the CUSUMs, whose alarms
-  come in runs that a lower threshold lengthens, and everywhere before 2026-12-24): the
-  correction moves both ways, towards the test's share, so a calibration window louder than what
-  follows no longer leaves the test conservative for good; the floor keeps what a quiet
-  stretch can leave behind small (a threshold 10 % below the calibrated one, where the
-  chi-square tails of ``g_s`` run at about 2-7x the share: a few isolated alarms, each
-  raising ``c`` 5 %, when ordinary noise returns, and never long runs, which the correction
-  would not count). Measured with the floor at 1 (forecaster ``ar``): at ``alpha_s = 0.005``
-  every plant variant of ``experiments/plant_variants.py`` (seed 11) ran below its rate,
+  profile; 1, the calibrated threshold itself, in this class, on the CUSUMs, whose alarms come
+  in runs that a lower threshold lengthens, and everywhere before 2026-12-24): the correction
+  moves both ways, towards the test's share, so a calibration window louder than what follows no
+  longer leaves the test conservative for good; the floor keeps what a quiet stretch can leave
+  behind small (a threshold 10 % below the calibrated one, where the chi-square tails of ``g_s``
+  run at about 2-7x the share: a few isolated alarms, each raising ``c`` 5 %, when ordinary
+  noise returns, and never long runs, which the correction would not count). For a statistic of
+  many channels the floor is raised to where a chi-square(``m``) test would run at ten times its
+  rate (:func:`floor_for`: above 0.9 from about 100 channels, 0.97 at 1,000), since those scores
+  concentrate about their mean. Measured with the floor at 1 (forecaster ``ar``): at ``alpha_s =
+  0.005`` every plant variant of ``experiments/plant_variants.py`` (seed 11) ran below its rate,
   seven of sixteen at 0.27-0.49x, the step test at 0.5-0.9x of its share and ``lower`` and
   ``replay`` near none of theirs; the README ("Evaluating") has what the floor changed.
 * Exceedances are counted only in runs of at most ``run`` (5) steps, once the run has ended;
@@ -237,6 +239,32 @@ def implausible(k: float, n: float, alpha: float) -> bool:
     else:
         d = a * math.log(a / alpha) + (1.0 - a) * math.log((1.0 - a) / (1.0 - alpha))
     return n * d > _LOG_ENGAGE
+
+
+#: the floor keeps a chi-square(m) test at most this many times its rate (:func:`floor_for`)
+FLOOR_RATE_RATIO = 10.0
+
+
+def floor_for(c_min: float, alpha: float, m: int) -> float:
+    """The floor of a test of ``m`` channels at rate ``alpha``: ``c_min``, raised where a
+    chi-square(``m``) statistic at ``c_min`` times its ``1 - alpha`` quantile would exceed
+    :data:`FLOOR_RATE_RATIO` times ``alpha``. The threshold's floor is a fraction of it, and
+    the scores of many channels concentrate about their mean: for ``m`` near 2,000 a
+    threshold at 0.9 of the 1e-3 quantile is below the median, more than half of the steps
+    would alarm, in runs the correction does not count. The guard is the Gaussian case
+    (residuals of unit covariance); heavier tails spread the scores, so it binds less.
+
+    >>> round(floor_for(0.9, 5e-4, 34), 2), round(floor_for(0.9, 5e-4, 1000), 3)
+    (0.9, 0.97)
+    """
+    if c_min >= 1.0:
+        return 1.0
+    from scipy import stats
+
+    guard = stats.chi2.ppf(1.0 - min(0.5, FLOOR_RATE_RATIO * alpha), m) / stats.chi2.ppf(
+        1.0 - alpha, m
+    )
+    return float(min(1.0, max(c_min, guard)))
 
 
 def factor(correction: AdaptiveThreshold | None) -> float:

@@ -176,7 +176,7 @@ from typing import Any, Literal, cast, overload
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .adaptive import AdaptiveThreshold, factor
+from .adaptive import AdaptiveThreshold, factor, floor_for
 from .buffer import Ring, push_blend, push_pair
 from .covariance import CovarianceTracker, ledoit_wolf, residual_statistic, sample_covariance
 from .horizon import FarForecasts, HorizonTest
@@ -1441,7 +1441,7 @@ class StreamDetector:
         scale = None
         if cfg.horizon_halflife:
             scale = LocalScale.from_scores(scores, tau, cfg.horizon_halflife)
-        adaptive = _adaptive(cfg, "horizon") if cfg.adapt_rate else None
+        adaptive = _adaptive(cfg, "horizon", None, ma) if cfg.adapt_rate else None
         on.horizon = HorizonTest(np.linalg.inv(sigma), tau, cfg.horizon, clip, scale, adaptive,
                                  None if channels.all() else np.flatnonzero(channels))  # fmt: skip
 
@@ -1823,8 +1823,9 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
         scale = None
         if "scale" in h and cfg.horizon_halflife:
             scale = LocalScale.from_state(h["scale"], cfg.horizon_halflife)
-        adaptive = _adaptive(cfg, "horizon", h.get("adaptive")) if cfg.adapt_rate else None
         channels = None if h.get("channels") is None else _load(h["channels"], np.int64)
+        ma = int(on.active.sum()) if channels is None else channels.size
+        adaptive = _adaptive(cfg, "horizon", h.get("adaptive"), ma) if cfg.adapt_rate else None
         on.horizon = HorizonTest(_load(h["inv"]), float(h["tau"]), cfg.horizon, _load(h["clip"]),
                                  scale, adaptive, channels)  # fmt: skip
         on.horizon.quiet = int(h.get("quiet", 0))
@@ -1904,13 +1905,14 @@ def _attach_corrections(
         return
     for attr, test in _CORRECTIONS:
         if test in tests and (test == "step" or on.cusum is not None):
-            setattr(on, attr, _adaptive(cfg, test, state.get(attr)))
+            setattr(on, attr, _adaptive(cfg, test, state.get(attr), int(on.active.sum())))
 
 
-def _adaptive(cfg: DetectorConfig, test: str, state: dict[str, Any] | None = None
+def _adaptive(cfg: DetectorConfig, test: str, state: dict[str, Any] | None = None, m: int = 1
               ) -> AdaptiveThreshold:  # fmt: skip
     """The online correction of ``test``'s threshold (:mod:`.adaptive`), from a snapshot's
-    ``state`` when there is one."""
+    ``state`` when there is one; ``m`` the channels of its statistic (the floor's guard,
+    :func:`fmguard.engine.adaptive.floor_for`)."""
     a = state or {}
     # a snapshot from before the warm start: its stream is past it (n as good as infinite)
     n = float(a.get("n", 1e18 if a else 0.0))
@@ -1918,4 +1920,5 @@ def _adaptive(cfg: DetectorConfig, test: str, state: dict[str, Any] | None = Non
                              cfg.adapt_run, float(a.get("x", 0.0)), int(a.get("streak", 0)),
                              cfg.adapt_boost, float(cfg.adapt_warmup or 0), n,
                              float(a.get("k", 0.0)), float(a.get("t0", 0.0)),
-                             cfg.adapt_min if test in FLOORED else 1.0)  # fmt: skip
+                             floor_for(cfg.adapt_min, cfg.alpha(test), m)
+                             if test in FLOORED else 1.0)  # fmt: skip

@@ -109,6 +109,24 @@ def test_a_floor_below_one_is_a_fraction_of_the_calibrated_threshold_and_no_lowe
         AdaptiveThreshold(1e-3, 0.05, 4.0, 5, c_min=1.5)
 
 
+def test_the_floor_of_a_many_channel_test_keeps_it_within_ten_times_its_rate():
+    """Chi-square scores of many channels concentrate: at 2,000 channels 0.9 of the 1e-3
+    quantile lies below the median. :func:`floor_for` raises the floor there so that the
+    floored threshold alarms on at most about ten times alpha of Gaussian-residual scores
+    (Monte Carlo), and leaves it at ``c_min`` for the channel counts of the plants here."""
+    from fmguard.engine.adaptive import FLOOR_RATE_RATIO, floor_for
+
+    alpha, m, N = 1e-3, 2000, 200_000
+    tau = stats.chi2.ppf(1 - alpha, m)
+    g = np.random.default_rng(31).chisquare(m, N)
+    assert np.mean(g > 0.9 * tau) > 0.5  # the plain floor: most steps alarm
+    c = floor_for(0.9, alpha, m)
+    assert 0.9 < c < 1.0
+    assert np.mean(g > c * tau) <= 1.2 * FLOOR_RATE_RATIO * alpha
+    assert [floor_for(0.9, 5e-4, k) for k in (1, 4, 8, 34)] == [0.9] * 4
+    assert floor_for(1.0, alpha, m) == 1.0
+
+
 def test_a_sustained_attack_never_raises_the_step_threshold():
     a = AdaptiveThreshold(1e-3, 0.05, 2.0, 5, x=0.3)
     for _ in range(5000):  # a persistent attack: every step alarms
