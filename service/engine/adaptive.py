@@ -39,24 +39,29 @@ Two changes to the plain rule:
 Guarantee, stated (Gibbs-Candes Prop. 4.1): over any ``N`` counted steps during which ``x``
 never reaches ``log c_max``, the test's alarm rate is at most ``alpha + (log (c_max / c_min) +
 eta run) / (eta N)`` (the clip at the floor only raises ``x``, so the running sum of ``err -
-alpha`` is at most ``(x[N+1] - x[1]) / eta <= log (c_max / c_min) / eta`` plus a pending
-run), and where ``x`` never reaches ``log c_min`` either, at least ``alpha`` minus the same
-term: with the defaults (``eta = 0.05``, ``c_max = 4``, ``c_min = 0.9``) and ``alpha =
-0.5e-3``, an hour at 50 Hz (180,000 steps) is held within 1.9e-4 (1.8e-4 with the floor at
-1, which held no lower bound). No distributional assumption: it holds for any sequence. If
-``x`` sits at ``log c_max`` the feed's tail is beyond ``c_max`` times the calibrated one and
-the rate is not held (``threshold_factor`` in status says so). ``c`` moves about the level
-the feed needs (5 % up per counted alarm, down between them): measured on Student-t(12) scores whose
+alpha`` is at most ``(x[N+1] - x[1]) / eta <= log (c_max / c_min) / eta`` plus a pending run),
+and where ``x`` never reaches ``log c_min`` either, at least ``alpha`` minus the same term: with
+the defaults (``eta = 0.05``, ``c_max = 8``, ``c_min = 0.9``) and ``alpha = 0.5e-3``, an hour at
+50 Hz (180,000 steps) is held within 2.7e-4 (1.9e-4 with ``c_max = 4``, 1.8e-4 with the floor at
+1 too, which held no lower bound). No distributional assumption: it holds for any sequence. If
+``x`` sits at ``log c_max`` the feed's tail is beyond ``c_max`` times the calibrated one and the
+rate is not held (``threshold_factor`` in status says so). ``c`` moves about the level the feed
+needs (5 % up per counted alarm, down between them): measured on Student-t(12) scores whose
 ``1 - alpha`` quantile is 1.30 ``tau``, it peaked at 1.58-1.70 over 200,000 steps and held
 1.005-1.02 ``alpha`` (``tests/unit/test_adaptive.py``), so ``c_max`` holds feeds whose tail is
 up to about 0.75 ``c_max`` times the calibrated one. ``c_max = 4``, not 2: of eleven hours of
 the physical plants at ``alpha_s = 0.001``, one of the thermal plant (calibrated in the quiet
 first seconds of a plant with setpoint changes) needed ``c`` of 3-3.7 and ran at 2.1x with
-``c_max = 2`` (at its cap 2.6 % of the hour), 1.1x with 4.
+``c_max = 2`` (at its cap 2.6 % of the hour), 1.1x with 4. ``c_max = 8`` since 2026-12-24: one
+hour of the stirred-tank reactor with sticky valves (``cstr``, seed 7501: each valve jump is a
+one-sample residual far out in the tail its 10 s calibration window did not hold) had its step
+correction at 4 from minute 24 on and ran at 2.16x; with 8 it needed 5.4-7.9 and ran at 1.09x,
+and no other hour measured moved by more than 0.03x (every correction elsewhere stays below 4).
 
 Leakage, stated: an attacker who makes ``n`` isolated alarms (runs of at most ``run``) raises
 the step threshold by the factor ``min(c_max, exp(eta n (1 - alpha)))`` (5 % per alarm: 28
-alarms to reach 4, a residual twice as large in amplitude then passes ``step``), each one an
+alarms to reach 4, a residual twice as large in amplitude then passes ``step``; 42 to reach
+the cap of 8, 2.8 times as large), each one an
 alarm the operator sees; it decays back by ``eta alpha`` per step (an e-fold in
 ``1 / (eta alpha)`` = 33,000 steps at the defaults). The CUSUMs carry their own factors
 (below), not this one; ``replay`` and the quarantine's consistency check do not carry ``c``
@@ -67,7 +72,7 @@ A warm start, where the calibration window misjudged the tail: a stream comes on
 ``T_c`` samples (10 s at 50 Hz with the defaults), and a plant whose tail that window did not
 hold (the stirred-tank reactor's sticky valves jump every few seconds; its 10 s window holds
 one jump at most) runs far above its rate until the corrections have caught up: ``log c /
-eta`` counted alarms for each (28 to reach ``c = 4``). So once a correction's counted
+eta`` counted alarms for each (28 to reach ``c = 4``, 42 to reach 8). So once a correction's counted
 alarm episodes are implausible under its ``alpha`` (``k`` of them in ``n`` steps, the
 Chernoff bound on the binomial tail below ``1e-3``: :func:`implausible`; a run counts once,
 since serially dependent scores alarm in clusters: counting alarms, one run of two horizon
@@ -83,16 +88,16 @@ first, cost the Theorem 2 attack on the paper's grid one of two trials over 3 mi
 plant's few early alarms raised the thresholds four times as fast).
 
 Guarantee, stated: ``err - alpha <= (y[n+1] - y[n]) / eta_n`` at every counted step, ``y = x -
-log c_min >= 0`` (the clip at the floor only raises ``x``); summed by parts, ``sum (err -
-alpha) <= y[N+1] / eta_N + sum_n y[n] (1 / eta[n-1] - 1 / eta[n])``, whose terms are
-positive only where the rate rises, at ``t0``, and there at most ``log (c_max / c_min) (1 /
-eta - 1 / (K eta))``. So over any ``N`` counted steps with ``x`` below its cap, each test's
-rate is at most ``alpha + ((2 - 1/K) log (c_max / c_min) + eta run) / (eta N)`` (+3.2e-4 over
-an hour at 50 Hz with the defaults, +1.9e-4 without the warm start).
+log c_min >= 0`` (the clip at the floor only raises ``x``); summed by parts, ``sum (err - alpha)
+<= y[N+1] / eta_N + sum_n y[n] (1 / eta[n-1] - 1 / eta[n])``, whose terms are positive only
+where the rate rises, at ``t0``, and there at most ``log (c_max / c_min) (1 / eta - 1 / (K
+eta))``. So over any ``N`` counted steps with ``x`` below its cap, each test's rate is at most
+``alpha + ((2 - 1/K) log (c_max / c_min) + eta run) / (eta N)`` (+4.5e-4 over an hour at 50 Hz
+with the defaults, +2.7e-4 without the warm start; +3.2e-4 and +1.9e-4 with ``c_max = 4``).
 Leakage, stated: once engaged, for ``T_0`` steps an isolated alarm raises ``c`` up to ``K``
-times as much (7 alarms to reach 4, not 28); engaging it takes alarms implausible under the
-test's rate, each one an alarm the operator sees. Measured (``fmguard evaluate``, forecaster
-``ar``): the README, "Detection", the ``hours`` row.
+times as much (7 alarms to reach 4, not 28; 11 to reach 8, not 42); engaging it takes alarms
+implausible under the test's rate, each one an alarm the operator sees. Measured (``fmguard
+evaluate``, forecaster ``ar``): the README, "Detection", the ``hours`` row.
 
 The upper CUSUM (:mod:`.sequential`) gets a correction of its own on its threshold ``h``
 (alarm when ``S > h c``), from its own alarms at its share of ``alpha_s``, with the same bound

@@ -271,6 +271,10 @@ ADAPT_RATE = 0.05
 #: back as ``T_0 / (T_0 + n - t0)``, ``T_0 = ADAPT_WARMUP T_c`` online steps
 ADAPT_BOOST = 4.0
 ADAPT_WARMUP = 5
+#: the corrections' cap ``c_max`` (:mod:`.adaptive`): 8 since 2026-12-24 (4 before: one
+#: hour of the reactor with sticky valves, ``cstr`` at seed 7501, needed 5.4-7.9 and ran at
+#: 2.16x alpha_s with its step correction at 4 from minute 24 on; 1.09x with 8)
+ADAPT_MAX = 8.0
 #: the corrections' floor ``c_min`` (:mod:`.adaptive`, two-sided): a threshold calibrated on a
 #: window louder than what follows is pulled down to this fraction of itself, no further
 ADAPT_MIN = 0.9
@@ -381,7 +385,7 @@ class DetectorParams(BaseModel):
         description="online correction rate eta of the step and CUSUM thresholds (0: off)",
     )  # fmt: skip
     adapt_max: float = Field(
-        default=4.0, ge=1.0, le=100.0, description="largest correction of any threshold"
+        default=ADAPT_MAX, ge=1.0, le=100.0, description="largest correction of any threshold"
     )
     adapt_min: float = Field(
         default=ADAPT_MIN, gt=0.0, le=1.0,

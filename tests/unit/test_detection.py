@@ -337,7 +337,9 @@ def test_a_louder_regime_is_absorbed_by_the_local_scale_and_never_locks_in():
     assert longest_run(loud) <= 10 and longest_run(quiet) <= 10
     assert np.mean(quiet) <= 2 * alpha_s  # the scale never goes below 1: quiet is not hidden
     loud_off, _ = out[0.0]
-    assert np.mean(loud_off[1000:]) > 10 * alpha_s  # without it the loud regime alarms
+    # without it the loud regime alarms at several times the rate (the corrections alone,
+    # 5 % per counted alarm up to adapt_max, catch up only slowly)
+    assert np.mean(loud_off[1000:]) > 5 * alpha_s
 
 
 def test_the_local_scale_keeps_the_step_test_conservative_on_iid_residuals():
