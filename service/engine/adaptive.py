@@ -165,9 +165,10 @@ class AdaptiveThreshold:
         #: current run of exceedances, counted when it ends if no longer than ``run``; ``n``
         #: the steps folded in, ``k`` the counted runs of exceedances (episodes), ``t0`` the
         #: step at which the warm start engaged (0: not engaged)
-        self.values = np.array(
-            [float(x), float(int(streak)), math.exp(float(x)), float(n), float(k), float(t0)]
-        )
+        # a snapshot's x inside this correction's [floor, cap] (a reconfigured adapt_min or
+        # adapt_max moves them)
+        x = min(self.x_max, max(self.x_min, float(x)))
+        self.values = np.array([x, float(int(streak)), math.exp(x), float(n), float(k), float(t0)])
         assert self.values.size == N_STATE
 
     x = Slot(0, readonly=True)

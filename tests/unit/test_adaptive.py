@@ -107,6 +107,9 @@ def test_a_floor_below_one_is_a_fraction_of_the_calibrated_threshold_and_no_lowe
     assert a.c == pytest.approx(0.9) and a.x == pytest.approx(math.log(0.9))
     with pytest.raises(ValueError, match="c_min"):
         AdaptiveThreshold(1e-3, 0.05, 4.0, 5, c_min=1.5)
+    # a snapshot's state from another floor or cap starts inside this one's
+    assert AdaptiveThreshold(1e-3, 0.05, 4.0, 5, x=-0.5).c == 1.0
+    assert AdaptiveThreshold(1e-3, 0.05, 4.0, 5, x=2.0).c == pytest.approx(4.0)
 
 
 def test_the_floor_of_a_many_channel_test_keeps_it_within_ten_times_its_rate():
