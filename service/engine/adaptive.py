@@ -118,6 +118,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy import stats
 
 from .slots import Slot
 
@@ -265,8 +266,6 @@ def floor_for(c_min: float, alpha: float, m: int) -> float:
     """
     if c_min >= 1.0:
         return 1.0
-    from scipy import stats
-
     guard = stats.chi2.ppf(1.0 - min(0.5, FLOOR_RATE_RATIO * alpha), m) / stats.chi2.ppf(
         1.0 - alpha, m
     )

@@ -157,7 +157,7 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    than :data:`MIN_MOVING` of those both CUSUMs are off, with the reason.
 6. *Thresholds that hold for hours* (:mod:`.adaptive`): ``step`` compares ``g_s`` with
    ``tau_s s c`` and each CUSUM its sum with its threshold times its own factor, every factor
-   in ``[adapt_min, adapt_max]`` (0.9 and 4; the CUSUMs' floor is 1, :data:`FLOORED`)
+   in ``[adapt_min, adapt_max]`` (0.9 and 8; the CUSUMs' floor is 1, :data:`FLOORED`)
    corrected online from that test's own isolated alarms (adaptive conformal inference,
    ``adapt_rate``), so each long-run rate is held at its share of ``alpha_s`` on any
    sequence, from above and, where the factor stays off its floor, from below (the bounds
@@ -1160,17 +1160,16 @@ class StreamDetector:
 
     def _move_history(self, d: np.ndarray, run: int, n: int) -> bool:
         """At a resync (module doc, 3b.): add ``d``, the mean residual of the self-consistent
-        samples against ``B``'s forecasts, to the values of the re-synchronised ``B`` older
-        than the alarm run's ``run`` samples, on the channels where ``d`` stands out of
-        their noise (``|d_i| > 3 sd_i / sqrt(n)``, ``n`` the held samples averaged, ``sd_i`` from
-        ``sigma_hat``;
-        active channels only), so the forecaster's window shows the plant at its new level
-        instead of a jump; whether anything moved. (The residuals against ``B``'s forecasts,
-        forecasts of forecasts while the run lasts, not the jump in the measurements, the
-        mean of the held samples minus that of the ``resync_after`` before the run: measured
-        with that instead, ``cstr`` ran at 5.4x alpha_s = 0.001 over 3 minutes against 4.3x,
-        the water network switching every 30 s at 2.6x against 2.2x, the other plants and
-        variants the same or within 0.1x.)"""
+        samples against ``B``'s forecasts, to the values of the re-synchronised ``B`` older than the
+        alarm run's ``run`` samples, on the channels where ``d`` stands out of their noise
+        (``|d_i| > 3 sd_i / sqrt(n)``, ``n`` the held samples averaged, ``sd_i`` from
+        ``sigma_hat``; active channels only), so the forecaster's window shows the plant at
+        its new level instead of a jump; whether anything moved. (The residuals against
+        ``B``'s forecasts, forecasts of forecasts while the run lasts, not the jump in the
+        measurements, the mean of the held samples minus that of the ``resync_after`` before
+        the run: measured with that instead, ``cstr`` ran at 5.4x alpha_s = 0.001 over 3
+        minutes against 4.3x, the water network switching every 30 s at 2.6x against 2.2x,
+        the other plants and variants the same or within 0.1x.)"""
         on, B = self._on, self._B
         assert on is not None and self.sigma_hat is not None  # online: calibration happened
         older = B.n - run
@@ -1912,7 +1911,7 @@ def _attach_corrections(
             setattr(on, attr, _adaptive(cfg, test, state.get(attr), int(on.active.sum())))
 
 
-def _adaptive(cfg: DetectorConfig, test: str, state: dict[str, Any] | None = None, m: int = 1
+def _adaptive(cfg: DetectorConfig, test: str, state: dict[str, Any] | None, m: int
               ) -> AdaptiveThreshold:  # fmt: skip
     """The online correction of ``test``'s threshold (:mod:`.adaptive`), from a snapshot's
     ``state`` when there is one; ``m`` the channels of its statistic (the floor's guard,
