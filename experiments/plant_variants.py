@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 from fmguard.simulators.evaluate import run_evaluation
+from fmguard.simulators.evaluate_cli import json_object
 
 #: (name, plant, plant configuration fields, what the variant changes)
 VARIANTS: tuple[tuple[str, str, dict, str], ...] = (
@@ -114,7 +115,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--alpha-s", type=float, default=0.001)
     p.add_argument("--only", default=None, help="variant names, comma-separated")
     p.add_argument("--out", type=Path, default=Path("bench-out/variants"))
-    p.add_argument("--detector-params", type=json.loads, default={},
+    p.add_argument("--detector-params", type=json_object, default={},
                    help="DetectorParams fields as JSON")  # fmt: skip
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
