@@ -105,6 +105,9 @@ class Detection(BaseModel):
     alarms_by_test: dict[str, int]
     resyncs: int
     degenerate_channels: list[int]
+    #: channels that held their value on most of calibration's samples (sample-and-hold,
+    #: valve positions): left out of the per-step statistic (``fmguard.engine.detector``, 7.)
+    held_channels: list[int] = Field(default_factory=list)
     #: resyncs that moved the window's history to a new level (``fmguard.engine.detector``,
     #: ``resync_level``: a plant's abrupt event accepted as its new level; event ``level_shift``)
     level_shifts: int = 0

@@ -25,14 +25,14 @@ def _write_pair(B: np.ndarray, R: np.ndarray, h: int, L: int, b: np.ndarray, r: 
 
 @njit(cache=True)
 def _write_blend(
-    B: np.ndarray, R: np.ndarray, h: int, L: int, y: np.ndarray, y_hat: np.ndarray, theta: float
-) -> None:
-    """:func:`_write_pair` of ``b = theta y + (1 - theta) y_hat`` (line 12) and ``r = y``: the
-    same two products and one sum per element as numpy's ``theta * y + (1 - theta) * y_hat``,
-    so the buffer holds the same bits."""
-    keep = 1.0 - theta
+    B: np.ndarray, R: np.ndarray, h: int, L: int, y: np.ndarray, y_hat: np.ndarray,
+    theta: np.ndarray,
+) -> None:  # fmt: skip
+    """:func:`_write_pair` of ``b = theta y + (1 - theta) y_hat`` (line 12, ``theta`` one
+    weight per channel) and ``r = y``: the same two products and one sum per element as
+    numpy's ``theta * y + (1 - theta) * y_hat``, so the buffer holds the same bits."""
     for i in range(y.shape[0]):
-        v = theta * y[i] + keep * y_hat[i]
+        v = theta[i] * y[i] + (1.0 - theta[i]) * y_hat[i]
         B[i, h] = v
         B[i, h + L] = v
         R[i, h] = y[i]
@@ -77,8 +77,9 @@ def push_pair(B: Ring, R: Ring, b: np.ndarray, r: np.ndarray) -> None:
     R._advance()
 
 
-def push_blend(B: Ring, R: Ring, y: np.ndarray, y_hat: np.ndarray, theta: float) -> None:
-    """Algorithm 1, line 12 on both rings: ``B <- theta y + (1 - theta) y_hat``, ``R <- y``."""
+def push_blend(B: Ring, R: Ring, y: np.ndarray, y_hat: np.ndarray, theta: np.ndarray) -> None:
+    """Algorithm 1, line 12 on both rings: ``B <- theta y + (1 - theta) y_hat`` (``theta``
+    per channel), ``R <- y``."""
     assert B.head == R.head and B.L == R.L  # pushed in step since they were made
     _write_blend(B.data, R.data, B.head, B.L, y, y_hat, theta)
     B._advance()

@@ -44,7 +44,7 @@ of line 7, the ``exact`` (or Prop. 1) threshold, the one per-step test, the prot
 ``profile="default"`` is what holds on feeds the detector was not built on (measured by
 ``fmguard evaluate``). Measured on what the paper profile does there (field notes 6): the
 first false alarm locks the stream in (99.96 % alarms on independent IEEE-14 trajectories),
-and the Gaussian threshold fires at 10-86x its rate. The default profile changes five things:
+and the Gaussian threshold fires at 10-86x its rate. The default profile changes these things:
 
 1. *Calibration that holds* (:mod:`.covariance`, :mod:`.thresholds`): ``T_c = max(500, 20 m)``;
    ``sigma_hat`` shrunk (Ledoit-Wolf); the threshold from the calibration scores themselves,
@@ -163,6 +163,22 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    sequence, from above and, where the factor stays off its floor, from below (the bounds
    are in the module), while a sustained attack, a run longer than
    ``adapt_run``, never raises them. The horizon test has its own local scale and factor.
+7. *Held channels* (:func:`held_channels`: a channel that repeats its previous value exactly
+   on more than :data:`HELD_FRACTION` of calibration's samples: a sample-and-hold analyser,
+   a sticky valve's position, a report-by-exception point). Line 12 writes them as measured
+   (``theta = 1`` on them): calibration writes its samples as received (line 5), and the
+   blend turned each update of a held channel into a transient calibration never saw (the
+   forecast of a blended step rings for 6-10 steps, which the upper CUSUM then reported:
+   18 of the 39 alarms of a 3-minute ``cstr`` trial). Where another channel stays in it,
+   they also leave the per-step statistic, as they leave the horizon test: between updates
+   their residual is exactly zero, and a window holds a handful of their updates (five of a
+   2 s analyser in ``T_c = 500`` samples at 50 Hz), so each update scored 10-100 sd of a
+   variance estimated from those few, and a valve that moved on one calibration sample had
+   nearly none in the other folds (its cross-fitted score, and so ``tau_s``, reached 2.8e15:
+   the step test off on every channel). Their changes are not tested (the stated cost: a
+   window this short cannot calibrate a test of them); their forecasts stand in for them on
+   an alarm like any channel's, and status lists them (``held_channels``). A channel that
+   never moved in calibration is still set aside as constant (``constant``).
 """
 
 from __future__ import annotations
@@ -347,7 +363,12 @@ class DetectorParams(BaseModel):
     T_w: int | None = Field(default=None, ge=2, description="warmup samples (default L+1)")
     T_c: int | None = Field(default=None, ge=2, description="calibration residuals")
     alpha_s: float = Field(default=0.005, gt=0.0, lt=1.0, description="nominal FAR budget")
-    theta: float = Field(default=0.8, ge=0.0, le=1.0, description="buffer blend (line 12)")
+    theta: float = Field(
+        default=0.8,
+        ge=0.0,
+        le=1.0,
+        description="buffer blend (line 12; the default profile writes held channels as measured)",
+    )
     threshold: ThresholdKind | None = Field(
         default=None, description="'empirical' (default profile), 'exact' (F) or 'chi2'"
     )
@@ -621,6 +642,12 @@ class _Online:
         #: a freeze for the lower test
         self.repeats = 0
         self.repeat_run = 0  # the current run of exact repeats
+        #: line 12's blend per channel: ``theta``, and 1 on a channel that holds its value
+        #: (:func:`held_channels`; module doc, 7.)
+        self.theta: np.ndarray = np.zeros(0)
+        #: the channels that hold their value and that the per-step statistic leaves out
+        #: (module doc, 7.): not active, not set aside as constant either
+        self.held: np.ndarray = np.zeros(0, dtype=bool)
         self.off: dict[str, str] = {}  # test -> why it is off
         self.sigma_cal: np.ndarray | None = None
         self.mismatch = 1.0  # tr(sigma_cal^-1 sigma_now) / m, checked every 100 steps
@@ -682,6 +709,7 @@ class StreamDetector:
         self._held = 0
         self._level = np.zeros(config.m)
         self._on: _Online | None = None
+        self._theta_all = np.full(config.m, config.theta)  # line 12's theta, every channel
         self.resyncs = 0
         #: resyncs that moved the history to a new level (event ``level_shift``, 3b.)
         self.level_shifts = 0
@@ -765,7 +793,15 @@ class StreamDetector:
     def _push_blend(self, y_tilde: np.ndarray, y_hat: np.ndarray) -> None:
         """Line 12: ``B <- theta y~[k] + (1 - theta) y_hat[k]``; the raw ring gets ``y~[k]``."""
         self.ahead = None
-        push_blend(self._B, self._B_raw, y_tilde, y_hat, self.config.theta)
+        push_blend(self._B, self._B_raw, y_tilde, y_hat, self._theta())
+
+    def _theta(self) -> np.ndarray:
+        """Line 12's ``theta`` per channel: calibration's (held channels at 1) once online in
+        the default profile, else ``theta`` on every channel."""
+        on = self._on
+        if on is not None and on.theta.size:
+            return on.theta
+        return self._theta_all
 
     def validate(self, y_tilde: np.ndarray) -> np.ndarray:
         """``y_tilde`` as a float64 vector of this stream's shape; :class:`DetectorError` if it
@@ -1013,8 +1049,8 @@ class StreamDetector:
             horizon = (_NO_INDEX, _NO_VECTOR, _NO_MATRIX, _NO_VECTOR, _NO_VECTOR, _NO_VECTOR,
                        _NO_VECTOR, _NO_INDEX, _NO_VECTOR)  # fmt: skip
         return (inv, float(self.tau_s), on.params, a.values, b.values, lo.values, cu.values,
-                sc.values, ns.sorted, ns.table, *replay, B.data, R.data, B.L, sigma,
-                lam, *horizon)  # fmt: skip
+                sc.values, ns.sorted, ns.table, *replay, B.data, R.data, B.L, self._theta(),
+                sigma, lam, *horizon)  # fmt: skip
 
     def _online(self, y_tilde: np.ndarray, y_hat: np.ndarray, y_hat_raw: np.ndarray | None) -> Step:
         cfg, on, tau_s = self.config, self._on, self.tau_s
@@ -1026,7 +1062,7 @@ class StreamDetector:
                 on.u = np.zeros(cfg.m)
                 on.params = pack_params(
                     (on.adaptive, on.adaptive_cusum, on.adaptive_lower), on.cusum, on.scale,
-                    0 if on.replay is None else on.replay.W, cfg.theta,
+                    0 if on.replay is None else on.replay.W,
                 )  # fmt: skip
         if on.compiled and y_hat_raw is None:
             # the common case in one compiled pass (module .online_tests): the same values
@@ -1296,8 +1332,18 @@ class StreamDetector:
         rms_r = np.sqrt(np.mean(R * R, axis=0))
         scale = 1.0 + np.max(np.abs(Y), axis=0)
         on.active = rms_r > 1e-9 * scale
+        tol = 1e-6 * scale
+        # held channels (sample-and-hold, valve positions) leave the per-step statistic where
+        # another channel stays in it; line 12 writes them as measured (module doc, 7.)
+        held = held_channels(Y)
+        on.theta = np.where(held, 1.0, cfg.theta)
+        out = held & on.active
+        if out.any() and (on.active & ~out).any():
+            on.held = out
+            on.active = on.active & ~out
+            tol[out] = np.inf  # not set aside as constant: their moves are no alarm
         on.all_active = bool(on.active.all())
-        on.degenerate_tol = 1e-6 * scale[~on.active]
+        on.degenerate_tol = tol[~on.active]
         self.calibration_error = None
         if not on.active.any():
             # every channel forecast exactly: only the ``constant`` test can fire
@@ -1421,7 +1467,7 @@ class StreamDetector:
         the shrunk covariance, the threshold of the cross-fitted scores, its own local scale
         and online correction."""
         cfg = self.config
-        held = np.mean(Y[1:] == Y[:-1], axis=0) > HELD_FRACTION if len(Y) > 1 else on.active
+        held = held_channels(Y) if len(Y) > 1 else on.active
         channels = on.active & ~held
         clip = np.full(self.m, np.inf)
         clip[on.active] = HORIZON_CLIP * np.sqrt(np.diag(sigma_hat))
@@ -1476,9 +1522,19 @@ class StreamDetector:
     @property
     def degenerate_channels(self) -> list[int]:
         """Channels set aside at calibration (constant or forecast exactly), by index."""
+        on = self._on
+        if on is None:
+            return []
+        held = on.held if on.held.size else np.zeros(self.m, dtype=bool)
+        return [int(i) for i in np.flatnonzero(~on.active & ~held)]
+
+    @property
+    def held_channels(self) -> list[int]:
+        """Channels that held their value on most of calibration's samples and that the
+        per-step statistic leaves out (module doc, 7.), by index."""
         if self._on is None:
             return []
-        return [int(i) for i in np.flatnonzero(~self._on.active)]
+        return [int(i) for i in np.flatnonzero(self._on.held)]
 
     @property
     def tests_off(self) -> dict[str, str]:
@@ -1674,6 +1730,14 @@ def cross_fitted_scores(Ra: np.ndarray) -> np.ndarray:
     return scores
 
 
+def held_channels(Y: np.ndarray) -> np.ndarray:
+    """The channels of ``Y`` [n, m] that repeat their previous value exactly on more than
+    :data:`HELD_FRACTION` of its samples (sample-and-hold, report by exception, counts)."""
+    if len(Y) < 2:
+        return np.zeros(Y.shape[1], dtype=bool)
+    return np.mean(Y[1:] == Y[:-1], axis=0) > HELD_FRACTION
+
+
 def longest_run(flags: np.ndarray) -> int:
     """The longest run of consecutive True values of a 1-D boolean array.
 
@@ -1733,6 +1797,8 @@ def _online_state(on: _Online) -> dict[str, Any]:
         "steps": on.steps,
         "repeats": on.repeats,
         "repeat_run": on.repeat_run,
+        "theta": _arr(on.theta),
+        "held": on.held.tolist(),
     }
     if on.cusum is not None:
         s["cusum"] = [on.cusum.up, on.cusum.low]
@@ -1777,6 +1843,10 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
     on.steps = int(s.get("steps", 0))
     on.repeats = int(s.get("repeats", 0))
     on.repeat_run = int(s.get("repeat_run", 0))
+    # a snapshot from before the per-channel blend: theta on every channel, as it ran then
+    theta = s.get("theta")
+    on.theta = _load(theta) if theta is not None else np.full(on.active.size, cfg.theta)
+    on.held = np.asarray(s.get("held", []), dtype=bool)
     if s.get("sigma_cal") is not None:
         on.sigma_cal = _load(s["sigma_cal"])
     if s.get("scores") is not None:

@@ -45,9 +45,10 @@ STEP, CUSUM, LOWER, REPLAY, WRITTEN, HORIZON = 1, 2, 4, 8, 16, 32
 #: ``params`` of :func:`online_step`, by index: the three corrections' ``(alpha, eta,
 #: log c_max, run, K, T_0)`` (step, upper CUSUM, lower CUSUM; ``K``, ``T_0`` the warm start,
 #: ``T_0 = 0`` none), the CUSUM's ``(kappa, 1/sqrt(v), kappa_low, h_up, h_low)``, the local
-#: scale's ``(g_bar, tau, lam)``, the replay window ``W``, line 12's ``theta``, the CUSUMs'
-#: ceiling ``R`` (:mod:`.sequential`; 0: none) and the three corrections' floors ``log c_min``
-N_PARAMS = 32
+#: scale's ``(g_bar, tau, lam)``, the replay window ``W``, the CUSUMs' ceiling ``R``
+#: (:mod:`.sequential`; 0: none) and the three corrections' floors ``log c_min`` (line 12's
+#: ``theta`` is an argument of its own: one per channel)
+N_PARAMS = 31
 
 
 _implausible = njit(cache=True, inline="always")(implausible)
@@ -113,7 +114,7 @@ def online_step(
     sorted_: np.ndarray, table: np.ndarray,
     replay: bool, hist: np.ndarray, leads: np.ndarray, lead_ring: np.ndarray,
     run: np.ndarray, z: np.ndarray, inv_d: np.ndarray, rp_thresh: float,
-    B: np.ndarray, R: np.ndarray, L: int, sigma: np.ndarray, lam: float,
+    B: np.ndarray, R: np.ndarray, L: int, theta: np.ndarray, sigma: np.ndarray, lam: float,
     hz_idx: np.ndarray, hz_clip: np.ndarray, hz_inv: np.ndarray, hz_r: np.ndarray,
     hz_p: np.ndarray, hz_a_v: np.ndarray, hz_sc_v: np.ndarray, hz_q: np.ndarray,
     hz_g: np.ndarray, has_far: bool, far: np.ndarray,
@@ -140,7 +141,7 @@ def online_step(
     s = sc_v[0]
     c_s = s * a_v[2]
     step = g > tau_s * c_s
-    _adapt(step, p, 0, a_v, p[29])
+    _adapt(step, p, 0, a_v, p[28])
     # the CUSUMs on normal scores: the upper side on the locally scaled score, the lower
     # side against the louder of the calibrated and the tracked sigma_hat
     z_up = _score(sorted_, table, g / s)
@@ -153,15 +154,15 @@ def online_step(
     h_low = p[22] * l_v[2]
     up = max(0.0, cu_v[0] + zu - p[18])
     low = max(0.0, cu_v[1] - zl - p[20])
-    if p[28] > 0.0:  # the ceiling: an alarm ends with its evidence
-        up = min(up, h_up + p[28] * p[18])
-        low = min(low, h_low + p[28] * p[20])
+    if p[27] > 0.0:  # the ceiling: an alarm ends with its evidence
+        up = min(up, h_up + p[27] * p[18])
+        low = min(low, h_low + p[27] * p[20])
     cu_v[0] = up
     cu_v[1] = low
     cusum = up > h_up
     lower = low > h_low
-    _adapt(cusum, p, 6, b_v, p[30])
-    _adapt(lower, p, 12, l_v, p[31])
+    _adapt(cusum, p, 6, b_v, p[29])
+    _adapt(lower, p, 12, l_v, p[30])
     # the horizon test (.horizon), where this sample's h-step forecast exists: quiet for h
     # samples after a step or cusum alarm, else against tau_h s_h c_h
     horizon = False
@@ -187,7 +188,7 @@ def online_step(
     flags |= (REPLAY if hit else 0) | (HORIZON if horizon else 0)
     if flags == 0:
         # line 12 on both rings, and sigma_hat follows the non-alarmed residual
-        _write_blend(B, R, head, L, y, y_hat, p[27])
+        _write_blend(B, R, head, L, y, y_hat, theta)
         if track:
             c = lam / (1.0 - lam)
             _track_step(sigma, inv, r, u, lam, c / (1.0 + c * g))
@@ -198,9 +199,7 @@ def online_step(
     return flags, g, c_s
 
 
-def pack_params(
-    corrections: tuple, cusum, scale, replay_window: int, theta: float
-) -> np.ndarray:  # fmt: skip
+def pack_params(corrections: tuple, cusum, scale, replay_window: int) -> np.ndarray:
     """The ``params`` array of :func:`online_step` from the detector's objects (once per
     calibration: none of these change online)."""
     p = np.empty(N_PARAMS)
@@ -209,7 +208,6 @@ def pack_params(
     p[18:23] = (cusum.kappa, cusum._scale, cusum.kappa_low, cusum.h_up, cusum.h_low)
     p[23:26] = (scale.g_bar, scale.tau, scale.lam)
     p[26] = replay_window
-    p[27] = theta
-    p[28] = cusum.ceiling
-    p[29:32] = [a.x_min for a in corrections]
+    p[27] = cusum.ceiling
+    p[28:31] = [a.x_min for a in corrections]
     return p

@@ -237,6 +237,7 @@ def _detection(
         resyncs=det.resyncs,
         level_shifts=det.level_shifts,
         degenerate_channels=det.degenerate_channels,
+        held_channels=det.held_channels,
         calibration_mismatch=mismatch,
         local_scale=det.local_scale,
         threshold_factor=det.threshold_factor,

@@ -97,7 +97,7 @@ def _online_step(y: np.ndarray) -> None:
         np.zeros(2), np.ones(1), np.arange(4.0), np.zeros(9),
         True, np.zeros((2 * H, m)), np.zeros(1, dtype=np.int64), np.zeros((1, 2 * H)),
         np.zeros(H, dtype=np.int64), np.zeros(m), np.ones(m), 1e-3,
-        np.zeros((m, 2 * _L)), np.zeros((m, 2 * _L)), _L, mat.copy(), 0.01,
+        np.zeros((m, 2 * _L)), np.zeros((m, 2 * _L)), _L, np.ones(m), mat.copy(), 0.01,
         np.arange(m, dtype=np.int64), np.full(m, np.inf), mat.copy(), np.empty(m),
         np.ones(N_HORIZON_PARAMS), np.zeros(N_STATE), np.ones(1), np.zeros(1, dtype=np.int64),
         np.zeros(1), True, vec.copy(),

@@ -118,7 +118,8 @@ def test_paired_pushes_equal_numpy_and_keep_the_last_L() -> None:
     """push_blend writes line 12's blend with numpy's bits and the raw value beside it;
     past L pushes each ring's view is its last L values, oldest first."""
     rng = np.random.default_rng(6)
-    m, L, theta = 5, 7, 0.8
+    m, L = 5, 7
+    theta = np.array([0.8, 1.0, 0.8, 0.5, 1.0])  # per channel: 1 on held ones
     B, R = Ring(m, L), Ring(m, L)
     blends, raws = [], []
     for k in range(3 * L + 2):
