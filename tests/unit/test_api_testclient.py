@@ -147,6 +147,24 @@ def test_configure_status_recalibrate_delete(client, runtime):
         assert client.request(method, path, headers=AUTH).status_code == 404, (method, path)
 
 
+def test_status_lists_a_held_channel(client, runtime):
+    """A channel that holds its value between updates (a sample-and-hold analyser, every 8
+    samples) is listed in status as held, not as degenerate (``fmguard.engine.detector``,
+    7.)."""
+    body = {"channels": 3, "L": 20, "T_c": 40}
+    assert client.put("/streams/h", json=body, headers=AUTH).status_code == 201
+    rng = np.random.default_rng(1)
+    for k in range(120):
+        y = [np.sin(0.2 * k) + rng.normal(0, 0.05), np.cos(0.2 * k) + rng.normal(0, 0.05),
+             np.sin(0.02 * (k // 8 * 8))]  # fmt: skip
+        payload, encoding, _ = encode_json(k, np.array(y))
+        runtime.submit("h", payload, encoding)
+    while runtime.run_round():
+        pass
+    det = client.get("/streams/h/status").json()["detection"]
+    assert det["held_channels"] == [2] and det["degenerate_channels"] == []
+
+
 def test_alarm_log_and_published_alarms(client, runtime):
     assert client.put("/streams/a", json=CONFIG, headers=AUTH).status_code == 201
     feed(runtime, "a", range(40))
