@@ -111,6 +111,10 @@ class Detection(BaseModel):
     #: resyncs that moved the window's history to a new level (``fmguard.engine.detector``,
     #: ``resync_level``: a plant's abrupt event accepted as its new level; event ``level_shift``)
     level_shifts: int = 0
+    #: the rate the step test's correction targets now: its share of ``alpha_s`` plus what
+    #: the stream's other tests have left of theirs (``fmguard.engine.detector``, 8.,
+    #: ``handover``); None before the stream is online or where the correction is off
+    step_rate: float | None = None
     calibration_mismatch: float
     local_scale: float = 1.0
     threshold_factor: float = 1.0

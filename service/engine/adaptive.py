@@ -17,17 +17,17 @@ adaptive conformal inference of Gibbs and Candes (NeurIPS 2021) in log space:
 with ``alpha`` the step test's share of ``alpha_s`` and ``s`` the local scale (:mod:`.scale`).
 Two changes to the plain rule:
 
-* A floor ``c >= c_min`` (``adapt_min``: 0.9 on the step and horizon tests of the default
-  profile; 1, the calibrated threshold itself, in this class, on the CUSUMs, whose alarms come
-  in runs that a lower threshold lengthens, and everywhere before 2026-12-24): the correction
-  moves both ways, towards the test's share, so a calibration window louder than what follows no
-  longer leaves the test conservative for good; the floor keeps what a quiet stretch can leave
-  behind small (a threshold 10 % below the calibrated one, where the chi-square tails of ``g_s``
-  run at about 2-7x the share: a few isolated alarms, each raising ``c`` 5 %, when ordinary
-  noise returns, and never long runs, which the correction would not count). For a statistic of
-  many channels the floor is raised to where a chi-square(``m``) test would run at ten times its
-  rate (:func:`floor_for`: above 0.9 from about 100 channels, 0.97 at 1,000), since those scores
-  concentrate about their mean. Measured with the floor at 1 (forecaster ``ar``): at ``alpha_s =
+* A floor ``c >= c_min`` (``adapt_min``: 0.5 on the step and horizon tests of the default
+  profile, raised to the guard below, 0.9 before the budget handover; 1, the calibrated
+  threshold itself, in this class, on the CUSUMs, whose alarms come in runs that a lower
+  threshold lengthens, and everywhere before 2026-12-24): the correction moves both ways,
+  towards the test's rate, so a calibration window louder than what follows no longer leaves
+  the test conservative for good; the floor keeps what a quiet stretch can leave behind
+  small: it is raised to where a chi-square(``m``) test would run at ten times its rate
+  (:func:`floor_for`: 0.72 of the threshold for 3 channels at 5e-4, 0.87 for 34, 0.97 for
+  1,000, whose scores concentrate about their mean), so ordinary noise returning after a quiet
+  stretch costs a few isolated alarms, each raising ``c`` 5 %, and never long runs, which the
+  correction would not count. Measured with the floor at 1 (forecaster ``ar``): at ``alpha_s =
   0.005`` every plant variant of ``experiments/plant_variants.py`` (seed 11) ran below its rate,
   seven of sixteen at 0.27-0.49x, the step test at 0.5-0.9x of its share and ``lower`` and
   ``replay`` near none of theirs; the README ("Evaluating") has what the floor changed.

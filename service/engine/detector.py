@@ -157,7 +157,8 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    than :data:`MIN_MOVING` of those both CUSUMs are off, with the reason.
 6. *Thresholds that hold for hours* (:mod:`.adaptive`): ``step`` compares ``g_s`` with
    ``tau_s s c`` and each CUSUM its sum with its threshold times its own factor, every factor
-   in ``[adapt_min, adapt_max]`` (0.9 and 8; the CUSUMs' floor is 1, :data:`FLOORED`)
+   in ``[adapt_min, adapt_max]`` (0.5, raised to its chi-square guard, and 8; the CUSUMs'
+   floor is 1, :data:`FLOORED`)
    corrected online from that test's own isolated alarms (adaptive conformal inference,
    ``adapt_rate``), so each long-run rate is held at its share of ``alpha_s`` on any
    sequence, from above and, where the factor stays off its floor, from below (the bounds
@@ -179,6 +180,36 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    window this short cannot calibrate a test of them); their forecasts stand in for them on
    an alarm like any channel's, and status lists them (``held_channels``). A channel that
    never moved in calibration is still set aside as constant (``constant``).
+8. *One budget for the stream* (``handover``, default profile): the shares of 2. split
+   ``alpha_s`` by the union bound, so the stream runs at ``alpha_s`` only where every test
+   uses its share, and most plants' ``lower``, ``replay`` and CUSUMs do not (measured: 0.31-
+   0.65x ``alpha_s`` at 0.005). So the step correction (6.) targets, at each online step,
+   ``alpha_t = alpha_step + max(0, R - u_hat)``, ``R`` the shares of :data:`HANDED_OVER`
+   and ``u_hat`` the rate of the steps so far on which one of those tests alarmed and
+   ``step`` did not (with a prior of :data:`HANDOVER_PRIOR` alarms at rate ``R``): the
+   budget the others leave, ``step`` takes. The guarantee, stated: the correction holds
+   ``step``'s counted rate at the mean of ``alpha_t`` within its bound (:mod:`.adaptive`:
+   adaptive conformal inference with a moving target keeps the same bound), so the
+   stream's rate, ``step``'s plus the others'-only ``u``, is at most ``alpha_s`` plus that
+   bound and the prior's transient wherever the others stay within their shares (each is
+   held there by its own correction); a sequence on which the others alarm (an attack they
+   flag, a feed that freezes) raises ``u_hat`` and hands the budget back: ``step`` returns
+   to its share, never below it. It only ever lowers the step threshold, within the floor
+   of 6., which it needs lower than before (``adapt_min`` 0.5, raised to its chi-square
+   guard; at 0.9 the floor held ``step`` under its target on calibration-like data, whose
+   conformal threshold from 500 scores is conservative). Measured (forecaster ``ar``): on
+   white noise (3 channels, 3 streams x 40,000 steps, ``alpha_s = 0.01``) the stream ran at
+   0.57-0.64 % with the shares alone, 0.45-0.71 % with the handover and the floor at 0.9,
+   0.95-0.98 % with both (``tests/unit/test_handover.py``); over 3 minutes (2 trials) at
+   ``alpha_s = 0.005`` the paper grid 0.52 -> 0.83x, the realistic grids 0.53 -> 0.67x and
+   0.57 -> 0.69x, the tank 0.62 -> 0.79x, the water network 0.70 -> 0.90x, ``cstr`` 0.87 ->
+   0.98x; at 0.001 ``cstr`` 1.28 -> 1.40x and the paper grid 0.36 -> 0.54x, the rest
+   unchanged (3 minutes hold about one prior's worth of steps); over an hour (seed 0) the
+   physical plants 0.71-0.85x -> 0.89-0.98x at 0.001 and 0.62-0.65x -> 0.92-0.98x at 0.005,
+   the water network 0.76 -> 0.86x and 0.69 -> 0.93x, ``cstr`` 0.85 -> 1.01x and 0.78 ->
+   0.97x, the longest runs the same; no detection lost (``fmguard evaluate``, ``fmguard
+   reproduce``, the demo's ten seeds). Not moved: a threshold calibrated on a loud start
+   (the tank's hour at seed 7, 0.09 -> 0.12x) sits at its floor, whatever the budget.
 """
 
 from __future__ import annotations
@@ -292,8 +323,19 @@ ADAPT_WARMUP = 5
 #: 2.16x alpha_s with its step correction at 4 from minute 24 on; 1.09x with 8)
 ADAPT_MAX = 8.0
 #: the corrections' floor ``c_min`` (:mod:`.adaptive`, two-sided): a threshold calibrated on a
-#: window louder than what follows is pulled down to this fraction of itself, no further
-ADAPT_MIN = 0.9
+#: window louder than what follows is pulled down to this fraction of itself, no further, and
+#: never below the chi-square guard of :func:`fmguard.engine.adaptive.floor_for` (where a
+#: Gaussian statistic would run at ten times its rate: 0.72 of the threshold for 3 channels at
+#: 5e-4, 0.87 for 34), which is what binds at 0.5. 0.9 before the budget handover (module doc,
+#: 8.): that floor held ``step`` below its share on calibration-like data (its conformal
+#: threshold from 500 scores is conservative), and the handover could not move it
+ADAPT_MIN = 0.5
+#: the budget handover's prior (``handover``, module doc, 8.): the other tests are taken to
+#: have used their shares for this many alarms' worth of steps before any is counted
+HANDOVER_PRIOR = 3.0
+#: the tests whose unused shares the step test takes over (``handover``): the default
+#: profile's, which split ``alpha_s`` with it (the opt-in tests' shares are added to it)
+HANDED_OVER = ("cusum", "lower", "replay", "horizon")
 #: the tests whose correction has that floor: the one-shot ones. A CUSUM's alarms come in
 #: runs (its sum stays above its threshold for several steps), a lowered CUSUM threshold
 #: lengthens them, and runs longer than ``adapt_run`` are not counted to raise it again
@@ -441,6 +483,13 @@ class DetectorParams(BaseModel):
         description="runs of exact repeats of the sample vector up to this many samples are "
         "no evidence for `lower` (a feed known to stall or hold its value; 0: twice the "
         "longest run of the calibration window alone)",
+    )
+    handover: bool = Field(
+        default=True,
+        description="the step test runs at its share plus what the stream's other tests "
+        "(cusum, lower, replay, horizon) have left of theirs so far, so the stream's rate, "
+        "not each test's, is held at alpha_s (default profile with adapt_rate; false: each "
+        "test at its share)",
     )
     replay_history: int = Field(default=250, ge=2, le=5000, description="replay lags H")
     replay_window: int = Field(default=4, ge=2, le=1000, description="replay run W")
@@ -658,6 +707,9 @@ class _Online:
         self.params: np.ndarray | None = None  # online_step's parameters, when compiled
         self.kargs: tuple | None = None  # its arguments that change only with the arrays
         self.u = np.zeros(0)  # its scratch u = sigma^-1 r (m values once online)
+        #: the budget handover (module doc, 8.): the online steps alarmed by another test
+        #: and not by ``step`` (``steps`` counts them all)
+        self.handover_u = 0.0
 
 
 class StreamDetector:
@@ -710,6 +762,16 @@ class StreamDetector:
         self._level = np.zeros(config.m)
         self._on: _Online | None = None
         self._theta_all = np.full(config.m, config.theta)  # line 12's theta, every channel
+        #: the budget handover (module doc, 8.): the step test's own share and the shares it
+        #: may take over (0: off)
+        self._handover_base = config.alpha("step")
+        self._handover_R = (
+            sum(config.alpha(t) for t in HANDED_OVER if t in config.test_names)
+            if config.handover and config.profile != "paper" and config.adapt_rate
+            else 0.0
+        )
+        #: the prior's steps ``N_0``: :data:`HANDOVER_PRIOR` alarms at rate ``R``
+        self._handover_N0 = HANDOVER_PRIOR / self._handover_R if self._handover_R else 0.0
         self.resyncs = 0
         #: resyncs that moved the history to a new level (event ``level_shift``, 3b.)
         self.level_shifts = 0
@@ -964,6 +1026,8 @@ class StreamDetector:
         short: at S = 100 streams it runs 5,000 times a second."""
         on = self._on
         assert on is not None
+        if self._handover_R:
+            self._handover(on)
         tr, rp, B = on.tracker, on.replay, self._B
         kargs = on.kargs
         if (
@@ -989,6 +1053,8 @@ class StreamDetector:
         fired = _FIRED[flags & _TESTS_MASK]
         tau_s = cast(float, self.tau_s)
         if fired:
+            if not flags & STEP:
+                on.handover_u += 1.0
             self.consecutive_alarms += 1
             for t in fired:
                 self.alarms_by_test[t] = self.alarms_by_test.get(t, 0) + 1
@@ -1067,6 +1133,8 @@ class StreamDetector:
         if on.compiled and y_hat_raw is None:
             # the common case in one compiled pass (module .online_tests): the same values
             return self._online_compiled(y_tilde, y_hat)
+        if self._handover_R:
+            self._handover(on)
         on.steps += 1
         fired: list[str] = []
         events: list[str] = []
@@ -1159,6 +1227,8 @@ class StreamDetector:
                 y_hat, r, g_s = y_hat_raw, r_raw, g_raw
 
         alarm = bool(fired)
+        if alarm and "step" not in fired:
+            on.handover_u += 1.0
         self.consecutive_alarms = self.consecutive_alarms + 1 if alarm else 0
         if not alarm:
             self._consistent = self._held = 0
@@ -1184,6 +1254,35 @@ class StreamDetector:
             self.recalibrate()
             step = replace(step, events=(*step.events, "recalibrate"))
         return step
+
+    def _handover(self, on: _Online) -> None:
+        """The budget handover (module doc, 8.): the step correction's rate for this step,
+        ``alpha_step + max(0, R - u_hat)``, ``R`` the shares of :data:`HANDED_OVER` and
+        ``u_hat = (N_0 R + u) / (N_0 + n)`` over the ``n`` online steps so far, ``u`` of
+        them alarmed by another test and not by ``step``, with the prior ``N_0 R =``
+        :data:`HANDOVER_PRIOR` (alarms at rate ``R`` before any is counted). Run before each
+        online step's tests (both paths) with ``n`` the online steps counted so far, so a
+        snapshot adds only ``u``."""
+        a = on.adaptive
+        if a is None:
+            return
+        R = self._handover_R
+        # on.steps: the online steps before this one (counted as each starts)
+        alpha = self._handover_base + max(
+            0.0, R - (HANDOVER_PRIOR + on.handover_u) / (self._handover_N0 + on.steps)
+        )
+        a.alpha = alpha
+        if on.params is not None:
+            on.params[0] = alpha
+
+    @property
+    def step_rate(self) -> float | None:
+        """The rate the step test's correction runs at now: its share of ``alpha_s``, plus
+        what the budget handover gives it (module doc, 8.); None before it is online."""
+        on = self._on
+        if on is None or on.adaptive is None:
+            return None
+        return on.adaptive.alpha
 
     def _jumped(self, limit: float) -> bool:
         """The alarm run's first sample (the newest in the raw ring, read at the run's second
@@ -1799,6 +1898,7 @@ def _online_state(on: _Online) -> dict[str, Any]:
         "repeat_run": on.repeat_run,
         "theta": _arr(on.theta),
         "held": on.held.tolist(),
+        "handover_u": on.handover_u,
     }
     if on.cusum is not None:
         s["cusum"] = [on.cusum.up, on.cusum.low]
@@ -1847,6 +1947,7 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
     theta = s.get("theta")
     on.theta = _load(theta) if theta is not None else np.full(on.active.size, cfg.theta)
     on.held = np.asarray(s.get("held", []), dtype=bool)
+    on.handover_u = float(s.get("handover_u", 0.0))
     if s.get("sigma_cal") is not None:
         on.sigma_cal = _load(s["sigma_cal"])
     if s.get("scores") is not None:

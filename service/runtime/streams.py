@@ -238,6 +238,7 @@ def _detection(
         level_shifts=det.level_shifts,
         degenerate_channels=det.degenerate_channels,
         held_channels=det.held_channels,
+        step_rate=det.step_rate,
         calibration_mismatch=mismatch,
         local_scale=det.local_scale,
         threshold_factor=det.threshold_factor,

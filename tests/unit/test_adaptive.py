@@ -178,11 +178,13 @@ def test_a_quieter_feed_pulls_the_step_threshold_down_to_its_floor_and_the_cusum
     """Calibration sees Gaussian residuals; online they are 10 % quieter. The step test's
     correction moves below 1 (to ``adapt_min`` at the lowest) and its rate rises from 0.6x
     to about its share; the CUSUMs' corrections keep the calibrated threshold as their floor (their
-    alarms come in runs a lower threshold would lengthen); a snapshot carries ``c < 1``."""
+    alarms come in runs a lower threshold would lengthen); a snapshot carries ``c < 1``. A
+    floor of 0.9 (the default before the budget handover, which is off here so that the
+    step test's target is its share: ``tests/unit/test_handover.py``) binds, 1 keeps it."""
     m, alpha_s = 3, 0.02
-    cfg = DetectorConfig(m=m, L=10, T_w=11, T_c=300, alpha_s=alpha_s)
+    cfg = DetectorConfig(m=m, L=10, T_w=11, T_c=300, alpha_s=alpha_s, handover=False)
     runs = {}
-    for floor in (cfg.adapt_min, 1.0):
+    for floor in (0.9, 1.0):
         det = StreamDetector(cfg.model_copy(update={"adapt_min": floor}))
         rng = np.random.default_rng(29)
         for _ in range(cfg.T_w + cfg.T_c):
@@ -195,7 +197,7 @@ def test_a_quieter_feed_pulls_the_step_threshold_down_to_its_floor_and_the_cusum
             c_cusums.append(min(det.cusum_factor, det.lower_factor))
         runs[floor] = (step_alarms, min(c_step), min(c_cusums), det)
     (n_floor, c_low, cu_low, det), (n_one, c_one, cu_one, _) = runs[0.9], runs[1.0]
-    assert cfg.adapt_min == 0.9 and c_low == pytest.approx(0.9) and c_one == 1.0
+    assert c_low == pytest.approx(0.9) and c_one == 1.0
     assert cu_low >= 1.0 and cu_one >= 1.0
     expected = 0.5 * alpha_s * 20_000  # the step test's share
     assert n_one < 0.7 * expected and 0.75 * expected <= n_floor <= 1.25 * expected, (

@@ -165,6 +165,28 @@ def test_status_lists_a_held_channel(client, runtime):
     assert det["held_channels"] == [2] and det["degenerate_channels"] == []
 
 
+def test_status_reports_the_step_rate_and_a_stream_can_keep_the_shares(client, runtime):
+    """``step_rate`` (``fmguard.engine.detector``, 8.): on a quiet stream the step test
+    targets more than its share of ``alpha_s`` (the others left theirs) and never more than
+    ``alpha_s``; a stream configured with ``handover: false`` keeps the share."""
+    base = {"channels": 2, "L": 20, "T_c": 60, "alpha_s": 0.01}
+    for sid, extra in (("on", {}), ("off", {"handover": False})):
+        r = client.put(f"/streams/{sid}", json=base | extra, headers=AUTH)
+        assert r.status_code == 201, r.text
+    rng = np.random.default_rng(2)
+    for k in range(500):
+        for sid in ("on", "off"):
+            y = np.array([np.sin(0.2 * k), np.cos(0.2 * k)]) + rng.normal(0, 0.05, 2)
+            payload, encoding, _ = encode_json(k, y)
+            runtime.submit(sid, payload, encoding)
+        while runtime.run_round():
+            pass
+    on = client.get("/streams/on/status").json()["detection"]
+    off = client.get("/streams/off/status").json()["detection"]
+    assert off["step_rate"] == pytest.approx(0.005)
+    assert 0.005 < on["step_rate"] <= 0.01
+
+
 def test_alarm_log_and_published_alarms(client, runtime):
     assert client.put("/streams/a", json=CONFIG, headers=AUTH).status_code == 201
     feed(runtime, "a", range(40))
