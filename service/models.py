@@ -86,16 +86,19 @@ class Detection(BaseModel):
     ``local_scale``, the factor the upper-tail tests' threshold carries now (1 on data like
     the calibration window; above 1 in a louder regime, ``fmguard.engine.scale``), and
     ``threshold_factor``, the online correction ``c`` on the step threshold (1 at the start,
-    above 1 while the test's isolated alarms run above its rate, down to ``adapt_min`` while
-    they run below it; at ``adapt_max`` the rate is no longer held,
+    above 1 while the test's isolated alarms run above its rate, down to its floor while
+    they run below it (``adapt_min``, raised to its chi-square guard); at ``adapt_max`` the
+    rate is no longer held,
     ``fmguard.engine.adaptive``), ``cusum_factor``, ``lower_factor`` and ``horizon_factor`` the
     same on the upper and lower CUSUMs' and the horizon test's thresholds; ``warm_start``
     the tests whose correction engaged its warm start (their alarms came implausibly often for
     their rate: the calibration window misjudged the feed's tail, and the correction learns
     faster for a while); ``warning`` says when the calibration window was quieter than what
-    followed or a correction sits at its cap; ``parity``, where the opt-in parity test is
-    configured, what it is doing (``learning 1234 of 15000 samples``, ``validating ...``,
-    ``testing q=7``, ``off: why``; ``fmguard.engine.parity``); ``margins``, each running
+    followed, when a correction sits at its cap, and when the step or horizon correction sits
+    at its floor with far fewer alarms than its rate (the window was louder than what
+    followed); ``parity``, where the opt-in parity test is configured, what it is doing
+    (``learning 1234 of 15000 samples``, ``validating ...``, ``testing q=7``, ``off: why``;
+    ``fmguard.engine.parity``); ``margins``, each running
     test's newest statistic over the threshold it applies (above 1: that test fires;
     ``fmguard.engine.margins``), how near the stream is to an alarm and by which test."""
 

@@ -223,7 +223,7 @@ from typing import Any, Literal, cast, overload
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .adaptive import AdaptiveThreshold, factor, floor_for
+from .adaptive import AdaptiveThreshold, factor, floor_for, held_low
 from .buffer import Ring, push_blend, push_pair
 from .covariance import CovarianceTracker, ledoit_wolf, residual_statistic, sample_covariance
 from .horizon import FarForecasts, HorizonTest
@@ -1693,6 +1693,20 @@ class StreamDetector:
         if on.horizon is not None:
             corrections.append(("horizon", on.horizon.adaptive))
         return [name for name, a in corrections if a is not None and a.t0 > 0]
+
+    @property
+    def held_low(self) -> list[str]:
+        """The floored tests (``step``, ``horizon``) whose correction sits at its floor with
+        implausibly few alarms for its rate (:func:`fmguard.engine.adaptive.held_low`): the
+        calibration window was louder than what followed, and the test runs below its rate
+        (reported in status as a warning; module doc, 6. and 8.)."""
+        on = self._on
+        if on is None:
+            return []
+        pairs = [("step", on.adaptive)]
+        if on.horizon is not None:
+            pairs.append(("horizon", on.horizon.adaptive))
+        return [name for name, a in pairs if held_low(a)]
 
     @property
     def calibration_mismatch(self) -> float:

@@ -228,6 +228,13 @@ def _detection(
             "feed's tail is beyond what calibration saw and its false-alarm rate is no longer "
             "held (recalibrate on a representative window, or raise adapt_max)"
         )
+    low = det.held_low
+    if low:
+        warnings.append(
+            f"the {' and '.join(low)} threshold correction sits at its floor with far fewer "
+            "alarms than its rate: the calibration window was louder than what followed, and "
+            "the stream runs below alpha_s (recalibrate on a representative window)"
+        )
     warning = "; ".join(warnings) or None
     return Detection(
         profile=det.config.profile,

@@ -305,6 +305,37 @@ def test_a_correction_at_its_cap_is_reported_in_the_status():
     assert warnings["like"][1] is None and warnings["like"][0] < 1.5
 
 
+def test_a_correction_held_at_its_floor_by_a_loud_calibration_is_reported_in_the_status():
+    """Calibration sees Gaussian residuals with a 6-sd jump on one channel in 5 % of its
+    samples (a window that held a plant's switches); online the plant is quiet: the same
+    noise, no jumps. The step threshold comes down to its floor (the chi-square guard, 0.55
+    here) and no further, the test runs far below its rate (measured: no alarm in 6,000
+    steps, 103 on calibration-like data), and the status says why; on calibration-like data
+    it does not."""
+    from fmguard.runtime.streams import _detection
+
+    m, out = 3, {}
+    for name, loud in (("loud", True), ("like", False)):
+        cfg = DetectorConfig(m=m, L=10, T_w=11, T_c=300, alpha_s=0.02)
+        det = StreamDetector(cfg)
+        rng = np.random.default_rng(27)
+        for _ in range(cfg.T_w + cfg.T_c):
+            y = rng.normal(size=m)
+            if loud and rng.random() < 0.05:
+                y[rng.integers(m)] += 6.0
+            det.step(y, Zero())
+        step_alarms = 0
+        for _ in range(6000):
+            step_alarms += "step" in det.step(rng.normal(size=m), Zero()).tests
+        out[name] = (step_alarms, det.held_low, _detection(det).warning, det.threshold_factor)
+    share = 0.5 * 0.02 * 6000
+    alarms, low, warning, c = out["loud"]
+    assert alarms < 0.1 * share and low == ["step"] and c < 0.6
+    assert "step threshold correction sits at its floor" in warning
+    alarms, low, warning, c = out["like"]
+    assert alarms > 0.5 * share and low == [] and warning is None
+
+
 def test_the_lower_cusum_holds_its_rate_when_online_scores_sit_low():
     """Calibration sees Gaussian residuals; online they are 15 % quieter (online normal
     scores below the calibration ones, as on the water plant). The lower CUSUM runs at about
