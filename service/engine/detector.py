@@ -1961,7 +1961,12 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
     theta = s.get("theta")
     on.theta = _load(theta) if theta is not None else np.full(on.active.size, cfg.theta)
     on.held = np.asarray(s.get("held", []), dtype=bool)
-    on.handover_u = float(s.get("handover_u", 0.0))
+    if "handover_u" in s:
+        on.handover_u = float(s["handover_u"])
+    else:  # a snapshot from before the handover: its other tests' alarms were not counted,
+        # so they are taken to have used their shares (step starts at its own, module doc 8.)
+        R = sum(cfg.alpha(t) for t in HANDED_OVER if t in cfg.test_names)
+        on.handover_u = R * on.steps
     if s.get("sigma_cal") is not None:
         on.sigma_cal = _load(s["sigma_cal"])
     if s.get("scores") is not None:

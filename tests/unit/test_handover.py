@@ -6,6 +6,7 @@ budget goes back to the others when they alarm, and it survives a snapshot."""
 import json
 
 import numpy as np
+import pytest
 from fmguard.engine import DetectorConfig, StreamDetector, step_batch
 from fmguard.forecasters import make_forecaster
 
@@ -86,6 +87,22 @@ def test_the_handover_survives_a_snapshot():
         a, b = det.step(y, ar), back.step(y, ar_back)
         assert a.alarm == b.alarm
     assert back.step_rate == det.step_rate > det.config.alpha("step")
+
+
+def test_a_snapshot_from_before_the_handover_starts_the_step_test_at_its_share():
+    """A snapshot without the handover's count (written before it existed) did not count the
+    other tests' alarms: they are taken to have used their shares, so the restored stream's
+    step test starts at its own share instead of at ``alpha_s``."""
+    (det,) = detectors(1, handover=True)
+    rng, ar = np.random.default_rng(10), make_forecaster("ar")
+    for k in range(T_W + T_C + 3000):
+        det.step(noise(rng, 1, k)[0], ar)
+    state = json.loads(json.dumps(det.to_state()))
+    state["online"].pop("handover_u")
+    old = StreamDetector.from_state(state)
+    old.step(noise(rng, 1, 0)[0], ar)  # the target is set as each online step starts
+    share = det.config.alpha("step")
+    assert det.step_rate > share + 0.002 and old.step_rate == pytest.approx(share, abs=1e-4)
 
 
 def test_the_paper_profile_has_one_test_and_nothing_to_hand_over():
