@@ -185,8 +185,8 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    uses its share, and most plants' ``lower``, ``replay`` and CUSUMs do not (measured: 0.31-
    0.65x ``alpha_s`` at 0.005). So the step correction (6.) targets, at each online step,
    ``alpha_t = alpha_step + max(0, R - u_hat)``, ``R`` the shares of :data:`HANDED_OVER`
-   and ``u_hat`` the rate of the steps so far on which one of those tests alarmed and
-   ``step`` did not (with a prior of :data:`HANDOVER_PRIOR` alarms at rate ``R``): the
+   and ``u_hat`` the rate of the steps so far on which another test alarmed and ``step``
+   did not (with a prior of :data:`HANDOVER_PRIOR` alarms at rate ``R``): the
    budget the others leave, ``step`` takes. The guarantee, stated: the correction holds
    ``step``'s counted rate at the mean of ``alpha_t`` within its bound (:mod:`.adaptive`:
    adaptive conformal inference with a moving target keeps the same bound), so the
@@ -334,7 +334,8 @@ ADAPT_MIN = 0.5
 #: have used their shares for this many alarms' worth of steps before any is counted
 HANDOVER_PRIOR = 3.0
 #: the tests whose unused shares the step test takes over (``handover``): the default
-#: profile's, which split ``alpha_s`` with it (the opt-in tests' shares are added to it)
+#: profile's others, which split ``alpha_s`` with it (the opt-in ``subspace`` and ``parity``
+#: tests have shares on top of ``alpha_s`` and keep them; their alarms count in ``u_hat``)
 HANDED_OVER = ("cusum", "lower", "replay", "horizon")
 #: the tests whose correction has that floor: the one-shot ones. A CUSUM's alarms come in
 #: runs (its sum stays above its threshold for several steps), a lowered CUSUM threshold
