@@ -454,7 +454,8 @@ class DetectorParams(BaseModel):
     adapt_min: float = Field(
         default=ADAPT_MIN, gt=0.0, le=1.0,
         description="smallest correction of the step and horizon thresholds: a test quieter "
-        "than its share pulls its threshold down to this fraction of the calibrated one (1: "
+        "than its rate pulls its threshold down to this fraction of the calibrated one, never "
+        "below where a Gaussian statistic of its channels would run at ten times its rate (1: "
         "the calibrated threshold is a floor; the CUSUMs' floor is always 1)",
     )  # fmt: skip
     adapt_run: int = Field(
