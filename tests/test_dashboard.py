@@ -312,6 +312,7 @@ def test_browser_stream_online_plot_updates_and_attack_raises_alarm(
     assert abs(float(cal["τ_s"]) - status["tau_s"]) < 1e-3
     assert cal["threshold"].startswith(status["config"]["threshold"])  # empirical by default
     assert cal["margins (> 1 fires)"].startswith("step ")  # how near each test is to alarm
+    assert "step rate" not in cal  # the paper profile: one test, no budget to hand over
     page.screenshot(tmp_path / "dashboard-online.png")
 
     # the attack (from the attacker process at k_a)
@@ -340,6 +341,28 @@ def test_browser_stream_online_plot_updates_and_attack_raises_alarm(
     assert page.errors == []
     codes = {name: p.stop(timeout=10) for name, p in procs.items()}
     assert codes == {"operator": 0, "attack": 0, "plant": 0}, {n: p.log() for n, p in procs.items()}
+
+
+def test_browser_shows_the_step_rate_of_a_default_profile_stream(dash_service, feed, open_page):
+    """A stream on the default profile: the detection table shows the rate its step test
+    targets now (``step_rate``, the budget handover), between its share and ``alpha_s``."""
+    svc = dash_service
+    r = httpx.put(f"{svc.url}/streams/budget", headers={"Authorization": f"Bearer {TOKEN}"},
+                  json={"channels": 3, "L": 30, "T_c": 60, "alpha_s": 0.01})  # fmt: skip
+    assert r.status_code == 201, r.text
+    feed(svc, "budget", rate=100.0, primary=False)
+    page = open_page(svc.url)
+    page.page.goto(svc.url + "/#/stream/budget")
+    page.page.wait_for_selector('#live-phase:text-is("online")', timeout=30_000)
+    page.page.wait_for_selector('#calibration tr:has-text("step rate")', timeout=10_000)
+    cal = dict(
+        page.page.evaluate(
+            "[...document.querySelectorAll('#calibration tr')]"
+            ".map(r => [r.cells[0].textContent, r.cells[1].textContent])"
+        )
+    )
+    assert 0.005 <= float(cal["step rate"].split()[0]) <= 0.01
+    assert "held channels" not in cal and page.errors == []
 
 
 def test_browser_controls_honour_the_token(dash_service, feed, open_page, tmp_path):

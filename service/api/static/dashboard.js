@@ -359,10 +359,13 @@
       ["alarms by test", byTest || "—", true],
       ["resyncs (level shifts)", `${d.resyncs} (${d.level_shifts ?? 0})`],
       ["corrections", `step ${fmt(d.threshold_factor, 3)}, cusum ${fmt(d.cusum_factor, 3)}, lower ${fmt(d.lower_factor, 3)}, horizon ${fmt(d.horizon_factor, 3)}`],
+      // the rate the step test targets now: its share plus what the others leave (handover)
+      ...(d.step_rate != null ? [["step rate", `${fmt(d.step_rate, 6)} (budget handover)`]] : []),
       ...(margins ? [["margins (> 1 fires)", margins, true]] : []),
       ...(off ? [["tests off", off, true]] : []),
       ...(d.parity ? [["parity", d.parity, true]] : []),
       ...(d.degenerate_channels.length ? [["constant channels", d.degenerate_channels.join(", ")]] : []),
+      ...((d.held_channels || []).length ? [["held channels", d.held_channels.join(", ")]] : []),
       ...(d.warning ? [["warning", d.warning, true]] : []),
     ];
   }
