@@ -768,7 +768,7 @@ class StreamDetector:
         #: may take over (0: off)
         self._handover_base = config.alpha("step")
         self._handover_R = (
-            sum(config.alpha(t) for t in HANDED_OVER if t in config.test_names)
+            _handed_over(config)
             if config.handover and config.profile != "paper" and config.adapt_rate
             else 0.0
         )
@@ -1901,6 +1901,12 @@ def _load(x: Any, dtype: type = np.float64) -> np.ndarray:
     return np.asarray(x, dtype=dtype)
 
 
+def _handed_over(cfg: DetectorConfig) -> float:
+    """``R`` of the budget handover (module doc, 8.): the shares of ``alpha_s`` of the
+    configured tests of :data:`HANDED_OVER`."""
+    return sum(cfg.alpha(t) for t in HANDED_OVER if t in cfg.test_names)
+
+
 def _online_state(on: _Online) -> dict[str, Any]:
     s: dict[str, Any] = {
         "active": on.active.tolist(),
@@ -1967,8 +1973,7 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
         on.handover_u = float(s["handover_u"])
     else:  # a snapshot from before the handover: its other tests' alarms were not counted,
         # so they are taken to have used their shares (step starts at its own, module doc 8.)
-        R = sum(cfg.alpha(t) for t in HANDED_OVER if t in cfg.test_names)
-        on.handover_u = R * on.steps
+        on.handover_u = _handed_over(cfg) * on.steps
     if s.get("sigma_cal") is not None:
         on.sigma_cal = _load(s["sigma_cal"])
     if s.get("scores") is not None:
