@@ -13,11 +13,10 @@ figure; run it twice.
 from __future__ import annotations
 
 import argparse
-import json
 import time
-from pathlib import Path
 
 import numpy as np
+from _output import save_json
 from fmguard.engine import DetectorConfig, StreamDetector
 from fmguard.forecasters import make_forecaster
 
@@ -61,10 +60,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{u['handover']['median']}), shares alone {u['shares']['min']} us (median "
         f"{u['shares']['median']}): ratio {out['ratio_of_minima']}"
     )
-    path = Path(args.out)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=2))
-    print(f"wrote {path}")
+    save_json(out, args.out)
     return 0
 
 

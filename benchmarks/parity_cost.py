@@ -13,10 +13,9 @@ adds. Noisy machines: run it twice.
 from __future__ import annotations
 
 import argparse
-import json
 import time
-from pathlib import Path
 
+from _output import save_json
 from fmguard.engine.parity import Parity
 from fmguard.simulators.plants import make_plant
 
@@ -47,10 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         f"parity on {out['plant']} (q={out['q']}, {out['phase']}): "
         + ", ".join(f"{k} {v} us/step" for k, v in out["us_per_step"].items())
     )
-    path = Path(args.out)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=2))
-    print(f"wrote {path}")
+    save_json(out, args.out)
     return 0
 
 
