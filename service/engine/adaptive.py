@@ -25,12 +25,15 @@ Two changes to the plain rule:
   the test conservative for good; the floor keeps what a quiet stretch can leave behind
   small: it is raised to where a chi-square(``m``) test would run at ten times its rate
   (:func:`floor_for`: 0.72 of the threshold for 3 channels at 5e-4, 0.87 for 34, 0.97 for
-  1,000, whose scores concentrate about their mean), so ordinary noise returning after a quiet
-  stretch costs a few isolated alarms, each raising ``c`` 5 %, and never long runs, which the
-  correction would not count. Measured with the floor at 1 (forecaster ``ar``): at ``alpha_s =
-  0.005`` every plant variant of ``experiments/plant_variants.py`` (seed 11) ran below its rate,
-  seven of sixteen at 0.27-0.49x, the step test at 0.5-0.9x of its share and ``lower`` and
-  ``replay`` near none of theirs; the README ("Evaluating") has what the floor changed.
+  1,000, whose scores concentrate about their mean; since 2026-12-24 that fraction of the
+  threshold the calibration scores came from, :func:`guard_for`, which is lower where a
+  1e-3 tail fitted to a few hundred scores came out above the chi-square quantile), so
+  ordinary noise returning after a quiet stretch costs a few isolated alarms, each raising
+  ``c`` 5 %, and never long runs, which the correction would not count. Measured with the
+  floor at 1 (forecaster ``ar``): at ``alpha_s = 0.005`` every plant variant of
+  ``experiments/plant_variants.py`` (seed 11) ran below its rate, seven of sixteen at
+  0.27-0.49x, the step test at 0.5-0.9x of its share and ``lower`` and ``replay`` near none
+  of theirs; the README ("Evaluating") has what the floor changed.
 * Exceedances are counted only in runs of at most ``run`` (5) steps, once the run has ended;
   the steps of a longer run (a persistent attack, or a nominal excursion the other tests
   treat) are left out of the sequence. A sustained attack therefore never raises ``c`` (this
@@ -169,6 +172,9 @@ class AdaptiveThreshold:
         # a snapshot's x inside this correction's [floor, cap] (a reconfigured adapt_min or
         # adapt_max moves them)
         x = min(self.x_max, max(self.x_min, float(x)))
+        #: the floor's guard (:func:`guard_for`) this correction was given from its
+        #: calibration, kept in its state so a restore keeps the floor (None: none given)
+        self.guard: float | None = None
         self.values = np.array([x, float(int(streak)), math.exp(x), float(n), float(k), float(t0)])
         assert self.values.size == N_STATE
 
@@ -208,8 +214,25 @@ class AdaptiveThreshold:
         x = min(self.x_max, max(self.x_min, x))
         v[0], v[1], v[2] = x, 0.0, math.exp(x)
 
+    def overrule(self) -> None:
+        """This step's exceedance, folded in by :meth:`update`, was overruled: a resync
+        re-tested the sample against the raw buffer and it is no alarm (the detector's
+        module doc, 3.). The step is counted as the non-exceedance it became, so the
+        correction counts the test's alarms, not a superset of them. Without this, each
+        resync added a phantom exceedance: the step test ran at 0.6-0.7x of its rate on
+        feeds with many resyncs (``experiments/feed_pathologies.py``, alpha_s 0.005)."""
+        v = self.values
+        if v[1] < 1.0:
+            return  # nothing pending from this step
+        v[1] -= 1.0
+        v[3] -= 1.0
+        self.update(False)
+
     def state(self) -> dict[str, float | int]:
-        return {"x": self.x, "streak": self.streak, "n": self.n, "k": self.k, "t0": self.t0}
+        s = {"x": self.x, "streak": self.streak, "n": self.n, "k": self.k, "t0": self.t0}
+        if self.guard is not None:
+            s["guard"] = self.guard
+        return s
 
 
 #: the warm start engages when the counted exceedances are this improbable under ``alpha``
@@ -283,24 +306,55 @@ def held_low(correction: AdaptiveThreshold | None) -> bool:
 FLOOR_RATE_RATIO = 10.0
 
 
-def floor_for(c_min: float, alpha: float, m: int) -> float:
-    """The floor of a test of ``m`` channels at rate ``alpha``: ``c_min``, raised where a
-    chi-square(``m``) statistic at ``c_min`` times its ``1 - alpha`` quantile would exceed
-    :data:`FLOOR_RATE_RATIO` times ``alpha``. The threshold's floor is a fraction of it, and
+def floor_for(c_min: float, alpha: float, m: int, guard: float | None = None) -> float:
+    """The floor of a test of ``m`` channels at rate ``alpha``: ``c_min``, raised to
+    ``guard`` (:func:`guard_for`; without one, its chi-square form, where a chi-square(``m``)
+    statistic at that fraction of its ``1 - alpha`` quantile would exceed
+    :data:`FLOOR_RATE_RATIO` times ``alpha``). The threshold's floor is a fraction of it, and
     the scores of many channels concentrate about their mean: for ``m`` near 2,000 a
     threshold at 0.9 of the 1e-3 quantile is below the median, more than half of the steps
-    would alarm, in runs the correction does not count. The guard is the Gaussian case
-    (residuals of unit covariance); heavier tails spread the scores, so it binds less.
+    would alarm, in runs the correction does not count.
 
     >>> round(floor_for(0.9, 5e-4, 34), 2), round(floor_for(0.9, 5e-4, 1000), 3)
     (0.9, 0.97)
     """
     if c_min >= 1.0:
         return 1.0
-    guard = stats.chi2.ppf(1.0 - min(0.5, FLOOR_RATE_RATIO * alpha), m) / stats.chi2.ppf(
-        1.0 - alpha, m
-    )
-    return float(min(1.0, max(c_min, guard)))
+    g = guard_for(alpha, m) if guard is None else guard
+    return float(min(1.0, max(c_min, g)))
+
+
+def guard_for(
+    alpha: float, m: int, scores: np.ndarray | None = None, tau: float | None = None
+) -> float:
+    """The fraction of the calibrated threshold ``tau`` below which the correction may not
+    pull it: where a statistic would alarm at :data:`FLOOR_RATE_RATIO` times ``alpha``.
+
+    Without calibration ``scores``, the chi-square form: ``q(1 - 10 alpha) / q(1 - alpha)``,
+    ``q`` the chi-square(``m``) quantile, which takes ``tau`` to be the Gaussian quantile.
+    With them, the threshold itself: ``max(q(1 - 10 alpha), Q(1 - 10 alpha)) / tau``, ``Q``
+    the empirical quantile of the scores ``tau`` came from, never above the chi-square form.
+    Why: ``tau`` is a 1e-3 tail from a few hundred scores (a GPD extrapolation, never below the
+    exact F value), often 1.3-1.55x the chi-square quantile where the scores' bulk is
+    Gaussian (mean near ``m``); the ratio form then put the floor at 0.74-0.79 of an inflated
+    ``tau``, above where the feed's own law alarms at ten times its rate, and the step test
+    ran at 0.5-0.6x its rate with its correction at the floor
+    (``experiments/feed_pathologies.py``: coloured noise, a clipping channel). Where this
+    guard is below the ratio form, at the floor it gives neither a chi-square(``m``)
+    statistic nor one with the calibration window's law alarms at more than
+    ``FLOOR_RATE_RATIO alpha``; heavier calibration tails raise ``Q`` and keep the floor where
+    the ratio form had it, no higher (as before this guard).
+
+    >>> g = np.random.default_rng(0).chisquare(8, 500)
+    >>> round(guard_for(5e-4, 8), 3), round(guard_for(5e-4, 8, g, 1.5 * 27.87), 3)
+    (0.788, 0.525)
+    """
+    p = min(0.5, FLOOR_RATE_RATIO * alpha)
+    rel = float(stats.chi2.ppf(1.0 - p, m) / stats.chi2.ppf(1.0 - alpha, m))
+    if scores is None or tau is None or not tau > 0.0 or scores.size == 0:
+        return rel
+    q = max(float(stats.chi2.ppf(1.0 - p, m)), float(np.quantile(scores, 1.0 - p)))
+    return min(rel, q / tau)
 
 
 def factor(correction: AdaptiveThreshold | None) -> float:

@@ -132,7 +132,14 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    flagged on 45 % / 28 % of its steps instead of 74 % / 63 %: smooth corruptions hold a
    level too). Leakage, stated: a corruption with an abrupt onset that holds a level and
    trips no buffer-independent test is re-admitted after 1 alarmed step instead of
-   ``resync_after``.
+   ``resync_after``. The history is moved at that resync only where the onset sample also
+   moved from the sample before it by more than the step test allows
+   (:meth:`StreamDetector._stepped`, since 2026-12-24): a forecaster's surprise on a
+   fast-moving feed is no level change, and moving the window for one had fed itself (100
+   moves in 150 s on ``experiments/feed_pathologies.py``'s ``jitter`` feed).
+   A resync overrules the buffer-dependent tests' alarms in their online corrections too
+   (:meth:`fmguard.engine.adaptive.AdaptiveThreshold.overrule`): they count the tests'
+   alarms, not the superset of exceedances against the protected buffer.
 4. *Degenerate channels*: a channel the forecaster predicts exactly over calibration
    (constant, or noiseless) is set aside (``degenerate``, reported) instead of restarting
    calibration forever on a singular ``sigma_hat``; if it then moves, the ``constant`` test
@@ -223,7 +230,7 @@ from typing import Any, Literal, cast, overload
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .adaptive import AdaptiveThreshold, factor, floor_for, held_low
+from .adaptive import AdaptiveThreshold, factor, floor_for, guard_for, held_low
 from .buffer import Ring, push_blend, push_pair
 from .covariance import CovarianceTracker, ledoit_wolf, residual_statistic, sample_covariance
 from .horizon import FarForecasts, HorizonTest
@@ -324,9 +331,10 @@ ADAPT_WARMUP = 5
 ADAPT_MAX = 8.0
 #: the corrections' floor ``c_min`` (:mod:`.adaptive`, two-sided): a threshold calibrated on a
 #: window louder than what follows is pulled down to this fraction of itself, no further, and
-#: never below the chi-square guard of :func:`fmguard.engine.adaptive.floor_for` (where a
-#: Gaussian statistic would run at ten times its rate: 0.72 of the threshold for 3 channels at
-#: 5e-4, 0.87 for 34), which is what binds at 0.5. 0.9 before the budget handover (module doc,
+#: never below the guard of :func:`fmguard.engine.adaptive.guard_for` (where a chi-square
+#: statistic, or one with the calibration scores' law, would run at ten times its rate; at
+#: most 0.72 of the threshold for 3 channels at 5e-4, 0.87 for 34), which is what binds at
+#: 0.5. 0.9 before the budget handover (module doc,
 #: 8.): that floor held ``step`` below its share on calibration-like data (its conformal
 #: threshold from 500 scores is conservative), and the handover could not move it
 ADAPT_MIN = 0.5
@@ -1214,7 +1222,8 @@ class StreamDetector:
             if jumped or self._consistent >= cfg.resync_steps:
                 resync = True
                 self._B.copy_from(self._B_raw)
-                if (jumped or self._held >= cfg.resync_steps) and self._move_history(
+                stepped = jumped and self._stepped(tau_s * c_s * cfg.resync_jump)
+                if (stepped or self._held >= cfg.resync_steps) and self._move_history(
                     self._level / self._held, self.consecutive_alarms, self._held
                 ):  # a level change, not a trajectory: the window shows the new level
                     self.level_shifts += 1
@@ -1225,6 +1234,10 @@ class StreamDetector:
                 self.resyncs += 1
                 self._consistent = 0
                 events.append("resync")
+                # the buffer-dependent tests are overruled, in their corrections too
+                for t in fired:
+                    if t not in blocking:
+                        _overrule(on, t)
                 fired = [t for t in fired if t in blocking]
                 y_hat, r, g_s = y_hat_raw, r_raw, g_raw
 
@@ -1293,6 +1306,22 @@ class StreamDetector:
         if self._B_raw.n < 2:
             return False
         g, _, _ = self._statistic(self._B_raw.newest(), self._B.newest())
+        return bool(g > limit)
+
+    def _stepped(self, limit: float) -> bool:
+        """The alarm run's first sample moved from the sample before it by more than the
+        step test allows: ``g`` of ``y[k] - y[k-1]`` above ``limit`` (read at the run's
+        second step, as :meth:`_jumped`). An abrupt onset moves the history at its resync
+        only where this holds too (module doc, 3c.), since 2026-12-24: on a fast-moving
+        feed (``experiments/feed_pathologies.py``, ``jitter`` at seed 1) a forecaster's
+        surprise at a sample that had moved no more than the plant moves per step was taken
+        as a level change, the history was moved by one sample's residual, the moved window
+        surprised the forecaster again, and 100 such moves in 150 s put the step correction
+        at its cap (3.3x alpha_s over 15 minutes)."""
+        R = self._B_raw
+        if R.n < 2:
+            return False
+        g, _, _ = self._statistic(R.newest(), R.data[:, (R.head - 2) % R.L])
         return bool(g > limit)
 
     def _move_history(self, d: np.ndarray, run: int, n: int) -> bool:
@@ -1489,7 +1518,8 @@ class StreamDetector:
         elif "cusum" in tests or "lower" in tests:
             # the calibration scores are in time order: their serial correlation sizes v
             on.cusum = _cusum(moved.size, cfg, tests, long_run_factor(on.scores.many(moved)))
-        _attach_corrections(on, cfg, tests, {})
+        guard = guard_for(cfg.alpha("step"), ma, scores, self.tau_s)
+        _attach_corrections(on, cfg, tests, {}, guard)
         if cfg.track_halflife:
             on.tracker = CovarianceTracker(sigma_hat, cfg.track_halflife)
         d = np.ones(self.m)
@@ -1591,7 +1621,8 @@ class StreamDetector:
         scale = None
         if cfg.horizon_halflife:
             scale = LocalScale.from_scores(scores, tau, cfg.horizon_halflife)
-        adaptive = _adaptive(cfg, "horizon", None, ma) if cfg.adapt_rate else None
+        guard = guard_for(cfg.alpha("horizon"), ma, scores, tau)
+        adaptive = _adaptive(cfg, "horizon", None, ma, guard) if cfg.adapt_rate else None
         on.horizon = HorizonTest(np.linalg.inv(sigma), tau, cfg.horizon, clip, scale, adaptive,
                                  None if channels.all() else np.flatnonzero(channels))  # fmt: skip
 
@@ -2096,29 +2127,50 @@ def _parity(cfg: DetectorConfig, m: int) -> Parity:
 _CORRECTIONS = (("adaptive", "step"), ("adaptive_cusum", "cusum"), ("adaptive_lower", "lower"))
 
 
+def _overrule(on: _Online, test: str) -> None:
+    """A resync overruled ``test``'s alarm on this step: its correction counts the step as
+    no exceedance (:meth:`fmguard.engine.adaptive.AdaptiveThreshold.overrule`)."""
+    hz = on.horizon
+    a = {"step": on.adaptive, "cusum": on.adaptive_cusum,
+         "horizon": None if hz is None else hz.adaptive}.get(test)  # fmt: skip
+    if a is not None:
+        a.overrule()
+
+
 def _attach_corrections(
-    on: _Online, cfg: DetectorConfig, tests: AbstractSet[str], state: dict[str, Any]
-) -> None:
+    on: _Online, cfg: DetectorConfig, tests: AbstractSet[str], state: dict[str, Any],
+    step_guard: float | None = None,
+) -> None:  # fmt: skip
     """Give ``on`` the online correction of each configured ``step``, ``cusum`` and ``lower``
-    threshold, from a snapshot's ``state`` where it has one (the CUSUM's need the CUSUM)."""
+    threshold, from a snapshot's ``state`` where it has one (the CUSUM's need the CUSUM);
+    ``step_guard``: the step floor's guard from calibration's scores."""
     if not cfg.adapt_rate:
         return
+    m = int(on.active.sum())
     for attr, test in _CORRECTIONS:
         if test in tests and (test == "step" or on.cusum is not None):
-            setattr(on, attr, _adaptive(cfg, test, state.get(attr), int(on.active.sum())))
+            guard = step_guard if test == "step" else None
+            setattr(on, attr, _adaptive(cfg, test, state.get(attr), m, guard))
 
 
-def _adaptive(cfg: DetectorConfig, test: str, state: dict[str, Any] | None, m: int
-              ) -> AdaptiveThreshold:  # fmt: skip
+def _adaptive(cfg: DetectorConfig, test: str, state: dict[str, Any] | None, m: int,
+              guard: float | None = None) -> AdaptiveThreshold:  # fmt: skip
     """The online correction of ``test``'s threshold (:mod:`.adaptive`), from a snapshot's
-    ``state`` when there is one; ``m`` the channels of its statistic (the floor's guard,
-    :func:`fmguard.engine.adaptive.floor_for`)."""
+    ``state`` when there is one; ``m`` the channels of its statistic and ``guard`` the floor's
+    guard from its calibration scores (:func:`fmguard.engine.adaptive.guard_for`; a
+    snapshot's own where it has one, the chi-square form for one from before it)."""
     a = state or {}
     # a snapshot from before the warm start: its stream is past it (n as good as infinite)
     n = float(a.get("n", 1e18 if a else 0.0))
-    return AdaptiveThreshold(cfg.alpha(test), cast(float, cfg.adapt_rate), cfg.adapt_max,
-                             cfg.adapt_run, float(a.get("x", 0.0)), int(a.get("streak", 0)),
-                             cfg.adapt_boost, float(cfg.adapt_warmup or 0), n,
-                             float(a.get("k", 0.0)), float(a.get("t0", 0.0)),
-                             floor_for(cfg.adapt_min, cfg.alpha(test), m)
-                             if test in FLOORED else 1.0)  # fmt: skip
+    if a:
+        guard = None if a.get("guard") is None else float(a["guard"])
+    floored = test in FLOORED
+    c = AdaptiveThreshold(cfg.alpha(test), cast(float, cfg.adapt_rate), cfg.adapt_max,
+                          cfg.adapt_run, float(a.get("x", 0.0)), int(a.get("streak", 0)),
+                          cfg.adapt_boost, float(cfg.adapt_warmup or 0), n,
+                          float(a.get("k", 0.0)), float(a.get("t0", 0.0)),
+                          floor_for(cfg.adapt_min, cfg.alpha(test), m, guard)
+                          if floored else 1.0)  # fmt: skip
+    if floored:
+        c.guard = guard
+    return c

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from fmguard.engine import DetectorConfig, StreamDetector, step_batch
 from fmguard.engine.adaptive import AdaptiveThreshold
-from fmguard.forecasters import Forecast, Forecaster
+from fmguard.forecasters import Forecast, Forecaster, make_forecaster
 from scipy import stats
 
 
@@ -426,3 +426,93 @@ def test_engaging_needs_implausibly_many_alarms_and_then_speeds_the_correction_b
     a.update(True)
     a.update(False)
     assert c < a.c <= c * math.exp(4.0 * eta)
+
+
+def test_a_resync_overrules_the_step_exceedance_in_its_correction_too():
+    """A resync re-tests the sample against the raw buffer and withdraws the step alarm; the
+    correction counts the step as the non-exceedance it became
+    (:meth:`AdaptiveThreshold.overrule`), so over counted steps ``x`` moves by exactly ``eta
+    (alarms - alpha n)``: it counts the step test's reported alarms and no more. Before,
+    every abrupt level change (an onset alarm, then its resync at ``k + 1``) counted two
+    exceedances for one alarm, and the step test ran at 0.6-0.7x its rate on feeds with many
+    resyncs."""
+    from test_detection import ou_channels
+
+    rng = np.random.default_rng(5)
+    m, n = 4, 4000
+    y = ou_channels(n, m, rng, tau=200.0, noise=0.05) * 0.2
+    events = np.arange(1100, n - 200, 300)
+    for j, k in enumerate(events):
+        y[k:, :2] += (1.0 if j % 2 == 0 else -1.0) * 1.5
+    cfg = DetectorConfig(m=m, L=50, T_c=400, alpha_s=0.005, adapt_boost=1.0, handover=False,
+                         adapt_min=0.05)  # fmt: skip
+    det = StreamDetector(cfg)
+    ar = make_forecaster("ar")
+    steps = [det.step(v, ar) for v in y]
+    a = det._on.adaptive
+    online = [s for s in steps if s.phase.value == "online"]
+    alarms = sum("step" in s.tests for s in online)
+    withdrawn = [s for s in online if "resync" in s.events and s.k - 2 in set(events)]
+    assert len(withdrawn) >= len(events) - 1  # the onsets' resyncs at k + 1 (1-based k + 2)
+    assert a.x_min < a.x < a.x_max and a.streak == 0  # never clipped here: the identity holds
+    assert a.x == pytest.approx(a.eta * (alarms - a.alpha * a.n), abs=1e-9)
+
+
+def test_the_floor_guard_comes_from_the_threshold_calibration_gave_and_its_scores():
+    """:func:`guard_for`: below the chi-square form, at the floor it gives neither a
+    chi-square(m) statistic nor the calibration scores alarm at more than ten times the rate
+    (Monte Carlo), and it is never above that form (heavier calibration tails keep it there); a threshold the tail fit inflated (1.5x the chi-square
+    quantile, Gaussian scores) is let down to where the scores' law puts ten times the rate,
+    where the chi-square form stopped it at 0.79 of it (the step test then ran at 0.5x)."""
+    from fmguard.engine.adaptive import FLOOR_RATE_RATIO, guard_for
+
+    rng = np.random.default_rng(3)
+    m, alpha = 8, 5e-4
+    q = stats.chi2.ppf(1 - alpha, m)
+    rel = guard_for(alpha, m)
+    for inflate in (1.5, 1.0, 1.2):
+        scores, tau = rng.chisquare(m, 500), inflate * q
+        g = guard_for(alpha, m, scores, tau)
+        assert g <= rel + 1e-12
+        big = rng.chisquare(m, 400_000)
+        assert np.mean(big > g * tau) <= FLOOR_RATE_RATIO * alpha * 1.05
+        assert np.mean(scores > g * tau) <= FLOOR_RATE_RATIO * alpha + 1 / scores.size
+    gauss = guard_for(alpha, m, rng.chisquare(m, 500), 1.5 * q)
+    assert gauss < 0.6 < rel  # let down: 0.52-0.56 of the inflated threshold, not 0.79
+    # heavier calibration tails than the threshold: the chi-square form, as before
+    heavy = 3.0 * rng.standard_t(3, 500) ** 2 + m
+    assert guard_for(alpha, m, heavy, 1.5 * q) == rel
+
+
+def test_a_surprise_that_did_not_move_the_measurement_moves_no_history():
+    """A resync after an abrupt onset moves the history (a level change) only where the onset
+    sample moved from the one before it by more than the step test allows
+    (:meth:`StreamDetector._stepped`). On a fast-moving feed (``experiments/
+    feed_pathologies.py``, ``jitter``, seed 1: three slow latent states mixed into 8 channels,
+    2 % of samples delivered twice) the forecaster's surprises were taken as level changes and
+    each moved window surprised it again: 100 moves in 150 s, the step correction at its cap
+    and 3.3x alpha_s over 15 minutes. With the check: within [0.5, 2] x alpha_s, the
+    correction far from its cap, and a level move for at most one alarm in three."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "experiments"))
+    from feed_pathologies import KINDS, feed
+
+    y = feed("jitter", 45000, np.random.default_rng([1, KINDS.index("jitter")]))
+    det = StreamDetector(DetectorConfig(m=y.shape[1], alpha_s=0.001))
+    ar = make_forecaster("ar")
+    steps = [s for s in step_batch_each(det, y, ar) if s.phase.value == "online"]
+    alarms = sum(s.alarm for s in steps)
+    assert 0.5 <= alarms / len(steps) / 0.001 <= 2.0, alarms
+    assert det.threshold_factor < 2.0
+    assert det.level_shifts <= alarms / 3 + 5, (det.level_shifts, alarms)
+
+
+def step_batch_each(det, y, forecaster):
+    """One detector over the rows of ``y``, one batch per sample (as the service steps)."""
+    for v in y:
+        s = step_batch([(det, v)], forecaster)[0]
+        if isinstance(s, Exception):
+            raise s
+        yield s
