@@ -461,9 +461,10 @@ def test_a_resync_overrules_the_step_exceedance_in_its_correction_too():
 def test_the_floor_guard_comes_from_the_threshold_calibration_gave_and_its_scores():
     """:func:`guard_for`: below the chi-square form, at the floor it gives neither a
     chi-square(m) statistic nor the calibration scores alarm at more than ten times the rate
-    (Monte Carlo), and it is never above that form (heavier calibration tails keep it there); a threshold the tail fit inflated (1.5x the chi-square
-    quantile, Gaussian scores) is let down to where the scores' law puts ten times the rate,
-    where the chi-square form stopped it at 0.79 of it (the step test then ran at 0.5x)."""
+    (Monte Carlo), and it is never above that form (heavier calibration tails keep it there);
+    a threshold the tail fit inflated (1.5x the chi-square quantile, Gaussian scores) is let
+    down to where the scores' law puts ten times the rate, where the chi-square form stopped
+    it at 0.79 of it (the step test then ran at 0.5x)."""
     from fmguard.engine.adaptive import FLOOR_RATE_RATIO, guard_for
 
     rng = np.random.default_rng(3)
@@ -507,6 +508,39 @@ def test_a_surprise_that_did_not_move_the_measurement_moves_no_history():
     assert 0.5 <= alarms / len(steps) / 0.001 <= 2.0, alarms
     assert det.threshold_factor < 2.0
     assert det.level_shifts <= alarms / 3 + 5, (det.level_shifts, alarms)
+
+
+def test_the_floor_guard_survives_a_snapshot_and_an_old_snapshot_keeps_the_chi_square_form():
+    """The step and horizon corrections keep the guard their calibration gave (``guard`` in
+    their state), so a restored stream has the same floor; a snapshot from before the guard
+    (no ``guard``) restores with the chi-square form it ran with."""
+    import json
+
+    from fmguard.engine.adaptive import floor_for
+    from test_detection import ou_channels
+
+    rng = np.random.default_rng(3)
+    y = ou_channels(1500, 6, rng, tau=50.0, noise=0.05)
+    det, ar = StreamDetector(DetectorConfig(m=6, alpha_s=0.005)), make_forecaster("ar")
+    for v in y:
+        det.step(v, ar)
+    on = det._on
+    pairs = [("adaptive", on.adaptive), ("horizon", on.horizon.adaptive)]
+    state = json.loads(json.dumps(det.to_state()))
+    back = StreamDetector.from_state(state)
+    for (name, a), b in zip(pairs, (back._on.adaptive, back._on.horizon.adaptive), strict=True):
+        assert a.guard is not None and b.guard == a.guard and b.x_min == a.x_min, name
+    state["online"]["adaptive"].pop("guard")
+    state["online"]["horizon"]["adaptive"].pop("guard")
+    old = StreamDetector.from_state(state)
+    m_step = int(on.active.sum())
+    m_hz = m_step if on.horizon.idx is None else on.horizon.idx.size
+    cfg = det.config
+    for a, test, m in ((old._on.adaptive, "step", m_step),
+                       (old._on.horizon.adaptive, "horizon", m_hz)):  # fmt: skip
+        chi2_form = floor_for(cfg.adapt_min, cfg.alpha(test), m)
+        assert np.exp(a.x_min) == pytest.approx(chi2_form)
+        assert np.exp(dict(pairs)["adaptive" if test == "step" else "horizon"].x_min) < chi2_form
 
 
 def step_batch_each(det, y, forecaster):
