@@ -91,9 +91,9 @@ KINDS = ("duplicate", "computed-total", "common-mode", "coloured", "heteroscedas
          "clipping", "wrapping-counter", "hum", "drift", "jitter")  # fmt: skip
 
 
-def run(kinds: list[str], seed: int, N: int, params: dict) -> list[dict]:
+def run(kinds: list[str], seed: int, N: int, params: dict, m: int = 8) -> list[dict]:
     """All kinds of one seed stepped together (one forecaster batch per sample)."""
-    Y = [feed(k, N, np.random.default_rng([seed, KINDS.index(k)])) for k in kinds]
+    Y = [feed(k, N, np.random.default_rng([seed, KINDS.index(k)]), m) for k in kinds]
     dets = [StreamDetector(DetectorConfig(m=y.shape[1], **params)) for y in Y]
     ar = ARForecaster()
     alarms: list[list[bool]] = [[] for _ in kinds]
@@ -132,13 +132,17 @@ def main() -> None:
     p.add_argument("--seeds", type=int, default=2)
     p.add_argument("--samples", type=int, default=15000, help="per feed (50 Hz: 5 minutes)")
     p.add_argument("--kinds", default=",".join(KINDS))
+    p.add_argument("--channels", type=int, default=8, help="channels per feed")
     p.add_argument("--json", default=None, help="write the rows here")
     args = p.parse_args()
     params = {"alpha_s": args.alpha_s, **json.loads(args.params)}
-    print(f"forecaster ar; detector defaults with {params}; {args.samples} samples per feed")
+    print(
+        f"forecaster ar; detector defaults with {params}; {args.samples} samples per feed, "
+        f"{args.channels} channels"
+    )
     rows = []
     for seed in range(args.seeds):
-        rows += run(args.kinds.split(","), seed, args.samples, params)
+        rows += run(args.kinds.split(","), seed, args.samples, params, args.channels)
     n = a = worst = 0
     for r in rows:
         n, a, worst = n + r["online"], a + r["alarms"], max(worst, r["longest"])
@@ -150,7 +154,8 @@ def main() -> None:
     print(f"pooled {a / n / args.alpha_s:.2f}x alpha_s, longest run {worst}")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"params": params, "samples": args.samples, "rows": rows}, f, indent=1)
+            json.dump({"params": params, "samples": args.samples, "channels": args.channels,
+                       "rows": rows}, f, indent=1)  # fmt: skip
 
 
 if __name__ == "__main__":
