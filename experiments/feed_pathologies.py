@@ -50,7 +50,7 @@ def feed(kind: str, N: int, rng: np.random.Generator, m: int = 8) -> np.ndarray:
         return y
     if kind == "computed-total":  # channel 2 is the sum of channels 0 and 1, as reported
         y = y + noise
-        y[:, 2] = y[:, 0] + y[:, 1]
+        y[:, min(2, m - 1)] = y[:, 0] + y[:, 1]  # two channels: the second is the total
         return y
     if kind == "common-mode":  # a shared reference: one noise on every channel, 3x the rest
         return y + noise + 0.15 * rng.standard_normal((N, 1))
