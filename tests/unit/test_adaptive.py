@@ -543,6 +543,27 @@ def test_the_floor_guard_survives_a_snapshot_and_an_old_snapshot_keeps_the_chi_s
         assert np.exp(dict(pairs)["adaptive" if test == "step" else "horizon"].x_min) < chi2_form
 
 
+def test_a_feed_whose_calibrated_tail_came_out_high_is_let_down_to_its_rate():
+    """``experiments/feed_pathologies.py``'s clipping feed (8 channels, one saturating at its
+    70th percentile), seed 0, alpha_s = 0.005, 15 minutes: its 1e-3 tail came out 1.3x the
+    chi-square quantile. With the chi-square ratio floor and every resync counted twice it
+    ran at 0.48x; with the floor guard from its scores and the resync overrule, near its
+    rate."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "experiments"))
+    from feed_pathologies import KINDS, feed
+
+    y = feed("clipping", 45000, np.random.default_rng([0, KINDS.index("clipping")]))
+    det = StreamDetector(DetectorConfig(m=y.shape[1], alpha_s=0.005))
+    ar = make_forecaster("ar")
+    steps = [s for s in step_batch_each(det, y, ar) if s.phase.value == "online"]
+    rate = sum(s.alarm for s in steps) / len(steps) / 0.005
+    assert 0.75 <= rate <= 1.5, rate
+    assert not det.held_low
+
+
 def step_batch_each(det, y, forecaster):
     """One detector over the rows of ``y``, one batch per sample (as the service steps)."""
     for v in y:
