@@ -350,11 +350,11 @@ def guard_for(
     (0.788, 0.525)
     """
     p = min(0.5, FLOOR_RATE_RATIO * alpha)
-    rel = float(stats.chi2.ppf(1.0 - p, m) / stats.chi2.ppf(1.0 - alpha, m))
+    q_chi2 = float(stats.chi2.ppf(1.0 - p, m))
+    rel = q_chi2 / float(stats.chi2.ppf(1.0 - alpha, m))
     if scores is None or tau is None or not tau > 0.0 or scores.size == 0:
         return rel
-    q = max(float(stats.chi2.ppf(1.0 - p, m)), float(np.quantile(scores, 1.0 - p)))
-    return min(rel, q / tau)
+    return min(rel, max(q_chi2, float(np.quantile(scores, 1.0 - p))) / tau)
 
 
 def factor(correction: AdaptiveThreshold | None) -> float:

@@ -1722,10 +1722,7 @@ class StreamDetector:
         on = self._on
         if on is None:
             return []
-        corrections = [(test, getattr(on, attr)) for attr, test in _CORRECTIONS]
-        if on.horizon is not None:
-            corrections.append(("horizon", on.horizon.adaptive))
-        return [name for name, a in corrections if a is not None and a.t0 > 0]
+        return [name for name, a in _corrections(on) if a is not None and a.t0 > 0]
 
     @property
     def held_low(self) -> list[str]:
@@ -1736,10 +1733,7 @@ class StreamDetector:
         on = self._on
         if on is None:
             return []
-        pairs = [("step", on.adaptive)]
-        if on.horizon is not None:
-            pairs.append(("horizon", on.horizon.adaptive))
-        return [name for name, a in pairs if held_low(a)]
+        return [name for name, a in _corrections(on) if name in FLOORED and held_low(a)]
 
     @property
     def calibration_mismatch(self) -> float:
@@ -2127,12 +2121,19 @@ def _parity(cfg: DetectorConfig, m: int) -> Parity:
 _CORRECTIONS = (("adaptive", "step"), ("adaptive_cusum", "cusum"), ("adaptive_lower", "lower"))
 
 
+def _corrections(on: _Online) -> list[tuple[str, AdaptiveThreshold | None]]:
+    """Each test's online threshold correction (None where it has none): ``step``,
+    ``cusum``, ``lower`` and, where the horizon test is on, ``horizon``."""
+    out = [(test, getattr(on, attr)) for attr, test in _CORRECTIONS]
+    if on.horizon is not None:
+        out.append(("horizon", on.horizon.adaptive))
+    return out
+
+
 def _overrule(on: _Online, test: str) -> None:
     """A resync overruled ``test``'s alarm on this step: its correction counts the step as
     no exceedance (:meth:`fmguard.engine.adaptive.AdaptiveThreshold.overrule`)."""
-    hz = on.horizon
-    a = {"step": on.adaptive, "cusum": on.adaptive_cusum,
-         "horizon": None if hz is None else hz.adaptive}.get(test)  # fmt: skip
+    a = dict(_corrections(on)).get(test)
     if a is not None:
         a.overrule()
 
