@@ -494,16 +494,7 @@ def test_a_surprise_that_did_not_move_the_measurement_moves_no_history():
     each moved window surprised it again: 100 moves in 150 s, the step correction at its cap
     and 3.3x alpha_s over 15 minutes. With the check: within [0.5, 2] x alpha_s, the
     correction far from its cap, and a level move for at most one alarm in three."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "experiments"))
-    from feed_pathologies import KINDS, feed
-
-    y = feed("jitter", 45000, np.random.default_rng([1, KINDS.index("jitter")]))
-    det = StreamDetector(DetectorConfig(m=y.shape[1], alpha_s=0.001))
-    ar = make_forecaster("ar")
-    steps = [s for s in step_batch_each(det, y, ar) if s.phase.value == "online"]
+    det, steps = run_pathology("jitter", 1, 0.001)
     alarms = sum(s.alarm for s in steps)
     assert 0.5 <= alarms / len(steps) / 0.001 <= 2.0, alarms
     assert det.threshold_factor < 2.0
@@ -524,23 +515,25 @@ def test_the_floor_guard_survives_a_snapshot_and_an_old_snapshot_keeps_the_chi_s
     det, ar = StreamDetector(DetectorConfig(m=6, alpha_s=0.005)), make_forecaster("ar")
     for v in y:
         det.step(v, ar)
-    on = det._on
-    pairs = [("adaptive", on.adaptive), ("horizon", on.horizon.adaptive)]
+
+    def corrections(d):  # the step and the horizon correction of a detector
+        return d._on.adaptive, d._on.horizon.adaptive
+
+    on, cfg = det._on, det.config
     state = json.loads(json.dumps(det.to_state()))
     back = StreamDetector.from_state(state)
-    for (name, a), b in zip(pairs, (back._on.adaptive, back._on.horizon.adaptive), strict=True):
-        assert a.guard is not None and b.guard == a.guard and b.x_min == a.x_min, name
+    for a, b in zip(corrections(det), corrections(back), strict=True):
+        assert a.guard is not None and b.guard == a.guard and b.x_min == a.x_min
     state["online"]["adaptive"].pop("guard")
     state["online"]["horizon"]["adaptive"].pop("guard")
     old = StreamDetector.from_state(state)
     m_step = int(on.active.sum())
     m_hz = m_step if on.horizon.idx is None else on.horizon.idx.size
-    cfg = det.config
-    for a, test, m in ((old._on.adaptive, "step", m_step),
-                       (old._on.horizon.adaptive, "horizon", m_hz)):  # fmt: skip
+    for a, b, test, m in zip(corrections(det), corrections(old), ("step", "horizon"),
+                             (m_step, m_hz), strict=True):  # fmt: skip
         chi2_form = floor_for(cfg.adapt_min, cfg.alpha(test), m)
-        assert np.exp(a.x_min) == pytest.approx(chi2_form)
-        assert np.exp(dict(pairs)["adaptive" if test == "step" else "horizon"].x_min) < chi2_form
+        assert np.exp(b.x_min) == pytest.approx(chi2_form)
+        assert np.exp(a.x_min) < chi2_form
 
 
 def test_a_feed_whose_calibrated_tail_came_out_high_is_let_down_to_its_rate():
@@ -549,25 +542,29 @@ def test_a_feed_whose_calibrated_tail_came_out_high_is_let_down_to_its_rate():
     chi-square quantile. With the chi-square ratio floor and every resync counted twice it
     ran at 0.48x; with the floor guard from its scores and the resync overrule, near its
     rate."""
+    det, steps = run_pathology("clipping", 0, 0.005)
+    rate = sum(s.alarm for s in steps) / len(steps) / 0.005
+    assert 0.75 <= rate <= 1.5, rate
+    assert not det.held_low
+
+
+def run_pathology(kind, seed, alpha_s):
+    """The default detector over 15 minutes of ``experiments/feed_pathologies.py``'s feed
+    ``kind`` at ``seed`` (as that script seeds it), one batch per sample as the service
+    steps: the detector and its online steps."""
     import sys
     from pathlib import Path
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "experiments"))
     from feed_pathologies import KINDS, feed
 
-    y = feed("clipping", 45000, np.random.default_rng([0, KINDS.index("clipping")]))
-    det = StreamDetector(DetectorConfig(m=y.shape[1], alpha_s=0.005))
-    ar = make_forecaster("ar")
-    steps = [s for s in step_batch_each(det, y, ar) if s.phase.value == "online"]
-    rate = sum(s.alarm for s in steps) / len(steps) / 0.005
-    assert 0.75 <= rate <= 1.5, rate
-    assert not det.held_low
-
-
-def step_batch_each(det, y, forecaster):
-    """One detector over the rows of ``y``, one batch per sample (as the service steps)."""
+    y = feed(kind, 45000, np.random.default_rng([seed, KINDS.index(kind)]))
+    det, ar = StreamDetector(DetectorConfig(m=y.shape[1], alpha_s=alpha_s)), make_forecaster("ar")
+    steps = []
     for v in y:
-        s = step_batch([(det, v)], forecaster)[0]
+        s = step_batch([(det, v)], ar)[0]
         if isinstance(s, Exception):
             raise s
-        yield s
+        if s.phase.value == "online":
+            steps.append(s)
+    return det, steps
