@@ -125,6 +125,10 @@ class Detection(BaseModel):
     lower_factor: float = 1.0
     horizon_factor: float = 1.0
     warm_start: list[str] = Field(default_factory=list)
+    #: calibrations the stream started again by itself because its step correction sat at
+    #: its floor with implausibly few alarms (``recalibrate_low``; ``fmguard.engine.detector``,
+    #: 9.: the window was louder than what followed)
+    low_recalibrations: int = 0
     warning: str | None = None
     parity: str | None = None
     margins: dict[str, float] = Field(default_factory=dict)

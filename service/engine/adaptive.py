@@ -271,10 +271,10 @@ def implausible(k: float, n: float, alpha: float) -> bool:
     return n * d > _LOG_ENGAGE
 
 
-def implausibly_few(k: float, n: float, alpha: float) -> bool:
+def implausibly_few(k: float, n: float, alpha: float, p: float = ENGAGE_P) -> bool:
     """Whether ``k`` exceedances in ``n`` steps are implausibly few at rate ``alpha``: the
     Chernoff bound ``exp(-n D(k/n || alpha))`` on the lower binomial tail ``P(X <= k)`` is
-    below :data:`ENGAGE_P` (the mirror of :func:`implausible`).
+    below ``p`` (default :data:`ENGAGE_P`; the mirror of :func:`implausible`).
 
     >>> implausibly_few(3.0, 1000.0, 5e-3), implausibly_few(16.0, 29000.0, 5e-3)
     (False, True)
@@ -285,12 +285,12 @@ def implausibly_few(k: float, n: float, alpha: float) -> bool:
     d = math.log(1.0 / (1.0 - alpha)) if a <= 0.0 else (
         a * math.log(a / alpha) + (1.0 - a) * math.log((1.0 - a) / (1.0 - alpha))
     )  # fmt: skip
-    return n * d > _LOG_ENGAGE
+    return n * d > math.log(1.0 / p)
 
 
-def held_low(correction: AdaptiveThreshold | None) -> bool:
+def held_low(correction: AdaptiveThreshold | None, p: float = ENGAGE_P) -> bool:
     """Whether ``correction`` sits at its floor ``c_min < 1`` with implausibly few counted
-    episodes for its rate (:func:`implausibly_few`): its threshold would come down further
+    episodes for its rate (:func:`implausibly_few` at ``p``): its threshold would come down further
     and the floor stops it, so the test runs below its rate. The calibration window was
     louder than what followed (switches, a start-up transient in it), or the feed went
     quiet. Reported, not corrected: moving the floor would let a quiet stretch leave a
@@ -298,7 +298,7 @@ def held_low(correction: AdaptiveThreshold | None) -> bool:
     if correction is None or correction.x_min >= 0.0:
         return False
     return correction.x <= correction.x_min and implausibly_few(
-        correction.k, correction.n, correction.alpha
+        correction.k, correction.n, correction.alpha, p
     )
 
 

@@ -217,6 +217,28 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    0.97x, the longest runs the same; no detection lost (``fmguard evaluate``, ``fmguard
    reproduce``, the demo's ten seeds). Not moved: a threshold calibrated on a loud start
    (the tank's hour at seed 7, 0.09 -> 0.12x) sits at its floor, whatever the budget.
+9. *A calibration window louder than what followed* (``recalibrate_low``): a window that
+   held a plant event (a setpoint change, a start-up transient, a switch) puts ``tau_s`` far
+   into a tail the feed does not have: 9,038 for 6 channels (the chi-square quantile is
+   about 24) on the thermal plant with finer sensors at seed 3501, whose step test then
+   raised no alarm in 10 minutes. The correction (6.) pulls the threshold down to its floor
+   and no further (the floor keeps a quiet stretch from leaving a threshold ordinary noise
+   trips in bursts), so such a stream ran below its rate for good: 0.36x over the tank's
+   hour at seed 7500, the step and horizon corrections at their floors. Once the step
+   correction sits at its floor with implausibly few alarms for its rate (the binomial lower
+   tail below :data:`RECAL_P` = 1e-6, :func:`fmguard.engine.adaptive.held_low`: evidence
+   that the window's tail is not the feed's; status warns from 1e-3), checked every 100
+   online steps, and no test has alarmed for
+   ``T_c`` steps, the stream calibrates again from the next sample (event ``recalibrate``,
+   counted in :attr:`low_recalibrations`), at most ``recalibrate_low`` = 2 times in its
+   life; after that, or with 0, status only warns. Measured (forecaster ``ar``, alpha_s =
+   0.001): the tank's hour at seed 7500 0.36 -> 0.85x (one recalibration, at minute 7);
+   the finer thermal plant at seed 3501 recalibrated at minute 6, after which its step test
+   ran near its share. Leakage, stated: for ``T_c`` samples after each recalibration no test
+   runs (the stream is calibrating, as at its start), and an attack that makes the feed
+   quieter than its window without any test alarming for ``T_c`` steps is calibrated on:
+   at most twice, each an event the operator sees; an attack another test flags (a freeze,
+   a noise removal: ``lower`` alarms throughout) holds it off.
 """
 
 from __future__ import annotations
@@ -338,6 +360,16 @@ ADAPT_MAX = 8.0
 #: 8.): that floor held ``step`` below its share on calibration-like data (its conformal
 #: threshold from 500 scores is conservative), and the handover could not move it
 ADAPT_MIN = 0.5
+#: automatic recalibrations in a stream's life where the step correction sits at its floor with
+#: implausibly few alarms for its rate (``recalibrate_low``, module doc, 9.)
+RECALIBRATE_LOW = 2
+#: the evidence a recalibration of 9. waits for: the step correction's counted alarms at its
+#: floor this improbable under its rate (the binomial lower tail; status warns at 1e-3).
+#: Measured at 1e-3 (forecaster ``ar``): the coarsely quantised tank at seed 3500, quiet for
+#: its first eight minutes, recalibrated twice and ran its hour at 0.66x instead of 0.86x
+#: (the window was not louder than the feed: its first minutes were quieter than the rest);
+#: at 1e-6 it does not recalibrate, and the loud windows of 9. still do
+RECAL_P = 1e-6
 #: the budget handover's prior (``handover``, module doc, 8.): the other tests are taken to
 #: have used their shares for this many alarms' worth of steps before any is counted
 HANDOVER_PRIOR = 3.0
@@ -479,6 +511,13 @@ class DetectorParams(BaseModel):
         default=None, ge=0,
         description="T_0 of the corrections' warm start, in online steps (default 5 T_c; 0: "
         "no warm start)",
+    )  # fmt: skip
+    recalibrate_low: int = Field(
+        default=RECALIBRATE_LOW, ge=0, le=1000,
+        description="calibrate again, at most this many times in a stream's life, when the "
+        "step correction sits at its floor with implausibly few alarms for its rate (the "
+        "calibration window was louder than what followed; event recalibrate; 0: report it "
+        "only)",
     )  # fmt: skip
     tests: tuple[TestName, ...] | None = Field(default=None, description="tests to run")
     cusum_kappa: float = Field(default=0.5, gt=0.0, le=3.0, description="CUSUM reference")
@@ -785,6 +824,11 @@ class StreamDetector:
         self.resyncs = 0
         #: resyncs that moved the history to a new level (event ``level_shift``, 3b.)
         self.level_shifts = 0
+        #: automatic recalibrations after a calibration window louder than what followed
+        #: (``recalibrate_low``, module doc, 9.)
+        self.low_recalibrations = 0
+        #: the step of the newest alarm of any test (0: none yet)
+        self.last_alarm_k = 0
         self.alarms_by_test: dict[str, int] = {}
         self._stagger = 0
         #: set by the caller (the runtime's calibration budget, :attr:`calibration_due`): the
@@ -1066,6 +1110,7 @@ class StreamDetector:
             if not flags & STEP:
                 on.handover_u += 1.0
             self.consecutive_alarms += 1
+            self.last_alarm_k = self.k
             for t in fired:
                 self.alarms_by_test[t] = self.alarms_by_test.get(t, 0) + 1
             self._push(y_hat, y_tilde)  # protected buffer: the forecast stands in
@@ -1084,8 +1129,11 @@ class StreamDetector:
                 tr.update(r, g_s, on.u)  # the refresh step (its inverse from sigma)
             if (on.steps + self._stagger) % 100 == 0:
                 self._check_mismatch()
-        return Step(self.k, Phase.ONLINE, y_tilde, y_hat, r, g_s, tau_s * c_s, False,
+        step = Step(self.k, Phase.ONLINE, y_tilde, y_hat, r, g_s, tau_s * c_s, False,
                     y_tilde, False, (), ())  # fmt: skip
+        if (on.steps + self._stagger) % 100 == 0 and self._low_due():
+            return self._recalibrated_low(step)
+        return step
 
     def _kernel_args(self) -> tuple:
         """The arguments of :func:`fmguard.engine.online_tests.online_step` that change
@@ -1250,6 +1298,7 @@ class StreamDetector:
         for t in fired:
             self.alarms_by_test[t] = self.alarms_by_test.get(t, 0) + 1
         if alarm:
+            self.last_alarm_k = self.k
             self._push(y_hat, y_tilde)  # protected buffer: the forecast stands in
             estimate = y_hat
         elif resync and cfg.resync_level:
@@ -1268,7 +1317,29 @@ class StreamDetector:
             # a set-aside channel moved: calibrate again with it (module doc, 4.)
             self.recalibrate()
             step = replace(step, events=(*step.events, "recalibrate"))
+        elif not alarm and (on.steps + self._stagger) % 100 == 0 and self._low_due():
+            step = self._recalibrated_low(step)
         return step
+
+    def _low_due(self) -> bool:
+        """Module doc, 9.: the step correction sits at its floor with implausibly few alarms
+        for its rate (:func:`fmguard.engine.adaptive.held_low` at :data:`RECAL_P`), no test
+        has alarmed for ``T_c`` steps (not while an attack another test flags is under way:
+        a freeze, a noise removal), and the stream has automatic recalibrations left
+        (``recalibrate_low``)."""
+        cfg = self.config
+        return (
+            self.low_recalibrations < cfg.recalibrate_low
+            and self.k - self.last_alarm_k >= cfg.calibration_length
+            and self._on is not None
+            and held_low(self._on.adaptive, RECAL_P)
+        )
+
+    def _recalibrated_low(self, step: Step) -> Step:
+        """Calibrate again from the next sample (module doc, 9.): ``step`` with the event."""
+        self.low_recalibrations += 1
+        self.recalibrate()
+        return replace(step, events=(*step.events, "recalibrate"))
 
     def _handover(self, on: _Online) -> None:
         """The budget handover (module doc, 8.): the step correction's rate for this step,
@@ -1802,6 +1873,8 @@ class StreamDetector:
             "level": _arr(self._level),
             "resyncs": self.resyncs,
             "level_shifts": self.level_shifts,
+            "low_recalibrations": self.low_recalibrations,
+            "last_alarm_k": self.last_alarm_k,
             "alarms_by_test": dict(self.alarms_by_test),
         }
         if self._far is not None:
@@ -1836,6 +1909,8 @@ class StreamDetector:
             det._level = level
         det.resyncs = int(state.get("resyncs", 0))
         det.level_shifts = int(state.get("level_shifts", 0))
+        det.low_recalibrations = int(state.get("low_recalibrations", 0))
+        det.last_alarm_k = int(state.get("last_alarm_k", det.k))
         det.alarms_by_test = {str(k): int(v) for k, v in state.get("alarms_by_test", {}).items()}
         if det._far is not None and state.get("horizon") is not None:
             h = state["horizon"]

@@ -233,7 +233,9 @@ def _detection(
         warnings.append(
             f"the {' and '.join(low)} threshold correction sits at its floor with far fewer "
             "alarms than its rate: the calibration window was louder than what followed, and "
-            "the stream runs below alpha_s (recalibrate on a representative window)"
+            "the stream runs below alpha_s (recalibrate on a representative window; "
+            f"{det.low_recalibrations} of recalibrate_low={det.config.recalibrate_low} "
+            "automatic recalibrations used)"
         )
     warning = "; ".join(warnings) or None
     return Detection(
@@ -253,6 +255,7 @@ def _detection(
         lower_factor=det.lower_factor,
         horizon_factor=det.horizon_factor,
         warm_start=det.warm_started,
+        low_recalibrations=det.low_recalibrations,
         warning=warning,
         parity=det.parity_status,
         margins=margins(det, g_s, threshold),

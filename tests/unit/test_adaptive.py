@@ -305,35 +305,105 @@ def test_a_correction_at_its_cap_is_reported_in_the_status():
     assert warnings["like"][1] is None and warnings["like"][0] < 1.5
 
 
+def loud_calibration(seed: int, loud: bool = True, **params):
+    """A detector (3 channels, ``T_c = 300``, alpha_s = 0.02) calibrated on Gaussian
+    residuals with a 6-sd jump on one channel in 5 % of its samples (a window that held a
+    plant's switches; ``loud=False``: the same noise, no jumps), and its noise generator."""
+    cfg = DetectorConfig(m=3, L=10, T_w=11, T_c=300, alpha_s=0.02, **params)
+    det = StreamDetector(cfg)
+    rng = np.random.default_rng(seed)
+    for _ in range(cfg.T_w + cfg.T_c):
+        y = rng.normal(size=3)
+        if loud and rng.random() < 0.05:
+            y[rng.integers(3)] += 6.0
+        det.step(y, Zero())
+    return det, rng
+
+
 def test_a_correction_held_at_its_floor_by_a_loud_calibration_is_reported_in_the_status():
-    """Calibration sees Gaussian residuals with a 6-sd jump on one channel in 5 % of its
-    samples (a window that held a plant's switches); online the plant is quiet: the same
-    noise, no jumps. The step threshold comes down to its floor (the chi-square guard, 0.55
-    here) and no further, the test runs far below its rate (measured: no alarm in 6,000
-    steps, 103 on calibration-like data), and the status says why; on calibration-like data
-    it does not."""
+    """A loud calibration (:func:`loud_calibration`); online the plant is quiet: the same
+    noise, no jumps. Without recalibrations (``recalibrate_low = 0``) the step threshold
+    comes down to its floor (the chi-square guard, 0.55 here) and no further, the test runs
+    far below its rate (measured: no alarm in 6,000 steps, 103 on calibration-like data),
+    and the status says why; on calibration-like data it does not."""
     from fmguard.runtime.streams import _detection
 
-    m, out = 3, {}
+    out = {}
     for name, loud in (("loud", True), ("like", False)):
-        cfg = DetectorConfig(m=m, L=10, T_w=11, T_c=300, alpha_s=0.02)
-        det = StreamDetector(cfg)
-        rng = np.random.default_rng(27)
-        for _ in range(cfg.T_w + cfg.T_c):
-            y = rng.normal(size=m)
-            if loud and rng.random() < 0.05:
-                y[rng.integers(m)] += 6.0
-            det.step(y, Zero())
+        det, rng = loud_calibration(27, loud, recalibrate_low=0)
         step_alarms = 0
         for _ in range(6000):
-            step_alarms += "step" in det.step(rng.normal(size=m), Zero()).tests
+            step_alarms += "step" in det.step(rng.normal(size=3), Zero()).tests
         out[name] = (step_alarms, det.held_low, _detection(det).warning, det.threshold_factor)
     share = 0.5 * 0.02 * 6000
     alarms, low, warning, c = out["loud"]
     assert alarms < 0.1 * share and low == ["step"] and c < 0.6
     assert "step threshold correction sits at its floor" in warning
+    assert "0 of recalibrate_low=0 automatic recalibrations used" in warning
     alarms, low, warning, c = out["like"]
     assert alarms > 0.5 * share and low == [] and warning is None
+
+
+def test_a_calibration_louder_than_what_followed_is_done_again_and_the_rate_recovers():
+    """The same loud calibration with the default ``recalibrate_low``: once the step
+    correction sits at its floor with implausibly few alarms, the stream calibrates again
+    (event ``recalibrate``, once: the quiet window it calibrates on next describes the
+    feed), and after it the stream runs inside [0.5, 2] x alpha_s, where it ran at under
+    0.1x of the step share without it (previous test); on calibration-like data it never
+    recalibrates. Over 4 seeds; a snapshot keeps the count."""
+    from fmguard.runtime.streams import _detection
+
+    alpha_s, after = 0.02, []
+    for seed in range(4):
+        det, rng = loud_calibration(30 + seed)
+        like = loud_calibration(40 + seed, loud=False)[0]
+        at, alarms = None, 0
+        for i in range(16000):
+            y = rng.normal(size=3)
+            st = det.step(y, Zero())
+            assert "recalibrate" not in like.step(y, Zero()).events
+            if "recalibrate" in st.events:
+                assert at is None  # once
+                at = i
+            elif at is not None and st.phase.value == "online":
+                alarms += st.alarm
+        assert at is not None and at < 8000, at
+        assert det.low_recalibrations == 1 and like.low_recalibrations == 0
+        assert _detection(det).low_recalibrations == 1 and not det.held_low
+        after.append(alarms / (16000 - at - det.config.calibration_length))
+        back = StreamDetector.from_state(det.to_state())
+        assert back.low_recalibrations == 1 and back.last_alarm_k == det.last_alarm_k
+    assert all(0.5 * alpha_s <= r <= 2 * alpha_s for r in after), after
+
+
+def test_a_freeze_another_test_flags_holds_the_recalibration_off():
+    """The loud calibration, then the sensors freeze for 60 samples in every 250 (vanished
+    noise, ``lower``'s), as an attacker would to make the stream calibrate on his samples:
+    the step correction falls to its floor with almost no alarm, but ``lower`` alarms within
+    every ``T_c`` steps, so the stream never recalibrates and the freezes stay flagged
+    (measured without that condition: it recalibrated on them and flagged 587 of the freezes'
+    samples instead of 4,174). After ``recalibrate_low`` recalibrations a stream recalibrates
+    no more."""
+    det, rng = loud_calibration(33)
+    steps = []
+    for i in range(12000):
+        steps.append(det.step(np.full(3, 0.1) if i % 250 < 60 else rng.normal(size=3), Zero()))
+    assert not any("recalibrate" in st.events for st in steps) and det.low_recalibrations == 0
+    assert "step" in det.held_low  # the condition the recalibration waits on, held off
+    frozen = [st.alarm for i, st in enumerate(steps) if 20 <= i % 250 < 60]
+    assert np.mean(frozen) > 0.95
+    count = {}
+    for cap in (1, 2):  # every calibration window loud: the stream recalibrates up to its cap
+        det, rng = loud_calibration(34, recalibrate_low=cap)
+        loud_until, n = 0, 0
+        for i in range(24000):
+            y = rng.normal(size=3)
+            if i < loud_until and rng.random() < 0.05:
+                y[rng.integers(3)] += 6.0
+            if "recalibrate" in det.step(y, Zero()).events:
+                loud_until, n = i + 1 + 300, n + 1
+        count[cap] = (n, det.low_recalibrations)
+    assert count == {1: (1, 1), 2: (2, 2)}, count
 
 
 def test_the_lower_cusum_holds_its_rate_when_online_scores_sit_low():
