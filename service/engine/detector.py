@@ -228,12 +228,14 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    correction sits at its floor with implausibly few alarms for its rate (the binomial lower
    tail below :data:`RECAL_P` = 1e-6, :func:`fmguard.engine.adaptive.held_low`: evidence
    that the window's tail is not the feed's; status warns from 1e-3), checked every 100
-   online steps, and no test has alarmed for
-   ``T_c`` steps, the stream calibrates again from the next sample (event ``recalibrate``,
-   counted in :attr:`low_recalibrations`), at most ``recalibrate_low`` = 2 times in its
-   life; after that, or with 0, status only warns. Measured (forecaster ``ar``, alpha_s =
-   0.001): the tank's hour at seed 7500 0.36 -> 0.85x (one recalibration, at minute 7);
-   the finer thermal plant at seed 3501 recalibrated at minute 6, after which its step test
+   online steps, and no test has alarmed for ``T_c`` steps, the stream calibrates again
+   from the next sample (event ``recalibrate``, counted in :attr:`low_recalibrations`), at
+   most ``recalibrate_low`` = 2 times in its life; after that, or with 0, status only
+   warns. Measured (forecaster ``ar``, ``experiments/recalibrate-low-2026-12-24.md``): the
+   tank's loud-start hour at seed 7500 0.36 -> 0.78x alpha_s = 0.001 (one recalibration,
+   at minute 7.6); of 48 attack-free hours at seeds 101 and 202 the two at or below the
+   band's edge, both thermal, 0.50 -> 0.73x and 0.33 -> 0.91x, the other 46 exactly as
+   before; the finer thermal plant at seed 3501 recalibrated at minute 6, after which it
    ran near its share. Leakage, stated: for ``T_c`` samples after each recalibration no test
    runs (the stream is calibrating, as at its start), and an attack that makes the feed
    quieter than its window without any test alarming for ``T_c`` steps is calibrated on:
