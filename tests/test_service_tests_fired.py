@@ -227,3 +227,46 @@ def test_status_names_the_tests_whose_correction_engaged_its_warm_start(tmp_path
     assert first["heavy"]["threshold_factor"] > 1.0
     again = run(db, {})  # restored from the snapshots, no new samples
     assert again["heavy"]["warm_start"] == ["step"] and again["calm"]["warm_start"] == []
+
+
+def test_a_stream_calibrated_on_a_loud_window_recalibrates_itself_and_says_so(tmp_path):
+    """A feed whose calibration window held jumps (6 sd on one channel in 5 % of its
+    samples: a plant's switches) and whose online samples are quiet: its step correction
+    sits at its floor with implausibly few alarms, so the stream calibrates again by itself
+    (``fmguard.engine.detector``, 9.): the estimate of that step carries the ``recalibrate``
+    event, the stream goes back to calibration and online again, and status counts it
+    (``low_recalibrations``), before and after a restart; a feed like its window does not."""
+    spec = StreamSpec(channels=3, L=10, T_c=300, alpha_s=0.02)
+    rng = np.random.default_rng(27)
+    warm = 11 + 300
+    loud = rng.normal(size=(warm + 9000, 3))
+    jumps = rng.random(warm) < 0.05
+    loud[np.flatnonzero(jumps), rng.integers(3, size=int(jumps.sum()))] += 6.0
+    calm = rng.normal(size=(warm + 9000, 3))
+
+    def run(db, feeds, sink):
+        store = Store(db)
+        rt = Runtime(store, sink)
+        if rt.restore() == 0:
+            for name in feeds:
+                rt.configure(name, spec)
+        for k in range(max((len(Y) for Y in feeds.values()), default=0)):
+            for name, Y in feeds.items():
+                rt.submit(name, *encode_json(k, Y[k], None)[:2])
+            rt.run_round()
+        status = {name: rt.status(name) for name in ("loud", "calm")}
+        rt.stop()
+        store.close()
+        return status
+
+    db, sink = tmp_path / "r.db", ListSink()
+    first = run(db, {"loud": loud, "calm": calm}, sink)
+    recal = [e for e in sink.estimates if "recalibrate" in (e.get("events") or [])]
+    assert len(recal) == 1 and recal[0]["stream"] == "loud", recal
+    assert first["loud"]["detection"]["low_recalibrations"] == 1
+    assert first["calm"]["detection"]["low_recalibrations"] == 0
+    assert first["loud"]["phase"] == "online"  # calibrated again, and tested since
+    after = [e for e in sink.estimates if e["stream"] == "loud" and e["k"] > recal[0]["k"]]
+    assert sum(e["alarm"] for e in after) > 0.5 * 0.02 * (len(after) - 300)
+    again = run(db, {}, ListSink())  # restored from the snapshots, no new samples
+    assert again["loud"]["detection"]["low_recalibrations"] == 1
