@@ -361,6 +361,8 @@
       ["corrections", `step ${fmt(d.threshold_factor, 3)}, cusum ${fmt(d.cusum_factor, 3)}, lower ${fmt(d.lower_factor, 3)}, horizon ${fmt(d.horizon_factor, 3)}`],
       // the rate the step test targets now: its share plus what the others leave (handover)
       ...(d.step_rate != null ? [["step rate", `${fmt(d.step_rate, 6)} (budget handover)`]] : []),
+      // calibrations the stream started again itself after a window louder than the feed
+      ...(d.low_recalibrations ? [["recalibrated (loud window)", d.low_recalibrations]] : []),
       ...(margins ? [["margins (> 1 fires)", margins, true]] : []),
       ...(off ? [["tests off", off, true]] : []),
       ...(d.parity ? [["parity", d.parity, true]] : []),
