@@ -399,6 +399,9 @@ HELD_FRACTION = 0.5
 #: the horizon test clips each channel's one-step residual at this many calibrated sd
 #: (:mod:`.horizon`): a single bad sample is the step test's, not a trajectory's drift
 HORIZON_CLIP = 3.0
+#: the horizon test bounds each channel's forecast revision at this many robust sd of
+#: calibration's revisions (:func:`revision_bound`, :mod:`.horizon`)
+HORIZON_REVISION_CLIP = 20.0
 #: fewest calibration scores for the ``empirical`` threshold (below: the ``exact`` F value)
 MIN_EMPIRICAL = 40
 #: fewest calibration samples to learn the channel subspace
@@ -1673,9 +1676,10 @@ class StreamDetector:
         cfg = self.config
         held = held_channels(Y) if len(Y) > 1 else on.active
         channels = on.active & ~held
-        clip = np.full(self.m, np.inf)
-        clip[on.active] = HORIZON_CLIP * np.sqrt(np.diag(sigma_hat))
-        Ra = (D + np.clip(R_1, -clip, clip))[:, channels]
+        clip = np.full(2 * self.m, np.inf)
+        clip[: self.m][on.active] = HORIZON_CLIP * np.sqrt(np.diag(sigma_hat))
+        clip[self.m :] = revision_bound(D)
+        Ra = (D + np.clip(R_1, -clip[: self.m], clip[: self.m]))[:, channels]
         n, ma = Ra.shape
         if ma == 0:
             on.off["horizon"] = "every active channel holds its value (sample-and-hold, counts)"
@@ -1947,6 +1951,26 @@ def cross_fitted_scores(Ra: np.ndarray) -> np.ndarray:
     return scores
 
 
+def revision_bound(D: np.ndarray) -> np.ndarray:
+    """Per channel, the bound of the horizon test's forecast revision (:mod:`.horizon`):
+    :data:`HORIZON_REVISION_CLIP` robust sd (1.4826 MAD) of calibration's revisions ``D``
+    (rows: samples), ``inf`` where they have no spread. Why: a multi-step forecast from a
+    context that holds a jump the one-step tests let pass (a wrapping energy counter's
+    wrap, whose size calibration saw) extrapolates the jump: revisions of 24,000 on a
+    counter of range 1,000, 16 samples after each wrap, the horizon test at its cap and the
+    stream at 2.7x alpha_s (``experiments/feed_pathologies.py``, seed 6). A smooth
+    corruption moves a revision by a few sd; a robust sd is that of the plant's own
+    revisions, not of the jumps.
+
+    >>> D = np.random.default_rng(0).normal(size=(500, 2)); D[::50, 0] = 1e4
+    >>> np.round(revision_bound(D), 0)
+    array([20., 18.])
+    """
+    mad = np.median(np.abs(D - np.median(D, axis=0)), axis=0)
+    out = HORIZON_REVISION_CLIP * 1.4826 * mad
+    return np.where(out > 0.0, out, np.inf)
+
+
 def held_channels(Y: np.ndarray) -> np.ndarray:
     """The channels of ``Y`` [n, m] that repeat their previous value exactly on more than
     :data:`HELD_FRACTION` of its samples (sample-and-hold, report by exception, counts)."""
@@ -2128,8 +2152,11 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
         channels = None if h.get("channels") is None else _load(h["channels"], np.int64)
         ma = int(on.active.sum()) if channels is None else channels.size
         adaptive = _adaptive(cfg, "horizon", h.get("adaptive"), ma) if cfg.adapt_rate else None
-        on.horizon = HorizonTest(_load(h["inv"]), float(h["tau"]), cfg.horizon, _load(h["clip"]),
-                                 scale, adaptive, channels)  # fmt: skip
+        clip = _load(h["clip"])
+        if clip.size == cfg.m:  # a snapshot from before the revision's bound: none
+            clip = np.concatenate([clip, np.full(cfg.m, np.inf)])
+        on.horizon = HorizonTest(_load(h["inv"]), float(h["tau"]), cfg.horizon, clip, scale,
+                                 adaptive, channels)  # fmt: skip
         on.horizon.quiet = int(h.get("quiet", 0))
     if "replay" in s:
         rp = s["replay"]

@@ -29,7 +29,17 @@ the step test. Unclipped, ``r_h`` is the plain ``h``-step residual ``y~[k] - y_h
 measured on the stirred-tank reactor (10 minutes, seed 11), its alarms were single-sample
 flow-meter spikes of 7-10 sd that the step test's heavier calibrated tail let through (15 of
 15 once held channels were left out, below); clipped: none, and the same detections in
-``fmguard reproduce`` (178 of 180 trials over three seeds). ``sigma_h`` is the shrunk
+``fmguard reproduce`` (178 of 180 trials over three seeds). The revision is bounded too,
+per channel at 20 robust sd (1.4826 MAD) of calibration's revisions
+(:func:`fmguard.engine.detector.revision_bound`, since the night of 2026-12-24): a
+multi-step forecast from a context that holds a jump the one-step tests let pass
+extrapolates it (an energy counter modulo 1,000 wraps every 200 samples, its wraps in
+calibration's tail, and 16 samples after a wrap the revision was 24,000 to 191,000: the
+test at its cap and the stream at 2.74x alpha_s, ``experiments/feed_pathologies.py`` at
+seed 6; 0.8x with the bound), where a smooth corruption moves it by a few sd. ``sigma_h``
+and the threshold come from the unbounded calibration revisions (bounded, a channel whose
+calibration held such jumps got the variance of its quiet revisions, and each wrap then
+scored at the bound: 168 alarms instead of 93). ``sigma_h`` is the shrunk
 (Ledoit-Wolf) covariance of calibration's ``r_h``. The alarm is ``g_h > tau_h s_h c_h``, with
 ``tau_h`` the empirical threshold of the cross-fitted calibration scores at the test's share
 of ``alpha_s`` (conformal or GPD, never below the ``exact`` F value, as the step test), ``s_h``
@@ -146,11 +156,12 @@ def horizon_statistic(
     inv: np.ndarray, r: np.ndarray,
 ) -> float:  # fmt: skip
     """``g_h = r_h' sigma_h^-1 r_h`` on channels ``idx``: ``r_h`` the revision
-    ``y_hat - far`` plus the one-step residual ``y - y_hat`` clipped at ``clip`` (into
-    ``r``), the quadratic form summed in index order (one compiled pass, shared by the
-    Python path and :func:`fmguard.engine.online_tests.online_step`, so both agree bit for
-    bit)."""
+    ``y_hat - far`` clipped at ``clip[m + i]`` plus the one-step residual ``y - y_hat``
+    clipped at ``clip[i]`` (``clip`` holds both, ``2 m`` values; into ``r``), the quadratic
+    form summed in index order (one compiled pass, shared by the Python path and
+    :func:`fmguard.engine.online_tests.online_step`, so both agree bit for bit)."""
     n = idx.shape[0]
+    m = clip.shape[0] // 2
     for a in range(n):
         i = idx[a]
         e = y[i] - y_hat[i]
@@ -159,7 +170,13 @@ def horizon_statistic(
             e = c
         elif e < -c:
             e = -c
-        r[a] = (y_hat[i] - far[i]) + e
+        d = y_hat[i] - far[i]
+        c = clip[m + i]
+        if d > c:
+            d = c
+        elif d < -c:
+            d = -c
+        r[a] = d + e
     g = 0.0
     for a in range(n):
         s = 0.0
@@ -192,7 +209,8 @@ class HorizonTest:
         self._r = np.zeros(self.idx.shape[0])  # scratch
         self.tau = float(tau)
         self.h = int(h)
-        #: per channel, the bound of the one-step residual's part of ``r_h`` (module docstring)
+        #: per channel, the bound of the one-step residual's part of ``r_h``, then of the
+        #: revision's (module docstring): ``2 m`` values, ``m`` the stream's channels
         self.clip = np.asarray(clip, dtype=np.float64)
         self.scale = scale
         self.adaptive = adaptive

@@ -23,6 +23,12 @@ active, the step, CUSUM and lower tests with their corrections, the local scale,
 repeats in calibration, no subspace or parity test) and the stream is not quarantined; every
 other step takes the Python path. Alarmed steps (the forecast stands in the buffer) and the
 tracker's periodic refresh are finished in Python.
+
+Numba's cache (``cache=True``) keys :func:`online_step` on this file alone: a change of a
+compiled function it calls from another module (:func:`fmguard.engine.horizon.horizon_statistic`,
+whose revision bound came on 2026-12-24) is not seen, and a stale cache would run the old
+callee here while the Python path runs the new one. Change this file with any such change
+(this paragraph did), or delete ``service/engine/__pycache__/*.nb[ic]``.
 """
 
 from __future__ import annotations

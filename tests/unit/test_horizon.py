@@ -167,8 +167,8 @@ def test_held_channels_are_left_out_and_a_single_spike_is_the_step_tests():
     """A sample-and-hold channel (a new value every 20 samples) is not tested by the horizon
     test (a multi-step forecast from a context ending in one of its jumps extrapolates the
     jump); a single 30-sd spike is flagged by ``step``, never by ``horizon`` (the current
-    sample's residual enters it clipped at 3 sd); a stream whose every channel holds has the
-    test off, with the reason."""
+    sample's residual enters it clipped at 3 sd, a revision at its bound); a stream whose
+    every channel holds has the test off, with the reason."""
     rng = np.random.default_rng(3)
     n, m = 1100, 3
     k = np.arange(n)
@@ -186,10 +186,52 @@ def test_held_channels_are_left_out_and_a_single_spike_is_the_step_tests():
     h, zero = det._on.horizon, np.zeros(m)
     sd = h.clip[0] / 3.0  # the clip: 3 calibrated sd of the one-step residual
     g = [h.statistic(np.array([c * sd, 0.0, 0.0]), zero, zero) for c in (1.0, 3.0, 30.0)]
-    assert g[0] < g[1] == g[2]  # a spike counts as 3 sd; the revision term is unclipped
-    assert h.statistic(zero, np.array([30 * sd, 0, 0]), zero) > 50 * g[2]
+    assert g[0] < g[1] == g[2]  # a spike counts as 3 sd
+    # the revision counts up to its bound, 20 robust sd of calibration's revisions (a
+    # multi-step forecast that extrapolated a jump in its context counts no further)
+    rb = h.clip[m + 0]
+    assert np.isfinite(rb) and rb > 3 * sd
+    big = [h.statistic(zero, np.array([c * rb, 0, 0]), zero) for c in (0.5, 1.0, 10.0)]
+    assert big[0] < big[1] == big[2] and big[1] > 10 * g[2], (big, g)
     held = StreamDetector(DetectorConfig(m=1, L=40, T_c=300, tests=HORIZON))
     for v in y[:, 2:]:
         held.step(v, ar)
     assert held._on is not None and held._on.horizon is None
     assert "holds its value" in held._on.off["horizon"]
+
+
+def test_a_wrapping_counter_does_not_put_the_horizon_test_at_its_cap():
+    """An energy counter modulo 1,000 among 8 channels (``experiments/feed_pathologies.py``,
+    ``wrapping-counter``, seed 6): it wraps every 200 samples, its wraps are in calibration's
+    tail, and the 16-step forecast from a context holding a wrap extrapolates it (revisions
+    of 24,000 and more). With each channel's revision bounded at 20 robust sd of
+    calibration's revisions the horizon test raises no alarm from them and its correction
+    stays off its cap; the stream's rate is inside [0.5, 2] x alpha_s (measured without the
+    bound: 93 horizon alarms, the correction at its cap 8, 2.74x)."""
+    from test_adaptive import run_pathology
+
+    det, steps = run_pathology("wrapping-counter", 6, 0.001)
+    horizon = sum("horizon" in s.tests for s in steps)
+    rate = sum(s.alarm for s in steps) / len(steps)
+    assert horizon <= 5 and det.horizon_factor < 2.0, (horizon, det.horizon_factor)
+    assert 0.5e-3 <= rate <= 2e-3, rate
+
+
+def test_the_revision_bound_survives_a_snapshot_and_an_old_snapshot_has_none():
+    """The horizon test's bounds (the one-step residual's and the revision's, ``2 m``
+    values) come back from a snapshot as they were; a snapshot from before the revision's
+    bound (``m`` values) restores with the revisions unbounded, as that stream ran."""
+    from test_adaptive import run_pathology
+
+    det = run_pathology("wrapping-counter", 6, 0.001)[0]
+    m, clip = det.m, det._on.horizon.clip
+    assert clip.size == 2 * m and np.isfinite(clip[m:]).all()
+    state = det.to_state()
+    back = StreamDetector.from_state(state)
+    assert np.array_equal(back._on.horizon.clip, clip)
+    from fmguard.engine.detector import _arr, _load
+
+    state["online"]["horizon"]["clip"] = _arr(_load(state["online"]["horizon"]["clip"])[:m])
+    back = StreamDetector.from_state(state)
+    assert np.array_equal(back._on.horizon.clip[:m], clip[:m])
+    assert np.isinf(back._on.horizon.clip[m:]).all()
