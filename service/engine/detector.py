@@ -1966,6 +1966,8 @@ def revision_bound(D: np.ndarray) -> np.ndarray:
     >>> np.round(revision_bound(D), 0)
     array([20., 18.])
     """
+    if D.shape[0] == 0:  # no revisions (a window too short for the test): no bound
+        return np.full(D.shape[1], np.inf)
     mad = np.median(np.abs(D - np.median(D, axis=0)), axis=0)
     out = HORIZON_REVISION_CLIP * 1.4826 * mad
     return np.where(out > 0.0, out, np.inf)
