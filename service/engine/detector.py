@@ -1127,16 +1127,17 @@ class StreamDetector:
         self.ahead = None
         B._advance()
         self._B_raw._advance()
+        periodic = (on.steps + self._stagger) % 100 == 0
         if tr is not None:
             if track:
                 tr.updates += 1
             else:
                 tr.update(r, g_s, on.u)  # the refresh step (its inverse from sigma)
-            if (on.steps + self._stagger) % 100 == 0:
+            if periodic:
                 self._check_mismatch()
         step = Step(self.k, Phase.ONLINE, y_tilde, y_hat, r, g_s, tau_s * c_s, False,
                     y_tilde, False, (), ())  # fmt: skip
-        if (on.steps + self._stagger) % 100 == 0 and self._low_due():
+        if periodic and self._low_due():
             return self._recalibrated_low(step)
         return step
 
