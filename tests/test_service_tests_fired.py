@@ -193,6 +193,26 @@ def test_a_level_shift_is_published_as_an_event_and_counted_in_status(tmp_path):
         again.store.close()
 
 
+def run_feeds(db, spec, feeds, names, sink=None):
+    """Feeds ``{name: samples}`` through a Runtime on the SQLite store ``db``, one round per
+    sample index (streams configured with ``spec`` unless restored from ``db``), then the
+    status of each of ``names``; the runtime stops and the store closes (its snapshots kept)."""
+    store = Store(db)
+    rt = Runtime(store, ListSink() if sink is None else sink)
+    if rt.restore() == 0:
+        for name in feeds:
+            rt.configure(name, spec)
+    for k in range(max((len(Y) for Y in feeds.values()), default=0)):
+        for name, Y in feeds.items():
+            if k < len(Y):
+                rt.submit(name, *encode_json(k, Y[k], None)[:2])
+        rt.run_round()
+    status = {name: rt.status(name) for name in names}
+    rt.stop()
+    store.close()
+    return status
+
+
 def test_status_names_the_tests_whose_correction_engaged_its_warm_start(tmp_path):
     """A feed calibrated on Gaussian noise whose online samples have a far heavier tail
     (Student-t(2.5) of the same scale: the calibration window misjudged it): its step test's
@@ -206,20 +226,8 @@ def test_status_names_the_tests_whose_correction_engaged_its_warm_start(tmp_path
     calm = rng.normal(size=(warm + 1500, 3))
 
     def run(db, feeds):
-        store = Store(db)
-        rt = Runtime(store, ListSink())
-        if rt.restore() == 0:
-            for name in feeds:
-                rt.configure(name, spec)
-        for k in range(max((len(Y) for Y in feeds.values()), default=0)):
-            for name, Y in feeds.items():
-                if k < len(Y):
-                    rt.submit(name, *encode_json(k, Y[k], None)[:2])
-            rt.run_round()
-        status = {name: rt.status(name)["detection"] for name in ("heavy", "calm")}
-        rt.stop()
-        store.close()
-        return status
+        status = run_feeds(db, spec, feeds, ("heavy", "calm"))
+        return {name: st["detection"] for name, st in status.items()}
 
     db = tmp_path / "w.db"
     first = run(db, {"heavy": heavy, "calm": calm})
@@ -244,23 +252,8 @@ def test_a_stream_calibrated_on_a_loud_window_recalibrates_itself_and_says_so(tm
     loud[np.flatnonzero(jumps), rng.integers(3, size=int(jumps.sum()))] += 6.0
     calm = rng.normal(size=(warm + 9000, 3))
 
-    def run(db, feeds, sink):
-        store = Store(db)
-        rt = Runtime(store, sink)
-        if rt.restore() == 0:
-            for name in feeds:
-                rt.configure(name, spec)
-        for k in range(max((len(Y) for Y in feeds.values()), default=0)):
-            for name, Y in feeds.items():
-                rt.submit(name, *encode_json(k, Y[k], None)[:2])
-            rt.run_round()
-        status = {name: rt.status(name) for name in ("loud", "calm")}
-        rt.stop()
-        store.close()
-        return status
-
     db, sink = tmp_path / "r.db", ListSink()
-    first = run(db, {"loud": loud, "calm": calm}, sink)
+    first = run_feeds(db, spec, {"loud": loud, "calm": calm}, ("loud", "calm"), sink)
     recal = [e for e in sink.estimates if "recalibrate" in (e.get("events") or [])]
     assert len(recal) == 1 and recal[0]["stream"] == "loud", recal
     assert first["loud"]["detection"]["low_recalibrations"] == 1
@@ -268,5 +261,5 @@ def test_a_stream_calibrated_on_a_loud_window_recalibrates_itself_and_says_so(tm
     assert first["loud"]["phase"] == "online"  # calibrated again, and tested since
     after = [e for e in sink.estimates if e["stream"] == "loud" and e["k"] > recal[0]["k"]]
     assert sum(e["alarm"] for e in after) > 0.5 * 0.02 * (len(after) - 300)
-    again = run(db, {}, ListSink())  # restored from the snapshots, no new samples
+    again = run_feeds(db, spec, {}, ("loud", "calm"))  # restored from the snapshots
     assert again["loud"]["detection"]["low_recalibrations"] == 1
