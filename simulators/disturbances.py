@@ -155,6 +155,14 @@ class SensorConfig(BaseModel):
     spikes: bool = Field(True, description="rare bad-data spikes.")
     spike_prob: float = Field(1e-5, ge=0, le=1, description="spike probability per sample.")
     spike_size: float = Field(10.0, ge=0, description="spike size in noise sd.")
+    poll_every: int = Field(
+        1,
+        ge=1,
+        le=1000,
+        description="the feed reads every n-th step of the simulation (a SCADA poll slower "
+        "than the plant's step): one sample every n dt, the plant's dt stays its integration "
+        "step and the feed's period is n dt.",
+    )
 
 
 def sensor_block(
@@ -200,7 +208,6 @@ class BlockPlant(Plant):
     """
 
     trials = None
-    dt: float
     noise_sd: np.ndarray
     channel_names: tuple[str, ...]
     nstates: int
@@ -211,6 +218,19 @@ class BlockPlant(Plant):
         self.entropy = seed_entropy(seed)
         self.k = 0
         self._j = 0
+
+    @property
+    def dt(self) -> float:
+        """The feed's sample period: the integration step times ``poll_every``."""
+        return self._dt * self._poll_every
+
+    @dt.setter
+    def dt(self, value: float) -> None:  # subclasses set their integration step
+        self._dt = float(value)
+
+    @property
+    def _poll_every(self) -> int:
+        return int(getattr(getattr(self, "config", None), "poll_every", 1))
 
     def _burn_in(self, n: int) -> None:
         if n > 0:
@@ -227,10 +247,11 @@ class BlockPlant(Plant):
             raise SimulatorError(f"N must be >= 0, got {N}")
         if N == 0:
             return np.empty((0, self.nstates)), np.empty((0, self.noutputs))
-        X, Y = self._advance(self._j, N)
-        self._j += N
+        n = self._poll_every  # sample k is internal step j + k n: a poll every n steps
+        X, Y = self._advance(self._j, N * n)
+        self._j += N * n
         self.k += N
-        return X, Y
+        return (X, Y) if n == 1 else (X[::n].copy(), Y[::n].copy())
 
     def step(self) -> np.ndarray:
         """Return y[k] and advance one sample (the same sample ``simulate`` would give)."""

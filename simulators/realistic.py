@@ -182,6 +182,7 @@ class RealisticIEEE14(BlockPlant):
                     "sigma_f": 0.0,
                     "spikes": False,
                     "quantise": False,
+                    "poll_every": 1,  # the spread of the plant, every step of it
                 }  # fmt: skip
             )
             spread = RealisticIEEE14(quiet, seed=seed).simulate(int(c.pilot_s / c.dt))[1].std(0)

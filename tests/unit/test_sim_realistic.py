@@ -83,6 +83,21 @@ def test_step_by_step_equals_simulate_across_blocks(make):
     np.testing.assert_array_equal(whole, np.vstack(parts))
 
 
+@pytest.mark.parametrize("name", ["ieee14-realistic", "quadtank"])
+def test_a_slower_poll_reads_every_nth_step_of_the_same_plant(name):
+    fast = make_plant(name, seed=7, burn_in_s=1.0)
+    slow = make_plant(name, seed=7, burn_in_s=1.0, poll_every=50)
+    assert slow.dt == pytest.approx(50 * fast.dt)  # the feed's period; the integration step kept
+    X, Y = slow.simulate(90)  # 4,500 internal steps: across a block boundary
+    Xf, Yf = fast.simulate(4500)
+    np.testing.assert_array_equal(Y, Yf[::50])
+    np.testing.assert_array_equal(X, Xf[::50])
+    again = make_plant(name, seed=7, burn_in_s=1.0, poll_every=50)
+    np.testing.assert_array_equal(np.array([again.step() for _ in range(90)]), Y)
+    with pytest.raises(ValidationError):
+        make_plant(name, seed=0, poll_every=0)
+
+
 def test_features_have_independent_streams():
     a = RealisticIEEE14(seed=5, burn_in_s=0.0)
     b = RealisticIEEE14(seed=5, burn_in_s=0.0, spikes=False, heavy_tails=False)
