@@ -8,8 +8,10 @@ covariance), a channel that is an exact sum of two others (a computed total), co
 noise on every channel (a shared reference), strongly coloured sensor noise, noise that grows
 with the operating point, channels twelve decades apart in scale, a channel that clips at a
 limit for stretches, a counter that wraps, a mains-hum harmonic aliased at the sample rate,
-a slowly drifting transducer, and jittered timing (a sample that is sometimes the previous
-one, a delivery that repeats). Every sample is nominal, so every alarm is a false alarm:
+a slowly drifting transducer, jittered timing (a sample that is sometimes the previous
+one, a delivery that repeats), a channel reported by exception (it changes only when the
+signal has moved by more than a deadband) and two channels polled at 1 Hz among 50 Hz ones
+(held between polls). Every sample is nominal, so every alarm is a false alarm:
 the script reports the nominal alarm rate against alpha_s, the longest run of consecutive
 alarms and the alarms by test, forecaster ``ar``.
 
@@ -84,11 +86,33 @@ def feed(kind: str, N: int, rng: np.random.Generator, m: int = 8) -> np.ndarray:
         late = late[late > 0]
         y[late] = y[late - 1]
         return y
+    if kind == "deadband":  # channel 0 reported by exception: only a move of 3 noise sd
+        y = y + noise
+        x, last = y[:, 0], y[0, 0]
+        for k in range(N):
+            if abs(x[k] - last) > 0.15:
+                last = x[k]
+            x[k] = last
+        return y
+    if kind == "slow-channels":  # channels 0 and 1 polled at 1 Hz, held between polls
+        y = y + noise
+        polls = (np.arange(N) // 50) * 50
+        y[:, :2] = y[polls, :2]
+        return y
+    if kind == "upsampled":  # a 10 Hz feed a historian repeats at 50 Hz (every vector 5 times)
+        y = y + noise
+        return y[(np.arange(N) // 5) * 5]
+    if kind == "interpolated":  # a 10 Hz feed a historian interpolates linearly to 50 Hz
+        y = y + noise
+        knots = np.arange(0, N, 5)
+        t = np.arange(N)
+        return np.stack([np.interp(t, knots, y[knots, j]) for j in range(m)], axis=1)
     raise ValueError(f"unknown kind {kind!r}")
 
 
 KINDS = ("duplicate", "computed-total", "common-mode", "coloured", "heteroscedastic", "scales",
-         "clipping", "wrapping-counter", "hum", "drift", "jitter")  # fmt: skip
+         "clipping", "wrapping-counter", "hum", "drift", "jitter", "deadband",
+         "slow-channels", "upsampled", "interpolated")  # fmt: skip
 
 
 def run(kinds: list[str], seed: int, N: int, params: dict, m: int = 8) -> list[dict]:
@@ -130,6 +154,7 @@ def main() -> None:
     p.add_argument("--alpha-s", type=float, default=0.001)
     p.add_argument("--params", default="{}", help="more DetectorConfig fields as JSON")
     p.add_argument("--seeds", type=int, default=2)
+    p.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. + seeds - 1")
     p.add_argument("--samples", type=int, default=15000, help="per feed (50 Hz: 5 minutes)")
     p.add_argument("--kinds", default=",".join(KINDS))
     p.add_argument("--channels", type=int, default=8, help="channels per feed")
@@ -141,7 +166,7 @@ def main() -> None:
         f"{args.channels} channels"
     )
     rows = []
-    for seed in range(args.seeds):
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
         rows += run(args.kinds.split(","), seed, args.samples, params, args.channels)
     n = a = worst = 0
     for r in rows:
