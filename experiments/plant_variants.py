@@ -85,6 +85,9 @@ VARIANTS: tuple[tuple[str, str, dict, str], ...] = (
     ),
     ("cstr-no-stiction", "cstr", {"stiction": False}, "valves without stiction"),
     ("cstr-noisy-feed", "cstr", {"feed_T_sd": 3.0}, "feed temperature sd 3 K"),
+    ("grid-10hz-poll", "ieee14-realistic", {"poll_every": 5}, "polled at 10 Hz (50 Hz plant)"),
+    ("tank-10hz-poll", "quadtank", {"poll_every": 5}, "polled at 10 Hz (50 Hz plant)"),
+    ("water-10hz-poll", "water", {"poll_every": 5}, "polled at 10 Hz (50 Hz plant)"),
 )
 ATTACKS = ("freeze", "replay", "smooth")
 
