@@ -63,7 +63,7 @@ TEST_BITS = (
     "step", "cusum", "lower", "subspace", "subspace_mean", "subspace_cusum", "replay",
     "constant", "parity", "horizon",
 )  # fmt: skip
-EVENT_BITS = ("resync", "recalibrate", "parity_relearn", "level_shift")
+EVENT_BITS = ("resync", "recalibrate", "parity_relearn", "level_shift", "repeats_learned")
 
 
 def _bits(names: tuple[str, ...], table: tuple[str, ...]) -> int:

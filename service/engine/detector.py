@@ -155,7 +155,22 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    of calibration is no evidence for ``lower`` (the stated cost: a freeze of such a feed is
    flagged only once it outlasts that); ``repeat_allowance`` raises that allowance for a feed
    the operator knows to stall (a metrics exporter, report by exception), at the same stated
-   cost: a freeze shorter than the allowance is not flagged by ``lower``. Where the sample
+   cost: a freeze shorter than the allowance is not flagged by ``lower``. A stream also
+   learns it (``repeat_learn``, default 3, since 2026-12-25): once 3 holds longer than the
+   allowance have each ended with the feed moving again (each flagged by ``lower`` for as
+   long as it outlasted the allowance), runs up to twice the longest of them, at most
+   :data:`REPEAT_LEARN_CAP` ``T_c``, are no evidence for ``lower`` (event
+   ``repeats_learned``, ``learned_repeats`` in status). Holds that come and go are part of
+   such a feed: a steady tank behind a quantiser five noise sd coarse held its vector for
+   40-70 samples where its calibration window held 5 and ran at 10.36x and 5.70x alpha_s
+   over 10 minutes (seeds 21 and 5; 0.86x and 0.90x with it), and univariate series whose
+   value holds exactly for 50-600 samples at a time ran at 35-60 % alarms (15-40 % with
+   it). Leakage, stated: an attacker who freezes the feed 3 times, each time flagged for the
+   whole freeze and each an alarm run the operator sees, then freezes it for up to twice as
+   long is not flagged by ``lower`` (a longer freeze is, once it outlasts the allowance; a
+   freeze of the feed to its end, the evaluation's, is caught that much later); and no
+   automatic recalibration (9.) comes within ``T_c`` of a hold longer than calibration's, so
+   a stream never calibrates on its learned holds. Where the sample
    vector repeated exactly on more than half of calibration's samples
    (:data:`HELD_FRACTION`), the CUSUMs' reference is the scores of the samples that moved
    (a reference mostly of ties at zero ranks every moving sample at its top, and the upper
@@ -365,6 +380,12 @@ ADAPT_MIN = 0.5
 #: automatic recalibrations in a stream's life where the step correction sits at its floor with
 #: implausibly few alarms for its rate (``recalibrate_low``, module doc, 9.)
 RECALIBRATE_LOW = 2
+#: ended holds (runs of exact repeats of the sample vector longer than the allowance) after
+#: which a stream takes holds as part of its feed (``repeat_learn``, module doc, 5.)
+REPEAT_LEARN = 3
+#: the learned allowance is at most this many calibration windows (a longer hold is always
+#: evidence for ``lower``)
+REPEAT_LEARN_CAP = 4
 #: the evidence a recalibration of 9. waits for: the step correction's counted alarms at its
 #: floor this improbable under its rate (the binomial lower tail; status warns at 1e-3).
 #: Measured at 1e-3 (forecaster ``ar``): the coarsely quantised tank at seed 3500, quiet for
@@ -538,6 +559,13 @@ class DetectorParams(BaseModel):
         "no evidence for `lower` (a feed known to stall or hold its value; 0: twice the "
         "longest run of the calibration window alone)",
     )
+    repeat_learn: int = Field(
+        default=REPEAT_LEARN, ge=0, le=1000,
+        description="after this many holds (runs of exact repeats longer than the allowance, "
+        "each flagged by `lower`) that ended with the feed moving again, runs up to twice the "
+        "longest of them (at most 4 T_c) are no evidence for `lower` (event repeats_learned; "
+        "0: never)",
+    )  # fmt: skip
     handover: bool = Field(
         default=True,
         description="the step test runs at its share plus what the stream's other tests "
@@ -745,6 +773,14 @@ class _Online:
         #: a freeze for the lower test
         self.repeats = 0
         self.repeat_run = 0  # the current run of exact repeats
+        #: holds seen online that outlasted the allowance and ended, the longest of them, and
+        #: the allowance learned from them (``repeat_learn``, module doc, 5.)
+        self.hold_episodes = 0
+        self.hold_longest = 0
+        self.learned_repeats = 0
+        #: the newest sample of a hold longer than calibration's allowance (learned or not:
+        #: no automatic recalibration within ``T_c`` of one, module doc, 9.)
+        self.last_hold_k = 0
         #: line 12's blend per channel: ``theta``, and 1 on a channel that holds its value
         #: (:func:`held_channels`; module doc, 7.)
         self.theta: np.ndarray = np.zeros(0)
@@ -960,6 +996,8 @@ class StreamDetector:
         if on is not None and on.kargs is not None and y_hat_raw is None and y_hat is not None:
             # online on the compiled path since an earlier step (the common case)
             self.k += 1
+            if self._repeat_step(on, y_tilde):  # holds learned: the Python tests from now on
+                return self._online(y_tilde, y_hat, None, learned=True)
             return self._online_compiled(y_tilde, y_hat)
         phase = self.phase
         if phase is not Phase.WARMUP and y_hat is None:
@@ -1061,11 +1099,8 @@ class StreamDetector:
             # (tracking follows a loud regime; coming back to calibration's noise is no freeze)
             c = max(1.0, on.mismatch)
             z = z_up if s == c == 1.0 else on.scores(g_s * c)
-            allowed = max(2 * on.repeats, cfg.repeat_allowance)
-            if allowed:
-                on.repeat_run = on.repeat_run + 1 if self._repeats_last(y_tilde) else 0
-                if 0 < on.repeat_run <= allowed:
-                    z = 0.0  # a repeat no longer than calibration's: neutral for `lower`
+            if 0 < on.repeat_run <= self._repeat_allowed(on):
+                z = 0.0  # a repeat no longer than calibration's: neutral for `lower`
             up, low = on.cusum.update(z_up, z, factor(on.adaptive_cusum), factor(on.adaptive_lower))
             if on.adaptive_cusum is not None:
                 on.adaptive_cusum.update(up)
@@ -1182,9 +1217,17 @@ class StreamDetector:
                 sc.values, ns.sorted, ns.table, *replay, B.data, R.data, B.L, self._theta(),
                 sigma, lam, *horizon)  # fmt: skip
 
-    def _online(self, y_tilde: np.ndarray, y_hat: np.ndarray, y_hat_raw: np.ndarray | None) -> Step:
+    def _online(
+        self,
+        y_tilde: np.ndarray,
+        y_hat: np.ndarray,
+        y_hat_raw: np.ndarray | None,
+        learned: bool | None = None,
+    ) -> Step:
         cfg, on, tau_s = self.config, self._on, self.tau_s
         assert on is not None and tau_s is not None  # online: calibration happened
+        if learned is None:  # this sample's run of repeats (the fast path counted its own)
+            learned = self._repeat_step(on, y_tilde)
         if on.compiled is None:
             on.compiled = _compiled_tests_apply(on, cfg)
             if on.compiled:
@@ -1201,7 +1244,7 @@ class StreamDetector:
             self._handover(on)
         on.steps += 1
         fired: list[str] = []
-        events: list[str] = []
+        events: list[str] = ["repeats_learned"] if learned else []
         g_s, u, r, c_s = self._tests(y_tilde, y_hat, tau_s, fired)
         if on.horizon is not None:
             assert self._far is not None  # the horizon test has its forecasts
@@ -1331,13 +1374,15 @@ class StreamDetector:
         """Module doc, 9.: the step correction sits at its floor with implausibly few alarms
         for its rate (:func:`fmguard.engine.adaptive.held_low` at :data:`RECAL_P`), no test
         has alarmed for ``T_c`` steps (not while an attack another test flags is under way:
-        a freeze, a noise removal), and the stream has automatic recalibrations left
-        (``recalibrate_low``)."""
+        a freeze, a noise removal) nor held its samples longer than calibration did (a
+        freeze the learned allowance of 5. lets pass), and the stream has automatic
+        recalibrations left (``recalibrate_low``)."""
         cfg = self.config
         return (
             self.low_recalibrations < cfg.recalibrate_low
             and self.k - self.last_alarm_k >= cfg.calibration_length
             and self._on is not None
+            and self.k - self._on.last_hold_k >= cfg.calibration_length
             and held_low(self._on.adaptive, RECAL_P)
         )
 
@@ -1434,8 +1479,39 @@ class StreamDetector:
         return True
 
     def _repeats_last(self, y: np.ndarray) -> bool:
-        """``y`` equals the previous measurement exactly, on every channel."""
-        return bool(self._B_raw.n) and bool(np.array_equal(y, self._B_raw.newest()))
+        """``y`` equals the previous measurement exactly, on every channel (the first
+        channel first: on every online step, and almost always the answer)."""
+        R = self._B_raw
+        if not R.n:
+            return False
+        d, j = R.data, (R.head - 1) % R.L
+        return bool(y[0] == d[0, j]) and bool(np.array_equal(y, d[:, j]))
+
+    def _repeat_allowed(self, on: _Online) -> int:
+        """The longest run of exact repeats that is no evidence for ``lower`` (module doc, 5.)."""
+        return max(2 * on.repeats, self.config.repeat_allowance, on.learned_repeats)
+
+    def _repeat_step(self, on: _Online, y: np.ndarray) -> bool:
+        """Count this online sample's run of exact repeats (before the tests read it) and
+        learn from the holds that end (module doc, 5.); True where the allowance grew at
+        this sample (event ``repeats_learned``; the Python tests from then on)."""
+        cfg = self.config
+        if self._repeats_last(y):
+            on.repeat_run += 1
+            if on.repeat_run > max(2 * on.repeats, cfg.repeat_allowance):
+                on.last_hold_k = self.k
+            return False
+        run, on.repeat_run = on.repeat_run, 0
+        if not cfg.repeat_learn or run <= self._repeat_allowed(on):
+            return False
+        on.hold_episodes += 1
+        on.hold_longest = max(on.hold_longest, run)
+        learned = min(2 * on.hold_longest, REPEAT_LEARN_CAP * cfg.calibration_length)
+        if on.hold_episodes < cfg.repeat_learn or learned <= on.learned_repeats:
+            return False
+        on.learned_repeats = learned
+        on.compiled, on.kargs = False, None  # the allowance is the Python tests' (compiled: none)
+        return True
 
     def _track(self, r: np.ndarray, g_s: float, u: np.ndarray, y: np.ndarray) -> None:
         on = self._on
@@ -1814,6 +1890,12 @@ class StreamDetector:
         return [name for name, a in _corrections(on) if name in FLOORED and held_low(a)]
 
     @property
+    def learned_repeats(self) -> int:
+        """The run of exact repeats the stream learned is no evidence for ``lower``, from the
+        holds that ended online (``repeat_learn``, module doc, 5.; 0: none learned)."""
+        return 0 if self._on is None else self._on.learned_repeats
+
+    @property
     def calibration_mismatch(self) -> float:
         """``tr(sigma_cal^-1 sigma_now) / m``: ~1 while the plant looks like its calibration
         window; well above 1 when the window was quieter than what followed (reported)."""
@@ -2047,6 +2129,10 @@ def _online_state(on: _Online) -> dict[str, Any]:
         "steps": on.steps,
         "repeats": on.repeats,
         "repeat_run": on.repeat_run,
+        "hold_episodes": on.hold_episodes,
+        "hold_longest": on.hold_longest,
+        "learned_repeats": on.learned_repeats,
+        "last_hold_k": on.last_hold_k,
         "theta": _arr(on.theta),
         "held": on.held.tolist(),
         "handover_u": on.handover_u,
@@ -2094,6 +2180,10 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
     on.steps = int(s.get("steps", 0))
     on.repeats = int(s.get("repeats", 0))
     on.repeat_run = int(s.get("repeat_run", 0))
+    on.hold_episodes = int(s.get("hold_episodes", 0))
+    on.hold_longest = int(s.get("hold_longest", 0))
+    on.learned_repeats = int(s.get("learned_repeats", 0))
+    on.last_hold_k = int(s.get("last_hold_k", 0))
     # a snapshot from before the per-channel blend: theta on every channel, as it ran then
     theta = s.get("theta")
     on.theta = _load(theta) if theta is not None else np.full(on.active.size, cfg.theta)
@@ -2199,6 +2289,7 @@ def _compiled_tests_apply(on: _Online, cfg: DetectorConfig) -> bool:
         on.all_active
         and not on.repeats
         and not cfg.repeat_allowance
+        and not on.learned_repeats
         and "step" in cfg.test_names
         and on.cusum is not None
         and on.scores is not None

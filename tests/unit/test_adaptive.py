@@ -379,19 +379,35 @@ def test_a_calibration_louder_than_what_followed_is_done_again_and_the_rate_reco
 def test_a_freeze_another_test_flags_holds_the_recalibration_off():
     """The loud calibration, then the sensors freeze for 60 samples in every 250 (vanished
     noise, ``lower``'s), as an attacker would to make the stream calibrate on his samples:
-    the step correction falls to its floor with almost no alarm, but ``lower`` alarms within
-    every ``T_c`` steps, so the stream never recalibrates and the freezes stay flagged
-    (measured without that condition: it recalibrated on them and flagged 587 of the freezes'
-    samples instead of 4,174). After ``recalibrate_low`` recalibrations a stream recalibrates
-    no more."""
+    the step correction falls to its floor with almost no alarm, but the freezes hold the
+    recalibration off, so the stream never recalibrates (measured without that condition: it
+    recalibrated on them and flagged 587 of the freezes' samples instead of 4,174). The
+    first ``repeat_learn`` = 3 freezes are flagged throughout; then the stream takes holds
+    of twice their length as part of the feed (event ``repeats_learned``, the stated
+    leakage), still without recalibrating on them, and a freeze longer than that is flagged
+    again once it outlasts it. After ``recalibrate_low`` recalibrations a stream
+    recalibrates no more."""
     det, rng = loud_calibration(33)
     steps = []
     for i in range(12000):
         steps.append(det.step(np.full(3, 0.1) if i % 250 < 60 else rng.normal(size=3), Zero()))
     assert not any("recalibrate" in st.events for st in steps) and det.low_recalibrations == 0
     assert "step" in det.held_low  # the condition the recalibration waits on, held off
-    frozen = [st.alarm for i, st in enumerate(steps) if 20 <= i % 250 < 60]
-    assert np.mean(frozen) > 0.95
+    flagged = [[st.alarm for i, st in enumerate(steps) if i // 250 == j and 20 <= i % 250 < 60]
+               for j in range(48)]  # fmt: skip
+    assert np.mean(flagged[:3]) > 0.95  # the first three freezes, before anything is learned
+    learned = [i for i, st in enumerate(steps) if "repeats_learned" in st.events]
+    assert len(learned) == 1 and 500 <= learned[0] < 750, learned  # as the third one ends
+    assert det.learned_repeats == 2 * 59 and np.mean(flagged[4:]) < 0.05
+    long = [det.step(np.full(3, 0.2), Zero()).alarm for _ in range(400)]
+    assert not any(long[:100]) and np.mean(long[150:]) > 0.95  # beyond the allowance: flagged
+    back = StreamDetector.from_state(det.to_state())  # what was learned survives a restart
+    assert back.learned_repeats == det.learned_repeats and back._on.last_hold_k == det.k
+    off, rng = loud_calibration(33, repeat_learn=0)  # 0: never learned, every freeze flagged
+    frozen = [off.step(np.full(3, 0.1) if i % 250 < 60 else rng.normal(size=3), Zero()).alarm
+              for i in range(3000)]  # fmt: skip
+    assert off.learned_repeats == 0
+    assert np.mean([a for i, a in enumerate(frozen) if 20 <= i % 250 < 60]) > 0.95
     count = {}
     for cap in (1, 2):  # every calibration window loud: the stream recalibrates up to its cap
         det, rng = loud_calibration(34, recalibrate_low=cap)
