@@ -114,6 +114,9 @@ class Detection(BaseModel):
     #: resyncs that moved the window's history to a new level (``fmguard.engine.detector``,
     #: ``resync_level``: a plant's abrupt event accepted as its new level; event ``level_shift``)
     level_shifts: int = 0
+    #: ``repeat_learn``: holds (runs of exact repeats) up to this long are taken as part of
+    #: the feed, learned from the holds that ended (event ``repeats_learned``; 0: none)
+    learned_repeats: int = 0
     #: the rate the step test's correction targets now: its share of ``alpha_s`` plus what
     #: the stream's other tests have left of theirs (``fmguard.engine.detector``, 8.,
     #: ``handover``); None before the stream is online or where the correction is off

@@ -263,3 +263,34 @@ def test_a_stream_calibrated_on_a_loud_window_recalibrates_itself_and_says_so(tm
     assert sum(e["alarm"] for e in after) > 0.5 * 0.02 * (len(after) - 300)
     again = run_feeds(db, spec, {}, ("loud", "calm"))  # restored from the snapshots
     assert again["loud"]["detection"]["low_recalibrations"] == 1
+
+
+def test_holds_a_stream_learned_are_published_as_an_event_and_kept_in_status(tmp_path):
+    """A feed whose vector holds for 40 samples in every 200 (a coarse or stalling sensor,
+    ``repeat_learn``): as its third hold ends the stream learns holds of twice that length
+    (``fmguard.engine.detector``, 5.), the estimate of that step carries the
+    ``repeats_learned`` event (JSON and binary), status says how long, and a restart from
+    the snapshot keeps it."""
+    spec = StreamSpec(channels=3, L=10, T_c=300, alpha_s=0.01)
+    rng = np.random.default_rng(5)
+    warm = 11 + 300
+    Y = rng.normal(size=(warm + 1400, 3))
+    for start in range(warm + 100, len(Y), 200):
+        Y[start : start + 40] = Y[start]  # 39 exact repeats of the hold's first sample
+    for encoding, sink in (("json", ListSink()), ("binary", BinarySink())):
+        db = tmp_path / f"{encoding}.db"
+        rt = Runtime(Store(db), sink, estimates_encoding=encoding)
+        rt.configure("s", spec)
+        for k, y in enumerate(Y):
+            rt.submit("s", *encode_json(k, y, None)[:2])
+            rt.run_round()
+        learned = [e["k"] for e in sink.estimates if "repeats_learned" in (e.get("events") or [])]
+        assert learned == [warm + 100 + 2 * 200 + 40], (encoding, learned)  # the third one ends
+        assert rt.status("s")["detection"]["learned_repeats"] == 2 * 39
+        rt.stop()  # snapshots every changed stream
+        rt.store.close()
+        again = Runtime(Store(db), ListSink())
+        assert again.restore() == 1
+        assert again.status("s")["detection"]["learned_repeats"] == 2 * 39
+        again.stop()
+        again.store.close()

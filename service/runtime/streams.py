@@ -245,6 +245,7 @@ def _detection(
         alarms_by_test=dict(det.alarms_by_test),
         resyncs=det.resyncs,
         level_shifts=det.level_shifts,
+        learned_repeats=det.learned_repeats,
         degenerate_channels=det.degenerate_channels,
         held_channels=det.held_channels,
         step_rate=det.step_rate,

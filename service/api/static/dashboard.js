@@ -363,6 +363,8 @@
       ...(d.step_rate != null ? [["step rate", `${fmt(d.step_rate, 6)} (budget handover)`]] : []),
       // calibrations the stream started again itself after a window louder than the feed
       ...(d.low_recalibrations ? [["recalibrated (loud window)", d.low_recalibrations]] : []),
+      // holds (exact repeats) the stream learned are part of its feed, from holds that ended
+      ...(d.learned_repeats ? [["holds learned (samples)", d.learned_repeats]] : []),
       ...(margins ? [["margins (> 1 fires)", margins, true]] : []),
       ...(off ? [["tests off", off, true]] : []),
       ...(d.parity ? [["parity", d.parity, true]] : []),
