@@ -105,6 +105,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--params", default="{}", help="DetectorConfig fields as JSON")
     p.add_argument("--seeds", type=int, default=2)
+    p.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. + seeds - 1")
     p.add_argument("--kinds", default=",".join(KINDS))
     args = p.parse_args()
     params = json.loads(args.params)
@@ -112,7 +113,7 @@ def main() -> None:
     print(f"forecaster ar; detector {params or 'defaults'}; alpha_s {alpha_s}")
     n = a = worst = 0
     for kind in args.kinds.split(","):
-        for seed in range(args.seeds):
+        for seed in range(args.first_seed, args.first_seed + args.seeds):
             r = run(kind, seed, params=params)
             n, a, worst = n + r["online"], a + r["alarms"], max(worst, r["longest"])
             rate = 100 * r["alarms"] / r["online"]
