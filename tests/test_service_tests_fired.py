@@ -156,6 +156,32 @@ def test_the_horizon_test_is_published_by_name_and_survives_a_restart(tmp_path):
     ]
 
 
+def feed_both_encodings(tmp_path, spec, Y):
+    """Feeds ``Y`` to stream ``s`` through a Runtime publishing JSON and then binary
+    estimates (one SQLite store each); yields ``(encoding, sink, runtime, restart)`` after
+    the last sample, ``restart()`` stopping the runtime (it snapshots its streams) and
+    returning the status of ``s`` restored from the snapshot in a new Runtime."""
+    for encoding, sink in (("json", ListSink()), ("binary", BinarySink())):
+        db = tmp_path / f"{encoding}.db"
+        rt = Runtime(Store(db), sink, estimates_encoding=encoding)
+        rt.configure("s", spec)
+        for k, y in enumerate(Y):
+            rt.submit("s", *encode_json(k, y, None)[:2])
+            rt.run_round()
+
+        def restart(rt=rt, db=db):
+            rt.stop()  # snapshots every changed stream
+            rt.store.close()
+            again = Runtime(Store(db), ListSink())
+            assert again.restore() == 1
+            status = again.status("s")
+            again.stop()
+            again.store.close()
+            return status
+
+        yield encoding, sink, rt, restart
+
+
 def test_a_level_shift_is_published_as_an_event_and_counted_in_status(tmp_path):
     """A plant's abrupt level change through the runtime (``resync_level``): the estimates
     carry ``level_shift`` beside ``resync`` (JSON and binary), the alarm is the onset's,
@@ -169,13 +195,7 @@ def test_a_level_shift_is_published_as_an_event_and_counted_in_status(tmp_path):
     Y = x + 0.01 * rng.normal(size=(n, 3))
     Y[k_a:, 1] += 0.5  # 50 noise sd on one channel, for good
     spec = StreamSpec(channels=3, L=30, T_c=300, alpha_s=0.005)
-    for encoding, sink in (("json", ListSink()), ("binary", BinarySink())):
-        db = tmp_path / f"{encoding}.db"
-        rt = Runtime(Store(db), sink, estimates_encoding=encoding)
-        rt.configure("s", spec)
-        for k, y in enumerate(Y):
-            rt.submit("s", *encode_json(k, y, None)[:2])
-            rt.run_round()
+    for encoding, sink, rt, restart in feed_both_encodings(tmp_path, spec, Y):
         shifted = [e for e in sink.estimates if "level_shift" in (e.get("events") or [])]
         assert all("resync" in e["events"] for e in shifted), encoding
         # an abrupt onset whose next sample holds the new level re-synchronises there
@@ -184,13 +204,7 @@ def test_a_level_shift_is_published_as_an_event_and_counted_in_status(tmp_path):
         assert len([al for al in sink.alarms if al["k"] >= k_a]) == 1
         count = len(shifted)
         assert rt.status("s")["detection"]["level_shifts"] == count
-        rt.stop()  # snapshots every changed stream
-        rt.store.close()
-        again = Runtime(Store(db), ListSink())
-        assert again.restore() == 1
-        assert again.status("s")["detection"]["level_shifts"] == count
-        again.stop()
-        again.store.close()
+        assert restart()["detection"]["level_shifts"] == count
 
 
 def run_feeds(db, spec, feeds, names, sink=None):
@@ -277,20 +291,8 @@ def test_holds_a_stream_learned_are_published_as_an_event_and_kept_in_status(tmp
     Y = rng.normal(size=(warm + 1400, 3))
     for start in range(warm + 100, len(Y), 200):
         Y[start : start + 40] = Y[start]  # 39 exact repeats of the hold's first sample
-    for encoding, sink in (("json", ListSink()), ("binary", BinarySink())):
-        db = tmp_path / f"{encoding}.db"
-        rt = Runtime(Store(db), sink, estimates_encoding=encoding)
-        rt.configure("s", spec)
-        for k, y in enumerate(Y):
-            rt.submit("s", *encode_json(k, y, None)[:2])
-            rt.run_round()
+    for encoding, sink, rt, restart in feed_both_encodings(tmp_path, spec, Y):
         learned = [e["k"] for e in sink.estimates if "repeats_learned" in (e.get("events") or [])]
         assert learned == [warm + 100 + 2 * 200 + 40], (encoding, learned)  # the third one ends
         assert rt.status("s")["detection"]["learned_repeats"] == 2 * 39
-        rt.stop()  # snapshots every changed stream
-        rt.store.close()
-        again = Runtime(Store(db), ListSink())
-        assert again.restore() == 1
-        assert again.status("s")["detection"]["learned_repeats"] == 2 * 39
-        again.stop()
-        again.store.close()
+        assert restart()["detection"]["learned_repeats"] == 2 * 39
