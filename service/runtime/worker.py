@@ -575,9 +575,14 @@ class Runtime:
             self._snapshot([st])
             return st
 
-    def delete(self, sid: str) -> None:
+    def delete(self, sid: str, *, idle: bool = False) -> None:
+        """Remove stream ``sid`` (``idle``: the housekeeping's removal of an idle
+        auto-created stream, counted in ``idle_removed`` before the stream goes, so that
+        whoever sees it gone sees it counted)."""
         with self.lock:
             self.get(sid)
+            if idle:
+                self.idle_removed += 1
             del self.streams[sid]
             self.intake.forget(sid)
             if self.store is not None:
@@ -709,8 +714,7 @@ class Runtime:
             for sid in idle:
                 log.info("stream %s: idle for %.0f s, removed (auto-created)", sid, timeout)
                 try:
-                    self.delete(sid)
-                    self.idle_removed += 1
+                    self.delete(sid, idle=True)
                 except UnknownStream:
                     pass
         lim = self.limits
