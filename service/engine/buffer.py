@@ -63,6 +63,14 @@ class Ring:
         self.head = (self.head + 1) % self.L
         self.n = min(self.n + 1, self.L)
 
+    def copy_newest(self, other: Ring, n: int) -> None:
+        """The newest ``n`` values of ``other`` (a ring of this shape pushed in step with
+        this one) in place of this ring's newest ``n``."""
+        L = self.L
+        at = (self.head - 1 - np.arange(min(n, self.n))) % L
+        self.data[:, at] = other.data[:, at]
+        self.data[:, at + L] = other.data[:, at + L]
+
     def copy_from(self, other: Ring) -> None:
         self.data[:] = other.data
         self.head, self.n = other.head, other.n

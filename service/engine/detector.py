@@ -256,6 +256,41 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    quieter than its window without any test alarming for ``T_c`` steps is calibrated on:
    at most twice, each an event the operator sees; an attack another test flags (a freeze,
    a noise removal: ``lower`` alarms throughout) holds it off.
+10. *A spike in the calibration window* (``calibration_guard``, since 2026-12-25): the paper
+   assumes the window clean (line 5 writes every sample to ``B``), and a real window holds
+   bad data. One 30-sd spike in a univariate window (an AR(1) series, forecaster ``ar``)
+   stood in the context for ``L`` steps and the forecasts of the next 8 samples missed by
+   6-30 sd (the fit's echo of it), ``sigma_hat`` came out 6.7 where the residuals' variance
+   was about 1, ``tau_s`` 208 where the chi-square quantile is 9, and the stream raised no
+   alarm in 3,449 online samples (three seeds: 0.00 % against 0.5 %). Online an alarm keeps
+   such a sample out of ``B``; in calibration nothing did, so the window's residuals were
+   not those the online phase sees. Now, after :data:`CAL_GUARD_MIN` = 64 residuals, a
+   calibration residual is a spike on a channel where that channel alone, in sd from the
+   window's median, puts the vector at :data:`CAL_GUARD_RADIUS` = 2 times the radius a
+   Gaussian vector of its ``m`` channels passes with probability :data:`CAL_GUARD_P` = 1e-6
+   (9.8 sd for one channel, 18.8 for 34: a sample the online step test alarms on, heavy
+   tail or not; the sd from the window's 95th percentile of ``|r - median|``,
+   :func:`guard_bounds`). Its forecast stands in ``B`` for that channel (the raw ring keeps
+   the measurement), as an alarm's does online. A next sample that is a spike too makes it
+   the onset of a step, not bad data: the onset goes back into ``B`` as measured, the next
+   sample's residual (against a forecast of the old level) is voided, and the guard waits
+   for a sample that is no spike. A protected sample whose cross-fitted score exceeds
+   :data:`CAL_GUARD_GROSS` = 10 times the step threshold of the window's other scores, one
+   that alone would set the threshold, is left out of ``sigma_hat``, the cross-fitted
+   covariances and the scores the thresholds and references come from (counted:
+   ``calibration_spikes``); with its score kept the 30-sd spike still put ``tau_s`` at 84.
+   The guarantee then reads: each test's rate on samples like the window's bulk, and a
+   sample that far out is bad data the step test reports (a feed with such samples more
+   often than ``alpha_s`` runs above its rate by theirs). Two bounds were tried first: 10
+   robust sd (1.4826 MAD) on every ``m`` protected 1-3 samples a window of the realistic
+   grids' Student-t sensors, and their 3-minute rates rose (0.91 -> 0.97x, 1.15 -> 1.21x,
+   the water network 1.07 -> 1.18x; 1.39x, 1.57x and 1.24x with every protected sample
+   also left out of ``sigma_hat`` and the thresholds); with the MAD scaled to ``m`` a feed
+   whose residuals are mostly near 0 with a large one every fifth sample (a historian's
+   interpolation) had a spike every fifth sample (0.65 -> 0.07x). Not covered: a spike in
+   the warmup or in the first 64 calibration samples (no bound yet), a burst of two or more
+   bad samples (taken as a step), and a channel whose 95th percentile is 0 (it holds its
+   value: left alone).
 """
 
 from __future__ import annotations
@@ -268,6 +303,7 @@ from typing import Any, Literal, cast, overload
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+from scipy import stats
 
 from .adaptive import AdaptiveThreshold, factor, floor_for, guard_for, held_low
 from .buffer import Ring, push_blend, push_pair
@@ -386,6 +422,20 @@ REPEAT_LEARN = 3
 #: the learned allowance is at most this many calibration windows (a longer hold is always
 #: evidence for ``lower``)
 REPEAT_LEARN_CAP = 4
+#: a calibration residual is a spike on a channel where that channel alone, in sd from the
+#: window's median (sd estimated as the 95th percentile of ``|r - median|`` over
+#: :data:`Q95_GAUSS`), puts the vector at :data:`CAL_GUARD_RADIUS` times the radius a
+#: Gaussian vector of its ``m`` channels passes with probability :data:`CAL_GUARD_P`
+#: (``calibration_guard``, module doc, 10.): 9.8 sd for one channel, 11.1 for 3, 18.8 for 34
+CAL_GUARD_P = 1e-6
+CAL_GUARD_RADIUS = 2.0
+#: the 95th percentile of ``|z|`` for a standard Gaussian ``z``
+Q95_GAUSS = 1.959963984540054
+#: the window's residuals before the guard applies; its bounds are refreshed this often
+CAL_GUARD_MIN = 64
+#: a protected sample whose score exceeds this many times the threshold of the window's
+#: other scores is left out of ``sigma_hat`` and the thresholds (module doc, 10.)
+CAL_GUARD_GROSS = 10.0
 #: the evidence a recalibration of 9. waits for: the step correction's counted alarms at its
 #: floor this improbable under its rate (the binomial lower tail; status warns at 1e-3).
 #: Measured at 1e-3 (forecaster ``ar``): the coarsely quantised tank at seed 3500, quiet for
@@ -558,6 +608,14 @@ class DetectorParams(BaseModel):
         description="runs of exact repeats of the sample vector up to this many samples are "
         "no evidence for `lower` (a feed known to stall or hold its value; 0: twice the "
         "longest run of the calibration window alone)",
+    )
+    calibration_guard: bool = Field(
+        default=True,
+        description="a calibration residual far out on a channel (2x the 1e-6 Gaussian "
+        "radius of the vector in robust sd; at most resync_after in a row: a bad-data spike) "
+        "puts the forecast in the buffer for that channel, as an alarm does online; one whose "
+        "score is 10x the others' threshold is left out of sigma_hat and the thresholds "
+        "(calibration_spikes in status)",
     )
     repeat_learn: int = Field(
         default=REPEAT_LEARN, ge=0, le=1000,
@@ -840,6 +898,17 @@ class StreamDetector:
             self._far = FarForecasts(config.horizon, config.m)
         self._r_h: list[np.ndarray] = []
         self._r_h_at: list[int] = []
+        #: the calibration guard (module doc, 10.): the window's median and spike bound per
+        #: channel, the positions in the window of the samples it protected and of those
+        #: whose residual it voided (the sample after a spike that was a step), and its state
+        #: (1: the newest sample was protected; -1: a step was re-admitted, until a sample
+        #: that is no spike)
+        self._cal_robust: tuple[np.ndarray, np.ndarray] | None = None
+        self._cal_spikes: list[int] = []
+        self._cal_void: list[int] = []
+        self._cal_run = 0
+        #: samples the guard left out of the last calibration's ``sigma_hat``
+        self.calibration_spikes = 0
         self.sigma_hat: np.ndarray | None = None
         self.sigma_hat_inv: np.ndarray | None = None
         self.tau_s: float | None = None
@@ -1021,7 +1090,11 @@ class StreamDetector:
                 if far is not None:
                     self._r_h.append(y_hat - far)  # the revision (module .horizon)
                     self._r_h_at.append(len(self._r) - 1)
-            self._push(y_tilde)
+            spiked = self._calibration_spike(r)
+            if spiked is None:
+                self._push(y_tilde)
+            else:  # a spike: its forecast stands in B for it (module doc, 10.)
+                self._push(np.where(spiked, y_hat, y_tilde), y_tilde)
             events: tuple[str, ...] = ()
             if len(self._r) >= cfg.calibration_length and not self.hold_calibration:
                 self._finish_calibration()
@@ -1478,6 +1551,36 @@ class StreamDetector:
             ring.data[:, at + L] += shift
         return True
 
+    def _calibration_spike(self, r: np.ndarray) -> np.ndarray | None:
+        """Module doc, 10.: the channels on which calibration residual ``r`` (the newest
+        of the window) is a spike (:func:`guard_bounds`), None where it is none, the guard
+        is off, or fewer than :data:`CAL_GUARD_MIN` residuals came before it. A sample
+        after a spike that is one too is the plant moving (a step), not bad data: the spike
+        goes back into ``B`` as measured, this sample's residual (against a forecast of
+        the old level) is voided, and the guard waits for a sample that is no spike."""
+        cfg, n = self.config, len(self._r)
+        if self.paper or not cfg.calibration_guard or n <= CAL_GUARD_MIN:
+            return None
+        if self._cal_robust is None or (n - 1) % CAL_GUARD_MIN == 0:
+            self._cal_robust = guard_bounds(np.asarray(self._r[:-1]))
+        centre, bound = self._cal_robust
+        spiked = np.abs(r - centre) > bound
+        if not spiked.any():
+            self._cal_run = 0
+            return None
+        if self._cal_run < 0:
+            return None
+        if self._cal_run == 0:
+            self._cal_run = 1
+            self._cal_spikes.append(n - 1)
+            return spiked
+        self._B.copy_newest(self._B_raw, 1)  # the spike before was a step's onset
+        self.ahead = None
+        self._cal_spikes.pop()
+        self._cal_void.append(n - 1)
+        self._cal_run = -1
+        return None
+
     def _repeats_last(self, y: np.ndarray) -> bool:
         """``y`` equals the previous measurement exactly, on every channel (the first
         channel first: on every online step, and almost always the answer)."""
@@ -1578,14 +1681,15 @@ class StreamDetector:
         kept = [(d, at) for d, at in zip(self._r_h, self._r_h_at, strict=True) if at < T_c]
         D = np.asarray([d for d, _ in kept]).reshape(-1, self.m)
         R_1 = R[[at for _, at in kept]].reshape(-1, self.m)  # the same samples' residuals
-        self._r.clear()
-        self._y.clear()
-        self._r_h.clear()
-        self._r_h_at.clear()
+        spikes = np.zeros(R.shape[0], dtype=bool)
+        spikes[[at for at in self._cal_spikes if at < T_c]] = True
+        void = np.zeros(R.shape[0], dtype=bool)
+        void[[at for at in self._cal_void if at < T_c]] = True
+        self._clear_window()
         if self.paper:
             self._calibrate_paper(R)
         else:
-            self._calibrate(R, Y_all[:T_c], Y_all, (D, R_1))
+            self._calibrate(R, Y_all[:T_c], Y_all, (D, R_1), (spikes, void))
 
     def _calibrate_paper(self, R: np.ndarray) -> None:
         # line 7: sigma_hat = 1/(T_c - 1) sum r r'
@@ -1607,6 +1711,7 @@ class StreamDetector:
     def _calibrate(
         self, R: np.ndarray, Y: np.ndarray, Y_recent: np.ndarray | None = None,
         horizon: tuple[np.ndarray, np.ndarray] | None = None,
+        guarded: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:  # fmt: skip
         cfg = self.config
         Y_recent = Y if Y_recent is None else Y_recent
@@ -1638,8 +1743,19 @@ class StreamDetector:
             return
         Ra = R[:, on.active]
         ma = Ra.shape[1]
-        sigma_hat, _ = ledoit_wolf(Ra)
-        scores = cross_fitted_scores(Ra)
+        # module doc, 10.: the guard's voided residuals are left out of every covariance fit
+        # and of the scores, and a sample it protected where it alone would set the
+        # threshold (its score beyond CAL_GUARD_GROSS times the threshold of the others)
+        spikes, void = guarded or (np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))
+        fit = ~void
+        if spikes.any():
+            first = cross_fitted_scores(Ra, fit & ~spikes)
+            tau_bulk = self._calibrated_threshold(first[fit & ~spikes], ma, "step", on)
+            fit &= ~(spikes & (first > CAL_GUARD_GROSS * tau_bulk))
+        self.calibration_spikes = int(np.count_nonzero(spikes & ~fit))
+        sigma_hat, _ = ledoit_wolf(Ra[fit])
+        scores_all = cross_fitted_scores(Ra, fit)
+        scores = scores_all[fit]  # the threshold is the bulk's: a spike alarms online
         self.tau_s = self._calibrated_threshold(scores, ma, "step", on)
         self.sigma_hat = sigma_hat
         self.sigma_hat_inv = np.linalg.inv(sigma_hat)
@@ -1651,7 +1767,7 @@ class StreamDetector:
         # samples that moved (a reference of ties at zero ranks every moving sample at its
         # top: module doc, 5.)
         held = repeat.mean() > HELD_FRACTION
-        moved = scores[~repeat] if held else scores
+        moved = scores_all[fit & ~repeat] if held else scores
         on.scores = NormalScores(moved if moved.size else scores)
         if cfg.scale_halflife:
             on.scale = LocalScale.from_scores(scores, self.tau_s, cfg.scale_halflife)
@@ -1909,13 +2025,21 @@ class StreamDetector:
         self.consecutive_alarms = 0
         self._consistent = self._held = 0
         self._on = None
+        self._clear_window()
+        self.ahead = None
+        if not self.paper:  # calibrate on measurements, not on quarantine forecasts
+            self._B.copy_from(self._B_raw)
+
+    def _clear_window(self) -> None:
+        """Forget the calibration window's samples (fitted, or a recalibration)."""
         self._r.clear()
         self._y.clear()
         self._r_h.clear()
         self._r_h_at.clear()
-        self.ahead = None
-        if not self.paper:  # calibrate on measurements, not on quarantine forecasts
-            self._B.copy_from(self._B_raw)
+        self._cal_robust = None
+        self._cal_spikes.clear()
+        self._cal_void.clear()
+        self._cal_run = 0
 
     @property
     def calibration_progress(self) -> int:
@@ -1963,6 +2087,12 @@ class StreamDetector:
             "resyncs": self.resyncs,
             "level_shifts": self.level_shifts,
             "low_recalibrations": self.low_recalibrations,
+            "calibration_spikes": self.calibration_spikes,
+            "calibration_guard": {
+                "spikes": list(self._cal_spikes),
+                "void": list(self._cal_void),
+                "run": self._cal_run,
+            },  # fmt: skip
             "last_alarm_k": self.last_alarm_k,
             "alarms_by_test": dict(self.alarms_by_test),
         }
@@ -1999,6 +2129,11 @@ class StreamDetector:
         det.resyncs = int(state.get("resyncs", 0))
         det.level_shifts = int(state.get("level_shifts", 0))
         det.low_recalibrations = int(state.get("low_recalibrations", 0))
+        det.calibration_spikes = int(state.get("calibration_spikes", 0))
+        guard = state.get("calibration_guard") or {}
+        det._cal_spikes = [int(at) for at in guard.get("spikes", [])]
+        det._cal_void = [int(at) for at in guard.get("void", [])]
+        det._cal_run = int(guard.get("run", 0))
         det.last_alarm_k = int(state.get("last_alarm_k", det.k))
         det.alarms_by_test = {str(k): int(v) for k, v in state.get("alarms_by_test", {}).items()}
         if det._far is not None and state.get("horizon") is not None:
@@ -2019,19 +2154,45 @@ class StreamDetector:
         return det
 
 
-def cross_fitted_scores(Ra: np.ndarray) -> np.ndarray:
+def cross_fitted_scores(Ra: np.ndarray, fit: np.ndarray | None = None) -> np.ndarray:
     """``r' S^-1 r`` of each calibration residual (rows of ``Ra``), each of :data:`FOLDS`
     folds in time order under the Ledoit-Wolf covariance of the other folds: scored as an
     online residual is, by a covariance that never saw it (in-sample scores are smaller,
-    and a threshold from them too low)."""
+    and a threshold from them too low). ``fit`` (default every row) marks the rows the
+    covariances are fitted on; every row is scored (the calibration guard's spikes,
+    module doc, 10.)."""
     n = Ra.shape[0]
+    fit = np.ones(n, dtype=bool) if fit is None else fit
     scores = np.empty(n)
     edges = np.linspace(0, n, FOLDS + 1).astype(int)
     for a, b in zip(edges[:-1], edges[1:], strict=True):
-        S_r, _ = ledoit_wolf(np.concatenate([Ra[:a], Ra[b:]]))
+        S_r, _ = ledoit_wolf(np.concatenate([Ra[:a][fit[:a]], Ra[b:][fit[b:]]]))
         X = Ra[a:b]
         scores[a:b] = np.einsum("ij,ij->i", X @ np.linalg.inv(S_r), X)
     return scores
+
+
+def guard_bounds(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per channel of calibration residuals ``R`` [n, m]: their median, and the distance
+    from it beyond which a residual is a spike (module doc, 10.): :data:`CAL_GUARD_RADIUS`
+    times the radius a Gaussian vector of the channels that move passes with probability
+    :data:`CAL_GUARD_P`, in sd estimated as the 95th percentile of ``|r - median|`` over
+    :data:`Q95_GAUSS` (inf where that percentile is 0: a channel that holds its value).
+    Not the MAD: a feed whose residuals are mostly near 0 with regular large ones (a
+    historian's interpolation, a sample-and-hold: one sample in five) has a MAD far below
+    its spread, and with it every fifth sample was a spike (the interpolated feed of
+    ``experiments/feed_pathologies.py`` at seed 1: 0.65 -> 0.07x alpha_s).
+
+    >>> R = np.random.default_rng(0).normal(size=(500, 2))
+    >>> centre, bound = guard_bounds(R)
+    >>> bool(np.all(9.0 < bound) and np.all(bound < 12.5))  # 10.5 sd for 2 channels
+    True
+    """
+    centre = np.median(R, axis=0)
+    q = np.quantile(np.abs(R - centre), 0.95, axis=0)
+    m = max(1, int(np.count_nonzero(q)))
+    k = CAL_GUARD_RADIUS * float(np.sqrt(stats.chi2.isf(CAL_GUARD_P, m))) / Q95_GAUSS
+    return centre, np.where(q > 0, k * q, np.inf)
 
 
 def revision_bound(D: np.ndarray) -> np.ndarray:
