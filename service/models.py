@@ -117,6 +117,10 @@ class Detection(BaseModel):
     #: ``repeat_learn``: holds (runs of exact repeats) up to this long are taken as part of
     #: the feed, learned from the holds that ended (event ``repeats_learned``; 0: none)
     learned_repeats: int = 0
+    #: samples of the last calibration window the calibration guard set aside as spikes
+    #: (``fmguard.engine.detector``, ``calibration_guard``: bad data left out of
+    #: ``sigma_hat`` and the thresholds; each such sample online is a step alarm)
+    calibration_spikes: int = 0
     #: the rate the step test's correction targets now: its share of ``alpha_s`` plus what
     #: the stream's other tests have left of theirs (``fmguard.engine.detector``, 8.,
     #: ``handover``); None before the stream is online or where the correction is off

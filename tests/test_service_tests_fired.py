@@ -296,3 +296,24 @@ def test_holds_a_stream_learned_are_published_as_an_event_and_kept_in_status(tmp
         assert learned == [warm + 100 + 2 * 200 + 40], (encoding, learned)  # the third one ends
         assert rt.status("s")["detection"]["learned_repeats"] == 2 * 39
         assert restart()["detection"]["learned_repeats"] == 2 * 39
+
+
+def test_a_spike_in_the_calibration_window_is_counted_in_status(tmp_path):
+    """One 40-sd spike on one channel of a calibration window (bad data): the stream sets
+    it aside (``calibration_guard``, ``fmguard.engine.detector``, 10.) and status says so,
+    before and after a restart; its step threshold is that of the window without it."""
+    spec = StreamSpec(channels=2, L=20, T_c=400, alpha_s=0.01)
+    rng = np.random.default_rng(8)
+    Y = rng.normal(size=(21 + 400 + 50, 2))
+    clean = Y.copy()
+    Y[21 + 200, 1] += 40.0
+    taus = []
+    for feed in (clean, Y):
+        for _, _, rt, restart in feed_both_encodings(tmp_path / str(len(taus)), spec, feed):
+            det = rt.status("s")["detection"]
+            taus.append(rt.status("s")["tau_s"])
+            spikes = 0 if feed is clean else 1
+            assert det["calibration_spikes"] == spikes
+            assert restart()["detection"]["calibration_spikes"] == spikes
+            break
+    assert abs(taus[1] / taus[0] - 1) < 0.1, taus

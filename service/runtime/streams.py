@@ -246,6 +246,7 @@ def _detection(
         resyncs=det.resyncs,
         level_shifts=det.level_shifts,
         learned_repeats=det.learned_repeats,
+        calibration_spikes=det.calibration_spikes,
         degenerate_channels=det.degenerate_channels,
         held_channels=det.held_channels,
         step_rate=det.step_rate,

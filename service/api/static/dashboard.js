@@ -365,6 +365,8 @@
       ...(d.low_recalibrations ? [["recalibrated (loud window)", d.low_recalibrations]] : []),
       // holds (exact repeats) the stream learned are part of its feed, from holds that ended
       ...(d.learned_repeats ? [["holds learned (samples)", d.learned_repeats]] : []),
+      // bad-data spikes the calibration window held, left out of sigma_hat and the thresholds
+      ...(d.calibration_spikes ? [["calibration spikes set aside", d.calibration_spikes]] : []),
       ...(margins ? [["margins (> 1 fires)", margins, true]] : []),
       ...(off ? [["tests off", off, true]] : []),
       ...(d.parity ? [["parity", d.parity, true]] : []),
