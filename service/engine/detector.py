@@ -287,10 +287,19 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    the water network 1.07 -> 1.18x; 1.39x, 1.57x and 1.24x with every protected sample
    also left out of ``sigma_hat`` and the thresholds); with the MAD scaled to ``m`` a feed
    whose residuals are mostly near 0 with a large one every fifth sample (a historian's
-   interpolation) had a spike every fifth sample (0.65 -> 0.07x). Not covered: a spike in
-   the warmup or in the first 64 calibration samples (no bound yet), a burst of two or more
-   bad samples (taken as a step), and a channel whose 95th percentile is 0 (it holds its
-   value: left alone).
+   interpolation) had a spike every fifth sample (0.65 -> 0.07x). The window's first 64
+   residuals come before the guard has a bound, and a spike among them (or at the warmup's
+   end) raises the residuals after it; they are judged once 64 residuals more than ``L``
+   after them exist (:meth:`StreamDetector._guard_look_back`, where ``T_c > 128 + L``):
+   each spike there that is not a step's onset is marked and the ``L`` residuals made with
+   it in the context are voided (the same AR(1) series with its spike at sample 45, 49,
+   50, 51 or 60 instead, three seeds each: without the guard ``tau_s`` 55-454 and 0.00-0.03
+   % alarms; with it 9.2-12.5 and 0.20-0.43 % at 14 of the 15, and 42 and 0.17 % where the
+   spike was the warmup's last sample). Not
+   covered: a burst of two or more bad samples (taken as a step's onset), and a channel
+   whose 95th percentile is 0 (it holds its value: left alone). Cost, calibration only:
+   8.5-9.9 us a calibration step against 3.4-3.8 us without it (34 channels, the bounds
+   refreshed as the window doubles; every 64 residuals it was 26-28 us).
 """
 
 from __future__ import annotations
@@ -431,7 +440,8 @@ CAL_GUARD_P = 1e-6
 CAL_GUARD_RADIUS = 2.0
 #: the 95th percentile of ``|z|`` for a standard Gaussian ``z``
 Q95_GAUSS = 1.959963984540054
-#: the window's residuals before the guard applies; its bounds are refreshed this often
+#: the window's residuals before the guard applies (a power of two: its bounds are refreshed
+#: as the window doubles)
 CAL_GUARD_MIN = 64
 #: a protected sample whose score exceeds this many times the threshold of the window's
 #: other scores is left out of ``sigma_hat`` and the thresholds (module doc, 10.)
@@ -1561,8 +1571,13 @@ class StreamDetector:
         cfg, n = self.config, len(self._r)
         if self.paper or not cfg.calibration_guard or n <= CAL_GUARD_MIN:
             return None
-        if self._cal_robust is None or (n - 1) % CAL_GUARD_MIN == 0:
-            self._cal_robust = guard_bounds(np.asarray(self._r[:-1]))
+        if n == 2 * CAL_GUARD_MIN + cfg.L + 1:
+            self._guard_look_back()
+        if self._cal_robust is None or (n - 1) & (n - 2) == 0:  # as the window doubles
+            R = np.asarray(self._r[:-1])
+            void = np.zeros(n - 1, dtype=bool)
+            void[self._cal_void] = True
+            self._cal_robust = guard_bounds(R[~void])
         centre, bound = self._cal_robust
         spiked = np.abs(r - centre) > bound
         if not spiked.any():
@@ -1580,6 +1595,35 @@ class StreamDetector:
         self._cal_void.append(n - 1)
         self._cal_run = -1
         return None
+
+    def _guard_look_back(self) -> None:
+        """Module doc, 10.: the window's first :data:`CAL_GUARD_MIN` residuals came before
+        the guard had a bound, and a spike among them also raised the residuals after it
+        (the forecaster's echo of it), so they are judged later (where ``T_c`` exceeds
+        ``2 CAL_GUARD_MIN + L``), against the bound of the :data:`CAL_GUARD_MIN` residuals
+        that followed them by more than ``L`` (none of which had such a spike in its
+        context). Each spike there that is not a step's onset (a measurement that jumped
+        beyond the bound and whose next sample holds it) is marked, and the ``L`` residuals
+        after it are voided: made with it in the context (it has left ``B`` by now), or,
+        where its measurement did not jump, made by a forecaster still echoing a spike of
+        the warmup's end."""
+        L, m0 = self.config.L, CAL_GUARD_MIN
+        R, Y = np.asarray(self._r[:-1]), np.asarray(self._y[:-1])
+        centre, bound = guard_bounds(R[m0 + L :])  # m0 residuals (called at 2 m0 + L)
+        hits = np.abs(R[:m0] - centre) > bound
+        after = -1
+        for i in map(int, np.flatnonzero(hits.any(axis=1))):
+            if i <= after:
+                continue
+            after = i + L
+            c = hits[i]
+            if i:  # the first residual has no sample before it here: no step's onset
+                jumped = np.abs(Y[i, c] - Y[i - 1, c]) > bound[c]
+                held = np.abs(Y[i + 1, c] - Y[i, c]) < np.abs(Y[i + 1, c] - Y[i - 1, c])
+                if (jumped & held).any():
+                    continue  # a step's onset (and its catch-up): taken as measured
+            self._cal_spikes.append(i)
+            self._cal_void.extend(range(i + 1, i + L + 1))
 
     def _repeats_last(self, y: np.ndarray) -> bool:
         """``y`` equals the previous measurement exactly, on every channel (the first

@@ -101,3 +101,20 @@ def test_a_step_of_the_plant_in_the_window_is_taken_as_measured():
     assert det.calibration_spikes == 0 and det.phase.value == "online"
     late = [abs(st.residual[0]) for st in steps[320:551]]
     assert max(late) < 6.0  # the forecasts are at the new level
+
+
+def test_a_spike_before_the_guard_has_a_bound_is_judged_later():
+    """A spike among the window's first 64 residuals (sample 70; the window starts at 52)
+    came before the guard had a bound, and its echo raised the residuals after it: it is
+    judged once 64 residuals more than ``L`` after it exist, the ``L`` residuals made with
+    it in the context are voided, and the thresholds are those of the clean window (without
+    the guard the stream is blind: no step alarm in 3,449 online samples)."""
+    Y = ar1(4000, 1, 6)
+    clean, _ = run(Y[:600])
+    Y[70, 0] += 30.0
+    off, off_steps = run(Y, calibration_guard=False)
+    assert off.tau_s > 5 * clean.tau_s and step_rate(off_steps) == 0.0
+    det, steps = run(Y)
+    assert det.calibration_spikes == 1
+    assert abs(det.tau_s / clean.tau_s - 1) < 0.1
+    assert 0.001 < step_rate(steps) < 0.006
