@@ -289,13 +289,13 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    whose residuals are mostly near 0 with a large one every fifth sample (a historian's
    interpolation) had a spike every fifth sample (0.65 -> 0.07x). The window's first 64
    residuals come before the guard has a bound, and a spike among them (or at the warmup's
-   end) raises the residuals after it; they are judged once 64 residuals more than ``L``
-   after them exist (:meth:`StreamDetector._guard_look_back`, where ``T_c > 128 + L``):
-   each spike there that is not a step's onset is marked and the ``L`` residuals made with
-   it in the context are voided (the same AR(1) series with its spike at sample 45, 49,
-   50, 51 or 60 instead, three seeds each: without the guard ``tau_s`` 55-454 and 0.00-0.03
-   % alarms; with it 9.2-12.5 and 0.20-0.43 % at 14 of the 15, and 42 and 0.17 % where the
-   spike was the warmup's last sample). Not
+   end) raises the residuals after it; they are judged at the fit, against the bound of the
+   residuals more than ``L`` after them (:meth:`StreamDetector._guard_look_back`, where
+   ``T_c >= 128 + L``): each spike there that is not a step's onset is marked and the ``L``
+   residuals made with it in the context are voided (the same AR(1) series with its spike
+   at sample 45, 49, 50, 51 or 60 instead, three seeds each: without the guard ``tau_s``
+   55-454 and 0.00-0.03 % alarms; with it 9.2-12.5 and 0.20-0.43 % at 14 of the 15, and 25
+   and 0.20 % where the spike was the warmup's last sample). Not
    covered: a burst of two or more bad samples (taken as a step's onset), and a channel
    whose 95th percentile is 0 (it holds its value: left alone). Cost, calibration only:
    8.5-9.9 us a calibration step against 3.4-3.8 us without it (34 channels, the bounds
@@ -1571,8 +1571,6 @@ class StreamDetector:
         cfg, n = self.config, len(self._r)
         if self.paper or not cfg.calibration_guard or n <= CAL_GUARD_MIN:
             return None
-        if n == 2 * CAL_GUARD_MIN + cfg.L + 1:
-            self._guard_look_back()
         if self._cal_robust is None or (n - 1) & (n - 2) == 0:  # as the window doubles
             R = np.asarray(self._r[:-1])
             void = np.zeros(n - 1, dtype=bool)
@@ -1596,20 +1594,22 @@ class StreamDetector:
         self._cal_run = -1
         return None
 
-    def _guard_look_back(self) -> None:
-        """Module doc, 10.: the window's first :data:`CAL_GUARD_MIN` residuals came before
-        the guard had a bound, and a spike among them also raised the residuals after it
-        (the forecaster's echo of it), so they are judged later (where ``T_c`` exceeds
-        ``2 CAL_GUARD_MIN + L``), against the bound of the :data:`CAL_GUARD_MIN` residuals
-        that followed them by more than ``L`` (none of which had such a spike in its
-        context). Each spike there that is not a step's onset (a measurement that jumped
-        beyond the bound and whose next sample holds it) is marked, and the ``L`` residuals
-        after it are voided: made with it in the context (it has left ``B`` by now), or,
-        where its measurement did not jump, made by a forecaster still echoing a spike of
-        the warmup's end."""
+    def _guard_look_back(self, R: np.ndarray, Y: np.ndarray) -> None:
+        """Module doc, 10.: the window's first :data:`CAL_GUARD_MIN` residuals (of ``R``,
+        measurements ``Y``) came before the guard had a bound, and a spike among them (or
+        at the warmup's end) also raised the residuals after it, the forecaster's echo of
+        it; they are judged at the fit, against the bound of the residuals more than ``L``
+        after them (where there are :data:`CAL_GUARD_MIN` of those). Each spike there that
+        is not a step's onset (a measurement that jumped beyond the bound and whose next
+        sample holds it) is marked, and the ``L`` residuals after it are voided (made with
+        it in the context, or by a forecaster still echoing a spike of the warmup's end).
+        Judged online at ``2 CAL_GUARD_MIN + L`` residuals instead, against only 64 after
+        them, the feed that saturates (``experiments/feed_pathologies.py``, ``clipping`` at
+        seed 0) had two false spikes and 100 residuals voided (0.63 -> 0.47x alpha_s)."""
         L, m0 = self.config.L, CAL_GUARD_MIN
-        R, Y = np.asarray(self._r[:-1]), np.asarray(self._y[:-1])
-        centre, bound = guard_bounds(R[m0 + L :])  # m0 residuals (called at 2 m0 + L)
+        if self.paper or not self.config.calibration_guard or R.shape[0] < 2 * m0 + L:
+            return
+        centre, bound = guard_bounds(R[m0 + L :])
         hits = np.abs(R[:m0] - centre) > bound
         after = -1
         for i in map(int, np.flatnonzero(hits.any(axis=1))):
@@ -1725,6 +1725,7 @@ class StreamDetector:
         kept = [(d, at) for d, at in zip(self._r_h, self._r_h_at, strict=True) if at < T_c]
         D = np.asarray([d for d, _ in kept]).reshape(-1, self.m)
         R_1 = R[[at for _, at in kept]].reshape(-1, self.m)  # the same samples' residuals
+        self._guard_look_back(R, Y_all[:T_c])
         spikes = np.zeros(R.shape[0], dtype=bool)
         spikes[[at for at in self._cal_spikes if at < T_c]] = True
         void = np.zeros(R.shape[0], dtype=bool)

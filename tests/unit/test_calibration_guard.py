@@ -106,9 +106,10 @@ def test_a_step_of_the_plant_in_the_window_is_taken_as_measured():
 def test_a_spike_before_the_guard_has_a_bound_is_judged_later():
     """A spike among the window's first 64 residuals (sample 70; the window starts at 52)
     came before the guard had a bound, and its echo raised the residuals after it: it is
-    judged once 64 residuals more than ``L`` after it exist, the ``L`` residuals made with
-    it in the context are voided, and the thresholds are those of the clean window (without
-    the guard the stream is blind: no step alarm in 3,449 online samples)."""
+    judged at the fit, against the residuals more than ``L`` after it, the ``L`` residuals
+    made with it in the context are voided, and the thresholds are those of the clean
+    window (without the guard the stream is blind: no step alarm in 3,449 online
+    samples)."""
     Y = ar1(4000, 1, 6)
     clean, _ = run(Y[:600])
     Y[70, 0] += 30.0
