@@ -270,10 +270,14 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    Gaussian vector of its ``m`` channels passes with probability :data:`CAL_GUARD_P` = 1e-6
    (9.8 sd for one channel, 18.8 for 34: a sample the online step test alarms on, heavy
    tail or not; the sd from the window's 95th percentile of ``|r - median|``,
-   :func:`guard_bounds`). Its forecast stands in ``B`` for that channel (the raw ring keeps
+   :func:`guard_bounds`), and at :data:`CAL_GUARD_PEAK` = 2 times the largest ordinary
+   residual the window has shown on that channel (a coarse quantiser's flicker between two
+   levels is no spike). Its forecast stands in ``B`` for that channel (the raw ring keeps
    the measurement), as an alarm's does online. A next sample that is a spike too makes it
    the onset of a step, not bad data: the onset goes back into ``B`` as measured, the next
-   sample's residual (against a forecast of the old level) is voided, and the guard waits
+   sample's residual is the one against the raw buffer's forecast (which the batch
+   forecasts beside ``B``'s, as in quarantine: the window holds what it would have held
+   without the guard; voided where a caller gives no raw forecast), and the guard waits
    for a sample that is no spike. A protected sample whose cross-fitted score exceeds
    :data:`CAL_GUARD_GROSS` = 10 times the step threshold of the window's other scores, one
    that alone would set the threshold, is left out of ``sigma_hat``, the cross-fitted
@@ -281,25 +285,26 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    ``calibration_spikes``); with its score kept the 30-sd spike still put ``tau_s`` at 84.
    The guarantee then reads: each test's rate on samples like the window's bulk, and a
    sample that far out is bad data the step test reports (a feed with such samples more
-   often than ``alpha_s`` runs above its rate by theirs). Two bounds were tried first: 10
-   robust sd (1.4826 MAD) on every ``m`` protected 1-3 samples a window of the realistic
-   grids' Student-t sensors, and their 3-minute rates rose (0.91 -> 0.97x, 1.15 -> 1.21x,
-   the water network 1.07 -> 1.18x; 1.39x, 1.57x and 1.24x with every protected sample
-   also left out of ``sigma_hat`` and the thresholds); with the MAD scaled to ``m`` a feed
-   whose residuals are mostly near 0 with a large one every fifth sample (a historian's
-   interpolation) had a spike every fifth sample (0.65 -> 0.07x). The window's first 64
-   residuals come before the guard has a bound, and a spike among them (or at the warmup's
-   end) raises the residuals after it; they are judged at the fit, against the bound of the
-   residuals more than ``L`` after them (:meth:`StreamDetector._guard_look_back`, where
-   ``T_c >= 128 + L``): each spike there that is not a step's onset is marked and the ``L``
-   residuals made with it in the context are voided (the same AR(1) series with its spike
-   at sample 45, 49, 50, 51 or 60 instead, three seeds each: without the guard ``tau_s``
-   55-454 and 0.00-0.03 % alarms; with it 9.2-12.5 and 0.20-0.43 % at 14 of the 15, and 25
-   and 0.20 % where the spike was the warmup's last sample). Not
-   covered: a burst of two or more bad samples (taken as a step's onset), and a channel
-   whose 95th percentile is 0 (it holds its value: left alone). Cost, calibration only:
-   8.5-9.9 us a calibration step against 3.4-3.8 us without it (34 channels, the bounds
-   refreshed as the window doubles; every 64 residuals it was 26-28 us).
+   often than ``alpha_s`` runs above its rate by theirs). The window's first 64 residuals
+   come before the guard has a bound, and a spike among them (or at the warmup's end)
+   raises the residuals after it; they are judged at the fit, against the residuals more
+   than ``L`` after them (:meth:`StreamDetector._guard_look_back`, where ``T_c >= 128 +
+   L``): each spike there that is not a step's onset is marked and the ``L`` residuals made
+   with it in the context are voided (the same AR(1) series with its spike at sample 45,
+   49, 50, 51 or 60 instead, three seeds each: without the guard ``tau_s`` 55-454 and
+   0.00-0.03 % alarms; with it 9.2-12.5 and 0.20-0.43 % at 14 of the 15, and 25 and 0.20 %
+   where the spike was the warmup's last sample). Bounds tried first, each measured and
+   changed (``experiments/calibration-guard-2026-12-25.md``): 10 robust sd (1.4826 MAD) on
+   every ``m`` protected 1-3 samples a window of the realistic grids' Student-t sensors,
+   and their 3-minute rates rose (0.91 -> 0.97x, 1.15 -> 1.21x, the water network 1.07 ->
+   1.18x); the MAD scaled to ``m`` made every fifth sample of a historian's interpolation a
+   spike (0.65 -> 0.07x); without the peak rule a coarse quantiser's flicker was (the
+   coarse tank at seed 21 0.86 -> 1.17x, at seed 3 0.37 -> 0.32x). Not covered: a burst of
+   two or more bad samples (taken as a step's onset), and a channel whose 95th percentile
+   is 0 (it holds its value: left alone). Cost, calibration only
+   (``benchmarks/calibration_guard_cost.py``, 34 channels, two runs): 10.5-11.5 us a
+   calibration step against 3.3-5.4 us without it, the fit 4.3-6.1 ms either way (the
+   bounds refreshed every 64 residuals instead of as the window doubles: 26-28 us).
 """
 
 from __future__ import annotations
@@ -440,6 +445,9 @@ CAL_GUARD_P = 1e-6
 CAL_GUARD_RADIUS = 2.0
 #: the 95th percentile of ``|z|`` for a standard Gaussian ``z``
 Q95_GAUSS = 1.959963984540054
+#: a spike must also be this many times the window's largest ordinary residual on its
+#: channel (a coarse quantiser's flicker between two levels is no spike: module doc, 10.)
+CAL_GUARD_PEAK = 2.0
 #: the window's residuals before the guard applies (a power of two: its bounds are refreshed
 #: as the window doubles)
 CAL_GUARD_MIN = 64
@@ -913,7 +921,7 @@ class StreamDetector:
         #: whose residual it voided (the sample after a spike that was a step), and its state
         #: (1: the newest sample was protected; -1: a step was re-admitted, until a sample
         #: that is no spike)
-        self._cal_robust: tuple[np.ndarray, np.ndarray] | None = None
+        self._cal_robust: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._cal_spikes: list[int] = []
         self._cal_void: list[int] = []
         self._cal_run = 0
@@ -990,8 +998,11 @@ class StreamDetector:
 
     @property
     def needs_raw_forecast(self) -> bool:
-        """Quarantined (an alarm run with resynchronisation on): forecast the raw buffer too."""
-        return bool(self.config.resync_after) and self.consecutive_alarms > 0
+        """Quarantined (an alarm run with resynchronisation on), or the calibration guard
+        protected the previous sample (module doc, 10.): forecast the raw buffer too."""
+        return (bool(self.config.resync_after) and self.consecutive_alarms > 0) or (
+            self._cal_run == 1
+        )
 
     @property
     def m(self) -> int:
@@ -1100,7 +1111,7 @@ class StreamDetector:
                 if far is not None:
                     self._r_h.append(y_hat - far)  # the revision (module .horizon)
                     self._r_h_at.append(len(self._r) - 1)
-            spiked = self._calibration_spike(r)
+            spiked = self._calibration_spike(r, y_tilde, y_hat_raw)
             if spiked is None:
                 self._push(y_tilde)
             else:  # a spike: its forecast stands in B for it (module doc, 10.)
@@ -1561,27 +1572,35 @@ class StreamDetector:
             ring.data[:, at + L] += shift
         return True
 
-    def _calibration_spike(self, r: np.ndarray) -> np.ndarray | None:
+    def _calibration_spike(
+        self, r: np.ndarray, y: np.ndarray, y_hat_raw: np.ndarray | None
+    ) -> np.ndarray | None:
         """Module doc, 10.: the channels on which calibration residual ``r`` (the newest
-        of the window) is a spike (:func:`guard_bounds`), None where it is none, the guard
-        is off, or fewer than :data:`CAL_GUARD_MIN` residuals came before it. A sample
-        after a spike that is one too is the plant moving (a step), not bad data: the spike
-        goes back into ``B`` as measured, this sample's residual (against a forecast of
-        the old level) is voided, and the guard waits for a sample that is no spike."""
+        of the window, of sample ``y``) is a spike (:func:`guard_bounds`), None where it is
+        none, the guard is off, or fewer than :data:`CAL_GUARD_MIN` residuals came before
+        it. A sample after a spike that is one too is the plant moving (a step), not bad
+        data: the spike goes back into ``B`` as measured, this sample's residual becomes
+        the one against the raw buffer's forecast ``y_hat_raw`` (what the window would have
+        held without the guard; voided where the caller gave none), and the guard waits
+        for a sample that is no spike."""
         cfg, n = self.config, len(self._r)
         if self.paper or not cfg.calibration_guard or n <= CAL_GUARD_MIN:
             return None
         if self._cal_robust is None or (n - 1) & (n - 2) == 0:  # as the window doubles
             R = np.asarray(self._r[:-1])
-            void = np.zeros(n - 1, dtype=bool)
-            void[self._cal_void] = True
-            self._cal_robust = guard_bounds(R[~void])
-        centre, bound = self._cal_robust
-        spiked = np.abs(r - centre) > bound
+            out = np.zeros(n - 1, dtype=bool)
+            out[self._cal_void] = True
+            out[self._cal_spikes] = True
+            self._cal_robust = guard_bounds(R[~out])
+        centre, bound, peak = self._cal_robust
+        dev = np.abs(r - centre)
+        spiked = dev > np.maximum(bound, CAL_GUARD_PEAK * peak)
         if not spiked.any():
+            np.maximum(peak, dev, out=peak)  # the window's largest ordinary residual
             self._cal_run = 0
             return None
-        if self._cal_run < 0:
+        if self._cal_run < 0:  # a step's catch-up: residuals the window keeps
+            np.maximum(peak, dev, out=peak)
             return None
         if self._cal_run == 0:
             self._cal_run = 1
@@ -1589,8 +1608,13 @@ class StreamDetector:
             return spiked
         self._B.copy_newest(self._B_raw, 1)  # the spike before was a step's onset
         self.ahead = None
-        self._cal_spikes.pop()
-        self._cal_void.append(n - 1)
+        np.maximum(peak, np.abs(self._r[self._cal_spikes.pop()] - centre), out=peak)
+        if y_hat_raw is None:
+            self._cal_void.append(n - 1)
+        else:
+            self._r[-1] = y - y_hat_raw
+            if self._r_h_at and self._r_h_at[-1] == n - 1:
+                self._r_h[-1] += y_hat_raw - (y - r)  # the revision of the raw forecast
         self._cal_run = -1
         return None
 
@@ -1609,8 +1633,12 @@ class StreamDetector:
         L, m0 = self.config.L, CAL_GUARD_MIN
         if self.paper or not self.config.calibration_guard or R.shape[0] < 2 * m0 + L:
             return
-        centre, bound = guard_bounds(R[m0 + L :])
-        hits = np.abs(R[:m0] - centre) > bound
+        later = np.ones(R.shape[0], dtype=bool)
+        later[: m0 + L] = False
+        later[[i for i in self._cal_spikes if i < R.shape[0]]] = False
+        later[[i for i in self._cal_void if i < R.shape[0]]] = False
+        centre, bound, peak = guard_bounds(R[later])
+        hits = np.abs(R[:m0] - centre) > np.maximum(bound, CAL_GUARD_PEAK * peak)
         after = -1
         for i in map(int, np.flatnonzero(hits.any(axis=1))):
             if i <= after:
@@ -2217,27 +2245,33 @@ def cross_fitted_scores(Ra: np.ndarray, fit: np.ndarray | None = None) -> np.nda
     return scores
 
 
-def guard_bounds(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per channel of calibration residuals ``R`` [n, m]: their median, and the distance
-    from it beyond which a residual is a spike (module doc, 10.): :data:`CAL_GUARD_RADIUS`
-    times the radius a Gaussian vector of the channels that move passes with probability
-    :data:`CAL_GUARD_P`, in sd estimated as the 95th percentile of ``|r - median|`` over
-    :data:`Q95_GAUSS` (inf where that percentile is 0: a channel that holds its value).
+def guard_bounds(R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per channel of calibration residuals ``R`` [n, m]: their median, the distance from
+    it beyond which a residual is a spike (module doc, 10.) as far as the window's bulk
+    says, and the largest distance among ``R`` (a spike must also pass
+    :data:`CAL_GUARD_PEAK` times the largest ordinary residual of the window). The first:
+    :data:`CAL_GUARD_RADIUS` times the radius a Gaussian vector of the channels that move
+    passes with probability :data:`CAL_GUARD_P`, in sd estimated as the 95th percentile of
+    ``|r - median|`` over :data:`Q95_GAUSS` (inf where that percentile is 0: a channel that
+    holds its value).
     Not the MAD: a feed whose residuals are mostly near 0 with regular large ones (a
     historian's interpolation, a sample-and-hold: one sample in five) has a MAD far below
     its spread, and with it every fifth sample was a spike (the interpolated feed of
     ``experiments/feed_pathologies.py`` at seed 1: 0.65 -> 0.07x alpha_s).
 
     >>> R = np.random.default_rng(0).normal(size=(500, 2))
-    >>> centre, bound = guard_bounds(R)
+    >>> centre, bound, peak = guard_bounds(R)
     >>> bool(np.all(9.0 < bound) and np.all(bound < 12.5))  # 10.5 sd for 2 channels
+    True
+    >>> bool(np.all(2.5 < peak) and np.all(peak < 4.5))  # the largest of 500 Gaussians
     True
     """
     centre = np.median(R, axis=0)
-    q = np.quantile(np.abs(R - centre), 0.95, axis=0)
+    dev = np.abs(R - centre)
+    q = np.quantile(dev, 0.95, axis=0)
     m = max(1, int(np.count_nonzero(q)))
     k = CAL_GUARD_RADIUS * float(np.sqrt(stats.chi2.isf(CAL_GUARD_P, m))) / Q95_GAUSS
-    return centre, np.where(q > 0, k * q, np.inf)
+    return centre, np.where(q > 0, k * q, np.inf), dev.max(axis=0)
 
 
 def revision_bound(D: np.ndarray) -> np.ndarray:

@@ -88,15 +88,20 @@ def test_the_forecast_stands_in_the_buffer_on_the_spiked_channel_only():
 def test_a_step_of_the_plant_in_the_window_is_taken_as_measured():
     """A level step of 30 sd in the window (the plant moving, not bad data): the onset is
     protected, and as the next sample holds the new level the guard puts the onset back
-    into the buffer as measured, voids the next sample's residual (against a forecast of the
-    old level) and sets nothing aside, so the forecasts follow the new level and the stream
-    goes online."""
+    into the buffer as measured, keeps the next sample's residual against the raw buffer's
+    forecast (what the window would have held without the guard) and sets nothing aside,
+    so the forecasts follow the new level and the stream goes online."""
     Y = ar1(700, 1, 5)
     Y[300:, 0] += 30.0
     det, steps = run(Y[:320])
     assert np.array_equal(det.context_view(), det.raw_context_view())
-    # the window's residuals start at Y[51]; the fit's catch-up may void one or two more
-    assert det._cal_void[0] == 301 - 51 and len(det._cal_void) <= 3, det._cal_void
+    # the window's residuals start at Y[51]: the next sample's residual in the window is
+    # the one against the raw buffer's forecast (the engine's batch forecasts it too), not
+    # the one against the forecast of the old level that the step returned
+    assert det._cal_spikes == [] and det._cal_void == []
+    _, raw = run(Y[:320], calibration_guard=False)
+    r_window, r_protected, r_raw = det._r[301 - 51][0], steps[301].residual[0], raw[301].residual[0]
+    assert abs(r_window - r_protected) > 5 and abs(r_window - r_raw) < 1e-6 * abs(r_raw)
     det, steps = run(Y)
     assert det.calibration_spikes == 0 and det.phase.value == "online"
     late = [abs(st.residual[0]) for st in steps[320:551]]
