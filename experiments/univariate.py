@@ -8,6 +8,14 @@ first 15 %), forecaster ``ar``. Every sample is nominal, so every alarm is a fal
 
     .venv/bin/python experiments/univariate.py                     # defaults, 2 seeds
     .venv/bin/python experiments/univariate.py --params '{"scale_halflife": 0}'
+    .venv/bin/python experiments/univariate.py --kinds held-out --seeds 6
+
+``--kinds held-out`` runs twelve more kinds written on 2026-12-25 as a check no session had
+tuned on (intermittent error counts, bursty negative-binomial counts, two-period taxi
+demand, a price on a tick grid, a machine temperature with drops, lognormal latencies,
+counts of rare events, a window with one 30-sd outlier, a cumulative counter, hourly daily
+and weekly cycles, setpoint steps, a lightly damped oscillation); ``calspike`` found the
+calibration guard's case (``fmguard.engine.detector``, module doc, 10.).
 """
 
 from __future__ import annotations
@@ -74,11 +82,60 @@ def series(kind: str, N: int, rng: np.random.Generator) -> np.ndarray:
         weekday = (t // day) % 7 < 5
         busy = 8 * np.maximum(0, np.sin(2 * np.pi * t / day)) * weekday
         return 10 + busy + rng.normal(0, 0.5, N)
+    return _held_out(kind, N, rng, t, day)
+
+
+def _held_out(kind: str, N: int, rng: np.random.Generator, t: np.ndarray, day: int) -> np.ndarray:
+    """The kinds of :data:`HELD_OUT` (module docstring)."""
+    if kind == "intermittent":  # error counts: mostly 0, occasional bursts
+        lam = np.where(rng.random(N) < 0.05, rng.gamma(2, 3, N), 0.02)
+        return rng.poisson(lam).astype(float)
+    if kind == "negbin":  # bursty counts with a daily cycle
+        mu = 30 * (1.5 + np.sin(2 * np.pi * t / day))
+        return rng.negative_binomial(3, 3 / (3 + mu)).astype(float)
+    if kind == "taxi":  # 30-minute samples: daily and weekly periods, multiplicative noise
+        base = (
+            15000
+            * (1 + 0.6 * np.sin(2 * np.pi * t / 48))
+            * (1 + 0.15 * np.sin(2 * np.pi * t / 336))
+        )
+        return np.round(base * np.exp(_ar1(N, rng, 0.6, 0.05)))
+    if kind == "ticks":  # a price on a tick grid, moving on 30 % of samples
+        return np.round(100 + np.cumsum(rng.normal(0, 0.02, N) * (rng.random(N) < 0.3)), 2)
+    if kind == "machine":  # a slow temperature with three drops and recoveries
+        x = 80 + _ar1(N, rng, 0.995, 0.3)
+        for s in rng.choice(N, 3):
+            n = min(200, N - s)
+            x[s : s + n] -= np.linspace(0, 15, n) * np.exp(-np.arange(n) / 80)
+        return x + rng.normal(0, 0.2, N)
+    if kind == "latency":  # lognormal latencies with a Pareto tail
+        return np.exp(rng.normal(3, 0.4, N)) + 5 * (rng.random(N) < 0.01) * rng.pareto(1.5, N)
+    if kind == "lowcounts":  # rare events per interval
+        return rng.poisson(0.8, N).astype(float)
+    if kind == "calspike":  # one 30-sd outlier inside the calibration window
+        y = 10 + _ar1(N, rng, 0.5, 1.0)
+        y[300] += 30
+        return y
+    if kind == "counter":  # a cumulative counter
+        return np.cumsum(rng.poisson(50, N)).astype(float)
+    if kind == "dailyweekly":  # hourly samples: daily cycle, weekends higher, lognormal noise
+        d = 1 + 0.5 * np.sin(2 * np.pi * t / 24) + 0.3 * ((t // 24) % 7 >= 5)
+        return 100 * d * np.exp(rng.normal(0, 0.1, N))
+    if kind == "steps":  # a setpoint held for 200 samples at a time, small noise
+        return np.repeat(rng.normal(0, 5, N // 200 + 1), 200)[:N] + rng.normal(0, 0.3, N)
+    if kind == "ar2":  # a lightly damped oscillation driven by noise
+        e = np.zeros(N)
+        for k in range(2, N):
+            e[k] = 1.8 * e[k - 1] - 0.9 * e[k - 2] + rng.normal()
+        return e
     raise ValueError(f"unknown kind {kind!r}")
 
 
 KINDS = ("seasonal", "flat", "counts", "garch", "shifts", "noiseless", "quantised", "spiky",
          "randomwalk", "trend", "cpu", "sawtooth")  # fmt: skip
+#: kinds written after the detector, as a check (module docstring)
+HELD_OUT = ("intermittent", "negbin", "taxi", "ticks", "machine", "latency", "lowcounts",
+            "calspike", "counter", "dailyweekly", "steps", "ar2")  # fmt: skip
 
 
 def run(kind: str, seed: int, N: int = 4000, params: dict | None = None) -> dict:
@@ -106,13 +163,14 @@ def main() -> None:
     p.add_argument("--params", default="{}", help="DetectorConfig fields as JSON")
     p.add_argument("--seeds", type=int, default=2)
     p.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. + seeds - 1")
-    p.add_argument("--kinds", default=",".join(KINDS))
+    p.add_argument("--kinds", default=",".join(KINDS), help="comma-separated, or held-out")
     args = p.parse_args()
     params = json.loads(args.params)
     alpha_s = params.get("alpha_s", DetectorConfig(m=1).alpha_s)
     print(f"forecaster ar; detector {params or 'defaults'}; alpha_s {alpha_s}")
     n = a = worst = 0
-    for kind in args.kinds.split(","):
+    kinds = HELD_OUT if args.kinds == "held-out" else args.kinds.split(",")
+    for kind in kinds:
         for seed in range(args.first_seed, args.first_seed + args.seeds):
             r = run(kind, seed, params=params)
             n, a, worst = n + r["online"], a + r["alarms"], max(worst, r["longest"])
