@@ -6,6 +6,14 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+
+def min_median(times: list[float]) -> dict[str, float]:
+    """The minimum and median of alternated timings (the minimum is the figure on a noisy
+    machine), rounded to 3 decimals."""
+    return {"min": round(min(times), 3), "median": round(float(np.median(times)), 3)}
+
 
 def save_json(doc: Any, out: str | Path) -> Path:
     """``doc`` as indented JSON at ``out`` (its folder made if missing); says where."""

@@ -17,7 +17,7 @@ import argparse
 import time
 
 import numpy as np
-from _output import save_json
+from _output import min_median, save_json
 from fmguard.engine import DetectorConfig, StreamDetector
 
 
@@ -49,15 +49,12 @@ def main(argv: list[str] | None = None) -> int:
             if det.phase.value != "online":
                 raise SystemExit(f"not online after the window: {det.phase.value}")
 
-    def figures(v: list[float]) -> dict[str, float]:
-        return {"min": round(min(v), 3), "median": round(float(np.median(v)), 3)}
-
     out = {
         "channels": m, "T_c": T_c, "reps": args.reps,
         "us_per_calibration_step": {
-            ("guard" if on else "no guard"): figures(v) for on, v in steps.items()
+            ("guard" if on else "no guard"): min_median(v) for on, v in steps.items()
         },
-        "ms_fit": {("guard" if on else "no guard"): figures(v) for on, v in fits.items()},
+        "ms_fit": {("guard" if on else "no guard"): min_median(v) for on, v in fits.items()},
         "step_ratio_of_minima": round(min(steps[True]) / min(steps[False]), 3),
         "fit_ratio_of_minima": round(min(fits[True]) / min(fits[False]), 3),
     }  # fmt: skip

@@ -16,7 +16,7 @@ import argparse
 import time
 
 import numpy as np
-from _output import save_json
+from _output import min_median, save_json
 from fmguard.engine import DetectorConfig, StreamDetector
 from fmguard.forecasters import make_forecaster
 
@@ -47,11 +47,8 @@ def main(argv: list[str] | None = None) -> int:
             times[on].append(1e6 * (time.perf_counter() - t) / args.steps)
     out = {
         "channels": m, "steps": args.steps, "reps": args.reps,
-        "us_per_step": {
-            ("handover" if on else "shares"): {"min": round(min(v), 3),
-                                                "median": round(float(np.median(v)), 3)}
-            for on, v in times.items()
-        },
+        "us_per_step": {("handover" if on else "shares"): min_median(v)
+                        for on, v in times.items()},
         "ratio_of_minima": round(min(times[True]) / min(times[False]), 4),
     }  # fmt: skip
     u = out["us_per_step"]
