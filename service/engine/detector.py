@@ -265,24 +265,30 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    alarm in 3,449 online samples (three seeds: 0.00 % against 0.5 %). Online an alarm keeps
    such a sample out of ``B``; in calibration nothing did, so the window's residuals were
    not those the online phase sees. Now, after :data:`CAL_GUARD_MIN` = 64 residuals, a
-   calibration residual is a spike on a channel where that channel alone, in sd from the
-   window's median, puts the vector at :data:`CAL_GUARD_RADIUS` = 2 times the radius a
-   Gaussian vector of its ``m`` channels passes with probability :data:`CAL_GUARD_P` = 1e-6
-   (9.8 sd for one channel, 18.8 for 34: a sample the online step test alarms on, heavy
-   tail or not; the sd from the window's 95th percentile of ``|r - median|``,
-   :func:`guard_bounds`), and at :data:`CAL_GUARD_PEAK` = 2 times the largest ordinary
-   residual the window has shown on that channel (a coarse quantiser's flicker between two
-   levels is no spike). Its forecast stands in ``B`` for that channel (the raw ring keeps
-   the measurement), as an alarm's does online. A next sample that is a spike too makes it
-   the onset of a step, not bad data: the onset goes back into ``B`` as measured, the next
-   sample's residual is the one against the raw buffer's forecast (which the batch
-   forecasts beside ``B``'s, as in quarantine: the window holds what it would have held
-   without the guard; voided where a caller gives no raw forecast), and the guard waits
-   for a sample that is no spike. A protected sample whose cross-fitted score exceeds
+   calibration residual is a spike where its statistic ``sum((r - median)^2 / sd^2)`` puts
+   the vector at :data:`CAL_GUARD_RADIUS` = 2 times the radius a Gaussian vector of its
+   ``m`` channels passes with probability :data:`CAL_GUARD_P` = 1e-6 (one channel alone:
+   9.8 sd for one channel, 18.8 for 34, a sample the online step test alarms on, heavy
+   tail or not; a frame of zeros a historian wrote for a dropout, 10 sd on each of six
+   channels, as a vector), the sd from the window's 95th percentile of ``|r - median|``
+   (:func:`guard_bounds`), and at :data:`CAL_GUARD_PEAK` = 2 times the radius of the
+   largest ordinary residual the window has shown (a coarse quantiser's flicker between
+   two levels is no spike). Its forecast stands in ``B`` on the channels beyond the 1e-6
+   radius of one (4.9 sd; every channel where none is), the raw ring keeping the
+   measurement, as an alarm's does online. Up to ``resync_after`` = 3 spikes in a row are
+   a burst of bad data, protected; one more makes the run a step's onset, not bad data:
+   its samples go back into ``B`` as measured, their residuals after the first become
+   those against the raw buffer's forecasts (which the batch forecasts beside ``B``'s
+   while a run lasts, as in quarantine: the window holds what it would have held without
+   the guard; voided where a caller gives no raw forecast), and the guard waits for a
+   sample that is no spike. A protected sample whose cross-fitted score exceeds
    :data:`CAL_GUARD_GROSS` = 10 times the step threshold of the window's other scores, one
    that alone would set the threshold, is left out of ``sigma_hat``, the cross-fitted
    covariances and the scores the thresholds and references come from (counted:
    ``calibration_spikes``); with its score kept the 30-sd spike still put ``tau_s`` at 84.
+   A frame of zeros for one sample or two in a six-channel window had the covariance take
+   its common move and the step test run at 0.04-0.06 % against its share of 0.25 %
+   (0.35-0.39 % with the guard, three seeds).
    The guarantee then reads: each test's rate on samples like the window's bulk, and a
    sample that far out is bad data the step test reports (a feed with such samples more
    often than ``alpha_s`` runs above its rate by theirs). The window's first 64 residuals
@@ -299,12 +305,14 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    and their 3-minute rates rose (0.91 -> 0.97x, 1.15 -> 1.21x, the water network 1.07 ->
    1.18x); the MAD scaled to ``m`` made every fifth sample of a historian's interpolation a
    spike (0.65 -> 0.07x); without the peak rule a coarse quantiser's flicker was (the
-   coarse tank at seed 21 0.86 -> 1.17x, at seed 3 0.37 -> 0.32x). Not covered: a burst of
-   two or more bad samples (taken as a step's onset), and a channel whose 95th percentile
-   is 0 (it holds its value: left alone). Cost, calibration only
-   (``benchmarks/calibration_guard_cost.py``, 34 channels, two runs): 10.5-11.5 us a
-   calibration step against 3.3-5.4 us without it, the fit 4.3-6.1 ms either way (the
-   bounds refreshed every 64 residuals instead of as the window doubles: 26-28 us).
+   coarse tank at seed 21 0.86 -> 1.17x, at seed 3 0.37 -> 0.32x); one channel at a time
+   missed the frame of zeros. Not covered: a burst of more than ``resync_after`` bad samples
+   (taken as a step's onset), and a channel whose 95th percentile is 0 (it holds its value:
+   left alone). Cost, calibration only
+   (``benchmarks/calibration_guard_cost.py``, 34 channels, two runs beside other work):
+   8.3-13.1 us a calibration step against 3.1-3.2 us without it, the fit 5.7-10.4 ms
+   against 4.9-6.2 ms (the bounds refreshed every 64 residuals instead of as the window
+   doubles: 26-28 us).
 """
 
 from __future__ import annotations
@@ -436,17 +444,17 @@ REPEAT_LEARN = 3
 #: the learned allowance is at most this many calibration windows (a longer hold is always
 #: evidence for ``lower``)
 REPEAT_LEARN_CAP = 4
-#: a calibration residual is a spike on a channel where that channel alone, in sd from the
-#: window's median (sd estimated as the 95th percentile of ``|r - median|`` over
-#: :data:`Q95_GAUSS`), puts the vector at :data:`CAL_GUARD_RADIUS` times the radius a
-#: Gaussian vector of its ``m`` channels passes with probability :data:`CAL_GUARD_P`
-#: (``calibration_guard``, module doc, 10.): 9.8 sd for one channel, 11.1 for 3, 18.8 for 34
+#: a calibration residual is a spike where its statistic, in sd from the window's median
+#: (sd estimated as the 95th percentile of ``|r - median|`` over :data:`Q95_GAUSS`), puts
+#: the vector at :data:`CAL_GUARD_RADIUS` times the radius a Gaussian vector of its ``m``
+#: channels passes with probability :data:`CAL_GUARD_P` (``calibration_guard``, module doc,
+#: 10.): one channel alone 9.8 sd for one channel, 11.1 for 3, 18.8 for 34
 CAL_GUARD_P = 1e-6
 CAL_GUARD_RADIUS = 2.0
 #: the 95th percentile of ``|z|`` for a standard Gaussian ``z``
 Q95_GAUSS = 1.959963984540054
-#: a spike must also be this many times the window's largest ordinary residual on its
-#: channel (a coarse quantiser's flicker between two levels is no spike: module doc, 10.)
+#: a spike must also be this many times the radius of the window's largest ordinary
+#: residual (a coarse quantiser's flicker between two levels is no spike: module doc, 10.)
 CAL_GUARD_PEAK = 2.0
 #: the window's residuals before the guard applies (a power of two: its bounds are refreshed
 #: as the window doubles)
@@ -629,11 +637,11 @@ class DetectorParams(BaseModel):
     )
     calibration_guard: bool = Field(
         default=True,
-        description="a calibration residual far out on a channel (2x the 1e-6 Gaussian "
-        "radius of the vector in robust sd; at most resync_after in a row: a bad-data spike) "
-        "puts the forecast in the buffer for that channel, as an alarm does online; one whose "
-        "score is 10x the others' threshold is left out of sigma_hat and the thresholds "
-        "(calibration_spikes in status)",
+        description="a calibration residual far out (2x the 1e-6 Gaussian radius of the "
+        "vector in robust sd; at most resync_after in a row: bad data, not a step) puts the "
+        "forecast in the buffer, as an alarm does online; one whose score is 10x the "
+        "others' threshold is left out of sigma_hat and the thresholds (calibration_spikes "
+        "in status)",
     )
     repeat_learn: int = Field(
         default=REPEAT_LEARN, ge=0, le=1000,
@@ -921,10 +929,14 @@ class StreamDetector:
         #: whose residual it voided (the sample after a spike that was a step), and its state
         #: (1: the newest sample was protected; -1: a step was re-admitted, until a sample
         #: that is no spike)
-        self._cal_robust: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._cal_robust: GuardBounds | None = None
         self._cal_spikes: list[int] = []
         self._cal_void: list[int] = []
         self._cal_run = 0
+        #: the residuals against the raw buffer's forecasts of the run's samples after its
+        #: first (position, residual; None where the caller gave no raw forecast): the
+        #: window's, should the run turn out a step (not in snapshots: voided after one)
+        self._cal_raw: list[tuple[int, np.ndarray | None]] = []
         #: samples the guard left out of the last calibration's ``sigma_hat``
         self.calibration_spikes = 0
         self.sigma_hat: np.ndarray | None = None
@@ -1001,7 +1013,7 @@ class StreamDetector:
         """Quarantined (an alarm run with resynchronisation on), or the calibration guard
         protected the previous sample (module doc, 10.): forecast the raw buffer too."""
         return (bool(self.config.resync_after) and self.consecutive_alarms > 0) or (
-            self._cal_run == 1
+            self._cal_run > 0
         )
 
     @property
@@ -1576,13 +1588,14 @@ class StreamDetector:
         self, r: np.ndarray, y: np.ndarray, y_hat_raw: np.ndarray | None
     ) -> np.ndarray | None:
         """Module doc, 10.: the channels on which calibration residual ``r`` (the newest
-        of the window, of sample ``y``) is a spike (:func:`guard_bounds`), None where it is
+        of the window, of sample ``y``) is a spike (:class:`GuardBounds`), None where it is
         none, the guard is off, or fewer than :data:`CAL_GUARD_MIN` residuals came before
-        it. A sample after a spike that is one too is the plant moving (a step), not bad
-        data: the spike goes back into ``B`` as measured, this sample's residual becomes
-        the one against the raw buffer's forecast ``y_hat_raw`` (what the window would have
-        held without the guard; voided where the caller gave none), and the guard waits
-        for a sample that is no spike."""
+        it. Up to ``resync_after`` spikes in a row are a burst of bad data, protected; one
+        more makes the run a step of the plant: its samples go back into ``B`` as measured,
+        their residuals after the first become those against the raw buffer's forecasts
+        (``y_hat_raw``, which the batch forecasts beside ``B``'s while a run lasts: what the
+        window would have held without the guard; voided where the caller gave none), and
+        the guard waits for a sample that is no spike."""
         cfg, n = self.config, len(self._r)
         if self.paper or not cfg.calibration_guard or n <= CAL_GUARD_MIN:
             return None
@@ -1592,30 +1605,36 @@ class StreamDetector:
             out[self._cal_void] = True
             out[self._cal_spikes] = True
             self._cal_robust = guard_bounds(R[~out])
-        centre, bound, peak = self._cal_robust
-        dev = np.abs(r - centre)
-        spiked = dev > np.maximum(bound, CAL_GUARD_PEAK * peak)
-        if not spiked.any():
-            np.maximum(peak, dev, out=peak)  # the window's largest ordinary residual
-            self._cal_run = 0
+        g = self._cal_robust
+        stat, spiked = g.judge(r)
+        if spiked is None or self._cal_run < 0:
+            g.peak = max(g.peak, stat)  # the window's largest ordinary statistic
+            if spiked is None:
+                self._cal_run, self._cal_raw = 0, []  # a run that ended was a burst
             return None
-        if self._cal_run < 0:  # a step's catch-up: residuals the window keeps
-            np.maximum(peak, dev, out=peak)
-            return None
-        if self._cal_run == 0:
-            self._cal_run = 1
+        if self._cal_run < max(1, cfg.resync_steps):
+            if self._cal_run:
+                self._cal_raw.append((n - 1, None if y_hat_raw is None else y - y_hat_raw))
+            self._cal_run += 1
             self._cal_spikes.append(n - 1)
             return spiked
-        self._B.copy_newest(self._B_raw, 1)  # the spike before was a step's onset
+        # one spike more than a burst: the run was a step's onset, taken as measured
+        run = self._cal_run
+        self._B.copy_newest(self._B_raw, run)
         self.ahead = None
-        np.maximum(peak, np.abs(self._r[self._cal_spikes.pop()] - centre), out=peak)
-        if y_hat_raw is None:
-            self._cal_void.append(n - 1)
-        else:
-            self._r[-1] = y - y_hat_raw
-            if self._r_h_at and self._r_h_at[-1] == n - 1:
-                self._r_h[-1] += y_hat_raw - (y - r)  # the revision of the raw forecast
-        self._cal_run = -1
+        for at in self._cal_spikes[-run:]:
+            g.peak = max(g.peak, g.judge(self._r[at])[0])
+        del self._cal_spikes[-run:]
+        self._cal_raw.append((n - 1, None if y_hat_raw is None else y - y_hat_raw))
+        for at, r_raw in self._cal_raw:
+            if r_raw is None:
+                self._cal_void.append(at)
+                continue
+            if at in self._r_h_at:  # the revision of the raw forecast
+                j = self._r_h_at.index(at)
+                self._r_h[j] = self._r_h[j] + self._r[at] - r_raw
+            self._r[at] = r_raw
+        self._cal_run, self._cal_raw = -1, []
         return None
 
     def _guard_look_back(self, R: np.ndarray, Y: np.ndarray) -> None:
@@ -1637,16 +1656,17 @@ class StreamDetector:
         later[: m0 + L] = False
         later[[i for i in self._cal_spikes if i < R.shape[0]]] = False
         later[[i for i in self._cal_void if i < R.shape[0]]] = False
-        centre, bound, peak = guard_bounds(R[later])
-        hits = np.abs(R[:m0] - centre) > np.maximum(bound, CAL_GUARD_PEAK * peak)
+        g = guard_bounds(R[later])
         after = -1
-        for i in map(int, np.flatnonzero(hits.any(axis=1))):
+        for i in range(m0):
             if i <= after:
                 continue
+            c = g.judge(R[i])[1]
+            if c is None:
+                continue
             after = i + L
-            c = hits[i]
             if i:  # the first residual has no sample before it here: no step's onset
-                jumped = np.abs(Y[i, c] - Y[i - 1, c]) > bound[c]
+                jumped = np.abs(Y[i, c] - Y[i - 1, c]) * g.inv_sd[c] > g.z1
                 held = np.abs(Y[i + 1, c] - Y[i, c]) < np.abs(Y[i + 1, c] - Y[i - 1, c])
                 if (jumped & held).any():
                     continue  # a step's onset (and its catch-up): taken as measured
@@ -2113,6 +2133,7 @@ class StreamDetector:
         self._cal_spikes.clear()
         self._cal_void.clear()
         self._cal_run = 0
+        self._cal_raw = []
 
     @property
     def calibration_progress(self) -> int:
@@ -2207,6 +2228,8 @@ class StreamDetector:
         det._cal_spikes = [int(at) for at in guard.get("spikes", [])]
         det._cal_void = [int(at) for at in guard.get("void", [])]
         det._cal_run = int(guard.get("run", 0))
+        if det._cal_run > 1:  # a run's raw residuals are not in snapshots: void, if a step
+            det._cal_raw = [(at, None) for at in det._cal_spikes[1 - det._cal_run :]]
         det.last_alarm_k = int(state.get("last_alarm_k", det.k))
         det.alarms_by_test = {str(k): int(v) for k, v in state.get("alarms_by_test", {}).items()}
         if det._far is not None and state.get("horizon") is not None:
@@ -2245,33 +2268,55 @@ def cross_fitted_scores(Ra: np.ndarray, fit: np.ndarray | None = None) -> np.nda
     return scores
 
 
-def guard_bounds(R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per channel of calibration residuals ``R`` [n, m]: their median, the distance from
-    it beyond which a residual is a spike (module doc, 10.) as far as the window's bulk
-    says, and the largest distance among ``R`` (a spike must also pass
-    :data:`CAL_GUARD_PEAK` times the largest ordinary residual of the window). The first:
-    :data:`CAL_GUARD_RADIUS` times the radius a Gaussian vector of the channels that move
-    passes with probability :data:`CAL_GUARD_P`, in sd estimated as the 95th percentile of
-    ``|r - median|`` over :data:`Q95_GAUSS` (inf where that percentile is 0: a channel that
-    holds its value).
-    Not the MAD: a feed whose residuals are mostly near 0 with regular large ones (a
-    historian's interpolation, a sample-and-hold: one sample in five) has a MAD far below
-    its spread, and with it every fifth sample was a spike (the interpolated feed of
-    ``experiments/feed_pathologies.py`` at seed 1: 0.65 -> 0.07x alpha_s).
+class GuardBounds:
+    """The calibration guard's judge (module doc, 10.), from residuals of the window: per
+    channel their median ``centre`` and ``1 / sd`` (0 on a channel that holds its value),
+    the spike bound ``k2`` on the statistic ``sum((r - centre)^2 / sd^2)`` and the largest
+    ordinary statistic ``peak`` (updated by the caller as the window grows)."""
 
-    >>> R = np.random.default_rng(0).normal(size=(500, 2))
-    >>> centre, bound, peak = guard_bounds(R)
-    >>> bool(np.all(9.0 < bound) and np.all(bound < 12.5))  # 10.5 sd for 2 channels
+    __slots__ = ("centre", "inv_sd", "k2", "peak", "z1")
+
+    def __init__(self, centre: np.ndarray, inv_sd: np.ndarray, k2: float, peak: float):
+        self.centre, self.inv_sd, self.k2, self.peak = centre, inv_sd, k2, peak
+        #: a channel beyond this many sd gets the forecast in a spike (the 1e-6 radius of one)
+        self.z1 = float(np.sqrt(stats.chi2.isf(CAL_GUARD_P, 1)))
+
+    def judge(self, r: np.ndarray) -> tuple[float, np.ndarray | None]:
+        """The statistic of residual ``r`` and, where it is a spike (beyond ``k2`` and
+        :data:`CAL_GUARD_PEAK` squared times ``peak``), the channels that get the
+        forecast: those beyond ``z1`` sd, every channel that moves where none is."""
+        z = (r - self.centre) * self.inv_sd
+        stat = float(z @ z)
+        if stat <= self.k2 or stat <= CAL_GUARD_PEAK**2 * self.peak:
+            return stat, None
+        far = np.abs(z) > self.z1
+        return stat, far if far.any() else self.inv_sd > 0
+
+
+def guard_bounds(R: np.ndarray) -> GuardBounds:
+    """:class:`GuardBounds` of calibration residuals ``R`` [n, m] (module doc, 10.): the sd
+    of a channel estimated as the 95th percentile of ``|r - median|`` over
+    :data:`Q95_GAUSS`, and the bound at :data:`CAL_GUARD_RADIUS` times the radius a
+    Gaussian vector of the channels that move passes with probability :data:`CAL_GUARD_P`
+    (one channel alone: 9.8 sd for one channel, 18.8 for 34). Not the MAD: a feed whose
+    residuals are mostly near 0 with regular large ones (a historian's interpolation, a
+    sample-and-hold: one sample in five) has a MAD far below its spread, and with it every
+    fifth sample was a spike (the interpolated feed of ``experiments/feed_pathologies.py``
+    at seed 1: 0.65 -> 0.07x alpha_s).
+
+    >>> g = guard_bounds(np.random.default_rng(0).normal(size=(500, 2)))
+    >>> bool(9.0**2 < g.k2 < 12.5**2)  # 10.5 sd for 2 channels
     True
-    >>> bool(np.all(2.5 < peak) and np.all(peak < 4.5))  # the largest of 500 Gaussians
+    >>> bool(8 < g.peak < 25)  # the largest statistic of 500 Gaussian pairs
     True
     """
     centre = np.median(R, axis=0)
-    dev = np.abs(R - centre)
-    q = np.quantile(dev, 0.95, axis=0)
+    q = np.quantile(np.abs(R - centre), 0.95, axis=0)
+    inv_sd = np.divide(Q95_GAUSS, q, out=np.zeros_like(q), where=q > 0)
     m = max(1, int(np.count_nonzero(q)))
-    k = CAL_GUARD_RADIUS * float(np.sqrt(stats.chi2.isf(CAL_GUARD_P, m))) / Q95_GAUSS
-    return centre, np.where(q > 0, k * q, np.inf), dev.max(axis=0)
+    k2 = CAL_GUARD_RADIUS**2 * float(stats.chi2.isf(CAL_GUARD_P, m))
+    Z = (R - centre) * inv_sd
+    return GuardBounds(centre, inv_sd, k2, float(np.max(np.einsum("ij,ij->i", Z, Z))))
 
 
 def revision_bound(D: np.ndarray) -> np.ndarray:

@@ -124,3 +124,22 @@ def test_a_spike_before_the_guard_has_a_bound_is_judged_later():
     assert det.calibration_spikes == 1
     assert abs(det.tau_s / clean.tau_s - 1) < 0.1
     assert 0.001 < step_rate(steps) < 0.006
+
+
+def test_a_frame_of_zeros_in_the_window_is_a_spike_of_the_whole_vector():
+    """A dropout the historian wrote as zeros on all six channels, for one sample and for
+    two: each channel only 10 sd out (below what one channel alone needs, 12.4 sd for six),
+    the vector far out. Without the guard the window's covariance took the frame's common
+    move and the step test ran at 0.04-0.06 % against its share of 0.25 %; with it the
+    frame's samples are set aside (a burst of up to ``resync_after`` bad samples) and the
+    threshold is the clean window's."""
+    for n0 in (1, 2):
+        Y = ar1(6000, 6, 7)
+        clean, _ = run(Y[:600])
+        Y[400 : 400 + n0] = 0.0
+        off, off_steps = run(Y, calibration_guard=False)
+        det, steps = run(Y)
+        assert off.calibration_spikes == 0 and step_rate(off_steps) < 0.0012
+        assert det.calibration_spikes == n0
+        assert abs(det.tau_s / clean.tau_s - 1) < 0.1
+        assert 0.0015 < step_rate(steps) < 0.006, step_rate(steps)
