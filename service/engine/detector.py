@@ -924,11 +924,11 @@ class StreamDetector:
             self._far = FarForecasts(config.horizon, config.m)
         self._r_h: list[np.ndarray] = []
         self._r_h_at: list[int] = []
-        #: the calibration guard (module doc, 10.): the window's median and spike bound per
-        #: channel, the positions in the window of the samples it protected and of those
-        #: whose residual it voided (the sample after a spike that was a step), and its state
-        #: (1: the newest sample was protected; -1: a step was re-admitted, until a sample
-        #: that is no spike)
+        #: the calibration guard (module doc, 10.): its bounds (:class:`GuardBounds`), the
+        #: positions in the window of the samples it protected and of the residuals it voided
+        #: (made with a spike in the context, or a step's without a raw forecast), and its
+        #: run (n > 0: the newest n samples were protected; -1: a step was re-admitted,
+        #: until a sample that is no spike)
         self._cal_robust: GuardBounds | None = None
         self._cal_spikes: list[int] = []
         self._cal_void: list[int] = []
@@ -1600,11 +1600,8 @@ class StreamDetector:
         if self.paper or not cfg.calibration_guard or n <= CAL_GUARD_MIN:
             return None
         if self._cal_robust is None or (n - 1) & (n - 2) == 0:  # as the window doubles
-            R = np.asarray(self._r[:-1])
-            out = np.zeros(n - 1, dtype=bool)
-            out[self._cal_void] = True
-            out[self._cal_spikes] = True
-            self._cal_robust = guard_bounds(R[~out])
+            out = _positions(self._cal_void, n - 1) | _positions(self._cal_spikes, n - 1)
+            self._cal_robust = guard_bounds(np.asarray(self._r[:-1])[~out])
         g = self._cal_robust
         stat, spiked = g.judge(r)
         if spiked is None or self._cal_run < 0:
@@ -1652,10 +1649,9 @@ class StreamDetector:
         L, m0 = self.config.L, CAL_GUARD_MIN
         if self.paper or not self.config.calibration_guard or R.shape[0] < 2 * m0 + L:
             return
-        later = np.ones(R.shape[0], dtype=bool)
+        n = R.shape[0]
+        later = ~(_positions(self._cal_spikes, n) | _positions(self._cal_void, n))
         later[: m0 + L] = False
-        later[[i for i in self._cal_spikes if i < R.shape[0]]] = False
-        later[[i for i in self._cal_void if i < R.shape[0]]] = False
         g = guard_bounds(R[later])
         after = -1
         for i in range(m0):
@@ -1676,15 +1672,19 @@ class StreamDetector:
     def _repeats_last(self, y: np.ndarray) -> bool:
         """``y`` equals the previous measurement exactly, on every channel (the first
         channel first: on every online step, and almost always the answer)."""
-        R = self._B_raw
-        if not R.n:
+        if not self._B_raw.n:
             return False
-        d, j = R.data, (R.head - 1) % R.L
-        return bool(y[0] == d[0, j]) and bool(np.array_equal(y, d[:, j]))
+        last = self._B_raw.newest()
+        return bool(y[0] == last[0]) and bool(np.array_equal(y, last))
+
+    def _repeat_allowance(self, on: _Online) -> int:
+        """The longest run of exact repeats calibration (or the operator's
+        ``repeat_allowance``) says is no evidence for ``lower`` (module doc, 5.)."""
+        return max(2 * on.repeats, self.config.repeat_allowance)
 
     def _repeat_allowed(self, on: _Online) -> int:
-        """The longest run of exact repeats that is no evidence for ``lower`` (module doc, 5.)."""
-        return max(2 * on.repeats, self.config.repeat_allowance, on.learned_repeats)
+        """:meth:`_repeat_allowance`, or the learned allowance where it is longer."""
+        return max(self._repeat_allowance(on), on.learned_repeats)
 
     def _repeat_step(self, on: _Online, y: np.ndarray) -> bool:
         """Count this online sample's run of exact repeats (before the tests read it) and
@@ -1693,7 +1693,7 @@ class StreamDetector:
         cfg = self.config
         if self._repeats_last(y):
             on.repeat_run += 1
-            if on.repeat_run > max(2 * on.repeats, cfg.repeat_allowance):
+            if on.repeat_run > self._repeat_allowance(on):
                 on.last_hold_k = self.k
             return False
         run, on.repeat_run = on.repeat_run, 0
@@ -1774,10 +1774,8 @@ class StreamDetector:
         D = np.asarray([d for d, _ in kept]).reshape(-1, self.m)
         R_1 = R[[at for _, at in kept]].reshape(-1, self.m)  # the same samples' residuals
         self._guard_look_back(R, Y_all[:T_c])
-        spikes = np.zeros(R.shape[0], dtype=bool)
-        spikes[[at for at in self._cal_spikes if at < T_c]] = True
-        void = np.zeros(R.shape[0], dtype=bool)
-        void[[at for at in self._cal_void if at < T_c]] = True
+        spikes = _positions(self._cal_spikes, R.shape[0])
+        void = _positions(self._cal_void, R.shape[0])
         self._clear_window()
         if self.paper:
             self._calibrate_paper(R)
@@ -2274,12 +2272,13 @@ class GuardBounds:
     the spike bound ``k2`` on the statistic ``sum((r - centre)^2 / sd^2)`` and the largest
     ordinary statistic ``peak`` (updated by the caller as the window grows)."""
 
-    __slots__ = ("centre", "inv_sd", "k2", "peak", "z1")
+    __slots__ = ("centre", "inv_sd", "k2", "peak")
+
+    #: a channel beyond this many sd gets the forecast in a spike (the 1e-6 radius of one)
+    z1 = float(np.sqrt(stats.chi2.isf(CAL_GUARD_P, 1)))
 
     def __init__(self, centre: np.ndarray, inv_sd: np.ndarray, k2: float, peak: float):
         self.centre, self.inv_sd, self.k2, self.peak = centre, inv_sd, k2, peak
-        #: a channel beyond this many sd gets the forecast in a spike (the 1e-6 radius of one)
-        self.z1 = float(np.sqrt(stats.chi2.isf(CAL_GUARD_P, 1)))
 
     def judge(self, r: np.ndarray) -> tuple[float, np.ndarray | None]:
         """The statistic of residual ``r`` and, where it is a spike (beyond ``k2`` and
@@ -2291,6 +2290,13 @@ class GuardBounds:
             return stat, None
         far = np.abs(z) > self.z1
         return stat, far if far.any() else self.inv_sd > 0
+
+
+def _positions(at: list[int], n: int) -> np.ndarray:
+    """A mask of ``n`` samples, True at the positions ``at`` below ``n``."""
+    mask = np.zeros(n, dtype=bool)
+    mask[[i for i in at if i < n]] = True
+    return mask
 
 
 def guard_bounds(R: np.ndarray) -> GuardBounds:
