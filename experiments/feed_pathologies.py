@@ -11,12 +11,20 @@ limit for stretches, a counter that wraps, a mains-hum harmonic aliased at the s
 a slowly drifting transducer, jittered timing (a sample that is sometimes the previous
 one, a delivery that repeats), a channel reported by exception (it changes only when the
 signal has moved by more than a deadband) and two channels polled at 1 Hz among 50 Hz ones
-(held between polls). Every sample is nominal, so every alarm is a false alarm:
+(held between polls). ``--kinds held-out`` runs eight more, written after the detector as a
+check no session tuned on (2026-12-25): an energy register at 1e6 and an offset channel sent
+as float32, Student-t sensor noise, a lightly damped 0.7 Hz mode kicked every 20 s or so, a
+communication outage holding the whole vector for 1-3 s every two minutes or so, samples
+delivered out of order, one transducer recalibrated (its gain 1 % up, a real change: one
+alarm at its onset is right, a run is not), sensor noise doubling and halving every few
+minutes, and a channel time-stamped 25 samples late. Every sample is nominal but the
+recalibration's, so every other alarm is a false alarm:
 the script reports the nominal alarm rate against alpha_s, the longest run of consecutive
 alarms and the alarms by test, forecaster ``ar``.
 
     .venv/bin/python experiments/feed_pathologies.py                  # alpha_s 0.001, 2 seeds
     .venv/bin/python experiments/feed_pathologies.py --alpha-s 0.005 --seeds 3
+    .venv/bin/python experiments/feed_pathologies.py --kinds held-out --seeds 3 --samples 45000
 """
 
 from __future__ import annotations
@@ -107,17 +115,70 @@ def feed(kind: str, N: int, rng: np.random.Generator, m: int = 8) -> np.ndarray:
         knots = np.arange(0, N, 5)
         t = np.arange(N)
         return np.stack([np.interp(t, knots, y[knots, j]) for j in range(m)], axis=1)
+    return _held_out(kind, y, noise, rng)
+
+
+def _held_out(kind: str, y: np.ndarray, noise: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The kinds of :data:`HELD_OUT`, written after the detector (module docstring)."""
+    N, m = y.shape
+    if kind == "float32-offset":  # an energy register at 1e6 and a -5e4 offset, sent as float32
+        y = y + noise
+        y[:, 0] += 1e6
+        y[:, 1] -= 5e4
+        return y.astype(np.float32).astype(float)
+    if kind == "student-t":  # sensor noise Student-t with 3 degrees of freedom, every channel
+        return y + 0.05 * rng.standard_t(3, (N, m)) / np.sqrt(3.0)
+    if kind == "ringdown":  # a 0.7 Hz mode (damping 3 %) kicked about every 20 s, every channel
+        w, zeta, dt = 2 * np.pi * 0.7, 0.03, 0.02
+        r = np.exp(-zeta * w * dt)
+        a1, a2 = 2 * r * np.cos(w * dt * np.sqrt(1 - zeta**2)), -(r**2)
+        kicks = (rng.random(N) < 1 / 1000) * rng.normal(0, 0.5, N)
+        x = np.zeros(N)
+        for k in range(2, N):
+            x[k] = a1 * x[k - 1] + a2 * x[k - 2] + kicks[k]
+        return y + noise + np.outer(x, rng.normal(0, 1, m))
+    if kind == "outage":  # the vector holds its last value for 1-3 s about every 2 minutes
+        y = y + noise
+        starts = np.flatnonzero(rng.random(N) < 1 / 6000)
+        for s in starts[starts > 0]:
+            y[s : s + rng.integers(50, 151)] = y[s - 1]
+        return y
+    if kind == "reorder":  # 1 % of samples delivered after their successor
+        y = y + noise
+        for k in np.flatnonzero(rng.random(N - 1) < 0.01):
+            y[[k, k + 1]] = y[[k + 1, k]]
+        return y
+    if kind == "gain-recal":  # channel 0's transducer recalibrated once: its gain up 1 %
+        y = y + noise
+        s = int(rng.integers(N // 2, N))
+        y[s:, 0] *= 1.01
+        return y
+    if kind == "noise-regimes":  # sensor noise doubling and halving every 1-3 minutes
+        sd = np.ones(N)
+        k, loud = 0, False
+        while k < N:
+            n = int(rng.integers(3000, 9000))
+            sd[k : k + n] = 2.0 if loud else 1.0
+            k, loud = k + n, not loud
+        return y + noise * sd[:, None]
+    if kind == "lagged":  # channel 0 time-stamped 25 samples late (a misaligned clock)
+        y = y + noise
+        y[25:, 0] = y[:-25, 0].copy()
+        return y
     raise ValueError(f"unknown kind {kind!r}")
 
 
 KINDS = ("duplicate", "computed-total", "common-mode", "coloured", "heteroscedastic", "scales",
          "clipping", "wrapping-counter", "hum", "drift", "jitter", "deadband",
          "slow-channels", "upsampled", "interpolated")  # fmt: skip
+#: kinds written after the detector, as a check no session tuned on (``--kinds held-out``)
+HELD_OUT = ("float32-offset", "student-t", "ringdown", "outage", "reorder", "gain-recal",
+            "noise-regimes", "lagged")  # fmt: skip
 
 
 def run(kinds: list[str], seed: int, N: int, params: dict, m: int = 8) -> list[dict]:
     """All kinds of one seed stepped together (one forecaster batch per sample)."""
-    Y = [feed(k, N, np.random.default_rng([seed, KINDS.index(k)]), m) for k in kinds]
+    Y = [feed(k, N, np.random.default_rng([seed, (KINDS + HELD_OUT).index(k)]), m) for k in kinds]
     dets = [StreamDetector(DetectorConfig(m=y.shape[1], **params)) for y in Y]
     ar = ARForecaster()
     alarms: list[list[bool]] = [[] for _ in kinds]
@@ -156,7 +217,7 @@ def main() -> None:
     p.add_argument("--seeds", type=int, default=2)
     p.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. + seeds - 1")
     p.add_argument("--samples", type=int, default=15000, help="per feed (50 Hz: 5 minutes)")
-    p.add_argument("--kinds", default=",".join(KINDS))
+    p.add_argument("--kinds", default=",".join(KINDS), help="comma-separated, or held-out")
     p.add_argument("--channels", type=int, default=8, help="channels per feed")
     p.add_argument("--json", default=None, help="write the rows here")
     args = p.parse_args()
@@ -167,7 +228,8 @@ def main() -> None:
     )
     rows = []
     for seed in range(args.first_seed, args.first_seed + args.seeds):
-        rows += run(args.kinds.split(","), seed, args.samples, params, args.channels)
+        kinds = list(HELD_OUT) if args.kinds == "held-out" else args.kinds.split(",")
+        rows += run(kinds, seed, args.samples, params, args.channels)
     n = a = worst = 0
     for r in rows:
         n, a, worst = n + r["online"], a + r["alarms"], max(worst, r["longest"])
