@@ -176,7 +176,18 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    (a reference mostly of ties at zero ranks every moving sample at its top, and the upper
    CUSUM then alarmed every few dozen samples of a noisy stretch: 3.0-3.5 % of the online
    steps of two series of ``experiments/univariate.py``, 0.03-0.09 % after), and with fewer
-   than :data:`MIN_MOVING` of those both CUSUMs are off, with the reason.
+   than :data:`MIN_MOVING` of those both CUSUMs are off, with the reason. A hold the
+   allowance covers (calibration's, the operator's or a learned one) is no evidence for the
+   replay fingerprint either (since 2026-12-25): a hold matches itself at every lag, so a
+   continuous feed whose link dropped for 1-3 s now and then, the whole vector held, was
+   flagged by ``replay`` for each outage whatever the allowance, and with the held samples
+   kept out of ``B`` by step and CUSUM alarms too (6.73x and 23.35x alpha_s over 15 minutes
+   with ``repeat_allowance`` above the outages' length, 1.08x and 1.39x with this;
+   ``experiments/feed_pathologies.py --kinds held-out``, ``outage``). Calibration's
+   near-match rate leaves the holds out for the same reason: one outage inside the window
+   had turned the fingerprint off for the stream's life. Leakage, stated: the same as for
+   ``lower``, a freeze up to the allowance is not flagged by ``replay``; a longer one is, once
+   it outlasts it (the fingerprint's runs kept counting meanwhile, so at once).
 6. *Thresholds that hold for hours* (:mod:`.adaptive`): ``step`` compares ``g_s`` with
    ``tau_s s c`` and each CUSUM its sum with its threshold times its own factor, every factor
    in ``[adapt_min, adapt_max]`` (0.5, raised to its chi-square guard, and 8; the CUSUMs'
@@ -632,8 +643,8 @@ class DetectorParams(BaseModel):
         default=0,
         ge=0,
         description="runs of exact repeats of the sample vector up to this many samples are "
-        "no evidence for `lower` (a feed known to stall or hold its value; 0: twice the "
-        "longest run of the calibration window alone)",
+        "no evidence for `lower` or `replay` (a feed known to stall or hold its value; 0: "
+        "twice the longest run of the calibration window alone)",
     )
     calibration_guard: bool = Field(
         default=True,
@@ -647,8 +658,8 @@ class DetectorParams(BaseModel):
         default=REPEAT_LEARN, ge=0, le=1000,
         description="after this many holds (runs of exact repeats longer than the allowance, "
         "each flagged by `lower`) that ended with the feed moving again, runs up to twice the "
-        "longest of them (at most 4 T_c) are no evidence for `lower` (event repeats_learned; "
-        "0: never)",
+        "longest of them (at most 4 T_c) are no evidence for `lower` or `replay` (event "
+        "repeats_learned; 0: never)",
     )  # fmt: skip
     handover: bool = Field(
         default=True,
@@ -1205,7 +1216,7 @@ class StreamDetector:
             # (tracking follows a loud regime; coming back to calibration's noise is no freeze)
             c = max(1.0, on.mismatch)
             z = z_up if s == c == 1.0 else on.scores(g_s * c)
-            if 0 < on.repeat_run <= self._repeat_allowed(on):
+            if self._hold_allowed(on):
                 z = 0.0  # a repeat no longer than calibration's: neutral for `lower`
             up, low = on.cusum.update(z_up, z, factor(on.adaptive_cusum), factor(on.adaptive_lower))
             if on.adaptive_cusum is not None:
@@ -1377,7 +1388,7 @@ class StreamDetector:
                     independent.append("subspace_cusum")
         if on.replay is not None:
             hit, _, _ = on.replay.update(y_tilde)
-            if hit:
+            if hit and not self._hold_allowed(on):  # an allowed hold is no replay (5.)
                 independent.append("replay")
         moved = not on.all_active and bool(
             np.any(np.abs(r[~on.active]) > on.degenerate_tol)
@@ -1686,6 +1697,11 @@ class StreamDetector:
         """:meth:`_repeat_allowance`, or the learned allowance where it is longer."""
         return max(self._repeat_allowance(on), on.learned_repeats)
 
+    def _hold_allowed(self, on: _Online) -> bool:
+        """This sample is inside a run of exact repeats no longer than :meth:`_repeat_allowed`:
+        no evidence for ``lower`` or ``replay`` (module doc, 5.)."""
+        return 0 < on.repeat_run <= self._repeat_allowed(on)
+
     def _repeat_step(self, on: _Online, y: np.ndarray) -> bool:
         """Count this online sample's run of exact repeats (before the tests read it) and
         learn from the holds that end (module doc, 5.); True where the allowance grew at
@@ -1920,7 +1936,10 @@ class StreamDetector:
             on.parity = _parity(cfg, int(on.active.sum()))
         if "replay" in tests:
             eps = 1e-2
-            p0 = ReplayFingerprint.near_match_rate(Y, d, cfg.replay_history, eps)
+            # the holds (exact repeats of the previous vector) left out: online, a hold up to
+            # twice calibration's longest is no replay (module doc, 5.), so one communication
+            # outage held in the window does not turn the fingerprint off for good
+            p0 = ReplayFingerprint.near_match_rate(Y[~repeat], d, cfg.replay_history, eps)
             if p0 > 1e-3:
                 on.off["replay"] = f"samples repeat in calibration (near-match rate {p0:.2g})"
             else:

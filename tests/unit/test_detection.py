@@ -461,6 +461,51 @@ def test_a_repeat_allowance_keeps_known_stalls_quiet_and_flags_a_longer_freeze()
     assert freeze[:120].sum() == 0 and freeze[150:].mean() >= 0.9
 
 
+def test_an_allowed_hold_of_the_whole_vector_is_no_replay_and_a_longer_freeze_is():
+    """A continuous feed whose link drops now and then, the last sample vector held for 60
+    samples (a communication outage): with ``repeat_allowance=120`` no test fires inside an
+    outage (the replay fingerprint, which matches a hold at every lag, was the one that
+    still did); a freeze of 400 samples is flagged by ``lower`` and ``replay`` once it
+    outlasts the allowance. One such outage inside the calibration window leaves the
+    fingerprint on (its near-match rate counts the samples that moved) and makes later
+    outages up to twice as long neutral, while a replay of a recorded stretch is caught."""
+    rng = np.random.default_rng(17)
+    n, m = 4000, 4
+    y = ou_channels(n, m, rng, tau=200.0, noise=0.05)
+    outages = (1200, 1800, 2400)
+    for k in outages:
+        y[k : k + 60] = y[k - 1]
+    k_f = 3000
+    y[k_f : k_f + 400] = y[k_f - 1]
+    ar = make_forecaster("ar")
+    fired = {}
+    for allowance in (0, 120):
+        cfg = DetectorConfig(m=m, L=30, T_c=500, alpha_s=0.005, repeat_allowance=allowance,
+                             repeat_learn=0)  # fmt: skip
+        det = StreamDetector(cfg)
+        steps = [det.step(v, ar) for v in y]
+        assert det._on.replay is not None
+        fired[allowance] = steps
+    inside = {a: [t for k in outages for s in v[k : k + 60] for t in s.tests]
+              for a, v in fired.items()}  # fmt: skip
+    assert inside[120] == [] and inside[0].count("replay") >= 60, inside
+    freeze = fired[120][k_f : k_f + 400]
+    assert not any(s.tests for s in freeze[:120])
+    for test in ("lower", "replay"):
+        assert np.mean([test in s.tests for s in freeze[150:]]) >= 0.9, test
+
+    z = ou_channels(n, m, rng, tau=200.0, noise=0.05)
+    z[300:350] = z[299]  # an outage of 50 samples in the calibration window
+    for k in (1500, 2500):
+        z[k : k + 90] = z[k - 1]  # later outages up to twice as long
+    z[3200:3400] = z[3000:3200]  # a replay of the 200 samples before it
+    det = StreamDetector(DetectorConfig(m=m, L=30, T_c=500, alpha_s=0.005, repeat_learn=0))
+    steps = [det.step(v, ar) for v in z]
+    assert det._on.repeats == 50 and det._on.replay is not None
+    assert not [t for k in (1500, 2500) for s in steps[k : k + 90] for t in s.tests]
+    assert np.mean(["replay" in s.tests for s in steps[3220:3400]]) >= 0.9
+
+
 def test_a_level_change_costs_its_onset_and_the_resync_not_a_ringing_run():
     """A plant's abrupt event (a level step on two of four channels, 30 noise sd) is alarmed
     at its onset and re-synchronised ``resync_after`` samples later (``resync_level``):
