@@ -287,14 +287,24 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    two levels is no spike). Its forecast stands in ``B`` on the channels beyond the 1e-6
    radius of one (4.9 sd; every channel where none is), the raw ring keeping the
    measurement, as an alarm's does online. Up to ``resync_after`` = 3 spikes in a row are
-   a burst of bad data, protected; one more makes the run a step's onset, not bad data:
-   its samples go back into ``B`` as measured, their residuals after the first become
-   those against the raw buffer's forecasts (which the batch forecasts beside ``B``'s
-   while a run lasts, as in quarantine: the window holds what it would have held without
-   the guard; voided where a caller gives no raw forecast), and the guard waits for a
-   sample that is no spike. A protected sample whose cross-fitted score exceeds
-   :data:`CAL_GUARD_GROSS` = 10 times the step threshold of the window's other scores, one
-   that alone would set the threshold, is left out of ``sigma_hat``, the cross-fitted
+   a burst of bad data, protected, and so is a longer run, up to ``L`` samples, whose
+   samples repeat one value exactly on their spiked channels (a frame: a dropout the
+   historian filled with zeros or a sentinel, sample after sample); one spike more makes
+   the run a step's onset, not bad data: its samples go back into ``B`` as measured,
+   their residuals after the first become those against the raw buffer's forecasts
+   (which the batch forecasts beside ``B``'s while a run lasts, as in quarantine: the
+   window holds what it would have held without the guard; voided where a caller gives
+   no raw forecast), and the guard waits for a sample that is no spike; a frame the
+   window ends inside is a step where it is longer than ``resync_after``. Frames since
+   2026-12-25: a dropout of 4 to 15 zeros (80-300 ms at 50 Hz) had gone into the window as
+   a step's onset and held the step test at 0.02-0.04 % against its share of 0.25 %
+   (0.33-0.37 % now, two seeds). Every run up to ``L`` as a burst was tried and not
+   adopted: a feed whose own bursts move (clipped CPU load,
+   ``experiments/univariate.py``, ``cpu``) had them set aside and alarmed on each online,
+   1.6-2.6 % at 4 of 18 seeds (0.1-0.5 % before, alpha_s 0.5 %). A protected sample
+   whose cross-fitted score exceeds :data:`CAL_GUARD_GROSS` = 10 times the step
+   threshold of the window's other scores, one that alone would set the threshold, is
+   left out of ``sigma_hat``, the cross-fitted
    covariances and the scores the thresholds and references come from (counted:
    ``calibration_spikes``); with its score kept the 30-sd spike still put ``tau_s`` at 84.
    A frame of zeros for one sample or two in a six-channel window had the covariance take
@@ -1601,7 +1611,8 @@ class StreamDetector:
         """Module doc, 10.: the channels on which calibration residual ``r`` (the newest
         of the window, of sample ``y``) is a spike (:class:`GuardBounds`), None where it is
         none, the guard is off, or fewer than :data:`CAL_GUARD_MIN` residuals came before
-        it. Up to ``resync_after`` spikes in a row are a burst of bad data, protected; one
+        it. Up to ``resync_after`` spikes in a row are a burst of bad data, protected, and
+        so is a frame of one repeated value up to ``L`` samples (:meth:`_frame_held`); one
         more makes the run a step of the plant: its samples go back into ``B`` as measured,
         their residuals after the first become those against the raw buffer's forecasts
         (``y_hat_raw``, which the batch forecasts beside ``B``'s while a run lasts: what the
@@ -1620,20 +1631,37 @@ class StreamDetector:
             if spiked is None:
                 self._cal_run, self._cal_raw = 0, []  # a run that ended was a burst
             return None
-        if self._cal_run < max(1, cfg.resync_steps):
+        if self._cal_run < max(1, cfg.resync_steps) or (
+            self._cal_run < cfg.L and self._frame_held(y, spiked)
+        ):
             if self._cal_run:
                 self._cal_raw.append((n - 1, None if y_hat_raw is None else y - y_hat_raw))
             self._cal_run += 1
             self._cal_spikes.append(n - 1)
             return spiked
         # one spike more than a burst: the run was a step's onset, taken as measured
-        run = self._cal_run
+        self._cal_raw.append((n - 1, None if y_hat_raw is None else y - y_hat_raw))
+        self._readmit_run()
+        return None
+
+    def _frame_held(self, y: np.ndarray, spiked: np.ndarray) -> bool:
+        """Module doc, 10.: ``y`` repeats the previous measurement exactly on the channels
+        it is a spike on (a dropout the historian filled with zeros or a sentinel value,
+        sample after sample), so a run of spikes goes on as one burst of bad data."""
+        last = self._B_raw.newest()
+        return bool(np.array_equal(y[spiked], last[spiked]))
+
+    def _readmit_run(self) -> None:
+        """Module doc, 10.: the guard's current run of spikes was a step of the plant: its
+        samples go back into ``B`` as measured and their residuals after the first become
+        the raw forecasts' (voided where none was given)."""
+        run, g = self._cal_run, self._cal_robust
+        assert g is not None and run > 0  # a run: the guard has its bounds
         self._B.copy_newest(self._B_raw, run)
         self.ahead = None
         for at in self._cal_spikes[-run:]:
             g.peak = max(g.peak, g.judge(self._r[at])[0])
         del self._cal_spikes[-run:]
-        self._cal_raw.append((n - 1, None if y_hat_raw is None else y - y_hat_raw))
         for at, r_raw in self._cal_raw:
             if r_raw is None:
                 self._cal_void.append(at)
@@ -1643,7 +1671,6 @@ class StreamDetector:
                 self._r_h[j] = self._r_h[j] + self._r[at] - r_raw
             self._r[at] = r_raw
         self._cal_run, self._cal_raw = -1, []
-        return None
 
     def _guard_look_back(self, R: np.ndarray, Y: np.ndarray) -> None:
         """Module doc, 10.: the window's first :data:`CAL_GUARD_MIN` residuals (of ``R``,
@@ -1784,6 +1811,8 @@ class StreamDetector:
         when the fit ran); the measurements since, the newest included, seed what follows
         the stream in time (the replay fingerprint's ring, a set-aside channel's level)."""
         T_c = self.config.calibration_length
+        if self._cal_run > max(1, self.config.resync_steps):
+            self._readmit_run()  # a run the window ended inside: longer than a resync, a step
         Y_all = np.asarray(self._y)
         R = np.asarray(self._r[:T_c])
         kept = [(d, at) for d, at in zip(self._r_h, self._r_h_at, strict=True) if at < T_c]

@@ -127,13 +127,15 @@ def test_a_spike_before_the_guard_has_a_bound_is_judged_later():
 
 
 def test_a_frame_of_zeros_in_the_window_is_a_spike_of_the_whole_vector():
-    """A dropout the historian wrote as zeros on all six channels, for one sample and for
-    two: each channel only 10 sd out (below what one channel alone needs, 12.4 sd for six),
-    the vector far out. Without the guard the window's covariance took the frame's common
-    move and the step test ran at 0.04-0.06 % against its share of 0.25 %; with it the
-    frame's samples are set aside (a burst of up to ``resync_after`` bad samples) and the
-    threshold is the clean window's."""
-    for n0 in (1, 2):
+    """A dropout the historian wrote as zeros on all six channels, for one sample, two and
+    eight: each channel only 10 sd out (below what one channel alone needs, 12.4 sd for
+    six), the vector far out. Without the guard the window's covariance took the frame's
+    common move and the step test ran at 0.04-0.06 % against its share of 0.25 %; with it
+    the frame's samples are set aside (a burst of bad data: up to ``resync_after`` spikes,
+    or a frame of one repeated value for up to ``L``; eight zeros had been taken as a
+    step's onset, 0.02-0.04 %, until 2026-12-25) and the threshold is the clean window's.
+    A burst of eight samples that move (a feed's own bursts) is still taken as measured."""
+    for n0 in (1, 2, 8):
         Y = ar1(6000, 6, 7)
         clean, _ = run(Y[:600])
         Y[400 : 400 + n0] = 0.0
@@ -143,3 +145,8 @@ def test_a_frame_of_zeros_in_the_window_is_a_spike_of_the_whole_vector():
         assert det.calibration_spikes == n0
         assert abs(det.tau_s / clean.tau_s - 1) < 0.1
         assert 0.0015 < step_rate(steps) < 0.006, step_rate(steps)
+    Y = ar1(600, 6, 7)
+    Y[400:408] -= 10.0 + np.random.default_rng(1).normal(size=(8, 6))  # moving, not a frame
+    det, _ = run(Y)
+    off, _ = run(Y, calibration_guard=False)
+    assert det.calibration_spikes == 0 and abs(det.tau_s / off.tau_s - 1) < 1e-9
