@@ -184,10 +184,12 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    kept out of ``B`` by step and CUSUM alarms too (6.73x and 23.35x alpha_s over 15 minutes
    with ``repeat_allowance`` above the outages' length, 1.08x and 1.39x with this;
    ``experiments/feed_pathologies.py --kinds held-out``, ``outage``). Calibration's
-   near-match rate leaves the holds out for the same reason: one outage inside the window
-   had turned the fingerprint off for the stream's life. Leakage, stated: the same as for
-   ``lower``, a freeze up to the allowance is not flagged by ``replay``; a longer one is, once
-   it outlasts it (the fingerprint's runs kept counting meanwhile, so at once).
+   near-match rate leaves the holds out for the same reason (one outage inside the window
+   had turned the fingerprint off for the stream's life), except where the window held its
+   vector on more than :data:`HELD_FRACTION` of its samples: its few moves measure
+   nothing. Leakage, stated: the same as for ``lower``, a freeze up to the allowance is not
+   flagged by ``replay``; a longer one is, once it outlasts it (the fingerprint's runs kept
+   counting meanwhile, so at once).
 6. *Thresholds that hold for hours* (:mod:`.adaptive`): ``step`` compares ``g_s`` with
    ``tau_s s c`` and each CUSUM its sum with its threshold times its own factor, every factor
    in ``[adapt_min, adapt_max]`` (0.5, raised to its chi-square guard, and 8; the CUSUMs'
@@ -1967,8 +1969,11 @@ class StreamDetector:
             eps = 1e-2
             # the holds (exact repeats of the previous vector) left out: online, a hold up to
             # twice calibration's longest is no replay (module doc, 5.), so one communication
-            # outage held in the window does not turn the fingerprint off for good
-            p0 = ReplayFingerprint.near_match_rate(Y[~repeat], d, cfg.replay_history, eps)
+            # outage held in the window does not turn the fingerprint off for good; a window
+            # that mostly held keeps them (its few moves measure nothing: a univariate feed
+            # with 2 of 500 that moved had its fingerprint on and fire at a noisy stretch)
+            Y_p0 = Y if held else Y[~repeat]
+            p0 = ReplayFingerprint.near_match_rate(Y_p0, d, cfg.replay_history, eps)
             if p0 > 1e-3:
                 on.off["replay"] = f"samples repeat in calibration (near-match rate {p0:.2g})"
             else:

@@ -468,7 +468,8 @@ def test_an_allowed_hold_of_the_whole_vector_is_no_replay_and_a_longer_freeze_is
     still did); a freeze of 400 samples is flagged by ``lower`` and ``replay`` once it
     outlasts the allowance. One such outage inside the calibration window leaves the
     fingerprint on (its near-match rate counts the samples that moved) and makes later
-    outages up to twice as long neutral, while a replay of a recorded stretch is caught."""
+    outages up to twice as long neutral, while a replay of a recorded stretch is caught; a
+    window that mostly held keeps it off."""
     rng = np.random.default_rng(17)
     n, m = 4000, 4
     y = ou_channels(n, m, rng, tau=200.0, noise=0.05)
@@ -504,6 +505,13 @@ def test_an_allowed_hold_of_the_whole_vector_is_no_replay_and_a_longer_freeze_is
     assert det._on.repeats == 50 and det._on.replay is not None
     assert not [t for k in (1500, 2500) for s in steps[k : k + 90] for t in s.tests]
     assert np.mean(["replay" in s.tests for s in steps[3220:3400]]) >= 0.9
+    # a window that mostly held (a value every 10 samples): its few moves measure nothing,
+    # the holds count and the fingerprint is off, as the CUSUMs' reference is
+    held = np.repeat(rng.normal(0, 1, (n // 10, m)), 10, axis=0)
+    det = StreamDetector(DetectorConfig(m=m, L=30, T_c=500, alpha_s=0.005))
+    for v in held[:700]:
+        det.step(v, ar)
+    assert det._on.replay is None and "replay" in det._on.off
 
 
 def test_a_level_change_costs_its_onset_and_the_resync_not_a_ringing_run():
