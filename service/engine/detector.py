@@ -322,16 +322,26 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    with it in the context are voided (the same AR(1) series with its spike at sample 45,
    49, 50, 51 or 60 instead, three seeds each: without the guard ``tau_s`` 55-454 and
    0.00-0.03 % alarms; with it 9.2-12.5 and 0.20-0.43 % at 14 of the 15, and 25 and 0.20 %
-   where the spike was the warmup's last sample). Bounds tried first, each measured and
-   changed (``experiments/calibration-guard-2026-12-25.md``): 10 robust sd (1.4826 MAD) on
-   every ``m`` protected 1-3 samples a window of the realistic grids' Student-t sensors,
+   where the spike was the warmup's last sample). That one is no residual, and the
+   forecast of the next sample can get it right by chance: its echo two samples on was the
+   spike, and the echo before it (8 sd) set ``tau_s`` at 25 (no step alarm in 2,449
+   online samples). A spike among the first ``L`` whose measurement moved less than half
+   its residual, with no measurement of the window before it beyond the one-channel
+   bound, is the forecast's echo of the warmup's end, and the residuals before it are
+   voided too (:meth:`StreamDetector._echo_of_warmup`, since 2026-12-25: 18 of 18
+   seed-positions at samples 49-51, six seeds, ``tau_s`` within 4 % of the clean
+   window's; without the second condition the catch-up after a level shift in the window
+   was taken for one, and a ``shifts`` series moved 0.26 -> 0.17 %). Bounds tried first,
+   each measured and changed (``experiments/calibration-guard-2026-12-25.md``): 10 robust
+   sd (1.4826 MAD) on every ``m`` protected 1-3 samples a window of the realistic grids'
+   Student-t sensors,
    and their 3-minute rates rose (0.91 -> 0.97x, 1.15 -> 1.21x, the water network 1.07 ->
    1.18x); the MAD scaled to ``m`` made every fifth sample of a historian's interpolation a
    spike (0.65 -> 0.07x); without the peak rule a coarse quantiser's flicker was (the
    coarse tank at seed 21 0.86 -> 1.17x, at seed 3 0.37 -> 0.32x); one channel at a time
    missed the frame of zeros. Not covered: a burst of more than ``resync_after`` bad samples
-   (taken as a step's onset), and a channel whose 95th percentile is 0 (it holds its value:
-   left alone). Cost, calibration only
+   that move (taken as a step's onset), and a channel whose 95th percentile is 0 (it holds
+   its value: left alone). Cost, calibration only
    (``benchmarks/calibration_guard_cost.py``, 34 channels, two runs beside other work):
    8.3-13.1 us a calibration step against 3.1-3.2 us without it, the fit 5.7-10.4 ms
    against 4.9-6.2 ms (the bounds refreshed every 64 residuals instead of as the window
@@ -1682,7 +1692,9 @@ class StreamDetector:
         after them (where there are :data:`CAL_GUARD_MIN` of those). Each spike there that
         is not a step's onset (a measurement that jumped beyond the bound and whose next
         sample holds it) is marked, and the ``L`` residuals after it are voided (made with
-        it in the context, or by a forecaster still echoing a spike of the warmup's end).
+        it in the context, or by a forecaster still echoing a spike of the warmup's end);
+        where the spike is among the first ``L`` and an echo of the warmup's end
+        (:meth:`_echo_of_warmup`), the residuals before it are too.
         Judged online at ``2 CAL_GUARD_MIN + L`` residuals instead, against only 64 after
         them, the feed that saturates (``experiments/feed_pathologies.py``, ``clipping`` at
         seed 0) had two false spikes and 100 residuals voided (0.63 -> 0.47x alpha_s)."""
@@ -1708,6 +1720,20 @@ class StreamDetector:
                     continue  # a step's onset (and its catch-up): taken as measured
             self._cal_spikes.append(i)
             self._cal_void.extend(range(i + 1, i + L + 1))
+            if i and i < L and self._echo_of_warmup(R, Y, i, c, g):
+                self._cal_void.extend(range(i))  # in the same context as the spike
+
+    @staticmethod
+    def _echo_of_warmup(
+        R: np.ndarray, Y: np.ndarray, i: int, c: np.ndarray, g: GuardBounds
+    ) -> bool:
+        """Module doc, 10.: look-back spike ``i`` (its channels ``c``) is the forecast's, not
+        the measurement's (it moved less than half its residual), and no measurement of the
+        window up to it jumped beyond the one-channel bound: an echo of the warmup's end."""
+        if not np.all(np.abs(Y[i, c] - Y[i - 1, c]) < 0.5 * np.abs(R[i, c])):
+            return False
+        moves = np.abs(np.diff(Y[: i + 1, c], axis=0)) * g.inv_sd[c]
+        return not bool((moves > g.z1).any())
 
     def _repeats_last(self, y: np.ndarray) -> bool:
         """``y`` equals the previous measurement exactly, on every channel (the first

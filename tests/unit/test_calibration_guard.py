@@ -114,7 +114,7 @@ def test_a_spike_before_the_guard_has_a_bound_is_judged_later():
     judged at the fit, against the residuals more than ``L`` after it, the ``L`` residuals
     made with it in the context are voided, and the thresholds are those of the clean
     window (without the guard the stream is blind: no step alarm in 3,449 online
-    samples)."""
+    samples). A spike at the warmup's last sample is judged by its echo."""
     Y = ar1(4000, 1, 6)
     clean, _ = run(Y[:600])
     Y[70, 0] += 30.0
@@ -122,6 +122,16 @@ def test_a_spike_before_the_guard_has_a_bound_is_judged_later():
     assert off.tau_s > 5 * clean.tau_s and step_rate(off_steps) == 0.0
     det, steps = run(Y)
     assert det.calibration_spikes == 1
+    assert abs(det.tau_s / clean.tau_s - 1) < 0.1
+    assert 0.001 < step_rate(steps) < 0.006
+    # the warmup's last sample (50): it is no residual, and the forecast of the next got it
+    # right by chance; its echo two samples on is the spike, whose measurement hardly
+    # moved, so the residuals before it (the same context) are voided too: tau_s 25 and no
+    # step alarm in 2,449 online samples before 2026-12-25
+    Y = ar1(3000, 1, 2)
+    clean, _ = run(Y[:600])
+    Y[50, 0] += 30.0
+    det, steps = run(Y)
     assert abs(det.tau_s / clean.tau_s - 1) < 0.1
     assert 0.001 < step_rate(steps) < 0.006
 
