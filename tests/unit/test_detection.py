@@ -436,6 +436,19 @@ def test_a_calibration_window_that_held_its_value_turns_the_cusums_off_with_the_
     assert short._on.cusum is not None  # a short window that moved keeps them (T_c < 100)
 
 
+#: where :func:`with_holds_and_a_freeze` holds a feed for 60 samples, and freezes it for 400
+HOLDS, FREEZE_AT = (1200, 1800, 2400), 3000
+
+
+def with_holds_and_a_freeze(y: np.ndarray) -> np.ndarray:
+    """``y`` holding its previous sample vector for 60 samples at each of :data:`HOLDS` (a
+    stall, an outage) and for 400 from :data:`FREEZE_AT` (a freeze), in place."""
+    for k in HOLDS:
+        y[k : k + 60] = y[k - 1]
+    y[FREEZE_AT : FREEZE_AT + 400] = y[FREEZE_AT - 1]
+    return y
+
+
 def test_a_repeat_allowance_keeps_known_stalls_quiet_and_flags_a_longer_freeze():
     """A metric feed that stalls for 60 samples now and then (``repeat_allowance=120``, the
     operator's knowledge of the feed): no ``lower`` alarm in any stall, where the default
@@ -443,11 +456,8 @@ def test_a_repeat_allowance_keeps_known_stalls_quiet_and_flags_a_longer_freeze()
     rng = np.random.default_rng(15)
     n = 4000
     y = (200 + np.cumsum(rng.normal(0, 1, n)) * 0.3 + rng.normal(0, 3, n)).round()[:, None]
-    stalls = (1200, 1800, 2400)
-    for k in stalls:
-        y[k : k + 60] = y[k - 1]
-    k_f = 3000
-    y[k_f : k_f + 400] = y[k_f - 1]
+    stalls, k_f = HOLDS, FREEZE_AT
+    y = with_holds_and_a_freeze(y)
     ar = make_forecaster("ar")
     lower = {}
     for allowance in (0, 120):
@@ -472,12 +482,8 @@ def test_an_allowed_hold_of_the_whole_vector_is_no_replay_and_a_longer_freeze_is
     window that mostly held keeps it off."""
     rng = np.random.default_rng(17)
     n, m = 4000, 4
-    y = ou_channels(n, m, rng, tau=200.0, noise=0.05)
-    outages = (1200, 1800, 2400)
-    for k in outages:
-        y[k : k + 60] = y[k - 1]
-    k_f = 3000
-    y[k_f : k_f + 400] = y[k_f - 1]
+    outages, k_f = HOLDS, FREEZE_AT
+    y = with_holds_and_a_freeze(ou_channels(n, m, rng, tau=200.0, noise=0.05))
     ar = make_forecaster("ar")
     fired = {}
     for allowance in (0, 120):
