@@ -331,7 +331,13 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    voided too (:meth:`StreamDetector._echo_of_warmup`, since 2026-12-25: 18 of 18
    seed-positions at samples 49-51, six seeds, ``tau_s`` within 4 % of the clean
    window's; without the second condition the catch-up after a level shift in the window
-   was taken for one, and a ``shifts`` series moved 0.26 -> 0.17 %). Bounds tried first,
+   was taken for one, and a ``shifts`` series moved 0.26 -> 0.17 %). A look-back spike
+   whose next sample holds its value is a step's onset unless it opens a frame
+   (:meth:`StreamDetector._frame_end`: the value repeated exactly, then left by a jump
+   within ``L``): a frame is bad data, voided with the ``L`` after its end (since
+   2026-12-25: two or five zeros among the first 64 residuals of the six-channel window
+   had been a step's onset, ``tau_s`` 7-9 times the clean window's and no step alarm
+   online). Bounds tried first,
    each measured and changed (``experiments/calibration-guard-2026-12-25.md``): 10 robust
    sd (1.4826 MAD) on every ``m`` protected 1-3 samples a window of the realistic grids'
    Student-t sensors,
@@ -1712,16 +1718,35 @@ class StreamDetector:
             c = g.judge(R[i])[1]
             if c is None:
                 continue
-            after = i + L
+            after = end = i
             if i:  # the first residual has no sample before it here: no step's onset
                 jumped = np.abs(Y[i, c] - Y[i - 1, c]) * g.inv_sd[c] > g.z1
                 held = np.abs(Y[i + 1, c] - Y[i, c]) < np.abs(Y[i + 1, c] - Y[i - 1, c])
                 if (jumped & held).any():
-                    continue  # a step's onset (and its catch-up): taken as measured
+                    frame = self._frame_end(Y, i, c, g)
+                    if frame is None:
+                        after = i + L
+                        continue  # a step's onset (and its catch-up): taken as measured
+                    end = frame
+            after = end + L  # a frame of bad data: voided with the L after its end
             self._cal_spikes.append(i)
-            self._cal_void.extend(range(i + 1, i + L + 1))
+            self._cal_void.extend(range(i + 1, end + L + 1))
             if i and i < L and self._echo_of_warmup(R, Y, i, c, g):
                 self._cal_void.extend(range(i))  # in the same context as the spike
+
+    def _frame_end(self, Y: np.ndarray, i: int, c: np.ndarray, g: GuardBounds) -> int | None:
+        """Module doc, 10.: the last sample of the frame look-back spike ``i`` opens (its
+        measurement repeated exactly on its channels ``c``, then left by a jump beyond the
+        one-channel bound within ``L`` samples: a dropout filled with zeros or a sentinel),
+        or None where it is no such frame (a step's onset)."""
+        n, L = Y.shape[0], self.config.L
+        end = i
+        while end + 1 < n and end - i < L and np.array_equal(Y[end + 1, c], Y[i, c]):
+            end += 1
+        if end == i or end + 1 >= n or end - i >= L:
+            return None
+        back = np.abs(Y[end + 1, c] - Y[end, c]) * g.inv_sd[c] > g.z1
+        return end if bool(back.any()) else None
 
     @staticmethod
     def _echo_of_warmup(

@@ -143,8 +143,10 @@ def test_a_frame_of_zeros_in_the_window_is_a_spike_of_the_whole_vector():
     common move and the step test ran at 0.04-0.06 % against its share of 0.25 %; with it
     the frame's samples are set aside (a burst of bad data: up to ``resync_after`` spikes,
     or a frame of one repeated value for up to ``L``; eight zeros had been taken as a
-    step's onset, 0.02-0.04 %, until 2026-12-25) and the threshold is the clean window's.
-    A burst of eight samples that move (a feed's own bursts) is still taken as measured."""
+    step's onset, 0.02-0.04 %, until 2026-12-25) and the threshold is the clean window's;
+    among the window's first 64 residuals too (the look-back had taken two or five zeros
+    for a step's onset: 7-9 times the clean threshold, no step alarm). A burst of eight
+    samples that move (a feed's own bursts) is still taken as measured."""
     for n0 in (1, 2, 8):
         Y = ar1(6000, 6, 7)
         clean, _ = run(Y[:600])
@@ -154,6 +156,13 @@ def test_a_frame_of_zeros_in_the_window_is_a_spike_of_the_whole_vector():
         assert off.calibration_spikes == 0 and step_rate(off_steps) < 0.0012
         assert det.calibration_spikes == n0
         assert abs(det.tau_s / clean.tau_s - 1) < 0.1
+        assert 0.0015 < step_rate(steps) < 0.006, step_rate(steps)
+    for n0 in (2, 5):  # among the window's first 64 residuals: judged by the look-back
+        Y = ar1(4000, 6, 7)
+        clean, _ = run(Y[:600])
+        Y[70 : 70 + n0] = 0.0  # a step's onset to the look-back until 2026-12-25: blind
+        det, steps = run(Y)
+        assert det.calibration_spikes == 1 and abs(det.tau_s / clean.tau_s - 1) < 0.1
         assert 0.0015 < step_rate(steps) < 0.006, step_rate(steps)
     Y = ar1(600, 6, 7)
     Y[400:408] -= 10.0 + np.random.default_rng(1).normal(size=(8, 6))  # moving, not a frame
