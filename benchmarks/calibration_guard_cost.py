@@ -17,7 +17,7 @@ import argparse
 import time
 
 import numpy as np
-from _output import min_median, save_json
+from _output import save_json, side_by_side
 from fmguard.engine import DetectorConfig, StreamDetector
 
 
@@ -49,16 +49,13 @@ def main(argv: list[str] | None = None) -> int:
             if det.phase.value != "online":
                 raise SystemExit(f"not online after the window: {det.phase.value}")
 
+    s, step_ratio = side_by_side(steps, "guard", "no guard")
+    f, fit_ratio = side_by_side(fits, "guard", "no guard")
     out = {
         "channels": m, "T_c": T_c, "reps": args.reps,
-        "us_per_calibration_step": {
-            ("guard" if on else "no guard"): min_median(v) for on, v in steps.items()
-        },
-        "ms_fit": {("guard" if on else "no guard"): min_median(v) for on, v in fits.items()},
-        "step_ratio_of_minima": round(min(steps[True]) / min(steps[False]), 3),
-        "fit_ratio_of_minima": round(min(fits[True]) / min(fits[False]), 3),
+        "us_per_calibration_step": s, "ms_fit": f,
+        "step_ratio_of_minima": step_ratio, "fit_ratio_of_minima": fit_ratio,
     }  # fmt: skip
-    s, f = out["us_per_calibration_step"], out["ms_fit"]
     print(
         f"calibration step, {m} channels: guard {s['guard']['min']} us (median "
         f"{s['guard']['median']}), none {s['no guard']['min']} us (median "

@@ -16,7 +16,7 @@ import argparse
 import time
 
 import numpy as np
-from _output import min_median, save_json
+from _output import save_json, side_by_side
 from fmguard.engine import DetectorConfig, StreamDetector
 from fmguard.forecasters import make_forecaster
 
@@ -45,13 +45,11 @@ def main(argv: list[str] | None = None) -> int:
             for y in Y[warm:]:
                 d.advance(y, y_hat)
             times[on].append(1e6 * (time.perf_counter() - t) / args.steps)
+    u, ratio = side_by_side(times, "handover", "shares", digits=4)
     out = {
         "channels": m, "steps": args.steps, "reps": args.reps,
-        "us_per_step": {("handover" if on else "shares"): min_median(v)
-                        for on, v in times.items()},
-        "ratio_of_minima": round(min(times[True]) / min(times[False]), 4),
+        "us_per_step": u, "ratio_of_minima": ratio,
     }  # fmt: skip
-    u = out["us_per_step"]
     print(
         f"detector step, {m} channels: handover {u['handover']['min']} us (median "
         f"{u['handover']['median']}), shares alone {u['shares']['min']} us (median "
