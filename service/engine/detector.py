@@ -1649,18 +1649,25 @@ class StreamDetector:
             if spiked is None:
                 self._cal_run, self._cal_raw = 0, []  # a run that ended was a burst
             return None
-        if self._cal_run < max(1, cfg.resync_steps) or (
+        raw = (n - 1, None if y_hat_raw is None else y - y_hat_raw)
+        if self._cal_run < self._burst_max or (
             self._cal_run < cfg.L and self._frame_held(y, spiked)
         ):
             if self._cal_run:
-                self._cal_raw.append((n - 1, None if y_hat_raw is None else y - y_hat_raw))
+                self._cal_raw.append(raw)
             self._cal_run += 1
             self._cal_spikes.append(n - 1)
             return spiked
         # one spike more than a burst: the run was a step's onset, taken as measured
-        self._cal_raw.append((n - 1, None if y_hat_raw is None else y - y_hat_raw))
+        self._cal_raw.append(raw)
         self._readmit_run()
         return None
+
+    @property
+    def _burst_max(self) -> int:
+        """Module doc, 10.: the most spikes in a row the guard takes as a burst of bad data
+        (``resync_after``, at least 1), beyond which only a frame is one."""
+        return max(1, self.config.resync_steps)
 
     def _frame_held(self, y: np.ndarray, spiked: np.ndarray) -> bool:
         """Module doc, 10.: ``y`` repeats the previous measurement exactly on the channels
@@ -1864,7 +1871,7 @@ class StreamDetector:
         when the fit ran); the measurements since, the newest included, seed what follows
         the stream in time (the replay fingerprint's ring, a set-aside channel's level)."""
         T_c = self.config.calibration_length
-        if self._cal_run > max(1, self.config.resync_steps):
+        if self._cal_run > self._burst_max:
             self._readmit_run()  # a run the window ended inside: longer than a resync, a step
         Y_all = np.asarray(self._y)
         R = np.asarray(self._r[:T_c])
