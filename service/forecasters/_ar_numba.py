@@ -390,8 +390,9 @@ def ar_rows(
                     acc += z[t - u]
                 s[j, u] = acc
             a[j], T[j], total[j], moves[j] = an, zt, bits, mv
-            # a new row starts at a phase of the refresh period set by its slot
-            age[j] = 0 if known[i] else j % refresh
+            # a refreshed row starts its period again; a new row at a phase of it set by its
+            # window (the reference's refresh_phase: its checksum modulo the period)
+            age[j] = 0 if known[i] else np.int64(chk % np.uint64(refresh))
             known_root[j] = False  # a refitted row takes the full refit's path
             trace = 0.0
             for u in range(1, p1):

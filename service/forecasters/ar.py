@@ -53,8 +53,10 @@ the ridge ``lambda`` and the flat test use the centred lag trace, computed from 
 diagonal, ``s_w`` and the window mean. A row is refitted from its window instead (bit for bit
 the full refit) when its key is new or its length changed (a key gets state the second call in
 a row at one length, so warm-up steps cost a full refit), every ``refresh`` calls (staggered
-across rows), when the new window is not the cached one shifted by one (seam value and a
-weighted checksum of the float bits, :class:`_SlidingSums`), when its mean drifted more than
+across rows by each one's first window, :func:`refresh_phase`, never by what else shares the
+forecaster: a series' forecasts are the same alone or in any batch, bit for bit), when the
+new window is not the cached one shifted by one (seam value and a weighted checksum of the
+float bits, :class:`_SlidingSums`), when its mean drifted more than
 ``sqrt(drift)`` window standard deviations from ``a``, and when the window is mostly constant
 (fewer than ``2 (p + 1)`` changes between neighbours: near-singular normal equations, whose
 forecast would be decided by the update's round-off; so windows of ``n <= 2 p + 2`` values,
@@ -73,14 +75,15 @@ update's cost is the batched 9 x 9 solve, the screen and the bookkeeping, flat i
 for the checksum pass over the window.
 
 **Keys** are one per row (a list) or a :class:`~fmguard.forecasters.RowBlocks`, runs of rows
-with one key each: :func:`fmguard.engine.step_batch` passes one block ``(id(det), buffer)`` of
-``m`` rows per detector buffer, so a round builds and compares ``O(streams)`` keys, not
-``O(streams x channels)`` (measured at 100 streams x 34: 0.04 ms against 1.3 ms for the
-per-row tuples). A block owns a run of state slots (one per row, the lowest free first, so
-blocks created together are one contiguous run); the same blocks as the last call (the steady
-state) cost one ``O(blocks)`` comparison. A block not seen for ``evict_after`` calls (a removed
-stream) frees its slots for new ones; a block seen at another length or row count is
-refitted and gets new slots.
+with one key each: :func:`fmguard.engine.step_batch` passes one block
+``(det.series_key, buffer)`` of ``m`` rows per detector buffer, so a round builds and
+compares ``O(streams)`` keys, not ``O(streams x channels)`` (measured at 100 streams x 34:
+0.04 ms against 1.3 ms for the per-row tuples). A block owns a run of state slots (one per
+row, the lowest free first, so blocks created together are one contiguous run); the same
+blocks as the last call (the steady state) cost one ``O(blocks)`` comparison. A block not seen
+for ``evict_after`` calls (a removed stream) frees its slots for new ones; a block seen at
+another length or row count is refitted and gets new slots. Which slots a block gets changes
+nothing but where its state lives.
 
 **Kernels.** ``kernel="numba"`` (the default when numba imports) runs all of the above per
 row in one compiled pass, :func:`fmguard.forecasters._ar_numba.ar_rows`: the shift check, the
@@ -515,9 +518,9 @@ class ARForecaster(Forecaster):
             st.a[j], st.G[j], st.s[j], st.T[j] = an[:, 0], Gn, sn, Zn.sum(axis=1)
             st.total[j] = U[new].sum(axis=1)
             st.moves[j] = (Yn[:, 1:] != Yn[:, :-1]).sum(axis=1)
-            # a new row starts at a phase of the refresh period set by its slot, so that
-            # rows created together do not all refit at the same step
-            st.age[j] = np.where(known[new], 0, j % self.refresh)
+            # a refreshed row starts its period again; a new row at a phase of it set by its
+            # window (refresh_phase)
+            st.age[j] = np.where(known[new], 0, refresh_phase(check[new], self.refresh))
         st.check[rows], st.first[rows], st.last[rows] = check, Y[:, 0], Y[:, -1]
         # the stability hint: the outside root of each row's last flagged fit (updated in
         # place). One thread: this part is many small numpy calls that hold the GIL between
@@ -842,15 +845,21 @@ def _project_from_hint(
                 continue
             cr = c[rows]
             x = r0[rows].real.copy() if is_real else r0[rows].astype(complex)
-            for _ in range(iterations):  # Newton, with Horner for A(x) and A'(x)
+            # Newton, with Horner for A(x) and A'(x). A row stops at its own convergence, as
+            # in the compiled kernel: iterating the converged rows on until the slowest row
+            # converged made a row's root, and so its forecast, depend on the other rows of
+            # the batch (measured: one stream's forecasts changed by up to 2e-11 with three
+            # other streams beside it)
+            done = np.zeros(rows.size, dtype=bool)
+            for _ in range(iterations):
                 P = np.ones(rows.size, dtype=x.dtype)
                 D = np.zeros(rows.size, dtype=x.dtype)
                 for i in range(1, p + 1):
                     D = D * x + P
                     P = P * x + cr[:, i]
-                step = P / D
+                step = np.where(done, 0.0, P / D)
                 x = x - step
-                done = np.abs(step) <= 1e-13 * np.maximum(np.abs(x), 1.0)
+                done |= np.abs(step) <= 1e-13 * np.maximum(np.abs(x), 1.0)
                 if done.all():
                     break
             ok = np.isfinite(x) & done
@@ -1001,6 +1010,22 @@ class _SlidingSums:
         total = self.total[slot]
         n = np.uint64(self.n)
         return self.check[slot] - b0 - np.uint64(2) * (total - b0) + (2 * n - 1) * b_new
+
+
+def refresh_phase(check: np.ndarray, refresh: int) -> np.ndarray:
+    """The age a new row starts at: its first window's checksum (:class:`_SlidingSums`)
+    modulo the refresh period, so that rows that get state together are refreshed at
+    different calls, each at a phase set by its own data alone.
+
+    The phase used to be the row's state slot, which depends on which other series share the
+    forecaster (who came first, who left): one stream's refit schedule, and so the round-off
+    of its forecasts, then depended on the others. Measured: a stream stepped beside one other
+    stream forecast differently (by up to 8e-14) at 541 of 600 steps than the same stream
+    alone, and near-singular fits (a moving-averaged context) turn such round-off into
+    different alarms. The phase of a block's place in its call would depend on how the caller
+    groups rows into blocks; the checksum depends on nothing but the series.
+    """
+    return (check % np.uint64(refresh)).astype(np.int64)
 
 
 def _lag_sums(Z: np.ndarray, p: int) -> tuple[np.ndarray, np.ndarray]:

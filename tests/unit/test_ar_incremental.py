@@ -182,6 +182,72 @@ def test_state_is_made_on_the_second_call_and_evicted_when_unseen():
     assert ar.state_size() == 0
 
 
+def _stream(n, m, w, seed):
+    rng = np.random.default_rng(seed)
+    t = np.arange(n)[:, None]
+    y = np.sin(w * t + np.arange(m)) + rng.normal(0, 0.05, (n, m))
+    y[300:320] += 2.0  # an alarm run: the raw buffer is forecast too
+    return y
+
+
+def _record(steps):
+    """Every number a step publishes, as one row (NaN where absent), compared bit for bit."""
+    out = []
+    for st in steps:
+        y_hat = np.full(4, np.nan) if st.y_hat is None else st.y_hat
+        g = np.nan if st.g_s is None else st.g_s
+        out.append(np.r_[y_hat, g, float(st.alarm)])
+    return np.array(out)
+
+
+def test_a_streams_numbers_do_not_depend_on_what_shares_its_batch():
+    """A stream's forecasts, statistics and alarms are the same, bit for bit, stepped alone
+    and stepped beside streams that come and go (created before it, after it, removed,
+    replaced by a detector that may be given the freed one's address, with a longer forecast
+    horizon). Slots in ``ar``'s state depend on all of that; nothing else may (module
+    _SlidingSums.allocate and SeriesKey: a phase of the refresh period set by the slot, and
+    ``id(detector)`` as the key, made them differ by round-off, which near-singular fits turn
+    into different alarms)."""
+    import gc
+
+    m, n = 4, 420
+    one_step = DetectorConfig(m=m, L=40, T_c=100, alpha_s=0.01, tests=("step", "cusum"))
+    horizon = DetectorConfig(m=m, L=40, T_c=100, alpha_s=0.01)
+    assert horizon.horizon > 1 and "horizon" not in one_step.test_names
+    y = _stream(n, m, 0.07, 1)
+    alone_f = ARForecaster(threads=1, refresh=16)
+    x = StreamDetector(one_step)
+    alone = _record(step_batch([(x, y[k])], alone_f)[0] for k in range(n))
+
+    f = ARForecaster(threads=1, refresh=16, evict_after=3)
+    others = {i: StreamDetector(horizon) for i in range(3)}
+    ys = {i: _stream(n, m, 0.03 + 0.01 * i, 10 + i) for i in range(8)}
+    x = StreamDetector(one_step)
+    rows = []
+    for k in range(n):
+        if k == 60:  # one leaves, its memory freed; new ones may take its address
+            freed = id(others.pop(0))
+            gc.collect()
+            for i in range(3, 8):
+                others[i] = StreamDetector(horizon)
+                if id(others[i]) == freed:
+                    break
+        if k == 150:
+            others.pop(1)  # evicted after 3 calls: its slots go to the next block
+            others[9] = StreamDetector(one_step)
+            ys[9] = _stream(n, m, 0.05, 19)
+        pairs = [(d, ys[i][k]) for i, d in others.items()]
+        # x's place in the batch: last (its state slots after the others') until k = 200,
+        # then moving
+        pos = len(pairs) if k < 200 else min(len(pairs), k % 3)
+        pairs.insert(pos, (x, y[k]))
+        rows.append(step_batch(pairs, f)[pos])
+    beside = _record(rows)
+    assert np.nansum(beside[:, -1]) >= 2  # the offset alarmed (its raw buffer forecast)
+    same = (alone == beside) | (np.isnan(alone) & np.isnan(beside))
+    assert same.all(), np.flatnonzero(~same.all(axis=1))[:5]
+
+
 def test_keys_are_validated():
     ar = ARForecaster()
     Y = np.random.default_rng(4).standard_normal((3, 30))
