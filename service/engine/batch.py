@@ -25,11 +25,12 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..forecasters.base import Forecasts, RowBlocks
+from ..forecasters.base import Forecasts, RowBlocks, SeriesKey
 from .detector import DetectorError, Step, StepFailed, StreamDetector
 
-#: a context block's key and row count: ``((id(detector), buffer), m)`` (see :func:`step_batch`)
-BlockKey = tuple[tuple[int, int], int]
+#: a context block's key and row count: ``((detector.series_key, buffer), m)`` (see
+#: :func:`step_batch`)
+BlockKey = tuple[tuple[SeriesKey, int], int]
 
 
 def step_batch(
@@ -160,11 +161,11 @@ def _add_contexts(
     """Append ``det``'s protected-buffer context block (and, with ``raw``, its raw buffer's)
     and their keys; returns the rows added (``m``, or ``2 m``)."""
     blocks.append(det.context_view())
-    keys.append(((id(det), 0), det.m))
+    keys.append(((det.series_key, 0), det.m))
     if not raw:
         return det.m
     blocks.append(det.raw_context_view())
-    keys.append(((id(det), 1), det.m))
+    keys.append(((det.series_key, 1), det.m))
     return 2 * det.m
 
 

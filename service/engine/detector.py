@@ -366,6 +366,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy import stats
 
+from ..forecasters.base import SeriesKey
 from .adaptive import AdaptiveThreshold, factor, floor_for, guard_for, held_low
 from .buffer import Ring, push_blend, push_pair
 from .covariance import CovarianceTracker, ledoit_wolf, residual_statistic, sample_covariance
@@ -952,6 +953,9 @@ class StreamDetector:
     def __init__(self, config: DetectorConfig) -> None:
         self.config = config
         self.k = 0
+        #: this detector's series to a stateful forecaster (step_batch's block keys; a copy
+        #: gets its own)
+        self.series_key = SeriesKey()
         self._B = Ring(config.m, config.L)  # the protected buffer of Algorithm 1
         self._B_raw = Ring(config.m, config.L)  # the measurements (quarantine, resync)
         self._r: list[np.ndarray] = []  # calibration residuals r[k]

@@ -1,6 +1,6 @@
 """Forecasters behind one interface (:class:`Forecaster`)."""
 
-from .base import Forecast, Forecaster, ForecasterError, Forecasts, RowBlocks
+from .base import Forecast, Forecaster, ForecasterError, Forecasts, RowBlocks, SeriesKey
 from .factory import NAMES, make_forecaster
 
 __all__ = [
@@ -10,5 +10,6 @@ __all__ = [
     "ForecasterError",
     "Forecasts",
     "RowBlocks",
+    "SeriesKey",
     "make_forecaster",
 ]

@@ -12,6 +12,7 @@ call with S*m contexts.
 from __future__ import annotations
 
 import bisect
+import itertools
 from abc import ABC, abstractmethod
 from collections.abc import Hashable, Iterator, Sequence
 from dataclasses import dataclass
@@ -31,6 +32,34 @@ class Forecast:
 
     point: np.ndarray
     quantiles: np.ndarray | None = None
+
+
+class SeriesKey:
+    """The identity of one series (a detector's buffer) to a stateful forecaster.
+
+    Equal only to itself and hashed by identity; a forecaster that keeps state for it holds
+    it (as part of its index), so a later series can never be handed that state. The key it
+    replaces, ``id(detector)``, could: once a detector is freed its address goes to the next
+    object, and a new detector at that address was taken for the old series (its sums were
+    refitted, since the window did not match, but on the old series' refresh schedule).
+    Measured with ``ar``, a series forecast under the key of one that went before it differed
+    by round-off (up to 6e-12 on random walks) from the same series under a new key at 399 of
+    400 steps; whether an address is reused depends on the allocator, so which runs were hit
+    could vary from run to run. A copy (``copy.deepcopy`` of a detector, the evaluation's
+    fork) is a new series and gets a new key; ``serial`` only names the key in messages.
+    """
+
+    __slots__ = ("serial",)
+    _serials = itertools.count()
+
+    def __init__(self) -> None:
+        self.serial = next(SeriesKey._serials)
+
+    def __deepcopy__(self, memo: dict[int, object]) -> SeriesKey:
+        return SeriesKey()
+
+    def __repr__(self) -> str:
+        return f"SeriesKey({self.serial})"
 
 
 class RowBlocks(Sequence[Hashable]):

@@ -248,6 +248,32 @@ def test_a_streams_numbers_do_not_depend_on_what_shares_its_batch():
     assert same.all(), np.flatnonzero(~same.all(axis=1))[:5]
 
 
+def test_each_detector_is_its_own_series_to_the_forecaster():
+    """A detector's key (``series_key``) is held by the forecaster while it keeps state for it,
+    so no later detector can be given that state (``id(detector)``, the key before, is reused
+    once the detector is freed); a copy is a new series."""
+    import copy
+    import gc
+
+    from fmguard.forecasters import SeriesKey
+
+    cfg = DetectorConfig(m=2, L=10, T_c=20, alpha_s=0.01)
+    f = ARForecaster(threads=1)
+    rng = np.random.default_rng(5)
+    det = StreamDetector(cfg)
+    key = det.series_key
+    for _ in range(15):
+        step_batch([(det, rng.normal(size=2))], f)
+    assert (key, 0) in f._index
+    del det
+    gc.collect()
+    later = [StreamDetector(cfg) for _ in range(50)]
+    assert all(d.series_key != key and (d.series_key, 0) not in f._index for d in later)
+    twin = copy.deepcopy(later[0])
+    assert isinstance(twin.series_key, SeriesKey) and twin.series_key != later[0].series_key
+    assert repr(key) == f"SeriesKey({key.serial})"
+
+
 def test_keys_are_validated():
     ar = ARForecaster()
     Y = np.random.default_rng(4).standard_normal((3, 30))
@@ -320,8 +346,9 @@ def test_step_batch_passes_one_stable_key_per_row():
         step_batch([(d, rng.normal(size=3)) for d in dets], rec)
     last = rec.keys[-1]
     # one key block per detector buffer (O(streams) per round), read as one key per row
-    assert isinstance(last, RowBlocks) and last.blocks == tuple(((id(d), 0), 3) for d in dets)
-    assert list(last) == [(id(d), 0, c) for d in dets for c in range(3)]
+    assert isinstance(last, RowBlocks)
+    assert last.blocks == tuple(((d.series_key, 0), 3) for d in dets)
+    assert list(last) == [(d.series_key, 0, c) for d in dets for c in range(3)]
     assert all(k == last for k in rec.keys[-3:])
     # a wrapper without the keys argument still works (called without keys) ...
     out = step_batch([(d, rng.normal(size=3)) for d in dets], DuckForecaster(ARForecaster()))
@@ -329,7 +356,7 @@ def test_step_batch_passes_one_stable_key_per_row():
     # ... and one that forwards them gets them (the runtime's timing proxy, once it does)
     inner = KeyRecorder()
     step_batch([(d, rng.normal(size=3)) for d in dets], KeyedDuck(inner))
-    assert list(inner.keys[-1]) == [(id(d), 0, c) for d in dets for c in range(3)]
+    assert list(inner.keys[-1]) == [(d.series_key, 0, c) for d in dets for c in range(3)]
 
 
 class KeyedDuck(DuckForecaster):
