@@ -16,6 +16,13 @@ demand, a price on a tick grid, a machine temperature with drops, lognormal late
 counts of rare events, a window with one 30-sd outlier, a cumulative counter, hourly daily
 and weekly cycles, setpoint steps, a lightly damped oscillation); ``calspike`` found the
 calibration guard's case (``fmguard.engine.detector``, module doc, 10.).
+
+``--kinds held-out-2`` runs twelve more, written later on 2026-12-25 and run once before
+anything was changed for them: PV power with exact zeros at night and clouds, a wind turbine
+through its power curve, a queue length, disk usage with cleanups, a JVM heap's sawtooth,
+hourly till receipts with opening hours, a bang-bang thermostat's limit cycle, a
+quasi-periodic pulse train, an exchange rate with stochastic volatility on 1e-5 ticks, page
+views with decaying viral spikes, a battery's state of charge, a regulated line pressure.
 """
 
 from __future__ import annotations
@@ -128,6 +135,81 @@ def _held_out(kind: str, N: int, rng: np.random.Generator, t: np.ndarray, day: i
         for k in range(2, N):
             e[k] = 1.8 * e[k - 1] - 0.9 * e[k - 2] + rng.normal()
         return e
+    return _held_out_2(kind, N, rng, t, day)
+
+
+def _held_out_2(kind: str, N: int, rng: np.random.Generator, t: np.ndarray, day: int) -> np.ndarray:
+    """The kinds of :data:`HELD_OUT_2` (module docstring)."""
+    if kind == "solar":  # PV power: exact zeros at night, clouds cutting the daytime bell
+        sun = np.maximum(0.0, np.sin(2 * np.pi * (t % day) / day - np.pi / 2) + 0.2) / 1.2
+        cloud = np.clip(1 - 0.6 * np.maximum(0, _ar1(N, rng, 0.97, 0.08)), 0.2, 1)
+        return np.round(500 * sun * cloud, 1)
+    if kind == "wind":  # a turbine: Weibull-ish speed through a power curve, cut-in, rated
+        v = np.clip(7 + _ar1(N, rng, 0.99, 0.4), 0, None)
+        p = np.clip((v**3 - 3**3) / (12**3 - 3**3), 0, 1) * (v < 25)
+        return np.round(2000 * p + rng.normal(0, 5, N) * (p > 0), 0)
+    if kind == "queue":  # queue length: Lindley recursion with bursty arrivals, integers
+        q, a = np.zeros(N), rng.poisson(np.where(rng.random(N) < 0.01, 8, 0.9))
+        for k in range(1, N):
+            q[k] = max(0, q[k - 1] + a[k] - rng.poisson(1.0))
+        return q
+    if kind == "disk":  # disk usage: slow growth, cleanups at random times, tiny noise
+        y, lvl = np.empty(N), 40.0
+        for k in range(N):
+            lvl += 0.01 + 0.002 * rng.normal()
+            if rng.random() < 0.001:
+                lvl = 40 + rng.normal(0, 1)
+            y[k] = lvl
+        return np.round(y, 2)
+    if kind == "heap":  # JVM heap: allocation ramps, a collection at a threshold
+        y, h = np.empty(N), 200.0
+        for k in range(N):
+            h += rng.gamma(2, 1.5)
+            if h > 900 + 50 * rng.normal():
+                h = 200 + 20 * rng.random()
+            y[k] = h
+        return np.round(y)
+    if kind == "retail":  # hourly till receipts: opening hours, weekends, Poisson
+        open_ = ((t % 24) >= 8) & ((t % 24) < 20)
+        lam = (
+            open_
+            * (40 + 30 * np.sin(np.pi * ((t % 24) - 8) / 12))
+            * (1 + 0.4 * ((t // 24) % 7 >= 5))
+        )
+        return rng.poisson(lam + 0.2).astype(float)
+    if kind == "thermostat":  # bang-bang heating: a relay limit cycle between 19.5 and 20.5
+        y, x, on = np.empty(N), 20.0, True
+        for k in range(N):
+            x += (0.02 if on else -0.015) + rng.normal(0, 0.01)
+            on = (x < 20.5) if on else (x < 19.5)
+            y[k] = x
+        return np.round(y + rng.normal(0, 0.02, N), 2)
+    if kind == "beats":  # a quasi-periodic pulse train (heartbeat-like), variable period
+        y, k = 0.05 * rng.normal(size=N), 0
+        shape = np.exp(-0.5 * ((np.arange(12) - 4) / 1.2) ** 2)
+        while k < N - 12:
+            y[k : k + 12] += (1 + 0.1 * rng.normal()) * shape
+            k += int(rng.normal(40, 3))
+        return y
+    if kind == "fx":  # an exchange rate: stochastic volatility, 1e-5 ticks
+        lv = _ar1(N, rng, 0.995, 0.05)
+        return np.round(1.1 + np.cumsum(1e-4 * np.exp(lv) * rng.normal(size=N)), 5)
+    if kind == "viral":  # page views: daily cycle, a spike that decays over hours
+        base = 200 * (1.3 + np.sin(2 * np.pi * t / day))
+        hit = np.zeros(N)
+        for s in rng.choice(N, 2):
+            hit[s:] += 2000 * np.exp(-(t[s:] - s) / 60.0)
+        return rng.poisson(base + hit).astype(float)
+    if kind == "battery":  # state of charge: charge and discharge ramps, noisy gauge
+        y, soc, d = np.empty(N), 50.0, 1
+        for k in range(N):
+            soc += d * 0.08 + rng.normal(0, 0.02)
+            if soc > 95 or soc < 15:
+                d = -d
+            y[k] = soc
+        return np.round(y + rng.normal(0, 0.1, N), 1)
+    if kind == "pressure":  # a line pressure behind a regulator: 0.5 % steps, sensor noise
+        return 6 + 0.03 * np.round(_ar1(N, rng, 0.999, 0.002) / 0.03) + rng.normal(0, 0.005, N)
     raise ValueError(f"unknown kind {kind!r}")
 
 
@@ -136,6 +218,9 @@ KINDS = ("seasonal", "flat", "counts", "garch", "shifts", "noiseless", "quantise
 #: kinds written after the detector, as a check (module docstring)
 HELD_OUT = ("intermittent", "negbin", "taxi", "ticks", "machine", "latency", "lowcounts",
             "calspike", "counter", "dailyweekly", "steps", "ar2")  # fmt: skip
+#: a second set written after the detector (2026-12-25, morning), as a check (module docstring)
+HELD_OUT_2 = ("solar", "wind", "queue", "disk", "heap", "retail", "thermostat", "beats", "fx",
+              "viral", "battery", "pressure")  # fmt: skip
 
 
 def run(kind: str, seed: int, N: int = 4000, params: dict | None = None) -> dict:
@@ -163,13 +248,16 @@ def main() -> None:
     p.add_argument("--params", default="{}", help="DetectorConfig fields as JSON")
     p.add_argument("--seeds", type=int, default=2)
     p.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. + seeds - 1")
-    p.add_argument("--kinds", default=",".join(KINDS), help="comma-separated, or held-out")
+    p.add_argument(
+        "--kinds", default=",".join(KINDS), help="comma-separated, held-out or held-out-2"
+    )
     args = p.parse_args()
     params = json.loads(args.params)
     alpha_s = params.get("alpha_s", DetectorConfig(m=1).alpha_s)
     print(f"forecaster ar; detector {params or 'defaults'}; alpha_s {alpha_s}")
     n = a = worst = 0
-    kinds = HELD_OUT if args.kinds == "held-out" else args.kinds.split(",")
+    sets = {"held-out": HELD_OUT, "held-out-2": HELD_OUT_2}
+    kinds = sets[args.kinds] if args.kinds in sets else args.kinds.split(",")
     for kind in kinds:
         for seed in range(args.first_seed, args.first_seed + args.seeds):
             r = run(kind, seed, params=params)
