@@ -96,7 +96,9 @@ class Detection(BaseModel):
     faster for a while); ``warning`` says when the calibration window was quieter than what
     followed, when a correction sits at its cap, and when the step or horizon correction sits
     at its floor with far fewer alarms than its rate (the window was louder than what
-    followed); ``parity``, where the opt-in parity test is configured, what it is doing
+    followed), and when the recent alarm rate is implausible at ``alpha_s``
+    (``recent_rate_p``: an attack, or plant behaviour the window did not show);
+    ``parity``, where the opt-in parity test is configured, what it is doing
     (``learning 1234 of 15000 samples``, ``validating ...``, ``testing q=7``, ``off: why``;
     ``fmguard.engine.parity``); ``margins``, each running
     test's newest statistic over the threshold it applies (above 1: that test fires;
@@ -137,6 +139,10 @@ class Detection(BaseModel):
     #: 9.: the window was louder than what followed)
     low_recalibrations: int = 0
     warning: str | None = None
+    #: a bound on the probability of a recent alarm rate (``recent_alarm_rate``) at least this
+    #: high for alarms at the stated rate ``alpha_s`` (``fmguard.runtime.streams``,
+    #: ``recent_rate_p``); below 1e-6 ``warning`` names it; None before the stream is online
+    recent_rate_p: float | None = None
     parity: str | None = None
     margins: dict[str, float] = Field(default_factory=dict)
 

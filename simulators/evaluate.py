@@ -60,6 +60,7 @@ from pydantic import BaseModel, Field
 
 from ..engine import TESTS, DetectorConfig
 from ..engine.detector import longest_run
+from ..engine.recent_rate import warned
 from .attacks.signal import Bias, Freeze, Missing, Ramp, Replay, Scale, SignalAttack, Smooth
 from .base import SimulatorError
 from .params import IEEE, LTI
@@ -486,6 +487,16 @@ class TrialResult(BaseModel):
     delay_steps: int | None
     first_alarm_delay_steps: int | None
     tests_attack: dict[str, int] | None = None
+    attack_free_rate_warning_steps: int = Field(
+        default=0,
+        description="tested steps of the attack-free run at which the stream's status would "
+        "warn that its recent alarm rate is implausible at alpha_s (fmguard.engine.recent_rate)",
+    )
+    rate_warning_delay_steps: int | None = Field(
+        default=None,
+        description="steps from k_a to the first step of the window with that warning "
+        "(None: not shown in the window)",
+    )
 
 
 class ResultRow(BaseModel):
@@ -522,6 +533,14 @@ class ResultRow(BaseModel):
         description="alarm rate over the window of the paired controls (same trials, no attack)",
     )
     trials_confounded: int | None = None
+    rate_warning_attack_free: float | None = Field(
+        default=None,
+        description="fraction of the attack-free runs' tested steps with the recent-rate "
+        "warning in status (fmguard.engine.recent_rate)",
+    )
+    rate_warning_in_window: float | None = Field(
+        default=None, description="fraction of trials whose window showed the warning"
+    )
     tests: dict[str, dict[str, int]] | None = None
     attack_info: dict[str, Any] = {}
     per_trial: list[TrialResult] = []
@@ -779,6 +798,9 @@ def _evaluate_plant(
         free_rate = free_alarms / free_tested if free_tested else None
         p_0 = max(cfg.alpha_s, free_rate or 0.0)
         runs = [longest_run(rec.alarm[b][rec.tested[b]]) for b in range(B)]
+        free_warned = [
+            int(warned(rec.alarm[b][rec.tested[b]], cfg.alpha_s).sum()) for b in range(B)
+        ]
         pre_alarm = [int(rec.alarm[B + b, :k_a].sum()) for b in range(B)]
         pre_tested = [int(rec.tested[B + b, :k_a].sum()) for b in range(B)]
         at_k_a = [_run_ending(rec.alarm[B + b, :k_a], rec.tested[B + b, :k_a]) for b in range(B)]
@@ -811,6 +833,8 @@ def _evaluate_plant(
                         tests_att[n_] = tests_att.get(n_, 0) + c  # type: ignore[index]
                 if detected:
                     delays.append(delay)
+                at = np.flatnonzero(rec.tested[s])
+                shown = at[warned(rec.alarm[s][at], cfg.alpha_s) & (at >= lo) & (at < hi)]
                 al += int((w_al & w_te).sum())
                 te += int(w_te.sum())
                 per.append(
@@ -835,6 +859,8 @@ def _evaluate_plant(
                         delay_steps=delay,
                         first_alarm_delay_steps=first_alarm(w_al & w_te),
                         tests_attack=ta,
+                        attack_free_rate_warning_steps=free_warned[b],
+                        rate_warning_delay_steps=int(shown[0] - lo) if shown.size else None,
                     )
                 )
             med, p90 = _quantile(delays, 50), _quantile(delays, 90)
@@ -863,6 +889,12 @@ def _evaluate_plant(
                     attack_alarm_rate=al / te if te else None,
                     control_alarm_rate=c_alarms / c_tested if c_tested else None,
                     trials_confounded=n_conf,
+                    rate_warning_attack_free=sum(free_warned) / free_tested
+                    if free_tested
+                    else None,
+                    rate_warning_in_window=float(
+                        np.mean([p.rate_warning_delay_steps is not None for p in per])
+                    ),
                     tests=None
                     if tests_free is None
                     else {"attack_free": tests_free, "attack": tests_att or {}},

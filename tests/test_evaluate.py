@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from fmguard.engine.recent_rate import warned
 from fmguard.simulators import evaluate as ev
 from fmguard.simulators.attacks.signal import (
     Bias,
@@ -191,6 +192,11 @@ def test_bias_of_10_sd_is_detected_by_paper_within_2_steps(monkeypatch):
     assert row.detection_rate == 1.0
     assert all(t.delay_steps is not None and t.delay_steps <= 2 for t in row.per_trial)
     assert row.delay_p90_steps <= 2 and row.delay_median_s == row.delay_median_steps * row.dt
+    # the status would warn of the window's alarm rate, and never on the attack-free runs
+    assert row.rate_warning_in_window == 1.0 and row.rate_warning_attack_free == 0.0
+    # (an alarm every step: 1 - (1 - 1/W)^k reaches the level, 0.0208 at 0.005, at k = 21)
+    assert row.alpha_s == 0.005
+    assert all(t.rate_warning_delay_steps == 20 for t in row.per_trial)
     # the attack starts after warmup + calibration, with a margin
     assert row.k_a >= 51 + 20 and row.k_a == row.attack_window[0]
 
@@ -208,10 +214,16 @@ def test_forked_detectors_equal_detectors_run_from_the_start():
     Y_t, _ = Replay(W=11).apply(Y, row.k_a, noise_sd=plant.noise_sd, dt=plant.dt)
     det = StreamDetector(DetectorConfig(**row.detector_config))
     ar = make_forecaster("ar")
-    alarms = [det.step(y, ar).alarm for y in Y_t]
+    steps = [det.step(y, ar) for y in Y_t]
+    alarms = [s.alarm for s in steps]
     lo, hi = row.attack_window
     assert sum(alarms[lo:hi]) == row.per_trial[0].attack_alarms
     assert sum(alarms[:lo]) == row.per_trial[0].pre_attack_alarms
+    # the recent-rate warning, from the stream's own EWMA over its tested steps
+    at = np.array([k for k, s in enumerate(steps) if s.g_s is not None])
+    shown = at[warned(np.array(alarms)[at], det.config.alpha_s) & (at >= lo) & (at < hi)]
+    expected = int(shown[0] - lo) if shown.size else None
+    assert row.per_trial[0].rate_warning_delay_steps == expected
 
 
 def test_cli_writes_json_and_markdown(tmp_path):

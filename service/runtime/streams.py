@@ -11,6 +11,7 @@ from pydantic import ConfigDict, Field, ValidationError, model_validator
 
 from ..engine import DetectorConfig, DetectorParams, Phase, StreamDetector
 from ..engine.margins import margins
+from ..engine.recent_rate import RATE_WARNING_P, recent_rate_p
 from ..forecasters import NAMES as FORECASTERS
 from ..models import Calibration, Detection, Lag, StreamStatus
 from ..payloads import MAX_CHANNELS
@@ -194,7 +195,13 @@ class StreamState:
                 "phase": self.snapshot_phase,
                 "at": self.snapshot_at,
             },
-            detection=_detection(det, self.last_g_s, self.last_threshold),
+            detection=_detection(
+                det,
+                self.last_g_s,
+                self.last_threshold,
+                self.recent_alarm_rate if online else None,
+                self.RATE_WINDOW,
+            ),
         )
 
 
@@ -205,10 +212,26 @@ AT_CAP = 0.99
 
 
 def _detection(
-    det: StreamDetector, g_s: float | None = None, threshold: float | None = None
+    det: StreamDetector,
+    g_s: float | None = None,
+    threshold: float | None = None,
+    recent_rate: float | None = None,
+    window: int = 1000,
 ) -> Detection:
     mismatch = det.calibration_mismatch
     warnings = []
+    rate_p = None
+    if recent_rate is not None:
+        alpha = det.config.alpha_s
+        rate_p = recent_rate_p(recent_rate, alpha, window)
+        if rate_p < RATE_WARNING_P:
+            warnings.append(
+                f"the alarms of about the last {window} online steps came at "
+                f"{recent_rate / alpha:.3g}x alpha_s (probability below {rate_p:.1g} for "
+                "alarms at the stated rate): an attack in progress, or plant behaviour the "
+                "calibration window did not show (a switch, a new operating point); if the "
+                "plant changed, recalibrate"
+            )
     if mismatch > MISMATCH_WARNING:
         warnings.append(
             f"the residual covariance is {mismatch:.2g}x its calibrated size: the calibration "
@@ -259,6 +282,7 @@ def _detection(
         warm_start=det.warm_started,
         low_recalibrations=det.low_recalibrations,
         warning=warning,
+        recent_rate_p=rate_p,
         parity=det.parity_status,
         margins=margins(det, g_s, threshold),
     )
