@@ -21,6 +21,9 @@ Names:
 - ``"cstr"``: :class:`~fmguard.simulators.cstr.CSTR` (an exothermic jacketed reactor, Seborg's
   kinetics: PI temperature and level loops on sticky valves, a 2 s sample-and-hold analyser,
   feed and coolant disturbances).
+- ``"ieee14-machines"``: :class:`~fmguard.simulators.machines.MachineGrid` (the IEEE 14-bus
+  AC network with flux-decay machines, exciters, governors and AGC: a grid model independent
+  of the swing equation the other grids share; 54 channels, PMU-grade sensors).
 
 For the first two (whose classes predate this registry) ``noise_sd`` and ``channel_names``
 are set on the instance here: sqrt(diag(Sigma_v)), and ``y1..ym`` / ``omega_i``, ``F_i-j``.
@@ -37,6 +40,7 @@ from .base import Plant, SimulatorError
 from .cstr import CSTR
 from .ieee14 import IEEE14
 from .lti import MassSpring
+from .machines import MachineGrid
 from .metrics_feed import MetricFeed
 from .quadtank import QuadTank
 from .realistic import RealisticIEEE14, channel_names_ieee14
@@ -69,6 +73,7 @@ _FACTORIES: dict[str, Callable[..., Plant]] = {
     "metric": lambda seed, **kw: MetricFeed(seed=seed, **kw),
     "water": lambda seed, **kw: WaterNetwork(seed=seed, **kw),
     "cstr": lambda seed, **kw: CSTR(seed=seed, **kw),
+    "ieee14-machines": lambda seed, **kw: MachineGrid(seed=seed, **kw),
 }
 
 #: the names :func:`make_plant` accepts
