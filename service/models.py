@@ -200,6 +200,8 @@ class StreamStatus(BaseModel):
     alarms: int
     online_steps: int
     alarm_rate: float | None
+    #: EWMA of the online steps' alarms over about 1,000 steps, from 0 at each calibration's
+    #: end (``detection.recent_rate_p`` judges it)
     recent_alarm_rate: float | None
     last_g_s: float | None
     tau_s: float | None

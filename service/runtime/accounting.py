@@ -123,6 +123,9 @@ def account_online(st: StreamState, seq: int | None, *, now: float) -> None:
     it tests from its next sample."""
     st.counters["calibrations"] += 1
     st.calibrated_at = {"step": st.det.k, "seq": seq, "t": now}
+    # the recent rate judges the alarms under this calibration's thresholds, not the last's
+    # (fmguard.engine.recent_rate: its warning would otherwise outlive the recalibration)
+    st.recent_alarm_rate = 0.0
     log.info("stream %s online at k=%d: tau_s=%.4g", st.id, st.det.k, st.det.tau_s)
 
 

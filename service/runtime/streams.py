@@ -199,7 +199,7 @@ class StreamState:
                 det,
                 self.last_g_s,
                 self.last_threshold,
-                self.recent_alarm_rate if online else None,
+                self.recent_alarm_rate if det.phase is Phase.ONLINE else None,
                 self.RATE_WINDOW,
             ),
         )

@@ -62,9 +62,9 @@ def test_the_warning_level_is_about_ten_alarms_a_window_at_one_per_thousand():
     np.testing.assert_array_equal(warned(x, 0.001, W), np.array(online) >= level)
 
 
-def _measurements(n: int, m: int, bias_from: int | None = None, seed: int = 3):
+def _measurements(n: int, m: int, bias_from: int | None = None, seed: int = 3, start: int = 0):
     rng = np.random.default_rng(seed)
-    for k in range(n):
+    for k in range(start, start + n):
         y = np.sin(0.05 * k + np.arange(m)) + rng.normal(0, 0.05, m)
         if bias_from is not None and k >= bias_from and (k - bias_from) % 40 < 3:
             y = y + 2.0  # three samples off every 40: a burst of alarms, again and again
@@ -98,6 +98,14 @@ def test_a_stream_warns_when_its_recent_alarms_are_implausible_and_not_before():
     assert d.recent_rate_p < RATE_WARNING_P
     assert "alarms of about the last 1000 online steps came at" in d.warning
     assert "recalibrate" in d.warning
+    # the operator recalibrates: no judgement while it calibrates, and the new calibration's
+    # alarms start from 0 (the warning does not outlive the recalibration)
+    loud.det.recalibrate()
+    assert loud.status({}).detection.recent_rate_p is None
+    _run(loud, _measurements(L + 1 + T_c + 50, m, seed=4, start=n))
+    d = loud.status({}).detection
+    assert loud.phase.value == "online" and d.recent_rate_p > RATE_WARNING_P
+    assert d.warning is None or "last 1000 online steps" not in d.warning
     # before it is online the stream has no recent rate to judge
     fresh = StreamState("fresh", StreamSpec(**spec), "ar")
     assert fresh.status({}).detection.recent_rate_p is None
