@@ -100,6 +100,7 @@ from .disturbances import (
     quantise,
     sensor_noise,
     spikes,
+    with_fields,
 )
 
 _INIT, _TF, _CAF, _FEED, _TCIN, _VG, _VT, _SPIKES = range(8)
@@ -237,10 +238,7 @@ class CSTR(BlockPlant):
     """
 
     def __init__(self, config: CSTRConfig | None = None, seed: int | None = None, **fields):
-        if config is None:
-            config = CSTRConfig(**fields)
-        elif fields:
-            config = CSTRConfig(**{**config.model_dump(), **fields})
+        config = with_fields(CSTRConfig, config, fields)
         super().__init__(seed)
         self.config = c = config
         if c.cool_fd > c.cool_fs or c.out_fd > c.out_fs:

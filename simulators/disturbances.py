@@ -26,12 +26,15 @@ Models (all standard; the parameterisations are ours):
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TypeVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.signal import lfilter
 
 from .base import Plant, SimulatorError
+
+C = TypeVar("C", bound=BaseModel)
 
 #: samples per disturbance block (fixed: changing it changes every realistic trajectory)
 BLOCK = 4096
@@ -115,6 +118,22 @@ def poisson_events(rng: np.random.Generator, n: int, rate: float, dt: float) -> 
     return rng.random(n) < -np.expm1(-rate * dt)
 
 
+def switched_loads(
+    rng: np.random.Generator, n: int, switch: np.ndarray, rate: float, dt: float, size: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Loads switched on and off [n, L], centred (``+-size/2``), and the switches after the
+    block: events arrive as one Poisson process of ``rate`` [1/s] over all ``L`` loads, each
+    toggling the switch of a uniformly drawn load (``switch``: their states before the
+    block)."""
+    nl = switch.size
+    events = poisson_events(rng, n, rate, dt)
+    which = rng.integers(0, nl, n)
+    toggles = np.zeros((n, nl), dtype=np.int64)
+    toggles[np.flatnonzero(events), which[events]] = 1
+    on = switch ^ (np.cumsum(toggles, axis=0) % 2).astype(bool)
+    return size * (on - 0.5), on[-1]
+
+
 class BlockStream:
     """Samples of a sequential random source, drawn in blocks of :data:`BLOCK`.
 
@@ -179,6 +198,14 @@ def sensor_block(
             c.spike_size * noise_sd,
         )  # fmt: skip
     return v
+
+
+def with_fields(cls: type[C], config: C | None, fields: dict) -> C:
+    """A plant's configuration: ``config`` (default: ``cls()``) with ``fields`` set on it,
+    validated (unknown fields and values out of range raise)."""
+    if config is None:
+        return cls(**fields)
+    return cls(**{**config.model_dump(), **fields}) if fields else config
 
 
 def block_rng(entropy: int, stream: int, block: int) -> np.random.Generator:

@@ -57,9 +57,10 @@ from .disturbances import (
     SensorConfig,
     block_rng,
     ou_block,
-    poisson_events,
     quantise,
     sensor_block,
+    switched_loads,
+    with_fields,
 )
 from .ieee14 import GENERATOR_H
 
@@ -154,10 +155,7 @@ class MachineGrid(BlockPlant):
         _quiet: bool = False,
         **fields,
     ) -> None:
-        if config is None:
-            config = MachineGridConfig(**fields)
-        elif fields:
-            config = MachineGridConfig(**{**config.model_dump(), **fields})
+        config = with_fields(MachineGridConfig, config, fields)
         super().__init__(seed)
         self.config = c = config
         self.dt = c.dt
@@ -205,7 +203,7 @@ class MachineGrid(BlockPlant):
         self.noise_sd = np.zeros(self.noutputs)
         if not _quiet:
             # each channel's noise a fraction of its own spread in a noise-free pilot run
-            # (its own seed: the spread, not the path)
+            # (the same seed and disturbances, without the sensors)
             pilot = MachineGrid(c.model_copy(update={"poll_every": 1}), seed, _quiet=True)
             spread = pilot.simulate(int(round(c.pilot_s / c.dt)))[1].std(axis=0)
             self.noise_sd = c.noise_fraction * np.where(spread > 0, spread, 1e-9)
@@ -235,13 +233,10 @@ class MachineGrid(BlockPlant):
             dP += u
         if c.load_steps:
             rng = block_rng(self.entropy, _STEPS, blk)
-            events = poisson_events(rng, n, c.step_rate, c.dt)
-            bus = rng.integers(0, nl, n)
-            toggles = np.zeros((n, nl), dtype=np.int64)
-            toggles[np.flatnonzero(events), bus[events]] = 1
-            on = self._switch ^ (np.cumsum(toggles, axis=0) % 2).astype(bool)
-            self._switch = on[-1]
-            dP += c.step_size * (on - 0.5)
+            steps, self._switch = switched_loads(
+                rng, n, self._switch, c.step_rate, c.dt, c.step_size
+            )
+            dP += steps
         scale = np.maximum(scale + dP / self._Pd, 0.05)
         v = (
             np.zeros((n, self.noutputs))

@@ -58,6 +58,7 @@ from .disturbances import (
     poisson_events,
     quantise,
     sensor_block,
+    with_fields,
 )
 
 _INIT, _OU, _SETPOINT, _V, _SPIKES = range(5)
@@ -176,10 +177,7 @@ class QuadTank(BlockPlant):
         x0=None,
         **fields,
     ) -> None:
-        if config is None:
-            config = QuadTankConfig(**fields)
-        elif fields:
-            config = QuadTankConfig(**{**config.model_dump(), **fields})
+        config = with_fields(QuadTankConfig, config, fields)
         super().__init__(seed)
         self.config = c = config
         self.dt = c.dt

@@ -65,10 +65,11 @@ from .disturbances import (
     SensorConfig,
     block_rng,
     ou_block,
-    poisson_events,
     quantise,
     sensor_block,
     sensor_noise,
+    switched_loads,
+    with_fields,
 )
 from .ieee14 import IEEE14, N_BUS, N_LINE, N_OUT, N_STATE
 
@@ -160,10 +161,7 @@ class RealisticIEEE14(BlockPlant):
     def __init__(
         self, config: RealisticIEEE14Config | None = None, seed: int | None = None, **fields
     ) -> None:
-        if config is None:
-            config = RealisticIEEE14Config(**fields)
-        elif fields:
-            config = RealisticIEEE14Config(**{**config.model_dump(), **fields})
+        config = with_fields(RealisticIEEE14Config, config, fields)
         super().__init__(seed)
         self.config = c = config
         self.base = IEEE14(dt=c.dt, sigma_omega=c.sigma_omega, sigma_f=c.sigma_f, sigma_w=c.sigma_w)
@@ -235,13 +233,10 @@ class RealisticIEEE14(BlockPlant):
             dload += u
         if c.load_steps:
             rng = block_rng(self.entropy, _STEPS, blk)
-            events = poisson_events(rng, n, c.step_rate, c.dt)
-            bus = rng.integers(0, nl, n)
-            toggles = np.zeros((n, nl), dtype=np.int64)
-            toggles[np.flatnonzero(events), bus[events]] = 1
-            on = self._switch ^ (np.cumsum(toggles, axis=0) % 2).astype(bool)
-            self._switch = on[-1]
-            dload += c.step_size * (on - 0.5)
+            steps, self._switch = switched_loads(
+                rng, n, self._switch, c.step_rate, c.dt, c.step_size
+            )
+            dload += steps
         P[:, self.load_mask] -= dload  # more load = less injection
         w = sensor_noise(block_rng(self.entropy, _W, blk), n, np.full(N_BUS, c.sigma_w), None)
         v = sensor_block(c, self.entropy, blk, n, self.noise_sd, _V, _SPIKES)

@@ -53,6 +53,7 @@ from .disturbances import (
     poisson_events,
     quantise,
     sensor_block,
+    with_fields,
 )
 
 _INIT, _TOUT, _GAIN, _OCC, _SETPOINT, _V, _SPIKES = range(7)
@@ -155,10 +156,7 @@ class ThermalZones(BlockPlant):
     """
 
     def __init__(self, config: ThermalConfig | None = None, seed: int | None = None, **fields):
-        if config is None:
-            config = ThermalConfig(**fields)
-        elif fields:
-            config = ThermalConfig(**{**config.model_dump(), **fields})
+        config = with_fields(ThermalConfig, config, fields)
         super().__init__(seed)
         self.config = c = config
         self.dt = c.dt

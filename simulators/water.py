@@ -51,6 +51,7 @@ from .disturbances import (
     poisson_events,
     quantise,
     sensor_block,
+    with_fields,
 )
 
 _OU, _SWITCH, _V, _SPIKES = range(4)
@@ -119,10 +120,7 @@ class WaterNetwork(BlockPlant):
     """
 
     def __init__(self, config: WaterConfig | None = None, seed: int | None = None, **fields):
-        if config is None:
-            config = WaterConfig(**fields)
-        elif fields:
-            config = WaterConfig(**{**config.model_dump(), **fields})
+        config = with_fields(WaterConfig, config, fields)
         super().__init__(seed)
         self.config = c = config
         if len(c.base_demand) != N_J:
