@@ -226,7 +226,7 @@ def test_restored_streams_are_forecast_ahead_at_start_with_the_same_estimates(tm
                 assert all(rt2.streams[sid].det.ahead is not None for sid in ids)
                 assert rt2.streams["late"].det.ahead is None
                 keys = fc.inner._index  # ar's fits exist for the restored streams
-                assert all((id(rt2.streams[sid].det), 0) in keys for sid in ids)
+                assert all((rt2.streams[sid].det.series_key, 0) in keys for sid in ids)
             else:
                 assert all(rt2.streams[sid].det.ahead is None for sid in ids)
             for s, sid in enumerate(ids):
