@@ -377,6 +377,26 @@ def test_lag_gauges_follow_the_streams_at_scrape_time():
     assert hist[("fmguard_sample_to_publish_seconds_count", ())] == 8
 
 
+def test_recent_rate_gauges_cover_the_online_streams_and_match_their_status():
+    rt = Runtime(None, ListSink(), defaults={"L": 30, "T_c": 20})
+    feed(rt, "on", range(80))
+    feed(rt, "loud", range(80))
+    feed(rt, "loud", range(80, 120), bias=5.0)  # 40 samples off: a burst of alarms
+    feed(rt, "warm", range(5))
+    run_all(rt)
+    p = _samples(rt.metrics.registry, "fmguard_recent_rate_p")
+    rate = _samples(rt.metrics.registry, "fmguard_recent_alarm_rate")
+    assert set(p) == {("fmguard_recent_rate_p", (("stream", s),)) for s in ("on", "loud")}
+    for sid in ("on", "loud"):
+        d = rt.status(sid)
+        key = (("stream", sid),)
+        assert rate[("fmguard_recent_alarm_rate", key)] == d["recent_alarm_rate"]
+        assert p[("fmguard_recent_rate_p", key)] == d["detection"]["recent_rate_p"]
+    assert p[("fmguard_recent_rate_p", (("stream", "loud"),))] < 1e-6  # the status warns
+    assert "last 1000 online steps" in rt.status("loud")["detection"]["warning"]
+    assert p[("fmguard_recent_rate_p", (("stream", "on"),))] > 1e-6
+
+
 def test_calibration_fits_are_spread_over_rounds_and_idle_time_with_the_same_thresholds():
     """Streams whose windows complete in the same round are fitted after the round's steps
     while the budget lasts (at least one a round; here a budget that admits one), oldest

@@ -56,7 +56,9 @@ class SeriesKey:
         self.serial = next(SeriesKey._serials)
 
     def __deepcopy__(self, memo: dict[int, object]) -> SeriesKey:
-        return SeriesKey()
+        new = SeriesKey()
+        memo[id(self)] = new  # one copy per copied object graph, however often it is reached
+        return new
 
     def __repr__(self) -> str:
         return f"SeriesKey({self.serial})"

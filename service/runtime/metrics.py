@@ -3,7 +3,8 @@
 The worker touches these once per round, not once per sample, where it can: the
 sample-to-publish latencies of a round go into their histogram in one
 :func:`observe_many`, and the per-stream lag gauges are read from the stream states at scrape
-time (:class:`LagCollector`) instead of being set for every stream in every round.
+time (:class:`StreamGauges`) instead of being set for every stream in every round, as are
+the recent alarm rate and its bound (online streams only).
 """
 
 from __future__ import annotations
@@ -21,30 +22,28 @@ _LATENCY_BUCKETS = (
 )  # fmt: skip
 _BATCH_BUCKETS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
 
-#: ``() -> [(stream, queued samples, age of the sample being processed in s)]``
-LagSource = Callable[[], Iterable[tuple[str, int, float]]]
+#: ``() -> [(stream, value of each family, ...)]``
+StreamSource = Callable[[], Iterable[tuple[Any, ...]]]
 
 
-class LagCollector:
-    """``fmguard_lag_samples`` / ``fmguard_lag_seconds`` per stream, read when scraped."""
+class StreamGauges:
+    """Per-stream gauges read from the stream states when scraped (``source``, set by the
+    runtime), one family per ``(name, help)``: a row ``(stream, v_1, ..., v_n)`` sets each
+    family's child for that stream; a stream that is gone has no row, and so no child."""
 
-    def __init__(self) -> None:
-        self.source: LagSource | None = None
+    def __init__(self, families: Sequence[tuple[str, str]]) -> None:
+        self.families = tuple(families)
+        self.source: StreamSource | None = None
 
     def describe(self):
-        return [
-            GaugeMetricFamily("fmguard_lag_samples", "samples queued behind the one being "
-                              "processed", labels=["stream"]),
-            GaugeMetricFamily("fmguard_lag_seconds", "age of the sample being processed",
-                              labels=["stream"]),
-        ]  # fmt: skip
+        return [GaugeMetricFamily(n, h, labels=["stream"]) for n, h in self.families]
 
     def collect(self):
-        samples, seconds = self.describe()
-        for sid, queued, age in self.source() if self.source is not None else ():
-            samples.add_metric([sid], queued)
-            seconds.add_metric([sid], age)
-        return [samples, seconds]
+        out = self.describe()
+        for sid, *values in self.source() if self.source is not None else ():
+            for family, v in zip(out, values, strict=True):
+                family.add_metric([sid], v)
+        return out
 
 
 def observe_many(hist: Histogram, values: Sequence[float]) -> None:
@@ -122,9 +121,19 @@ class Metrics:
             "from a sample's arrival at the service to the publication of its estimate",
             buckets=_LATENCY_BUCKETS, registry=r,
         )  # fmt: skip
-        #: per-stream lag gauges; the runtime sets ``lag.source``
-        self.lag = LagCollector()
+        #: per-stream gauges read at scrape time; the runtime sets their ``source``
+        self.lag = StreamGauges([
+            ("fmguard_lag_samples", "samples queued behind the one being processed"),
+            ("fmguard_lag_seconds", "age of the sample being processed"),
+        ])  # fmt: skip
         r.register(self.lag)
+        self.recent = StreamGauges([
+            ("fmguard_recent_alarm_rate", "EWMA of the online steps' alarms over about 1,000 "
+             "steps since the stream's calibration ended"),
+            ("fmguard_recent_rate_p", "bound on the probability of that recent rate for alarms "
+             "at alpha_s (below 1e-6 the status warns; fmguard.engine.recent_rate)"),
+        ])  # fmt: skip
+        r.register(self.recent)
         self.streams = Gauge("fmguard_streams", "streams known to the service", registry=r)
         self.calibrations_waiting = Gauge(
             "fmguard_calibrations_waiting",

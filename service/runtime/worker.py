@@ -50,6 +50,7 @@ from collections import Counter, deque
 from typing import Any
 
 from ..engine import DetectorError, Phase, StepFailed, StreamDetector, prefetch
+from ..engine.recent_rate import recent_rate_p
 from ..forecasters import Forecaster, make_forecaster
 from ..limits import LimitError, Limits, memory_bytes, window_excess
 from ..payloads import PayloadError, decode
@@ -235,6 +236,7 @@ class Runtime:
         self.lock = threading.RLock()
         self.streams: dict[str, StreamState] = {}
         self.metrics.lag.source = self._lags
+        self.metrics.recent.source = self._recent_rates
         self._forecasters: dict[str, _TimedForecaster] = {}
         #: raw samples per stream, guarded by a lock of its own held only for deque operations
         self.intake = Intake(queue_size, shed=limits.shed, gate=self._gate)
@@ -321,6 +323,17 @@ class Runtime:
         """Per-stream lag for the metrics (read at scrape time, under the lock)."""
         with self.lock:
             return [(s.id, s.lag_samples, s.lag_s) for s in self.streams.values()]
+
+    def _recent_rates(self) -> list[tuple[str, float, float]]:
+        """Per online stream: its recent alarm rate and that rate's bound at alpha_s (read at
+        scrape time, under the lock; :func:`fmguard.engine.recent_rate.recent_rate_p`)."""
+        with self.lock:
+            return [
+                (s.id, s.recent_alarm_rate, recent_rate_p(
+                    s.recent_alarm_rate, s.det.config.alpha_s, s.RATE_WINDOW))
+                for s in self.streams.values()
+                if s.det.phase is Phase.ONLINE
+            ]  # fmt: skip
 
     def pending(self) -> int:
         return self.intake.pending()

@@ -271,6 +271,8 @@ def test_each_detector_is_its_own_series_to_the_forecaster():
     assert all(d.series_key != key and (d.series_key, 0) not in f._index for d in later)
     twin = copy.deepcopy(later[0])
     assert isinstance(twin.series_key, SeriesKey) and twin.series_key != later[0].series_key
+    pair = copy.deepcopy([later[1], later[1].series_key])  # one copy, reached twice
+    assert pair[0].series_key is pair[1] and pair[1] != later[1].series_key
     assert repr(key) == f"SeriesKey({key.serial})"
 
 
