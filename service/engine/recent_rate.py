@@ -1,6 +1,7 @@
 """The recent alarm rate a stream's status reports, and when it is implausible at alpha_s.
 
-A stream keeps an EWMA of its online steps' alarm indicators over about ``W = 1000`` steps
+A stream keeps an EWMA of its online steps' alarm indicators over about ``W =
+:data:`RATE_WINDOW``` = 1000 steps
 (``fmguard.runtime.streams.StreamState.recent_alarm_rate``). :func:`recent_rate_p` bounds the
 probability of a value that high for alarms at the stated rate; below :data:`RATE_WARNING_P`
 the status carries a warning (``fmguard.runtime.streams``), and ``fmguard evaluate`` counts the
@@ -18,6 +19,8 @@ from scipy.signal import lfilter
 #: the recent alarm rate is reported as a warning when a stream whose alarms came
 #: independently at alpha_s would reach it with at most this probability (recent_rate_p)
 RATE_WARNING_P = 1e-6
+#: the EWMA's window ``W`` (online steps)
+RATE_WINDOW = 1000
 
 
 def recent_rate_p(rate: float, alpha: float, window: int) -> float:
@@ -67,6 +70,6 @@ def ewma(alarms: np.ndarray, window: int) -> np.ndarray:
     return lfilter([a], [1.0, -(1.0 - a)], np.asarray(alarms, dtype=np.float64))
 
 
-def warned(alarms: np.ndarray, alpha: float, window: int = 1000) -> np.ndarray:
+def warned(alarms: np.ndarray, alpha: float, window: int = RATE_WINDOW) -> np.ndarray:
     """At which of the online steps ``alarms`` the status would carry the warning."""
     return ewma(alarms, window) >= warning_level(alpha, window)

@@ -11,7 +11,7 @@ from pydantic import ConfigDict, Field, ValidationError, model_validator
 
 from ..engine import DetectorConfig, DetectorParams, Phase, StreamDetector
 from ..engine.margins import margins
-from ..engine.recent_rate import RATE_WARNING_P, recent_rate_p
+from ..engine.recent_rate import RATE_WARNING_P, RATE_WINDOW, recent_rate_p
 from ..forecasters import NAMES as FORECASTERS
 from ..models import Calibration, Detection, Lag, StreamStatus
 from ..payloads import MAX_CHANNELS
@@ -107,7 +107,7 @@ class StreamState:
         #: estimated bytes this stream may hold (fmguard.limits.memory_bytes), set by the runtime
         self.memory_bytes: int | None = None
 
-    RATE_WINDOW = 1000
+    RATE_WINDOW = RATE_WINDOW
 
     @property
     def m(self) -> int:
@@ -120,6 +120,13 @@ class StreamState:
     def count_alarm_rate(self, alarm: bool) -> None:
         a = 1.0 / self.RATE_WINDOW
         self.recent_alarm_rate += a * (float(alarm) - self.recent_alarm_rate)
+
+    def recent_rate_bound(self) -> float | None:
+        """:func:`~fmguard.engine.recent_rate.recent_rate_p` of the recent alarm rate at the
+        stream's alpha_s (what its status and ``/metrics`` report); None unless online."""
+        if self.det.phase is not Phase.ONLINE:
+            return None
+        return recent_rate_p(self.recent_alarm_rate, self.det.config.alpha_s, self.RATE_WINDOW)
 
     def counters_state(self) -> dict[str, Any]:
         return {
@@ -199,7 +206,8 @@ class StreamState:
                 det,
                 self.last_g_s,
                 self.last_threshold,
-                self.recent_alarm_rate if det.phase is Phase.ONLINE else None,
+                self.recent_alarm_rate,
+                self.recent_rate_bound(),
                 self.RATE_WINDOW,
             ),
         )
@@ -215,23 +223,22 @@ def _detection(
     det: StreamDetector,
     g_s: float | None = None,
     threshold: float | None = None,
-    recent_rate: float | None = None,
-    window: int = 1000,
+    recent_rate: float = 0.0,
+    rate_p: float | None = None,
+    window: int = RATE_WINDOW,
 ) -> Detection:
+    """The detection part of a stream's status; ``rate_p`` is the bound on its
+    ``recent_rate`` (:meth:`StreamState.recent_rate_bound`; None: not online)."""
     mismatch = det.calibration_mismatch
     warnings = []
-    rate_p = None
-    if recent_rate is not None:
-        alpha = det.config.alpha_s
-        rate_p = recent_rate_p(recent_rate, alpha, window)
-        if rate_p < RATE_WARNING_P:
-            warnings.append(
-                f"the alarms of about the last {window} online steps came at "
-                f"{recent_rate / alpha:.3g}x alpha_s (probability below {rate_p:.1g} for "
-                "alarms at the stated rate): an attack in progress, or plant behaviour the "
-                "calibration window did not show (a switch, a new operating point); if the "
-                "plant changed, recalibrate"
-            )
+    if rate_p is not None and rate_p < RATE_WARNING_P:
+        warnings.append(
+            f"the alarms of about the last {window} online steps came at "
+            f"{recent_rate / det.config.alpha_s:.3g}x alpha_s (probability below {rate_p:.1g} for "
+            "alarms at the stated rate): an attack in progress, or plant behaviour the "
+            "calibration window did not show (a switch, a new operating point); if the "
+            "plant changed, recalibrate"
+        )
     if mismatch > MISMATCH_WARNING:
         warnings.append(
             f"the residual covariance is {mismatch:.2g}x its calibrated size: the calibration "

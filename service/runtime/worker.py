@@ -50,7 +50,6 @@ from collections import Counter, deque
 from typing import Any
 
 from ..engine import DetectorError, Phase, StepFailed, StreamDetector, prefetch
-from ..engine.recent_rate import recent_rate_p
 from ..forecasters import Forecaster, make_forecaster
 from ..limits import LimitError, Limits, memory_bytes, window_excess
 from ..payloads import PayloadError, decode
@@ -326,14 +325,13 @@ class Runtime:
 
     def _recent_rates(self) -> list[tuple[str, float, float]]:
         """Per online stream: its recent alarm rate and that rate's bound at alpha_s (read at
-        scrape time, under the lock; :func:`fmguard.engine.recent_rate.recent_rate_p`)."""
+        scrape time, under the lock; :meth:`StreamState.recent_rate_bound`)."""
         with self.lock:
             return [
-                (s.id, s.recent_alarm_rate, recent_rate_p(
-                    s.recent_alarm_rate, s.det.config.alpha_s, s.RATE_WINDOW))
+                (s.id, s.recent_alarm_rate, p)
                 for s in self.streams.values()
-                if s.det.phase is Phase.ONLINE
-            ]  # fmt: skip
+                if (p := s.recent_rate_bound()) is not None
+            ]
 
     def pending(self) -> int:
         return self.intake.pending()
