@@ -26,7 +26,7 @@ Models (all standard; the parameterisations are ours):
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -132,6 +132,49 @@ def switched_loads(
     toggles[np.flatnonzero(events), which[events]] = 1
     on = switch ^ (np.cumsum(toggles, axis=0) % 2).astype(bool)
     return size * (on - 0.5), on[-1]
+
+
+class GridLoads:
+    """The grids' load model (:mod:`.realistic`, :mod:`.machines`): each of ``L`` loads
+    fluctuates as an OU process of sd ``sd`` [L] and switches a step on and off
+    (:func:`switched_loads`), and all drift together as ``1 + A sin(2 pi t / T_d + phi)``.
+    The config ``c`` carries ``load_ou``, ``load_tau``, ``load_steps``, ``step_rate``,
+    ``step_size``, ``drift``, ``drift_amplitude``, ``drift_period`` and ``dt``; the drift
+    phase and the first switch states are drawn from ``init``, in that order, and each
+    block's draws come from the plant's streams ``ou_stream`` and ``step_stream``."""
+
+    def __init__(
+        self, sd: np.ndarray, init: np.random.Generator, ou_stream: int, step_stream: int
+    ) -> None:
+        self.sd = sd
+        self.drift_phase = init.uniform(0.0, 2.0 * np.pi)
+        self.switch = init.random(sd.size) < 0.5
+        self.u_last: np.ndarray | None = None
+        self._ou, self._steps = ou_stream, step_stream
+
+    def drift(self, c: Any, t: np.ndarray) -> np.ndarray:
+        """The drift factor at times ``t`` [s] (ones where ``c.drift`` is off)."""
+        if not c.drift:
+            return np.ones(t.size)
+        return 1.0 + c.drift_amplitude * np.sin(2 * np.pi * t / c.drift_period + self.drift_phase)
+
+    def deviations(self, c: Any, entropy: int, blk: int, n: int) -> np.ndarray:
+        """Block ``blk``'s fluctuations and switched steps of every load [n, L] (added to the
+        loads; the OU state and the switches carry over to the next block)."""
+        dload = np.zeros((n, self.sd.size))
+        if c.load_ou:
+            u = ou_block(
+                block_rng(entropy, self._ou, blk), n, self.sd, c.load_tau, c.dt, self.u_last
+            )
+            self.u_last = u[-1]
+            dload += u
+        if c.load_steps:
+            steps, self.switch = switched_loads(
+                block_rng(entropy, self._steps, blk), n, self.switch, c.step_rate, c.dt,
+                c.step_size,
+            )  # fmt: skip
+            dload += steps
+        return dload
 
 
 class BlockStream:

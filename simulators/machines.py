@@ -54,12 +54,11 @@ from .disturbances import (
     BLOCK,
     BlockPlant,
     BlockStream,
+    GridLoads,
     SensorConfig,
     block_rng,
-    ou_block,
     quantise,
     sensor_block,
-    switched_loads,
     with_fields,
 )
 from .ieee14 import GENERATOR_H
@@ -195,10 +194,7 @@ class MachineGrid(BlockPlant):
             + tuple(f"P_{i}-{j}" for i, j in self.lines)
         )
         self.noutputs = len(self.channel_names)
-        init = block_rng(self.entropy, _INIT, 0)
-        self.drift_phase = init.uniform(0.0, 2.0 * np.pi)
-        self._switch = init.random(self._load_buses.size) < 0.5
-        self._u_last: np.ndarray | None = None
+        self.loads = GridLoads(c.load_sd * self._Pd, block_rng(self.entropy, _INIT, 0), _OU, _STEPS)
         self._quiet = _quiet
         self.noise_sd = np.zeros(self.noutputs)
         if not _quiet:
@@ -216,28 +212,10 @@ class MachineGrid(BlockPlant):
     def _draw(self, blk: int) -> tuple[np.ndarray, np.ndarray]:
         """Block ``blk``: the load scale of each load bus [BLOCK, loads] (1: case14's) and the
         sensor noise plus spikes [BLOCK, 54] (zero in the pilot run)."""
-        c, n, nl = self.config, BLOCK, self._load_buses.size
+        c, n = self.config, BLOCK
         t = (blk * BLOCK + np.arange(n)) * c.dt
-        scale = np.ones((n, nl))
-        if c.drift:
-            scale *= (
-                1.0 + c.drift_amplitude * np.sin(2 * np.pi * t / c.drift_period + self.drift_phase)
-            )[:, None]
-        dP = np.zeros((n, nl))
-        if c.load_ou:
-            u = ou_block(
-                block_rng(self.entropy, _OU, blk), n, c.load_sd * self._Pd, c.load_tau, c.dt,
-                self._u_last,
-            )  # fmt: skip
-            self._u_last = u[-1]
-            dP += u
-        if c.load_steps:
-            rng = block_rng(self.entropy, _STEPS, blk)
-            steps, self._switch = switched_loads(
-                rng, n, self._switch, c.step_rate, c.dt, c.step_size
-            )
-            dP += steps
-        scale = np.maximum(scale + dP / self._Pd, 0.05)
+        dP = self.loads.deviations(c, self.entropy, blk, n)
+        scale = np.maximum(self.loads.drift(c, t)[:, None] + dP / self._Pd, 0.05)
         v = (
             np.zeros((n, self.noutputs))
             if self._quiet

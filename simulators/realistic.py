@@ -62,13 +62,12 @@ from .disturbances import (
     BLOCK,
     BlockPlant,
     BlockStream,
+    GridLoads,
     SensorConfig,
     block_rng,
-    ou_block,
     quantise,
     sensor_block,
     sensor_noise,
-    switched_loads,
     with_fields,
 )
 from .ieee14 import IEEE14, N_BUS, N_LINE, N_OUT, N_STATE
@@ -192,10 +191,7 @@ class RealisticIEEE14(BlockPlant):
         self.load_buses = np.flatnonzero(self.load_mask) + 1
         #: OU sd per load bus [pu]: load_sd times the bus's nominal load
         self.load_sd = c.load_sd * self.Pd[self.load_mask]
-        init = block_rng(self.entropy, _INIT, 0)
-        self.drift_phase = init.uniform(0.0, 2.0 * np.pi)
-        self._switch = init.random(len(self.load_buses)) < 0.5
-        self._u_last = None
+        self.loads = GridLoads(self.load_sd, block_rng(self.entropy, _INIT, 0), _OU, _STEPS)
         # constant parts of the recursion
         b = self.base
         self._E, self._ET, self._B = b.E, np.ascontiguousarray(b.E.T), b.B
@@ -210,33 +206,11 @@ class RealisticIEEE14(BlockPlant):
     def _draw(self, blk: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Block ``blk``: injections P [BLOCK, 14], process noise w [BLOCK, 14] and sensor
         noise plus spikes v [BLOCK, 34]."""
-        c, n, nl = self.config, BLOCK, len(self.load_buses)
+        c, n = self.config, BLOCK
         t = (blk * BLOCK + np.arange(n)) * c.dt
-        scale = 1.0
-        if c.drift:
-            # dispatch and load together: P0 (1 + A sin(2 pi t / T_d + phi))
-            scale = 1.0 + c.drift_amplitude * np.sin(
-                2 * np.pi * t / c.drift_period + self.drift_phase
-            )
-        P = np.outer(np.broadcast_to(scale, (n,)), self.P0)
-        dload = np.zeros((n, nl))
-        if c.load_ou:
-            u = ou_block(
-                block_rng(self.entropy, _OU, blk),
-                n,
-                self.load_sd,
-                c.load_tau,
-                c.dt,
-                self._u_last,
-            )
-            self._u_last = u[-1]
-            dload += u
-        if c.load_steps:
-            rng = block_rng(self.entropy, _STEPS, blk)
-            steps, self._switch = switched_loads(
-                rng, n, self._switch, c.step_rate, c.dt, c.step_size
-            )
-            dload += steps
+        # dispatch and load together: P0 (1 + A sin(2 pi t / T_d + phi))
+        P = np.outer(self.loads.drift(c, t), self.P0)
+        dload = self.loads.deviations(c, self.entropy, blk, n)
         P[:, self.load_mask] -= dload  # more load = less injection
         w = sensor_noise(block_rng(self.entropy, _W, blk), n, np.full(N_BUS, c.sigma_w), None)
         v = sensor_block(c, self.entropy, blk, n, self.noise_sd, _V, _SPIKES)
