@@ -99,7 +99,8 @@ class Detection(BaseModel):
     followed), and when the recent alarm rate is implausible at ``alpha_s``
     (``recent_rate_p``: an attack, or plant behaviour the window did not show);
     ``parity``, where the opt-in parity test is configured, what it is doing
-    (``learning 1234 of 15000 samples``, ``validating ...``, ``testing q=7``, ``off: why``;
+    (``learning 1234 of 15000 samples``, ``checking ...``, ``validating ...``, ``testing
+    q=7``, ``testing q=27 (2 dropped by the check)``, ``off: why``;
     ``fmguard.engine.parity``); ``margins``, each running
     test's newest statistic over the threshold it applies (above 1: that test fires;
     ``fmguard.engine.margins``), how near the stream is to an alarm and by which test."""

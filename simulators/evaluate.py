@@ -60,6 +60,7 @@ from pydantic import BaseModel, Field
 
 from ..engine import TESTS, DetectorConfig
 from ..engine.detector import longest_run
+from ..engine.parity import phase_lengths
 from ..engine.recent_rate import warned
 from .attacks.signal import Bias, Freeze, Missing, Ramp, Replay, Scale, SignalAttack, Smooth
 from .base import SimulatorError
@@ -920,13 +921,14 @@ def _evaluate_plant(
 
 def _late_tests(cfgs: dict[str, DetectorConfig], k_a: int, dt: float) -> list[str]:
     """Configurations whose ``parity`` test starts testing only after the attack start: it
-    learns ``parity_learn`` and validates ``parity_learn / 2`` samples after calibration (at
-    the earliest), so a run that short shows the configuration without it."""
+    learns ``parity_learn``, checks ``parity_learn / 4`` and validates ``parity_learn / 2``
+    samples after calibration (at the earliest), so a run that short shows the configuration
+    without it."""
     notes = []
     for name, c in cfgs.items():
         if "parity" not in c.test_names:
             continue
-        start = c.T_w + c.T_c + c.parity_learn + c.parity_learn // 2
+        start = c.T_w + c.T_c + c.parity_learn + sum(phase_lengths(c.parity_learn))
         if k_a < start:
             notes.append(
                 f"detector {name!r}: its parity test starts testing at step {start} at the "

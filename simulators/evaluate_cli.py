@@ -64,10 +64,10 @@ def evaluation_markdown(result: EvaluationResult) -> str:
         "(mass-spring L=50, T_w=51, T_c=20, theta=0.8, alpha_s=0.005; every other plant the "
         "IEEE 14-bus L=100, T_w=110, T_c=200, theta=1, alpha_s=0.001); `default` = the engine's "
         "defaults with the paper's alpha_s; `parity` = the default with the opt-in "
-        "cross-channel parity test (it tests after learning 15,000 and validating 7,500 "
-        "non-alarmed samples); `one-step` = the default without its horizon test (each "
-        "measurement against the forecast made h = 16 steps before it). The detector never "
-        "sees attack times.",
+        "cross-channel parity test (it tests after learning 15,000, checking 3,750 and "
+        "validating 7,500 non-alarmed samples); `one-step` = the default without its "
+        "horizon test (each measurement against the forecast made h = 16 steps before it). "
+        "The detector never sees attack times.",
         "",
     ]
     if c.detector_params:

@@ -32,6 +32,28 @@ directions, and the test below holds its share over the following hour. Shorter 
 a windowed statistic on directions learned from 6,000 samples ran at 5-98x its rate in the same
 hours. Sufficient statistics only (three ``m x m`` sums), so learning costs no sample storage.
 
+**Check** (the next ``check`` = ``learn / 4`` non-alarmed samples, since 2026-12-25). The
+directions with the smallest ratios of a sample pencil are biased low: for ``m`` channels and
+``nb`` blocks, white directions alone spread over about ``(1 +- sqrt(m / nb))^2``
+(Marchenko-Pastur: 0.33-2.0 for 54 channels and 300 blocks), so the ``w < ratio`` cut also
+takes directions the plant moves that the learning window happened to show quiet, or did not
+excite. The learned subspace is therefore checked on samples it was not chosen on: the
+check's own pencil within it (``C_W v = w D v`` of ``P' y``) and, step-down, its largest
+ratio dropped while that exceeds the larger of ``ratio`` and the 0.99 quantile of the
+largest ratio of as many white directions (:func:`largest_white_ratio`, Tracy-Widom); a
+white subspace loses a direction with probability ``CHECK_P`` = 1 %. The check's
+eigenvectors are the directions then tested, ``mu`` starts at their check mean, and status
+says how many were dropped (``testing q=29 (1 dropped by the check)``). Measured on
+``ieee14-machines`` (the AC network with machine, exciter and governor dynamics, 54
+channels; attack-free, 20 minutes, seed 13500, in the detector with ``ar``): without the
+check, learning kept 29 directions with ``w`` 0.49-1.48 whose ratios on the samples after
+were 1.0-10 in the learned basis; their mean drifted with the operating point (the AC
+network's constraints are linear only near one) by up to 3.8 noise sd, and the test alarmed
+on 1,669 steps in runs of hundreds, from minute 8. With it, it tested 27 directions, their
+mean stayed within 1.2 noise sd while the mean load went from 0.76 to 1.19 of case14's, and
+in its 7.4 minutes of testing (until a low-rate recalibration restarted its learning) there
+was no parity alarm.
+
 **Test.** ``Q = ||P' (y - mu)||^2`` on the ``q`` directions (``P' D P = I``), ``mu`` their
 mean, tracked on samples no test alarmed on (half-life ``halflife``, default 3,000 steps).
 ``Q`` is memoryless, so the buffer policy cannot absorb what it sees, but a single ``Q`` is
@@ -47,7 +69,9 @@ violation ends the test is back within about ``2 h c / kappa`` steps (``h`` = 8.
 The learned state (the sums while learning; the directions, scores and CUSUM after) is in the
 detector's snapshots, so a restart keeps it; a recalibration (``POST .../recalibrate``, or a
 set-aside channel that moves) starts the learning over, on the new calibration's active
-channels.
+channels; the detector's automatic recalibration of a window louder than what followed
+(:mod:`.detector`, module doc 9.) carries the test over when the active channels stay the
+same (its constraints are between the measurements, not in the residual covariance).
 
 Guarantee, stated: at most the test's share of ``alpha_s`` per step for scores exchangeable
 with the validation scores (the CUSUM's exact law), and on any sequence the rate bound of
@@ -107,8 +131,34 @@ MOVING = 4.0
 #: the run guard: an alarm run this long sends the test back to learning (0: never, the
 #: default: a grid's loops are physics, and a bias must stay visible for as long as it lasts)
 MAX_RUN = 0
+#: a white subspace loses a direction to the out-of-sample check with this probability
+CHECK_P = 0.01
+#: the Tracy-Widom (beta = 1) distribution's 1 - CHECK_P quantile
+TW1_99 = 2.0234
 #: fewest blocks per channel for a usable block covariance
 MIN_BLOCKS_PER_CHANNEL = 4
+
+
+def phase_lengths(learn: int) -> tuple[int, int]:
+    """The check's and the validation's lengths for ``learn`` learning samples: ``learn / 4``
+    and ``learn / 2`` (at least one each). The test starts testing ``learn`` plus both
+    non-alarmed samples after calibration, at the earliest."""
+    return max(learn // 4, 1), max(learn // 2, 1)
+
+
+def largest_white_ratio(r: int, dof: int) -> float:
+    """The ``1 - CHECK_P`` (0.99) quantile of the largest block-to-noise ratio of ``r``
+    white directions estimated from ``dof + 1`` blocks: the largest eigenvalue of a white
+    Wishart ``W_r(dof, I) / dof``, by Johnstone's Tracy-Widom approximation (Ann. Statist.
+    29, 2001, with his ``- 1/2`` corrections): centre ``(sqrt(n) + sqrt(p))^2`` and scale
+    ``sqrt(centre) (1 / sqrt(n) + 1 / sqrt(p))^(1/3)`` for ``n = dof - 1/2``, ``p = r - 1/2``,
+    and the TW1 0.99 quantile 2.0234. Checked by Monte Carlo for ``r`` 1-54 and 29-74 degrees
+    of freedom (``test_largest_white_ratio_is_the_stated_quantile``): exceeded with
+    probability 0.65-1.15 % where 1 % is stated."""
+    n, p = dof - 0.5, max(r - 0.5, 0.5)
+    centre = (np.sqrt(n) + np.sqrt(p)) ** 2
+    scale = np.sqrt(centre) * (1.0 / np.sqrt(n) + 1.0 / np.sqrt(p)) ** (1.0 / 3.0)
+    return float((centre + TW1_99 * scale) / dof)
 
 
 class ParityLearner:
@@ -167,30 +217,54 @@ class ParityLearner:
         self.block[:] = 0.0
         self.block_n = 0
 
-    def directions(self, ratio: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """``(P [m, q], w [q], mu [q], w_max)``: the constraint directions scaled so that
-        ``P' D P = I``, their ratios ``w``, the mean of ``P' y``, and the largest ratio of
-        any direction (how far the plant moved beyond noise); ``q`` may be 0."""
-        m = self.m
-        if self.nd < 2 or self.nb < 2:
-            return np.zeros((m, 0)), np.zeros(0), np.zeros(0), 0.0
+    def state(self, arr) -> dict[str, Any]:
+        """JSON-able sums (``arr`` encodes an array)."""
+        return {
+            "n": self.n, "nd": self.nd, "nb": self.nb, "block_n": self.block_n,
+            "sd": arr(self.sd), "sdd": arr(self.sdd), "sb": arr(self.sb), "sbb": arr(self.sbb),
+            "block": arr(self.block), "last": arr(self.last),
+        }  # fmt: skip
+
+    @classmethod
+    def from_state(cls, m: int, window: int, d: dict[str, Any], load) -> ParityLearner:
+        """The learner of :meth:`state` (``load`` decodes an array)."""
+        ln = cls(m, window)
+        ln.n, ln.nd, ln.nb, ln.block_n = (int(d[k]) for k in ("n", "nd", "nb", "block_n"))
+        ln.sd, ln.sdd, ln.sb, ln.sbb = (load(d[k]) for k in ("sd", "sdd", "sb", "sbb"))
+        ln.block = load(d["block"])
+        ln.last = None if d["last"] is None else load(d["last"])
+        return ln
+
+    def pencil(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(C_W, D, mean)`` of the module docstring from the sums (``nd, nb >= 2``): the
+        block-mean covariance times ``W``, half the difference covariance, the mean."""
         mean_d = self.sd / self.nd
         D = (self.sdd / self.nd - np.outer(mean_d, mean_d)) / 2.0
         mean_b = self.sb / self.nb
         C = self.W * (self.sbb - self.nb * np.outer(mean_b, mean_b)) / (self.nb - 1)
         # a channel that never moves (or moves in lockstep with another) makes D singular:
         # a small ridge keeps the pencil definite and such a direction's ratio finite
-        D = D + (1e-9 * np.trace(D) / m + 1e-300) * np.eye(m)
+        D = D + (1e-9 * np.trace(D) / self.m + 1e-300) * np.eye(self.m)
+        return C, D, mean_b
+
+    def directions(self, ratio: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """``(P [m, q], w [q], mu [q], w_max)``: the constraint directions scaled so that
+        ``P' D P = I``, their ratios ``w``, the mean of ``P' y``, and the largest ratio of
+        any direction (how far the plant moved beyond noise); ``q`` may be 0."""
+        if self.nd < 2 or self.nb < 2:
+            return np.zeros((self.m, 0)), np.zeros(0), np.zeros(0), 0.0
+        C, D, mean_b = self.pencil()
         w, V = scipy.linalg.eigh(C, D)
         keep = w < ratio
-        P = V[:, keep]
+        P = np.ascontiguousarray(V[:, keep])
         return P, w[keep], mean_b @ P, float(w[-1])
 
 
 class Parity:
     """The parity test of the module docstring, for one stream; :meth:`update` per step.
 
-    Phases: ``learning`` (``learn`` non-alarmed samples), ``validating`` (``validate``
+    Phases: ``learning`` (``learn`` non-alarmed samples), ``checking`` (``check``
+    non-alarmed samples: each direction's ratio out of sample), ``validating`` (``validate``
     samples scored, out of sample), ``testing``; or ``off`` with :attr:`why`.
     """
 
@@ -213,7 +287,7 @@ class Parity:
         self.alpha = float(alpha)
         self.kappa = float(kappa)
         self.learn = int(learn)
-        self.validate = max(self.learn // 2, 1)
+        self.check, self.validate = phase_lengths(self.learn)
         self.window = int(window)
         self.ratio = float(ratio)
         self.lam = 1.0 - 2.0 ** (-1.0 / halflife) if halflife > 0 else 0.0
@@ -221,6 +295,7 @@ class Parity:
         self.max_run = int(max_run)
         self.run = 0  # the current alarm run while testing
         self.relearns = 0  # times the run guard sent the test back to learning
+        self.dropped = 0  # learned directions the out-of-sample check dropped
         self.phase = "learning"
         self.why: str | None = None
         #: the learning sums, kept after learning: a relearn adds to them (run guard)
@@ -229,6 +304,8 @@ class Parity:
         self.P = np.zeros((m, 0))
         self.w = np.zeros(0)
         self.mu = np.zeros(0)
+        #: the learned directions' sums over the check samples (out of sample)
+        self.checker: ParityLearner | None = None
         self._val = array("d")  # validation scores, packed
         self.scores: NormalScores | None = None
         self.cusum: Cusum | None = None
@@ -245,11 +322,16 @@ class Parity:
             done = self.learner.n - (self.learn_until - self.learn)
             again = f" (relearn {self.relearns})" if self.relearns else ""
             return f"learning {done} of {self.learn} samples{again}"
+        if self.phase == "checking":
+            n = 0 if self.checker is None else self.checker.n
+            return f"checking {n} of {self.check} samples (q={self.q})"
         if self.phase == "validating":
             return f"validating {len(self._val)} of {self.validate} samples (q={self.q})"
         if self.phase == "off":
             return f"off: {self.why}"
-        return f"testing q={self.q}" + (f" (relearn {self.relearns})" if self.relearns else "")
+        dropped = f" ({self.dropped} dropped by the check)" if self.dropped else ""
+        again = f" (relearn {self.relearns})" if self.relearns else ""
+        return f"testing q={self.q}{dropped}{again}"
 
     @property
     def c(self) -> float:
@@ -273,6 +355,15 @@ class Parity:
                 self._learned()
             return False, False
         if self.phase == "off":
+            return False, False
+        if self.phase == "checking":
+            assert self.checker is not None  # set while checking
+            if alarmed:
+                self.checker.gap()
+            else:  # about the learned mean: no round-off from a channel's large level
+                self.checker.add(y @ self.P - self.mu)
+            if self.checker.n >= self.check:
+                self._checked()
             return False, False
         e = y @ self.P - self.mu
         Q = float(e @ e)
@@ -308,6 +399,7 @@ class Parity:
         self.relearns += 1
         self.run = 0
         self.scores = self.cusum = self.adaptive = None
+        self.checker = None
         self._val = array("d")
         self.P, self.w, self.mu = np.zeros((self.m, 0)), np.zeros(0), np.zeros(0)
         self.learner.gap()
@@ -335,6 +427,36 @@ class Parity:
             self._off(f"no direction moved beyond {MOVING:g}x the noise level: no structure")
             return
         self.P, self.w, self.mu = P, w, mu
+        self.checker = ParityLearner(self.q, self.window)
+        self.phase = "checking"
+
+    def _checked(self) -> None:
+        """Keep the largest subspace of the learned one that is white on the check samples
+        (module docstring, *Check*): the check's own pencil within the learned directions,
+        its largest ratio dropped while it exceeds the larger of ``ratio`` and the
+        ``1 - CHECK_P`` quantile of the largest ratio of that many white directions
+        (:func:`largest_white_ratio`), one direction at a time (step-down)."""
+        checker, self.checker = self.checker, None
+        assert checker is not None  # set while checking
+        if checker.nb < 2 or checker.nd < 2:
+            self._off(f"{checker.nb} blocks of {self.window} samples to check on: too few")
+            return
+        C, D, mean = checker.pencil()
+        w, V = scipy.linalg.eigh(C, D)  # ascending; V' D V = I
+        dof = checker.nb - 1
+        r = self.q
+        while r > 0 and w[r - 1] > max(self.ratio, largest_white_ratio(r, dof)):
+            r -= 1
+        if r == 0:
+            self._off(
+                f"none of the {self.q} learned directions stayed at the noise level on the"
+                " check samples: no constraint"
+            )
+            return
+        self.dropped = self.q - r
+        # C order, as a snapshot restores it: y @ P rounds alike in both layouts
+        self.P, self.w = np.ascontiguousarray(self.P @ V[:, :r]), w[:r]
+        self.mu = (self.mu + mean) @ V[:, :r]
         self.phase = "validating"
 
     def _validated(self) -> None:
@@ -366,14 +488,14 @@ class Parity:
     def state(self, arr) -> dict[str, Any]:
         """JSON-able state; ``arr`` encodes an array (the detector's snapshot encoder)."""
         s: dict[str, Any] = {"phase": self.phase, "why": self.why, "relearns": self.relearns,
-                             "run": self.run, "learn_until": self.learn_until}  # fmt: skip
+                             "run": self.run, "learn_until": self.learn_until,
+                             "dropped": self.dropped}  # fmt: skip
         ln = self.learner  # kept after learning: a relearn adds to its sums
-        s["learner"] = {
-            "n": ln.n, "nd": ln.nd, "nb": ln.nb, "block_n": ln.block_n,
-            "sd": arr(ln.sd), "sdd": arr(ln.sdd), "sb": arr(ln.sb), "sbb": arr(ln.sbb),
-            "block": arr(ln.block), "last": arr(ln.last),
-        }  # fmt: skip
-        if self.phase in ("validating", "testing"):
+        s["learner"] = ln.state(arr)
+        if self.phase == "checking":
+            assert self.checker is not None  # set while checking
+            s["checker"] = self.checker.state(arr)
+        if self.phase in ("checking", "validating", "testing"):
             s["P"], s["w"], s["mu"] = arr(self.P), arr(self.w), arr(self.mu)
         if self.phase == "validating":
             s["val"] = arr(np.asarray(self._val))
@@ -392,18 +514,15 @@ class Parity:
         self.why = s.get("why")
         self.relearns = int(s.get("relearns", 0))
         self.run = int(s.get("run", 0))
+        self.dropped = int(s.get("dropped", 0))
         self.learn_until = int(s.get("learn_until", self.learn))
         if "learner" in s:
-            d = s["learner"]
-            ln = ParityLearner(self.m, self.window)
-            ln.n, ln.nd, ln.nb, ln.block_n = (int(d[k]) for k in ("n", "nd", "nb", "block_n"))
-            ln.sd, ln.sdd, ln.sb, ln.sbb = (load(d[k]) for k in ("sd", "sdd", "sb", "sbb"))
-            ln.block = load(d["block"])
-            ln.last = None if d["last"] is None else load(d["last"])
-            self.learner = ln
+            self.learner = ParityLearner.from_state(self.m, self.window, s["learner"], load)
         if "P" in s:
             self.P = load(s["P"]).reshape(self.m, -1)
             self.w, self.mu = load(s["w"]), load(s["mu"])
+        if "checker" in s:
+            self.checker = ParityLearner.from_state(self.q, self.window, s["checker"], load)
         if "val" in s:
             self._val = array("d", load(s["val"]).tobytes())
         if self.phase == "testing":

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from fmguard.engine import BUDGET, TESTS, DetectorConfig, StreamDetector
 from fmguard.engine.detector import longest_run
-from fmguard.engine.parity import Parity, ParityLearner
+from fmguard.engine.parity import CHECK_P, Parity, ParityLearner, largest_white_ratio
 from fmguard.forecasters import make_forecaster
 from fmguard.simulators.plants import make_plant
 
@@ -54,14 +54,18 @@ def test_parity_rate_is_its_share_on_constrained_white_noise():
     so the calibrated CUSUM law alone sets the rate: within [0.5, 2] x alpha."""
     rng = np.random.default_rng(3)
     alpha, n_test = 0.01, 4000
-    rates = []
+    rates, dropped = [], 0
     for _ in range(40):
         p = Parity(6, alpha, learn=3000, window=25)
-        Y = constrained(3000 + 1500 + n_test, rng)
+        Y = constrained(3000 + 750 + 1500 + n_test, rng)
         flags = [p.update(y, False)[0] for y in Y]
         assert p.phase == "testing" and 1 <= p.q <= 3  # never a moving direction
         rates.append(np.mean(flags[-n_test:]))
+        dropped += p.dropped
     assert 0.5 * alpha <= np.mean(rates) <= 2 * alpha
+    # a white subspace loses a direction to the out-of-sample check with probability
+    # CHECK_P (1 %): about 0.4 of these 40 streams' is due
+    assert dropped <= 2
 
 
 def test_parity_off_where_there_is_no_structure():
@@ -87,7 +91,7 @@ def test_bias_on_three_coupled_flows_is_flagged_for_its_duration(pmu):
     p = Parity(34, 0.15 * 0.001, learn=15_000, window=50, adapt_rate=0.05)
     flags = np.array([p.update(y, False)[0] for y in Y[680:]])
     on = np.r_[np.zeros(680, bool), flags]
-    nominal = on[23_180:ka]  # testing from 680 + 15,000 + 7,500
+    nominal = on[26_930:ka]  # testing from 680 + 15,000 + 3,750 checked + 7,500
     attack = on[ka:ke]
     assert p.phase == "testing"
     assert nominal.mean() < 0.01 and longest_run(nominal) <= 50
@@ -151,6 +155,63 @@ def test_run_guard_relearns_and_keeps_only_the_true_constraint():
     assert alarms[16_000:18_000].mean() < 0.05 and alarms[18_050:18_200].mean() > 0.9
 
 
+@pytest.mark.parametrize("r,dof", [(1, 74), (3, 29), (7, 74), (29, 74)])
+def test_largest_white_ratio_is_the_stated_quantile(r, dof):
+    """Monte Carlo: the largest block-to-noise ratio of ``r`` white directions from
+    ``dof + 1`` blocks exceeds the check's cut with probability CHECK_P (1 %): 3,000 draws,
+    inside [0.4, 1.8] %."""
+    rng = np.random.default_rng(r * 1000 + dof)
+    top = np.array([np.linalg.eigvalsh(x.T @ x)[-1] / dof for x in rng.normal(size=(3000, dof, r))])
+    rate = np.mean(top > largest_white_ratio(r, dof))
+    assert 0.4 * CHECK_P <= rate <= 1.8 * CHECK_P
+
+
+def test_check_drops_what_the_learning_window_did_not_excite():
+    """Two latent directions quiet while the test learns start to move in its check samples
+    (the selection bias the check exists for: the learning window alone calls them
+    constraints). The check drops both and keeps the one true constraint, so there is no
+    alarm run while the plant moves, and a bias along the constraint is still flagged."""
+    rng = np.random.default_rng(8)
+    m, n = 5, 14_000
+    A = rng.normal(size=(4, m))
+    latent = np.zeros((n, 4))
+    latent[:, :2] = np.cumsum(rng.normal(size=(n, 2)), axis=0)
+    for k in range(3000, n):  # quiet through learning only, then a slow AR(1) of sd 3
+        latent[k, 2:] = 0.999 * latent[k - 1, 2:] + 0.134 * rng.normal(size=2)
+    Y = latent @ A + 0.3 * rng.normal(size=(n, m))
+    null = np.linalg.svd(A)[2][-1]
+    Y[12_000:] += 3.0 * null  # a bias along the true constraint, 10 noise sd
+    p = Parity(m, 0.01, learn=3000, window=25)
+    flags = []
+    for k, y in enumerate(Y):
+        flags.append(p.update(y, False)[0])
+        if k == 3000:
+            assert p.phase == "checking" and p.q == 3  # learning took all three
+    assert p.phase == "testing" and p.q == 1 and p.dropped == 2
+    assert "2 dropped by the check" in p.progress
+    assert abs(p.P[:, 0] @ null) / np.linalg.norm(p.P[:, 0]) > 0.95
+    nominal = np.array(flags[5250:12_000])  # testing from 3,000 + 750 + 1,500
+    assert nominal.mean() < 0.03 and longest_run(nominal) <= 50
+    assert np.mean(flags[12_050:]) > 0.9
+
+
+def test_a_snapshot_taken_while_checking_continues_identically():
+    """The check's sums are in the snapshot: a test restored mid-check ends it with the same
+    directions and then flags the same steps."""
+    rng = np.random.default_rng(9)
+    Y = constrained(6000, rng, m=4, k=2)
+    a = Parity(4, 0.01, learn=2000, window=25)
+    for y in Y[:2200]:
+        a.update(y, False)
+    assert a.phase == "checking"
+    state = json.loads(json.dumps(a.state(lambda x: None if x is None else x.tolist())))
+    b = Parity(4, 0.01, learn=2000, window=25)
+    b.load(state, lambda x: np.asarray(x, dtype=float))
+    fa = [a.update(y, False)[0] for y in Y[2200:]]
+    fb = [b.update(y, False)[0] for y in Y[2200:]]
+    assert b.phase == "testing" and np.array_equal(a.P, b.P) and fa == fb
+
+
 def test_a_missing_sample_breaks_the_learning_differences():
     """A gap (missing sample) while learning: no first difference spans it, and no block."""
     p = Parity(2, 0.01, learn=1000, window=10)
@@ -166,10 +227,10 @@ def test_a_channel_constant_through_learning_does_not_break_it():
     """One channel never moves while the test learns (D singular along it): learning ends
     with a finite test, and a later move of that channel is a violation."""
     rng = np.random.default_rng(7)
-    Y = constrained(6000, rng, m=4, k=2)
+    Y = constrained(7000, rng, m=4, k=2)
     Y[:, 3] = 1.0
-    Y[5000:, 3] = 2.0
+    Y[6000:, 3] = 2.0  # testing from 3,000 + 750 checked + 1,500 validated
     p = Parity(4, 0.01, learn=3000, window=25)
     flags = [p.update(y, False)[0] for y in Y]
     assert p.phase == "testing" and np.all(np.isfinite(p.P))
-    assert np.mean(flags[5000:]) > 0.9
+    assert np.mean(flags[6000:]) > 0.9
