@@ -268,7 +268,12 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    runs (the stream is calibrating, as at its start), and an attack that makes the feed
    quieter than its window without any test alarming for ``T_c`` steps is calibrated on:
    at most twice, each an event the operator sees; an attack another test flags (a freeze,
-   a noise removal: ``lower`` alarms throughout) holds it off.
+   a noise removal: ``lower`` alarms throughout) holds it off. The opt-in ``parity`` test
+   is carried over such a recalibration when the active channels stay the same (since
+   2026-12-25; before, it started learning again and was off for the 8.9 minutes that
+   takes at 50 Hz): its constraints are between the measurements, which a residual
+   covariance refitted on a quieter window does not change, and its learning sums and
+   validation scores are its own.
 10. *A spike in the calibration window* (``calibration_guard``, since 2026-12-25): the paper
    assumes the window clean (line 5 writes every sample to ``B``), and a real window holds
    bad data. One 30-sd spike in a univariate window (an AR(1) series, forecaster ``ar``)
@@ -993,6 +998,8 @@ class StreamDetector:
         self._held = 0
         self._level = np.zeros(config.m)
         self._on: _Online | None = None
+        #: the parity test and its active channels over a low-rate recalibration (9.)
+        self._parity_carry: tuple[np.ndarray, Parity] | None = None
         self._theta_all = np.full(config.m, config.theta)  # line 12's theta, every channel
         #: the budget handover (module doc, 8.): the step test's own share and the shares it
         #: may take over (0: off)
@@ -1536,9 +1543,17 @@ class StreamDetector:
         )
 
     def _recalibrated_low(self, step: Step) -> Step:
-        """Calibrate again from the next sample (module doc, 9.): ``step`` with the event."""
+        """Calibrate again from the next sample (module doc, 9.): ``step`` with the event.
+
+        The parity test, where on, is carried over to the new calibration if it keeps the
+        same active channels: its constraints are between the measurements themselves, which
+        a residual covariance fitted on a louder window does not change (a recalibration
+        the operator asks for, or a set-aside channel's move, starts it over)."""
+        on = self._on
+        carry = None if on is None or on.parity is None else (on.active.copy(), on.parity)
         self.low_recalibrations += 1
         self.recalibrate()
+        self._parity_carry = carry
         return replace(step, events=(*step.events, "recalibrate"))
 
     def _handover(self, on: _Online) -> None:
@@ -2026,7 +2041,12 @@ class StreamDetector:
                     on.subspace_cusum = Cusum(n, cfg.cusum_kappa, cfg.alpha("subspace_cusum"),
                                               None)  # fmt: skip
         if "parity" in tests:
-            on.parity = _parity(cfg, int(on.active.sum()))
+            carried, self._parity_carry = self._parity_carry, None
+            if carried is not None and np.array_equal(carried[0], on.active):
+                on.parity = carried[1]  # a low-rate recalibration: the constraints still hold
+                on.parity.gap()
+            else:
+                on.parity = _parity(cfg, int(on.active.sum()))
         if "replay" in tests:
             eps = 1e-2
             # the holds (exact repeats of the previous vector) left out: online, a hold up to
@@ -2231,6 +2251,7 @@ class StreamDetector:
         self.consecutive_alarms = 0
         self._consistent = self._held = 0
         self._on = None
+        self._parity_carry = None
         self._clear_window()
         self.ahead = None
         if not self.paper:  # calibrate on measurements, not on quarantine forecasts
@@ -2312,6 +2333,9 @@ class StreamDetector:
         on = self._on
         if on is not None:
             state["online"] = _online_state(on)
+        if self._parity_carry is not None:
+            active, parity = self._parity_carry
+            state["parity_carry"] = {"active": active.tolist(), "parity": parity.state(_arr)}
         return state
 
     @classmethod
@@ -2360,6 +2384,12 @@ class StreamDetector:
                 det.sigma_hat_inv = np.zeros((0, 0))
             if state.get("online") is not None:
                 det._on = _online_from_state(state["online"], det.config)
+        carry = state.get("parity_carry")
+        if carry is not None and "parity" in det.config.test_names:
+            active = np.asarray(carry["active"], dtype=bool)
+            parity = _parity(det.config, int(active.sum()))
+            parity.load(carry["parity"], _load)
+            det._parity_carry = (active, parity)
         return det
 
 

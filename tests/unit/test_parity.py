@@ -129,6 +129,34 @@ def test_detector_runs_parity_reports_it_and_snapshots_it():
     assert det.alarms_by_test.get("parity", 0) >= 0.9 * 800
 
 
+def test_a_low_rate_recalibration_keeps_the_learned_constraints():
+    """The detector's automatic recalibration (module doc 9.: a calibration window louder
+    than what followed) refits the residual covariance, not the constraints between the
+    measurements: the parity test comes back testing on the same directions, also from a
+    snapshot taken mid-recalibration; a recalibration the operator asks for starts it over."""
+    rng = np.random.default_rng(10)
+    Y = constrained(4400, rng, m=4, k=2, noise=0.3)
+    cfg = DetectorConfig(m=4, L=20, T_c=200, alpha_s=0.02, tests=(*TESTS, "parity"),
+                         parity_learn=1500, parity_window=25)  # fmt: skip
+    ar = make_forecaster("ar")
+    det = StreamDetector(cfg)
+    for y in Y[:3400]:
+        last = det.step(y, ar)
+    assert det.parity_status is not None and det.parity_status.startswith("testing")
+    P = det._on.parity.P.copy()
+    det._recalibrated_low(last)
+    assert det.parity_status is None  # calibrating
+    back = StreamDetector.from_state(json.loads(json.dumps(det.to_state())))
+    for y in Y[3400:3800]:
+        assert det.step(y, ar).to_dict() == back.step(y, ar).to_dict()
+    for d in (det, back):
+        assert d.parity_status.startswith("testing") and np.array_equal(d._on.parity.P, P)
+    det.recalibrate()
+    for y in Y[3800:]:
+        det.step(y, ar)
+    assert det.parity_status.startswith("learning")
+
+
 def test_run_guard_relearns_and_keeps_only_the_true_constraint():
     """A misapplied test: two latent directions the learning window never excited start to
     move. The run is flagged for at most ``max_run`` steps, the test relearns on top of its
