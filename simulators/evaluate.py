@@ -498,6 +498,12 @@ class TrialResult(BaseModel):
         description="steps from k_a to the first step of the window with that warning "
         "(None: not shown in the window)",
     )
+    attack_free_parity: str | None = Field(
+        default=None,
+        description="the parity test's status at the end of the attack-free run (directions "
+        "tested, how many the out-of-sample check dropped, or why it is off); None where "
+        "the configuration has no parity test",
+    )
 
 
 class ResultRow(BaseModel):
@@ -625,6 +631,8 @@ class _Streams:
     tested: np.ndarray
     tests: list[dict[int, tuple[str, ...]]]
     has_tests: bool = False
+    #: the attack-free runs' parity status at their end (None where parity is off)
+    parity: list[str | None] = field(default_factory=list)
 
 
 def _step(dets, inputs, k: int, forecaster, rec: _Streams, rows: Sequence[int]) -> None:
@@ -720,6 +728,7 @@ def _run_streams(
                 att_in += [(Y_t[b], ok[b], lo) for b in range(B)]
             inputs = free_in + base_in + att_in
         _step(dets, inputs, k, forecaster, rec, rows_idx)
+    rec.parity = [d.parity_status for d in free]
     return rec
 
 
@@ -862,6 +871,7 @@ def _evaluate_plant(
                         tests_attack=ta,
                         attack_free_rate_warning_steps=free_warned[b],
                         rate_warning_delay_steps=int(shown[0] - lo) if shown.size else None,
+                        attack_free_parity=rec.parity[b] if rec.parity else None,
                     )
                 )
             med, p90 = _quantile(delays, 50), _quantile(delays, 90)

@@ -123,6 +123,14 @@ def evaluation_markdown(result: EvaluationResult) -> str:
                 f"bound alpha_p + Delta alpha_p = {_pct(info['primary_stealth_bound'])}), "
                 f"{_pct(info['primary_alarm_rate_before'])} before it."
             )
+        parity = {
+            r.detector: [t.attack_free_parity for t in r.per_trial]
+            for r in rows
+            if r.status == "ok" and any(t.attack_free_parity for t in r.per_trial)
+        }
+        if parity:
+            lines += ["", "The parity test at the end of the attack-free runs:", ""]
+            lines += [f"- {d}: {'; '.join(str(p) for p in ps)}" for d, ps in parity.items()]
         if has_tests:
             lines += ["", "Alarms by test (attack-free runs / attack window, all trials):", ""]
             for r in rows:

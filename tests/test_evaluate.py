@@ -397,6 +397,25 @@ def test_a_run_too_short_for_parity_says_so(tmp_path):
     assert "parity test starts testing" in (out / "evaluate.md").read_text()
 
 
+def test_the_parity_tests_status_is_reported_per_trial(tmp_path):
+    """``--detector parity``: each trial says what the attack-free run's parity test ended
+    on (directions tested, what the out-of-sample check dropped), in evaluate.json and
+    evaluate.md; the default configuration, which has no parity test, says nothing."""
+    from fmguard.cli import main
+
+    out = tmp_path / "p"
+    argv = ["evaluate", "--plant", "ieee14-pmu", "--attack", "bias", "--detector",
+            "default,parity", "--minutes", "2.5", "--trials", "1", "--out", str(out),
+            "--detector-params", '{"parity_learn": 2000, "parity_window": 10}']  # fmt: skip
+    assert main(argv) == 0
+    doc = json.loads((out / "evaluate.json").read_text())
+    by = {r["detector"]: r["per_trial"][0]["attack_free_parity"] for r in doc["rows"]}
+    assert by["default"] is None and by["parity"].startswith("testing q=")
+    md = (out / "evaluate.md").read_text()
+    assert "The parity test at the end of the attack-free runs" in md
+    assert f"- parity: {by['parity']}" in md
+
+
 def _one_minute(plant: str, out, *extra: str) -> list[str]:
     """``fmguard evaluate`` argv: one 1-minute trial of the default detector against a bias."""
     return ["evaluate", "--plant", plant, "--attack", "bias", "--detector", "default",
