@@ -51,8 +51,9 @@ were 1.0-10 in the learned basis; their mean drifted with the operating point (t
 network's constraints are linear only near one) by up to 3.8 noise sd, and the test alarmed
 on 1,669 steps in runs of hundreds, from minute 8. With it, it tested 27 directions, their
 mean stayed within 1.2 noise sd while the mean load went from 0.76 to 1.19 of case14's, and
-in its 7.4 minutes of testing (until a low-rate recalibration restarted its learning) there
-was no parity alarm.
+in its 7.4 minutes of testing (until a low-rate recalibration, which then still restarted its
+learning) there was no parity alarm. At the hour, what is left on that plant is its load
+steps (``experiments/parity-check-2026-12-25.md``).
 
 **Test.** ``Q = ||P' (y - mu)||^2`` on the ``q`` directions (``P' D P = I``), ``mu`` their
 mean, tracked on samples no test alarmed on (half-life ``halflife``, default 3,000 steps).
@@ -152,9 +153,9 @@ def largest_white_ratio(r: int, dof: int) -> float:
     Wishart ``W_r(dof, I) / dof``, by Johnstone's Tracy-Widom approximation (Ann. Statist.
     29, 2001, with his ``- 1/2`` corrections): centre ``(sqrt(n) + sqrt(p))^2`` and scale
     ``sqrt(centre) (1 / sqrt(n) + 1 / sqrt(p))^(1/3)`` for ``n = dof - 1/2``, ``p = r - 1/2``,
-    and the TW1 0.99 quantile 2.0234. Checked by Monte Carlo for ``r`` 1-54 and 29-74 degrees
-    of freedom (``test_largest_white_ratio_is_the_stated_quantile``): exceeded with
-    probability 0.65-1.15 % where 1 % is stated."""
+    and the TW1 0.99 quantile 2.0234. Checked by Monte Carlo (4,000 draws for ``r`` of 1-54
+    and 29-74 degrees of freedom): exceeded with probability 0.65-1.15 % where 1 % is
+    stated; ``test_largest_white_ratio_is_the_stated_quantile`` keeps four of them."""
     n, p = dof - 0.5, max(r - 0.5, 0.5)
     centre = (np.sqrt(n) + np.sqrt(p)) ** 2
     scale = np.sqrt(centre) * (1.0 / np.sqrt(n) + 1.0 / np.sqrt(p)) ** (1.0 / 3.0)
@@ -264,7 +265,8 @@ class Parity:
     """The parity test of the module docstring, for one stream; :meth:`update` per step.
 
     Phases: ``learning`` (``learn`` non-alarmed samples), ``checking`` (``check``
-    non-alarmed samples: each direction's ratio out of sample), ``validating`` (``validate``
+    non-alarmed samples: the learned subspace re-fitted and pruned out of sample),
+    ``validating`` (``validate``
     samples scored, out of sample), ``testing``; or ``off`` with :attr:`why`.
     """
 
