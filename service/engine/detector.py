@@ -270,8 +270,8 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    at most twice, each an event the operator sees; an attack another test flags (a freeze,
    a noise removal: ``lower`` alarms throughout) holds it off. The opt-in ``parity`` test
    is carried over such a recalibration when the active channels stay the same (since
-   2026-12-25; before, it started learning again and was off for the 8.9 minutes that
-   takes at 50 Hz): its constraints are between the measurements, which a residual
+   2026-12-25; before, it started learning again and was off for about 9 minutes at
+   50 Hz): its constraints are between the measurements, which a residual
    covariance refitted on a quieter window does not change, and its learning sums and
    validation scores are its own.
 10. *A spike in the calibration window* (``calibration_guard``, since 2026-12-25): the paper
