@@ -131,8 +131,9 @@ def detector_kwargs(detector: str, plant: str) -> dict[str, Any]:
     plant (mass-spring; IEEE 14-bus for every other plant).
     ``default``: the engine's defaults, with only ``alpha_s`` set to the paper's for the plant.
     ``parity``: the default with the opt-in cross-channel parity test
-    (:mod:`fmguard.engine.parity`; it learns for ``parity_learn`` = 15,000 samples, then
-    validates for half that, so at 50 Hz it tests from minute 7.7: run ``--minutes 20`` or more).
+    (:mod:`fmguard.engine.parity`; it learns for ``parity_learn`` = 15,000 samples, checks
+    on a quarter and validates on half that, so at 50 Hz it tests from minute 9.0: run
+    ``--minutes 20`` or more).
     ``one-step``: the default without its horizon test (:mod:`fmguard.engine.horizon`): the
     one-step tests at their shares of the default budget (their union 0.9 ``alpha_s``).
     """
