@@ -2387,9 +2387,7 @@ class StreamDetector:
         carry = state.get("parity_carry")
         if carry is not None and "parity" in det.config.test_names:
             active = np.asarray(carry["active"], dtype=bool)
-            parity = _parity(det.config, int(active.sum()))
-            parity.load(carry["parity"], _load)
-            det._parity_carry = (active, parity)
+            det._parity_carry = (active, _parity(det.config, int(active.sum()), carry["parity"]))
         return det
 
 
@@ -2671,8 +2669,7 @@ def _online_from_state(s: dict[str, Any], cfg: DetectorConfig) -> _Online:
         on.scale = LocalScale.from_state(s["scale"], cfg.scale_halflife)
     _attach_corrections(on, cfg, tests, s)  # a snapshot from before one: its c starts at 1
     if "parity" in s and "parity" in tests:
-        on.parity = _parity(cfg, int(on.active.sum()))
-        on.parity.load(s["parity"], _load)
+        on.parity = _parity(cfg, int(on.active.sum()), s["parity"])
     if "horizon" in s and "horizon" in tests:
         h = s["horizon"]
         scale = None
@@ -2741,13 +2738,17 @@ def _compiled_tests_apply(on: _Online, cfg: DetectorConfig) -> bool:
     )
 
 
-def _parity(cfg: DetectorConfig, m: int) -> Parity:
-    """The parity test (:mod:`.parity`) on ``m`` active channels, from the configuration."""
-    return Parity(m, cfg.alpha("parity"), cfg.cusum_kappa, learn=cfg.parity_learn,
-                  window=cfg.parity_window, ratio=cfg.parity_ratio,
-                  halflife=cfg.parity_halflife, adapt_rate=cast(float, cfg.adapt_rate),
-                  adapt_max=cfg.adapt_max, adapt_run=cfg.adapt_run,
-                  max_run=cfg.parity_max_run)  # fmt: skip
+def _parity(cfg: DetectorConfig, m: int, state: dict[str, Any] | None = None) -> Parity:
+    """The parity test (:mod:`.parity`) on ``m`` active channels, from the configuration;
+    restored from a snapshot's ``state`` where there is one."""
+    parity = Parity(m, cfg.alpha("parity"), cfg.cusum_kappa, learn=cfg.parity_learn,
+                    window=cfg.parity_window, ratio=cfg.parity_ratio,
+                    halflife=cfg.parity_halflife, adapt_rate=cast(float, cfg.adapt_rate),
+                    adapt_max=cfg.adapt_max, adapt_run=cfg.adapt_run,
+                    max_run=cfg.parity_max_run)  # fmt: skip
+    if state is not None:
+        parity.load(state, _load)
+    return parity
 
 
 #: the online threshold corrections (:mod:`.adaptive`): ``_Online`` attribute (also the
