@@ -63,7 +63,9 @@ TEST_BITS = (
     "step", "cusum", "lower", "subspace", "subspace_mean", "subspace_cusum", "replay",
     "constant", "parity", "horizon",
 )  # fmt: skip
-EVENT_BITS = ("resync", "recalibrate", "parity_relearn", "level_shift", "repeats_learned")
+EVENT_BITS = (
+    "resync", "recalibrate", "parity_relearn", "level_shift", "repeats_learned", "parity_settle",
+)  # fmt: skip
 
 
 def _bits(names: tuple[str, ...], table: tuple[str, ...]) -> int:

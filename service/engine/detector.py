@@ -65,7 +65,9 @@ and the Gaussian threshold fires at 10-86x its rate. The default profile changes
    long as it lasts; not in the default set, see :data:`BUDGET` for what they cost on plants
    whose calibration window does not span their operating range), and the cross-channel
    ``parity`` test (:mod:`.parity`, opt-in: constraints between channels learned online over
-   minutes, for grids and other plants with algebraic coupling). ``alpha_s`` is the budget
+   minutes, for grids and other plants with algebraic coupling; frozen for ``parity_settle``
+   steps from the onset of a forecast test's alarm run, while a plant's transient settles).
+   ``alpha_s`` is the budget
    of the default tests together: each gets a share (:data:`BUDGET`), so by the union bound
    the stream's nominal alarm rate is at most ``alpha_s`` under the tests' assumptions
    (exchangeable, independent calibration-like scores). Each alarm names the tests that
@@ -721,6 +723,12 @@ class DetectorParams(BaseModel):
     parity_max_run: int = Field(
         default=0, ge=0, le=10_000_000,
         description="a parity alarm run this long sends the test back to learning (0: never)",
+    )  # fmt: skip
+    parity_settle: int = Field(
+        default=100, ge=0, le=1_000_000,
+        description="steps the parity test is frozen from the onset of a forecast test's "
+        "alarm run, for the plant's transient to settle (under 10 % of its steps in the long "
+        "run, 3 settles' worth at once; 0: never)",
     )  # fmt: skip
     horizon: int = Field(
         default=16, ge=2, le=128,
@@ -1435,6 +1443,11 @@ class StreamDetector:
         if moved:
             independent.append("constant")
         if on.parity is not None:
+            # a forecast test's alarm run begins (a plant's event or an attack's onset):
+            # parity waits out the transient (module .parity, *Settle*)
+            onset = self.consecutive_alarms == 0 and any(t != "lower" for t in fired)
+            if onset and on.parity.settle_now():
+                events.append("parity_settle")
             y_a = y_tilde if on.all_active else y_tilde[on.active]
             parity_alarm, relearn = on.parity.update(y_a, bool(fired or independent))
             if parity_alarm:
@@ -1497,6 +1510,12 @@ class StreamDetector:
         alarm = bool(fired)
         if alarm and "step" not in fired:
             on.handover_u += 1.0
+        if on.parity is not None and self.consecutive_alarms and not alarm:
+            # the run ended: on a level change its transient follows, else nothing does
+            if "level_shift" not in events:
+                on.parity.settle_cancel()
+            elif on.parity.settle_commit():
+                events.append("parity_settle")
         self.consecutive_alarms = self.consecutive_alarms + 1 if alarm else 0
         if not alarm:
             self._consistent = self._held = 0
@@ -2745,7 +2764,7 @@ def _parity(cfg: DetectorConfig, m: int, state: dict[str, Any] | None = None) ->
                     window=cfg.parity_window, ratio=cfg.parity_ratio,
                     halflife=cfg.parity_halflife, adapt_rate=cast(float, cfg.adapt_rate),
                     adapt_max=cfg.adapt_max, adapt_run=cfg.adapt_run,
-                    max_run=cfg.parity_max_run)  # fmt: skip
+                    max_run=cfg.parity_max_run, settle=cfg.parity_settle)  # fmt: skip
     if state is not None:
         parity.load(state, _load)
     return parity

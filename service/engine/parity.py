@@ -67,6 +67,31 @@ visible for as long as it lasts; the CUSUM's sum is held at twice its threshold,
 violation ends the test is back within about ``2 h c / kappa`` steps (``h`` = 8.2 at 1.5e-4:
 33 steps at ``c = 1``).
 
+**Settle** (``settle`` = 100 steps, since 2026-12-25). The constraints are quasi-static: on
+an AC grid with machine dynamics a load step moves the operating point at once and the
+machines swing for a second or two after it, and over that transient the learned directions
+carry a sustained moderate excess (traced on ``ieee14-machines`` over an hour at seed 31501:
+868 parity alarms in 22 clusters, every large one 5-20 steps after a ``level_shift`` event,
+818 of them within 100 steps of one; 4.2x ``alpha_s`` over two hours). Nothing at the onset
+tells a load step from a bias: both break the constraints at once (20 minutes at seed 13500:
+at 9 of the 15 level shifts while testing, the normal scores of the alarm run and the resync
+sample summed above their 0.99 quantile under noise; at all 7 one-sample runs, 4.2-7.1 where
+it is 3.6). What does is what remains once the plant has settled. So when a forecast test's
+alarm run begins (``step``, ``cusum`` or ``horizon`` fires after a step without alarm: a
+jump or a sustained shift in the forecast residuals) the test is frozen for ``settle`` steps
+from that sample on: no score enters its CUSUM, its threshold correction or its mean, and it
+raises no alarm (event ``parity_settle``). After it, a bias is flagged as before, and a
+settled load step is not. A token bucket bounds what an attacker can make of it: a testing
+step earns one step of credit, a frozen step costs ``SETTLE_COST`` = 10, and the bucket
+holds ``SETTLE_BURST`` = 3 settles' worth, so onsets chained to keep the test frozen get at
+most 3 settles' worth at once and ``1 / 11`` of the steps in the long run (status counts the
+settles, and the onsets refused one for want of credit). Freezing a test only removes
+alarms, so its rate guarantee below is unchanged. Leakage, stated: an attack whose onset a
+forecast test reports (that alarm is the detection) is flagged by this test ``settle`` steps
+later than without; one that trips no forecast test, as the evaluation's bias on three
+coupled flows, is flagged at once; ``settle`` is a plant constant (a grid's
+electromechanical modes settle in 1-3 s; 100 steps is 2 s at 50 Hz).
+
 The learned state (the sums while learning; the directions, scores and CUSUM after) is in the
 detector's snapshots, so a restart keeps it; a recalibration (``POST .../recalibrate``, or a
 set-aside channel that moves) starts the learning over, on the new calibration's active
@@ -132,6 +157,13 @@ MOVING = 4.0
 #: the run guard: an alarm run this long sends the test back to learning (0: never, the
 #: default: a grid's loops are physics, and a bias must stay visible for as long as it lasts)
 MAX_RUN = 0
+#: steps a level change's transient may take to settle, the test frozen over them (0: off)
+SETTLE = 100
+#: a frozen step costs this many testing steps of credit (token bucket): settles cover at
+#: most ``1 / SETTLE_COST`` of the testing steps in the long run, besides the bucket's size
+SETTLE_COST = 10
+#: and at most this many settles in a burst (the bucket's size, in settles)
+SETTLE_BURST = 3
 #: a white subspace loses a direction to the out-of-sample check with this probability
 CHECK_P = 0.01
 #: the Tracy-Widom (beta = 1) distribution's 1 - CHECK_P quantile
@@ -284,6 +316,7 @@ class Parity:
         adapt_max: float = 4.0,
         adapt_run: int = 5,
         max_run: int = MAX_RUN,
+        settle: int = SETTLE,
     ) -> None:
         self.m = int(m)
         self.alpha = float(alpha)
@@ -295,6 +328,15 @@ class Parity:
         self.lam = 1.0 - 2.0 ** (-1.0 / halflife) if halflife > 0 else 0.0
         self.adapt = (float(adapt_rate), float(adapt_max), int(adapt_run))
         self.max_run = int(max_run)
+        self.settle = int(settle)
+        self.hold = 0  # steps of a settle left: the test is frozen (:meth:`settle_now`)
+        self.committed = False  # the freeze follows a level change (:meth:`settle_commit`)
+        #: the settles' token bucket: a testing step earns one, a frozen step costs
+        #: ``SETTLE_COST``, at most ``SETTLE_BURST`` settles' worth; full at first
+        self.cost = SETTLE_COST * self.settle
+        self.credit = SETTLE_BURST * self.cost
+        self.settles = 0  # settles granted while testing
+        self.refused = 0  # level shifts while testing that found the bucket short
         self.run = 0  # the current alarm run while testing
         self.relearns = 0  # times the run guard sent the test back to learning
         self.dropped = 0  # learned directions the out-of-sample check dropped
@@ -333,11 +375,52 @@ class Parity:
             return f"off: {self.why}"
         dropped = f" ({self.dropped} dropped by the check)" if self.dropped else ""
         again = f" (relearn {self.relearns})" if self.relearns else ""
-        return f"testing q={self.q}{dropped}{again}"
+        settled = ""
+        if self.settles or self.refused:
+            refused = f", {self.refused} refused" if self.refused else ""
+            settled = f" ({self.settles} settles{refused})"
+        return f"testing q={self.q}{dropped}{again}{settled}"
 
     @property
     def c(self) -> float:
         return factor(self.adaptive)
+
+    def settle_now(self) -> bool:
+        """A forecast test's alarm run begins (the detector's ``step``, ``cusum`` or
+        ``horizon`` test fired after a step without alarm): freeze the test for ``settle``
+        steps from this one, provisionally (module docstring, *Settle*), where it is not
+        frozen already and the token bucket holds a whole settle's cost. Only while
+        testing. Returns whether it was granted."""
+        if self.settle <= 0 or self.phase != "testing" or self.hold:
+            return False
+        if self.credit < self.cost:
+            self.refused += 1
+            return False
+        self.hold, self.committed = self.settle, False
+        self.settles += 1
+        return True
+
+    def settle_commit(self) -> bool:
+        """The run ended on a level change of the plant (the detector's ``level_shift``):
+        its transient follows, so the freeze runs ``settle`` steps from here and is no
+        longer provisional, where the bucket holds the steps it adds. Returns whether a
+        settle was started or extended."""
+        if self.settle <= 0 or self.phase != "testing":
+            return False
+        if self.credit < SETTLE_COST * (self.settle - self.hold):
+            self.refused += 1
+            return False
+        if not self.hold:
+            self.settles += 1
+        self.hold, self.committed = self.settle, True
+        return True
+
+    def settle_cancel(self) -> None:
+        """The run ended on no level change (a false alarm, a spike, a trajectory the
+        forecaster caught up with): no transient follows, so a provisional freeze ends
+        here; one after a level change runs on."""
+        if not self.committed:
+            self.hold = 0
 
     def gap(self) -> None:
         """A missing sample: while learning, no difference or block spans it."""
@@ -377,6 +460,12 @@ class Parity:
                 self._validated()
             return False, False
         assert self.scores is not None and self.cusum is not None  # set while testing
+        self.credit = min(self.credit + 1, SETTLE_BURST * self.cost)
+        if self.hold:  # settling after a level change: nothing counted, mu frozen
+            self.hold -= 1
+            self.credit -= SETTLE_COST
+            self.committed = self.committed and self.hold > 0
+            return False, False
         up, _ = self.cusum.update(self.scores(Q), None, self.c)
         # held at twice its threshold: the sum of a long attack would otherwise take as
         # many steps to drain as the attack lasted (about 3 / kappa per attacked step)
@@ -399,7 +488,7 @@ class Parity:
         top of the sums learned so far, so that the directions are chosen again from data
         that include what the run saw."""
         self.relearns += 1
-        self.run = 0
+        self.run = self.hold = 0
         self.scores = self.cusum = self.adaptive = None
         self.checker = None
         self._val = array("d")
@@ -491,7 +580,10 @@ class Parity:
         """JSON-able state; ``arr`` encodes an array (the detector's snapshot encoder)."""
         s: dict[str, Any] = {"phase": self.phase, "why": self.why, "relearns": self.relearns,
                              "run": self.run, "learn_until": self.learn_until,
-                             "dropped": self.dropped}  # fmt: skip
+                             "dropped": self.dropped, "hold": self.hold,
+                             "committed": self.committed,
+                             "credit": self.credit, "settles": self.settles,
+                             "refused": self.refused}  # fmt: skip
         ln = self.learner  # kept after learning: a relearn adds to its sums
         s["learner"] = ln.state(arr)
         if self.phase == "checking":
@@ -517,6 +609,11 @@ class Parity:
         self.relearns = int(s.get("relearns", 0))
         self.run = int(s.get("run", 0))
         self.dropped = int(s.get("dropped", 0))
+        self.hold = int(s.get("hold", 0))
+        self.committed = bool(s.get("committed", False))
+        self.credit = int(s.get("credit", self.credit))
+        self.settles = int(s.get("settles", 0))
+        self.refused = int(s.get("refused", 0))
         self.learn_until = int(s.get("learn_until", self.learn))
         if "learner" in s:
             self.learner = ParityLearner.from_state(self.m, self.window, s["learner"], load)

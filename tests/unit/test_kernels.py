@@ -257,9 +257,15 @@ def test_binary_estimate_equals_the_reference_encoder() -> None:
             tests=("constant",),
             events=("recalibrate", "resync"),
         ),
+        Step(
+            903, Phase.ONLINE, y, h, y - h, 1.0, 2.0, False, y,
+            events=("resync", "level_shift", "parity_settle"),
+        ),  # fmt: skip
     ]
     for step in steps:
         for t in (None, 12.5):
             got = encode_estimate_binary("s", 42, step, t)
             assert got == _reference_estimate_binary(42, step, t)
-            assert decode_estimate(got, "application/octet-stream")["k"] == 42
+            decoded = decode_estimate(got, "application/octet-stream")
+            assert decoded["k"] == 42
+            assert sorted(decoded["events"]) == sorted(step.events)

@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 from fmguard.engine import BUDGET, TESTS, DetectorConfig, StreamDetector
 from fmguard.engine.detector import longest_run
-from fmguard.engine.parity import CHECK_P, Parity, ParityLearner, largest_white_ratio
+from fmguard.engine.parity import (
+    CHECK_P,
+    SETTLE_BURST,
+    SETTLE_COST,
+    Parity,
+    ParityLearner,
+    largest_white_ratio,
+)
 from fmguard.forecasters import make_forecaster
 from fmguard.simulators.plants import make_plant
 
@@ -262,3 +269,139 @@ def test_a_channel_constant_through_learning_does_not_break_it():
     flags = [p.update(y, False)[0] for y in Y]
     assert p.phase == "testing" and np.all(np.isfinite(p.P))
     assert np.mean(flags[6000:]) > 0.9
+
+
+def _testing_parity(rng, settle, n_test=6000):
+    """A parity test on 6 channels with 3 constraints, testing after 5,250 samples, the
+    samples it will test, and a unit vector that breaks the constraints (10 noise sd)."""
+    A = rng.normal(size=(3, 6))
+    n = 5250 + n_test
+    Y = np.cumsum(rng.normal(size=(n, 3)), axis=0) @ A + 0.3 * rng.normal(size=(n, 6))
+    p = Parity(6, 0.01, learn=3000, window=25, settle=settle)
+    for y in Y[:5250]:
+        p.update(y, False)
+    assert p.phase == "testing" and p.q == 3
+    return p, Y[5250:], 3.0 * np.linalg.svd(A)[2][-1]
+
+
+def test_a_transient_waits_out_its_settle_and_a_bias_is_flagged_after_it():
+    """A load step (module docstring, *Settle*): the forecast tests alarm at its onset, and
+    its swing breaks the constraints for a while after. With a settle from the onset the
+    swing is no parity alarm and the test goes on as before after it; a bias whose onset a
+    forecast test reported is flagged once the settle is over, for as long as it lasts; and
+    the token bucket lets at most ``SETTLE_BURST`` settles' worth through at once and ``1 /
+    SETTLE_COST`` of the steps in the long run, so an attacker cannot chain onsets to keep
+    the test frozen."""
+    swing = np.sin(np.arange(60) / 3.0)[:, None] * np.exp(-np.arange(60) / 30.0)[:, None]
+    alarms = {}
+    for settle in (0, 100):
+        p, Y, v = _testing_parity(np.random.default_rng(11), settle)
+        Y = Y.copy()
+        Y[1005:1065] += 2.0 * swing * v  # the swing, 5-65 steps after the level shift
+        flags = []
+        for k, y in enumerate(Y[:2000]):
+            if k == 1000:  # the forecast tests' alarm run begins
+                assert p.settle_now() == (settle > 0)
+            flags.append(p.update(y, 1000 <= k < 1003)[0])
+        alarms[settle] = np.array(flags)
+    assert alarms[0][1000:1100].sum() >= 30  # without a settle the swing is a run
+    assert not alarms[100][1000:1100].any()
+    assert alarms[100][1100:].mean() < 0.05
+    assert np.array_equal(alarms[0][:1000], alarms[100][:1000])
+    assert p.settles == 1 and p.credit >= (SETTLE_BURST - 0.01) * p.cost  # refilled
+    # a bias whose onset a forecast test reported: frozen for the settle, then flagged
+    assert p.settle_now()
+    for y in Y[2000:2001] + v:
+        p.update(y, True)
+    flags = np.array([p.update(y + v, False)[0] for y in Y[2001:3000]])
+    assert not flags[:100].any() and flags[110:].mean() > 0.95
+    # an attacker's onsets, one every 10 steps, each extending the settle under way
+    p, Y, v = _testing_parity(np.random.default_rng(12), 100)
+    frozen, flags = [], []
+    for k, y in enumerate(Y[:6000]):
+        frozen.append(p.hold > 0)
+        flags.append(p.update(y + v, True)[0])
+        if k % 10 == 0:
+            p.settle_now()
+    assert p.refused > 300
+    assert np.mean(frozen) <= (SETTLE_BURST * 100 + 6000 / SETTLE_COST) / 6000
+    assert np.mean(flags) >= 0.85  # the bias, on the steps the settles leave
+
+
+def test_a_snapshot_taken_while_settling_continues_identically():
+    """The settle's countdown and its token bucket are in the snapshot."""
+    p, Y, _ = _testing_parity(np.random.default_rng(13), 100, n_test=1500)
+    for y in Y[:500]:
+        p.update(y, False)
+    assert p.settle_now()
+    for y in Y[500:540]:
+        p.update(y, False)
+    state = json.loads(json.dumps(p.state(lambda x: None if x is None else x.tolist())))
+    q = Parity(6, 0.01, learn=3000, window=25, settle=100)
+    q.load(state, lambda x: np.asarray(x, dtype=float))
+    assert (q.hold, q.settles, q.credit) == (60, 1, p.credit) and p.credit < 3 * p.cost
+    fa = [p.update(y, False)[0] for y in Y[540:]]
+    fb = [q.update(y, False)[0] for y in Y[540:]]
+    assert fa == fb and q.credit == p.credit
+
+
+def test_the_detector_settles_parity_at_a_forecast_alarms_onset_and_says_so():
+    """Through the detector: an abrupt move of the plant along its own directions (a load
+    step) is alarmed at its onset by the forecast tests and re-admitted as a level shift;
+    the swing after it breaks the constraints for 60 steps. With ``parity_settle`` the
+    onset's step carries the ``parity_settle`` event and the swing raises no parity alarm;
+    with 0 it is a parity run."""
+    found = {}
+    for settle in (0, 100):
+        rng = np.random.default_rng(5)
+        n = 4200
+        A = rng.normal(size=(2, 4))
+        Y = np.cumsum(rng.normal(size=(n, 2)), axis=0) @ A + 0.3 * rng.normal(size=(n, 4))
+        Y[3400:] += 4.0 * A[0]  # the load step: the constraints kept
+        t = np.arange(60)
+        swing = 1.5 * np.sin(t / 3.0) * np.exp(-t / 30.0)
+        Y[3405:3465] += swing[:, None] * np.linalg.svd(A)[2][-1]  # off them, 5 sd at most
+        cfg = DetectorConfig(m=4, L=20, T_c=200, alpha_s=0.02, tests=(*TESTS, "parity"),
+                             parity_learn=1500, parity_window=25, parity_settle=settle)  # fmt: skip
+        ar = make_forecaster("ar")
+        det = StreamDetector(cfg)
+        steps = [det.step(y, ar) for y in Y]
+        onset = next(k for k in range(3400, 3420) if steps[k].alarm)
+        assert "step" in steps[onset].tests and not steps[onset - 1].alarm
+        assert any("level_shift" in s.events for s in steps[onset : onset + 10])
+        parity = sum("parity" in s.tests for s in steps[3400:3500])
+        found[settle] = ("parity_settle" in steps[onset].events, parity, det.parity_status)
+    assert found[0][0] is False and found[0][1] >= 20
+    assert found[100][0] is True and found[100][1] == 0
+    assert "settles" in found[100][2]
+
+
+def test_a_freeze_ends_with_a_run_that_moved_no_level_and_runs_on_after_one_that_did():
+    """The onset's freeze is provisional: a run that ends without a level change (a false
+    alarm, a spike) ends it there, so a violation right after is flagged at once; a level
+    change at the run's end commits it for ``settle`` steps from there, and a later run's
+    end does not cut it short."""
+    p, Y, v = _testing_parity(np.random.default_rng(14), 100, n_test=1500)
+    for y in Y[:500]:
+        p.update(y, False)
+    assert p.settle_now()
+    for y in Y[500:503]:
+        p.update(y, True)
+    p.settle_cancel()  # the run ended on no level change
+    assert p.hold == 0
+    flags = [p.update(y + v, False)[0] for y in Y[503:520]]
+    assert any(flags[:10])  # the violation after it: flagged within 10 steps
+    p, Y, v = _testing_parity(np.random.default_rng(14), 100, n_test=1500)
+    for y in Y[:500]:
+        p.update(y, False)
+    assert p.settle_now()
+    for y in Y[500:503]:
+        p.update(y, True)
+    assert p.settle_commit() and p.hold == 100  # a level change: 100 steps from here
+    for y in Y[503:520]:
+        p.update(y + v, False)
+    p.settle_cancel()  # a later run of the transient ends: the freeze runs on
+    assert p.hold == 83
+    assert not any(p.update(y + v, False)[0] for y in Y[520:603])
+    assert p.update(Y[603] + v, False)[0] is False and p.hold == 0
+    assert any(p.update(y + v, False)[0] for y in Y[604:615])
