@@ -258,9 +258,17 @@ def test_binary_estimate_equals_the_reference_encoder() -> None:
             events=("recalibrate", "resync"),
         ),
         Step(
-            903, Phase.ONLINE, y, h, y - h, 1.0, 2.0, False, y,
+            903,
+            Phase.ONLINE,
+            y,
+            h,
+            y - h,
+            1.0,
+            2.0,
+            False,
+            y,
             events=("resync", "level_shift", "parity_settle"),
-        ),  # fmt: skip
+        ),
     ]
     for step in steps:
         for t in (None, 12.5):
