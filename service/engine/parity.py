@@ -80,17 +80,23 @@ it is 3.6). What does is what remains once the plant has settled. So when a fore
 alarm run begins (``step``, ``cusum`` or ``horizon`` fires after a step without alarm: a
 jump or a sustained shift in the forecast residuals) the test is frozen for ``settle`` steps
 from that sample on: no score enters its CUSUM, its threshold correction or its mean, and it
-raises no alarm (event ``parity_settle``). After it, a bias is flagged as before, and a
-settled load step is not. A token bucket bounds what an attacker can make of it: a testing
-step earns one step of credit, a frozen step costs ``SETTLE_COST`` = 10, and the bucket
-holds ``SETTLE_BURST`` = 3 settles' worth, so onsets chained to keep the test frozen get at
-most 3 settles' worth at once and ``1 / 11`` of the steps in the long run (status counts the
-settles, and the onsets refused one for want of credit). Freezing a test only removes
-alarms, so its rate guarantee below is unchanged. Leakage, stated: an attack whose onset a
-forecast test reports (that alarm is the detection) is flagged by this test ``settle`` steps
-later than without; one that trips no forecast test, as the evaluation's bias on three
-coupled flows, is flagged at once; ``settle`` is a plant constant (a grid's
-electromechanical modes settle in 1-3 s; 100 steps is 2 s at 50 Hz).
+raises no alarm (event ``parity_settle``). The freeze is provisional: where the run ends on
+no level change (a false alarm, a spike) it ends with it; where it ends on a ``level_shift``
+it runs ``settle`` steps from there (event ``parity_settle`` again). After it, a bias is
+flagged as before, and a settled load step is not. What an attacker can make of it is
+bounded twice. No settle begins while this test has alarmed on half or more of its recent
+scored steps (``SETTLE_BUSY``, an EWMA over about ``settle`` of them: a violation it is
+flagging is no transient to wait out, so a sustained attack it has flagged is not frozen
+again). And a token bucket: a testing step earns one step of credit, a frozen step costs
+``SETTLE_COST`` = 10, and the bucket holds ``SETTLE_BURST`` = 3 settles' worth, so onsets
+chained to keep the test frozen get at most 3 settles' worth at once and ``1 / SETTLE_COST``
+of the steps in the long run (status counts the settles, and those refused for want of
+credit). Freezing a test only removes alarms, so its rate guarantee below is unchanged.
+Leakage, stated: an attack whose onset a forecast test reports (that alarm is the detection)
+is flagged by this test up to ``settle`` steps later than without; one that trips no
+forecast test, as the evaluation's bias on three coupled flows, is flagged at once;
+``settle`` is a plant constant (a grid's electromechanical modes settle in 1-3 s; 100 steps
+is 2 s at 50 Hz).
 
 The learned state (the sums while learning; the directions, scores and CUSUM after) is in the
 detector's snapshots, so a restart keeps it; a recalibration (``POST .../recalibrate``, or a
@@ -164,6 +170,8 @@ SETTLE = 100
 SETTLE_COST = 10
 #: and at most this many settles in a burst (the bucket's size, in settles)
 SETTLE_BURST = 3
+#: no settle while the test alarmed on this share of its recent scored steps or more
+SETTLE_BUSY = 0.5
 #: a white subspace loses a direction to the out-of-sample check with this probability
 CHECK_P = 0.01
 #: the Tracy-Widom (beta = 1) distribution's 1 - CHECK_P quantile
@@ -331,6 +339,11 @@ class Parity:
         self.settle = int(settle)
         self.hold = 0  # steps of a settle left: the test is frozen (:meth:`settle_now`)
         self.committed = False  # the freeze follows a level change (:meth:`settle_commit`)
+        #: the share of its recent scored steps this test alarmed on (an EWMA over about
+        #: ``settle`` of them): no settle at ``SETTLE_BUSY`` or more (a violation it is
+        #: flagging is no transient to wait out)
+        self.busy = 0.0
+        self._busy_lam = 1.0 / max(self.settle, 1)
         #: the settles' token bucket: a testing step earns one, a frozen step costs
         #: ``SETTLE_COST``, at most ``SETTLE_BURST`` settles' worth; full at first
         self.cost = SETTLE_COST * self.settle
@@ -389,9 +402,10 @@ class Parity:
         """A forecast test's alarm run begins (the detector's ``step``, ``cusum`` or
         ``horizon`` test fired after a step without alarm): freeze the test for ``settle``
         steps from this one, provisionally (module docstring, *Settle*), where it is not
-        frozen already and the token bucket holds a whole settle's cost. Only while
-        testing. Returns whether it was granted."""
-        if self.settle <= 0 or self.phase != "testing" or self.hold:
+        frozen already, it has alarmed on less than ``SETTLE_BUSY`` of its recent scored
+        steps, and the token bucket holds a whole settle's cost. Only while testing.
+        Returns whether it was granted."""
+        if self.settle <= 0 or self.phase != "testing" or self.hold or self.busy >= SETTLE_BUSY:
             return False
         if self.credit < self.cost:
             self.refused += 1
@@ -403,9 +417,12 @@ class Parity:
     def settle_commit(self) -> bool:
         """The run ended on a level change of the plant (the detector's ``level_shift``):
         its transient follows, so the freeze runs ``settle`` steps from here and is no
-        longer provisional, where the bucket holds the steps it adds. Returns whether a
-        settle was started or extended."""
+        longer provisional, where the bucket holds the steps it adds (and, where no freeze
+        is under way, as :meth:`settle_now` allows one). Returns whether a settle was
+        started or extended."""
         if self.settle <= 0 or self.phase != "testing":
+            return False
+        if not self.hold and self.busy >= SETTLE_BUSY:
             return False
         if self.credit < SETTLE_COST * (self.settle - self.hold):
             self.refused += 1
@@ -472,6 +489,7 @@ class Parity:
         self.cusum.up = min(self.cusum.up, 2.0 * self.cusum.h_up * self.c)
         if self.adaptive is not None:
             self.adaptive.update(up)
+        self.busy += self._busy_lam * (float(up) - self.busy)
         if up:
             self.run += 1
             if 0 < self.max_run <= self.run:
@@ -489,6 +507,7 @@ class Parity:
         that include what the run saw."""
         self.relearns += 1
         self.run = self.hold = 0
+        self.committed = False
         self.scores = self.cusum = self.adaptive = None
         self.checker = None
         self._val = array("d")
@@ -581,7 +600,7 @@ class Parity:
         s: dict[str, Any] = {"phase": self.phase, "why": self.why, "relearns": self.relearns,
                              "run": self.run, "learn_until": self.learn_until,
                              "dropped": self.dropped, "hold": self.hold,
-                             "committed": self.committed,
+                             "committed": self.committed, "busy": self.busy,
                              "credit": self.credit, "settles": self.settles,
                              "refused": self.refused}  # fmt: skip
         ln = self.learner  # kept after learning: a relearn adds to its sums
@@ -611,6 +630,7 @@ class Parity:
         self.dropped = int(s.get("dropped", 0))
         self.hold = int(s.get("hold", 0))
         self.committed = bool(s.get("committed", False))
+        self.busy = float(s.get("busy", 0.0))
         self.credit = int(s.get("credit", self.credit))
         self.settles = int(s.get("settles", 0))
         self.refused = int(s.get("refused", 0))

@@ -11,6 +11,7 @@ from fmguard.engine.detector import longest_run
 from fmguard.engine.parity import (
     CHECK_P,
     SETTLE_BURST,
+    SETTLE_BUSY,
     SETTLE_COST,
     Parity,
     ParityLearner,
@@ -290,8 +291,8 @@ def test_a_transient_waits_out_its_settle_and_a_bias_is_flagged_after_it():
     swing is no parity alarm and the test goes on as before after it; a bias whose onset a
     forecast test reported is flagged once the settle is over, for as long as it lasts; and
     the token bucket lets at most ``SETTLE_BURST`` settles' worth through at once and ``1 /
-    SETTLE_COST`` of the steps in the long run, so an attacker cannot chain onsets to keep
-    the test frozen."""
+    SETTLE_COST`` of the steps in the long run, and none comes while the test is busy
+    flagging a violation, so an attacker cannot chain onsets to keep it frozen."""
     swing = np.sin(np.arange(60) / 3.0)[:, None] * np.exp(-np.arange(60) / 30.0)[:, None]
     alarms = {}
     for settle in (0, 100):
@@ -315,17 +316,26 @@ def test_a_transient_waits_out_its_settle_and_a_bias_is_flagged_after_it():
         p.update(y, True)
     flags = np.array([p.update(y + v, False)[0] for y in Y[2001:3000]])
     assert not flags[:100].any() and flags[110:].mean() > 0.95
-    # an attacker's onsets, one every 10 steps, each extending the settle under way
+    # onsets chained every 10 steps on clean data: frozen at most as the bucket allows
     p, Y, v = _testing_parity(np.random.default_rng(12), 100)
-    frozen, flags = [], []
+    frozen = []
     for k, y in enumerate(Y[:6000]):
         frozen.append(p.hold > 0)
+        p.update(y, True)
+        if k % 10 == 0:
+            p.settle_now()
+    assert p.refused > 100  # the bucket ran dry
+    assert np.mean(frozen) <= (SETTLE_BURST * 100 + 6000 / SETTLE_COST) / 6000
+    # and with a bias in them: once the test has flagged it on half of its recent steps,
+    # no onset freezes it again (two more settles in its first 70 flagged steps, then none)
+    p, Y, v = _testing_parity(np.random.default_rng(12), 100)
+    flags = []
+    for k, y in enumerate(Y[:6000]):
         flags.append(p.update(y + v, True)[0])
         if k % 10 == 0:
             p.settle_now()
-    assert p.refused > 300
-    assert np.mean(frozen) <= (SETTLE_BURST * 100 + 6000 / SETTLE_COST) / 6000
-    assert np.mean(flags) >= 0.85  # the bias, on the steps the settles leave
+    assert p.settles <= SETTLE_BURST and p.busy > SETTLE_BUSY
+    assert np.mean(flags) >= 0.94 and np.mean(flags[500:]) == 1.0
 
 
 def test_a_snapshot_taken_while_settling_continues_identically():
