@@ -349,7 +349,7 @@ class Parity:
         self.cost = SETTLE_COST * self.settle
         self.credit = SETTLE_BURST * self.cost
         self.settles = 0  # settles granted while testing
-        self.refused = 0  # level shifts while testing that found the bucket short
+        self.refused = 0  # settles asked for while testing that found the bucket short
         self.run = 0  # the current alarm run while testing
         self.relearns = 0  # times the run guard sent the test back to learning
         self.dropped = 0  # learned directions the out-of-sample check dropped
@@ -478,7 +478,7 @@ class Parity:
             return False, False
         assert self.scores is not None and self.cusum is not None  # set while testing
         self.credit = min(self.credit + 1, SETTLE_BURST * self.cost)
-        if self.hold:  # settling after a level change: nothing counted, mu frozen
+        if self.hold:  # settling (module docstring): nothing counted, mu frozen, no alarm
             self.hold -= 1
             self.credit -= SETTLE_COST
             self.committed = self.committed and self.hold > 0
