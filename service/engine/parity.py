@@ -405,14 +405,7 @@ class Parity:
         frozen already, it has alarmed on less than ``SETTLE_BUSY`` of its recent scored
         steps, and the token bucket holds a whole settle's cost. Only while testing.
         Returns whether it was granted."""
-        if self.settle <= 0 or self.phase != "testing" or self.hold or self.busy >= SETTLE_BUSY:
-            return False
-        if self.credit < self.cost:
-            self.refused += 1
-            return False
-        self.hold, self.committed = self.settle, False
-        self.settles += 1
-        return True
+        return not self.hold and self._freeze(committed=False)
 
     def settle_commit(self) -> bool:
         """The run ended on a level change of the plant (the detector's ``level_shift``):
@@ -420,16 +413,20 @@ class Parity:
         longer provisional, where the bucket holds the steps it adds (and, where no freeze
         is under way, as :meth:`settle_now` allows one). Returns whether a settle was
         started or extended."""
-        if self.settle <= 0 or self.phase != "testing":
-            return False
-        if not self.hold and self.busy >= SETTLE_BUSY:
+        return self._freeze(committed=True)
+
+    def _freeze(self, committed: bool) -> bool:
+        """Freeze for ``settle`` steps from here, where :meth:`settle_now` and
+        :meth:`settle_commit` allow it: while testing, not busy unless a freeze is under
+        way (extending it), and with the credit for the steps it adds."""
+        fresh = not self.hold
+        if self.settle <= 0 or self.phase != "testing" or (fresh and self.busy >= SETTLE_BUSY):
             return False
         if self.credit < SETTLE_COST * (self.settle - self.hold):
             self.refused += 1
             return False
-        if not self.hold:
-            self.settles += 1
-        self.hold, self.committed = self.settle, True
+        self.settles += fresh
+        self.hold, self.committed = self.settle, committed
         return True
 
     def settle_cancel(self) -> None:

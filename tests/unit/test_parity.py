@@ -285,6 +285,15 @@ def _testing_parity(rng, settle, n_test=6000):
     return p, Y[5250:], 3.0 * np.linalg.svd(A)[2][-1]
 
 
+def _frozen_at_onset(seed, n_test=1500):
+    """:func:`_testing_parity` 500 clean steps into testing, frozen at an onset there."""
+    p, Y, v = _testing_parity(np.random.default_rng(seed), 100, n_test=n_test)
+    for y in Y[:500]:
+        p.update(y, False)
+    assert p.settle_now()
+    return p, Y, v
+
+
 def test_a_transient_waits_out_its_settle_and_a_bias_is_flagged_after_it():
     """A load step (module docstring, *Settle*): the forecast tests alarm at its onset, and
     its swing breaks the constraints for a while after. With a settle from the onset the
@@ -340,10 +349,7 @@ def test_a_transient_waits_out_its_settle_and_a_bias_is_flagged_after_it():
 
 def test_a_snapshot_taken_while_settling_continues_identically():
     """The settle's countdown and its token bucket are in the snapshot."""
-    p, Y, _ = _testing_parity(np.random.default_rng(13), 100, n_test=1500)
-    for y in Y[:500]:
-        p.update(y, False)
-    assert p.settle_now()
+    p, Y, _ = _frozen_at_onset(13)
     for y in Y[500:540]:
         p.update(y, False)
     state = json.loads(json.dumps(p.state(lambda x: None if x is None else x.tolist())))
@@ -391,20 +397,14 @@ def test_a_freeze_ends_with_a_run_that_moved_no_level_and_runs_on_after_one_that
     alarm, a spike) ends it there, so a violation right after is flagged at once; a level
     change at the run's end commits it for ``settle`` steps from there, and a later run's
     end does not cut it short."""
-    p, Y, v = _testing_parity(np.random.default_rng(14), 100, n_test=1500)
-    for y in Y[:500]:
-        p.update(y, False)
-    assert p.settle_now()
+    p, Y, v = _frozen_at_onset(14)
     for y in Y[500:503]:
         p.update(y, True)
     p.settle_cancel()  # the run ended on no level change
     assert p.hold == 0
     flags = [p.update(y + v, False)[0] for y in Y[503:520]]
     assert any(flags[:10])  # the violation after it: flagged within 10 steps
-    p, Y, v = _testing_parity(np.random.default_rng(14), 100, n_test=1500)
-    for y in Y[:500]:
-        p.update(y, False)
-    assert p.settle_now()
+    p, Y, v = _frozen_at_onset(14)
     for y in Y[500:503]:
         p.update(y, True)
     assert p.settle_commit() and p.hold == 100  # a level change: 100 steps from here
